@@ -1,0 +1,430 @@
+"""Wire messages of the fleet: frozen dataclasses with explicit msgpack encode and decode.
+
+Every message is a msgpack map with ``schema`` (schema version), ``stamp`` (simulated time, s),
+``seq`` (the publisher's sequence number) and its own fields. numpy arrays travel as
+``{"dt": dtype, "sh": shape, "b": bytes}``. :meth:`Message.decode` validates type, shape,
+finiteness and range of every field and raises :class:`~fleet.errors.DecodeError`; the
+adapters count such rejections and drop the message. The key space and every field with
+its unit are listed in ``docs/protocol.md``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import typing
+from dataclasses import dataclass, field
+from typing import Any, ClassVar, Mapping
+
+import msgpack
+import numpy as np
+
+from fleet.errors import DecodeError
+
+SCHEMA_VERSION = 1
+#: Larger payloads are refused before they are parsed.
+MAX_PAYLOAD_BYTES = 32 * 1024 * 1024
+_BIG = 1e9  # metres, seconds: anything beyond is a corrupt value, not a plan
+
+
+def _num(lo: float = -_BIG, hi: float = _BIG) -> Any:
+    return field(metadata={"lo": lo, "hi": hi})
+
+
+def _arr(dtype: str, shape: tuple[int, ...], allow_inf: bool = False, max_len: int = 1_000_000, default: Any = None) -> Any:
+    meta = {"dtype": np.dtype(dtype), "shape": shape, "allow_inf": allow_inf, "max_len": max_len}
+    if default is None:
+        return field(metadata=meta)
+    return field(default_factory=default, metadata=meta)
+
+
+def _str(max_len: int = 256, default: str = "") -> Any:
+    return field(default=default, metadata={"max_len": max_len})
+
+
+@dataclass(frozen=True, kw_only=True)
+class Message:
+    """Envelope fields shared by every message."""
+
+    KEY: ClassVar[str] = ""  # key pattern under the namespace, for docs and the registry
+
+    stamp: float = field(metadata={"lo": 0.0, "hi": _BIG})
+    seq: int = field(metadata={"lo": 0, "hi": 2**62})
+
+    def encode(self) -> bytes:
+        """The msgpack bytes of this message."""
+        out: dict[str, Any] = {"schema": SCHEMA_VERSION}
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            if isinstance(value, np.ndarray):
+                dt = f.metadata.get("dtype", value.dtype)
+                arr = np.ascontiguousarray(value, dtype=dt)
+                value = {"dt": arr.dtype.str, "sh": list(arr.shape), "b": arr.tobytes()}
+            elif isinstance(value, tuple):
+                value = list(value)
+            out[f.name] = value
+        return msgpack.packb(out, use_bin_type=True)
+
+    @classmethod
+    def decode(cls, payload: bytes) -> typing.Self:
+        """Parse and validate ``payload``; raise DecodeError saying which field is wrong."""
+        if not isinstance(payload, (bytes, bytearray, memoryview)):
+            raise DecodeError(f"payload is {type(payload).__name__}, not bytes", field=cls.__name__)
+        if len(payload) > MAX_PAYLOAD_BYTES:
+            raise DecodeError(f"payload of {len(payload)} bytes exceeds {MAX_PAYLOAD_BYTES}", field=cls.__name__)
+        try:
+            raw = msgpack.unpackb(payload, raw=False, strict_map_key=False, max_bin_len=MAX_PAYLOAD_BYTES)
+        except Exception as exc:  # msgpack raises several unrelated types
+            raise DecodeError(f"not msgpack: {type(exc).__name__}", field=cls.__name__) from None
+        return cls.from_raw(raw)
+
+    @classmethod
+    def from_raw(cls, raw: Any) -> typing.Self:
+        if not isinstance(raw, Mapping):
+            raise DecodeError(f"expected a map, got {type(raw).__name__}", field=cls.__name__)
+        version = raw.get("schema")
+        if version != SCHEMA_VERSION:
+            raise DecodeError(f"schema version {version!r}, expected {SCHEMA_VERSION}", field=f"{cls.__name__}.schema")
+        hints = _hints(cls)
+        kwargs = {}
+        for f in dataclasses.fields(cls):
+            name = f"{cls.__name__}.{f.name}"
+            if f.name not in raw:
+                if f.default is not dataclasses.MISSING or f.default_factory is not dataclasses.MISSING:
+                    continue
+                raise DecodeError("missing", field=name)
+            kwargs[f.name] = _check(hints[f.name], f.metadata, raw[f.name], name)
+        return cls(**kwargs)
+
+
+def _hints(cls: type) -> dict[str, Any]:
+    cache = cls.__dict__.get("_hints_cache")
+    if cache is None:
+        cache = typing.get_type_hints(cls)
+        type.__setattr__(cls, "_hints_cache", cache)
+    return cache
+
+
+def _check(hint: Any, meta: Mapping[str, Any], value: Any, name: str) -> Any:
+    if hint is np.ndarray:
+        return _check_array(meta, value, name)
+    if hint is bool:
+        if not isinstance(value, bool):
+            raise DecodeError(f"expected bool, got {type(value).__name__}", field=name)
+        return value
+    if hint is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise DecodeError(f"expected int, got {type(value).__name__}", field=name)
+        if not meta.get("lo", -(2**63)) <= value <= meta.get("hi", 2**63):
+            raise DecodeError(f"{value} out of range [{meta.get('lo')}, {meta.get('hi')}]", field=name)
+        return value
+    if hint is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise DecodeError(f"expected float, got {type(value).__name__}", field=name)
+        value = float(value)
+        if not math.isfinite(value):
+            raise DecodeError(f"{value} is not finite", field=name)
+        if not meta.get("lo", -_BIG) <= value <= meta.get("hi", _BIG):
+            raise DecodeError(f"{value} out of range [{meta.get('lo')}, {meta.get('hi')}]", field=name)
+        return value
+    if hint is str:
+        if not isinstance(value, str):
+            raise DecodeError(f"expected str, got {type(value).__name__}", field=name)
+        if len(value) > meta.get("max_len", 256):
+            raise DecodeError(f"string of {len(value)} characters is too long", field=name)
+        return value
+    if hint is bytes:
+        if not isinstance(value, (bytes, bytearray)):
+            raise DecodeError(f"expected bytes, got {type(value).__name__}", field=name)
+        return bytes(value)
+    origin = typing.get_origin(hint)
+    if origin is tuple:
+        (item,) = {a for a in typing.get_args(hint) if a is not Ellipsis}
+        if not isinstance(value, (list, tuple)) or len(value) > meta.get("max_len", 10_000):
+            raise DecodeError("expected a list", field=name)
+        return tuple(_check(item, {}, v, f"{name}[{i}]") for i, v in enumerate(value))
+    if origin is dict:
+        key_t, val_t = typing.get_args(hint)
+        if not isinstance(value, Mapping) or len(value) > 10_000:
+            raise DecodeError("expected a map", field=name)
+        return {_check(key_t, {}, k, f"{name} key"): _check(val_t, {"lo": 0, "hi": 2**62}, v, f"{name}[{k}]")
+                for k, v in value.items()}
+    raise DecodeError(f"unsupported field type {hint!r}", field=name)
+
+
+def _check_array(meta: Mapping[str, Any], value: Any, name: str) -> np.ndarray:
+    if not isinstance(value, Mapping) or set(value) != {"dt", "sh", "b"}:
+        raise DecodeError("expected an array {dt, sh, b}", field=name)
+    want: np.dtype = meta["dtype"]
+    dt, sh, buf = value["dt"], value["sh"], value["b"]
+    if dt != want.str:
+        raise DecodeError(f"dtype {dt!r}, expected {want.str!r}", field=name)
+    if not isinstance(sh, list) or not all(isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in sh):
+        raise DecodeError(f"bad shape {sh!r}", field=name)
+    pattern: tuple[int, ...] = meta["shape"]
+    if len(sh) != len(pattern) or any(p >= 0 and p != s for p, s in zip(pattern, sh)):
+        raise DecodeError(f"shape {tuple(sh)}, expected {pattern} (-1: any)", field=name)
+    if sh and sh[0] > meta["max_len"]:
+        raise DecodeError(f"{sh[0]} rows exceed {meta['max_len']}", field=name)
+    if not isinstance(buf, (bytes, bytearray)) or len(buf) != want.itemsize * math.prod(sh):
+        raise DecodeError(f"{len(buf) if isinstance(buf, (bytes, bytearray)) else '?'} bytes do not fill shape {sh}",
+                          field=name)
+    arr = np.frombuffer(bytes(buf), dtype=want).reshape(sh)
+    if arr.dtype.kind == "f":
+        bad = np.isnan(arr) if meta["allow_inf"] else ~np.isfinite(arr)
+        if bad.any():
+            raise DecodeError("contains NaN" + ("" if meta["allow_inf"] else " or infinity"), field=name)
+        finite = arr[np.isfinite(arr)]
+        if finite.size and np.abs(finite).max() > _BIG:
+            raise DecodeError("value out of range", field=name)
+    return arr
+
+
+# --------------------------------------------------------------------------- world
+
+
+@dataclass(frozen=True, kw_only=True)
+class Clock(Message):
+    """The world's tick. Sent after the tick's states and scans.
+
+    ``robots`` are the robots whose tick k-1 the world saw (their statuses of k-1 exist);
+    ``map_version`` is the map version after the merge of tick k-1; ``tasks`` pairs
+    (robot id, latest task id) that the scheduler had issued by tick k-1 (lockstep inputs).
+    """
+
+    KEY: ClassVar[str] = "world/clock"
+    tick: int = _num(0, 2**62)
+    dt_s: float = _num(1e-4, 10.0)
+    lockstep: bool = True
+    scan: bool = False
+    map_version: int = _num(0, 2**62)
+    robots: tuple[int, ...] = ()
+    tasks: np.ndarray = _arr("<i8", (-1, 2), default=lambda: np.zeros((0, 2), np.int64))
+
+
+@dataclass(frozen=True, kw_only=True)
+class RobotState(Message):
+    """Ground-truth state of one robot at the start of tick ``tick`` (the paper assumes it known)."""
+
+    KEY: ClassVar[str] = "world/robot/{id}/state"
+    robot_id: int = _num(1, 2**31)
+    tick: int = _num(0, 2**62)
+    x: float = _num()
+    y: float = _num()
+    theta: float = _num(-1e3, 1e3)
+    v: float = _num(-100.0, 100.0)  # actual linear velocity, m/s
+    w: float = _num(-100.0, 100.0)  # actual angular velocity, rad/s
+    scan: bool = False  # a Scan of this tick precedes this message
+    watchdog: bool = False  # the onboard watchdog holds the robot stopped
+    collisions: int = _num(0, 2**62)  # contacts so far
+
+
+@dataclass(frozen=True, kw_only=True)
+class Scan(Message):
+    """One LiDAR scan; bearing of ray l is angle_min + l * angle_increment in the robot frame."""
+
+    KEY: ClassVar[str] = "world/robot/{id}/scan"
+    robot_id: int = _num(1, 2**31)
+    tick: int = _num(0, 2**62)
+    x: float = _num()
+    y: float = _num()
+    theta: float = _num(-1e3, 1e3)
+    angle_min: float = _num(-10.0, 10.0)
+    angle_increment: float = _num(1e-6, 10.0)
+    range_min: float = _num(0.0, 1e3)
+    range_max: float = _num(0.0, 1e3)
+    ranges: np.ndarray = _arr("<f4", (-1,), allow_inf=True, max_len=100_000)  # m, inf = no return
+
+
+@dataclass(frozen=True, kw_only=True)
+class Collision(Message):
+    """A contact of a robot with anything, as the physics saw it begin."""
+
+    KEY: ClassVar[str] = "world/collision"
+    tick: int = _num(0, 2**62)
+    kind: str = _str(64)  # robot_robot | robot_obstacle | walker_into_stopped_robot
+    robot_id: int = _num(1, 2**31)
+    other: str = _str(64)
+    x: float = _num()
+    y: float = _num()
+
+
+@dataclass(frozen=True, kw_only=True)
+class Obstacles(Message):
+    """The ground-truth extra obstacles at a tick (for figures and checks, not for robots)."""
+
+    KEY: ClassVar[str] = "world/obstacles"
+    tick: int = _num(0, 2**62)
+    kinds: tuple[str, ...] = ()
+    xy: np.ndarray = _arr("<f4", (-1, 2), default=lambda: np.zeros((0, 2), np.float32))
+    size: np.ndarray = _arr("<f4", (-1, 2), default=lambda: np.zeros((0, 2), np.float32))  # box sides or (r, r)
+    present: np.ndarray = _arr("|u1", (-1,), default=lambda: np.zeros(0, np.uint8))
+
+
+# --------------------------------------------------------------------------- robots
+
+
+@dataclass(frozen=True, kw_only=True)
+class Command(Message):
+    """The robot's command (v, w) for tick ``tick``, held over T_s."""
+
+    KEY: ClassVar[str] = "robot/{id}/cmd"
+    robot_id: int = _num(1, 2**31)
+    tick: int = _num(0, 2**62)
+    v: float = _num(-10.0, 10.0)  # m/s
+    w: float = _num(-100.0, 100.0)  # rad/s
+    reason: str = _str(128)
+
+
+@dataclass(frozen=True, kw_only=True)
+class RayBatch(Message):
+    """World-frame rays of one scan (6), neighbour hits already dropped (15).
+
+    ``hit[l]`` is 1 when ray l ends on an obstacle within rho_max; a dropped neighbour hit
+    or a no-return ray is 0 with its end where the free part stops. Empty on ticks without
+    a scan: it doubles as "this robot is done with tick ``tick``".
+    """
+
+    KEY: ClassVar[str] = "robot/{id}/rays"
+    robot_id: int = _num(1, 2**31)
+    tick: int = _num(0, 2**62)
+    origin: np.ndarray = _arr("<f8", (2,), default=lambda: np.zeros(2))
+    ends: np.ndarray = _arr("<f4", (-1, 2), max_len=100_000, default=lambda: np.zeros((0, 2), np.float32))
+    hit: np.ndarray = _arr("|u1", (-1,), max_len=100_000, default=lambda: np.zeros(0, np.uint8))
+
+    def __post_init__(self) -> None:
+        if len(self.ends) != len(self.hit):
+            raise DecodeError(f"{len(self.ends)} ends but {len(self.hit)} hit flags", field="RayBatch.hit")
+
+
+@dataclass(frozen=True, kw_only=True)
+class RobotStatus(Message):
+    """What a robot tells the others and the scheduler at each tick.
+
+    ``holds`` are disks (x, y, radius) in metres that the robot occupies or has reserved
+    (traffic rule); ``phase`` is idle | moving | arrived | waiting | stopped | blocked.
+    """
+
+    KEY: ClassVar[str] = "robot/{id}/status"
+    robot_id: int = _num(1, 2**31)
+    tick: int = _num(0, 2**62)
+    x: float = _num()
+    y: float = _num()
+    theta: float = _num(-1e3, 1e3)
+    v: float = _num(-10.0, 10.0)
+    w: float = _num(-100.0, 100.0)
+    phase: str = _str(32)
+    task_id: int = _num(-1, 2**62)
+    goal: np.ndarray = _arr("<f8", (2,), default=lambda: np.zeros(2))
+    waypoint: np.ndarray = _arr("<f8", (2,), default=lambda: np.zeros(2))
+    set_index: int = _num(-1, 2**31)
+    map_version: int = _num(0, 2**62)
+    holds: np.ndarray = _arr("<f4", (-1, 3), max_len=1000, default=lambda: np.zeros((0, 3), np.float32))
+    priority: int = _num(-(2**31), 2**31)
+    rejected: int = _num(0, 2**62)  # messages this robot refused so far
+
+
+@dataclass(frozen=True, kw_only=True)
+class Path(Message):
+    """The robot's current global path, way-points at cell centres (m)."""
+
+    KEY: ClassVar[str] = "robot/{id}/path"
+    robot_id: int = _num(1, 2**31)
+    tick: int = _num(0, 2**62)
+    goal: np.ndarray = _arr("<f8", (2,), default=lambda: np.zeros(2))
+    points: np.ndarray = _arr("<f4", (-1, 2), max_len=200_000, default=lambda: np.zeros((0, 2), np.float32))
+
+
+# --------------------------------------------------------------------------- map
+
+
+@dataclass(frozen=True, kw_only=True)
+class MapDelta(Message):
+    """One merge of the map server: cells whose state changed, and the state after.
+
+    ``cells`` are flat indices into the (rows, cols) grid; ``values`` the new state byte of
+    each (see ``fleet.grid``); ``version`` grows by one per merge; ``hash`` is the content
+    hash after the merge.
+    """
+
+    KEY: ClassVar[str] = "map/delta"
+    version: int = _num(0, 2**62)
+    tick: int = _num(0, 2**62)
+    cells: np.ndarray = _arr("<i4", (-1,), max_len=10_000_000, default=lambda: np.zeros(0, np.int32))
+    values: np.ndarray = _arr("|u1", (-1,), max_len=10_000_000, default=lambda: np.zeros(0, np.uint8))
+    hash: str = _str(128)
+    rays: int = _num(0, 2**62)  # rays merged
+
+    def __post_init__(self) -> None:
+        if len(self.cells) != len(self.values):
+            raise DecodeError(f"{len(self.cells)} cells but {len(self.values)} values", field="MapDelta.values")
+
+
+@dataclass(frozen=True, kw_only=True)
+class MapSnapshot(Message):
+    """The whole grid state, the reply to a query on ``map/snapshot``."""
+
+    KEY: ClassVar[str] = "map/snapshot"
+    version: int = _num(0, 2**62)
+    tick: int = _num(0, 2**62)
+    hash: str = _str(128)
+    blob: bytes = b""  # fleet.grid's snapshot encoding
+
+
+# --------------------------------------------------------------------------- scheduler
+
+
+@dataclass(frozen=True, kw_only=True)
+class Task(Message):
+    """A logistic task: robot ``robot_id`` goes to ``zone`` at ``goal`` (m)."""
+
+    KEY: ClassVar[str] = "scheduler/task/{id}"
+    robot_id: int = _num(1, 2**31)
+    task_id: int = _num(0, 2**62)
+    tick: int = _num(0, 2**62)
+    zone: str = _str(64)
+    goal: np.ndarray = _arr("<f8", (2,), default=lambda: np.zeros(2))
+
+
+@dataclass(frozen=True, kw_only=True)
+class SchedulerTick(Message):
+    """The scheduler is done with tick ``tick``; ``tasks`` pairs (robot id, latest task id)."""
+
+    KEY: ClassVar[str] = "scheduler/tick"
+    tick: int = _num(0, 2**62)
+    tasks: np.ndarray = _arr("<i8", (-1, 2), default=lambda: np.zeros((0, 2), np.int64))
+
+
+# --------------------------------------------------------------------------- bookkeeping
+
+
+@dataclass(frozen=True, kw_only=True)
+class ProcessStats(Message):
+    """What a process has published and rejected, per key suffix, so far."""
+
+    KEY: ClassVar[str] = "stats/{process}"
+    process: str = _str(64)
+    published: dict[str, int] = field(default_factory=dict)
+    rejected: dict[str, int] = field(default_factory=dict)
+    final: bool = False
+
+
+ALL_MESSAGES: tuple[type[Message], ...] = (
+    Clock, RobotState, Scan, Collision, Obstacles, Command, RayBatch, RobotStatus, Path, MapDelta, MapSnapshot,
+    Task, SchedulerTick, ProcessStats,
+)
+
+
+def message_type_for_key(suffix: str) -> type[Message] | None:
+    """The message class for a key suffix under the namespace (``robot/3/cmd`` -> Command)."""
+    parts = suffix.split("/")
+    for cls in ALL_MESSAGES:
+        pattern = cls.KEY.split("/")
+        if len(pattern) == len(parts) and all(p.startswith("{") or p == q for p, q in zip(pattern, parts)):
+            return cls
+    return None
+
+
+def key_of(cls: type[Message], **ids: Any) -> str:
+    """The key suffix of ``cls`` with its placeholders filled (``key_of(Command, id=3)``)."""
+    return cls.KEY.format(**ids)

@@ -1,0 +1,133 @@
+"""Round trips and rejections of every wire message."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import msgpack
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from fleet import messages as m
+from fleet.errors import DecodeError
+
+
+def _example(cls: type[m.Message]) -> m.Message:
+    """A message of ``cls`` with every field set to a non-default value."""
+    rng = np.random.default_rng(7)
+    kw: dict = {"stamp": 12.5, "seq": 42}
+    hints = m._hints(cls)
+    n = 5
+    for f in dataclasses.fields(cls):
+        if f.name in kw:
+            continue
+        hint = hints[f.name]
+        if hint is np.ndarray:
+            shape = tuple(n if s < 0 else s for s in f.metadata["shape"])
+            dt = f.metadata["dtype"]
+            kw[f.name] = (rng.integers(0, 3, size=shape) if dt.kind in "iu" else rng.normal(size=shape)).astype(dt)
+        elif hint is int:
+            kw[f.name] = 3
+        elif hint is float:
+            kw[f.name] = 0.25
+        elif hint is bool:
+            kw[f.name] = True
+        elif hint is str:
+            kw[f.name] = "abc"
+        elif hint is bytes:
+            kw[f.name] = b"\x00\x01payload"
+        elif f.name == "published":
+            kw[f.name] = {"robot/1/cmd": 10}
+        elif f.name == "rejected":
+            kw[f.name] = {"robot/1/cmd": 1}
+        elif f.name == "kinds":
+            kw[f.name] = tuple("box" for _ in range(n))
+        else:
+            kw[f.name] = (1, 2, 3)
+    return cls(**kw)
+
+
+@pytest.mark.parametrize("cls", m.ALL_MESSAGES, ids=lambda c: c.__name__)
+def test_round_trip(cls: type[m.Message]) -> None:
+    msg = _example(cls)
+    back = cls.decode(msg.encode())
+    for f in dataclasses.fields(cls):
+        a, b = getattr(msg, f.name), getattr(back, f.name)
+        if isinstance(a, np.ndarray):
+            assert a.dtype == b.dtype and a.shape == b.shape and np.array_equal(a, b), f.name
+        else:
+            assert a == b, f.name
+
+
+@pytest.mark.parametrize("cls", m.ALL_MESSAGES, ids=lambda c: c.__name__)
+def test_each_field_is_validated(cls: type[m.Message]) -> None:
+    """Replacing any field by a wrong-typed value is rejected, naming that field."""
+    raw = msgpack.unpackb(_example(cls).encode(), raw=False, strict_map_key=False)
+    for key in raw:
+        if key == "schema":
+            continue
+        bad = dict(raw)
+        bad[key] = [[["x"]]]
+        with pytest.raises(DecodeError) as err:
+            cls.decode(msgpack.packb(bad, use_bin_type=True))
+        assert key in str(err.value)
+
+
+def test_rejects_nan_inf_shape_and_version() -> None:
+    ok = m.Command(stamp=0.0, seq=0, robot_id=1, tick=0, v=0.1, w=0.0)
+    for v in (float("nan"), float("inf"), 1e12):
+        with pytest.raises(DecodeError, match="Command.v"):
+            m.Command.decode(dataclasses.replace(ok, v=v).encode())
+    raw = msgpack.unpackb(ok.encode())
+    raw["schema"] = 99
+    with pytest.raises(DecodeError, match="schema"):
+        m.Command.decode(msgpack.packb(raw))
+    scan = _example(m.Scan)
+    inf_ok = dataclasses.replace(scan, ranges=np.array([1.0, np.inf], np.float32))
+    assert np.isinf(m.Scan.decode(inf_ok.encode()).ranges[1])
+    with pytest.raises(DecodeError, match="NaN"):
+        m.Scan.decode(dataclasses.replace(scan, ranges=np.array([np.nan], np.float32)).encode())
+    rays = _example(m.RayBatch)
+    raw = msgpack.unpackb(rays.encode())
+    raw["ends"]["sh"] = [5, 3]
+    with pytest.raises(DecodeError, match="RayBatch.ends"):
+        m.RayBatch.decode(msgpack.packb(raw))
+    raw = msgpack.unpackb(rays.encode())
+    raw["hit"] = {"dt": "|u1", "sh": [4], "b": b"\x00" * 4}
+    with pytest.raises(DecodeError, match="hit"):
+        m.RayBatch.decode(msgpack.packb(raw))
+
+
+def test_keys_map_to_types() -> None:
+    assert m.message_type_for_key("robot/7/cmd") is m.Command
+    assert m.message_type_for_key("world/robot/7/scan") is m.Scan
+    assert m.message_type_for_key("map/delta") is m.MapDelta
+    assert m.message_type_for_key("no/such/key") is None
+    assert m.key_of(m.Task, id=4) == "scheduler/task/4"
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.binary(max_size=300), st.sampled_from(m.ALL_MESSAGES))
+def test_random_bytes_never_crash(payload: bytes, cls: type[m.Message]) -> None:
+    try:
+        cls.decode(payload)
+    except DecodeError:
+        pass
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.sampled_from(m.ALL_MESSAGES), st.data())
+def test_truncated_and_mutated_never_crash(cls: type[m.Message], data: st.DataObject) -> None:
+    good = _example(cls).encode()
+    cut = data.draw(st.integers(0, len(good)))
+    flips = data.draw(st.lists(st.tuples(st.integers(0, len(good) - 1), st.integers(0, 255)), max_size=4))
+    buf = bytearray(good[:cut] if data.draw(st.booleans()) else good)
+    for i, b in flips:
+        if i < len(buf):
+            buf[i] = b
+    try:
+        cls.decode(bytes(buf))
+    except DecodeError:
+        pass

@@ -51,7 +51,7 @@ def test_safety_corridor() -> None:
     inc = 2 * math.pi / n
     ranges = np.full(n, np.inf)
     ranges[10] = 0.5  # 10 degrees left: lateral offset 0.087 m
-    ranges[90] = 0.2  # beside the robot: not ahead
+    ranges[90] = 0.3  # beside the robot, outside the corridor: not ahead
     ranges[180] = 0.25  # behind
     d = nearest_ahead(ranges, 0.0, inc, half_width_m=0.2, range_min=0.12)
     assert math.isclose(d, 0.5 * math.cos(math.radians(10)), rel_tol=1e-6)

@@ -1,0 +1,166 @@
+"""What every fleet process shares: an inbox fed by Zenoh callbacks, counted publishing,
+counted and rate-limited rejection of bad messages, liveliness, and clean shutdown.
+
+The callbacks do nothing but enqueue bytes; each process's main loop decodes and acts, so
+a slow step never blocks Zenoh's threads and no state is shared between threads.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import signal
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable, TypeVar
+
+import zenoh
+
+from fleet.errors import DecodeError
+from fleet.messages import Message, ProcessStats
+from fleet.transport import Outbox
+
+M = TypeVar("M", bound=Message)
+
+#: Key under the namespace where liveliness tokens live: ``alive/robot/3``, ``alive/map_server``.
+ALIVE = "alive"
+
+
+@dataclass
+class Rejections:
+    """Counts bad messages per key and logs them once per burst, not once per message."""
+
+    log: logging.Logger
+    burst_s: float = 5.0
+    counts: dict[str, int] = field(default_factory=dict)
+    _last_log: dict[str, float] = field(default_factory=dict)
+
+    def reject(self, key: str, reason: str, now_s: float | None = None) -> None:
+        self.counts[key] = self.counts.get(key, 0) + 1
+        now_s = time.monotonic() if now_s is None else now_s
+        if now_s - self._last_log.get(key, -1e9) >= self.burst_s:
+            self._last_log[key] = now_s
+            self.log.warning("dropped a bad message on %s (%d so far): %s", key, self.counts[key], reason)
+
+    @property
+    def total(self) -> int:
+        return sum(self.counts.values())
+
+
+class Node:
+    """One fleet process's link to Zenoh: inbox, outbox, rejections, stats, liveliness."""
+
+    def __init__(self, session: zenoh.Session, namespace: str, name: str, log: logging.Logger,
+                 stop_event: threading.Event) -> None:
+        self.session = session
+        self.namespace = namespace
+        self.name = name
+        self.log = log
+        self.stop = stop_event
+        self.published: dict[str, int] = {}
+        self.outbox = Outbox(session, namespace, self.published)
+        self.rejections = Rejections(log)
+        self.inbox: queue.Queue[tuple[str, bytes]] = queue.Queue()
+        self._declared: list[Any] = []
+        self._stats_seq = 0
+        self._prefix = namespace + "/"
+
+    # ------------------------------------------------------------------ receiving
+    def subscribe(self, suffix: str) -> None:
+        """Queue every sample on ``namespace/suffix`` (wildcards allowed) as (key suffix, bytes)."""
+        prefix_len = len(self._prefix)
+        put = self.inbox.put
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            put((str(sample.key_expr)[prefix_len:], sample.payload.to_bytes()))
+
+        self._declared.append(self.session.declare_subscriber(self._prefix + suffix, on_sample))
+
+    def subscribe_liveliness(self, suffix: str, on_change: Callable[[str, bool], None] | None = None) -> None:
+        """Queue liveliness changes under ``namespace/alive/suffix`` as ("!alive/<rest>", b"1" or b"0").
+
+        With history, tokens that exist already are reported at once.
+        """
+        prefix_len = len(self._prefix)
+        put = self.inbox.put
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            alive = sample.kind == zenoh.SampleKind.PUT
+            put(("!" + str(sample.key_expr)[prefix_len:], b"1" if alive else b"0"))
+
+        self._declared.append(
+            self.session.liveliness().declare_subscriber(f"{self._prefix}{ALIVE}/{suffix}", on_sample, history=True))
+
+    def decode(self, cls: type[M], key: str, payload: bytes) -> M | None:
+        """Decode ``payload`` as ``cls``; a bad one is counted, logged once per burst and dropped."""
+        try:
+            return cls.decode(payload)
+        except DecodeError as exc:
+            self.rejections.reject(key, exc.one_line())
+            return None
+
+    def get(self, timeout_s: float) -> tuple[str, bytes] | None:
+        """The next inbox item, or None after ``timeout_s``."""
+        try:
+            return self.inbox.get(timeout=timeout_s)
+        except queue.Empty:
+            return None
+
+    # ------------------------------------------------------------------ sending
+    def put(self, suffix: str, msg: Message, *, drop: bool = True) -> None:
+        """Publish ``msg`` (counted). State and control use drop; what a receiver cannot do without blocks."""
+        self.outbox.put(suffix, msg.encode(), drop=drop)
+
+    def publish_stats(self, stamp_s: float, final: bool = False) -> None:
+        """Tell the recorder what this process has published and rejected so far."""
+        self._stats_seq += 1
+        prefix_len = len(self._prefix)
+        published = {k[prefix_len:]: v for k, v in self.published.items() if not k[prefix_len:].startswith("stats/")}
+        msg = ProcessStats(stamp=max(0.0, stamp_s), seq=self._stats_seq, process=self.name, published=published,
+                           rejected=dict(self.rejections.counts), final=final)
+        # Blocking: the count of what was published must not itself be lost.
+        self.outbox.put(f"stats/{self.name}", msg.encode(), drop=False)
+
+    # ------------------------------------------------------------------ liveliness
+    def alive_key(self, suffix: str) -> str:
+        return f"{self._prefix}{ALIVE}/{suffix}"
+
+    def token_exists(self, suffix: str, timeout_s: float = 1.0) -> bool:
+        """Whether some process already holds the liveliness token ``alive/suffix``."""
+        replies = self.session.liveliness().get(self.alive_key(suffix), timeout=timeout_s)
+        for reply in replies:
+            if reply.ok is not None:
+                return True
+        return False
+
+    def declare_alive(self, suffix: str) -> None:
+        """Hold the token ``alive/suffix`` while this process lives."""
+        self._declared.append(self.session.liveliness().declare_token(self.alive_key(suffix)))
+
+    def close(self) -> None:
+        """Undeclare everything this node declared (the session closes the rest)."""
+        for item in reversed(self._declared):
+            try:
+                item.undeclare()
+            except Exception:
+                pass
+        self._declared.clear()
+        self.outbox.close()
+
+
+def install_stop_signals(stop_event: threading.Event) -> None:
+    """SIGINT and SIGTERM set ``stop_event``; the main loop then finishes cleanly."""
+
+    def handler(signum: int, _frame: Any) -> None:
+        stop_event.set()
+
+    signal.signal(signal.SIGINT, handler)
+    signal.signal(signal.SIGTERM, handler)
+
+
+def setup_logging(level: str, name: str) -> logging.Logger:
+    """A process logger that prints ``time name level message`` to stderr."""
+    logging.basicConfig(level=getattr(logging, level.upper(), logging.INFO),
+                        format=f"%(asctime)s {name} %(levelname)s %(message)s", datefmt="%H:%M:%S")
+    return logging.getLogger(name)

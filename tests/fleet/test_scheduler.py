@@ -1,0 +1,254 @@
+"""Tests of the scheduler rule (fleet.scheduler): against a reference model written independently."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from fleet.messages import RobotStatus
+from fleet.scheduler import FIRST_TASK_ID, Scheduler, summarize_records
+
+ZONES = {"A": (-1.95, -9.5), "B": (8.0, -8.0), "C": (-4.5, 11.0)}
+
+
+def status(rid: int, tick: int, xy: tuple[float, float], phase: str = "idle", task_id: int = -1) -> RobotStatus:
+    return RobotStatus(stamp=tick * 0.1, seq=tick, robot_id=rid, tick=tick, x=xy[0], y=xy[1], theta=0.0, v=0.0,
+                       w=0.0, phase=phase, task_id=task_id, set_index=-1, map_version=0, priority=0, rejected=0)
+
+
+# ---------------------------------------------------------------- a reference model
+
+
+class Reference:
+    """The rule of docs/scheduler.md restated by brute force: for each robot in id order,
+    enumerate every zone, drop the one it is at, and pick the lexicographic minimum of
+    (robots heading there, visits so far, distance, name). Returned zones are served first."""
+
+    def __init__(self, zones: dict[str, tuple[float, float]], radius: float = 0.5) -> None:
+        self.zones = zones
+        self.radius = radius
+        self.goal: dict[int, str | None] = {}
+        self.last: dict[int, str | None] = {}
+        self.xy: dict[int, tuple[float, float]] = {}
+        self.alive: dict[int, bool] = {}
+        self.visits = {z: 0 for z in zones}
+        self.pool: list[str] = []
+        self.next_id = FIRST_TASK_ID
+        self.task: dict[int, int] = {}
+
+    def here(self, rid: int) -> str | None:
+        if self.last.get(rid) is not None:
+            return self.last[rid]
+        x, y = self.xy[rid]
+        near = sorted((math.dist((x, y), p), z) for z, p in self.zones.items() if math.dist((x, y), p) <= self.radius)
+        return near[0][1] if near else None
+
+    def step(self) -> list[tuple[int, int, str]]:
+        out = []
+        for rid in sorted(self.xy):
+            if not self.alive[rid] or self.goal.get(rid) is not None:
+                continue
+            here = self.here(rid)
+            pooled = [z for z in self.pool if z != here]
+            if pooled:
+                zone = pooled[0]
+                self.pool.remove(zone)
+            else:
+                options = []
+                for z in self.zones:
+                    if z == here:
+                        continue
+                    heading = sum(1 for r, g in self.goal.items() if g == z and self.alive[r])
+                    options.append((heading, self.visits[z], math.dist(self.xy[rid], self.zones[z]), z))
+                if not options:
+                    continue
+                zone = sorted(options)[0][3]
+            self.goal[rid] = zone
+            self.visits[zone] += 1
+            self.task[rid] = self.next_id
+            out.append((rid, self.next_id, zone))
+            self.next_id += 1
+        return out
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    n_robots=st.integers(1, 5),
+    n_zones=st.integers(1, 5),
+    events=st.lists(st.tuples(st.sampled_from(["arrive", "forget", "return", "move"]), st.integers(0, 6),
+                              st.floats(-20, 20), st.floats(-20, 20)), max_size=60),
+)
+def test_rule_matches_reference_model(n_robots: int, n_zones: int, events: list) -> None:
+    rng = np.random.default_rng(n_robots * 10 + n_zones)
+    zones = {f"z{i}": (float(rng.uniform(-10, 10)), float(rng.uniform(-10, 10))) for i in range(n_zones)}
+    robots = list(range(1, n_robots + 1))
+    sched = Scheduler(zones, robots)
+    ref = Reference(zones)
+    tick = 0
+    for rid in robots:
+        xy = (float(rid), 0.0)
+        sched.observe(status(rid, tick, xy))
+        ref.xy[rid], ref.alive[rid] = xy, True
+    assert [(a.robot_id, a.task_id, a.zone) for a in sched.step(tick)] == ref.step()
+    for kind, idx, x, y in events:
+        tick += 1
+        rid = robots[idx % n_robots]
+        if kind == "arrive" and ref.alive[rid] and ref.goal.get(rid):
+            zone = ref.goal[rid]
+            xy = zones[zone]
+            sched.observe(status(rid, tick, xy, "arrived", ref.task[rid]))
+            ref.xy[rid], ref.last[rid], ref.goal[rid] = xy, zone, None
+        elif kind == "forget" and ref.alive[rid]:
+            returned = sched.forget(rid, tick)
+            assert (returned.zone if returned else None) == ref.goal.get(rid)
+            if ref.goal.get(rid):
+                ref.visits[ref.goal[rid]] -= 1
+                ref.pool.append(ref.goal[rid])
+            ref.alive[rid], ref.goal[rid], ref.last[rid] = False, None, None
+        elif kind == "return" and not ref.alive[rid]:
+            sched.observe(status(rid, tick, (x, y)))
+            ref.alive[rid], ref.xy[rid] = True, (x, y)
+        elif kind == "move" and ref.alive[rid]:
+            # a moving robot's position does not change its task
+            sched.observe(status(rid, tick, (x, y), "moving", ref.task.get(rid, -1)))
+            ref.xy[rid] = (x, y)
+        got = [(a.robot_id, a.task_id, a.zone) for a in sched.step(tick)]
+        assert got == ref.step()
+    assert sched.visits() == ref.visits
+
+
+def test_three_robots_paper_zones_balance_and_ids() -> None:
+    sched = Scheduler(ZONES, [1, 2, 3])
+    starts = {1: (0.0, 0.0), 2: (0.0, 1.0), 3: (0.0, 2.0)}
+    for rid, xy in starts.items():
+        sched.observe(status(rid, 0, xy))
+    first = sched.step(0)
+    # one robot per zone: each zone has nobody heading there when its robot is served
+    assert sorted(a.zone for a in first) == ["A", "B", "C"]
+    # robot 1 is served first: all zones tie on heading and visits, so it takes the nearest
+    d = {z: math.dist(starts[1], p) for z, p in ZONES.items()}
+    assert first[0].robot_id == 1 and first[0].zone == min(d, key=d.get)
+    # run many rounds with instant arrival: ids increase per robot, unique overall, visits stay balanced
+    seen: dict[int, list[int]] = {1: [], 2: [], 3: []}
+    current = {a.robot_id: a for a in first}
+    for a in first:
+        seen[a.robot_id].append(a.task_id)
+    for tick in range(1, 200):
+        rid = 1 + tick % 3
+        a = current[rid]
+        sched.observe(status(rid, tick, a.goal, "arrived", a.task_id))
+        new = sched.step(tick)
+        assert len(new) == 1 and new[0].robot_id == rid and new[0].zone != a.zone
+        current[rid] = new[0]
+        seen[rid].append(new[0].task_id)
+    all_ids = [i for ids in seen.values() for i in ids]
+    assert len(all_ids) == len(set(all_ids))
+    assert all(ids == sorted(ids) for ids in seen.values())
+    visits = sched.visits()
+    assert max(visits.values()) - min(visits.values()) <= 1
+    summary = summarize_records(sched.records())
+    assert summary.assigned == len(all_ids) and summary.arrived == len(all_ids) - 3 and summary.open == 3
+
+
+def test_task_lists_are_followed_then_idle() -> None:
+    sched = Scheduler(ZONES, [1, 2], {1: ("C", "A", "C")})
+    sched.observe(status(1, 0, (0, 0)))
+    sched.observe(status(2, 0, (0, 1)))
+    out = sched.step(0)
+    assert [(a.robot_id, a.zone) for a in out] == [(1, "C"), (2, "A")]  # robot 2: A is nearest, C is taken
+    zones = ["C"]
+    tick = 0
+    task = out[0]
+    while True:
+        tick += 1
+        sched.observe(status(1, tick, task.goal, "arrived", task.task_id))
+        new = [a for a in sched.step(tick) if a.robot_id == 1]
+        if not new:
+            break
+        task = new[0]
+        zones.append(task.zone)
+    assert zones == ["C", "A", "C"]
+    # and it stays idle
+    sched.observe(status(1, tick + 1, task.goal, "idle", task.task_id))
+    assert sched.step(tick + 1) == []
+    assert sched.current_task(1) is None
+
+
+def test_stale_and_foreign_arrivals_do_not_complete_the_current_task() -> None:
+    sched = Scheduler(ZONES, [1])
+    sched.observe(status(1, 0, (0, 0)))
+    (a,) = sched.step(0)
+    sched.observe(status(1, 5, a.goal, "arrived", a.task_id))
+    (b,) = sched.step(5)
+    # the robot's status of the next tick still names the old task: not a second arrival
+    sched.observe(status(1, 6, a.goal, "arrived", a.task_id))
+    assert sched.step(6) == [] and sched.current_task(1).task_id == b.task_id
+    # an out-of-order status is ignored
+    sched.observe(status(1, 3, a.goal, "arrived", b.task_id))
+    assert sched.current_task(1).task_id == b.task_id
+    assert sched.counters.stale_statuses == 1
+    rec = {r.task_id: r for r in sched.records()}
+    assert rec[a.task_id].arrived_tick == 5 and rec[a.task_id].assigned_tick == 0
+    assert rec[b.task_id].open
+
+
+def test_forget_returns_the_task_to_the_pool() -> None:
+    sched = Scheduler(ZONES, [1, 2, 3])
+    for rid in (1, 2, 3):
+        sched.observe(status(rid, 0, (0.0, float(rid - 1))))
+    first = {a.robot_id: a for a in sched.step(0)}
+    returned = sched.forget(2, 10)
+    assert returned is not None and returned.task_id == first[2].task_id and returned.returned_tick == 10
+    assert 2 not in sched.latest_task_ids()
+    # robot 1 arrives: it is handed robot 2's returned zone (unless it stands at it)
+    sched.observe(status(1, 11, first[1].goal, "arrived", first[1].task_id))
+    (nxt,) = sched.step(11)
+    assert nxt.robot_id == 1 and nxt.zone == first[2].zone
+    # robot 2 comes back and gets a fresh task with a new id
+    sched.observe(status(2, 12, (0.0, 1.0)))
+    (again,) = sched.step(12)
+    assert again.robot_id == 2 and again.task_id > nxt.task_id
+    summary = summarize_records(sched.records())
+    assert summary.returned == 1
+
+
+def test_forget_of_a_listed_robot_keeps_its_zone_for_it() -> None:
+    sched = Scheduler(ZONES, [1], {1: ("A", "B")})
+    sched.observe(status(1, 0, (0, 0)))
+    (a,) = sched.step(0)
+    sched.forget(1, 3)
+    sched.observe(status(1, 4, (0, 0)))
+    (b,) = sched.step(4)
+    assert (a.zone, b.zone) == ("A", "A") and b.task_id != a.task_id
+
+
+def test_unacknowledged_tasks_are_resent_once_per_grace() -> None:
+    sched = Scheduler(ZONES, [1])
+    sched.observe(status(1, 0, (0, 0)))
+    (a,) = sched.step(0)
+    for tick in range(1, 4):
+        sched.observe(status(1, tick, (0, 0)))
+        assert sched.unacknowledged(tick, grace_ticks=3) == []
+    sched.observe(status(1, 4, (0, 0)))
+    assert [x.task_id for x in sched.unacknowledged(4, 3)] == [a.task_id]
+    sched.observe(status(1, 5, (0, 0)))
+    assert sched.unacknowledged(5, 3) == []
+    sched.observe(status(1, 8, (0, 0), "moving", a.task_id))
+    assert sched.unacknowledged(9, 3) == []
+
+
+def test_single_zone_robot_there_idles() -> None:
+    sched = Scheduler({"A": (0.0, 0.0)}, [1, 2])
+    sched.observe(status(1, 0, (0.1, 0.0)))  # within the at-zone radius
+    sched.observe(status(2, 0, (5.0, 0.0)))
+    assert [(a.robot_id, a.zone) for a in sched.step(0)] == [(2, "A")]
+
+
+def test_new_robot_joins_on_its_first_status() -> None:
+    sched = Scheduler(ZONES, [1])
+    sched.observe(status(7, 0, (0, 0)))
+    assert [a.robot_id for a in sched.step(0)] == [7]
+    assert sched.live_robots() == [1, 7]

@@ -1,0 +1,257 @@
+"""Reading fleet MCAP logs, robust to truncated and corrupt files.
+
+The reader walks the file record by record itself (using the ``mcap`` package's record
+parsers and chunk decompression) instead of relying on the summary section: a recorder
+killed by SIGKILL writes no summary, index or footer, and a damaged file should still give
+back everything before the damage. Every problem ends the iteration with a
+:class:`~fleet.errors.LogError` whose text names the file, the byte offset and record
+number where reading stopped, and why; messages before that point have been yielded.
+
+Only :func:`_open` touches the file system.
+"""
+
+from __future__ import annotations
+
+import fnmatch
+import io
+import os
+import struct
+import zlib
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+from typing import BinaryIO, NamedTuple
+
+import zstandard
+from mcap.data_stream import ReadDataStream
+from mcap.opcode import Opcode
+from mcap.records import Channel, Chunk, DataEnd, Footer, Header, McapRecord, Message, Metadata, Schema
+
+from fleet.errors import LogError
+from fleet.record import COUNTS_METADATA
+
+MAGIC = b"\x89MCAP0\r\n"
+#: Largest uncompressed chunk we agree to inflate; a corrupt size field must not exhaust memory.
+MAX_CHUNK_BYTES = 1 << 30
+
+
+class LogMessage(NamedTuple):
+    """One recorded message: the Zenoh key, when the recorder got it (``log_time_ns``, ns of
+    the recorder's clock), the envelope's stamp (``publish_time_ns``, simulated ns; equal to
+    ``log_time_ns`` for a payload that was not a fleet envelope) and the raw msgpack bytes."""
+
+    key: str
+    log_time_ns: int
+    publish_time_ns: int
+    payload: bytes
+
+
+@dataclass(frozen=True)
+class _Record:
+    offset: int  # byte offset of the record's opcode in the file
+    number: int  # 0 = the header
+    record: McapRecord
+
+
+class _Stop(Exception):
+    """Internal: reading cannot go on; carries the reason."""
+
+
+def _open(path: str | os.PathLike[str]) -> BinaryIO:
+    try:
+        return open(path, "rb")
+    except OSError as exc:
+        raise LogError(f"cannot open: {exc.strerror or exc}", file=str(path)) from exc
+
+
+def _parse(opcode: int, body: bytes) -> McapRecord | None:
+    stream = ReadDataStream(io.BytesIO(body))
+    if opcode == Opcode.HEADER:
+        return Header.read(stream)
+    if opcode == Opcode.FOOTER:
+        return Footer.read(stream)
+    if opcode == Opcode.CHUNK:
+        return Chunk.read(stream)
+    if opcode == Opcode.CHANNEL:
+        return Channel.read(stream)
+    if opcode == Opcode.SCHEMA:
+        return Schema.read(stream)
+    if opcode == Opcode.MESSAGE:
+        return Message.read(stream, len(body))
+    if opcode == Opcode.METADATA:
+        return Metadata.read(stream)
+    if opcode == Opcode.DATA_END:
+        return DataEnd.read(stream)
+    # Indexes, statistics, attachments, summary offsets: not needed to read messages.
+    return None
+
+
+def _chunk_records(chunk: Chunk) -> list[McapRecord]:
+    if chunk.uncompressed_size > MAX_CHUNK_BYTES:
+        raise _Stop(f"corrupt chunk: claims {chunk.uncompressed_size} uncompressed bytes")
+    if chunk.compression == "zstd":
+        try:
+            data = zstandard.ZstdDecompressor().decompress(chunk.data, max_output_size=chunk.uncompressed_size)
+        except zstandard.ZstdError as exc:
+            raise _Stop(f"corrupt chunk: zstd: {exc}") from exc
+    elif chunk.compression == "":
+        data = chunk.data
+    else:
+        raise _Stop(f"unsupported chunk compression {chunk.compression!r}")
+    if len(data) != chunk.uncompressed_size:
+        raise _Stop(f"corrupt chunk: {len(data)} bytes inflated, header says {chunk.uncompressed_size}")
+    if chunk.uncompressed_crc != 0 and zlib.crc32(data) != chunk.uncompressed_crc:
+        raise _Stop("corrupt chunk: CRC mismatch")
+    records: list[McapRecord] = []
+    pos = 0
+    while pos < len(data):
+        if len(data) - pos < 9:
+            raise _Stop("corrupt chunk: record header cut off")
+        opcode = data[pos]
+        (length,) = struct.unpack_from("<Q", data, pos + 1)
+        if length > len(data) - pos - 9:
+            raise _Stop("corrupt chunk: record overruns the chunk")
+        body = data[pos + 9 : pos + 9 + length]
+        pos += 9 + length
+        if opcode in (Opcode.CHANNEL, Opcode.MESSAGE, Opcode.SCHEMA):
+            record = _parse(opcode, body)
+            if record is not None:
+                records.append(record)
+    return records
+
+
+def _records(fh: BinaryIO, name: str, *, inflate_chunks: bool) -> Iterator[_Record]:
+    """Top-level records in file order (with chunk contents expanded when ``inflate_chunks``).
+
+    Raises :class:`LogError` at the first problem, after yielding everything before it.
+    """
+    fh.seek(0, os.SEEK_END)
+    size = fh.tell()
+    fh.seek(0)
+    if size == 0:
+        raise LogError("empty file, not an MCAP log", file=name)
+    if fh.read(len(MAGIC)) != MAGIC:
+        raise LogError("not an MCAP file (bad magic)", file=name)
+    offset = len(MAGIC)
+    number = 0
+    while True:
+        if offset == size:
+            raise LogError(
+                f"byte {offset}, record {number}: truncated, file ends without footer (recorder killed?)",
+                file=name,
+            )
+        try:
+            head = fh.read(9)
+            if len(head) < 9:
+                raise _Stop("truncated inside a record header")
+            opcode = head[0]
+            (length,) = struct.unpack_from("<Q", head, 1)
+            if length > size - offset - 9:
+                raise _Stop(f"truncated: record of {length} bytes, {size - offset - 9} left in file")
+            body = fh.read(length)
+            if len(body) < length:
+                raise _Stop("truncated inside a record")
+            if number == 0 and opcode != Opcode.HEADER:
+                raise _Stop("first record is not a header")
+            try:
+                record = _parse(opcode, body)
+            except Exception as exc:  # struct.error, EndOfFile, UnicodeDecodeError on garbage
+                raise _Stop(f"corrupt record (opcode 0x{opcode:02x}): {type(exc).__name__}") from exc
+            if isinstance(record, Chunk) and inflate_chunks:
+                inner = _chunk_records(record)
+                for item in inner:
+                    yield _Record(offset, number, item)
+            elif record is not None:
+                yield _Record(offset, number, record)
+            if isinstance(record, Footer):
+                if fh.read(len(MAGIC)) != MAGIC:
+                    raise _Stop("truncated after the footer (closing magic missing)")
+                return
+        except _Stop as stop:
+            raise LogError(f"byte {offset}, record {number}: {stop}", file=name) from None
+        offset += 9 + length
+        number += 1
+
+
+def _matches(key: str, topics: Sequence[str] | None) -> bool:
+    return topics is None or any(fnmatch.fnmatchcase(key, pattern) for pattern in topics)
+
+
+def iter_messages(
+    path: str | os.PathLike[str],
+    topics: Sequence[str] | None = None,
+    start_s: float | None = None,
+    end_s: float | None = None,
+) -> Iterator[LogMessage]:
+    """The messages of the log at ``path`` in file (= receive) order.
+
+    ``topics``: glob patterns (:func:`fnmatch.fnmatchcase`; ``*`` also matches ``/``), a
+    message is kept if its key matches any. ``start_s`` / ``end_s``: keep messages whose
+    ``publish_time`` (the envelope's simulated stamp, s) lies in ``[start_s, end_s]``.
+    Raises :class:`LogError` (file, byte offset, record number, reason) after yielding
+    every message before a truncation or corruption.
+    """
+    name = str(path)
+    start_ns = None if start_s is None else int(round(start_s * 1e9))
+    end_ns = None if end_s is None else int(round(end_s * 1e9))
+    channels: dict[int, str] = {}
+    with _open(path) as fh:
+        for item in _records(fh, name, inflate_chunks=True):
+            record = item.record
+            if isinstance(record, Channel):
+                channels[record.id] = record.topic
+            elif isinstance(record, Message):
+                key = channels.get(record.channel_id)
+                if key is None:
+                    raise LogError(
+                        f"byte {item.offset}, record {item.number}: message on unknown channel {record.channel_id}",
+                        file=name,
+                    )
+                if not _matches(key, topics):
+                    continue
+                if start_ns is not None and record.publish_time < start_ns:
+                    continue
+                if end_ns is not None and record.publish_time > end_ns:
+                    continue
+                yield LogMessage(key, record.log_time, record.publish_time, bytes(record.data))
+
+
+def read_metadata(path: str | os.PathLike[str]) -> dict[str, dict[str, str]]:
+    """Every metadata record of the log, by name (``"fleet"``: config, scenario, seed,
+    version; ``"fleet.counts"`` once the recorder finished). A truncated file gives the
+    records before the damage (the recorder writes ``"fleet"`` first)."""
+    name = str(path)
+    out: dict[str, dict[str, str]] = {}
+    with _open(path) as fh:
+        try:
+            for item in _records(fh, name, inflate_chunks=False):
+                if isinstance(item.record, Metadata):
+                    out[item.record.name] = dict(item.record.metadata)
+        except LogError:
+            if not out:
+                raise
+    return out
+
+
+def summary_counts(path: str | os.PathLike[str], *, strict: bool = True) -> dict[str, int]:
+    """Messages per key in the log, counted by reading it.
+
+    With ``strict=False`` a truncated or corrupt log gives the counts of what is readable
+    instead of raising (what survived a crash, to compare with what was published).
+    """
+    counts: dict[str, int] = {}
+    try:
+        for message in iter_messages(path):
+            counts[message.key] = counts.get(message.key, 0) + 1
+    except LogError:
+        if strict:
+            raise
+    return counts
+
+
+def recorded_counts(path: str | os.PathLike[str]) -> dict[str, int] | None:
+    """The per-key counts the recorder wrote at finish (metadata ``fleet.counts``), or
+    ``None`` when it never finished."""
+    meta = read_metadata(path).get(COUNTS_METADATA)
+    if meta is None:
+        return None
+    return {key: int(value) for key, value in meta.items() if not key.startswith("_")}

@@ -1,0 +1,280 @@
+"""The recorder: every message under a namespace into one zstd-compressed MCAP file.
+
+Two layers:
+
+* :class:`McapRecorder` is the core. It writes to a binary stream it is given and knows
+  nothing about Zenoh: one channel per key (created on the key's first message, no schema,
+  message encoding ``msgpack``), ``log_time`` = when the recorder received the message,
+  ``publish_time`` = the envelope's ``stamp`` (simulated seconds) in nanoseconds.
+* :func:`run_recorder` is the node: it subscribes to ``f"{namespace}/**"``, queues samples
+  from the Zenoh callback and writes them on the calling thread.
+
+Crash behaviour: the MCAP writer keeps the current chunk in memory; each finished chunk is
+written and the file flushed to the OS at once, and a chunk is also closed once its oldest
+message is ``max_chunk_age_s`` old. A SIGKILL therefore loses at most the last open chunk
+(and the messages still queued); :mod:`fleet.logs` reads such a file up to the last
+complete chunk. The metadata records are written, and flushed, at the start.
+"""
+
+from __future__ import annotations
+
+import math
+import queue
+import threading
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from typing import Any, BinaryIO
+
+import msgpack
+from mcap.writer import CompressionType, Writer
+
+from fleet import __version__
+from fleet.errors import LogError
+
+#: Message encoding of every channel (an MCAP well-known encoding).
+MESSAGE_ENCODING = "msgpack"
+#: MCAP header profile: empty, the file follows no ROS-style profile.
+PROFILE = ""
+LIBRARY = f"rgbrhc-fleet {__version__}"
+#: Name of the metadata record the recorder writes at ``finish`` with per-key counts.
+COUNTS_METADATA = "fleet.counts"
+#: Uncompressed bytes per chunk: small enough that a crash loses little, big enough to
+#: compress well.
+DEFAULT_CHUNK_SIZE = 256 * 1024
+
+
+def stamp_ns(payload: bytes) -> tuple[int | None, int | None]:
+    """``(stamp in ns, seq)`` of a fleet envelope, each ``None`` when absent or invalid.
+
+    The payload is a msgpack map with ``"stamp"`` (simulated time, s, finite and >= 0) and
+    ``"seq"`` (int >= 0).
+    """
+    try:
+        raw = msgpack.unpackb(payload, raw=False, strict_map_key=False)
+    except Exception:
+        return None, None
+    if not isinstance(raw, dict):
+        return None, None
+    stamp, seq = raw.get("stamp"), raw.get("seq")
+    stamp_out: int | None = None
+    if isinstance(stamp, (int, float)) and not isinstance(stamp, bool) and math.isfinite(stamp) and 0 <= stamp < 2**63 / 1e9:
+        stamp_out = int(round(stamp * 1e9))
+    seq_out = seq if isinstance(seq, int) and not isinstance(seq, bool) and seq >= 0 else None
+    return stamp_out, seq_out
+
+
+class McapRecorder:
+    """Writes fleet messages into an MCAP stream.
+
+    ``metadata`` maps record names to string dicts, written as MCAP metadata records right
+    after the header; the node writes one named ``"fleet"`` with the config, scenario, seed
+    and project version (all strings). The stream must support ``write``, ``tell`` and
+    ``flush``; it is not closed here.
+    """
+
+    def __init__(
+        self,
+        stream: BinaryIO,
+        metadata: Mapping[str, Mapping[str, str]],
+        chunk_size: int = DEFAULT_CHUNK_SIZE,
+    ) -> None:
+        if chunk_size < 1:
+            raise ValueError(f"chunk_size must be positive, got {chunk_size}")
+        for name, record in metadata.items():
+            if not isinstance(name, str) or not all(isinstance(k, str) and isinstance(v, str) for k, v in record.items()):
+                raise LogError(f"metadata record {name!r} must map strings to strings", field="metadata")
+        self._stream = stream
+        self._writer = Writer(stream, chunk_size=chunk_size, compression=CompressionType.ZSTD)
+        self._writer.start(profile=PROFILE, library=LIBRARY)
+        for name, record in metadata.items():
+            self._writer.add_metadata(name, dict(record))
+        self._channels: dict[str, int] = {}
+        self._last_seq: dict[str, int] = {}
+        #: Messages logged per key.
+        self.counts: dict[str, int] = {}
+        #: Messages whose payload was not a fleet envelope (recorded anyway, with
+        #: ``publish_time = log_time``).
+        self.undecodable = 0
+        #: Messages written into chunks that reached the file (the rest are in memory).
+        self.messages_flushed = 0
+        self.chunks_flushed = 0
+        self._messages_logged = 0
+        self._pending_since_s: float | None = None
+        self._finished = False
+        self._flush_stream()
+        self._written_pos = stream.tell()
+
+    @property
+    def messages_logged(self) -> int:
+        """Messages passed to :meth:`log` so far."""
+        return self._messages_logged
+
+    @property
+    def pending_since_s(self) -> float | None:
+        """``time.monotonic()`` when the oldest message of the open chunk was logged, or ``None``."""
+        return self._pending_since_s
+
+    def log(self, key: str, payload: bytes, log_time_ns: int) -> None:
+        """Record one message received on ``key`` at ``log_time_ns`` (ns, the recorder's clock)."""
+        if self._finished:
+            raise LogError("recorder already finished", field=key)
+        channel_id = self._channels.get(key)
+        if channel_id is None:
+            channel_id = self._writer.register_channel(topic=key, message_encoding=MESSAGE_ENCODING, schema_id=0)
+            self._channels[key] = channel_id
+        publish_ns, seq = stamp_ns(payload)
+        if publish_ns is None:
+            self.undecodable += 1
+            publish_ns = log_time_ns
+        if seq is None:
+            # MCAP's sequence is optional; keep it monotonic per channel when the payload has none.
+            seq = self._last_seq.get(key, -1) + 1
+        self._last_seq[key] = seq
+        self._writer.add_message(
+            channel_id=channel_id,
+            log_time=int(log_time_ns),
+            data=bytes(payload),
+            publish_time=int(publish_ns),
+            sequence=seq & 0xFFFFFFFF,
+        )
+        self.counts[key] = self.counts.get(key, 0) + 1
+        self._messages_logged += 1
+        if self._pending_since_s is None:
+            self._pending_since_s = time.monotonic()
+        self._after_write()
+
+    def flush_chunk(self) -> None:
+        """Close the open chunk now and flush it to the file (bounds what a crash loses on a
+        quiet stream)."""
+        if self._finished or self._messages_logged == self.messages_flushed:
+            return
+        # The mcap Writer has no public "end chunk"; its private finalizer is what
+        # add_message calls when a chunk is full. Guarded so a changed mcap degrades to
+        # size-only chunking instead of failing.
+        finalize = getattr(self._writer, "_Writer__finalize_chunk", None)
+        if finalize is not None:
+            finalize()
+            self._after_write()
+
+    def _after_write(self) -> None:
+        pos = self._stream.tell()
+        if pos != self._written_pos:
+            # A chunk reached the stream: make it visible to the OS so it survives SIGKILL.
+            self._written_pos = pos
+            self._flush_stream()
+            self.chunks_flushed += 1
+            self.messages_flushed = self._messages_logged
+            self._pending_since_s = None
+
+    def _flush_stream(self) -> None:
+        flush = getattr(self._stream, "flush", None)
+        if flush is not None:
+            flush()
+
+    def finish(self, extra_metadata: Mapping[str, Mapping[str, str]] | None = None) -> None:
+        """Write the per-key counts (metadata ``fleet.counts``), the index and summary, and flush."""
+        if self._finished:
+            return
+        counts = {key: str(n) for key, n in sorted(self.counts.items())}
+        counts["_undecodable"] = str(self.undecodable)
+        self._writer.add_metadata(COUNTS_METADATA, counts)
+        for name, record in (extra_metadata or {}).items():
+            self._writer.add_metadata(name, dict(record))
+        self._writer.finish()
+        self._finished = True
+        self.messages_flushed = self._messages_logged
+        self._pending_since_s = None
+        self._flush_stream()
+
+
+def fleet_metadata(config_toml: str, scenario_toml: str, seed: int | str, extra: Mapping[str, str] | None = None) -> dict[str, dict[str, str]]:
+    """The ``"fleet"`` metadata record: config and scenario (TOML text), seed, project version."""
+    record = {"config": config_toml, "scenario": scenario_toml, "seed": str(seed), "version": __version__}
+    record.update(extra or {})
+    return {"fleet": record}
+
+
+@dataclass
+class RecorderStats:
+    """What :func:`run_recorder` did."""
+
+    path: str
+    counts: dict[str, int] = field(default_factory=dict)
+    undecodable: int = 0
+    messages: int = 0
+    chunks_flushed: int = 0
+    wall_s: float = 0.0
+
+
+def run_recorder(
+    session: Any,
+    namespace: str,
+    out_path: str,
+    metadata: Mapping[str, Mapping[str, str]],
+    stop_event: threading.Event,
+    clock_ns: Callable[[], int] = time.time_ns,
+    *,
+    chunk_size: int = DEFAULT_CHUNK_SIZE,
+    max_chunk_age_s: float = 1.0,
+    poll_s: float = 0.05,
+    on_ready: Callable[[], None] | None = None,
+) -> RecorderStats:
+    """Record ``f"{namespace}/**"`` from ``session`` (a ``zenoh.Session``) into ``out_path``
+    until ``stop_event`` is set; then drain what was queued and finish the file.
+
+    The Zenoh callback only stamps the sample with ``clock_ns()`` (ns) and queues it; all
+    writing happens on the calling thread. The caller's SIGINT/SIGTERM handler sets
+    ``stop_event``. ``on_ready`` is called once the subscriber is declared.
+    """
+    samples: queue.SimpleQueue[tuple[str, bytes, int]] = queue.SimpleQueue()
+
+    def on_sample(sample: Any) -> None:
+        samples.put((str(sample.key_expr), sample.payload.to_bytes(), clock_ns()))
+
+    started = time.monotonic()
+    try:
+        fh = open(out_path, "wb")
+    except OSError as exc:
+        raise LogError(f"cannot create: {exc.strerror or exc}", file=str(out_path)) from exc
+    with fh:
+        recorder = McapRecorder(fh, metadata, chunk_size=chunk_size)
+        subscriber = session.declare_subscriber(f"{namespace}/**", on_sample)
+        try:
+            if on_ready is not None:
+                on_ready()
+            while not stop_event.is_set():
+                try:
+                    key, payload, t_ns = samples.get(timeout=poll_s)
+                except queue.Empty:
+                    pass
+                else:
+                    recorder.log(key, payload, t_ns)
+                _drain(samples, recorder, limit=10_000)
+                pending = recorder.pending_since_s
+                if pending is not None and time.monotonic() - pending >= max_chunk_age_s:
+                    recorder.flush_chunk()
+        finally:
+            subscriber.undeclare()
+            _drain(samples, recorder)
+            recorder.finish()
+    return RecorderStats(
+        path=str(out_path),
+        counts=dict(recorder.counts),
+        undecodable=recorder.undecodable,
+        messages=recorder.messages_logged,
+        chunks_flushed=recorder.chunks_flushed,
+        wall_s=time.monotonic() - started,
+    )
+
+
+def _drain(samples: queue.SimpleQueue[tuple[str, bytes, int]], recorder: McapRecorder, limit: int | None = None) -> None:
+    """Write queued samples; at most ``limit`` so the loop still sees ``stop_event`` under load."""
+    n = 0
+    while limit is None or n < limit:
+        n += 1
+        try:
+            key, payload, t_ns = samples.get_nowait()
+        except queue.Empty:
+            return
+        recorder.log(key, payload, t_ns)

@@ -1,0 +1,180 @@
+"""Tests of fleet.logs: reading complete, truncated and corrupt MCAP logs."""
+
+from __future__ import annotations
+
+import io
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+from mcap.records import Chunk, Message
+from mcap.stream_reader import StreamReader, breakup_chunk
+
+from fleet.errors import LogError
+from fleet.logs import LogMessage, iter_messages, read_metadata, summary_counts
+from fleet.record import McapRecorder, fleet_metadata
+
+KEYS = ("fleet/world/clock", "fleet/robot/1/state", "fleet/robot/2/state", "fleet/robot/1/rays", "fleet/map/delta")
+
+
+def _write(path: Path, n: int = 240, chunk_size: int = 1024, seed: int = 0) -> list[LogMessage]:
+    rng = np.random.default_rng(seed)
+    expected = []
+    with open(path, "wb") as fh:
+        rec = McapRecorder(fh, fleet_metadata("cfg", "scn", seed), chunk_size=chunk_size)
+        for i in range(n):
+            key = KEYS[int(rng.integers(len(KEYS)))]
+            stamp = i * 0.1
+            payload = msgpack.packb({"v": 1, "stamp": stamp, "seq": i, "r": rng.random(int(rng.integers(1, 12))).tolist()})
+            log_ns = 5_000_000_000 + i * 1_000_000
+            rec.log(key, payload, log_ns)
+            expected.append(LogMessage(key, log_ns, round(stamp * 1e9), payload))
+        rec.finish()
+    return expected
+
+
+def _chunk_ends(path: Path) -> list[tuple[int, int]]:
+    """(end offset, messages inside) of every chunk, from the summary's chunk index and the
+    mcap package's own chunk parser: the oracle for what a truncated file must still give."""
+    data = path.read_bytes()
+    with open(path, "rb") as fh:
+        summary = make_reader(fh).get_summary()
+    assert summary is not None
+    out = []
+    for index in summary.chunk_indexes:
+        stream = io.BytesIO(data[index.chunk_start_offset : index.chunk_start_offset + index.chunk_length])
+        chunk = next(iter(StreamReader(stream, skip_magic=True, emit_chunks=True).records))
+        assert isinstance(chunk, Chunk)
+        n = sum(isinstance(r, Message) for r in breakup_chunk(chunk))
+        out.append((index.chunk_start_offset + index.chunk_length, n))
+    return out
+
+
+def _read(path: Path, **kw: object) -> tuple[list[LogMessage], LogError | None]:
+    got: list[LogMessage] = []
+    try:
+        for m in iter_messages(path, **kw):  # type: ignore[arg-type]
+            got.append(m)
+    except LogError as exc:
+        return got, exc
+    return got, None
+
+
+@pytest.fixture(scope="module")
+def full_log(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, list[LogMessage]]:
+    path = tmp_path_factory.mktemp("logs") / "full.mcap"
+    return path, _write(path)
+
+
+def test_complete_file_reads_back_without_error(full_log: tuple[Path, list[LogMessage]]) -> None:
+    path, expected = full_log
+    got, err = _read(path)
+    assert err is None
+    assert got == expected
+
+
+def test_topic_and_time_filters(full_log: tuple[Path, list[LogMessage]]) -> None:
+    path, expected = full_log
+    got, err = _read(path, topics=["fleet/robot/*/state", "fleet/map/delta"], start_s=3.0, end_s=12.0)
+    assert err is None
+    want = [
+        m
+        for m in expected
+        if (m.key.startswith("fleet/robot/") and m.key.endswith("/state") or m.key == "fleet/map/delta")
+        and 3.0e9 <= m.publish_time_ns <= 12.0e9
+    ]
+    assert got == want and want
+    assert _read(path, topics=[])[0] == []
+    assert summary_counts(path) == {k: sum(m.key == k for m in expected) for k in KEYS if any(m.key == k for m in expected)}
+
+
+def test_truncated_at_many_offsets_yields_every_complete_chunk(
+    full_log: tuple[Path, list[LogMessage]], tmp_path: Path
+) -> None:
+    path, expected = full_log
+    data = path.read_bytes()
+    chunk_ends = _chunk_ends(path)
+    assert len(chunk_ends) >= 5, "need several chunks for this test to mean anything"
+    first_chunk = min(end for end, _ in chunk_ends)
+    cuts = sorted(set(np.linspace(0, len(data) - 1, 97).astype(int).tolist()) | {end for end, _ in chunk_ends} | {8, 9, 17})
+    cut_path = tmp_path / "cut.mcap"
+    for cut in cuts:
+        cut_path.write_bytes(data[:cut])
+        got, err = _read(cut_path)
+        assert err is not None, f"cut at {cut}: no error for a truncated file"
+        assert str(cut_path) in str(err)
+        if cut >= len("\x89MCAP0\r\n"):
+            assert "byte" in err.reason, err.reason
+        # Exactly the messages of the chunks that end at or before the cut.
+        want = sum(n for end, n in chunk_ends if end <= cut)
+        assert got == expected[: len(got)], f"cut at {cut}: not a prefix"
+        assert len(got) == want, f"cut at {cut}: {len(got)} messages, expected {want}"
+        if cut >= first_chunk:
+            assert read_metadata(cut_path)["fleet"]["scenario"] == "scn"
+        assert summary_counts(cut_path, strict=False) == {
+            k: n for k in KEYS if (n := sum(m.key == k for m in expected[:want]))
+        }
+
+
+def test_flipped_bytes_inside_a_chunk_stop_at_that_chunk(full_log: tuple[Path, list[LogMessage]], tmp_path: Path) -> None:
+    path, expected = full_log
+    data = bytearray(path.read_bytes())
+    chunk_ends = _chunk_ends(path)
+    rng = np.random.default_rng(1)
+    bad = tmp_path / "bad.mcap"
+    for k in (1, 3, len(chunk_ends) - 1):
+        start = chunk_ends[k - 1][0] if k > 0 else 0
+        end = chunk_ends[k][0]
+        corrupt = bytearray(data)
+        pos = int(rng.integers(end - 40, end - 1))  # inside the compressed payload
+        corrupt[pos] ^= 0xFF
+        bad.write_bytes(bytes(corrupt))
+        got, err = _read(bad)
+        assert err is not None and "corrupt" in err.reason, (k, err)
+        # Every chunk before the damaged one is intact.
+        assert got == expected[: sum(n for e, n in chunk_ends[:k])]
+        assert start < end
+
+
+def test_garbage_after_the_header(full_log: tuple[Path, list[LogMessage]], tmp_path: Path) -> None:
+    path, _ = full_log
+    data = path.read_bytes()
+    rng = np.random.default_rng(2)
+    bad = tmp_path / "garbage.mcap"
+    for seed_cut in (8, 40, 300):
+        bad.write_bytes(data[:seed_cut] + rng.integers(0, 256, 5000, dtype=np.uint8).tobytes())
+        got, err = _read(bad)
+        assert err is not None and str(bad) in str(err)
+        assert got == []
+
+
+def test_huge_record_length_is_reported_not_allocated(full_log: tuple[Path, list[LogMessage]], tmp_path: Path) -> None:
+    path, _ = full_log
+    data = bytearray(path.read_bytes())
+    # Overwrite the header record's length with 2**62.
+    data[9:17] = (2**62).to_bytes(8, "little")
+    bad = tmp_path / "huge.mcap"
+    bad.write_bytes(bytes(data))
+    got, err = _read(bad)
+    assert got == [] and err is not None and "truncated" in err.reason
+
+
+@pytest.mark.parametrize(
+    ("content", "reason"),
+    [(b"", "empty"), (b"hello, world\n" * 10, "not an MCAP"), (b"\x89MCAP0\r", "not an MCAP")],
+)
+def test_not_an_mcap_file(tmp_path: Path, content: bytes, reason: str) -> None:
+    bad = tmp_path / "x.mcap"
+    bad.write_bytes(content)
+    for call in (lambda: list(iter_messages(bad)), lambda: read_metadata(bad), lambda: summary_counts(bad)):
+        with pytest.raises(LogError, match=reason) as info:
+            call()
+        assert info.value.file == str(bad)
+
+
+def test_missing_file(tmp_path: Path) -> None:
+    with pytest.raises(LogError, match="cannot open") as info:
+        list(iter_messages(tmp_path / "nope.mcap"))
+    assert info.value.file == str(tmp_path / "nope.mcap")

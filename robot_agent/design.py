@@ -42,7 +42,7 @@ from fleet.errors import ConfigError, DesignError
 Float = NDArray[np.float64]
 
 #: Bump when the design's mathematics or serialisation changes: it is part of the cache key.
-DESIGN_VERSION = "rgbrhc-design-2"
+DESIGN_VERSION = "rgbrhc-design-3"
 #: (35b) asks Q > 0; Clarabel handles closed cones, so Q >= this * I.
 _Q_FLOOR = 1e-9
 
@@ -403,6 +403,8 @@ class Design:
     T_s: float
     v_max: float
     w_max: float
+    eps_v: float
+    eps_w: float
     resolution_m: float
     sets: tuple[ThetaSets, ...]
     safety: Safety
@@ -411,6 +413,16 @@ class Design:
     @property
     def thetas_rad(self) -> Float:
         return np.radians([s.theta_deg for s in self.sets])
+
+    def r_w_at(self, speed_factor: float) -> float:
+        """r_d + r_e [m/s] when U is scaled by ``speed_factor``: both bounds shrink with the
+        inputs (r_d linearly, r_e about quadratically)."""
+        if speed_factor == 1.0:
+            return self.r_w
+        vm, wm = speed_factor * self.v_max, speed_factor * self.w_max
+        return disturbance_radius(self.eps_v, self.eps_w, vm, wm, self.b) + discretisation_radius(
+            self.eps_v, self.eps_w, vm, wm, self.b, self.T_s
+        )
 
     @property
     def growth_m(self) -> float:
@@ -588,6 +600,8 @@ def _compute(cfg: FleetConfig, key: str) -> Design:
         T_s=T_s,
         v_max=v_max,
         w_max=w_max,
+        eps_v=eps_v,
+        eps_w=eps_w,
         resolution_m=R,
         sets=tuple(sets),
         safety=safety,
@@ -776,5 +790,5 @@ def design_from_bytes(data: bytes) -> Design:
         for t in raw["sets"]
     )
     safety = Safety(**raw["safety"])
-    fields = {k: raw[k] for k in ("r_d", "r_e", "r_w", "r_q", "b", "T_s", "v_max", "w_max", "resolution_m")}
+    fields = {k: raw[k] for k in ("r_d", "r_e", "r_w", "r_q", "b", "T_s", "v_max", "w_max", "eps_v", "eps_w", "resolution_m")}
     return Design(sets=sets, safety=safety, key=str(raw["key"]), **{k: float(v) for k, v in fields.items()})

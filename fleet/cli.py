@@ -1,0 +1,339 @@
+"""The ``fleet`` command: one typer app that starts each process of the fleet.
+
+Every process takes ``--connect``/``--listen`` endpoints, ``--namespace``, ``--config`` and
+``--set``; scouting is off and nothing listens beyond loopback unless told. A user error
+prints one line naming the file, the field and the reason, and exits with code 2.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import sys
+import threading
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+from typing import Any, Callable, Optional
+
+import typer
+
+from fleet import __version__
+from fleet.config import FleetConfig, load_config, to_dict
+from fleet.errors import FleetError
+
+app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
+                  help="A fleet of unicycle robots on one LiDAR-updated grid graph (RGB-RHC).")
+
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+BUILTIN_SCENARIOS = ("default", "paper")
+
+
+def main() -> None:
+    """Entry point of the ``fleet`` script."""
+    app()
+
+
+def user_errors(fn: Callable[..., Any]) -> Callable[..., Any]:
+    """Turn a FleetError into one line on stderr and exit code 2, never a traceback."""
+
+    @functools.wraps(fn)
+    def wrapper(*args: Any, **kwargs: Any) -> Any:
+        try:
+            return fn(*args, **kwargs)
+        except FleetError as exc:
+            typer.echo(f"fleet: error: {exc.one_line()}", err=True)
+            raise typer.Exit(2) from None
+
+    return wrapper
+
+
+# ----------------------------------------------------------------------------- shared options
+
+ConnectOpt = typer.Option([DEFAULT_ENDPOINT], "--connect", help="Zenoh endpoint to connect to (repeatable).")
+ListenOpt = typer.Option([], "--listen", help="Zenoh endpoint to listen on (repeatable).")
+NamespaceOpt = typer.Option("fleet", "--namespace", help="Key prefix of this fleet; fleets side by side use different ones.")
+ConfigOpt = typer.Option(None, "--config", help="Fleet configuration TOML file (defaults when absent).")
+SetOpt = typer.Option([], "--set", help="Override one value: section.key=value (repeatable).")
+ZenohOpt = typer.Option(None, "--zenoh-config", help="Extra Zenoh json5 (TLS, auth, access control), see deploy/.")
+LogOpt = typer.Option("info", "--log-level", help="debug, info, warning or error.")
+ScenarioOpt = typer.Option("default", "--scenario", help="Scenario TOML file, or a built-in: default, paper.")
+RobotsOpt = typer.Option(None, "--robots", help="Run this many robots, adding some on free cells of the default layout.")
+MapOpt = typer.Option(None, "--map", help="Use this ROS map YAML instead of the scenario's.")
+
+
+@dataclass(frozen=True)
+class Common:
+    """Options every process shares, resolved."""
+
+    connect: tuple[str, ...]
+    listen: tuple[str, ...]
+    namespace: str
+    cfg: FleetConfig
+    config_text: str
+    zenoh_json5: str | None
+    log_level: str
+
+
+def common(connect: list[str], listen: list[str], namespace: str, config: Optional[Path], sets: list[str],
+           zenoh_config: Optional[Path], log_level: str) -> Common:
+    """Load the configuration and validate the shared options."""
+    from fleet.transport import read_json5_file
+
+    text = None
+    source = "<defaults>"
+    if config is not None:
+        source = str(config)
+        try:
+            text = Path(config).read_text(encoding="utf-8")
+        except OSError as exc:
+            raise FleetError(f"cannot read: {exc.strerror or exc}", file=source) from None
+    cfg = load_config(text, source, sets)
+    if not namespace or any(c in namespace for c in "*$?#") or namespace.startswith("/") or namespace.endswith("/"):
+        raise FleetError(f"not a usable key prefix: {namespace!r}", field="--namespace")
+    return Common(connect=tuple(connect), listen=tuple(listen), namespace=namespace, cfg=cfg,
+                  config_text=config_toml(cfg), zenoh_json5=read_json5_file(str(zenoh_config)) if zenoh_config else None,
+                  log_level=log_level)
+
+
+def config_toml(cfg: FleetConfig) -> str:
+    """The configuration as TOML text (recorded in logs, passed to child processes)."""
+    lines = []
+    for section, values in to_dict(cfg).items():
+        lines.append(f"[{section}]")
+        for key, value in values.items():
+            lines.append(f"{key} = {json.dumps(value)}")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def scenario_path(name: str) -> Path:
+    """The path of a scenario: a built-in name or a file."""
+    if name in BUILTIN_SCENARIOS:
+        return Path(str(resources.files("fleet") / "data" / "scenarios" / f"{name}.toml"))
+    return Path(name)
+
+
+def load_scenario_checked(name: str, robots: Optional[int], map_override: Optional[Path], cfg: FleetConfig) -> Any:
+    """Load a scenario, grow it to ``robots``, and check it against its map's graph G_0."""
+    from fleet.default_map import default_starts
+    from fleet.grid import GridGraph
+    from fleet.mapio import OCCUPIED, read_ros_map
+    from fleet.scenario import check_against_map, load_scenario, with_extra_robots
+
+    scenario = load_scenario(scenario_path(name), map_override)
+    if robots is not None:
+        if robots < 1:
+            raise FleetError(f"must be at least 1, got {robots}", field="--robots")
+        scenario = with_extra_robots(scenario, robots, default_starts(max(robots * 2, 40)))
+    occ = read_ros_map(scenario.map_yaml)
+    grid = GridGraph.from_occupancy(occ, cfg.grid.inflation_radius_m, cfg.grid.unknown_is_obstacle)
+    check_against_map(scenario, grid.vertices, occ.origin_xy_m, occ.resolution_m, occ.data == OCCUPIED)
+    return scenario, occ, grid
+
+
+def zenoh_config(c: Common, mode: str = "client") -> Any:
+    from fleet.transport import ZenohEndpoints, make_zenoh_config
+
+    return make_zenoh_config(ZenohEndpoints(connect=c.connect, listen=c.listen, mode=mode),  # type: ignore[arg-type]
+                             c.cfg.zenoh.lease_ms, c.cfg.zenoh.keep_alive_per_lease, c.zenoh_json5)
+
+
+def _session_and_stop(c: Common, name: str) -> tuple[Any, threading.Event, Any]:
+    from fleet.node import install_stop_signals, setup_logging
+
+    log = setup_logging(c.log_level, name)
+    stop = threading.Event()
+    install_stop_signals(stop)
+    return log, stop, zenoh_config(c)
+
+
+# ----------------------------------------------------------------------------- processes
+
+
+@app.command()
+@user_errors
+def world(scenario: str = ScenarioOpt, robots: Optional[int] = RobotsOpt, map: Optional[Path] = MapOpt,
+          seed: int = typer.Option(0, "--seed", help="Seed of the disturbances and the LiDAR noise."),
+          duration: float = typer.Option(float("inf"), "--duration", help="Simulated seconds to run."),
+          realtime: bool = typer.Option(False, "--realtime/--lockstep", help="Pace on the wall clock instead of lockstep."),
+          wait_for: list[str] = typer.Option([], "--wait-for", help="Liveliness tokens to wait for before tick 0 "
+                                             "(map_server, scheduler, robot/N); default: all of them."),
+          connect: list[str] = ConnectOpt, listen: list[str] = ListenOpt, namespace: str = NamespaceOpt,
+          config: Optional[Path] = ConfigOpt, set: list[str] = SetOpt, zenoh_config: Optional[Path] = ZenohOpt,
+          log_level: str = LogOpt) -> None:
+    """Simulate the floor: physics, LiDAR, walkers, the clock and the watchdog."""
+    import numpy as np
+
+    from fleet.transport import open_session
+    from simworld.node import run_world
+    from simworld.physics import World
+
+    c = common(connect, listen, namespace, config, set, zenoh_config, log_level)
+    sc, occ, _ = load_scenario_checked(scenario, robots, map, c.cfg)
+    log, stop, zconf = _session_and_stop(c, "world")
+    w = World(sc, occ, c.cfg, np.random.default_rng(seed))
+    waits = tuple(wait_for) or ("map_server", "scheduler", *(f"robot/{r}" for r in sc.robot_ids()))
+    with open_session(zconf) as session:
+        run_world(session, c.namespace, c.cfg, w, duration, not realtime, stop, log, wait_for=waits)
+
+
+@app.command("map-server")
+@user_errors
+def map_server(scenario: str = ScenarioOpt, map: Optional[Path] = MapOpt,
+               state_dir: Optional[Path] = typer.Option(None, "--state-dir", help="Where the snapshot is kept; a restart "
+                                                        "resumes from it."),
+               connect: list[str] = ConnectOpt, listen: list[str] = ListenOpt, namespace: str = NamespaceOpt,
+               config: Optional[Path] = ConfigOpt, set: list[str] = SetOpt, zenoh_config: Optional[Path] = ZenohOpt,
+               log_level: str = LogOpt) -> None:
+    """Hold the one grid matrix M(k), merge every robot's rays, publish deltas."""
+    from fleet.transport import open_session
+    from map_server.node import SNAPSHOT_FILE, decode_grid, run_map_server
+
+    c = common(connect, listen, namespace, config, set, zenoh_config, log_level)
+    log, stop, zconf = _session_and_stop(c, "map_server")
+    grid = None
+    if state_dir is not None and (state_dir / SNAPSHOT_FILE).exists():
+        try:
+            grid = decode_grid((state_dir / SNAPSHOT_FILE).read_bytes())
+            log.info("resuming from %s (version %d)", state_dir / SNAPSHOT_FILE, grid.version)
+        except Exception as exc:  # a damaged snapshot: say so and start from the prior map
+            log.warning("cannot resume from %s (%s); starting from the prior map", state_dir / SNAPSHOT_FILE, exc)
+    if grid is None:
+        _, _, grid = load_scenario_checked(scenario, None, map, c.cfg)
+    with open_session(zconf) as session:
+        run_map_server(session, c.namespace, c.cfg, grid, state_dir, stop, log)
+
+
+@app.command()
+@user_errors
+def robot(id: int = typer.Option(..., "--id", help="This robot's id (a positive integer)."),
+          cache_dir: Optional[Path] = typer.Option(None, "--cache-dir", help="Where the offline design is cached."),
+          connect: list[str] = ConnectOpt, listen: list[str] = ListenOpt, namespace: str = NamespaceOpt,
+          config: Optional[Path] = ConfigOpt, set: list[str] = SetOpt, zenoh_config: Optional[Path] = ZenohOpt,
+          log_level: str = LogOpt) -> None:
+    """One robot: LiDAR handling, map replica, planner, local planner and controller."""
+    from fleet.transport import open_session
+    from robot_agent.node import run_robot
+
+    if id < 1:
+        raise FleetError(f"must be a positive integer, got {id}", field="--id")
+    c = common(connect, listen, namespace, config, set, zenoh_config, log_level)
+    log, stop, zconf = _session_and_stop(c, f"robot{id}")
+    with open_session(zconf) as session:
+        run_robot(session, c.namespace, c.cfg, id, stop, log, cache_dir=cache_dir)
+
+
+@app.command()
+@user_errors
+def scheduler(scenario: str = ScenarioOpt, robots: Optional[int] = RobotsOpt,
+              connect: list[str] = ConnectOpt, listen: list[str] = ListenOpt, namespace: str = NamespaceOpt,
+              config: Optional[Path] = ConfigOpt, set: list[str] = SetOpt, zenoh_config: Optional[Path] = ZenohOpt,
+              log_level: str = LogOpt) -> None:
+    """Hand out logistic tasks from the scenario's zones."""
+    from fleet.scheduler_node import run_scheduler
+    from fleet.transport import open_session
+
+    c = common(connect, listen, namespace, config, set, zenoh_config, log_level)
+    sc, _, _ = load_scenario_checked(scenario, robots, None, c.cfg)
+    log, stop, zconf = _session_and_stop(c, "scheduler")
+    with open_session(zconf) as session:
+        run_scheduler(session, c.namespace, sc, c.cfg, stop, log)
+
+
+@app.command()
+@user_errors
+def record(out: Path = typer.Option(Path("run.mcap"), "--out", help="The MCAP file to write."),
+           scenario: str = ScenarioOpt, seed: int = typer.Option(0, "--seed", help="Recorded in the metadata."),
+           robots: Optional[int] = RobotsOpt,
+           connect: list[str] = ConnectOpt, listen: list[str] = ListenOpt, namespace: str = NamespaceOpt,
+           config: Optional[Path] = ConfigOpt, set: list[str] = SetOpt, zenoh_config: Optional[Path] = ZenohOpt,
+           log_level: str = LogOpt) -> None:
+    """Write every message of the fleet's namespace to one MCAP file."""
+    from fleet.node import ALIVE
+    from fleet.record import fleet_metadata, run_recorder
+    from fleet.scenario import load_scenario
+    from fleet.transport import open_session
+
+    c = common(connect, listen, namespace, config, set, zenoh_config, log_level)
+    sc = load_scenario(scenario_path(scenario))
+    log, stop, zconf = _session_and_stop(c, "recorder")
+    meta = fleet_metadata(c.config_text, sc.text, seed, {"namespace": c.namespace, "scenario_name": sc.name,
+                                                         "robots": str(robots or len(sc.robots))})
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with open_session(zconf) as session:
+        token = None
+
+        def ready() -> None:
+            nonlocal token
+            token = session.liveliness().declare_token(f"{c.namespace}/{ALIVE}/recorder")
+            log.info("recording %s/** to %s", c.namespace, out)
+
+        stats = run_recorder(session, c.namespace, str(out), meta, stop, on_ready=ready)
+        if token is not None:
+            token.undeclare()
+    log.info("wrote %d messages on %d keys to %s", stats.messages, len(stats.counts), out)
+
+
+@app.command()
+@user_errors
+def router(listen: list[str] = typer.Option([DEFAULT_ENDPOINT], "--listen", help="Endpoints to listen on."),
+           connect: list[str] = typer.Option([], "--connect", help="Other routers to connect to."),
+           config: Optional[Path] = ConfigOpt, set: list[str] = SetOpt, zenoh_config: Optional[Path] = ZenohOpt,
+           log_level: str = LogOpt) -> None:
+    """A Zenoh router for fleets that span machines (a Python session in router mode)."""
+    from fleet.transport import ZenohEndpoints, run_router
+
+    c = common(connect, listen, "fleet", config, set, zenoh_config, log_level)
+    log, stop, _ = _session_and_stop(c, "router")
+    run_router(ZenohEndpoints(connect=tuple(connect), listen=tuple(listen), mode="router"), stop,
+               lease_ms=c.cfg.zenoh.lease_ms, keep_alive_per_lease=c.cfg.zenoh.keep_alive_per_lease,
+               extra_json5=c.zenoh_json5, on_ready=lambda s: log.info("routing on %s", ", ".join(listen)))
+
+
+@app.command()
+@user_errors
+def design(json_out: bool = typer.Option(False, "--json", help="Print JSON instead of a table."),
+           config: Optional[Path] = ConfigOpt, set: list[str] = SetOpt) -> None:
+    """Print the offline controller design: r_d, r_q, K, the sets and the safety inequality."""
+    from robot_agent.design import check_safety, design_controller, design_table, design_to_dict
+
+    c = common([], [], "fleet", config, set, None, "warning")
+    d = design_controller(c.cfg)
+    if json_out:
+        typer.echo(json.dumps(design_to_dict(d), indent=2))
+    else:
+        typer.echo(design_table(d))
+    check_safety(d, c.cfg, str(config) if config else "<defaults>")
+
+
+@app.command()
+@user_errors
+def up(scenario: str = ScenarioOpt, robots: Optional[int] = RobotsOpt,
+       seed: int = typer.Option(0, "--seed"), duration: float = typer.Option(60.0, "--duration", help="Simulated seconds."),
+       out: Path = typer.Option(Path("out"), "--out", help="Where run.mcap and summary.json go."),
+       realtime: bool = typer.Option(False, "--realtime/--lockstep"),
+       namespace: Optional[str] = typer.Option(None, "--namespace", help="Default: a fresh one per run."),
+       config: Optional[Path] = ConfigOpt, set: list[str] = SetOpt, log_level: str = typer.Option("warning", "--log-level"),
+       progress: Optional[bool] = typer.Option(None, "--progress/--no-progress", help="Default: a bar on a terminal.")) -> None:
+    """Run the whole fleet locally for a scenario and write OUT/run.mcap and OUT/summary.json."""
+    from fleet.up import UpOptions, run_up
+
+    c = common([], [], namespace or "fleet", config, set, None, log_level)
+    load_scenario_checked(scenario, robots, None, c.cfg)  # refuse a bad scenario before starting anything
+    summary = run_up(UpOptions(scenario=scenario, robots=robots, seed=seed, duration_s=duration, out=out,
+                               realtime=realtime, namespace=namespace, config=config, sets=tuple(set),
+                               log_level=log_level, progress=sys.stderr.isatty() if progress is None else progress))
+    typer.echo(json.dumps(summary, indent=2))
+    if summary.get("failed"):
+        raise typer.Exit(1)
+
+
+@app.command()
+def version() -> None:
+    """Print the project version."""
+    typer.echo(__version__)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,272 @@
+"""``fleet up``: run a whole fleet on this machine, one OS process per role.
+
+It starts a hub router, the recorder, the map server, the scheduler, one process per robot
+and the world, each as ``python -m fleet.cli ...`` on a fresh loopback port and namespace;
+waits until each holds its liveliness token; follows the world's clock for the progress
+bar; then stops everything in order (robots, scheduler, map server, then the recorder once
+it has every process's final count) and writes ``OUT/summary.json`` from the MCAP log.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+import uuid
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO, Any, Callable
+
+from fleet.errors import FleetError
+
+
+@dataclass(frozen=True)
+class UpOptions:
+    """What ``fleet up`` was asked to do."""
+
+    scenario: str
+    robots: int | None
+    seed: int
+    duration_s: float
+    out: Path
+    realtime: bool = False
+    namespace: str | None = None
+    config: Path | None = None
+    sets: tuple[str, ...] = ()
+    log_level: str = "warning"
+    progress: bool = False
+    start_timeout_s: float = 60.0
+    #: Extra ``--set`` for one robot only: {robot id: ("section.key=value", ...)}
+    robot_sets: dict[int, tuple[str, ...]] = field(default_factory=dict)
+
+
+def _die_with_parent() -> None:
+    """In the child: get SIGTERM when the parent dies, so a killed ``fleet up`` leaves nothing behind."""
+    try:
+        libc = ctypes.CDLL("libc.so.6", use_errno=True)
+        libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except OSError:
+        pass
+
+
+@dataclass
+class Child:
+    name: str
+    proc: subprocess.Popen[bytes]
+    log_path: Path
+
+
+class Fleet:
+    """The child processes of one ``fleet up``, started and stopped in order."""
+
+    def __init__(self, out: Path, log_level: str) -> None:
+        self.out = out
+        self.log_level = log_level
+        self.children: list[Child] = []
+        (out / "logs").mkdir(parents=True, exist_ok=True)
+
+    def start(self, name: str, args: list[str]) -> Child:
+        log_path = self.out / "logs" / f"{name}.log"
+        fh = open(log_path, "wb")
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        proc = subprocess.Popen([sys.executable, "-m", "fleet.cli", *args, "--log-level", self.log_level],
+                                stdin=subprocess.DEVNULL, stdout=fh, stderr=subprocess.STDOUT, env=env,
+                                process_group=0, preexec_fn=_die_with_parent)
+        fh.close()
+        child = Child(name, proc, log_path)
+        self.children.append(child)
+        return child
+
+    def check(self) -> None:
+        for c in self.children:
+            code = c.proc.poll()
+            if code is not None and code != 0:
+                tail = c.log_path.read_text(errors="replace").strip().splitlines()[-5:]
+                raise FleetError(f"{c.name} exited with code {code}: " + " | ".join(tail), file=str(c.log_path))
+
+    def stop(self, names: list[str], timeout_s: float = 10.0) -> None:
+        """SIGINT the named children and wait; SIGKILL what does not stop in time."""
+        chosen = [c for c in self.children if c.name in names and c.proc.poll() is None]
+        for c in chosen:
+            c.proc.send_signal(signal.SIGINT)
+        deadline = time.monotonic() + timeout_s
+        for c in chosen:
+            try:
+                c.proc.wait(max(0.1, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                c.proc.kill()
+                c.proc.wait()
+
+    def kill_all(self) -> None:
+        for c in self.children:
+            if c.proc.poll() is None:
+                c.proc.kill()
+        for c in self.children:
+            c.proc.wait()
+
+
+def run_up(opts: UpOptions, err: IO[str] | None = None) -> dict[str, Any]:
+    """Run the fleet; returns the summary (also written to ``OUT/summary.json``)."""
+    from fleet.cli import common, load_scenario_checked
+    from fleet.logs import iter_messages, read_metadata
+    from fleet.summary import summarize
+    from fleet.testing import free_tcp_port
+    from fleet.transport import ZenohEndpoints, make_zenoh_config, open_session
+
+    err = err or sys.stderr
+    out = opts.out
+    out.mkdir(parents=True, exist_ok=True)
+    c = common([], [], opts.namespace or "fleet", opts.config, list(opts.sets), None, opts.log_level)
+    scenario, occ, _ = load_scenario_checked(opts.scenario, opts.robots, None, c.cfg)
+    namespace = opts.namespace or f"fleet_{uuid.uuid4().hex[:8]}"
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    config_path = out / "config.toml"
+    config_path.write_text(c.config_text)  # the resolved configuration, shared by every child
+    base = ["--connect", endpoint, "--namespace", namespace, "--config", str(config_path)]
+    scen = ["--scenario", opts.scenario] + (["--robots", str(opts.robots)] if opts.robots else [])
+    mcap_path = out / "run.mcap"
+    fleet = Fleet(out, opts.log_level)
+    t_wall0 = time.monotonic()
+    try:
+        fleet.start("router", ["router", "--listen", endpoint, "--config", str(config_path)])
+        _wait_port(endpoint, fleet)
+        zconf = make_zenoh_config(ZenohEndpoints(connect=(endpoint,), mode="client"), c.cfg.zenoh.lease_ms,
+                                  c.cfg.zenoh.keep_alive_per_lease)
+        with open_session(zconf) as session:
+            watcher = _Watcher(session, namespace)
+            try:
+                fleet.start("recorder", ["record", "--out", str(mcap_path), "--seed", str(opts.seed), *scen, *base])
+                watcher.wait_alive(["recorder"], opts.start_timeout_s, fleet)
+                fleet.start("map_server", ["map-server", "--scenario", opts.scenario,
+                                           "--state-dir", str(out / "map_state"), *base])
+                fleet.start("scheduler", ["scheduler", *scen, *base])
+                for r in scenario.robots:
+                    extra = [a for s in opts.robot_sets.get(r.id, ()) for a in ("--set", s)]
+                    fleet.start(f"robot{r.id}", ["robot", "--id", str(r.id), "--cache-dir", str(out / "design_cache"),
+                                                 *base, *extra])
+                names = ["map_server", "scheduler", *(f"robot/{r.id}" for r in scenario.robots)]
+                watcher.wait_alive(names, opts.start_timeout_s, fleet)
+                mode = ["--realtime"] if opts.realtime else ["--lockstep"]
+                world = fleet.start("world", ["world", *scen, "--seed", str(opts.seed), "--duration",
+                                              str(opts.duration_s), *mode, *base])
+                _follow(world, watcher, opts, fleet, err)
+            finally:
+                watcher.close()
+        code = fleet.children[-1].proc.wait() if fleet.children[-1].name == "world" else None
+        fleet.stop([f"robot{r.id}" for r in scenario.robots] + ["scheduler", "map_server"])
+        time.sleep(0.5)  # let the last stats reach the recorder before it drains
+        fleet.stop(["recorder"], timeout_s=30.0)
+        fleet.stop(["router"])
+        failed = code not in (0, None)
+    except BaseException:
+        fleet.kill_all()
+        raise
+    wall = time.monotonic() - t_wall0
+    meta = read_metadata(str(mcap_path))
+    summary = summarize(iter_messages(str(mcap_path)), meta, occupancy=occ)
+    summary.update({"scenario": scenario.name, "seed": opts.seed, "robots": len(scenario.robots),
+                    "mode": "realtime" if opts.realtime else "lockstep", "total_wall_time_s": round(wall, 3)})
+    if failed:
+        summary["failed"] = f"the world exited with code {code}; see {out / 'logs' / 'world.log'}"
+    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    return summary
+
+
+def _wait_port(endpoint: str, fleet: Fleet, timeout_s: float = 20.0) -> None:
+    import socket
+
+    host, port = endpoint.split("/", 1)[1].rsplit(":", 1)
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        fleet.check()
+        try:
+            with socket.create_connection((host, int(port)), timeout=0.2):
+                return
+        except OSError:
+            time.sleep(0.05)
+    raise FleetError(f"the router did not listen on {endpoint} within {timeout_s} s")
+
+
+class _Watcher:
+    """Follows liveliness tokens and the world's clock from ``fleet up``'s own session."""
+
+    def __init__(self, session: Any, namespace: str) -> None:
+        import zenoh
+
+        self.alive: set[str] = set()
+        self.sim_s = 0.0
+        self._lock = threading.Lock()
+        prefix = f"{namespace}/alive/"
+
+        def on_token(sample: zenoh.Sample) -> None:
+            name = str(sample.key_expr)[len(prefix):]
+            with self._lock:
+                (self.alive.add if sample.kind == zenoh.SampleKind.PUT else self.alive.discard)(name)
+
+        def on_clock(sample: zenoh.Sample) -> None:
+            from fleet.messages import Clock
+
+            try:
+                self.sim_s = Clock.decode(sample.payload.to_bytes()).stamp
+            except Exception:
+                pass
+
+        self._subs = [session.liveliness().declare_subscriber(prefix + "**", on_token, history=True),
+                      session.declare_subscriber(f"{namespace}/world/clock", on_clock)]
+
+    def wait_alive(self, names: list[str], timeout_s: float, fleet: Fleet) -> None:
+        deadline = time.monotonic() + timeout_s
+        while True:
+            fleet.check()
+            with self._lock:
+                missing = [n for n in names if n not in self.alive]
+            if not missing:
+                return
+            if time.monotonic() > deadline:
+                raise FleetError(f"not alive after {timeout_s:.0f} s: {', '.join(missing)}")
+            time.sleep(0.05)
+
+    def close(self) -> None:
+        for s in self._subs:
+            try:
+                s.undeclare()
+            except Exception:
+                pass
+
+
+def _follow(world: Child, watcher: _Watcher, opts: UpOptions, fleet: Fleet, err: IO[str]) -> None:
+    """Wait for the world to finish, showing progress in simulated seconds."""
+    total = opts.duration_s
+    if opts.progress:
+        from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+        with Progress(TextColumn("[bold]fleet up"), BarColumn(), TextColumn("{task.completed:.1f}/{task.total:.0f} s sim"),
+                      TimeElapsedColumn(), transient=False) as bar:
+            task = bar.add_task("sim", total=total)
+            while world.proc.poll() is None:
+                _check_others(fleet, world)
+                bar.update(task, completed=min(watcher.sim_s, total))
+                time.sleep(0.1)
+            bar.update(task, completed=min(watcher.sim_s, total))
+    else:
+        last = -1e9
+        while world.proc.poll() is None:
+            _check_others(fleet, world)
+            if watcher.sim_s - last >= max(10.0, total / 10):
+                last = watcher.sim_s
+                print(f"fleet up: {watcher.sim_s:.1f} / {total:.0f} s simulated", file=err, flush=True)
+            time.sleep(0.2)
+        print(f"fleet up: {watcher.sim_s:.1f} / {total:.0f} s simulated, done", file=err, flush=True)
+
+
+def _check_others(fleet: Fleet, world: Child) -> None:
+    for c in fleet.children:
+        if c is not world and c.proc.poll() is not None:
+            tail = c.log_path.read_text(errors="replace").strip().splitlines()[-3:]
+            raise FleetError(f"{c.name} stopped during the run (code {c.proc.returncode}): " + " | ".join(tail),
+                             file=str(c.log_path))

@@ -1,0 +1,276 @@
+"""The robot process: turns its scans into rays for the map server, keeps a replica of
+M(k), and runs the brain (planner, traffic rule, local planner, controller) once per tick.
+
+Lockstep: tick k is processed when the world's clock k, this robot's state (and scan) of
+k, a replica at the clock's map version, the statuses of tick k-1 of the robots the clock
+lists and the task the clock says exist have all arrived; then status, command and ray
+batch of tick k are published, in that order. Realtime: each state is processed as it
+comes, with whatever else has arrived.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import zenoh
+
+from fleet.config import FleetConfig
+from fleet.errors import FleetError
+from fleet.grid import GridGraph
+from fleet.messages import Clock, Command, MapDelta, MapSnapshot, Path as PathMsg, RayBatch, RobotState, RobotStatus, \
+    Scan, Task
+from fleet.node import Node
+from map_server.node import decode_grid
+from robot_agent.brain import Decision, RobotBrain
+from robot_agent.design import DirectoryDesignCache, check_safety, design_controller
+
+#: Statuses kept per neighbour (ticks), enough for lockstep's k-1 and a little slack.
+STATUS_HISTORY = 8
+
+
+class Replica:
+    """This robot's copy of M(k): a snapshot plus the deltas, in version order."""
+
+    def __init__(self, grid: GridGraph, version: int) -> None:
+        self.grid = grid
+        self.version = version
+        self.gaps = 0
+
+    def apply(self, delta: MapDelta) -> np.ndarray | None:
+        """Apply ``delta`` if it is the next version; None if it is old; raises on a gap."""
+        if delta.version <= self.version:
+            return None
+        if delta.version != self.version + 1:
+            self.gaps += 1
+            raise LookupError(f"version gap: have {self.version}, got {delta.version}")
+        changed = self.grid.apply_delta(delta.cells, delta.values)
+        self.version = delta.version
+        return np.asarray(changed if changed is not None else delta.cells, dtype=np.int64)
+
+
+def fetch_snapshot(session: zenoh.Session, namespace: str, timeout_s: float) -> MapSnapshot | None:
+    """Ask the map server for its full state; None if nobody answers in time."""
+    for reply in session.get(f"{namespace}/map/snapshot", timeout=timeout_s):
+        if reply.ok is not None:
+            try:
+                return MapSnapshot.decode(reply.ok.payload.to_bytes())
+            except Exception:
+                return None
+    return None
+
+
+def run_robot(session: zenoh.Session, namespace: str, cfg: FleetConfig, robot_id: int, stop: threading.Event,
+              log: logging.Logger, *, cache_dir: Path | None = None, start_timeout_s: float = 60.0,
+              wall_clock: Callable[[], float] = time.monotonic) -> None:
+    """Run robot ``robot_id`` until ``stop`` is set."""
+    node = Node(session, namespace, f"robot{robot_id}", log, stop)
+    me = f"robot/{robot_id}"
+    try:
+        if node.token_exists(me):
+            raise FleetError(f"robot {robot_id} is already running in namespace {namespace!r}; refusing to start a "
+                             "second one", field="--id")
+        design = design_controller(cfg, DirectoryDesignCache(cache_dir) if cache_dir else None)
+        check_safety(design, cfg)
+        node.subscribe(f"world/robot/{robot_id}/state")
+        node.subscribe(f"world/robot/{robot_id}/scan")
+        node.subscribe("world/clock")
+        node.subscribe("map/delta")
+        node.subscribe("robot/*/status")
+        node.subscribe(f"scheduler/task/{robot_id}")
+        node.subscribe_liveliness("map_server")
+        node.subscribe_liveliness("robot/*")
+
+        snap = None
+        deadline = wall_clock() + start_timeout_s
+        while snap is None and not stop.is_set():
+            snap = fetch_snapshot(session, namespace, 1.0)
+            if snap is None and wall_clock() > deadline:
+                raise FleetError(f"no map server answered on {namespace}/map/snapshot within {start_timeout_s:.0f} s")
+        if snap is None:
+            return
+        replica = Replica(decode_grid(snap.blob), snap.version)
+        brain = RobotBrain(robot_id, cfg, design, replica.grid)
+        node.declare_alive(me)
+        log.info("robot %d up: map version %d, r_jn %.3f m, tube %.3f m", robot_id, snap.version, design.max_radius,
+                 design.safety.tube_m)
+
+        states: dict[int, RobotState] = {}
+        scans: dict[int, Scan] = {}
+        statuses: dict[int, dict[int, RobotStatus]] = {}
+        latest_task = -1
+        clock: Clock | None = None
+        clock_since = 0.0
+        done_tick = -1
+        seq = 0
+        server_alive = True
+        last_stats = wall_clock()
+        dt = cfg.controller.sample_time_s
+
+        def resync(reason: str) -> None:
+            nonlocal replica
+            snap2 = fetch_snapshot(session, namespace, 2.0)
+            if snap2 is None:
+                log.warning("%s; no snapshot available, keeping the replica", reason)
+                return
+            replica = Replica(decode_grid(snap2.blob), snap2.version)
+            brain.grid = replica.grid
+            brain.need_plan = True
+            log.info("%s; replica reloaded at version %d", reason, snap2.version)
+
+        def process(k: int, state: RobotState) -> None:
+            nonlocal seq, done_tick
+            scan = scans.get(k) if state.scan else None
+            if clock is not None and clock.lockstep:
+                others = [statuses[r][k - 1] for r in sorted(statuses) if r != robot_id and k - 1 in statuses[r]]
+            else:
+                # Realtime: the newest status of each neighbour, unless it is stale.
+                others = []
+                for r, hist in statuses.items():
+                    if r == robot_id or not hist:
+                        continue
+                    s = hist[max(hist)]
+                    if state.stamp - s.stamp > cfg.traffic.neighbour_timeout_s:
+                        s = _silent(s)
+                    others.append(s)
+            speed = 1.0 if server_alive else cfg.traffic.degraded_speed_factor
+            d = brain.step(k, state, scan, others, speed_factor=speed)
+            if d.rays is not None and not server_alive:
+                # The map server is away: keep the replica going on this robot's own rays.
+                replica.grid.update(np.broadcast_to(d.rays.origin, d.rays.ends.shape), d.rays.ends.astype(np.float64),
+                                    d.rays.hit)
+            stamp = state.stamp
+            seq += 1
+            node.put(f"robot/{robot_id}/status", _status(robot_id, k, stamp, seq, state, d, replica.version,
+                                                         node.rejections.total))
+            if d.path is not None:
+                seq += 1
+                node.put(f"robot/{robot_id}/path", PathMsg(stamp=stamp, seq=seq, robot_id=robot_id, tick=k,
+                                                           goal=np.asarray(d.goal or (state.x, state.y), np.float64),
+                                                           points=d.path.astype(np.float32)))
+            seq += 1
+            node.put(f"robot/{robot_id}/cmd", Command(stamp=stamp, seq=seq, robot_id=robot_id, tick=k, v=d.v, w=d.w,
+                                                      reason=d.reason[:128]))
+            seq += 1
+            if d.rays is not None:
+                rays = RayBatch(stamp=stamp, seq=seq, robot_id=robot_id, tick=k, origin=d.rays.origin,
+                                ends=d.rays.ends, hit=d.rays.hit.astype(np.uint8))
+            else:
+                rays = RayBatch(stamp=stamp, seq=seq, robot_id=robot_id, tick=k)
+            node.put(f"robot/{robot_id}/rays", rays, drop=False)
+            done_tick = k
+            for table in (states, scans):
+                for t in [t for t in table if t <= k]:
+                    del table[t]
+
+        while not stop.is_set():
+            item = node.get(0.02)
+            now = wall_clock()
+            if now - last_stats >= 5.0:
+                node.publish_stats(max([s.stamp for s in states.values()], default=0.0))
+                last_stats = now
+            while item is not None:
+                key, payload = item
+                if key == f"world/robot/{robot_id}/state":
+                    st = node.decode(RobotState, key, payload)
+                    if st is not None and st.robot_id == robot_id and st.tick > done_tick:
+                        states[st.tick] = st
+                elif key == f"world/robot/{robot_id}/scan":
+                    sc = node.decode(Scan, key, payload)
+                    if sc is not None and sc.robot_id == robot_id and sc.tick > done_tick:
+                        scans[sc.tick] = sc
+                elif key == "world/clock":
+                    c = node.decode(Clock, key, payload)
+                    if c is not None and (clock is None or c.tick > clock.tick):
+                        clock, clock_since = c, now
+                elif key == "map/delta":
+                    delta = node.decode(MapDelta, key, payload)
+                    if delta is not None:
+                        try:
+                            changed = replica.apply(delta)
+                        except LookupError as exc:
+                            resync(str(exc))
+                        else:
+                            if changed is not None:
+                                brain.on_map_change(changed)
+                elif key.endswith("/status"):
+                    s = node.decode(RobotStatus, key, payload)
+                    if s is not None:
+                        if key != f"robot/{s.robot_id}/status":
+                            node.rejections.reject(key, f"status of robot {s.robot_id} under another key")
+                        else:
+                            hist = statuses.setdefault(s.robot_id, {})
+                            hist[s.tick] = s
+                            for t in [t for t in hist if t < s.tick - STATUS_HISTORY]:
+                                del hist[t]
+                elif key == f"scheduler/task/{robot_id}":
+                    task = node.decode(Task, key, payload)
+                    if task is not None and task.robot_id == robot_id:
+                        latest_task = max(latest_task, task.task_id)
+                        brain.set_task(task)
+                elif key.startswith("!alive/robot/"):
+                    if payload == b"0":
+                        # A robot that is gone is no neighbour: its body is an obstacle to the LiDAR now.
+                        gone_id = key.rsplit("/", 1)[-1]
+                        if gone_id.isdigit():
+                            statuses.pop(int(gone_id), None)
+                elif key == "!alive/map_server":
+                    alive = payload == b"1"
+                    if alive and not server_alive:
+                        resync("the map server is back")
+                    elif not alive and server_alive:
+                        log.warning("the map server is gone: running on own rays at %.0f%% speed",
+                                    100 * cfg.traffic.degraded_speed_factor)
+                    server_alive = alive
+                item = node.get(0.0)
+
+            if clock is None:
+                continue
+            if clock.lockstep:
+                k = clock.tick
+                if k <= done_tick or k not in states:
+                    continue
+                st = states[k]
+                waiting = []
+                if st.scan and k not in scans:
+                    waiting.append("scan")
+                if server_alive and replica.version < clock.map_version:
+                    waiting.append(f"map version {clock.map_version}")
+                if k > 0:
+                    waiting += [f"status of robot {r}" for r in clock.robots
+                                if r != robot_id and k - 1 not in statuses.get(r, {})]
+                want_task = next((int(t) for r, t in clock.tasks if int(r) == robot_id), -1)
+                if want_task > latest_task:
+                    waiting.append(f"task {want_task}")
+                if waiting and now - clock_since < cfg.world.lockstep_wait_s:
+                    continue
+                if waiting:
+                    log.warning("tick %d: going on without %s", k, ", ".join(waiting))
+                process(k, st)
+            elif states:
+                k = max(states)
+                if k > done_tick:
+                    process(k, states[k])
+        node.publish_stats(max([s.stamp for s in states.values()], default=0.0), final=True)
+    finally:
+        node.close()
+
+
+def _silent(s: RobotStatus) -> RobotStatus:
+    """A neighbour whose status is too old: the brain stops for it (robot id < 0 marks it)."""
+    from dataclasses import replace
+
+    return replace(s, robot_id=-abs(s.robot_id))
+
+
+def _status(robot_id: int, k: int, stamp: float, seq: int, state: RobotState, d: Decision, version: int,
+            rejected: int) -> RobotStatus:
+    goal = np.asarray(d.goal if d.goal is not None else (state.x, state.y), dtype=np.float64)
+    return RobotStatus(stamp=stamp, seq=seq, robot_id=robot_id, tick=k, x=state.x, y=state.y, theta=state.theta,
+                       v=d.v, w=d.w, phase=d.phase, task_id=d.task_id, goal=goal,
+                       waypoint=np.asarray(d.waypoint, dtype=np.float64), set_index=d.set_index, map_version=version,
+                       holds=d.holds, priority=d.priority, rejected=rejected)

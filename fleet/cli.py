@@ -335,5 +335,16 @@ def version() -> None:
     typer.echo(__version__)
 
 
+def _register_log_commands() -> None:
+    """``replay``, ``report``, ``export`` and ``view`` live in fleet.cli_logs (they work on MCAP logs)."""
+    try:
+        from fleet.cli_logs import register
+    except ImportError:  # the module is optional while it is being built
+        return
+    register(app, user_errors)
+
+
+_register_log_commands()
+
 if __name__ == "__main__":
     main()

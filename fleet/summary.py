@@ -1,0 +1,365 @@
+"""The run summary, computed from the recorded messages only (so ``fleet report`` on the MCAP
+gives the same numbers as the run printed). Pure: messages in, a JSON-ready dict out.
+
+Conventions (also in ``docs/scheduler.md``, "The run summary"):
+
+* ``sim_time_s`` = (last Clock tick + 1) * dt: the world steps every tick whose clock it
+  published, so a run of ticks 0..N-1 covers N * dt simulated seconds;
+* ``wall_time_s`` = span of the recorder's receive times over every message;
+* ``min_inter_robot_distance_m`` is centre to centre, over every tick with two or more
+  robot states, pairwise;
+* ``min_obstacle_clearance_m``: per robot state, the distance from the robot's centre to
+  the nearest obstacle minus the footprint radius (negative: overlap). Obstacles are the
+  prior map's occupied cells (as squares of side R; unknown cells too unless told otherwise)
+  and the ground-truth extra obstacles present at that tick (``world/obstacles``: axis-aligned
+  boxes, disks, walkers);
+* ``messages_logged`` counts every message except the ``stats/*`` ones; ``messages_published``
+  sums, over the last ProcessStats of each process (its final one when there is one), the
+  published counts of every key except ``stats/*``. The two agree when nothing was lost.
+"""
+
+from __future__ import annotations
+
+import bisect
+import json
+import math
+import tomllib
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+import numpy as np
+from scipy import ndimage
+
+from fleet.config import FleetConfig, from_dict, load_config
+from fleet.errors import ConfigError, DecodeError
+from fleet.messages import (Clock, Collision, Command, Message, Obstacles, ProcessStats, RobotState, RobotStatus, Task,
+                            message_type_for_key)
+
+COLLISION_KINDS = ("robot_robot", "robot_obstacle", "walker_into_stopped_robot")
+#: Input bounds are checked with this slack (floating-point noise of the controller).
+BOUND_TOL = 1e-9
+_HALF_DIAG = math.sqrt(0.5)
+
+
+class LogMessageLike(Protocol):
+    key: str
+    log_time_ns: int
+    publish_time_ns: int
+    payload: bytes
+
+
+class OccupancyLike(Protocol):
+    data: np.ndarray
+    resolution_m: float
+    origin_xy_m: tuple[float, float]
+
+
+#: The message types the summary decodes; everything else is only counted.
+_NEEDED: tuple[type[Message], ...] = (Clock, RobotState, Collision, Obstacles, Task, RobotStatus, Command, ProcessStats)
+
+
+def summarize(messages: Iterable[LogMessageLike], meta: Mapping[str, Any], prior_map: OccupancyLike | None = None,
+              *, unknown_is_obstacle: bool | None = None) -> dict[str, Any]:
+    """The run's summary from its recorded ``messages`` and ``meta``.
+
+    ``meta`` is the log's metadata: either :func:`fleet.logs.read_metadata`'s dict of
+    records or its ``"fleet"`` record (strings: ``config`` and ``scenario`` TOML, ``seed``,
+    optionally ``mode`` and ``namespace``), or the same keys with parsed values (``config``
+    may be a dict). ``prior_map`` (a :class:`fleet.mapio.OccupancyMap`) adds the map's
+    obstacle cells to the clearance; ``unknown_is_obstacle`` defaults to the scenario's
+    ``map.unknown_is_open`` negated (unknown cells are solid in the world by default).
+    """
+    info = _meta(meta)
+    cfg = info["config"]
+    v_max, w_max, footprint = cfg.robot.v_max_mps, cfg.robot.w_max_radps, cfg.robot.footprint_radius_m
+    if unknown_is_obstacle is None:
+        unknown_is_obstacle = not info["unknown_is_open"]
+
+    suffix_of: dict[str, str | None] = {}
+    logged = 0
+    undecodable = 0
+    t_min: int | None = None
+    t_max: int | None = None
+    last_clock: Clock | None = None
+    collisions: dict[str, int] = {k: 0 for k in COLLISION_KINDS}
+    robot_collisions: dict[int, int] = {}
+    states: dict[int, dict[int, tuple[float, float]]] = {}  # tick -> robot -> (x, y)
+    obstacles: dict[int, Obstacles] = {}
+    assigned: dict[int, int] = {}  # task id -> robot
+    arrived: dict[int, int] = {}  # task id -> robot
+    violations = 0
+    last_stats: dict[str, ProcessStats] = {}
+    for m in messages:
+        t_min = m.log_time_ns if t_min is None else min(t_min, m.log_time_ns)
+        t_max = m.log_time_ns if t_max is None else max(t_max, m.log_time_ns)
+        suffix = suffix_of.get(m.key, "")
+        if suffix == "":
+            suffix = suffix_of[m.key] = _suffix(m.key, info["namespace"])
+        if suffix is None or not suffix.startswith("stats/"):
+            logged += 1
+        if suffix is None:
+            continue
+        cls = message_type_for_key(suffix)
+        if cls not in _NEEDED:
+            continue
+        try:
+            msg = cls.decode(m.payload)
+        except DecodeError:
+            undecodable += 1
+            continue
+        if isinstance(msg, Clock):
+            if last_clock is None or msg.tick >= last_clock.tick:
+                last_clock = msg
+        elif isinstance(msg, RobotState):
+            states.setdefault(msg.tick, {})[msg.robot_id] = (msg.x, msg.y)
+        elif isinstance(msg, Collision):
+            collisions[msg.kind] = collisions.get(msg.kind, 0) + 1
+            robot_collisions[msg.robot_id] = robot_collisions.get(msg.robot_id, 0) + 1
+        elif isinstance(msg, Obstacles):
+            obstacles[msg.tick] = msg
+        elif isinstance(msg, Task):
+            assigned.setdefault(msg.task_id, msg.robot_id)
+        elif isinstance(msg, RobotStatus):
+            if msg.phase == "arrived" and msg.task_id >= 0:
+                arrived.setdefault(msg.task_id, msg.robot_id)
+        elif isinstance(msg, Command):
+            if abs(msg.v) > v_max + BOUND_TOL or abs(msg.w) > w_max + BOUND_TOL:
+                violations += 1
+        elif isinstance(msg, ProcessStats):
+            prev = last_stats.get(msg.process)
+            if prev is None or not prev.final or msg.final:
+                last_stats[msg.process] = msg
+
+    published = sum(v for s in last_stats.values() for k, v in s.published.items() if not _is_stats(k))
+    sim_time = (last_clock.tick + 1) * last_clock.dt_s if last_clock is not None else 0.0
+    wall_time = (t_max - t_min) / 1e9 if t_min is not None and t_max is not None else 0.0
+    robot_ids = sorted({rid for per_tick in states.values() for rid in per_tick})
+    mode = info["mode"] or (("lockstep" if last_clock.lockstep else "realtime") if last_clock is not None else None)
+    clearance = _Clearance(prior_map, bool(unknown_is_obstacle)) if prior_map is not None else None
+
+    min_pair: float | None = None
+    min_clear: float | None = None
+    travelled = {rid: 0.0 for rid in robot_ids}
+    last_xy: dict[int, tuple[float, float]] = {}
+    obstacle_ticks = sorted(obstacles)
+    for tick in sorted(states):
+        per = states[tick]
+        ids = sorted(per)
+        xy = np.array([per[r] for r in ids], dtype=np.float64)
+        if len(ids) >= 2:
+            d = np.sqrt(((xy[:, None, :] - xy[None, :, :]) ** 2).sum(-1))
+            d[np.diag_indices(len(ids))] = np.inf
+            pair = float(d.min())
+            min_pair = pair if min_pair is None else min(min_pair, pair)
+        i = bisect.bisect_right(obstacle_ticks, tick) - 1
+        obs = obstacles[obstacle_ticks[i]] if i >= 0 else None
+        for rid, (x, y) in zip(ids, xy):
+            if rid in last_xy:
+                travelled[rid] += math.hypot(x - last_xy[rid][0], y - last_xy[rid][1])
+            last_xy[rid] = (float(x), float(y))
+            bound = math.inf if min_clear is None else min_clear + footprint
+            dist = math.inf
+            if obs is not None:
+                dist = min(dist, _obstacle_distance(obs, float(x), float(y)))
+            if clearance is not None:
+                dist = min(dist, clearance.distance(float(x), float(y), min(bound, dist)))
+            if math.isfinite(dist):
+                c = dist - footprint
+                min_clear = c if min_clear is None else min(min_clear, c)
+
+    per_robot = {
+        str(rid): {
+            "distance_m": travelled.get(rid, 0.0),
+            "tasks_assigned": sum(1 for r in assigned.values() if r == rid),
+            "tasks_completed": sum(1 for r in arrived.values() if r == rid),
+            "collisions": robot_collisions.get(rid, 0),
+        }
+        for rid in sorted(set(robot_ids) | set(assigned.values()) | set(arrived.values()))
+    }
+    robots = len(robot_ids) if robot_ids else info["robots"]
+    return {
+        "scenario": info["scenario"],
+        "seed": info["seed"],
+        "robots": robots,
+        "mode": mode,
+        "sim_time_s": sim_time,
+        "wall_time_s": wall_time,
+        "rtf": sim_time / wall_time if wall_time > 0 else None,
+        "collisions": collisions,
+        "min_inter_robot_distance_m": min_pair,
+        "min_obstacle_clearance_m": min_clear,
+        "tasks": {"assigned": len(assigned), "completed": len(arrived)},
+        "cmd_bound_violations": violations,
+        "messages_logged": logged,
+        "messages_published": published,
+        "per_robot": per_robot,
+        "undecodable": undecodable,
+    }
+
+
+# --------------------------------------------------------------------------- keys and metadata
+
+
+def _is_stats(suffix: str) -> bool:
+    return suffix.startswith("stats/")
+
+
+def _suffix(key: str, namespace: str | None) -> str | None:
+    """The key under the namespace (``fleet/robot/3/cmd`` -> ``robot/3/cmd``), or None if the
+    key is no fleet message's. Without a known namespace, the longest suffix that names a
+    message type wins (a namespace may have several chunks)."""
+    if namespace:
+        prefix = namespace.rstrip("/") + "/"
+        if key.startswith(prefix):
+            rest = key[len(prefix):]
+            return rest if message_type_for_key(rest) is not None or _is_stats(rest) else None
+    parts = key.split("/")
+    for i in range(len(parts)):
+        rest = "/".join(parts[i:])
+        if message_type_for_key(rest) is not None:
+            return rest
+    return None
+
+
+def _meta(meta: Mapping[str, Any]) -> dict[str, Any]:
+    rec: Mapping[str, Any] = meta
+    if isinstance(meta.get("fleet"), Mapping):
+        rec = meta["fleet"]
+    cfg = FleetConfig()
+    raw_cfg = rec.get("config")
+    if isinstance(raw_cfg, str) and raw_cfg.strip():
+        try:
+            cfg = load_config(raw_cfg, source="<log metadata config>")
+        except ConfigError:
+            cfg = FleetConfig()  # a log from another version: the defaults' bounds are the best guess
+    elif isinstance(raw_cfg, Mapping):
+        try:
+            cfg = from_dict(FleetConfig, raw_cfg, "<log metadata config>")
+        except ConfigError:
+            cfg = FleetConfig()
+    scenario_name = rec.get("scenario_name")
+    unknown_is_open = False
+    robots = None
+    text = rec.get("scenario")
+    if isinstance(text, str):
+        try:
+            raw = tomllib.loads(text)
+        except tomllib.TOMLDecodeError:
+            raw = None
+        if isinstance(raw, Mapping):
+            scenario_name = scenario_name or raw.get("name")
+            if isinstance(raw.get("map"), Mapping):
+                unknown_is_open = raw["map"].get("unknown_is_open", False) is True
+            if isinstance(raw.get("robots"), list):
+                robots = len(raw["robots"])
+        elif text and "\n" not in text and "=" not in text:
+            scenario_name = scenario_name or text  # a bare name
+    if isinstance(rec.get("robots"), (int, str)):
+        robots = _int(rec["robots"], robots)
+    return {
+        "config": cfg,
+        "scenario": scenario_name,
+        "seed": _int(rec.get("seed"), rec.get("seed")),
+        "robots": robots,
+        "mode": rec.get("mode") or None,
+        "namespace": rec.get("namespace") or None,
+        "unknown_is_open": unknown_is_open if "unknown_is_open" not in rec else str(rec["unknown_is_open"]).lower() in
+        ("1", "true", "yes"),
+    }
+
+
+def _int(value: Any, default: Any) -> Any:
+    if isinstance(value, bool):
+        return default
+    if isinstance(value, int):
+        return value
+    if isinstance(value, str):
+        try:
+            return int(value)
+        except ValueError:
+            return value
+    return default
+
+
+# --------------------------------------------------------------------------- geometry
+
+
+def _obstacle_distance(obs: Obstacles, x: float, y: float) -> float:
+    """Distance (m) from (x, y) to the nearest present ground-truth obstacle (0 inside one)."""
+    best = math.inf
+    for i, kind in enumerate(obs.kinds):
+        if i >= len(obs.xy) or (i < len(obs.present) and not obs.present[i]):
+            continue
+        cx, cy = float(obs.xy[i][0]), float(obs.xy[i][1])
+        sx, sy = float(obs.size[i][0]), float(obs.size[i][1])
+        if kind == "box":
+            d = math.hypot(max(abs(x - cx) - sx / 2, 0.0), max(abs(y - cy) - sy / 2, 0.0))
+        else:  # disk, walker: size is (r, r)
+            d = max(math.hypot(x - cx, y - cy) - sx, 0.0)
+        best = min(best, d)
+    return best
+
+
+@dataclass
+class _Clearance:
+    """Exact distance from a point to the nearest obstacle cell (a square of side R) of a grid.
+
+    One Euclidean distance transform (cell centres) gives, for the point's cell, a near
+    obstacle cell and so an upper bound U; every cell that could be closer has its centre
+    within U + R/sqrt(2) of the point, and those few are checked exactly.
+    """
+
+    occ: OccupancyLike
+    unknown_is_obstacle: bool
+
+    def __post_init__(self) -> None:
+        data = np.asarray(self.occ.data)
+        solid = data >= 50
+        if self.unknown_is_obstacle:
+            solid |= data < 0
+        self.solid = solid
+        self.res = float(self.occ.resolution_m)
+        self.ox, self.oy = float(self.occ.origin_xy_m[0]), float(self.occ.origin_xy_m[1])
+        self.any = bool(solid.any())
+        if self.any:
+            self.edt, self.nearest = ndimage.distance_transform_edt(~solid, return_indices=True)
+
+    def distance(self, x: float, y: float, below: float = math.inf) -> float:
+        """The distance (m), or any value >= ``below`` when the true one is not smaller."""
+        if not self.any:
+            return math.inf
+        rows, cols = self.solid.shape
+        r = math.floor((y - self.oy) / self.res)
+        c = math.floor((x - self.ox) / self.res)
+        inside = 0 <= r < rows and 0 <= c < cols
+        rc, cc = min(max(r, 0), rows - 1), min(max(c, 0), cols - 1)
+        if inside and self.edt[rc, cc] * self.res - math.sqrt(2.0) * self.res >= below:
+            return below  # even the best case cannot beat the caller's bound
+        nr, nc = int(self.nearest[0, rc, cc]), int(self.nearest[1, rc, cc])
+        upper = self._to_cell(x, y, nr, nc)
+        reach = upper + _HALF_DIAG * self.res
+        r0 = max(math.floor((y - self.oy - reach) / self.res), 0)
+        r1 = min(math.floor((y - self.oy + reach) / self.res), rows - 1)
+        c0 = max(math.floor((x - self.ox - reach) / self.res), 0)
+        c1 = min(math.floor((x - self.ox + reach) / self.res), cols - 1)
+        if r0 > r1 or c0 > c1:
+            return upper
+        rr, cc_ = np.nonzero(self.solid[r0:r1 + 1, c0:c1 + 1])
+        if rr.size == 0:
+            return upper
+        cx = self.ox + (cc_ + c0 + 0.5) * self.res
+        cy = self.oy + (rr + r0 + 0.5) * self.res
+        dx = np.maximum(np.abs(x - cx) - self.res / 2, 0.0)
+        dy = np.maximum(np.abs(y - cy) - self.res / 2, 0.0)
+        return min(upper, float(np.sqrt(dx * dx + dy * dy).min()))
+
+    def _to_cell(self, x: float, y: float, r: int, c: int) -> float:
+        cx = self.ox + (c + 0.5) * self.res
+        cy = self.oy + (r + 0.5) * self.res
+        return math.hypot(max(abs(x - cx) - self.res / 2, 0.0), max(abs(y - cy) - self.res / 2, 0.0))
+
+
+def summary_json(summary: Mapping[str, Any]) -> str:
+    """The summary as indented JSON (None -> null, inf never appears)."""
+    return json.dumps(summary, indent=2, sort_keys=False)

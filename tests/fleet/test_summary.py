@@ -1,0 +1,255 @@
+"""Tests of fleet.summary on synthetic message streams, against brute-force recomputation."""
+
+from __future__ import annotations
+
+import itertools
+import math
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from fleet.messages import (Clock, Collision, Command, Obstacles, ProcessStats, RayBatch, RobotState, RobotStatus,
+                            Scan, Task)
+from fleet.summary import _Clearance, summarize
+
+NS = "fleet"
+R = 0.05
+ORIGIN = (-1.0, -0.5)
+
+
+class Msg(NamedTuple):
+    key: str
+    log_time_ns: int
+    publish_time_ns: int
+    payload: bytes
+
+
+@dataclass(frozen=True)
+class Grid:
+    data: np.ndarray
+    resolution_m: float
+    origin_xy_m: tuple[float, float]
+
+
+def make_grid(rng: np.random.Generator, rows: int = 30, cols: int = 40) -> Grid:
+    data = np.zeros((rows, cols), np.int8)
+    data[0, :] = 100
+    data[:, -1] = 100
+    for _ in range(4):
+        r, c = rng.integers(2, rows - 4), rng.integers(2, cols - 4)
+        data[r:r + rng.integers(1, 4), c:c + rng.integers(1, 4)] = 100
+    data[rows - 3:, :3] = -1  # an unknown corner
+    return Grid(data, R, ORIGIN)
+
+
+def brute_cell_distance(grid: Grid, x: float, y: float, unknown: bool) -> float:
+    solid = (grid.data == 100) | ((grid.data < 0) if unknown else False)
+    best = math.inf
+    for r, c in zip(*np.nonzero(solid)):
+        x0, y0 = ORIGIN[0] + c * R, ORIGIN[1] + r * R  # lower-left corner of the square
+        dx = max(x0 - x, 0.0, x - (x0 + R))
+        dy = max(y0 - y, 0.0, y - (y0 + R))
+        best = min(best, math.hypot(dx, dy))
+    return best
+
+
+@settings(max_examples=80, deadline=None)
+@given(seed=st.integers(0, 10_000), px=st.floats(-1.5, 1.5), py=st.floats(-1.0, 1.5), unknown=st.booleans(),
+       margin=st.floats(-0.1, 0.1))
+def test_cell_clearance_is_exact(seed: int, px: float, py: float, unknown: bool, margin: float) -> None:
+    grid = make_grid(np.random.default_rng(seed))
+    clearance = _Clearance(grid, unknown)
+    truth = brute_cell_distance(grid, px, py, unknown)
+    assert clearance.distance(px, py) == pytest.approx(truth, abs=1e-9)
+    # with a bound to beat, the answer may be cut short only when the truth is not below it
+    below = max(truth + margin, 0.0)  # bounds near the truth are where a loose cut-off would show
+    assert min(clearance.distance(px, py, below), below) == pytest.approx(min(truth, below), abs=1e-9)
+
+
+class Stream:
+    """Builds a fleet message stream the way the processes would publish it."""
+
+    def __init__(self) -> None:
+        self.out: list[Msg] = []
+        self.t_ns = 1_000_000_000
+
+    def put(self, key: str, msg, dt_ns: int = 1_000_000) -> None:
+        self.t_ns += dt_ns
+        self.out.append(Msg(f"{NS}/{key}", self.t_ns, int(msg.stamp * 1e9), msg.encode()))
+
+
+def status(rid: int, tick: int, x: float, y: float, phase: str, task_id: int) -> RobotStatus:
+    return RobotStatus(stamp=tick * 0.1, seq=tick, robot_id=rid, tick=tick, x=x, y=y, theta=0.0, v=0.0, w=0.0,
+                       phase=phase, task_id=task_id, set_index=-1, map_version=0, priority=0, rejected=0)
+
+
+def build_run(rng: np.random.Generator, n_robots: int, n_ticks: int):
+    s = Stream()
+    pos = {rid: np.array([rng.uniform(-0.8, 0.8), rng.uniform(-0.3, 0.9)]) for rid in range(1, n_robots + 1)}
+    truth = {"states": [], "obstacles": {}, "violations": 0, "collisions": {}, "tasks": set(), "arrived": set()}
+    task_id = 0
+    for k in range(n_ticks):
+        # ground-truth obstacles: a box always there, a disk that vanishes halfway
+        present = np.array([1, 1 if k < n_ticks // 2 else 0], np.uint8)
+        obs = Obstacles(stamp=k * 0.1, seq=k, tick=k, kinds=("box", "disk"),
+                        xy=np.array([[0.3, 0.2], [-0.4, 0.6]], np.float32),
+                        size=np.array([[0.2, 0.1], [0.15, 0.15]], np.float32), present=present)
+        if k % 3 == 0:  # published on some ticks only: the latest one applies
+            s.put("world/obstacles", obs)
+            truth["obstacles"][k] = obs
+        for rid in pos:
+            pos[rid] = pos[rid] + rng.normal(0, 0.05, 2)
+            x, y = float(pos[rid][0]), float(pos[rid][1])
+            s.put(f"world/robot/{rid}/scan", Scan(stamp=k * 0.1, seq=k, robot_id=rid, tick=k, x=x, y=y, theta=0.0,
+                                                  angle_min=0.0, angle_increment=0.1, range_min=0.1, range_max=3.5,
+                                                  ranges=np.ones(4, np.float32)))
+            s.put(f"world/robot/{rid}/state", RobotState(stamp=k * 0.1, seq=k, robot_id=rid, tick=k, x=x, y=y,
+                                                         theta=0.0, v=0.0, w=0.0, collisions=0))
+            truth["states"].append((k, rid, x, y))
+        s.put("world/clock", Clock(stamp=k * 0.1, seq=k, tick=k, dt_s=0.1, lockstep=True, map_version=0,
+                                   robots=tuple(pos)))
+        for rid in pos:
+            v = float(rng.choice([0.1, 0.26, 0.26 + 1e-12, 0.27, -0.3]))
+            w = float(rng.choice([0.0, 1.82, -1.9]))
+            truth["violations"] += int(abs(v) > 0.26 + 1e-9 or abs(w) > 1.82 + 1e-9)
+            s.put(f"robot/{rid}/cmd", Command(stamp=k * 0.1, seq=k, robot_id=rid, tick=k, v=v, w=w))
+            s.put(f"robot/{rid}/rays", RayBatch(stamp=k * 0.1, seq=k, robot_id=rid, tick=k))
+            phase = str(rng.choice(["moving", "arrived", "idle"]))
+            tid = int(rng.integers(-1, task_id + 1))
+            s.put(f"robot/{rid}/status", status(rid, k, float(pos[rid][0]), float(pos[rid][1]), phase, tid))
+            if phase == "arrived" and tid >= 0:
+                truth["arrived"].add(tid)
+        if k % 4 == 0:
+            rid = int(rng.integers(1, n_robots + 1))
+            task = Task(stamp=k * 0.1, seq=k, robot_id=rid, task_id=task_id, tick=k, zone="A", goal=np.zeros(2))
+            s.put(f"scheduler/task/{rid}", task)
+            s.put(f"scheduler/task/{rid}", task)  # a resend: the same task id
+            truth["tasks"].add(task_id)
+            task_id += 1
+        if rng.random() < 0.2:
+            kind = str(rng.choice(["robot_robot", "robot_obstacle", "walker_into_stopped_robot"]))
+            s.put("world/collision", Collision(stamp=k * 0.1, seq=k, tick=k, kind=kind, robot_id=1, other="x",
+                                               x=0.0, y=0.0))
+            truth["collisions"][kind] = truth["collisions"].get(kind, 0) + 1
+    return s, truth
+
+
+def brute_force(truth, footprint: float, grid: Grid | None, unknown: bool) -> dict:
+    by_tick: dict[int, list] = {}
+    for k, rid, x, y in truth["states"]:
+        by_tick.setdefault(k, []).append((rid, x, y))
+    pair = min(math.dist(a[1:], b[1:]) for ps in by_tick.values() for a, b in itertools.combinations(ps, 2))
+    clear = math.inf
+    for k, rid, x, y in truth["states"]:
+        ks = [t for t in truth["obstacles"] if t <= k]
+        d = math.inf
+        if ks:
+            obs = truth["obstacles"][max(ks)]
+            for i, kind in enumerate(obs.kinds):
+                if not obs.present[i]:
+                    continue
+                cx, cy = obs.xy[i]
+                sx, sy = obs.size[i]
+                if kind == "box":
+                    d = min(d, math.hypot(max(abs(x - cx) - sx / 2, 0), max(abs(y - cy) - sy / 2, 0)))
+                else:
+                    d = min(d, max(math.hypot(x - cx, y - cy) - sx, 0))
+        if grid is not None:
+            d = min(d, brute_cell_distance(grid, x, y, unknown))
+        clear = min(clear, d - footprint)
+    dist = {}
+    for rid in {r for _, r, _, _ in truth["states"]}:
+        pts = [(x, y) for k, r, x, y in sorted(truth["states"]) if r == rid]
+        dist[rid] = sum(math.dist(a, b) for a, b in zip(pts, pts[1:]))
+    return {"pair": pair, "clear": clear, "dist": dist}
+
+
+def test_summary_matches_brute_force() -> None:
+    rng = np.random.default_rng(3)
+    s, truth = build_run(rng, n_robots=3, n_ticks=40)
+    grid = make_grid(np.random.default_rng(4))
+    # two processes, each with an intermediate and a final stats message; the stats keys
+    # themselves are neither logged nor published in the summary's counts
+    logged_wo_stats = len(s.out)
+    for final, n in ((False, 10), (True, 1000)):
+        s.put("stats/world", ProcessStats(stamp=1.0, seq=1, process="world", final=final,
+                                          published={"world/clock": n, "stats/world": 3}))
+    s.put("stats/scheduler", ProcessStats(stamp=1.0, seq=1, process="scheduler", final=True,
+                                          published={"scheduler/tick": 40, "scheduler/task/1": 5}))
+    s.out.append(Msg(f"{NS}/robot/1/status", s.t_ns + 5, 0, b"\xc1garbage"))
+    logged_wo_stats += 1
+    meta = {"fleet": {"scenario": 'name = "synthetic"\n[map]\nyaml = "x.yaml"\n', "seed": "42", "config": ""}}
+    got = summarize(s.out, meta, prior_map=grid)
+    want = brute_force(truth, 0.21, grid, unknown=True)
+    assert got["scenario"] == "synthetic" and got["seed"] == 42 and got["robots"] == 3 and got["mode"] == "lockstep"
+    assert got["sim_time_s"] == pytest.approx(40 * 0.1)
+    assert got["wall_time_s"] == pytest.approx((s.out[-1].log_time_ns - s.out[0].log_time_ns) / 1e9)
+    assert got["rtf"] == pytest.approx(got["sim_time_s"] / got["wall_time_s"])
+    for kind in ("robot_robot", "robot_obstacle", "walker_into_stopped_robot"):
+        assert got["collisions"][kind] == truth["collisions"].get(kind, 0)
+    assert got["min_inter_robot_distance_m"] == pytest.approx(want["pair"], abs=1e-6)
+    assert got["min_obstacle_clearance_m"] == pytest.approx(want["clear"], abs=1e-6)
+    assert got["tasks"] == {"assigned": len(truth["tasks"]), "completed": len(truth["arrived"])}
+    assert got["cmd_bound_violations"] == truth["violations"]
+    assert got["messages_logged"] == logged_wo_stats
+    assert got["messages_published"] == 1000 + 40 + 5
+    assert got["undecodable"] == 1
+    for rid, d in want["dist"].items():
+        assert got["per_robot"][str(rid)]["distance_m"] == pytest.approx(d, abs=1e-6)
+    assert sum(r["tasks_assigned"] for r in got["per_robot"].values()) == len(truth["tasks"])
+
+
+def test_without_map_only_ground_truth_obstacles_count() -> None:
+    s, truth = build_run(np.random.default_rng(5), n_robots=2, n_ticks=20)
+    got = summarize(s.out, {})
+    want = brute_force(truth, 0.21, None, unknown=True)
+    assert got["min_obstacle_clearance_m"] == pytest.approx(want["clear"], abs=1e-6)
+    assert got["scenario"] is None and got["seed"] is None
+
+
+def test_config_from_metadata_sets_bounds_and_footprint() -> None:
+    s = Stream()
+    s.put("world/clock", Clock(stamp=0.0, seq=0, tick=0, dt_s=0.05, lockstep=False, map_version=0))
+    s.put("world/obstacles", Obstacles(stamp=0.0, seq=0, tick=0, kinds=("disk",), xy=np.array([[1.0, 0.0]], np.float32),
+                                       size=np.array([[0.5, 0.5]], np.float32), present=np.ones(1, np.uint8)))
+    s.put("world/robot/1/state", RobotState(stamp=0.0, seq=0, robot_id=1, tick=0, x=0.0, y=0.0, theta=0.0, v=0.0, w=0.0, collisions=0))
+    for v in (0.15, 0.2, 0.25):
+        s.put("robot/1/cmd", Command(stamp=0.0, seq=0, robot_id=1, tick=0, v=v, w=0.0))
+    cfg = "[robot]\nv_max_mps = 0.2\nfootprint_radius_m = 0.3\n"
+    got = summarize(s.out, {"config": cfg, "seed": 1, "scenario": "bare-name"})
+    assert got["cmd_bound_violations"] == 1
+    assert got["min_obstacle_clearance_m"] == pytest.approx(1.0 - 0.5 - 0.3)
+    assert got["mode"] == "realtime" and got["sim_time_s"] == pytest.approx(0.05)
+    assert got["min_inter_robot_distance_m"] is None and got["scenario"] == "bare-name"
+    # a dict config works too
+    got = summarize(s.out, {"config": {"robot": {"v_max_mps": 0.16}}})
+    assert got["cmd_bound_violations"] == 2
+
+
+def test_empty_stream() -> None:
+    got = summarize([], {})
+    assert got["sim_time_s"] == 0.0 and got["rtf"] is None and got["messages_logged"] == 0
+    assert got["tasks"] == {"assigned": 0, "completed": 0}
+
+
+def test_summary_through_a_real_mcap_file(tmp_path) -> None:
+    """The summary of the messages read back from MCAP equals that of the messages written."""
+    from fleet.logs import iter_messages, read_metadata
+    from fleet.record import McapRecorder, fleet_metadata
+
+    s, _ = build_run(np.random.default_rng(7), n_robots=2, n_ticks=15)
+    path = tmp_path / "run.mcap"
+    meta = fleet_metadata("[robot]\nv_max_mps = 0.26\n", 'name = "mcap"\n', 9)
+    with open(path, "wb") as fh:
+        rec = McapRecorder(fh, meta)
+        for m in s.out:
+            rec.log(m.key, m.payload, m.log_time_ns)
+        rec.finish()
+    direct = summarize(s.out, meta)
+    from_file = summarize(iter_messages(path), read_metadata(path))
+    assert from_file == direct
+    assert from_file["scenario"] == "mcap" and from_file["seed"] == 9

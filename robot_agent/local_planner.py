@@ -1,0 +1,107 @@
+"""The local planner: which way-point of the global path the controller tracks now.
+
+Rule (Proposition 2 with NOTES.md): ``w_curr`` advances by one way-point per tick at most,
+so consecutive way-points are at most ``sqrt(2) R`` apart, and only when the virtual point
+``z`` is already inside the largest set of the next way-point,
+``||z - w_next|| <= r_jn(theta_next) - margin``. The switch therefore never puts z outside
+the sets, the controller stays feasible, and the distance of z from the way-point it
+tracks never exceeds ``max_theta r_jn`` (the switching rule adds nothing to the tube).
+
+Looking ahead as far as the sets allow keeps ``w_curr`` up to r_jn ahead of z, about
+three times what z covers in one tick at v_max, so on straight runs the QP saturates
+along the heading and the robot cruises at v_max.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from fleet.config import FleetConfig
+from robot_agent.design import Design
+
+Float = NDArray[np.float64]
+
+
+@dataclass(frozen=True, eq=False)
+class LocalTarget:
+    """The way-points for this tick (m) and where along the path they are."""
+
+    w_prev: Float
+    w_curr: Float
+    #: Index of w_curr in :attr:`LocalPlanner.path` (the densified path).
+    index: int
+    #: w_curr is the last way-point and ||p - goal|| <= sqrt(2) R ((10) with C = sqrt(2) R).
+    done: bool
+
+
+def densify(path: ArrayLike, step_m: float) -> Float:
+    """Drop repeated points and split every gap longer than ``sqrt(2) step_m`` into pieces of
+    at most ``step_m`` (a grid planner's path, one cell per step, is returned unchanged)."""
+    pts = np.asarray(path, dtype=float).reshape(-1, 2)
+    if len(pts) == 0:
+        raise ValueError("the path is empty")
+    out = [pts[0]]
+    limit = math.sqrt(2.0) * step_m * (1.0 + 1e-9)
+    for p in pts[1:]:
+        gap = float(np.hypot(*(p - out[-1])))
+        if gap <= 1e-12:
+            continue
+        if gap > limit:
+            n = int(math.ceil(gap / step_m - 1e-9))
+            start = out[-1]
+            for k in range(1, n):
+                out.append(start + (p - start) * (k / n))
+        out.append(p)
+    return np.array(out)
+
+
+class LocalPlanner:
+    """Feeds ``(w_prev, w_curr)`` of one path to the :class:`~robot_agent.controller.Controller`."""
+
+    def __init__(
+        self,
+        path: ArrayLike,
+        design: Design,
+        resolution_m: float | FleetConfig | None = None,
+        margin_m: float = 1e-3,
+    ) -> None:
+        """``path``: (n, 2) world way-points (m), the first at the robot's cell, the last the goal.
+
+        ``resolution_m`` is the cell size R (a FleetConfig is accepted too; default the
+        design's). ``margin_m`` is kept between z and the edge of the next way-point's
+        largest set when switching.
+        """
+        if isinstance(resolution_m, FleetConfig):
+            resolution_m = resolution_m.grid.resolution_m
+        self.resolution_m = float(design.resolution_m if resolution_m is None else resolution_m)
+        self.design = design
+        self.margin_m = margin_m
+        self.path = densify(path, self.resolution_m)
+        self.index = 0
+        self._w_prev = self.path[0].copy()
+        self.goal = self.path[-1].copy()
+        self.goal_tolerance_m = math.sqrt(2.0) * self.resolution_m
+        # Largest set radius for the step into each way-point (index i: from i-1 to i).
+        top = [design.nearest_set(0.0).radii[-1]]
+        for i in range(1, len(self.path)):
+            d = self.path[i] - self.path[i - 1]
+            top.append(design.nearest_set(math.atan2(d[1], d[0])).radii[-1])
+        self._top = np.array(top)
+
+    def update(self, x: float, y: float, theta: float) -> LocalTarget:
+        """Advance at most one way-point for the pose (m, m, rad) and return this tick's target."""
+        b = self.design.b
+        zx, zy = x + b * math.cos(theta), y + b * math.sin(theta)
+        nxt = self.index + 1
+        if nxt < len(self.path):
+            w = self.path[nxt]
+            if math.hypot(zx - w[0], zy - w[1]) <= self._top[nxt] - self.margin_m:
+                self._w_prev = self.path[self.index].copy()
+                self.index = nxt
+        last = self.index == len(self.path) - 1
+        done = last and math.hypot(x - self.goal[0], y - self.goal[1]) <= self.goal_tolerance_m
+        return LocalTarget(self._w_prev.copy(), self.path[self.index].copy(), self.index, done)

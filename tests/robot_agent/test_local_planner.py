@@ -1,0 +1,112 @@
+"""The local planner's switching rule, look-ahead and end condition."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from fleet import unicycle
+from fleet.config import FleetConfig
+from robot_agent import design as dz
+from robot_agent.controller import Controller
+from robot_agent.local_planner import LocalPlanner, densify
+
+R = 0.05
+
+
+@pytest.fixture(scope="module")
+def cfg() -> FleetConfig:
+    return FleetConfig()
+
+
+@pytest.fixture(scope="module")
+def des(cfg) -> dz.Design:
+    return dz.design_controller(cfg)
+
+
+def test_densify_keeps_grid_paths_and_splits_long_gaps():
+    grid = np.array([[0, 0], [1, 1], [2, 1], [2, 2]]) * R
+    assert np.array_equal(densify(grid, R), grid)
+    long = np.array([[0.0, 0.0], [0.0, 0.0], [0.5, 0.0], [0.5, 0.23]])
+    d = densify(long, R)
+    gaps = np.hypot(*np.diff(d, axis=0).T)
+    assert np.all(gaps <= R + 1e-12) and np.all(gaps > 0)
+    assert np.allclose(d[0], long[0]) and np.allclose(d[-1], long[-1])
+    # The corners of the input survive.
+    assert any(np.allclose(p, [0.5, 0.0]) for p in d)
+    with pytest.raises(ValueError):
+        densify(np.zeros((0, 2)), R)
+
+
+def test_switch_rule_by_oracle(des):
+    rng = np.random.default_rng(20)
+    path = np.array([[i, 0] for i in range(6)] + [[5 + i, i] for i in range(1, 6)], dtype=float) * R
+    for _ in range(300):
+        lp = LocalPlanner(path, des, R)
+        k = int(rng.integers(0, len(path) - 1))
+        lp.index = k
+        th = rng.uniform(-np.pi, np.pi)
+        z = path[k] + rng.uniform(-0.12, 0.12, 2)
+        p = z - des.b * np.array([math.cos(th), math.sin(th)])
+        out = lp.update(p[0], p[1], th)
+        d = path[k + 1] - path[k]
+        r_top = des.nearest_set(math.atan2(d[1], d[0])).radii[-1]
+        should = np.hypot(*(z - path[k + 1])) <= r_top - lp.margin_m
+        assert out.index == (k + 1 if should else k)
+        if should:
+            assert np.allclose(out.w_prev, path[k]) and np.allclose(out.w_curr, path[k + 1])
+
+
+def _drive(des, cfg, path, pose, rng=None, steps=2000, speed_factor=1.0):
+    lp = LocalPlanner(path, des, cfg)
+    ctl = Controller(des, cfg)
+    x, y, th = pose
+    log = []
+    for _ in range(steps):
+        tgt = lp.update(x, y, th)
+        if tgt.done:
+            break
+        out = ctl.step(x, y, th, tgt.w_prev, tgt.w_curr, speed_factor)
+        if rng is None:
+            d_v = d_w = 0.0
+        else:
+            d_v, d_w = unicycle.sample_worst_case_disturbance(rng, cfg.disturbance.eps_v, cfg.disturbance.eps_w)
+        x, y, th = (float(a) for a in unicycle.step(x, y, th, out.v, out.w, d_v, d_w, des.T_s))
+        log.append((tgt.index, tgt.w_curr.copy(), out.v, out.w, x, y, th, out.feasible))
+    return lp, log, (x, y, th)
+
+
+def test_one_way_point_per_tick_and_cruise_near_v_max(des, cfg):
+    path = np.array([[i, 0] for i in range(61)], dtype=float) * R  # 3 m straight
+    lp, log, end = _drive(des, cfg, path, (0.0, 0.0, 0.0))
+    idx = np.array([e[0] for e in log])
+    assert np.all(np.diff(idx) >= 0) and np.all(np.diff(idx) <= 1)
+    w = np.array([e[1] for e in log])
+    assert np.all(np.hypot(*np.diff(w, axis=0).T) <= math.sqrt(2) * R + 1e-12)
+    v = np.array([e[2] for e in log])
+    mid = v[len(v) // 5 : -len(v) // 5]
+    # z must stay within r_jn (about 0.071 m) of w_curr and at least v_max T_s = 0.026 m
+    # from it to saturate, a window narrower than a cell: about half the ticks are at
+    # v_max, the others just below (docs/controller.md).
+    assert mid.mean() > 0.95 * des.v_max and mid.max() == pytest.approx(des.v_max)
+    assert np.all(np.abs(v) <= des.v_max)
+    assert all(e[7] for e in log)
+    assert math.hypot(end[0] - 3.0, end[1]) <= math.sqrt(2) * R
+    # 3 m at 0.26 m/s is 11.5 s = 115 ticks; allow the start and the stop.
+    assert len(log) < 140
+
+
+def test_done_only_at_the_last_way_point_near_the_goal(des, cfg):
+    path = np.array([[0, 0], [1, 0], [2, 0]], dtype=float) * R
+    lp = LocalPlanner(path, des, R)
+    # Close to the goal but not yet tracking it: not done.
+    out = lp.update(2 * R, 0.0, math.pi)  # z = (0.05, 0): switches to index 1 only
+    assert out.index == 1 and not out.done
+    out = lp.update(2 * R, 0.0, 0.0)  # z = (0.15, 0) within r_jn of the goal
+    assert out.index == 2 and out.done
+    # Last way-point but far from it: not done.
+    lp2 = LocalPlanner(path[-1:], des, R)
+    assert not lp2.update(0.0, 0.0, 0.0).done
+    assert lp2.update(0.1 - 0.01, 0.0, 0.0).done

@@ -59,14 +59,14 @@ class OccupancyLike(Protocol):
 _NEEDED: tuple[type[Message], ...] = (Clock, RobotState, Collision, Obstacles, Task, RobotStatus, Command, ProcessStats)
 
 
-def summarize(messages: Iterable[LogMessageLike], meta: Mapping[str, Any], prior_map: OccupancyLike | None = None,
+def summarize(messages: Iterable[LogMessageLike], meta: Mapping[str, Any], occupancy: OccupancyLike | None = None,
               *, unknown_is_obstacle: bool | None = None) -> dict[str, Any]:
     """The run's summary from its recorded ``messages`` and ``meta``.
 
     ``meta`` is the log's metadata: either :func:`fleet.logs.read_metadata`'s dict of
     records or its ``"fleet"`` record (strings: ``config`` and ``scenario`` TOML, ``seed``,
     optionally ``mode`` and ``namespace``), or the same keys with parsed values (``config``
-    may be a dict). ``prior_map`` (a :class:`fleet.mapio.OccupancyMap`) adds the map's
+    may be a dict). ``occupancy`` (the prior map, a :class:`fleet.mapio.OccupancyMap`) adds the map's
     obstacle cells to the clearance; ``unknown_is_obstacle`` defaults to the scenario's
     ``map.unknown_is_open`` negated (unknown cells are solid in the world by default).
     """
@@ -136,7 +136,7 @@ def summarize(messages: Iterable[LogMessageLike], meta: Mapping[str, Any], prior
     wall_time = (t_max - t_min) / 1e9 if t_min is not None and t_max is not None else 0.0
     robot_ids = sorted({rid for per_tick in states.values() for rid in per_tick})
     mode = info["mode"] or (("lockstep" if last_clock.lockstep else "realtime") if last_clock is not None else None)
-    clearance = _Clearance(prior_map, bool(unknown_is_obstacle)) if prior_map is not None else None
+    clearance = _Clearance(occupancy, bool(unknown_is_obstacle)) if occupancy is not None else None
 
     min_pair: float | None = None
     min_clear: float | None = None

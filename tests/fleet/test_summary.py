@@ -183,7 +183,7 @@ def test_summary_matches_brute_force() -> None:
     s.out.append(Msg(f"{NS}/robot/1/status", s.t_ns + 5, 0, b"\xc1garbage"))
     logged_wo_stats += 1
     meta = {"fleet": {"scenario": 'name = "synthetic"\n[map]\nyaml = "x.yaml"\n', "seed": "42", "config": ""}}
-    got = summarize(s.out, meta, prior_map=grid)
+    got = summarize(s.out, meta, occupancy=grid)
     want = brute_force(truth, 0.21, grid, unknown=True)
     assert got["scenario"] == "synthetic" and got["seed"] == 42 and got["robots"] == 3 and got["mode"] == "lockstep"
     assert got["sim_time_s"] == pytest.approx(40 * 0.1)

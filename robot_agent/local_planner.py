@@ -92,12 +92,26 @@ class LocalPlanner:
             top.append(design.nearest_set(math.atan2(d[1], d[0])).radii[-1])
         self._top = np.array(top)
 
-    def update(self, x: float, y: float, theta: float) -> LocalTarget:
-        """Advance at most one way-point for the pose (m, m, rad) and return this tick's target."""
+    def wants_next(self, x: float, y: float, theta: float) -> bool:
+        """Whether the pose (m, m, rad) is ready to switch to the next way-point."""
+        nxt = self.index + 1
+        if nxt >= len(self.path):
+            return False
+        b = self.design.b
+        zx, zy = x + b * math.cos(theta), y + b * math.sin(theta)
+        w = self.path[nxt]
+        return math.hypot(zx - w[0], zy - w[1]) <= self._top[nxt] - self.margin_m
+
+    def update(self, x: float, y: float, theta: float, max_index: int | None = None) -> LocalTarget:
+        """Advance at most one way-point for the pose (m, m, rad) and return this tick's target.
+
+        ``max_index`` caps the advance (the traffic rule lets a robot advance only into
+        space no neighbour holds).
+        """
         b = self.design.b
         zx, zy = x + b * math.cos(theta), y + b * math.sin(theta)
         nxt = self.index + 1
-        if nxt < len(self.path):
+        if nxt < len(self.path) and (max_index is None or nxt <= max_index):
             w = self.path[nxt]
             if math.hypot(zx - w[0], zy - w[1]) <= self._top[nxt] - self.margin_m:
                 self._w_prev = self.path[self.index].copy()

@@ -1,0 +1,327 @@
+"""The simulated 2-D LiDAR: vectorised ray casting against the world's ground truth.
+
+Three kinds of target, each cast for all rays at once (no Python loop over rays):
+
+- the static solid raster (walls from the map) by exact grid traversal: a ray meets the
+  cells it enters at its crossings of the vertical and horizontal cell boundaries, so the
+  first solid cell is found from the crossing parameters alone, without sorting them;
+- circles (other robots as disks of the footprint radius, disks, walkers) analytically;
+- axis-aligned boxes by the slab test.
+
+The nearest hit wins. Conventions of the scan (REP 117): ranges (m) are float32 with
+Gaussian noise, clipped to [range_min, range_max]; ``+inf`` where nothing lies within
+range_max; ``-inf`` where the first thing on the ray is nearer than range_min (the beam is
+blocked but the sensor cannot measure it; an LDS-01 reports 0 there). Both are "no
+measurement": a consumer must never read either as "free up to range_max" on its own
+authority for ``-inf``.
+
+Also here: the solid raster built from an occupancy map, and its merge into few
+axis-aligned rectangles for the physics.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+#: Occupancy values of :class:`fleet.mapio.OccupancyMap`.
+FREE = 0
+OCCUPIED = 100
+UNKNOWN = -1
+
+#: A direction component smaller than this counts as zero (no crossings on that axis).
+_TINY = 1e-12
+#: Stands for "never" in crossing parameters (finite, so that products stay finite).
+_FAR = 1e30
+
+
+@dataclass(frozen=True)
+class SolidRaster:
+    """Solid cells (bool, rows x cols, row 0 at the bottom) with their grid geometry (m)."""
+
+    solid: np.ndarray
+    resolution_m: float
+    origin_xy_m: tuple[float, float]
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return (int(self.solid.shape[0]), int(self.solid.shape[1]))
+
+    def is_solid_at(self, xy: np.ndarray) -> np.ndarray:
+        """Whether the points ``xy`` (..., 2) lie in solid cells; outside the raster counts as not."""
+        xy = np.asarray(xy, dtype=np.float64)
+        finite = np.isfinite(xy[..., 0]) & np.isfinite(xy[..., 1])
+        gx = np.where(finite, (xy[..., 0] - self.origin_xy_m[0]) / self.resolution_m, -1.0)
+        gy = np.where(finite, (xy[..., 1] - self.origin_xy_m[1]) / self.resolution_m, -1.0)
+        rows, cols = self.shape
+        # Compare before converting, so that far points cannot overflow the integer cast.
+        inside = (gx >= 0) & (gx < cols) & (gy >= 0) & (gy < rows)
+        col = np.where(inside, gx, 0.0).astype(np.int64)
+        row = np.where(inside, gy, 0.0).astype(np.int64)
+        out = np.zeros(row.shape, dtype=bool)
+        out[inside] = self.solid[row[inside], col[inside]]
+        return out
+
+
+def solid_cells(occupancy: Any, unknown_is_open: bool) -> np.ndarray:
+    """Cells that are solid in the world: occupied, and unknown unless ``unknown_is_open``.
+
+    ``occupancy`` is any object with an int8 ``data`` (rows, cols) in the
+    :class:`fleet.mapio.OccupancyMap` convention; values in (0, 100] count as occupied.
+    """
+    data = np.asarray(occupancy.data)
+    solid = data > FREE
+    if not unknown_is_open:
+        solid |= data < 0
+    return solid
+
+
+def world_raster(occupancy: Any, unknown_is_open: bool) -> SolidRaster:
+    """The world's solid raster: the map's solid cells inside a one-cell solid frame.
+
+    The frame stands for the edge of the world, so that nothing leaves the map (nor does a
+    ray): the map says nothing about what lies beyond it.
+    """
+    solid = np.pad(solid_cells(occupancy, unknown_is_open), 1, mode="constant", constant_values=True)
+    res = float(occupancy.resolution_m)
+    ox, oy = occupancy.origin_xy_m
+    return SolidRaster(solid=solid, resolution_m=res, origin_xy_m=(float(ox) - res, float(oy) - res))
+
+
+def merge_rectangles(solid: np.ndarray) -> np.ndarray:
+    """Cover the solid cells by few axis-aligned rectangles (exact cover, no overlap).
+
+    Greedy: each row's maximal runs of solid cells, then a run continues the rectangle of
+    the row below when that row has a run with exactly the same columns. Returns int64
+    (m, 4) rows ``(row0, col0, row1, col1)``, half-open cell index ranges.
+    """
+    solid = np.asarray(solid, dtype=bool)
+    rows = solid.shape[0]
+    padded = np.zeros((rows, solid.shape[1] + 2), dtype=np.int8)
+    padded[:, 1:-1] = solid
+    edges = np.diff(padded, axis=1)
+    out: list[tuple[int, int, int, int]] = []
+    open_runs: dict[tuple[int, int], int] = {}
+    for r in range(rows):
+        starts = np.flatnonzero(edges[r] == 1).tolist()
+        ends = np.flatnonzero(edges[r] == -1).tolist()
+        still_open: dict[tuple[int, int], int] = {}
+        for run in zip(starts, ends):
+            still_open[run] = open_runs.pop(run, r)
+        for (c0, c1), r0 in open_runs.items():
+            out.append((r0, c0, r, c1))
+        open_runs = still_open
+    for (c0, c1), r0 in open_runs.items():
+        out.append((r0, c0, rows, c1))
+    out.sort()
+    return np.array(out, dtype=np.int64).reshape(-1, 4)
+
+
+def rasterise_rectangles(rects: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """The number of rectangles covering each cell (int32, ``shape``): the inverse of the merge."""
+    counts = np.zeros(shape, dtype=np.int32)
+    for r0, c0, r1, c1 in np.asarray(rects, dtype=np.int64):
+        counts[r0:r1, c0:c1] += 1
+    return counts
+
+
+def ray_directions(theta: float, n_rays: int) -> tuple[np.ndarray, np.ndarray]:
+    """Unit directions (cos, sin) of the rays at bearings l * 2 pi / n from heading ``theta`` (rad)."""
+    bearings = theta + np.arange(n_rays, dtype=np.float64) * (2.0 * math.pi / n_rays)
+    return np.cos(bearings), np.sin(bearings)
+
+
+class GridCaster:
+    """Exact first-hit distances (m) of rays against a :class:`SolidRaster`."""
+
+    def __init__(self, raster: SolidRaster, max_range_m: float) -> None:
+        self._raster = raster
+        self._rows, self._cols = raster.shape
+        self._res = float(raster.resolution_m)
+        self.max_range_m = float(max_range_m)
+        # A ray of length L crosses at most L / R + 1 boundaries of each family.
+        n_k = int(math.ceil(self.max_range_m / self._res)) + 2
+        self._k = np.arange(n_k, dtype=np.float32)
+        self._k1 = np.arange(1, n_k + 1, dtype=np.int32)
+        # Pad with free cells so that every cell a ray from inside the raster can name lies
+        # in the padded array: the (n_rays, n_k) index arrays then need no bounds checks.
+        self._pad = n_k + 2
+        padded = np.pad(np.ascontiguousarray(raster.solid, dtype=bool), self._pad, mode="constant",
+                        constant_values=False)
+        self._stride = int(padded.shape[1])
+        self._solid_flat = padded.ravel()
+
+    def cast(self, x: float, y: float, cos: np.ndarray, sin: np.ndarray) -> np.ndarray:
+        """Distance (m) along each unit ray from (x, y) to the first solid cell; inf beyond max range.
+
+        A ray that starts in a solid cell hits at 0. Points outside the raster count as free
+        (the world raster carries a solid frame, so a ray from inside never gets there).
+        """
+        res = self._res
+        n = cos.shape[0]
+        gx = (x - self._raster.origin_xy_m[0]) / res
+        gy = (y - self._raster.origin_xy_m[1]) / res
+        if not (0.0 <= gx < self._cols and 0.0 <= gy < self._rows):
+            return self._cast_outside(x, y, cos, sin)
+        cx0 = math.floor(gx)
+        cy0 = math.floor(gy)
+        p = self._pad
+        if self._solid_flat[(cy0 + p) * self._stride + cx0 + p]:
+            return np.zeros(n)
+        best = np.full(n, np.inf)
+        t_cap = np.float32(self.max_range_m + 2.0 * res)
+        for along_x in (True, False):
+            d_main = cos if along_x else sin
+            d_other = sin if along_x else cos
+            g_main = gx if along_x else gy
+            # Offset by the padding so that every index is >= 0 and truncation is floor.
+            g_other = (gy if along_x else gx) + p
+            c_main = cx0 if along_x else cy0
+            moving = np.abs(d_main) > _TINY
+            positive = d_main > 0
+            safe = np.abs(np.where(moving, d_main, 1.0))
+            # Parameter (m) of the first boundary crossed on this axis, then one cell per step.
+            first = np.where(moving, np.where(positive, c_main + 1 - g_main, g_main - c_main) * res / safe, _FAR)
+            step = np.where(moving, res / safe, _FAR)
+            t = self._k[None, :] * step.astype(np.float32)[:, None]
+            t += first.astype(np.float32)[:, None]
+            np.minimum(t, t_cap, out=t)
+            t *= (d_other / res).astype(np.float32)[:, None]
+            t += np.float32(g_other)
+            other = t.astype(np.int32)
+            main = np.where(positive, 1, -1).astype(np.int32)[:, None] * self._k1[None, :]
+            main += np.int32(c_main + p)
+            if along_x:
+                other *= np.int32(self._stride)
+                other += main
+            else:
+                main *= np.int32(self._stride)
+                other += main
+            hit = self._solid_flat.take(other)
+            first_hit = hit.argmax(axis=1)
+            any_hit = hit[np.arange(n), first_hit]
+            t_hit = np.where(any_hit, first + step * first_hit, np.inf)
+            np.minimum(best, t_hit, out=best)
+        best[best > self.max_range_m] = np.inf
+        return best
+
+    def _cast_outside(self, x: float, y: float, cos: np.ndarray, sin: np.ndarray) -> np.ndarray:
+        """The slow path for an origin outside the raster: dense exact crossings with bounds checks."""
+        res = self._res
+        rows, cols = self._rows, self._cols
+        solid = self._raster.solid
+        # Only boundaries within max range of the origin can be crossed by a ray of that length.
+        n_k = int(math.ceil(self.max_range_m / res)) + 2
+        best = np.full(cos.shape[0], np.inf)
+        for d, dn in ((cos, 0), (sin, 1)):
+            g0 = ((x, y)[dn] - self._raster.origin_xy_m[dn]) / res
+            b = np.floor(g0) + np.arange(-n_k, n_k + 1)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                t = (b[None, :] - g0) * res / d[:, None]
+            t = np.where(np.isfinite(t) & (t >= 0.0) & (t <= self.max_range_m), t, np.nan)
+            # Entered cell: the point just past the crossing.
+            px = x + cos[:, None] * t + np.where(dn == 0, np.sign(cos)[:, None] * 1e-9, 0.0)
+            py = y + sin[:, None] * t + np.where(dn == 1, np.sign(sin)[:, None] * 1e-9, 0.0)
+            col = np.floor((np.nan_to_num(px, nan=-1e9) - self._raster.origin_xy_m[0]) / res)
+            row = np.floor((np.nan_to_num(py, nan=-1e9) - self._raster.origin_xy_m[1]) / res)
+            ok = ~np.isnan(t) & (row >= 0) & (row < rows) & (col >= 0) & (col < cols)
+            ri = np.where(ok, row, 0).astype(np.int64)
+            ci = np.where(ok, col, 0).astype(np.int64)
+            hit = ok & solid[ri, ci]
+            np.minimum(best, np.where(hit, t, np.inf).min(axis=1), out=best)
+        return best
+
+
+def cast_circles(x: float, y: float, cos: np.ndarray, sin: np.ndarray, centers: np.ndarray,
+                 radii: np.ndarray) -> np.ndarray:
+    """Distance (m) along each unit ray from (x, y) to the nearest circle; inf if none; 0 if inside one."""
+    n = cos.shape[0]
+    centers = np.asarray(centers, dtype=np.float64).reshape(-1, 2)
+    if centers.shape[0] == 0:
+        return np.full(n, np.inf)
+    dx = centers[:, 0] - x
+    dy = centers[:, 1] - y
+    c2 = dx * dx + dy * dy - np.asarray(radii, dtype=np.float64) ** 2
+    b = cos[:, None] * dx[None, :] + sin[:, None] * dy[None, :]
+    disc = b * b - c2[None, :]
+    inside = c2 < 0.0
+    # Outside a circle (c2 >= 0) its near root is >= 0 exactly when b >= 0.
+    valid = (disc >= 0.0) & ((b >= 0.0) | inside[None, :])
+    t = np.where(inside[None, :], 0.0, b - np.sqrt(np.maximum(disc, 0.0)))
+    return np.where(valid, t, np.inf).min(axis=1)
+
+
+def cast_boxes(x: float, y: float, cos: np.ndarray, sin: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """Distance (m) along each unit ray from (x, y) to the nearest axis-aligned box [lo, hi]; 0 if inside one."""
+    n = cos.shape[0]
+    lo = np.asarray(lo, dtype=np.float64).reshape(-1, 2)
+    hi = np.asarray(hi, dtype=np.float64).reshape(-1, 2)
+    if lo.shape[0] == 0:
+        return np.full(n, np.inf)
+    # A zero component becomes a tiny one of the same sign: the slab is then either
+    # crossed at a huge parameter or never, which is the limit the formula needs.
+    cs = np.where(np.abs(cos) > _TINY, cos, np.copysign(_TINY, cos))
+    sn = np.where(np.abs(sin) > _TINY, sin, np.copysign(_TINY, sin))
+    ix = (1.0 / cs)[:, None]
+    iy = (1.0 / sn)[:, None]
+    tx1 = (lo[None, :, 0] - x) * ix
+    tx2 = (hi[None, :, 0] - x) * ix
+    ty1 = (lo[None, :, 1] - y) * iy
+    ty2 = (hi[None, :, 1] - y) * iy
+    t_near = np.maximum(np.minimum(tx1, tx2), np.minimum(ty1, ty2))
+    t_far = np.minimum(np.maximum(tx1, tx2), np.maximum(ty1, ty2))
+    t_near = np.maximum(t_near, 0.0)
+    return np.where(t_far >= t_near, t_near, np.inf).min(axis=1)
+
+
+class Lidar:
+    """A 2-D LiDAR at the robot's centre: ``n_rays`` bearings l * 2 pi / n from the heading."""
+
+    def __init__(self, raster: SolidRaster, n_rays: int, range_min_m: float, range_max_m: float, noise_std_m: float,
+                 too_close_value: float = -math.inf) -> None:
+        self.n_rays = int(n_rays)
+        self.range_min_m = float(range_min_m)
+        self.range_max_m = float(range_max_m)
+        self.noise_std_m = float(noise_std_m)
+        #: What a ray whose first hit is nearer than range_min reports (REP 117: -inf).
+        self.too_close_value = float(too_close_value)
+        self._grid = GridCaster(raster, range_max_m)
+        self._offsets = np.arange(self.n_rays, dtype=np.float64) * (2.0 * math.pi / self.n_rays)
+
+    @property
+    def angle_increment_rad(self) -> float:
+        return 2.0 * math.pi / self.n_rays
+
+    def true_distances(self, x: float, y: float, theta: float, circles_xy: np.ndarray, circles_r: np.ndarray,
+                       boxes_lo: np.ndarray, boxes_hi: np.ndarray) -> np.ndarray:
+        """Noise-free distance (m, float64) to the first thing on each ray; inf beyond range_max."""
+        bearings = theta + self._offsets
+        cos = np.cos(bearings)
+        sin = np.sin(bearings)
+        t = self._grid.cast(x, y, cos, sin)
+        np.minimum(t, cast_circles(x, y, cos, sin, circles_xy, circles_r), out=t)
+        np.minimum(t, cast_boxes(x, y, cos, sin, boxes_lo, boxes_hi), out=t)
+        t[t > self.range_max_m] = np.inf
+        return t
+
+    def ranges_from_distances(self, t: np.ndarray, rng: np.random.Generator | None) -> np.ndarray:
+        """Turn true distances into a scan (float32): noise, clipping, +inf / too-close value.
+
+        One normal deviate is drawn per ray on every call (hit or not), so the generator
+        advances the same way whatever the scene.
+        """
+        noise = rng.standard_normal(t.shape[0]) * self.noise_std_m if rng is not None and self.noise_std_m > 0 else 0.0
+        hit = np.isfinite(t)
+        near = hit & (t < self.range_min_m)
+        out = np.where(hit, np.clip(t + noise, self.range_min_m, self.range_max_m), np.inf)
+        out[near] = self.too_close_value
+        return out.astype(np.float32)
+
+    def scan(self, x: float, y: float, theta: float, circles_xy: np.ndarray, circles_r: np.ndarray,
+             boxes_lo: np.ndarray, boxes_hi: np.ndarray, rng: np.random.Generator | None) -> np.ndarray:
+        """One scan (float32 ranges, m) from pose (x, y, theta); see the module doc for conventions."""
+        t = self.true_distances(x, y, theta, circles_xy, circles_r, boxes_lo, boxes_hi)
+        return self.ranges_from_distances(t, rng)

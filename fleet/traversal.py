@@ -12,7 +12,7 @@ Consequences, all of measure zero for real LiDAR data but exact for lattice-alig
 * an end point on a grid line touches the cells on both sides of that line.
 
 Algorithm (no Python loop over rays or cells): each ray is swept along its major axis
-(the axis of the larger |delta|). For each closed strip ``[c, c+1]`` of the major axis the
+(the axis of the larger |delta|; one dense pass serves both kinds of ray). For each closed strip ``[c, c+1]`` of the major axis the
 segment meets, its minor coordinate spans ``[lo, hi]`` (linear, so the extremes are at the
 clipped strip ends), and the closed cells it touches in that strip are minor indices
 ``ceil(lo) - 1 .. floor(hi)``. With ``|slope| <= 1`` that is at most three cells per strip,
@@ -31,65 +31,12 @@ from __future__ import annotations
 import numpy as np
 
 
-def _sweep(a0: np.ndarray, b0: np.ndarray, a1: np.ndarray, b1: np.ndarray,
-           n_major: int, n_minor: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Cells touched by segments whose major axis is ``a`` (|da| >= |db|), in grid units.
-
-    Returns (ray, major index, minor index), each int64[m].
-    """
-    n = a0.shape[0]
-    empty = np.zeros(0, dtype=np.int64)
-    if n == 0:
-        return empty, empty, empty
-    amin = np.minimum(a0, a1)
-    amax = np.maximum(a0, a1)
-    # Closed strips [c, c+1] touching [amin, amax]: c = ceil(amin) - 1 .. floor(amax).
-    # Clip in float first so that huge coordinates cannot overflow the integer cast.
-    c_lo = np.clip(np.ceil(amin) - 1.0, 0.0, float(n_major)).astype(np.int64)
-    c_hi = np.clip(np.floor(amax), -1.0, float(n_major - 1)).astype(np.int64)
-    count = c_hi - c_lo + 1
-    k = int(count.max(initial=0))
-    if k <= 0:
-        return empty, empty, empty
-    steps = np.arange(k, dtype=np.int64)
-    c = c_lo[:, None] + steps[None, :]
-    valid = steps[None, :] < count[:, None]
-    cf = c.astype(np.float64)
-    xa = np.maximum(cf, amin[:, None])
-    xb = np.minimum(cf + 1.0, amax[:, None])
-
-    da = a1 - a0
-    db = b1 - b0
-    degenerate = da == 0.0  # then db == 0 too (major axis), so b is constant
-    safe_da = np.where(degenerate, 1.0, da)[:, None]
-
-    def minor_at(x: np.ndarray) -> np.ndarray:
-        val = b0[:, None] + ((x - a0[:, None]) * db[:, None]) / safe_da
-        val = np.where(degenerate[:, None], b0[:, None], val)
-        # End points verbatim: (a1 - a0) * db / da need not round back to db exactly.
-        val = np.where(x == a1[:, None], b1[:, None], val)
-        return np.where(x == a0[:, None], b0[:, None], val)
-
-    ya = minor_at(xa)
-    yb = minor_at(xb)
-    lo = np.minimum(ya, yb)
-    hi = np.maximum(ya, yb)
-    r0 = np.ceil(lo) - 1.0
-    r_hi = np.floor(hi)
-    r = r0[:, :, None] + np.arange(3, dtype=np.float64)[None, None, :]
-    keep = valid[:, :, None] & (r <= r_hi[:, :, None]) & (r >= 0.0) & (r < float(n_minor))
-    ray = np.broadcast_to(np.arange(n, dtype=np.int64)[:, None, None], r.shape)[keep]
-    major = np.broadcast_to(c[:, :, None], r.shape)[keep]
-    minor = r[keep].astype(np.int64)
-    return ray, major, minor
-
-
 def traverse_grid_units(u0: np.ndarray, u1: np.ndarray, shape: tuple[int, int]
                         ) -> tuple[np.ndarray, np.ndarray]:
     """:func:`traverse` for segments already in grid units (``(x, y)`` = (col, row) space).
 
-    Returns (ray_index int64[m], flat_cell int64[m]), each (ray, cell) pair once, grouped
-    by axis class (order otherwise unspecified).
+    Returns (ray_index int64[m], flat_cell int64[m]), each (ray, cell) pair once, in an
+    unspecified order.
     """
     u0 = np.asarray(u0, dtype=np.float64).reshape(-1, 2)
     u1 = np.asarray(u1, dtype=np.float64).reshape(-1, 2)
@@ -98,14 +45,77 @@ def traverse_grid_units(u0: np.ndarray, u1: np.ndarray, shape: tuple[int, int]
     if not (np.isfinite(u0).all() and np.isfinite(u1).all()):
         raise ValueError("ray coordinates must be finite")
     rows, cols = int(shape[0]), int(shape[1])
-    x0, y0, x1, y1 = u0[:, 0], u0[:, 1], u1[:, 0], u1[:, 1]
-    xmajor = np.abs(x1 - x0) >= np.abs(y1 - y0)
-    ix = np.flatnonzero(xmajor)
-    iy = np.flatnonzero(~xmajor)
-    rx, cx, ry_ = _sweep(x0[ix], y0[ix], x1[ix], y1[ix], cols, rows)  # major = col
-    ry, ry_major, cy = _sweep(y0[iy], x0[iy], y1[iy], x1[iy], rows, cols)  # major = row
-    ray = np.concatenate([ix[rx], iy[ry]])
-    flat = np.concatenate([ry_ * cols + cx, ry_major * cols + cy])
+    n = u0.shape[0]
+    empty = np.zeros(0, dtype=np.int64)
+    if n == 0:
+        return empty, empty
+    # Per ray, a = major axis, b = minor axis (|da| >= |db|, so |slope| <= 1).
+    xmajor = np.abs(u1[:, 0] - u0[:, 0]) >= np.abs(u1[:, 1] - u0[:, 1])
+    a0 = np.where(xmajor, u0[:, 0], u0[:, 1])
+    b0 = np.where(xmajor, u0[:, 1], u0[:, 0])
+    a1 = np.where(xmajor, u1[:, 0], u1[:, 1])
+    b1 = np.where(xmajor, u1[:, 1], u1[:, 0])
+    n_major = np.where(xmajor, cols, rows)
+    n_minor = np.where(xmajor, rows, cols)
+    s_major = np.where(xmajor, 1.0, float(cols))  # flat-index stride along each axis
+    s_minor_f = np.where(xmajor, float(cols), 1.0)
+    s_minor = s_minor_f.astype(np.int64)
+    amin = np.minimum(a0, a1)
+    amax = np.maximum(a0, a1)
+    # Closed strips [c, c+1] touching [amin, amax]: c = ceil(amin) - 1 .. floor(amax),
+    # clipped to the grid in float first so that huge coordinates cannot overflow a cast.
+    c_lo = np.clip(np.ceil(amin) - 1.0, 0.0, n_major)
+    c_hi = np.clip(np.floor(amax), -1.0, n_major - 1.0)
+    count = (c_hi - c_lo + 1.0).astype(np.int64)
+    k = int(count.max(initial=0))
+    if k <= 0:
+        return empty, empty
+    # Strip boundaries j = 0..k (shared by neighbouring strips), clipped to the segment.
+    # In-place arithmetic below: at a few hundred rays numpy's cost is mostly allocation.
+    steps = np.arange(k + 1, dtype=np.float64)
+    xb = np.add.outer(c_lo, steps)
+    np.maximum(xb, amin[:, None], out=xb)
+    np.minimum(xb, amax[:, None], out=xb)
+    da = a1 - a0
+    safe_da = np.where(da == 0.0, 1.0, da)  # da == 0 implies db == 0: b is constant
+    db = b1 - b0
+    # b0 + ((x - a0) * db) / da in this order: exact whenever the true value is representable.
+    yb = xb - a0[:, None]
+    yb *= db[:, None]
+    yb /= safe_da[:, None]
+    yb += b0[:, None]
+    # The far end point verbatim ((a1 - a0) * db / da need not round back to db). It can
+    # only sit at boundary 0 (a1 = amin) or at boundary `count` (a1 = amax).
+    idx = np.arange(n)
+    for pos in (np.zeros(n, dtype=np.int64), np.minimum(count, k)):
+        at_end = xb[idx, pos] == a1
+        yb[idx[at_end], pos[at_end]] = b1[at_end]
+    # Closed cells of minor index ceil(lo) - 1 .. floor(hi) touch the strip's piece.
+    r_lo = np.minimum(yb[:, :-1], yb[:, 1:])
+    r_hi = np.maximum(yb[:, :-1], yb[:, 1:])
+    np.ceil(r_lo, out=r_lo)
+    r_lo -= 1.0
+    np.maximum(r_lo, 0.0, out=r_lo)
+    np.floor(r_hi, out=r_hi)
+    np.minimum(r_hi, (n_minor - 1.0)[:, None], out=r_hi)
+    r_hi[steps[None, :k] >= count[:, None]] = -1.0  # strips beyond the segment
+    start_f = np.add.outer(c_lo, steps[:k])
+    start_f *= s_major[:, None]
+    start_f += r_lo * s_minor_f[:, None]
+    start = start_f.astype(np.int64).reshape(-1)
+    # At most three cells per strip (|slope| <= 1): candidates r_lo + o for o = 0, 1, 2,
+    # one slab per o (a trailing axis of 3 would vectorise badly).
+    rays = []
+    flats = []
+    for o in range(3):
+        if o:
+            r_lo += 1.0
+        nz = np.flatnonzero(r_lo <= r_hi)
+        ray_o = nz // k
+        rays.append(ray_o)
+        flats.append(start[nz] + o * s_minor[ray_o] if o else start[nz])
+    ray = np.concatenate(rays)
+    flat = np.concatenate(flats)
     return ray, flat
 
 

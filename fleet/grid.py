@@ -1,0 +1,410 @@
+"""The grid graph M(k): obstacle evidence, inflation and the vertex matrix.
+
+State (all ``(rows, cols)``):
+
+* ``occ`` (bool): cells with obstacle evidence: the prior map's occupied cells and LiDAR hits;
+* ``known`` (bool): the cell's status is known (prior free/occupied, or seen by a ray);
+* ``near`` (int16): number of *evidence* cells whose centre lies within ``R_F`` of this
+  cell's centre, where evidence = ``occ | (unknown_is_obstacle & ~known)``;
+* ``vertices`` (bool), M(k) = ``(near == 0) & known & inside``; ``inside`` excludes the
+  cells closer than ``R_F`` to the grid's edge (the world beyond the grid is unknown).
+
+Only ``occ`` and ``known`` are primary; ``near`` and ``vertices`` are derived and kept
+up to date incrementally, so a replica that applies the same (occ, known) changes holds
+bit-identical state. Inflation (14) is derived from evidence, so no ray can make a cell a
+vertex while it lies within ``R_F`` of standing evidence (the paper's (18) can; see
+``/work/shared/paper/NOTES.md``).
+
+Cell convention (8): ``row = floor((y - origin_y) / R)``, ``col = floor((x - origin_x) / R)``,
+centre = origin + (index + 0.5) R, flat index ``row * cols + col``. Distances and
+coordinates are in metres.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import zlib
+from typing import Any, Mapping
+
+import numpy as np
+from scipy import ndimage
+
+from fleet.errors import MapError
+from fleet.mapio import FREE, OCCUPIED, UNKNOWN, OccupancyMap
+from fleet.traversal import traverse_grid_units
+
+#: Bits of the per-cell values in :meth:`GridGraph.delta`.
+BIT_OCC: int = 1
+BIT_KNOWN: int = 2
+BIT_VERTEX: int = 4
+
+SNAPSHOT_FORMAT = "fleet.grid/1"
+
+# 4-connectivity: with the planner's rule that a diagonal step needs both orthogonal
+# neighbours to be vertices, diagonal edges never join two 4-components.
+_FOUR = ndimage.generate_binary_structure(2, 1)
+
+
+def disk_offsets(inflation_radius_m: float, resolution_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """Offsets (drow, dcol) int64 of the cells whose centres lie within ``R_F`` (inclusive).
+
+    A relative tolerance of 1e-9 keeps ``R_F`` that is a whole number of cells inclusive
+    despite rounding (0.40 / 0.05 is not exactly 8 in binary).
+    """
+    k = inflation_radius_m / resolution_m
+    k2 = k * k * (1.0 + 1e-9)
+    kr = int(math.floor(k * (1.0 + 1e-9)))
+    dr, dc = np.mgrid[-kr:kr + 1, -kr:kr + 1]
+    keep = (dr * dr + dc * dc) <= k2
+    return dr[keep].astype(np.int64), dc[keep].astype(np.int64)
+
+
+def count_near(evidence: np.ndarray, dr: np.ndarray, dc: np.ndarray) -> np.ndarray:
+    """For each cell, the number of ``evidence`` cells at the kernel offsets (exact, int16).
+
+    The disk is a stack of horizontal runs, so each kernel row is one cumulative-sum box
+    filter: O(cells x kernel rows), not O(cells x kernel cells).
+    """
+    rows, cols = evidence.shape
+    cs = np.zeros((rows, cols + 1), dtype=np.int32)
+    np.cumsum(evidence, axis=1, dtype=np.int32, out=cs[:, 1:])
+    near = np.zeros((rows, cols), dtype=np.int32)
+    col = np.arange(cols)
+    for r in np.unique(dr):
+        w = int(dc[dr == r].max())
+        lo = np.clip(col - w, 0, cols)
+        hi = np.clip(col + w + 1, 0, cols)
+        hs = cs[:, hi] - cs[:, lo]
+        r = int(r)
+        if r >= 0:
+            near[: rows - r] += hs[r:]
+        else:
+            near[-r:] += hs[: rows + r]
+    return near.astype(np.int16)
+
+
+def label_components(vertices: np.ndarray) -> np.ndarray:
+    """Connected components of the vertex matrix under the planner's adjacency (int32, 0 = none)."""
+    labels, _ = ndimage.label(vertices, structure=_FOUR)
+    return labels.astype(np.int32, copy=False)
+
+
+def nearest_true(mask: np.ndarray, rc: tuple[int, int]) -> tuple[int, int] | None:
+    """The ``True`` cell of ``mask`` nearest (Euclidean, in cells) to ``rc``; ties -> lowest flat index."""
+    flat = np.flatnonzero(mask)
+    if flat.size == 0:
+        return None
+    cols = mask.shape[1]
+    r = flat // cols
+    c = flat - r * cols
+    d2 = (r - int(rc[0])) ** 2 + (c - int(rc[1])) ** 2
+    i = int(np.argmin(d2))
+    return (int(r[i]), int(c[i]))
+
+
+class GridGraph:
+    """M(k) with its evidence; see the module docstring for the state and conventions."""
+
+    def __init__(self, occ: np.ndarray, known: np.ndarray, resolution_m: float,
+                 origin_xy_m: tuple[float, float], inflation_radius_m: float,
+                 unknown_is_obstacle: bool = True, version: int = 0) -> None:
+        occ = np.asarray(occ, dtype=bool)
+        known = np.asarray(known, dtype=bool)
+        if occ.ndim != 2 or occ.shape != known.shape or occ.size == 0:
+            raise MapError(f"occ {occ.shape} and known {known.shape} must be equal non-empty 2-D shapes",
+                           field="shape")
+        if not (resolution_m > 0 and math.isfinite(resolution_m)):
+            raise MapError(f"must be > 0, got {resolution_m}", field="resolution_m")
+        if not (inflation_radius_m >= 0 and math.isfinite(inflation_radius_m)):
+            raise MapError(f"must be >= 0, got {inflation_radius_m}", field="inflation_radius_m")
+        self.shape: tuple[int, int] = (int(occ.shape[0]), int(occ.shape[1]))
+        self.resolution_m = float(resolution_m)
+        self.origin_xy_m = (float(origin_xy_m[0]), float(origin_xy_m[1]))
+        self.inflation_radius_m = float(inflation_radius_m)
+        self.unknown_is_obstacle = bool(unknown_is_obstacle)
+        self.version = int(version)
+        self.occ = occ.copy()
+        self.known = known.copy()
+        self._dr, self._dc = disk_offsets(self.inflation_radius_m, self.resolution_m)
+        rows, cols = self.shape
+        kr = int(np.abs(self._dr).max(initial=0))
+        self.inside = np.zeros(self.shape, dtype=bool)
+        self.inside[kr: rows - kr, kr: cols - kr] = True
+        self.near = count_near(self._evidence_of(self.occ, self.known), self._dr, self._dc)
+        self.vertices = (self.near == 0) & self.known & self.inside
+        # Cells whose (occ, known) changed since the last delta(): what replicas need.
+        self._pending: list[np.ndarray] = []
+
+    # ----------------------------------------------------------------- construction
+    @classmethod
+    def from_occupancy(cls, m: OccupancyMap, inflation_radius_m: float,
+                       unknown_is_obstacle: bool = True) -> "GridGraph":
+        """G_0 from a prior map: occupied cells are evidence, unknown cells are not vertices
+        (and are evidence too when ``unknown_is_obstacle``) until a ray sees them free."""
+        data = np.asarray(m.data)
+        return cls(occ=data == OCCUPIED, known=data != UNKNOWN, resolution_m=m.resolution_m,
+                   origin_xy_m=m.origin_xy_m, inflation_radius_m=inflation_radius_m,
+                   unknown_is_obstacle=unknown_is_obstacle)
+
+    def _evidence_of(self, occ: np.ndarray, known: np.ndarray) -> np.ndarray:
+        if self.unknown_is_obstacle:
+            return occ | ~known
+        return occ
+
+    # ------------------------------------------------------------------- geometry
+    @property
+    def n_cells(self) -> int:
+        """rows * cols."""
+        return self.shape[0] * self.shape[1]
+
+    def world_to_cell(self, xy: np.ndarray) -> np.ndarray:
+        """World points (n, 2) (x, y) in metres -> cells (n, 2) int64 (row, col), by (8); unclipped."""
+        xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+        col = np.floor((xy[:, 0] - self.origin_xy_m[0]) / self.resolution_m)
+        row = np.floor((xy[:, 1] - self.origin_xy_m[1]) / self.resolution_m)
+        return np.stack([row, col], axis=1).astype(np.int64)
+
+    def cell_to_world(self, rc: np.ndarray) -> np.ndarray:
+        """Cells (n, 2) (row, col) -> their centres (n, 2) (x, y) in metres."""
+        rc = np.asarray(rc, dtype=np.float64).reshape(-1, 2)
+        x = self.origin_xy_m[0] + (rc[:, 1] + 0.5) * self.resolution_m
+        y = self.origin_xy_m[1] + (rc[:, 0] + 0.5) * self.resolution_m
+        return np.stack([x, y], axis=1)
+
+    def in_bounds(self, rc: np.ndarray) -> np.ndarray:
+        """bool (n,): the cells lie in the grid."""
+        rc = np.asarray(rc).reshape(-1, 2)
+        return (rc[:, 0] >= 0) & (rc[:, 0] < self.shape[0]) & (rc[:, 1] >= 0) & (rc[:, 1] < self.shape[1])
+
+    def is_vertex(self, rc: np.ndarray) -> np.ndarray:
+        """bool (n,): the cells are vertices of M(k) (False outside the grid)."""
+        rc = np.asarray(rc, dtype=np.int64).reshape(-1, 2)
+        ok = self.in_bounds(rc)
+        out = np.zeros(rc.shape[0], dtype=bool)
+        out[ok] = self.vertices[rc[ok, 0], rc[ok, 1]]
+        return out
+
+    def nearest_vertex(self, rc: tuple[int, int],
+                       reachable_from: tuple[int, int] | None = None) -> tuple[int, int] | None:
+        """The vertex nearest to ``rc`` (Euclidean, cells), or ``None`` if there is none.
+
+        With ``reachable_from`` (a vertex), only vertices connected to it count; ``None``
+        if ``reachable_from`` is not a vertex.
+        """
+        if reachable_from is None:
+            return nearest_true(self.vertices, rc)
+        if not bool(self.is_vertex(np.array([reachable_from]))[0]):
+            return None
+        labels = label_components(self.vertices)
+        return nearest_true(labels == labels[int(reachable_from[0]), int(reachable_from[1])], rc)
+
+    # ------------------------------------------------------------------- updates
+    def _set_state(self, cells: np.ndarray, new_occ: np.ndarray, new_known: np.ndarray) -> np.ndarray:
+        """Set (occ, known) of distinct ``cells``; update near/vertices; return changed vertices."""
+        occ = self.occ.reshape(-1)
+        known = self.known.reshape(-1)
+        near = self.near.reshape(-1)
+        vert = self.vertices.reshape(-1)
+        cells = np.asarray(cells, dtype=np.int64)
+        if cells.size == 0:
+            return np.zeros(0, dtype=np.int64)
+        old_ev = occ[cells] | (self.unknown_is_obstacle & ~known[cells])
+        known_changed = cells[known[cells] != new_known]
+        occ[cells] = new_occ
+        known[cells] = new_known
+        new_ev = new_occ | (self.unknown_is_obstacle & ~new_known)
+        flip = old_ev != new_ev
+        cand = [known_changed]
+        if flip.any():
+            fc = cells[flip]
+            sign = np.where(new_ev[flip], 1, -1).astype(np.int16)
+            cols = self.shape[1]
+            r = fc // cols
+            c = fc - r * cols
+            tr = r[:, None] + self._dr[None, :]
+            tc = c[:, None] + self._dc[None, :]
+            ok = (tr >= 0) & (tr < self.shape[0]) & (tc >= 0) & (tc < cols)
+            targets = (tr * cols + tc)[ok]
+            np.add.at(near, targets, np.broadcast_to(sign[:, None], ok.shape)[ok])
+            cand.append(targets)
+        cand_all = np.concatenate(cand)
+        if cand_all.size == 0:
+            return np.zeros(0, dtype=np.int64)
+        old_v = vert[cand_all]
+        new_v = (near[cand_all] == 0) & known[cand_all] & self.inside.reshape(-1)[cand_all]
+        vert[cand_all] = new_v
+        return np.unique(cand_all[old_v != new_v])
+
+    def update_state(self, origins: np.ndarray, ends: np.ndarray, hit: np.ndarray
+                     ) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`update`, also returning the cells whose (occ, known) changed.
+
+        Returns (vertex-changed flat int64, state-changed flat int64).
+        """
+        origins = np.asarray(origins, dtype=np.float64).reshape(-1, 2)
+        ends = np.asarray(ends, dtype=np.float64).reshape(-1, 2)
+        hit = np.asarray(hit, dtype=bool).reshape(-1)
+        if not (origins.shape == ends.shape and hit.shape[0] == origins.shape[0]):
+            raise ValueError(f"origins {origins.shape}, ends {ends.shape} and hit {hit.shape} disagree")
+        self.version += 1
+        if origins.shape[0] == 0:
+            empty = np.zeros(0, dtype=np.int64)
+            return empty, empty
+        rows, cols = self.shape
+        origin = np.asarray(self.origin_xy_m)[None, :]
+        u0 = (origins - origin) / self.resolution_m
+        u1 = (ends - origin) / self.resolution_m
+        ray, flat = traverse_grid_units(u0, u1, self.shape)
+
+        # The hit cell of each hit ray is I(y) of (8); -1 for no hit or outside the grid.
+        end_col = np.floor(u1[:, 0])
+        end_row = np.floor(u1[:, 1])
+        end_ok = hit & (end_col >= 0) & (end_col < cols) & (end_row >= 0) & (end_row < rows)
+        end_cell = np.full(origins.shape[0], -1, dtype=np.int64)
+        end_cell[end_ok] = end_row[end_ok].astype(np.int64) * cols + end_col[end_ok].astype(np.int64)
+        hit_cells = end_cell[end_ok]
+
+        # Free = Gamma minus the ray's own hit cell, minus every hit cell of the batch
+        # (a hit wins over a free pass in the same merge, whichever robot saw it).
+        free = flat[flat != end_cell[ray]]
+        if hit_cells.size:
+            is_hit = np.zeros(rows * cols, dtype=bool)
+            is_hit[hit_cells] = True
+            free = free[~is_hit[free]]
+        occ = self.occ.reshape(-1)
+        known = self.known.reshape(-1)
+        free_ch = np.unique(free[occ[free] | ~known[free]])
+        hit_ch = np.unique(hit_cells[~occ[hit_cells] | ~known[hit_cells]])
+        cells = np.concatenate([free_ch, hit_ch])
+        if cells.size == 0:
+            return np.zeros(0, dtype=np.int64), cells
+        new_occ = np.concatenate([np.zeros(free_ch.size, bool), np.ones(hit_ch.size, bool)])
+        new_known = np.ones(cells.size, dtype=bool)
+        changed = self._set_state(cells, new_occ, new_known)
+        self._pending.append(cells)
+        return changed, cells
+
+    def update(self, origins: np.ndarray, ends: np.ndarray, hit: np.ndarray) -> np.ndarray:
+        """Merge one batch of rays (world metres); return flat cells whose vertex status changed.
+
+        Ray i runs from ``origins[i]`` to ``ends[i]``. ``hit[i]`` says the end is an
+        obstacle return: its cell I(y) becomes evidence and the rest of Gamma (13) is free.
+        A no-return ray (end at rho_max) is free along all of Gamma. Free cells lose their
+        evidence (a gone obstacle clears as soon as rays pass where it stood) and become
+        known; hits win over free passes within one call, so merging several robots'
+        batches in one call is order-independent.
+
+        The neighbour exclusion (15) is the caller's job: a ray whose return is a
+        neighbouring robot is passed with ``hit=False`` and its end at the return point,
+        so the free part of the ray is still used and the robot leaves no evidence.
+
+        ``version`` goes up by one per call (empty batches included).
+        """
+        return self.update_state(origins, ends, hit)[0]
+
+    # ---------------------------------------------------------------- replication
+    def delta(self, changed: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Cells and state bits for replicas: (cells int32[n], values uint8[n]).
+
+        The cells are those in ``changed`` plus every cell whose (occ, known) changed since
+        the previous ``delta()`` call (so ``grid.delta(grid.update(...))`` is complete even
+        though ``update`` returns only vertex changes). Values: bit 0 = evidence ``occ``,
+        bit 1 = ``known``, bit 2 = vertex (lets a replica check that it is in sync).
+        """
+        parts = list(self._pending)
+        self._pending = []
+        if changed is not None:
+            parts.append(np.asarray(changed, dtype=np.int64).reshape(-1))
+        cells = np.unique(np.concatenate(parts)) if parts else np.zeros(0, dtype=np.int64)
+        values = (self.occ.reshape(-1)[cells].astype(np.uint8) * BIT_OCC
+                  | self.known.reshape(-1)[cells].astype(np.uint8) * BIT_KNOWN
+                  | self.vertices.reshape(-1)[cells].astype(np.uint8) * BIT_VERTEX)
+        return cells.astype(np.int32), values.astype(np.uint8)
+
+    def apply_delta(self, cells: np.ndarray, values: np.ndarray, version: int | None = None) -> np.ndarray:
+        """Apply a :meth:`delta` from the server; return flat cells whose vertex status changed.
+
+        ``version`` sets the version (``None``: +1). Raises :class:`MapError` on malformed
+        input, or if the vertex bits disagree with the recomputed vertices afterwards (the
+        replica missed a delta and needs a snapshot).
+        """
+        cells = np.asarray(cells).reshape(-1)
+        values = np.asarray(values).reshape(-1)
+        if cells.shape != values.shape:
+            raise MapError(f"{cells.size} cells but {values.size} values", field="delta")
+        if cells.size and (cells.min() < 0 or cells.max() >= self.n_cells):
+            raise MapError(f"cell index outside 0..{self.n_cells - 1}", field="delta.cells")
+        if values.size and values.max() > (BIT_OCC | BIT_KNOWN | BIT_VERTEX):
+            raise MapError("value with unknown bits", field="delta.values")
+        cells = cells.astype(np.int64)
+        values = values.astype(np.uint8)
+        if np.unique(cells).size != cells.size:
+            raise MapError("a cell appears twice", field="delta.cells")
+        changed = self._set_state(cells, (values & BIT_OCC) != 0, (values & BIT_KNOWN) != 0)
+        self.version = self.version + 1 if version is None else int(version)
+        mismatch = self.vertices.reshape(-1)[cells] != ((values & BIT_VERTEX) != 0)
+        if mismatch.any():
+            raise MapError(f"replica out of sync: {int(mismatch.sum())} vertex bits disagree after the delta",
+                           field="delta.values")
+        return changed
+
+    def snapshot(self) -> dict[str, Any]:
+        """The primary state as plain types (msgpack-friendly); near/vertices are rederived."""
+        return {
+            "format": SNAPSHOT_FORMAT,
+            "shape": [self.shape[0], self.shape[1]],
+            "resolution_m": self.resolution_m,
+            "origin_xy_m": [self.origin_xy_m[0], self.origin_xy_m[1]],
+            "inflation_radius_m": self.inflation_radius_m,
+            "unknown_is_obstacle": self.unknown_is_obstacle,
+            "version": self.version,
+            "occ": zlib.compress(np.packbits(self.occ, axis=None).tobytes(), 6),
+            "known": zlib.compress(np.packbits(self.known, axis=None).tobytes(), 6),
+        }
+
+    @classmethod
+    def from_snapshot(cls, snap: Mapping[str, Any]) -> "GridGraph":
+        """Rebuild a grid from :meth:`snapshot`; :class:`MapError` names a bad field."""
+        try:
+            if snap.get("format") != SNAPSHOT_FORMAT:
+                raise MapError(f"expected {SNAPSHOT_FORMAT!r}, got {snap.get('format')!r}", field="format")
+            rows, cols = (int(v) for v in snap["shape"])
+            if rows <= 0 or cols <= 0:
+                raise MapError(f"must be positive, got {rows} x {cols}", field="shape")
+            arrays = {}
+            for name in ("occ", "known"):
+                try:
+                    raw = zlib.decompress(bytes(snap[name]))
+                except zlib.error as exc:
+                    raise MapError(f"not zlib data: {exc}", field=name) from exc
+                bits = np.unpackbits(np.frombuffer(raw, dtype=np.uint8))
+                if bits.size < rows * cols or bits.size - rows * cols >= 8:
+                    raise MapError(f"{bits.size} bits for {rows} x {cols} cells", field=name)
+                arrays[name] = bits[: rows * cols].astype(bool).reshape(rows, cols)
+            ox, oy = (float(v) for v in snap["origin_xy_m"])
+            return cls(occ=arrays["occ"], known=arrays["known"], resolution_m=float(snap["resolution_m"]),
+                       origin_xy_m=(ox, oy), inflation_radius_m=float(snap["inflation_radius_m"]),
+                       unknown_is_obstacle=bool(snap["unknown_is_obstacle"]), version=int(snap["version"]))
+        except KeyError as exc:
+            raise MapError("missing key", field=str(exc.args[0])) from None
+        except (TypeError, ValueError) as exc:
+            raise MapError(f"malformed snapshot: {exc}", field="snapshot") from None
+
+    def content_hash(self) -> str:
+        """blake2b (128 bit, hex) of the geometry, parameters and state; ``version`` excluded."""
+        h = hashlib.blake2b(digest_size=16)
+        header = (f"{self.shape[0]}x{self.shape[1]}|{self.resolution_m!r}|{self.origin_xy_m[0]!r},"
+                  f"{self.origin_xy_m[1]!r}|{self.inflation_radius_m!r}|{int(self.unknown_is_obstacle)}")
+        h.update(header.encode())
+        h.update(np.packbits(self.occ, axis=None).tobytes())
+        h.update(np.packbits(self.known, axis=None).tobytes())
+        h.update(np.ascontiguousarray(self.near).tobytes())
+        return h.hexdigest()
+
+    def to_occupancy(self) -> OccupancyMap:
+        """The evidence as a trinary map (occupied / free / unknown), e.g. to save a snapshot as PGM."""
+        data = np.full(self.shape, UNKNOWN, dtype=np.int8)
+        data[self.known] = FREE
+        data[self.occ] = OCCUPIED
+        return OccupancyMap(data=data, resolution_m=self.resolution_m, origin_xy_m=self.origin_xy_m)

@@ -20,7 +20,7 @@ import numpy as np
 import zenoh
 
 from fleet.config import FleetConfig
-from fleet.errors import FleetError
+from fleet.errors import FleetError, MapError
 from fleet.grid import GridGraph
 from fleet.messages import Clock, Command, MapDelta, MapSnapshot, Path as PathMsg, RayBatch, RobotState, RobotStatus, \
     Scan, Task
@@ -48,7 +48,11 @@ class Replica:
         if delta.version != self.version + 1:
             self.gaps += 1
             raise LookupError(f"version gap: have {self.version}, got {delta.version}")
-        changed = self.grid.apply_delta(delta.cells, delta.values)
+        try:
+            changed = self.grid.apply_delta(delta.cells, delta.values, version=delta.version)
+        except MapError as exc:  # the vertex bits disagree: this replica missed something
+            self.gaps += 1
+            raise LookupError(f"replica out of sync at version {delta.version}: {exc.reason}") from None
         self.version = delta.version
         return np.asarray(changed if changed is not None else delta.cells, dtype=np.int64)
 

@@ -428,3 +428,34 @@ def message_type_for_key(suffix: str) -> type[Message] | None:
 def key_of(cls: type[Message], **ids: Any) -> str:
     """The key suffix of ``cls`` with its placeholders filled (``key_of(Command, id=3)``)."""
     return cls.KEY.format(**ids)
+
+
+def protocol_markdown() -> str:
+    """The key space and every field of every message, as the tables of ``docs/protocol.md``."""
+    lines = []
+    for cls in ALL_MESSAGES:
+        doc = " ".join((cls.__doc__ or "").split())
+        lines += [f"### `{cls.KEY}`: {cls.__name__}", "", doc, "", "| field | type | constraint |", "|---|---|---|"]
+        hints = _hints(cls)
+        for f in dataclasses.fields(cls):
+            hint = hints[f.name]
+            meta = f.metadata
+            if hint is np.ndarray:
+                shape = "(" + ", ".join("n" if s < 0 else str(s) for s in meta["shape"]) + ("," if len(meta["shape"]) == 1 else "") + ")"
+                kind = f"array {np.dtype(meta['dtype']).name} {shape}"
+                cons = "finite" + (" or +-inf" if meta["allow_inf"] else "")
+            else:
+                kind = getattr(hint, "__name__", str(hint)).replace("typing.", "")
+                if "lo" in meta:
+                    cons = f"[{meta['lo']:g}, {meta['hi']:g}]" if isinstance(meta["lo"], float) else f"[{meta['lo']}, {meta['hi']}]"
+                elif "max_len" in meta:
+                    cons = f"at most {meta['max_len']} characters"
+                else:
+                    cons = ""
+            lines.append(f"| `{f.name}` | {kind} | {cons} |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    print(protocol_markdown())

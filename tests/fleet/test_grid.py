@@ -1,0 +1,269 @@
+"""GridGraph against brute-force definitions of G_0, inflation, free/hit rules and replication."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from fleet.errors import MapError
+from fleet.grid import BIT_VERTEX, GridGraph
+from fleet.mapio import FREE, OCCUPIED, UNKNOWN, OccupancyMap
+from fleet.traversal import traverse
+
+RES = 0.25
+ORIGIN = (-1.0, -2.0)
+
+
+def brute_vertices(occ: np.ndarray, known: np.ndarray, res: float, r_f: float, unknown_is_obstacle: bool) -> np.ndarray:
+    """A cell is a vertex iff it is known and no evidence cell and no out-of-grid cell
+    centre lies within R_F of its centre (loops over every cell and every lattice point)."""
+    rows, cols = occ.shape
+    ev = occ | (~known if unknown_is_obstacle else np.zeros_like(occ))
+    k = int(np.ceil(r_f / res)) + 1
+    out = np.zeros_like(occ)
+    for r in range(rows):
+        for c in range(cols):
+            if not known[r, c]:
+                continue
+            ok = True
+            for r2 in range(r - k, r + k + 1):
+                for c2 in range(c - k, c + k + 1):
+                    if np.hypot(r2 - r, c2 - c) * res > r_f + 1e-9:
+                        continue
+                    if not (0 <= r2 < rows and 0 <= c2 < cols) or ev[r2, c2]:
+                        ok = False
+                        break
+                if not ok:
+                    break
+            out[r, c] = ok
+    return out
+
+
+def random_map(rng: np.random.Generator, rows: int, cols: int, p_occ: float, p_unknown: float) -> OccupancyMap:
+    u = rng.random((rows, cols))
+    data = np.full((rows, cols), FREE, dtype=np.int8)
+    data[u < p_occ] = OCCUPIED
+    data[(u >= p_occ) & (u < p_occ + p_unknown)] = UNKNOWN
+    return OccupancyMap(data=data, resolution_m=RES, origin_xy_m=ORIGIN)
+
+
+def random_rays(rng: np.random.Generator, g: GridGraph, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    rows, cols = g.shape
+    lo = np.array(ORIGIN) - RES
+    hi = np.array(ORIGIN) + RES * np.array([cols + 1, rows + 1])
+    origins = rng.uniform(lo, hi, (n, 2))
+    ends = rng.uniform(lo, hi, (n, 2))
+    hit = rng.random(n) < 0.5
+    return origins, ends, hit
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), r_f=st.sampled_from([0.25, 0.4, 0.5, 0.7]),
+       uio=st.booleans(), p_unknown=st.sampled_from([0.0, 0.1, 0.4]))
+def test_g0_matches_brute_force(seed, r_f, uio, p_unknown) -> None:
+    rng = np.random.default_rng(seed)
+    m = random_map(rng, int(rng.integers(6, 18)), int(rng.integers(6, 18)), 0.05, p_unknown)
+    g = GridGraph.from_occupancy(m, r_f, unknown_is_obstacle=uio)
+    expected = brute_vertices(m.data == OCCUPIED, m.data != UNKNOWN, RES, r_f, uio)
+    np.testing.assert_array_equal(g.vertices, expected)
+
+
+@settings(max_examples=30, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), r_f=st.sampled_from([0.25, 0.5, 0.6]), uio=st.booleans(),
+       batches=st.integers(1, 4))
+def test_no_ray_opens_an_inflated_cell_and_state_follows_the_rules(seed, r_f, uio, batches) -> None:
+    rng = np.random.default_rng(seed)
+    m = random_map(rng, 14, 16, 0.08, 0.3)
+    g = GridGraph.from_occupancy(m, r_f, unknown_is_obstacle=uio)
+    for _ in range(batches):
+        occ0, known0, v0 = g.occ.copy(), g.known.copy(), g.vertices.copy()
+        origins, ends, hit = random_rays(rng, g, int(rng.integers(1, 12)))
+        changed = g.update(origins, ends, hit)
+
+        # Independent expectation of the evidence rules.
+        rows, cols = g.shape
+        ray, flat = traverse(origins, ends, ORIGIN, RES, g.shape)
+        end_rc = np.floor((ends - np.array(ORIGIN)) / RES).astype(int)[:, ::-1]
+        hit_cells = {int(r * cols + c) for (r, c), h in zip(end_rc, hit)
+                     if h and 0 <= r < rows and 0 <= c < cols}
+        free_cells = {int(f) for i, f in zip(ray.tolist(), flat.tolist())
+                      if not (hit[i] and 0 <= end_rc[i][0] < rows and 0 <= end_rc[i][1] < cols
+                              and f == end_rc[i][0] * cols + end_rc[i][1])} - hit_cells
+        occ_exp, known_exp = occ0.reshape(-1).copy(), known0.reshape(-1).copy()
+        for f in free_cells:
+            occ_exp[f], known_exp[f] = False, True
+        for f in hit_cells:
+            occ_exp[f], known_exp[f] = True, True
+        np.testing.assert_array_equal(g.occ.reshape(-1), occ_exp)
+        np.testing.assert_array_equal(g.known.reshape(-1), known_exp)
+
+        # M(k) is still exactly the definition: no vertex within R_F of evidence.
+        np.testing.assert_array_equal(g.vertices, brute_vertices(g.occ, g.known, RES, r_f, uio))
+        # The reported changes are exactly the flips.
+        np.testing.assert_array_equal(changed, np.flatnonzero(v0.reshape(-1) != g.vertices.reshape(-1)))
+        # The incremental `near` equals a fresh computation.
+        fresh = GridGraph(g.occ, g.known, RES, ORIGIN, r_f, uio)
+        np.testing.assert_array_equal(fresh.near, g.near)
+        assert fresh.content_hash() == g.content_hash()
+
+
+def _open_map(rows: int = 40, cols: int = 40) -> np.ndarray:
+    return np.full((rows, cols), FREE, dtype=np.int8)
+
+
+def test_ghosts_clear() -> None:
+    data = _open_map()
+    data[19:21, 19:21] = OCCUPIED  # a box in the prior that is no longer there
+    m = OccupancyMap(data=data, resolution_m=RES, origin_xy_m=(0.0, 0.0))
+    g = GridGraph.from_occupancy(m, 0.5)
+    centre = np.array([[5.0, 5.0]])
+    assert not g.is_vertex(g.world_to_cell(centre))[0]
+    # No-return rays through the box from a fan of directions.
+    ang = np.linspace(0, 2 * np.pi, 72, endpoint=False)
+    ends = centre + 3.0 * np.stack([np.cos(ang), np.sin(ang)], axis=1)
+    origins = np.repeat(centre, len(ang), axis=0)
+    g.update(origins, ends, np.zeros(len(ang), bool))
+    g.update(ends, origins, np.zeros(len(ang), bool))
+    assert not g.occ.any()
+    np.testing.assert_array_equal(g.vertices, brute_vertices(g.occ, g.known, RES, 0.5, True))
+    assert g.is_vertex(g.world_to_cell(centre))[0]
+
+
+def test_ghost_clears_only_where_no_other_evidence_is_near() -> None:
+    data = _open_map()
+    data[20, 20] = OCCUPIED
+    data[20, 22] = OCCUPIED  # a standing obstacle two cells away
+    m = OccupancyMap(data=data, resolution_m=RES, origin_xy_m=(0.0, 0.0))
+    g = GridGraph.from_occupancy(m, 0.5)
+    # A no-return ray passes through (20, 20) only.
+    g.update(np.array([[5.125, 1.0]]), np.array([[5.125, 9.0]]), np.array([False]))
+    assert not g.occ[20, 20] and g.occ[20, 22]
+    assert not g.vertices[20, 20]  # 0.5 m from the standing obstacle: still inflated
+    assert g.vertices[20, 17]  # 1.25 m away and the ghost gone: open again
+    np.testing.assert_array_equal(g.vertices, brute_vertices(g.occ, g.known, RES, 0.5, True))
+
+
+@pytest.mark.parametrize("uio", [True, False])
+def test_unknown_opens_only_when_seen(uio: bool) -> None:
+    data = _open_map()
+    data[:, 20:] = UNKNOWN
+    m = OccupancyMap(data=data, resolution_m=RES, origin_xy_m=(0.0, 0.0))
+    g = GridGraph.from_occupancy(m, 0.5, unknown_is_obstacle=uio)
+    assert not g.vertices[:, 20:].any()
+    # Look into the unknown half along rows 10..29 only (no-return rays).
+    ys = np.arange(10, 30) * RES + RES / 2
+    g.update(np.stack([np.full_like(ys, 4.0), ys], 1), np.stack([np.full_like(ys, 9.0), ys], 1),
+             np.zeros(len(ys), bool))
+    seen = np.zeros_like(g.known)
+    seen[10:30, 16:37] = True
+    np.testing.assert_array_equal(g.known[:, 20:], seen[:, 20:])
+    assert not g.vertices[~g.known].any()
+    np.testing.assert_array_equal(g.vertices, brute_vertices(g.occ, g.known, RES, 0.5, uio))
+    if uio:
+        assert g.vertices[20, 25] and not g.vertices[11, 25]  # row 11 is 0.5 m from unseen row 9
+    else:
+        assert g.vertices[11, 25]
+
+
+def test_hit_wins_over_free_in_one_batch() -> None:
+    g = GridGraph.from_occupancy(OccupancyMap(_open_map(), RES, (0.0, 0.0)), 0.25)
+    # Ray 0 passes through cell (8, 20) without a return; ray 1 hits in it.
+    origins = np.array([[1.0, 2.1], [5.125, 5.0]])
+    ends = np.array([[9.0, 2.1], [5.125, 2.1]])
+    for order in ([0, 1], [1, 0]):
+        g2 = GridGraph.from_occupancy(OccupancyMap(_open_map(), RES, (0.0, 0.0)), 0.25)
+        g2.update(origins[order], ends[order], np.array([False, True])[order])
+        assert g2.occ[8, 20]
+    g.update(origins, ends, np.array([False, True]))
+    assert g.occ.sum() == 1
+
+
+def test_replica_following_deltas_equals_server() -> None:
+    rng = np.random.default_rng(7)
+    m = random_map(rng, 30, 34, 0.05, 0.3)
+    server = GridGraph.from_occupancy(m, 0.5)
+    replica = GridGraph.from_snapshot(server.snapshot())
+    assert replica.content_hash() == server.content_hash()
+    for _ in range(20):
+        origins, ends, hit = random_rays(rng, server, 20)
+        changed_server = server.update(origins, ends, hit)
+        cells, values = server.delta(changed_server)
+        assert cells.dtype == np.int32 and values.dtype == np.uint8
+        changed_replica = replica.apply_delta(cells, values, version=server.version)
+        np.testing.assert_array_equal(changed_replica, changed_server)
+        assert replica.version == server.version
+        assert replica.content_hash() == server.content_hash()
+        np.testing.assert_array_equal(replica.vertices, server.vertices)
+    again = GridGraph.from_snapshot(server.snapshot())
+    assert again.content_hash() == server.content_hash() and again.version == server.version
+    np.testing.assert_array_equal(again.vertices, server.vertices)
+
+
+def test_delta_covers_evidence_changes_without_vertex_changes() -> None:
+    data = _open_map()
+    data[18:23, 18:23] = OCCUPIED
+    server = GridGraph.from_occupancy(OccupancyMap(data, RES, (0.0, 0.0)), 0.5)
+    replica = GridGraph.from_snapshot(server.snapshot())
+    # Clear one interior cell of the block: evidence changes, no vertex does.
+    changed = server.update(np.array([[5.125, 5.0]]), np.array([[5.125, 5.2]]), np.array([False]))
+    assert changed.size == 0
+    cells, values = server.delta(changed)
+    assert 20 * 40 + 20 in cells.tolist()
+    replica.apply_delta(cells, values)
+    assert replica.content_hash() == server.content_hash()
+
+
+def test_apply_delta_detects_divergence_and_bad_input() -> None:
+    server = GridGraph.from_occupancy(OccupancyMap(_open_map(), RES, (0.0, 0.0)), 0.5)
+    replica = GridGraph.from_snapshot(server.snapshot())
+    server.update(np.array([[5.125, 1.0]]), np.array([[5.125, 5.125]]), np.array([True]))
+    cells, values = server.delta()
+    tampered = values.copy()
+    tampered[0] ^= BIT_VERTEX
+    with pytest.raises(MapError, match="out of sync"):
+        replica.apply_delta(cells, tampered)
+    with pytest.raises(MapError):
+        replica.apply_delta(np.array([10**9], np.int32), np.array([1], np.uint8))
+    with pytest.raises(MapError):
+        replica.apply_delta(np.array([1, 1], np.int32), np.array([1, 1], np.uint8))
+
+
+def test_snapshot_rejects_malformed() -> None:
+    g = GridGraph.from_occupancy(OccupancyMap(_open_map(8, 8), RES, (0.0, 0.0)), 0.25)
+    snap = g.snapshot()
+    for key, value in (("format", "nope"), ("occ", b"not zlib"), ("shape", [9, 9])):
+        bad = dict(snap)
+        bad[key] = value
+        with pytest.raises(MapError):
+            GridGraph.from_snapshot(bad)
+    bad = dict(snap)
+    del bad["known"]
+    with pytest.raises(MapError, match="missing"):
+        GridGraph.from_snapshot(bad)
+
+
+def test_version_counts_updates_and_deltas() -> None:
+    g = GridGraph.from_occupancy(OccupancyMap(_open_map(8, 8), RES, (0.0, 0.0)), 0.25)
+    g.update(np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0, bool))
+    g.update(np.array([[0.5, 0.5]]), np.array([[1.0, 1.0]]), np.array([True]))
+    assert g.version == 2
+    r = GridGraph.from_occupancy(OccupancyMap(_open_map(8, 8), RES, (0.0, 0.0)), 0.25)
+    r.apply_delta(*g.delta())
+    assert r.version == 1
+
+
+def test_coordinates_and_nearest_vertex() -> None:
+    data = _open_map(20, 30)
+    data[:, 14:16] = OCCUPIED  # a wall splits the map in two
+    g = GridGraph.from_occupancy(OccupancyMap(data, RES, ORIGIN), 0.25)
+    rc = np.array([[0, 0], [3, 7], [19, 29]])
+    np.testing.assert_array_equal(g.world_to_cell(g.cell_to_world(rc)), rc)
+    np.testing.assert_allclose(g.cell_to_world([[0, 0]]), [[ORIGIN[0] + RES / 2, ORIGIN[1] + RES / 2]])
+    np.testing.assert_array_equal(g.world_to_cell([[ORIGIN[0], ORIGIN[1] - 1e-9]]), [[-1, 0]])
+    np.testing.assert_array_equal(g.in_bounds(np.array([[0, 0], [20, 0], [0, -1]])), [True, False, False])
+    assert g.nearest_vertex((10, 15)) == (10, 17)  # the wall is cols 14-15, R_F one cell
+    assert g.nearest_vertex((10, 15), reachable_from=(10, 20)) == (10, 17)
+    assert g.nearest_vertex((10, 15), reachable_from=(10, 5)) == (10, 12)
+    assert g.nearest_vertex((10, 15), reachable_from=(10, 14)) is None

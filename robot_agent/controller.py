@@ -16,7 +16,8 @@ not for p):
 Two solvers of step 3: ``"closed_form"`` (the minimiser is the projection of
 ``(w - z)/T_s`` onto the rectangle U(theta), i.e. a clip in the robot's frame) and
 ``"osqp"`` (the QP set up once, updated per tick). They agree to solver tolerance; the
-closed form is the default because it is about 20x faster.
+closed form is the default because it is about 5x faster
+(``benchmarks/bench_controller.py``: about 7 us against 33 us per step).
 """
 
 from __future__ import annotations

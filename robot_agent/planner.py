@@ -1,0 +1,202 @@
+"""Global planning on M(k): shortest 8-connected paths with tcod's A*.
+
+Adjacency: two vertices are neighbours when their Chebyshev distance is 1 (the paper's
+8-connectivity), except that a **diagonal step needs both orthogonal neighbours to be
+vertices** too, so a path never cuts the corner between two non-vertex cells. (tcod's own
+diagonal moves do not check this; each diagonal edge is given a per-cell ``condition``.)
+Under this rule diagonal edges never join two 4-connected components, so reachability
+is 4-connectivity (:func:`fleet.grid.label_components`).
+
+Costs: a step of length ``l`` (``R`` or ``sqrt(2) R``) into cell ``d`` costs
+``l * (1 + extra_cost[d] / R)`` metres, so a cardinal step into ``d`` adds exactly
+``extra_cost[d]`` (a cost, not a wall: a path through a parked robot's cells still
+exists). tcod works in integers: the cardinal/diagonal weights are a convergent p/q of
+sqrt(2) (default 3363/2378, relative error 6.3e-8) and the cost array is
+``round(S * (1 + extra / R))`` with S = 16 (extra costs quantised to R/16). tcod adds
+distances in C ``int``; overflow is detected (a negative distance, or one past 2^30) and
+the search is rerun with weights small enough for the worst case, so the answer is never
+silently wrong, only less precise (reported in ``PlanResult.precision``).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import tcod.path
+
+from fleet.grid import GridGraph, label_components, nearest_true
+
+# Convergents p/q of sqrt(2), ascending precision: (cardinal q, diagonal p).
+_SQRT2_CONVERGENTS: tuple[tuple[int, int], ...] = (
+    (2, 3), (5, 7), (12, 17), (29, 41), (70, 99), (169, 239), (408, 577), (985, 1393), (2378, 3363),
+)
+_DEFAULT_WEIGHTS = (2378, 3363)
+_DEFAULT_SCALE_EXTRA = 16
+_LIMIT = 2**30  # headroom below 2^31 so that A*'s priorities (g + h) cannot wrap either
+
+_CARDINAL = ((0, 1), (1, 0), (0, -1), (-1, 0))
+_DIAGONAL = ((1, 1), (1, -1), (-1, 1), (-1, -1))
+
+
+@dataclass(frozen=True)
+class PlanResult:
+    """Outcome of :func:`plan`.
+
+    ``cells``: (n, 2) int64 (row, col) from the (snapped) start to the (snapped) goal;
+    ``length_m``: geometric length; ``cost_m``: length plus the extra cost paid;
+    ``reason``: why planning failed, or notes (snapping) when it succeeded;
+    ``precision``: relative error bound of the integer weights used.
+    """
+
+    ok: bool
+    cells: np.ndarray
+    length_m: float
+    reason: str
+    cost_m: float = 0.0
+    start_rc: tuple[int, int] | None = None
+    goal_rc: tuple[int, int] | None = None
+    precision: float = field(default=0.0)
+
+
+def _fail(reason: str, start: tuple[int, int] | None = None, goal: tuple[int, int] | None = None) -> PlanResult:
+    return PlanResult(ok=False, cells=np.zeros((0, 2), dtype=np.int64), length_m=0.0, reason=reason,
+                      cost_m=0.0, start_rc=start, goal_rc=goal)
+
+
+def _shift_and(v: np.ndarray, dr: int, dc: int) -> np.ndarray:
+    """out[r, c] = v[r + dr, c + dc] (False outside the grid)."""
+    rows, cols = v.shape
+    out = np.zeros_like(v)
+    rs = slice(max(0, -dr), rows - max(0, dr))
+    cs = slice(max(0, -dc), cols - max(0, dc))
+    rt = slice(max(0, dr), rows - max(0, -dr))
+    ct = slice(max(0, dc), cols - max(0, -dc))
+    out[rs, cs] = v[rt, ct]
+    return out
+
+
+def _search(vertices: np.ndarray, cost: np.ndarray, start: tuple[int, int], goal: tuple[int, int],
+            weights: tuple[int, int], min_cost: int) -> tuple[np.ndarray | None, bool]:
+    """A* with tcod. Returns (path or None if unreachable, overflowed)."""
+    c_w, d_w = weights
+    graph = tcod.path.CustomGraph(vertices.shape)
+    for d in _CARDINAL:
+        graph.add_edge(d, c_w, cost=cost)
+    for dr, dc in _DIAGONAL:
+        # Condition at the source: both orthogonal neighbours of the step are vertices.
+        cond = _shift_and(vertices, dr, 0) & _shift_and(vertices, 0, dc)
+        graph.add_edge((dr, dc), d_w, cost=cost, condition=cond)
+    graph.set_heuristic(cardinal=c_w * min_cost, diagonal=d_w * min_cost)
+    pf = tcod.path.Pathfinder(graph)
+    pf.add_root(start)
+    path = pf.path_to(goal)
+    dist = pf.distance
+    big = np.iinfo(dist.dtype).max
+    d_goal = int(dist[goal])
+    overflowed = bool(dist.min() < 0) or (d_goal != big and d_goal >= _LIMIT)
+    if overflowed:
+        return None, True
+    if d_goal == big:
+        return None, False
+    return np.asarray(path, dtype=np.int64), False
+
+
+def _safe_weights(n_vertices: int, max_cost: int) -> tuple[int, int]:
+    """The most precise convergent for which no simple path can reach 2^30."""
+    for c_w, d_w in reversed(_SQRT2_CONVERGENTS):
+        if (n_vertices + 1) * d_w * max_cost < _LIMIT:
+            return c_w, d_w
+    return _SQRT2_CONVERGENTS[0]
+
+
+def plan(vertices: np.ndarray, start_rc: tuple[int, int], goal_rc: tuple[int, int],
+         extra_cost: np.ndarray | None = None, *, resolution_m: float = 0.05,
+         max_snap_m: float | None = None) -> PlanResult:
+    """Shortest path on M(k) from ``start_rc`` to ``goal_rc`` (cells (row, col)).
+
+    A start that is not a vertex snaps to the nearest vertex; a goal that is not a vertex
+    snaps to the nearest vertex reachable from the (snapped) start (nearest in cells,
+    Euclidean). ``max_snap_m`` (m) bounds either snap. ``extra_cost`` (rows, cols) >= 0
+    is in metres (see the module docstring); ``resolution_m`` is the cell side R. No path
+    gives ``ok=False`` with a reason, never an exception (bad arguments raise ValueError).
+    """
+    v = np.asarray(vertices, dtype=bool)
+    if v.ndim != 2:
+        raise ValueError(f"vertices must be 2-D, got shape {v.shape}")
+    if not resolution_m > 0:
+        raise ValueError(f"resolution_m must be > 0, got {resolution_m}")
+    rows, cols = v.shape
+    start = (int(start_rc[0]), int(start_rc[1]))
+    goal = (int(goal_rc[0]), int(goal_rc[1]))
+    notes: list[str] = []
+
+    def on_graph(rc: tuple[int, int]) -> bool:
+        return 0 <= rc[0] < rows and 0 <= rc[1] < cols and bool(v[rc])
+
+    def too_far(a: tuple[int, int], b: tuple[int, int]) -> bool:
+        return max_snap_m is not None and math.hypot(a[0] - b[0], a[1] - b[1]) * resolution_m > max_snap_m
+
+    s = start
+    if not on_graph(start):
+        snapped = nearest_true(v, start)
+        if snapped is None:
+            return _fail("the graph has no vertices", start, goal)
+        if too_far(start, snapped):
+            return _fail(f"start {start} is off the graph and its nearest vertex {snapped} is beyond max_snap_m",
+                         start, goal)
+        notes.append(f"start {start} snapped to {snapped}")
+        s = snapped
+    g = goal
+    if not on_graph(goal):
+        labels = label_components(v)
+        snapped = nearest_true(labels == labels[s], goal)
+        assert snapped is not None  # s itself qualifies
+        if too_far(goal, snapped):
+            return _fail(f"goal {goal} is off the graph and the nearest vertex reachable from start is "
+                         f"{snapped}, beyond max_snap_m", s, goal)
+        notes.append(f"goal {goal} snapped to {snapped}")
+        g = snapped
+
+    if extra_cost is None:
+        scale = 1
+        cost_units = v.astype(np.int32)
+        extra = None
+    else:
+        extra = np.asarray(extra_cost, dtype=np.float64)
+        if extra.shape != v.shape:
+            raise ValueError(f"extra_cost shape {extra.shape} differs from vertices {v.shape}")
+        if not (np.isfinite(extra).all() and (extra >= 0).all()):
+            raise ValueError("extra_cost must be finite and >= 0")
+        scale = _DEFAULT_SCALE_EXTRA
+        units = np.rint(scale * (1.0 + extra / resolution_m))
+        if units.max(initial=0) >= 2**24:
+            raise ValueError("extra_cost too large for integer path costs (keep it below ~1e5 R)")
+        cost_units = np.where(v, units, 0).astype(np.int32)
+
+    weights = _DEFAULT_WEIGHTS
+    path, overflowed = _search(v, cost_units, s, g, weights, scale)
+    if overflowed:
+        weights = _safe_weights(int(v.sum()), int(cost_units.max(initial=1)))
+        path, overflowed = _search(v, cost_units, s, g, weights, scale)
+        if overflowed:  # cannot happen with _safe_weights, but never return a wrong path
+            return _fail("path cost overflows tcod's integer distances", s, g)
+        notes.append(f"coarse weights {weights[1]}/{weights[0]} after an integer overflow")
+    if path is None:
+        return _fail(f"goal {g} is not reachable from start {s}", s, g)
+
+    steps = np.abs(np.diff(path, axis=0)).sum(axis=1)  # 1 = cardinal, 2 = diagonal
+    step_len = np.where(steps == 2, math.sqrt(2.0), 1.0) * resolution_m
+    length = float(step_len.sum())
+    cost = length
+    if extra is not None and len(path) > 1:
+        cost += float((step_len / resolution_m * extra[path[1:, 0], path[1:, 1]]).sum())
+    precision = abs(weights[1] / weights[0] - math.sqrt(2.0)) / math.sqrt(2.0)
+    return PlanResult(ok=True, cells=path, length_m=length, reason="; ".join(notes), cost_m=cost,
+                      start_rc=s, goal_rc=g, precision=precision)
+
+
+def path_to_world(grid: GridGraph, cells: np.ndarray) -> np.ndarray:
+    """Way-points (n, 2) (x, y) in metres at the centres of ``cells`` (n, 2) (row, col)."""
+    return grid.cell_to_world(np.asarray(cells).reshape(-1, 2))

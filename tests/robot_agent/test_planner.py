@@ -1,0 +1,176 @@
+"""The planner against a float Dijkstra (scipy.sparse.csgraph) on an explicitly built graph."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import dijkstra
+
+import robot_agent.planner as planner_mod
+from fleet.grid import GridGraph
+from fleet.mapio import OccupancyMap
+from robot_agent.planner import path_to_world, plan
+
+R = 0.05
+SHARED = Path(__file__).resolve().parents[2].parent / "shared"
+
+
+def oracle_costs(v: np.ndarray, extra: np.ndarray | None, start: tuple[int, int]) -> np.ndarray:
+    """Float Dijkstra from ``start`` with the documented edge rule and cost."""
+    rows, cols = v.shape
+    ex = np.zeros(v.shape) if extra is None else extra
+    src, dst, w = [], [], []
+    for r in range(rows):
+        for c in range(cols):
+            if not v[r, c]:
+                continue
+            for dr in (-1, 0, 1):
+                for dc in (-1, 0, 1):
+                    r2, c2 = r + dr, c + dc
+                    if (dr, dc) == (0, 0) or not (0 <= r2 < rows and 0 <= c2 < cols) or not v[r2, c2]:
+                        continue
+                    if dr and dc and not (v[r + dr, c] and v[r, c + dc]):
+                        continue
+                    step = R * (math.sqrt(2.0) if dr and dc else 1.0)
+                    src.append(r * cols + c)
+                    dst.append(r2 * cols + c2)
+                    w.append(step * (1.0 + ex[r2, c2] / R))
+    graph = coo_matrix((w, (src, dst)), shape=(rows * cols, rows * cols)).tocsr()
+    return dijkstra(graph, indices=start[0] * cols + start[1]).reshape(rows, cols)
+
+
+def check_path(v: np.ndarray, cells: np.ndarray) -> None:
+    assert v[cells[:, 0], cells[:, 1]].all(), "path leaves the graph"
+    d = np.diff(cells, axis=0)
+    assert (np.abs(d).max(axis=1) == 1).all(), "steps must be to a neighbour"
+    for (r, c), (dr, dc) in zip(cells[:-1], d):
+        if dr and dc:
+            assert v[r + dr, c] and v[r, c + dc], "diagonal step cuts a corner"
+
+
+def path_cost(cells: np.ndarray, extra: np.ndarray | None) -> tuple[float, float]:
+    d = np.abs(np.diff(cells, axis=0)).sum(axis=1)
+    step = np.where(d == 2, math.sqrt(2.0), 1.0) * R
+    length = float(step.sum())
+    if extra is None:
+        return length, length
+    return length, length + float((step / R * extra[cells[1:, 0], cells[1:, 1]]).sum())
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), density=st.sampled_from([0.6, 0.75, 0.9]), with_extra=st.booleans())
+def test_optimal_against_float_dijkstra(seed, density, with_extra) -> None:
+    rng = np.random.default_rng(seed)
+    rows, cols = int(rng.integers(4, 16)), int(rng.integers(4, 16))
+    v = rng.random((rows, cols)) < density
+    extra = None
+    if with_extra:
+        # Multiples of R/16 are represented exactly by the planner's integer costs.
+        extra = np.where(rng.random((rows, cols)) < 0.3, rng.integers(0, 64, (rows, cols)) * (R / 16), 0.0)
+    verts = np.argwhere(v)
+    if len(verts) < 2:
+        return
+    s = tuple(int(x) for x in verts[rng.integers(len(verts))])
+    g = tuple(int(x) for x in verts[rng.integers(len(verts))])
+    res = plan(v, s, g, extra, resolution_m=R)
+    best = oracle_costs(v, extra, s)[g]
+    if not np.isfinite(best):
+        assert not res.ok and "not reachable" in res.reason
+        return
+    assert res.ok, res.reason
+    assert tuple(res.cells[0]) == s and tuple(res.cells[-1]) == g
+    check_path(v, res.cells)
+    length, cost = path_cost(res.cells, extra)
+    assert res.length_m == pytest.approx(length, rel=1e-12)
+    assert res.cost_m == pytest.approx(cost, rel=1e-12)
+    # tcod's integer weights 3363/2378 differ from sqrt(2) by 6.3e-8 relative.
+    assert cost <= best * (1 + 1e-6) + 1e-12
+    assert cost >= best * (1 - 1e-12) - 1e-12
+
+
+def test_never_cuts_a_corner() -> None:
+    v = np.ones((3, 3), bool)
+    v[0, 1] = v[1, 0] = False  # (0,0) -> (1,1) would squeeze between two blocked cells
+    assert not plan(v, (0, 0), (1, 1)).ok
+    v[1, 0] = True  # one orthogonal free: still not a diagonal step
+    res = plan(v, (0, 0), (1, 1), resolution_m=R)
+    assert res.ok and len(res.cells) == 3
+    assert res.length_m == pytest.approx(2 * R)
+
+
+def test_extra_cost_is_a_cost_not_a_wall() -> None:
+    v = np.ones((3, 9), bool)
+    extra = np.zeros(v.shape)
+    extra[:, 4] = 1.0  # a parked robot across the whole corridor
+    res = plan(v, (1, 0), (1, 8), extra, resolution_m=R)
+    assert res.ok
+    assert res.cost_m == pytest.approx(8 * R + 1.0)
+    extra[0, 4] = 0.0  # a cheaper gap: the path detours through it
+    res = plan(v, (1, 0), (1, 8), extra, resolution_m=R)
+    assert res.ok and tuple(res.cells[4]) == (0, 4)
+    with pytest.raises(ValueError):
+        plan(v, (1, 0), (1, 8), -extra)
+
+
+def test_snapping_and_failures() -> None:
+    v = np.zeros((10, 20), bool)
+    v[2:8, 1:8] = True  # left room
+    v[2:8, 12:19] = True  # right room, not connected
+    # Start off the graph snaps to its nearest vertex.
+    res = plan(v, (0, 3), (5, 5))
+    assert res.ok and res.start_rc == (2, 3) and "start" in res.reason
+    # A goal off the graph snaps into the start's component, even if another is nearer.
+    res = plan(v, (5, 3), (5, 11))
+    assert res.ok and res.goal_rc == (5, 7) and "goal" in res.reason
+    # A goal on the graph but unreachable is a failure, not an exception.
+    res = plan(v, (5, 3), (5, 15))
+    assert not res.ok and "not reachable" in res.reason and res.cells.shape == (0, 2)
+    # Snap distance bound.
+    assert not plan(v, (5, 3), (5, 11), max_snap_m=0.1, resolution_m=R).ok
+    assert not plan(np.zeros((4, 4), bool), (0, 0), (3, 3)).ok
+    # Start outside the grid.
+    assert plan(v, (-5, -5), (5, 5)).start_rc == (2, 1)
+    # Start equals goal.
+    res = plan(v, (4, 4), (4, 4))
+    assert res.ok and res.length_m == 0.0 and res.cells.shape == (1, 2)
+
+
+def test_integer_overflow_falls_back_to_coarse_weights(monkeypatch) -> None:
+    rng = np.random.default_rng(3)
+    v = rng.random((30, 30)) < 0.85
+    v[0, :] = v[:, 0] = True
+    extra = np.full(v.shape, 0.5)
+    monkeypatch.setattr(planner_mod, "_LIMIT", 10**6)
+    res = plan(v, (0, 0), (0, 29), extra, resolution_m=R)
+    assert res.ok and "coarse" in res.reason
+    check_path(v, res.cells)
+    best = oracle_costs(v, extra, (0, 0))[0, 29]
+    assert res.cost_m <= best * (1 + 2 * res.precision) + 1e-12
+
+
+def test_path_to_world_gives_cell_centres() -> None:
+    g = GridGraph.from_occupancy(OccupancyMap(np.zeros((5, 6), np.int8), 0.05, (-1.0, 2.0)), 0.05)
+    w = path_to_world(g, np.array([[0, 0], [4, 5]]))
+    np.testing.assert_allclose(w, [[-0.975, 2.025], [-0.725, 2.225]])
+
+
+def test_paper_map_a_to_b() -> None:
+    yaml_path = SHARED / "maps" / "paper-factory" / "map.yaml"
+    if not yaml_path.exists():
+        pytest.skip("the paper's map is not in ../shared")
+    from fleet.mapio import read_ros_map
+
+    g = GridGraph.from_occupancy(read_ros_map(yaml_path), 0.40)
+    a = tuple(g.world_to_cell([[-1.95, -9.5]])[0])
+    b = tuple(g.world_to_cell([[8.0, -8.0]])[0])
+    res = plan(g.vertices, a, b, resolution_m=g.resolution_m)
+    assert res.ok and res.reason == ""
+    check_path(g.vertices, res.cells)
+    straight = math.dist((-1.95, -9.5), (8.0, -8.0))
+    assert straight - 0.1 <= res.length_m <= 1.5 * straight

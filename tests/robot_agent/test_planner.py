@@ -22,26 +22,28 @@ SHARED = Path(__file__).resolve().parents[2].parent / "shared"
 
 
 def oracle_costs(v: np.ndarray, extra: np.ndarray | None, start: tuple[int, int]) -> np.ndarray:
-    """Float Dijkstra from ``start`` with the documented edge rule and cost."""
+    """Float Dijkstra from ``start`` with the documented edge rule and cost (edges built
+    independently of the planner: every ordered pair of 8-neighbours, filtered by the rule)."""
     rows, cols = v.shape
     ex = np.zeros(v.shape) if extra is None else extra
     src, dst, w = [], [], []
-    for r in range(rows):
-        for c in range(cols):
-            if not v[r, c]:
+    rr, cc = np.nonzero(v)
+    for dr in (-1, 0, 1):
+        for dc in (-1, 0, 1):
+            if (dr, dc) == (0, 0):
                 continue
-            for dr in (-1, 0, 1):
-                for dc in (-1, 0, 1):
-                    r2, c2 = r + dr, c + dc
-                    if (dr, dc) == (0, 0) or not (0 <= r2 < rows and 0 <= c2 < cols) or not v[r2, c2]:
-                        continue
-                    if dr and dc and not (v[r + dr, c] and v[r, c + dc]):
-                        continue
-                    step = R * (math.sqrt(2.0) if dr and dc else 1.0)
-                    src.append(r * cols + c)
-                    dst.append(r2 * cols + c2)
-                    w.append(step * (1.0 + ex[r2, c2] / R))
-    graph = coo_matrix((w, (src, dst)), shape=(rows * cols, rows * cols)).tocsr()
+            r2, c2 = rr + dr, cc + dc
+            inside = (r2 >= 0) & (r2 < rows) & (c2 >= 0) & (c2 < cols)
+            ok = inside.copy()
+            ok[inside] = v[r2[inside], c2[inside]]
+            if dr and dc:
+                ok[ok] = v[rr[ok] + dr, cc[ok]] & v[rr[ok], cc[ok] + dc]
+            step = R * (math.sqrt(2.0) if dr and dc else 1.0)
+            src.append(rr[ok] * cols + cc[ok])
+            dst.append(r2[ok] * cols + c2[ok])
+            w.append(step * (1.0 + ex[r2[ok], c2[ok]] / R))
+    graph = coo_matrix((np.concatenate(w), (np.concatenate(src), np.concatenate(dst))),
+                       shape=(rows * cols, rows * cols)).tocsr()
     return dijkstra(graph, indices=start[0] * cols + start[1]).reshape(rows, cols)
 
 
@@ -67,7 +69,7 @@ def path_cost(cells: np.ndarray, extra: np.ndarray | None) -> tuple[float, float
 @given(seed=st.integers(0, 2**32 - 1), density=st.sampled_from([0.6, 0.75, 0.9]), with_extra=st.booleans())
 def test_optimal_against_float_dijkstra(seed, density, with_extra) -> None:
     rng = np.random.default_rng(seed)
-    rows, cols = int(rng.integers(4, 16)), int(rng.integers(4, 16))
+    rows, cols = int(rng.integers(4, 60)), int(rng.integers(4, 60))
     v = rng.random((rows, cols)) < density
     extra = None
     if with_extra:
@@ -84,13 +86,14 @@ def test_optimal_against_float_dijkstra(seed, density, with_extra) -> None:
         assert not res.ok and "not reachable" in res.reason
         return
     assert res.ok, res.reason
+    assert res.precision < 1e-7
     assert tuple(res.cells[0]) == s and tuple(res.cells[-1]) == g
     check_path(v, res.cells)
     length, cost = path_cost(res.cells, extra)
     assert res.length_m == pytest.approx(length, rel=1e-12)
     assert res.cost_m == pytest.approx(cost, rel=1e-12)
     # tcod's integer weights 3363/2378 differ from sqrt(2) by 6.3e-8 relative.
-    assert cost <= best * (1 + 1e-6) + 1e-12
+    assert cost <= best * (1 + 1e-7) + 1e-12
     assert cost >= best * (1 - 1e-12) - 1e-12
 
 

@@ -1,0 +1,194 @@
+"""Tests of ``fleet replay`` (fleet.cli_logs): the replay core on a fake clock against the
+recorded timing, damaged files, and the real command over Zenoh on loopback."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import msgpack
+import pytest
+from mcap.reader import make_reader
+
+from fleet.cli_logs import expected_total, log_namespace, replay_log
+from fleet.logs import read_metadata
+from fleet.testing import loopback_router, loopback_session, unique_namespace, wait_until
+from tests.fleet.synthetic_log import build_run
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+class FakeClock:
+    """A clock that only moves when slept on."""
+
+    def __init__(self) -> None:
+        self.t = 100.0
+
+    def now_s(self) -> float:
+        return self.t
+
+    def sleep_s(self, dt: float) -> None:
+        self.t += max(dt, 0.0)
+
+
+def raw_messages(path: Path) -> list[tuple[str, int, int, bytes]]:
+    """Every message of a complete file, read by the mcap package (not by fleet.logs)."""
+    with open(path, "rb") as fh:
+        return [(c.topic, m.log_time, m.publish_time, m.data) for _, c, m in make_reader(fh).iter_messages(
+            log_time_order=False)]
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory: pytest.TempPathFactory):
+    return build_run(tmp_path_factory.mktemp("run"), ticks=50)
+
+
+def test_replay_puts_every_message_at_its_recorded_time(run) -> None:
+    truth = raw_messages(run.mcap)
+    clock = FakeClock()
+    got: list[tuple[str, bytes, float]] = []
+    outcome = replay_log(run.mcap, lambda k, p: got.append((k, p, clock.now_s())), clock, speed=2.0)
+    assert outcome.error is None and len(outcome.passes) == 1
+    assert [(k, p) for k, p, _ in got] == [(k, p) for k, _, _, p in truth]
+    t0, l0 = got[0][2], truth[0][1]
+    for (_, _, t), (_, log_ns, _, _) in zip(got, truth):
+        assert t - t0 == pytest.approx((log_ns - l0) / 1e9 / 2.0, abs=1e-9)
+
+
+def test_selection_rewrite_and_loop(run) -> None:
+    truth = raw_messages(run.mcap)
+    want = [(k, p) for k, _, pub, p in truth if k.endswith("/rays") and 1.0 <= pub / 1e9 <= 2.0]
+    assert want
+    got: list[tuple[str, bytes]] = []
+    passes: list[int] = []
+    outcome = replay_log(run.mcap, lambda k, p: got.append((k, p)), FakeClock(), speed=0, start_s=1.0, end_s=2.0,
+                         topics=["*/robot/*/rays"], namespace="other/ns", loop=True, max_passes=3,
+                         on_pass=passes.append)
+    assert passes == [1, 2, 3] and outcome.messages == 3 * len(want)
+    rewritten = [("other/ns/" + k.split("/", 1)[1], p) for k, p in want]
+    assert got == rewritten * 3
+
+
+def test_loop_ends_on_stop(run) -> None:
+    got: list[str] = []
+    outcome = replay_log(run.mcap, lambda k, p: got.append(k), FakeClock(), speed=0, topics=["*/world/clock"],
+                         loop=True, stop=lambda: len(got) >= 120)
+    assert outcome.stopped and len(got) == 120 and len(outcome.passes) == 3
+
+
+def test_namespace_from_metadata_or_first_key(tmp_path: Path) -> None:
+    with_meta = build_run(tmp_path / "a", ticks=3, namespace="alpha")
+    assert log_namespace(read_metadata(with_meta.mcap)) == "alpha"
+    without = build_run(tmp_path / "b", ticks=3, namespace="beta", with_namespace_meta=False)
+    assert log_namespace(read_metadata(without.mcap)) is None
+    assert log_namespace(read_metadata(without.mcap), "beta/world/clock") == "beta"
+    got: list[str] = []
+    replay_log(without.mcap, lambda k, p: got.append(k), FakeClock(), speed=0, namespace="gamma")
+    assert got and all(k.startswith("gamma/") for k in got)
+
+
+def test_expected_total_matches_the_file(run) -> None:
+    truth = raw_messages(run.mcap)
+    assert expected_total(run.mcap, None, None, None) == len(truth)
+    assert expected_total(run.mcap, ["*/robot/*/rays"], None, None) == sum(k.endswith("/rays") for k, *_ in truth)
+    assert expected_total(run.mcap, None, 1.0, None) is None
+
+
+def test_truncated_file_replays_its_complete_chunks(run, tmp_path: Path) -> None:
+    data = run.mcap.read_bytes()
+    with open(run.mcap, "rb") as fh:
+        summary = make_reader(fh).get_summary()
+    chunks = sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset)
+    assert len(chunks) >= 4
+    cut_chunk = chunks[len(chunks) // 2]
+    cut = cut_chunk.chunk_start_offset + cut_chunk.chunk_length // 2  # inside a chunk
+    bad = tmp_path / "cut.mcap"
+    bad.write_bytes(data[:cut])
+    complete = [c for c in chunks if c.chunk_start_offset + c.chunk_length <= cut]
+    last_time = max(c.message_end_time for c in complete)
+    truth = [m for m in raw_messages(run.mcap) if m[1] <= last_time]
+    got: list[tuple[str, bytes]] = []
+    outcome = replay_log(bad, lambda k, p: got.append((k, p)), FakeClock(), speed=0, loop=True)
+    assert outcome.error is not None and "truncated" in outcome.error.reason
+    assert str(cut_chunk.chunk_start_offset) in outcome.error.reason  # where it stopped
+    assert len(outcome.passes) == 1  # a damaged file ends the loop
+    assert got == [(k, p) for k, _, _, p in truth]
+
+
+def _cli(*args: str, timeout: float = 60) -> subprocess.CompletedProcess[str]:
+    env = dict(os.environ, PYTHONPATH=str(REPO))
+    return subprocess.run([sys.executable, "-m", "fleet.cli", *args], capture_output=True, text=True,
+                          timeout=timeout, cwd=REPO, env=env, stdin=subprocess.DEVNULL)
+
+
+def test_cli_user_errors_are_one_line(tmp_path: Path) -> None:
+    garbage = tmp_path / "garbage.mcap"
+    garbage.write_bytes(b"not an mcap file at all")
+    for target in (garbage, tmp_path / "missing.mcap"):
+        res = _cli("replay", str(target), "--connect", "tcp/127.0.0.1:9")
+        assert res.returncode == 2, res
+        lines = res.stderr.strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith("fleet: error:") and str(target) in lines[0]
+        assert "Traceback" not in res.stderr
+
+
+def test_cli_replays_over_zenoh_into_another_namespace(run, tmp_path: Path) -> None:
+    """The real command: a router, a subscriber on the new namespace, and ``fleet replay`` as a
+    subprocess; then the same with a truncated copy, which must end with exit 2 and one line."""
+    truth = raw_messages(run.mcap)
+    want = [("NS/" + k.split("/", 1)[1], p) for k, _, _, p in truth if k.endswith("/state")]
+    data = run.mcap.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: len(data) * 2 // 3])
+    with loopback_router() as (_router, endpoint), loopback_session(endpoint) as sub:
+        for path, code in ((run.mcap, 0), (cut, 2)):
+            ns = unique_namespace("replay")
+            got: list[tuple[str, bytes]] = []
+            lock = threading.Lock()
+
+            def on_sample(sample, got=got) -> None:
+                with lock:
+                    got.append((str(sample.key_expr), sample.payload.to_bytes()))
+
+            s = sub.declare_subscriber(f"{ns}/**", on_sample)
+            try:
+                res = _cli("replay", str(path), "--speed", "0", "--topics", "*/world/robot/*/state", "--namespace",
+                           ns, "--connect", endpoint, "--no-progress")
+                assert res.returncode == code, res.stderr
+                assert "Traceback" not in res.stderr
+                expect = [(k.replace("NS", ns, 1), p) for k, p in want]
+                if code == 0:
+                    wait_until(lambda: len(got) >= len(expect), 5.0)
+                    assert got == expect
+                    assert f"replay: {len(expect)} messages" in res.stdout
+                else:
+                    err = res.stderr.strip().splitlines()
+                    assert len(err) == 1 and "replay stopped after" in err[0] and "truncated" in err[0]
+                    n = int(err[0].split("replay stopped after ")[1].split()[0])
+                    wait_until(lambda: len(got) >= n, 5.0)
+                    assert 0 < n < len(expect) and got == expect[:n]
+            finally:
+                s.undeclare()
+
+
+def test_cli_replay_keeps_the_recorded_pace(run) -> None:
+    """At --speed 2 the clock messages of the 5 s run arrive over about 2.5 s, evenly."""
+    with loopback_router() as (_router, endpoint), loopback_session(endpoint) as sub:
+        ns = unique_namespace("pace")
+        arrivals: list[tuple[float, int]] = []
+        s = sub.declare_subscriber(f"{ns}/world/clock", lambda sample: arrivals.append(
+            (time.monotonic(), msgpack.unpackb(sample.payload.to_bytes())["tick"])))
+        try:
+            res = _cli("replay", str(run.mcap), "--speed", "2", "--topics", "*/world/clock", "--namespace", ns,
+                       "--connect", endpoint, "--no-progress")
+            assert res.returncode == 0, res.stderr
+        finally:
+            s.undeclare()
+    assert [k for _, k in arrivals] == list(range(run.ticks))
+    t0 = arrivals[0][0]
+    for t, k in arrivals:
+        assert abs((t - t0) - k * 0.1 / 2) < 0.15

@@ -256,25 +256,52 @@ def test_new_robot_joins_on_its_first_status() -> None:
 
 # ---------------------------------------------------------------- the Zenoh adapter
 
+import logging  # noqa: E402
+import queue  # noqa: E402
+import threading  # noqa: E402
+import time  # noqa: E402
+from contextlib import contextmanager  # noqa: E402
+from pathlib import Path  # noqa: E402
 
-def test_scheduler_node_lockstep_over_zenoh() -> None:
-    import logging
-    import queue
-    import threading
-    import time
-    from pathlib import Path
+from fleet.config import FleetConfig, WorldConfig  # noqa: E402
+from fleet.messages import Clock, ProcessStats, SchedulerTick, Task  # noqa: E402
+from fleet.scenario import RobotSpec, Scenario  # noqa: E402
 
+
+class Harness:
+    """A scheduler process in a thread, and a second session that plays world and robots."""
+
+    def __init__(self, ns: str, test_s, got: queue.Queue, tokens: dict, stop: threading.Event) -> None:
+        self.ns, self.session, self.got, self.tokens, self.stop = ns, test_s, got, tokens, stop
+        self.result: list = []
+
+    def put(self, key: str, msg) -> None:
+        self.session.put(f"{self.ns}/{key}", msg if isinstance(msg, bytes) else msg.encode())
+
+    def take(self, n: int, timeout_s: float = 5.0) -> list:
+        out, deadline = [], time.monotonic() + timeout_s
+        while len(out) < n and time.monotonic() < deadline:
+            try:
+                out.append(self.got.get(timeout=0.05))
+            except queue.Empty:
+                pass
+        return out
+
+
+def clock(k: int, robots: tuple[int, ...], lockstep: bool = True) -> Clock:
+    return Clock(stamp=k * 0.1, seq=k, tick=k, dt_s=0.1, lockstep=lockstep, map_version=0, robots=robots)
+
+
+@contextmanager
+def scheduler_process(robot_ids: tuple[int, ...] = (1, 2)):
     import zenoh
 
-    from fleet.config import FleetConfig, WorldConfig
-    from fleet.messages import Clock, ProcessStats, SchedulerTick, Task
-    from fleet.scenario import RobotSpec, Scenario
     from fleet.scheduler_node import run_scheduler
     from fleet.testing import loopback_router, loopback_session, unique_namespace, wait_until
 
     ns = unique_namespace("sched")
     scenario = Scenario(name="t", source="t.toml", map_yaml=Path("/nonexistent.yaml"),
-                        robots=(RobotSpec(1, (0.0, 0.0, 0.0)), RobotSpec(2, (0.0, 1.0, 0.0))), zones=ZONES)
+                        robots=tuple(RobotSpec(r, (0.0, float(r - 1), 0.0)) for r in robot_ids), zones=ZONES)
     cfg = FleetConfig(world=WorldConfig(lockstep_wait_s=3.0))
     got: queue.Queue = queue.Queue()
     stop = threading.Event()
@@ -286,75 +313,84 @@ def test_scheduler_node_lockstep_over_zenoh() -> None:
 
         subs = [test_s.declare_subscriber(f"{ns}/scheduler/**", on_sample),
                 test_s.declare_subscriber(f"{ns}/stats/**", on_sample)]
-        tokens = {rid: test_s.liveliness().declare_token(f"{ns}/alive/robot/{rid}") for rid in (1, 2)}
-        result: list = []
-        thread = threading.Thread(target=lambda: result.append(run_scheduler(
+        tokens = {rid: test_s.liveliness().declare_token(f"{ns}/alive/robot/{rid}") for rid in robot_ids}
+        h = Harness(ns, test_s, got, tokens, stop)
+        thread = threading.Thread(target=lambda: h.result.append(run_scheduler(
             sched_s, ns, scenario, cfg, stop, logging.getLogger("test.scheduler"), on_ready=ready.set)), daemon=True)
         thread.start()
         try:
             assert ready.wait(5.0)
             assert wait_until(lambda: any(r.ok is not None for r in test_s.liveliness().get(f"{ns}/alive/scheduler")),
                               timeout_s=5.0)
-
-            def put(key: str, msg) -> None:
-                test_s.put(f"{ns}/{key}", msg.encode())
-
-            def take(n: int, timeout_s: float = 5.0) -> list:
-                out, deadline = [], time.monotonic() + timeout_s
-                while len(out) < n and time.monotonic() < deadline:
-                    try:
-                        out.append(got.get(timeout=0.05))
-                    except queue.Empty:
-                        pass
-                return out
-
-            def clock(k: int, robots: tuple[int, ...]) -> Clock:
-                return Clock(stamp=k * 0.1, seq=k, tick=k, dt_s=0.1, lockstep=True, map_version=0, robots=robots)
-
-            put("world/clock", clock(0, ()))
-            test_s.put(f"{ns}/robot/1/status", b"not msgpack at all")
-            put("robot/1/status", status(1, 0, (0.0, 0.0)))
-            # clock(1) before robot 2's status of tick 0: the scheduler must wait for it
-            put("world/clock", clock(1, (1, 2)))
-            time.sleep(0.3)
-            assert got.empty(), "the scheduler went on without robot 2's status"
-            put("robot/2/status", status(2, 0, (0.0, 1.0)))
-            items = take(3)
-            keys = [k for k, _ in items]
-            assert keys == ["scheduler/task/1", "scheduler/task/2", "scheduler/tick"], keys
-            t1, t2 = Task.decode(items[0][1]), Task.decode(items[1][1])
-            tick0 = SchedulerTick.decode(items[2][1])
-            ref = Scheduler(ZONES, [1, 2])
-            ref.observe(status(1, 0, (0.0, 0.0)))
-            ref.observe(status(2, 0, (0.0, 1.0)))
-            want = ref.step(0)
-            assert [(t.robot_id, t.task_id, t.zone, t.tick) for t in (t1, t2)] == \
-                [(a.robot_id, a.task_id, a.zone, a.tick) for a in want]
-            assert tuple(t1.goal) == ZONES[t1.zone]
-            assert tick0.tick == 0 and tick0.tasks.tolist() == [[1, t1.task_id], [2, t2.task_id]]
-
-            # robot 2 goes away: its task returns to the pool, robot 1 takes it after arriving
-            tokens.pop(2).undeclare()
-            time.sleep(0.5)
-            put("robot/1/status", status(1, 1, ZONES[t1.zone], "arrived", t1.task_id))
-            put("world/clock", clock(2, (1,)))
-            items = take(2)
-            assert [k for k, _ in items] == ["scheduler/task/1", "scheduler/tick"]
-            t3 = Task.decode(items[0][1])
-            assert t3.zone == t2.zone and t3.task_id > t2.task_id and t3.tick == 1
-            assert SchedulerTick.decode(items[1][1]).tasks.tolist() == [[1, t3.task_id]]
+            yield h
         finally:
             stop.set()
             thread.join(10.0)
             for tok in tokens.values():
                 tok.undeclare()
+            for sub in subs:
+                sub.undeclare()
         assert not thread.is_alive()
-        stats = [ProcessStats.decode(p) for k, p in take(50, timeout_s=1.0) if k == "stats/scheduler"]
-        final = [s for s in stats if s.final]
-        assert final, "no final ProcessStats"
-        assert final[-1].published == {"scheduler/task/1": 2, "scheduler/task/2": 1, "scheduler/tick": 2}
-        assert final[-1].rejected == {"robot/1/status": 1}
-        records = {r.task_id: r for r in result[0].records()}
-        assert records[t1.task_id].arrived_tick == 1 and records[t2.task_id].returned_tick is not None
-        for sub in subs:
-            sub.undeclare()
+
+
+def test_scheduler_node_lockstep_over_zenoh() -> None:
+    with scheduler_process() as h:
+        h.put("world/clock", clock(0, ()))
+        h.put("robot/1/status", b"not msgpack at all")
+        h.put("robot/2/status", status(1, 0, (0.0, 0.0)))  # robot 1's status on robot 2's key
+        h.put("robot/1/status", status(1, 0, (0.0, 0.0)))
+        # clock(1) before robot 2's status of tick 0: the scheduler must wait for it
+        h.put("world/clock", clock(1, (1, 2)))
+        time.sleep(0.3)
+        assert h.got.empty(), "the scheduler went on without robot 2's status"
+        h.put("robot/2/status", status(2, 0, (0.0, 1.0)))
+        items = h.take(3)
+        assert [k for k, _ in items] == ["scheduler/task/1", "scheduler/task/2", "scheduler/tick"], items
+        t1, t2 = Task.decode(items[0][1]), Task.decode(items[1][1])
+        tick0 = SchedulerTick.decode(items[2][1])
+        ref = Scheduler(ZONES, [1, 2])
+        ref.observe(status(1, 0, (0.0, 0.0)))
+        ref.observe(status(2, 0, (0.0, 1.0)))
+        want = ref.step(0)
+        assert [(t.robot_id, t.task_id, t.zone, t.tick) for t in (t1, t2)] == \
+            [(a.robot_id, a.task_id, a.zone, a.tick) for a in want]
+        assert tuple(t1.goal) == ZONES[t1.zone]
+        assert tick0.tick == 0 and tick0.tasks.tolist() == [[1, t1.task_id], [2, t2.task_id]]
+
+        # robot 2 goes away: its task returns to the pool, robot 1 takes it after arriving
+        h.tokens.pop(2).undeclare()
+        time.sleep(0.5)
+        h.put("robot/1/status", status(1, 1, ZONES[t1.zone], "arrived", t1.task_id))
+        h.put("world/clock", clock(2, (1,)))
+        items = h.take(2)
+        assert [k for k, _ in items] == ["scheduler/task/1", "scheduler/tick"]
+        t3 = Task.decode(items[0][1])
+        assert t3.zone == t2.zone and t3.task_id > t2.task_id and t3.tick == 1
+        assert SchedulerTick.decode(items[1][1]).tasks.tolist() == [[1, t3.task_id]]
+    stats = [ProcessStats.decode(p) for k, p in h.take(50, timeout_s=1.0) if k == "stats/scheduler"]
+    final = [s for s in stats if s.final]
+    assert final, "no final ProcessStats"
+    assert final[-1].published == {"scheduler/task/1": 2, "scheduler/task/2": 1, "scheduler/tick": 2}
+    assert final[-1].rejected == {"robot/1/status": 1, "robot/2/status": 1}
+    records = {r.task_id: r for r in h.result[0].records()}
+    assert records[t1.task_id].arrived_tick == 1 and records[t2.task_id].returned_tick is not None
+
+
+def test_scheduler_node_realtime_reacts_to_each_status() -> None:
+    with scheduler_process(robot_ids=(1,)) as h:
+        h.put("world/clock", clock(0, (), lockstep=False))
+        time.sleep(0.2)
+        h.put("robot/1/status", status(1, 3, (0.0, 0.0)))
+        items = h.take(1)
+        assert [k for k, _ in items] == ["scheduler/task/1"]
+        task = Task.decode(items[0][1])
+        assert task.tick == 3
+        h.put("world/clock", clock(5, (1,), lockstep=False))
+        items = h.take(1)
+        assert [k for k, _ in items] == ["scheduler/tick"]
+        st = SchedulerTick.decode(items[0][1])
+        assert st.tick == 4 and st.tasks.tolist() == [[1, task.task_id]]
+        # the robot never acknowledges: after 1 s of simulated ticks the task is sent again
+        h.put("robot/1/status", status(1, 20, (0.0, 0.0)))
+        items = h.take(1)
+        assert [k for k, _ in items] == ["scheduler/task/1"] and Task.decode(items[0][1]).task_id == task.task_id

@@ -253,3 +253,18 @@ def test_summary_through_a_real_mcap_file(tmp_path) -> None:
     from_file = summarize(iter_messages(path), read_metadata(path))
     assert from_file == direct
     assert from_file["scenario"] == "mcap" and from_file["seed"] == 9
+
+
+def test_a_truncated_log_is_summarized_up_to_the_damage() -> None:
+    from fleet.errors import LogError
+
+    s, _ = build_run(np.random.default_rng(8), n_robots=2, n_ticks=10)
+
+    def cut():
+        yield from s.out[:50]
+        raise LogError("byte 123, record 9: truncated", file="run.mcap")
+
+    got = summarize(cut(), {})
+    assert got["log_error"] == "run.mcap: byte 123, record 9: truncated"
+    assert got == {**summarize(s.out[:50], {}), "log_error": got["log_error"]}
+    assert "log_error" not in summarize(s.out, {})

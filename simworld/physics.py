@@ -264,6 +264,9 @@ class World:
         shape.collision_type = _CT_ROBOT
         shape.friction = self._friction
         shape.elasticity = 0.0
+        # A group of its own: contacts are unaffected, and a query filtered by the group
+        # (see robot_filter) skips the robot's own body.
+        shape.filter = pymunk.ShapeFilter(group=rid)
         control = pymunk.Body(body_type=pymunk.Body.KINEMATIC)
         control.position = (x, y)
         control.angle = theta
@@ -278,6 +281,15 @@ class World:
         self._robots[rid] = robot
         self._shape_robot[shape] = robot
         self._labels[shape] = f"robot:{rid}"
+
+    @property
+    def space(self) -> pymunk.Space:
+        """The pymunk space (for inspection and benchmarks; stepping it directly breaks the model)."""
+        return self._space
+
+    def robot_filter(self, robot_id: int) -> pymunk.ShapeFilter:
+        """A query filter that ignores the robot's own body."""
+        return pymunk.ShapeFilter(group=robot_id)
 
     def robot_ids(self) -> list[int]:
         """The ids of the robots in the world, ascending."""

@@ -273,3 +273,31 @@ def test_world_scan_sees_present_obstacles_only() -> None:
     for _ in range(3):
         world.step({})
     assert world.scan(1)[0] == pytest.approx(0.8, abs=1e-5)
+
+
+def test_world_scan_agrees_with_pymunk_queries_on_the_paper_map() -> None:
+    """Independent oracle: the same rays cast one by one by pymunk against the world's own shapes."""
+    m = read_paper_map()
+    if m is None:
+        pytest.skip("../shared/maps/paper-factory is absent")
+    obstacles = [ObstacleSpec(kind="box", center=(1.5, 0.5), size=(0.4, 0.6)),
+                 ObstacleSpec(kind="disk", center=(-1.0, 1.0), radius=0.25),
+                 ObstacleSpec(kind="walker", radius=0.25, speed=0.8, route=((1.0, -1.5), (1.0, 3.0)))]
+    world = World(scenario([(1, (0.0, 0.0, 0.3)), (2, (0.0, 1.0, 2.0)), (3, (0.0, 2.0, -1.0))], obstacles=obstacles),
+                  m, _quiet_cfg(), np.random.default_rng(0))
+    lidar = world.lidar
+    for _ in range(3):
+        world.step({1: (0.2, 0.5), 2: (0.1, -0.3), 3: (0.2, 0.0)})
+        for rid in world.robot_ids():
+            s = world.truth(rid)
+            got = world.scan(rid).astype(np.float64)
+            ref = np.full(lidar.n_rays, np.inf)
+            for k in range(lidar.n_rays):
+                b = s.theta + k * lidar.angle_increment_rad
+                end = (s.x + lidar.range_max_m * math.cos(b), s.y + lidar.range_max_m * math.sin(b))
+                hit = world.space.segment_query_first((s.x, s.y), end, 0.0, world.robot_filter(rid))
+                if hit is not None:
+                    ref[k] = hit.alpha * lidar.range_max_m
+            ref[ref < lidar.range_min_m] = -np.inf
+            agree = np.isclose(got, ref, atol=1e-4) | (got == ref)
+            assert agree.mean() > 0.99 and np.isfinite(got).sum() > 20

@@ -1,0 +1,146 @@
+"""Benchmark of the simulated world: one LiDAR scan and one World.step.
+
+Run: ``/work/venv/bin/python benchmarks/bench_world.py [--map ../shared/maps/paper-factory/map.yaml]``
+
+* scan: one 360-ray scan on the paper map with 3 robots at the paper's starts and a box, a
+  disk and a walker nearby; baseline: the same rays cast one at a time with pymunk's
+  ``segment_query_first`` on the world's own space (walls as merged rectangles), and the
+  fraction of rays on which the two agree within 1 mm (noise off);
+* step: one ``World.step`` (T_s in 5 sub-steps) with 3 and with 30 robots driving arcs,
+  and the world's real-time factor when every robot also scans at the LiDAR rate.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import platform
+import statistics
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from fleet.config import FleetConfig, LidarConfig
+from fleet.mapio import read_ros_map
+from fleet.scenario import ObstacleSpec, RobotSpec, Scenario
+from simworld.physics import World
+
+DEFAULT_MAP = Path(__file__).resolve().parents[1].parent / "shared" / "maps" / "paper-factory" / "map.yaml"
+
+
+def _timed(fn, repeat: int) -> list[float]:
+    out = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        fn()
+        out.append(time.perf_counter() - t0)
+    return out
+
+
+def _stats(samples: list[float]) -> str:
+    s = sorted(samples)
+    return f"median {statistics.median(s) * 1e6:8.1f} us   p95 {s[int(0.95 * (len(s) - 1))] * 1e6:8.1f} us"
+
+
+def _scenario(map_yaml: Path, poses: list[tuple[float, float, float]], obstacles: tuple[ObstacleSpec, ...]) -> Scenario:
+    return Scenario(name="bench", source="bench", map_yaml=map_yaml,
+                    robots=tuple(RobotSpec(id=i + 1, pose=p) for i, p in enumerate(poses)), zones={},
+                    obstacles=obstacles)
+
+
+def _free_starts(world_solid: np.ndarray, res: float, origin: tuple[float, float], n: int, clearance_m: float,
+                 spacing_m: float, rng: np.random.Generator) -> list[tuple[float, float, float]]:
+    """n poses on cells at least clearance_m from any solid cell and spacing_m apart."""
+    from scipy.ndimage import distance_transform_edt
+
+    dist = distance_transform_edt(~world_solid) * res
+    rows, cols = np.nonzero(dist >= clearance_m)
+    order = rng.permutation(len(rows))
+    poses: list[tuple[float, float, float]] = []
+    for k in order:
+        x = origin[0] + (cols[k] + 0.5) * res
+        y = origin[1] + (rows[k] + 0.5) * res
+        if all(math.hypot(x - p[0], y - p[1]) >= spacing_m for p in poses):
+            poses.append((x, y, float(rng.uniform(-math.pi, math.pi))))
+            if len(poses) == n:
+                return poses
+    raise SystemExit(f"only {len(poses)} free starts with {clearance_m} m clearance")
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--map", type=Path, default=DEFAULT_MAP)
+    ap.add_argument("--repeat", type=int, default=300)
+    args = ap.parse_args(argv)
+    if not args.map.exists():
+        print(f"no map at {args.map}", file=sys.stderr)
+        return 2
+    occupancy = read_ros_map(args.map)
+    cfg = FleetConfig()
+    quiet = replace(cfg, lidar=LidarConfig(noise_std_m=0.0))
+    print(f"python {platform.python_version()} on {platform.machine()}, map {args.map.name} {occupancy.data.shape}")
+
+    obstacles = (
+        ObstacleSpec(kind="box", center=(1.5, 0.5), size=(0.4, 0.6)),
+        ObstacleSpec(kind="disk", center=(-1.0, 1.0), radius=0.25),
+        ObstacleSpec(kind="walker", radius=0.25, speed=0.8, route=((1.0, -1.5), (1.0, 3.0))),
+    )
+    paper = _scenario(args.map, [(0.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 2.0, 0.0)], obstacles)
+    t0 = time.perf_counter()
+    world = World(paper, occupancy, quiet, np.random.default_rng(1))
+    print(f"World() build: {(time.perf_counter() - t0) * 1e3:.1f} ms, {len(world.rectangles)} wall rectangles "
+          f"for {int(world.raster.solid.sum())} solid cells (with the frame)")
+    world.step({})
+
+    # ---- scan
+    world.scan(2)
+    ours = _timed(lambda: world.scan(2), args.repeat)
+    lidar = world.lidar
+    truth = world.truth(2)
+    bearings = truth.theta + np.arange(lidar.n_rays) * lidar.angle_increment_rad
+    ends = [(truth.x + lidar.range_max_m * math.cos(b), truth.y + lidar.range_max_m * math.sin(b)) for b in bearings]
+    space, flt, start = world.space, world.robot_filter(2), (truth.x, truth.y)
+
+    def per_ray() -> np.ndarray:
+        out = np.full(len(ends), np.inf)
+        for k, end in enumerate(ends):
+            hit = space.segment_query_first(start, end, 0.0, flt)
+            if hit is not None:
+                out[k] = hit.alpha * lidar.range_max_m
+        return out
+
+    base = _timed(per_ray, max(20, args.repeat // 10))
+    ref = per_ray()
+    ref = np.where(ref < lidar.range_min_m, -np.inf, ref)
+    got = world.scan(2).astype(np.float64)
+    agree = np.mean(np.isclose(got, ref, atol=1e-3) | (got == ref))
+    m_ours, m_base = statistics.median(ours), statistics.median(base)
+    print(f"scan, 360 rays, vectorised        : {_stats(ours)}")
+    print(f"scan, per-ray segment_query_first : {_stats(base)}")
+    print(f"ratio baseline / vectorised       : {m_base / m_ours:.1f}x ; rays agreeing within 1 mm: {agree:.1%}")
+
+    # ---- step
+    starts = _free_starts(world.raster.solid, world.raster.resolution_m, world.raster.origin_xy_m, 30, 0.6, 1.0,
+                          np.random.default_rng(2))
+    for n in (3, 30):
+        sc = _scenario(args.map, starts[:n], obstacles)
+        w = World(sc, occupancy, cfg, np.random.default_rng(3))
+        cmds = {i: (0.2, 0.6 if i % 2 else -0.6) for i in w.robot_ids()}
+        for _ in range(10):
+            w.step(cmds)
+        steps = _timed(lambda: w.step(cmds), args.repeat)
+        scans = _timed(lambda: [w.scan(i) for i in w.robot_ids()], max(20, args.repeat // 5))
+        # LiDAR at rate_hz against the control rate 1 / T_s: a scan every this many ticks.
+        every = max(1, round(1.0 / (cfg.lidar.rate_hz * cfg.controller.sample_time_s)))
+        per_tick = statistics.median(steps) + statistics.median(scans) / every
+        print(f"step, {n:2d} robots                   : {_stats(steps)}; "
+              f"all {n} scans {statistics.median(scans) * 1e3:.2f} ms; world alone runs "
+              f"{cfg.controller.sample_time_s / per_tick:.0f}x real time; collisions {w.collision_counts()}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -49,7 +49,8 @@ class ControlStep:
     w: float
     #: The virtual-point velocity q* (m/s), world frame.
     q: Float
-    #: The set index j of (43) (j_n when outside every set).
+    #: The set index j of (43) in the extended radii (the last index when outside every set;
+    #: it can exceed the design's j_n, see Design.extended_radii).
     set_index: int
     feasible: bool
     reason: str
@@ -143,11 +144,14 @@ class Controller:
     # ------------------------------------------------------------------ sets
 
     def radii_for(self, theta_deg: float, speed_factor: float) -> _Radii:
-        """The set radii of one direction at a speed factor (design radii at 1).
+        """The set radii of one direction at a speed factor.
+
+        At speed factor 1 these are :meth:`Design.extended_radii`: the design's r_0 .. r_jn
+        continued by (39) while they stay inside the safety tube (room to look ahead).
 
         With U scaled by ``s`` the input disk is ``s r_q``, the disturbance bound is
         ``r_w(s)`` (both of its parts shrink with the inputs) and (39) grows by
-        ``T_s (s r_q - r_w(s))``; the sets are extended up to the full-speed r_jn so that
+        ``T_s (s r_q - r_w(s))``; the sets are extended up to the same top radius so that
         the tube does not change, only the number of steps to cross it. chi^0 stays
         robustly invariant (under the minimiser, not K) whenever ``s r_q >= r_w(s)``: a
         disk of radius ``>= T_s r_w`` is, for the integrator with a disk input.
@@ -157,12 +161,13 @@ class Controller:
         if got is not None:
             return got
         sets = next(st for _, st in self._dirs if st.theta_deg == theta_deg)
+        ext = self.design.extended_radii(theta_deg)
         if speed_factor == 1.0:
-            got = _Radii(np.array(sets.radii), self.design.growth_m, self.T_s * self.design.r_w)
+            got = _Radii(np.array(ext), self.design.growth_m, self.T_s * self.design.r_w)
         else:
             r_w = self.design.r_w_at(speed_factor)
             growth = self.T_s * (speed_factor * self.design.r_q - r_w)
-            r0, top = sets.radii[0], sets.radii[-1]
+            r0, top = ext[0], ext[-1]
             if growth <= 0.0:
                 got = _Radii(np.array([r0]), growth, self.T_s * r_w)
             else:
@@ -242,7 +247,7 @@ class Controller:
         predicted = math.hypot(ex + self.T_s * qx, ey + self.T_s * qy)
         if outside:
             self.stats.outside += 1
-            reason = f"outside sets: |z - w| = {dist:.4f} m > r_jn = {radii[-1]:.4f} m, driving toward the way-point"
+            reason = f"outside sets: |z - w| = {dist:.4f} m > largest set {radii[-1]:.4f} m, driving toward the way-point"
             return self._ok(v, w, qx, qy, j, dist, predicted, target, theta_g_deg, clipped, reason)
         if predicted > target + 1e-12:
             name = f"chi^{j - 1}" if j >= 1 else "chi^0"

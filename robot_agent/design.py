@@ -434,6 +434,21 @@ class Design:
         """The largest set radius over every theta: r_jn."""
         return max(s.radii[-1] for s in self.sets)
 
+    def extended_radii(self, theta_deg: float) -> tuple[float, ...]:
+        """r_0 .. r_jn of ``theta_deg`` continued by (39) while the radius stays within the
+        safety tube ``safety.tube_m``.
+
+        The sets beyond j_n are one-step robust controllable sets like the others; the tube
+        already allows ``tube_m`` (the start term ``b + sqrt(2)/2 R`` is larger than r_jn
+        at the defaults), so using them costs no safety and gives the local planner room to
+        look ahead, which diagonal runs need (``sqrt(2) R`` is close to r_jn).
+        """
+        sets = next(s for s in self.sets if s.theta_deg == theta_deg)
+        radii = list(sets.radii)
+        while self.growth_m > 0 and radii[-1] + self.growth_m <= self.safety.tube_m + 1e-12:
+            radii.append(radii[-1] + self.growth_m)
+        return tuple(radii)
+
     def nearest_set(self, theta_rad: float) -> ThetaSets:
         """The sets of the direction of Theta nearest to ``theta_rad`` modulo pi."""
         best = None
@@ -741,16 +756,17 @@ def design_table(design: Design) -> str:
         f"r_q = {design.r_q:.5f} m/s (input)",
         f"set growth T_s (r_q - r_d - r_e) = {design.growth_m * 1000:.3f} mm per step",
         "",
-        f"{'theta':>6} {'K':>30} {'r_sdp':>8} {'r_inv':>8} {'r_0':>8} {'r_jn':>8} {'j_n':>4}",
+        f"{'theta':>6} {'method':>7} {'K':>30} {'r_sdp':>8} {'r_inv':>8} {'r_0':>8} {'r_jn':>8} {'j_n':>4} {'r_top':>8}",
     ]
     for t in design.sets:
         k = t.K_array
         ks = f"[{k[0, 0]:+.3f} {k[0, 1]:+.3f}; {k[1, 0]:+.3f} {k[1, 1]:+.3f}]"
         lines.append(
-            f"{t.theta_deg:6.1f} {ks:>30} {t.sdp_radius:8.4f} {t.invariant_radius:8.4f} "
-            f"{t.terminal_radius:8.4f} {t.radii[-1]:8.4f} {t.j_n:4d}"
+            f"{t.theta_deg:6.1f} {t.method:>7} {ks:>30} {t.sdp_radius:8.4f} {t.invariant_radius:8.4f} "
+            f"{t.terminal_radius:8.4f} {t.radii[-1]:8.4f} {t.j_n:4d} {design.extended_radii(t.theta_deg)[-1]:8.4f}"
         )
     lines += [
+        "(r_sdp: inner disk of Q*; r_inv: smallest disk invariant under K; r_top: sets continued within the tube)",
         "",
         "safety: tube + b + footprint + half cell diagonal <= R_F",
         f"  {s.tube_m:.4f} + {s.b_m:.4f} + {s.footprint_m:.4f} + {s.cell_half_diagonal_m:.4f} = "

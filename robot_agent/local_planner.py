@@ -3,13 +3,15 @@
 Rule (Proposition 2 with NOTES.md): ``w_curr`` advances by one way-point per tick at most,
 so consecutive way-points are at most ``sqrt(2) R`` apart, and only when the virtual point
 ``z`` is already inside the largest set of the next way-point,
-``||z - w_next|| <= r_jn(theta_next) - margin``. The switch therefore never puts z outside
-the sets, the controller stays feasible, and the distance of z from the way-point it
-tracks never exceeds ``max_theta r_jn`` (the switching rule adds nothing to the tube).
+``||z - w_next|| <= r_top(theta_next) - margin``, where ``r_top`` is the last radius of
+:meth:`~robot_agent.design.Design.extended_radii` (r_jn continued by (39) within the
+safety tube). The switch therefore never puts z outside the sets, the controller stays
+feasible, and the distance of z from the way-point it tracks never exceeds the tube (the
+switching rule adds nothing to it).
 
-Looking ahead as far as the sets allow keeps ``w_curr`` up to r_jn ahead of z, about
-three times what z covers in one tick at v_max, so on straight runs the QP saturates
-along the heading and the robot cruises at v_max.
+Looking ahead as far as the sets allow keeps ``w_curr`` up to about 0.084 m ahead of z at
+the defaults, so on axis runs the QP saturates along the heading at every tick (v_max)
+and on diagonal runs (cells 0.0707 m apart) at about 90 % of v_max on average.
 """
 
 from __future__ import annotations
@@ -86,10 +88,11 @@ class LocalPlanner:
         self.goal = self.path[-1].copy()
         self.goal_tolerance_m = math.sqrt(2.0) * self.resolution_m
         # Largest set radius for the step into each way-point (index i: from i-1 to i).
-        top = [design.nearest_set(0.0).radii[-1]]
+        tops = {s.theta_deg: design.extended_radii(s.theta_deg)[-1] for s in design.sets}
+        top = [tops[design.nearest_set(0.0).theta_deg]]
         for i in range(1, len(self.path)):
             d = self.path[i] - self.path[i - 1]
-            top.append(design.nearest_set(math.atan2(d[1], d[0])).radii[-1])
+            top.append(tops[design.nearest_set(math.atan2(d[1], d[0])).theta_deg])
         self._top = np.array(top)
 
     def wants_next(self, x: float, y: float, theta: float) -> bool:

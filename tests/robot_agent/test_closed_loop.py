@@ -96,7 +96,8 @@ def run_closed_loop(des, cfg, path_xy, pose, rng, occ_centres=None, max_ticks=20
     lp = LocalPlanner(path_xy, des, R)
     ctl = Controller(des, cfg)
     x, y, th = pose
-    tube, tube_sets = des.safety.tube_m, des.safety.tube_sets_m
+    tube = des.safety.tube_m
+    tube_sets = max(des.extended_radii(s.theta_deg)[-1] for s in des.sets)
     entered = False
     worst_z = worst_z_sets = 0.0
     min_clear = math.inf
@@ -161,7 +162,7 @@ def test_closed_loop_on_a_room(des, cfg, seed):
     assert out["ticks"] * des.T_s < length / (0.6 * des.v_max) + 10
     # Safety: the body (footprint disk) never touches an obstacle cell.
     assert out["min_clearance"] >= cfg.robot.footprint_radius_m
-    assert out["worst_z_sets"] <= des.safety.tube_sets_m
+    assert out["worst_z_sets"] <= max(des.extended_radii(s.theta_deg)[-1] for s in des.sets)
 
 
 def test_closed_loop_on_the_paper_map(des, cfg):
@@ -177,10 +178,12 @@ def test_closed_loop_on_the_paper_map(des, cfg):
     m = read_ros_map(yaml_path)
     grid = GridGraph.from_occupancy(m, cfg.grid.inflation_radius_m, cfg.grid.unknown_is_obstacle)
     start_xy, goal_xy = np.array([0.0, 0.0]), np.array([-1.95, -9.5])
-    s_rc = tuple(int(v) for v in grid.world_to_cell(start_xy))
-    g_rc = tuple(int(v) for v in grid.world_to_cell(goal_xy))
-    if not grid.is_vertex(np.array(g_rc)):
-        g_rc = grid.nearest_vertex(g_rc)
+    s_rc = tuple(int(v) for v in grid.world_to_cell(start_xy)[0])
+    g_rc = tuple(int(v) for v in grid.world_to_cell(goal_xy)[0])
+    assert bool(grid.is_vertex(np.array([s_rc]))[0]), "the paper's start (0, 0) is not a vertex"
+    if not bool(grid.is_vertex(np.array([g_rc]))[0]):
+        g_rc = grid.nearest_vertex(g_rc, reachable_from=s_rc)
+        assert g_rc is not None
     res = plan(grid.vertices, s_rc, g_rc)
     assert res.ok, res.reason
     path_xy = np.asarray(path_to_world(grid, res.cells), dtype=float)

@@ -24,13 +24,13 @@ def des(cfg) -> dz.Design:
     return dz.design_controller(cfg)
 
 
-def _random_case(rng, des, scale=1.5):
-    """A pose whose virtual point is within ``scale * r_jn`` of a way-point on the grid."""
+def _random_case(rng, des, scale=1.5, top=None):
+    """A pose whose virtual point is within ``scale * top`` (default r_jn) of a way-point."""
     wp = rng.integers(-3, 4, 2) * des.resolution_m
     step = rng.integers(-1, 2, 2) * des.resolution_m
     wc = wp + step
     th = rng.uniform(-np.pi, np.pi)
-    r = scale * des.max_radius * math.sqrt(rng.uniform())
+    r = scale * (des.max_radius if top is None else top) * math.sqrt(rng.uniform())
     a = rng.uniform(0, 2 * np.pi)
     z = wc + r * np.array([math.cos(a), math.sin(a)])
     p = z - des.b * np.array([math.cos(th), math.sin(th)])
@@ -91,7 +91,7 @@ def test_set_index_is_the_smallest_containing_set(cfg, des):
     for _ in range(300):
         x, y, th, wp, wc = _random_case(rng, des, scale=1.3)
         out = ctl.step(x, y, th, wp, wc)
-        radii = next(s.radii for s in des.sets if s.theta_deg == out.theta_g_deg)
+        radii = des.extended_radii(out.theta_g_deg)
         z = dz.virtual_point(x, y, th, des.b)
         d = float(np.hypot(*(z - wc)))
         inside = [j for j, r in enumerate(radii) if d <= r]
@@ -116,8 +116,9 @@ def test_inside_the_sets_every_step_is_feasible_and_lands_in_the_next_set(cfg, d
     # disturbances: from chi^j the true z+ is in chi^{j-1} (chi^0 stays invariant).
     rng = np.random.default_rng(14)
     ctl = Controller(des, cfg)
+    top = min(des.extended_radii(s.theta_deg)[-1] for s in des.sets)  # inside the extended sets
     for _ in range(1500):
-        x, y, th, wp, wc = _random_case(rng, des, scale=1.0)
+        x, y, th, wp, wc = _random_case(rng, des, scale=1.0, top=top)
         out = ctl.step(x, y, th, wp, wc, speed_factor)
         assert out.feasible, out.reason
         d_v, d_w = unicycle.sample_worst_case_disturbance(rng, cfg.disturbance.eps_v, cfg.disturbance.eps_w)

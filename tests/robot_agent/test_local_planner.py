@@ -52,7 +52,7 @@ def test_switch_rule_by_oracle(des):
         p = z - des.b * np.array([math.cos(th), math.sin(th)])
         out = lp.update(p[0], p[1], th)
         d = path[k + 1] - path[k]
-        r_top = des.nearest_set(math.atan2(d[1], d[0])).radii[-1]
+        r_top = des.extended_radii(des.nearest_set(math.atan2(d[1], d[0])).theta_deg)[-1]
         should = np.hypot(*(z - path[k + 1])) <= r_top - lp.margin_m
         assert out.index == (k + 1 if should else k)
         if should:
@@ -78,24 +78,35 @@ def _drive(des, cfg, path, pose, rng=None, steps=2000, speed_factor=1.0):
     return lp, log, (x, y, th)
 
 
-def test_one_way_point_per_tick_and_cruise_near_v_max(des, cfg):
-    path = np.array([[i, 0] for i in range(61)], dtype=float) * R  # 3 m straight
-    lp, log, end = _drive(des, cfg, path, (0.0, 0.0, 0.0))
+@pytest.mark.parametrize("diagonal", [False, True])
+def test_one_way_point_per_tick_and_cruise_near_v_max(des, cfg, diagonal):
+    path = np.array([[i, i if diagonal else 0] for i in range(61)], dtype=float) * R
+    goal = path[-1]
+    lp, log, end = _drive(des, cfg, path, (0.0, 0.0, math.pi / 4 if diagonal else 0.0))
     idx = np.array([e[0] for e in log])
     assert np.all(np.diff(idx) >= 0) and np.all(np.diff(idx) <= 1)
     w = np.array([e[1] for e in log])
     assert np.all(np.hypot(*np.diff(w, axis=0).T) <= math.sqrt(2) * R + 1e-12)
     v = np.array([e[2] for e in log])
     mid = v[len(v) // 5 : -len(v) // 5]
-    # z must stay within r_jn (about 0.071 m) of w_curr and at least v_max T_s = 0.026 m
-    # from it to saturate, a window narrower than a cell: about half the ticks are at
-    # v_max, the others just below (docs/controller.md).
-    assert mid.mean() > 0.95 * des.v_max and mid.max() == pytest.approx(des.v_max)
     assert np.all(np.abs(v) <= des.v_max)
+    if diagonal:
+        # Diagonal cells are 0.0707 m apart, close to the look-ahead (docs/controller.md).
+        assert mid.mean() > 0.85 * des.v_max
+    else:
+        assert mid.mean() > 0.99 * des.v_max
     assert all(e[7] for e in log)
-    assert math.hypot(end[0] - 3.0, end[1]) <= math.sqrt(2) * R
-    # 3 m at 0.26 m/s is 11.5 s = 115 ticks; allow the start and the stop.
-    assert len(log) < 140
+    assert math.hypot(end[0] - goal[0], end[1] - goal[1]) <= math.sqrt(2) * R
+    length = float(np.hypot(*goal))
+    assert len(log) * des.T_s < length / (0.85 * des.v_max) + 2.0
+
+
+def test_extended_radii_stay_in_the_tube(des):
+    for s in des.sets:
+        ext = des.extended_radii(s.theta_deg)
+        assert ext[: s.j_n + 1] == s.radii
+        assert ext[-1] <= des.safety.tube_m + 1e-12 and ext[-1] + des.growth_m > des.safety.tube_m
+        assert np.allclose(np.diff(ext), des.growth_m)
 
 
 def test_done_only_at_the_last_way_point_near_the_goal(des, cfg):

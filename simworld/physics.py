@@ -248,6 +248,7 @@ class World:
         self._ended: dict[tuple[int, str], float] = {}
         self._pending: list[Collision] = []
         self._counts = {k: 0 for k in COLLISION_KINDS}
+        self._robot_counts: dict[int, int] = {}
         self._t_contact = 0.0
         for ct in (_CT_ROBOT, _CT_WALL, _CT_BOX, _CT_DISK, _CT_WALKER):
             space.on_collision(_CT_ROBOT, ct, begin=self._on_begin, separate=self._on_separate)
@@ -407,6 +408,9 @@ class World:
             self._pending.append(Collision(kind=kind, robot_id=key[0], other=key[1], x=float(px), y=float(py),
                                            t_s=self._t_contact))
             self._counts[kind] += 1
+            self._robot_counts[robot.id] = self._robot_counts.get(robot.id, 0) + 1
+            if other_robot is not None:
+                self._robot_counts[other_robot.id] = self._robot_counts.get(other_robot.id, 0) + 1
 
     def _on_separate(self, arbiter: pymunk.Arbiter, space: pymunk.Space, data: Any) -> None:
         a, b = arbiter.shapes
@@ -431,6 +435,10 @@ class World:
     def collision_counts(self) -> dict[str, int]:
         """Collisions begun since the start, by kind (every kind listed)."""
         return dict(self._counts)
+
+    def robot_collisions(self, robot_id: int) -> int:
+        """Collisions begun since the start that involve this robot (a robot-robot one counts for both)."""
+        return self._robot_counts.get(robot_id, 0)
 
     # ------------------------------------------------------------------------------- step
     def step(self, commands: Mapping[int, tuple[float, float]]) -> StepResult:

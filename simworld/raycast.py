@@ -11,9 +11,9 @@ Three kinds of target, each cast for all rays at once (no Python loop over rays)
 The nearest hit wins. Conventions of the scan (REP 117): ranges (m) are float32 with
 Gaussian noise, clipped to [range_min, range_max]; ``+inf`` where nothing lies within
 range_max; ``-inf`` where the first thing on the ray is nearer than range_min (the beam is
-blocked but the sensor cannot measure it; an LDS-01 reports 0 there). Both are "no
-measurement": a consumer must never read either as "free up to range_max" on its own
-authority for ``-inf``.
+blocked but the sensor cannot measure it; an LDS-01 reports 0 there). ``-inf`` must never
+be read as "free up to range_max": whatever is there is close, and it hides the ray's
+far part.
 
 Also here: the solid raster built from an occupancy map, and its merge into few
 axis-aligned rectangles for the physics.

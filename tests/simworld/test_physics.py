@@ -138,6 +138,7 @@ def test_driving_into_a_wall_is_one_collision_and_stops(y0: float, theta: float)
     assert (c.kind, c.robot_id, c.other) == ("robot_obstacle", 1, "wall")
     assert c.x == pytest.approx(4.0, abs=5e-3) and 0.0 < c.t_s < 15.0
     assert world.collision_counts() == {"robot_robot": 0, "robot_obstacle": 1, "walker_into_stopped_robot": 0}
+    assert world.robot_collisions(1) == 1 and world.robot_collisions(9) == 0
     # Backing off and driving in again is a second contact.
     for _ in range(10):
         world.step({1: (-0.26, 0.0)})
@@ -171,6 +172,7 @@ def test_head_on_robots_one_robot_robot_collision() -> None:
     assert (collisions[0].kind, collisions[0].robot_id, collisions[0].other) == ("robot_robot", 1, "robot:2")
     assert collisions[0].x == pytest.approx(2.5, abs=5e-3)
     assert world.collision_counts()["robot_robot"] == 1
+    assert world.robot_collisions(1) == 1 and world.robot_collisions(2) == 1
 
 
 def _walker_world(robot_cmd: tuple[float, float]) -> tuple[World, list]:

@@ -139,13 +139,13 @@ def zenoh_config(c: Common, mode: str = "client") -> Any:
                              c.cfg.zenoh.lease_ms, c.cfg.zenoh.keep_alive_per_lease, c.zenoh_json5)
 
 
-def _session_and_stop(c: Common, name: str) -> tuple[Any, threading.Event, Any]:
+def _session_and_stop(c: Common, name: str, mode: str = "client") -> tuple[Any, threading.Event, Any]:
     from fleet.node import install_stop_signals, setup_logging
 
     log = setup_logging(c.log_level, name)
     stop = threading.Event()
     install_stop_signals(stop)
-    return log, stop, zenoh_config(c)
+    return log, stop, zenoh_config(c, mode)
 
 
 # ----------------------------------------------------------------------------- processes
@@ -285,7 +285,7 @@ def router(listen: list[str] = typer.Option([DEFAULT_ENDPOINT], "--listen", help
     from fleet.transport import ZenohEndpoints, run_router
 
     c = common(connect, listen, "fleet", config, set, zenoh_config, log_level)
-    log, stop, _ = _session_and_stop(c, "router")
+    log, stop, _ = _session_and_stop(c, "router", mode="router")
     run_router(ZenohEndpoints(connect=tuple(connect), listen=tuple(listen), mode="router"), stop,
                lease_ms=c.cfg.zenoh.lease_ms, keep_alive_per_lease=c.cfg.zenoh.keep_alive_per_lease,
                extra_json5=c.zenoh_json5, on_ready=lambda s: log.info("routing on %s", ", ".join(listen)))

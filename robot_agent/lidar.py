@@ -67,7 +67,8 @@ def nearest_ahead(ranges: np.ndarray, angle_min: float, angle_increment: float, 
     ranges = np.asarray(ranges, dtype=np.float64)
     bearings = angle_min + angle_increment * np.arange(ranges.size)
     ok = np.isfinite(ranges) & (ranges >= range_min)
-    fwd = ranges * np.cos(bearings) * np.sign(direction)
-    side = np.abs(ranges * np.sin(bearings))
+    r = np.where(ok, ranges, 0.0)  # no-return rays carry no point
+    fwd = r * np.cos(bearings) * np.sign(direction)
+    side = np.abs(r * np.sin(bearings))
     inside = ok & (fwd > 0) & (side <= half_width_m)
     return float(fwd[inside].min()) if inside.any() else float("inf")

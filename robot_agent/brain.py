@@ -53,8 +53,7 @@ class _Route:
     points: np.ndarray
     planner: LocalPlanner
     planned_tick: int
-    index: int = 0  # the current way-point w_curr
-    claim: int | None = None  # the way-point claimed at the previous tick
+    claim: int | None = None  # index of the way-point claimed at the previous tick
 
 
 @dataclass
@@ -99,7 +98,7 @@ class RobotBrain:
         if self.route is None or changed.size == 0:
             return
         rows, cols = self.grid.vertices.shape
-        flat = self.route.cells[self.route.index:, 0] * cols + self.route.cells[self.route.index:, 1]
+        flat = self.route.cells[:, 0] * cols + self.route.cells[:, 1]
         hit = np.intersect1d(flat, changed, assume_unique=False)
         if hit.size and not self.grid.vertices.reshape(-1)[hit].all():
             self.need_plan = True
@@ -133,28 +132,25 @@ class RobotBrain:
         route = self.route
         claim_xy = None
         if route is not None and self.phase == "moving":
-            want = route.planner.desired_index(x, y, th, route.index)
+            lp = route.planner
             # Advance only to a way-point claimed last tick that the rule still allows.
-            if route.claim is not None and want > route.index:
-                target = min(want, route.claim)
-                if target > route.index and self.rule.advance_ok(
-                        self.robot_id, self.priority, route.points[route.index], route.points[target], neighbours):
-                    route.index = target
+            cap = lp.index
+            if route.claim is not None and route.claim > lp.index and lp.wants_next(x, y, th) and self.rule.advance_ok(
+                    self.robot_id, self.priority, lp.path[lp.index], lp.path[lp.index + 1], neighbours):
+                cap = lp.index + 1
+            target = lp.update(x, y, th, max_index=cap)
             route.claim = None
-            nxt = min(len(route.points) - 1, route.index + CLAIM_LOOKAHEAD)
-            while nxt > route.index:
-                if self.rule.claim_ok(route.points[route.index], route.points[nxt], neighbours):
+            nxt = min(len(lp.path) - 1, lp.index + CLAIM_LOOKAHEAD)
+            while nxt > lp.index:
+                if self.rule.claim_ok(lp.path[lp.index], lp.path[nxt], neighbours):
                     route.claim = nxt
                     break
                 nxt -= 1
             if route.claim is not None:
-                claim_xy = (float(route.points[route.claim][0]), float(route.points[route.claim][1]))
-            w_prev = route.points[max(0, route.index - 1)]
-            w_curr = route.points[route.index]
+                claim_xy = (float(lp.path[route.claim][0]), float(lp.path[route.claim][1]))
+            w_prev, w_curr = target.w_prev, target.w_curr
             self.home = (float(w_curr[0]), float(w_curr[1]))
-            last = route.index == len(route.points) - 1
-            goal = route.task.goal
-            if last and math.hypot(x - goal[0], y - goal[1]) <= math.sqrt(2) * cfg.grid.resolution_m:
+            if target.done:
                 self.phase = "arrived"
                 self.done_task = route.task.task_id
         else:

@@ -16,6 +16,11 @@ sqrt(2) (default 3363/2378, relative error 6.3e-8) and the cost array is
 distances in C ``int``; overflow is detected (a negative distance, or one past 2^30) and
 the search is rerun with weights small enough for the worst case, so the answer is never
 silently wrong, only less precise (reported in ``PlanResult.precision``).
+
+Speed: setting up tcod's Pathfinder costs O(cells) (about 3 ms on 650 x 650), so A* runs
+first in a window around start and goal; the window's answer is accepted only when it is
+provably the global optimum (its cost is at most an octile lower bound on every path that
+leaves the window), otherwise the window grows, up to the whole grid.
 """
 
 from __future__ import annotations
@@ -78,8 +83,8 @@ def _shift_and(v: np.ndarray, dr: int, dc: int) -> np.ndarray:
 
 
 def _search(vertices: np.ndarray, cost: np.ndarray, start: tuple[int, int], goal: tuple[int, int],
-            weights: tuple[int, int], min_cost: int) -> tuple[np.ndarray | None, bool]:
-    """A* with tcod. Returns (path or None if unreachable, overflowed)."""
+            weights: tuple[int, int], min_cost: int) -> tuple[np.ndarray | None, bool, int]:
+    """A* with tcod. Returns (path or None if unreachable, overflowed, integer distance)."""
     c_w, d_w = weights
     graph = tcod.path.CustomGraph(vertices.shape)
     for d in _CARDINAL:
@@ -97,10 +102,75 @@ def _search(vertices: np.ndarray, cost: np.ndarray, start: tuple[int, int], goal
     d_goal = int(dist[goal])
     overflowed = bool(dist.min() < 0) or (d_goal != big and d_goal >= _LIMIT)
     if overflowed:
-        return None, True
+        return None, True, d_goal
     if d_goal == big:
-        return None, False
-    return np.asarray(path, dtype=np.int64), False
+        return None, False, d_goal
+    return np.asarray(path, dtype=np.int64), False, d_goal
+
+
+def _octile(dr: np.ndarray, dc: np.ndarray, c_w: int, d_w: int) -> np.ndarray:
+    lo = np.minimum(np.abs(dr), np.abs(dc))
+    hi = np.maximum(np.abs(dr), np.abs(dc))
+    return lo * d_w + (hi - lo) * c_w
+
+
+def _exit_bound(shape: tuple[int, int], win: tuple[int, int, int, int], s: tuple[int, int],
+                g: tuple[int, int], c_w: int, d_w: int) -> float:
+    """Lower bound (integer units) on any path s -> g that leaves the window: it must visit
+    a cell of the ring just outside it, and the octile metric bounds both halves."""
+    r0, r1, c0, c1 = win
+    rows, cols = shape
+    ring_r: list[np.ndarray] = []
+    ring_c: list[np.ndarray] = []
+    cs = np.arange(max(c0 - 1, 0), min(c1 + 1, cols))
+    rs = np.arange(max(r0 - 1, 0), min(r1 + 1, rows))
+    if r0 > 0:
+        ring_r.append(np.full(cs.size, r0 - 1))
+        ring_c.append(cs)
+    if r1 < rows:
+        ring_r.append(np.full(cs.size, r1))
+        ring_c.append(cs)
+    if c0 > 0:
+        ring_r.append(rs)
+        ring_c.append(np.full(rs.size, c0 - 1))
+    if c1 < cols:
+        ring_r.append(rs)
+        ring_c.append(np.full(rs.size, c1))
+    if not ring_r:
+        return math.inf
+    rr = np.concatenate(ring_r)
+    cc = np.concatenate(ring_c)
+    total = _octile(rr - s[0], cc - s[1], c_w, d_w) + _octile(rr - g[0], cc - g[1], c_w, d_w)
+    return float(total.min())
+
+
+def _windowed_search(v: np.ndarray, cost: np.ndarray, s: tuple[int, int], g: tuple[int, int],
+                     weights: tuple[int, int], min_cost: int) -> tuple[np.ndarray | None, bool]:
+    """A* in a window around s and g, grown until the result is provably the global optimum.
+
+    tcod's Pathfinder costs O(window cells) to set up, which dominates on a 650 x 650
+    grid; most paths stay near the start-goal box. A window result is accepted when its
+    cost is at most the exit bound (no path through the outside can be cheaper), otherwise
+    the window grows (x4 margin, then the whole grid).
+    """
+    rows, cols = v.shape
+    span = max(abs(s[0] - g[0]), abs(s[1] - g[1]))
+    margin = 32 + span // 4
+    while True:
+        win = (max(min(s[0], g[0]) - margin, 0), min(max(s[0], g[0]) + margin + 1, rows),
+               max(min(s[1], g[1]) - margin, 0), min(max(s[1], g[1]) + margin + 1, cols))
+        full = win == (0, rows, 0, cols)
+        r0, r1, c0, c1 = win
+        path, overflowed, d_goal = _search(v[r0:r1, c0:c1], cost[r0:r1, c0:c1], (s[0] - r0, s[1] - c0),
+                                           (g[0] - r0, g[1] - c0), weights, min_cost)
+        if overflowed:
+            return None, True
+        bound = math.inf if full else _exit_bound(v.shape, win, s, g, weights[0] * min_cost, weights[1] * min_cost)
+        if path is not None and d_goal <= bound:
+            return path + np.array([r0, c0], dtype=np.int64), False
+        if full:
+            return None, False
+        margin *= 4
 
 
 def _safe_weights(n_vertices: int, max_cost: int) -> tuple[int, int]:
@@ -176,10 +246,10 @@ def plan(vertices: np.ndarray, start_rc: tuple[int, int], goal_rc: tuple[int, in
         cost_units = np.where(v, units, 0).astype(np.int32)
 
     weights = _DEFAULT_WEIGHTS
-    path, overflowed = _search(v, cost_units, s, g, weights, scale)
+    path, overflowed = _windowed_search(v, cost_units, s, g, weights, scale)
     if overflowed:
         weights = _safe_weights(int(v.sum()), int(cost_units.max(initial=1)))
-        path, overflowed = _search(v, cost_units, s, g, weights, scale)
+        path, overflowed = _windowed_search(v, cost_units, s, g, weights, scale)
         if overflowed:  # cannot happen with _safe_weights, but never return a wrong path
             return _fail("path cost overflows tcod's integer distances", s, g)
         notes.append(f"coarse weights {weights[1]}/{weights[0]} after an integer overflow")

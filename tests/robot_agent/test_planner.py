@@ -177,3 +177,31 @@ def test_paper_map_a_to_b() -> None:
     check_path(g.vertices, res.cells)
     straight = math.dist((-1.95, -9.5), (8.0, -8.0))
     assert straight - 0.1 <= res.length_m <= 1.5 * straight
+
+
+@pytest.mark.parametrize("case", ["wall", "blobs", "costly_window"])
+def test_search_window_grows_until_optimal(case: str) -> None:
+    """Large grids, where the planner first searches a window around start and goal."""
+    rng = np.random.default_rng(11)
+    extra = None
+    if case == "wall":
+        v = np.ones((300, 300), bool)
+        v[:280, 150] = False  # the only way round is far outside the first window
+        s, g = (10, 140), (10, 160)
+    elif case == "blobs":
+        v = ~(np.cumsum(np.cumsum(rng.random((160, 160)) < 0.004, 0), 1) % 7 == 3)
+        v[5, 5] = v[150, 140] = True
+        s, g = (5, 5), (150, 140)
+    else:
+        v = np.ones((200, 200), bool)
+        extra = np.zeros(v.shape)
+        # A costly strip across the whole first window (rows 58..142): walking round its
+        # ends, outside the window, is cheaper than crossing it.
+        extra[58:143, 100] = 10.0
+        s, g = (100, 80), (100, 120)
+    res = plan(v, s, g, extra, resolution_m=R)
+    best = oracle_costs(v, extra, s)[g]
+    assert res.ok == np.isfinite(best)
+    if res.ok:
+        check_path(v, res.cells)
+        assert best * (1 - 1e-12) <= res.cost_m <= best * (1 + 1e-7)

@@ -32,7 +32,7 @@ from scipy import ndimage
 
 from fleet.errors import MapError
 from fleet.mapio import FREE, OCCUPIED, UNKNOWN, OccupancyMap
-from fleet.traversal import traverse_grid_units
+from fleet.traversal import traverse_cells_grid_units
 
 #: Bits of the per-cell values in :meth:`GridGraph.delta`.
 BIT_OCC: int = 1
@@ -133,6 +133,9 @@ class GridGraph:
         self.inside[kr: rows - kr, kr: cols - kr] = True
         self.near = count_near(self._evidence_of(self.occ, self.known), self._dr, self._dc)
         self.vertices = (self.near == 0) & self.known & self.inside
+        # Cells a free pass would change (derived: occ | ~known).
+        self._clearable = self.occ | ~self.known
+        self._scratch = np.zeros(self.n_cells, dtype=bool)
         # Cells whose (occ, known) changed since the last delta(): what replicas need.
         self._pending: list[np.ndarray] = []
 
@@ -213,6 +216,7 @@ class GridGraph:
         known_changed = cells[known[cells] != new_known]
         occ[cells] = new_occ
         known[cells] = new_known
+        self._clearable.reshape(-1)[cells] = new_occ | ~new_known
         new_ev = new_occ | (self.unknown_is_obstacle & ~new_known)
         flip = old_ev != new_ev
         cand = [known_changed]
@@ -236,8 +240,8 @@ class GridGraph:
         vert[cand_all] = new_v
         return np.unique(cand_all[old_v != new_v])
 
-    def update_state(self, origins: np.ndarray, ends: np.ndarray, hit: np.ndarray
-                     ) -> tuple[np.ndarray, np.ndarray]:
+    def update_state(self, origins: np.ndarray, ends: np.ndarray, hit: np.ndarray,
+                     free_margin_m: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
         """:meth:`update`, also returning the cells whose (occ, known) changed.
 
         Returns (vertex-changed flat int64, state-changed flat int64).
@@ -255,26 +259,36 @@ class GridGraph:
         origin = np.asarray(self.origin_xy_m)[None, :]
         u0 = (origins - origin) / self.resolution_m
         u1 = (ends - origin) / self.resolution_m
-        ray, flat = traverse_grid_units(u0, u1, self.shape)
+        if free_margin_m > 0.0 and hit.any():
+            # The free part of a hit ray stops free_margin_m short of the return, so that
+            # range noise cannot clear the evidence just in front of (or in) a surface.
+            d = u1 - u0
+            length = np.hypot(d[:, 0], d[:, 1])
+            keep = np.clip(1.0 - (free_margin_m / self.resolution_m) / np.maximum(length, 1e-300), 0.0, 1.0)
+            frac = np.where(hit, keep, 1.0)
+            flat = traverse_cells_grid_units(u0, u0 + d * frac[:, None], self.shape)
+        else:
+            flat = traverse_cells_grid_units(u0, u1, self.shape)
 
-        # The hit cell of each hit ray is I(y) of (8); -1 for no hit or outside the grid.
+        # The hit cell of each hit ray is I(y) of (8).
         end_col = np.floor(u1[:, 0])
         end_row = np.floor(u1[:, 1])
         end_ok = hit & (end_col >= 0) & (end_col < cols) & (end_row >= 0) & (end_row < rows)
-        end_cell = np.full(origins.shape[0], -1, dtype=np.int64)
-        end_cell[end_ok] = end_row[end_ok].astype(np.int64) * cols + end_col[end_ok].astype(np.int64)
-        hit_cells = end_cell[end_ok]
+        hit_cells = end_row[end_ok].astype(np.int64) * cols + end_col[end_ok].astype(np.int64)
 
-        # Free = Gamma minus the ray's own hit cell, minus every hit cell of the batch
-        # (a hit wins over a free pass in the same merge, whichever robot saw it).
-        free = flat[flat != end_cell[ray]]
-        if hit_cells.size:
-            is_hit = np.zeros(rows * cols, dtype=bool)
-            is_hit[hit_cells] = True
-            free = free[~is_hit[free]]
+        # Free = Gamma minus every hit cell of the batch: that removes each ray's own hit
+        # cell and makes a hit win over a free pass in the same merge, whichever robot saw
+        # it. Only cells a free pass would change matter (evidence or unknown), so filter
+        # on those first: in steady state they are a few out of thousands.
+        free = flat[self._clearable.reshape(-1)[flat]]
+        if hit_cells.size and free.size:
+            mark = self._scratch
+            mark[hit_cells] = True
+            free = free[~mark[free]]
+            mark[hit_cells] = False  # the scratch buffer is all-False between calls
+        free_ch = np.unique(free)
         occ = self.occ.reshape(-1)
         known = self.known.reshape(-1)
-        free_ch = np.unique(free[occ[free] | ~known[free]])
         hit_ch = np.unique(hit_cells[~occ[hit_cells] | ~known[hit_cells]])
         cells = np.concatenate([free_ch, hit_ch])
         if cells.size == 0:
@@ -285,7 +299,8 @@ class GridGraph:
         self._pending.append(cells)
         return changed, cells
 
-    def update(self, origins: np.ndarray, ends: np.ndarray, hit: np.ndarray) -> np.ndarray:
+    def update(self, origins: np.ndarray, ends: np.ndarray, hit: np.ndarray,
+               free_margin_m: float = 0.0) -> np.ndarray:
         """Merge one batch of rays (world metres); return flat cells whose vertex status changed.
 
         Ray i runs from ``origins[i]`` to ``ends[i]``. ``hit[i]`` says the end is an
@@ -299,9 +314,14 @@ class GridGraph:
         neighbouring robot is passed with ``hit=False`` and its end at the return point,
         so the free part of the ray is still used and the robot leaves no evidence.
 
+        ``free_margin_m`` (m, default 0 = the paper's rule) ends the free part of each hit
+        ray that far before the return: with range noise sigma, a margin of about 2 sigma
+        keeps a noisy ray from clearing a wall cell just behind the surface (and opening,
+        for one scan, a vertex beyond a thin wall).
+
         ``version`` goes up by one per call (empty batches included).
         """
-        return self.update_state(origins, ends, hit)[0]
+        return self.update_state(origins, ends, hit, free_margin_m)[0]
 
     # ---------------------------------------------------------------- replication
     def delta(self, changed: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:

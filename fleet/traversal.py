@@ -38,6 +38,19 @@ def traverse_grid_units(u0: np.ndarray, u1: np.ndarray, shape: tuple[int, int]
     Returns (ray_index int64[m], flat_cell int64[m]), each (ray, cell) pair once, in an
     unspecified order.
     """
+    ray, flat = _traverse(u0, u1, shape, with_ray=True)
+    assert ray is not None
+    return ray, flat
+
+
+def traverse_cells_grid_units(u0: np.ndarray, u1: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """The flat cells of :func:`traverse_grid_units` without the ray index (a cell touched
+    by several rays appears once per ray); cheaper when only the union matters."""
+    return _traverse(u0, u1, shape, with_ray=False)[1]
+
+
+def _traverse(u0: np.ndarray, u1: np.ndarray, shape: tuple[int, int], with_ray: bool
+              ) -> tuple[np.ndarray | None, np.ndarray]:
     u0 = np.asarray(u0, dtype=np.float64).reshape(-1, 2)
     u1 = np.asarray(u1, dtype=np.float64).reshape(-1, 2)
     if u0.shape != u1.shape:
@@ -107,16 +120,17 @@ def traverse_grid_units(u0: np.ndarray, u1: np.ndarray, shape: tuple[int, int]
     # one slab per o (a trailing axis of 3 would vectorise badly).
     rays = []
     flats = []
+    step = np.repeat(s_minor, k)
     for o in range(3):
         if o:
             r_lo += 1.0
+            start += step
         nz = np.flatnonzero(r_lo <= r_hi)
-        ray_o = nz // k
-        rays.append(ray_o)
-        flats.append(start[nz] + o * s_minor[ray_o] if o else start[nz])
-    ray = np.concatenate(rays)
+        if with_ray:
+            rays.append(nz // k)
+        flats.append(start[nz])
     flat = np.concatenate(flats)
-    return ray, flat
+    return (np.concatenate(rays) if with_ray else None), flat
 
 
 def traverse(origins: np.ndarray, ends: np.ndarray, origin_xy: tuple[float, float] | np.ndarray,

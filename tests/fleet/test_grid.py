@@ -267,3 +267,18 @@ def test_coordinates_and_nearest_vertex() -> None:
     assert g.nearest_vertex((10, 15), reachable_from=(10, 20)) == (10, 17)
     assert g.nearest_vertex((10, 15), reachable_from=(10, 5)) == (10, 12)
     assert g.nearest_vertex((10, 15), reachable_from=(10, 14)) is None
+
+
+def test_free_margin_keeps_noisy_rays_from_clearing_a_thin_wall() -> None:
+    data = _open_map()
+    data[:, 20] = OCCUPIED  # a one-cell wall at x in [5.0, 5.25]
+    m = OccupancyMap(data, RES, (0.0, 0.0))
+    origins, ends, hit = np.array([[1.0, 5.1]]), np.array([[5.30, 5.1]]), np.array([True])  # 5 cm too deep
+    paper = GridGraph.from_occupancy(m, 0.5)
+    paper.update(origins, ends, hit)
+    assert not paper.occ[20, 20] and paper.occ[20, 21]
+    guarded = GridGraph.from_occupancy(m, 0.5)
+    guarded.update(origins, ends, hit, free_margin_m=0.31)
+    assert guarded.occ[20, 20] and guarded.occ[20, 21]
+    assert guarded.known[20, :20].all() and not guarded.occ[20, :20].any()
+    np.testing.assert_array_equal(guarded.vertices, brute_vertices(guarded.occ, guarded.known, RES, 0.5, True))

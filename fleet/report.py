@@ -723,7 +723,9 @@ def draw_velocities(data: VelocityData, path: Path) -> None:
         for s in (1, -1):
             ax.axhline(s * bound, color="black", linewidth=1.2)
         ax.set_ylabel(f"${name}$ [{unit}]")
-        ax.set_ylim(-1.15 * bound, 1.15 * bound)
+        seen = [np.abs(a[:, col]).max() for a in (data.cmd, data.actual) if len(a)]
+        lim = max([1.15 * bound] + [1.05 * v for v in seen])  # the disturbance may carry the actual beyond the bound
+        ax.set_ylim(-lim, lim)
         ax.grid(alpha=0.3)
         ax.legend(loc="upper right", fontsize=8)
     ax.set_xlabel("t [s]")

@@ -344,7 +344,8 @@ class MapDelta(Message):
 
     ``cells`` are flat indices into the (rows, cols) grid; ``values`` the new state byte of
     each (see ``fleet.grid``); ``version`` grows by one per merge; ``hash`` is the content
-    hash after the merge.
+    hash after the merge on every tenth version (empty in between: a full hash is a pass over
+    the whole grid), which replicas check their own against.
     """
 
     KEY: ClassVar[str] = "map/delta"

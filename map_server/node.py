@@ -25,6 +25,8 @@ from fleet.messages import Clock, MapDelta, MapSnapshot, RayBatch
 from fleet.node import Node
 
 SNAPSHOT_FILE = "map_snapshot.msgpack"
+#: A delta carries the content hash when its version is a multiple of this.
+HASH_EVERY = 10
 
 
 def encode_grid(grid: GridGraph) -> bytes:
@@ -92,8 +94,11 @@ def run_map_server(session: zenoh.Session, namespace: str, cfg: FleetConfig, gri
     def publish(cells: np.ndarray, values: np.ndarray, rays: int, tick: int, stamp: float) -> None:
         nonlocal seq
         seq += 1
+        # The content hash costs a pass over the whole grid: send it every HASH_EVERY versions
+        # (replicas check their own against it then), and an empty string in between.
+        digest = grid.content_hash() if grid.version % HASH_EVERY == 0 else ""
         delta = MapDelta(stamp=stamp, seq=seq, version=grid.version, tick=tick, cells=cells.astype(np.int32),
-                         values=values.astype(np.uint8), hash=grid.content_hash(), rays=rays)
+                         values=values.astype(np.uint8), hash=digest, rays=rays)
         # A replica cannot do without a delta: block rather than drop.
         node.put("map/delta", delta, drop=False)
 
@@ -138,7 +143,7 @@ def run_map_server(session: zenoh.Session, namespace: str, cfg: FleetConfig, gri
                     if msg is not None:
                         lockstep = msg.lockstep
                         last_stamp = max(last_stamp, msg.stamp)
-                        if lockstep and msg.tick >= merger.tick:
+                        if lockstep and msg.scan and msg.tick >= merger.tick:
                             expect[msg.tick] = (set(msg.robots), now)
                 elif key.endswith("/rays"):
                     batch = node.decode(RayBatch, key, payload)

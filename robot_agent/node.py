@@ -54,6 +54,9 @@ class Replica:
             self.gaps += 1
             raise LookupError(f"replica out of sync at version {delta.version}: {exc.reason}") from None
         self.version = delta.version
+        if delta.hash and self.grid.content_hash() != delta.hash:
+            self.gaps += 1
+            raise LookupError(f"replica hash differs from the server's at version {delta.version}")
         return np.asarray(changed if changed is not None else delta.cells, dtype=np.int64)
 
 
@@ -159,13 +162,16 @@ def run_robot(session: zenoh.Session, namespace: str, cfg: FleetConfig, robot_id
             seq += 1
             node.put(f"robot/{robot_id}/cmd", Command(stamp=stamp, seq=seq, robot_id=robot_id, tick=k, v=d.v, w=d.w,
                                                       reason=d.reason[:128]))
-            seq += 1
-            if d.rays is not None:
-                rays = RayBatch(stamp=stamp, seq=seq, robot_id=robot_id, tick=k, origin=d.rays.origin,
-                                ends=d.rays.ends, hit=d.rays.hit.astype(np.uint8))
-            else:
-                rays = RayBatch(stamp=stamp, seq=seq, robot_id=robot_id, tick=k)
-            node.put(f"robot/{robot_id}/rays", rays, drop=False)
+            if state.scan:
+                # On a LiDAR tick the map server waits for every robot's batch: send an empty
+                # one if the scan itself was lost.
+                seq += 1
+                if d.rays is not None:
+                    rays = RayBatch(stamp=stamp, seq=seq, robot_id=robot_id, tick=k, origin=d.rays.origin,
+                                    ends=d.rays.ends, hit=d.rays.hit.astype(np.uint8))
+                else:
+                    rays = RayBatch(stamp=stamp, seq=seq, robot_id=robot_id, tick=k)
+                node.put(f"robot/{robot_id}/rays", rays, drop=False)
             done_tick = k
             for table in (states, scans):
                 for t in [t for t in table if t <= k]:

@@ -181,7 +181,7 @@ def run_world(session: zenoh.Session, namespace: str, cfg: FleetConfig, world: W
                                           tasks=np.asarray(tasks_seen[0], np.int64).reshape(-1, 2)), drop=False)
             if lockstep:
                 # Wait for every live robot, also one that was late last tick and is back.
-                gate = LockstepGate(tick=k, robots={r for r in slots if f"robot/{r}" in alive}, need_map="map_server" in wait_for,
+                gate = LockstepGate(tick=k, robots={r for r in slots if f"robot/{r}" in alive}, need_map="map_server" in wait_for and scan_tick,
                                     need_scheduler="scheduler" in wait_for and k > 0)
                 waited_from = wall_clock()
                 while not stop.is_set():

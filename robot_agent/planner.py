@@ -11,7 +11,7 @@ Costs: a step of length ``l`` (``R`` or ``sqrt(2) R``) into cell ``d`` costs
 ``l * (1 + extra_cost[d] / R)`` metres, so a cardinal step into ``d`` adds exactly
 ``extra_cost[d]`` (a cost, not a wall: a path through a parked robot's cells still
 exists). tcod works in integers: the cardinal/diagonal weights are a convergent p/q of
-sqrt(2) (default 3363/2378, relative error 6.3e-8) and the cost array is
+sqrt(2) (default 3363/2378, relative error 4.4e-8) and the cost array is
 ``round(S * (1 + extra / R))`` with S = 16 (extra costs quantised to R/16). tcod adds
 distances in C ``int``; overflow is detected (a negative distance, or one past 2^30) and
 the search is rerun with weights small enough for the worst case, so the answer is never

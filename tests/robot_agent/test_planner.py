@@ -92,7 +92,7 @@ def test_optimal_against_float_dijkstra(seed, density, with_extra) -> None:
     length, cost = path_cost(res.cells, extra)
     assert res.length_m == pytest.approx(length, rel=1e-12)
     assert res.cost_m == pytest.approx(cost, rel=1e-12)
-    # tcod's integer weights 3363/2378 differ from sqrt(2) by 6.3e-8 relative.
+    # tcod's integer weights 3363/2378 differ from sqrt(2) by 4.4e-8 relative.
     assert cost <= best * (1 + 1e-7) + 1e-12
     assert cost >= best * (1 - 1e-12) - 1e-12
 

@@ -68,6 +68,7 @@ class Fleet:
         self.out = out
         self.log_level = log_level
         self.children: list[Child] = []
+        self.lost: list[str] = []
         (out / "logs").mkdir(parents=True, exist_ok=True)
 
     def start(self, name: str, args: list[str]) -> Child:
@@ -171,6 +172,7 @@ def run_up(opts: UpOptions, err: IO[str] | None = None) -> dict[str, Any]:
     summary = summarize(iter_messages(str(mcap_path)), meta, occupancy=occ)
     summary.update({"scenario": scenario.name, "seed": opts.seed, "robots": len(scenario.robots),
                     "mode": "realtime" if opts.realtime else "lockstep", "total_wall_time_s": round(wall, 3)})
+    summary["lost_processes"] = sorted(fleet.lost)
     if failed:
         summary["failed"] = f"the world exited with code {code}; see {out / 'logs' / 'world.log'}"
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
@@ -249,14 +251,14 @@ def _follow(world: Child, watcher: _Watcher, opts: UpOptions, fleet: Fleet, err:
                       TimeElapsedColumn(), transient=False) as bar:
             task = bar.add_task("sim", total=total)
             while world.proc.poll() is None:
-                _check_others(fleet, world)
+                _check_others(fleet, world, err)
                 bar.update(task, completed=min(watcher.sim_s, total))
                 time.sleep(0.1)
             bar.update(task, completed=min(watcher.sim_s, total))
     else:
         last = -1e9
         while world.proc.poll() is None:
-            _check_others(fleet, world)
+            _check_others(fleet, world, err)
             if watcher.sim_s - last >= max(10.0, total / 10):
                 last = watcher.sim_s
                 print(f"fleet up: {watcher.sim_s:.1f} / {total:.0f} s simulated", file=err, flush=True)
@@ -264,9 +266,19 @@ def _follow(world: Child, watcher: _Watcher, opts: UpOptions, fleet: Fleet, err:
         print(f"fleet up: {watcher.sim_s:.1f} / {total:.0f} s simulated, done", file=err, flush=True)
 
 
-def _check_others(fleet: Fleet, world: Child) -> None:
+#: Without these the run cannot go on; any other process may be lost (a robot, the map
+#: server, the scheduler) and the fleet keeps going without it, as it would on a floor.
+ESSENTIAL = ("router", "recorder")
+
+
+def _check_others(fleet: Fleet, world: Child, err: IO[str]) -> None:
     for c in fleet.children:
-        if c is not world and c.proc.poll() is not None:
-            tail = c.log_path.read_text(errors="replace").strip().splitlines()[-3:]
+        if c is world or c.proc.poll() is None or c.name in fleet.lost:
+            continue
+        tail = c.log_path.read_text(errors="replace").strip().splitlines()[-3:]
+        if c.name in ESSENTIAL:
             raise FleetError(f"{c.name} stopped during the run (code {c.proc.returncode}): " + " | ".join(tail),
                              file=str(c.log_path))
+        fleet.lost.append(c.name)
+        print(f"fleet up: {c.name} stopped during the run (code {c.proc.returncode}); going on without it",
+              file=err, flush=True)

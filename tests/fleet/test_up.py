@@ -1,0 +1,191 @@
+"""Whole-fleet runs: ``fleet up`` starts every process over Zenoh on loopback.
+
+Each run uses its own namespace and router port (``fleet up`` picks both); every child is
+killed with its process group on the way out.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import pytest
+import zenoh
+
+from fleet.logs import iter_messages
+from fleet.messages import RobotState
+from fleet.testing import session_config
+from fleet.transport import open_session
+
+pytestmark = [pytest.mark.process, pytest.mark.timeout(240)]
+
+
+def fleet_up(out: Path, *args: str, timeout_s: float = 200.0) -> dict:
+    """Run ``fleet up`` to the end and return its summary."""
+    proc = subprocess.Popen([sys.executable, "-m", "fleet.cli", "up", "--out", str(out), "--no-progress", *args],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
+    try:
+        stdout, stderr = proc.communicate(timeout=timeout_s)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    assert proc.returncode == 0, stderr.decode(errors="replace")[-3000:]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary == json.loads(stdout)
+    return summary
+
+
+def states(path: Path) -> list[tuple[str, int, float, float, float]]:
+    out = []
+    for m in iter_messages(str(path), topics=["*/world/robot/*/state"]):
+        s = RobotState.decode(m.payload)
+        out.append((m.key.split("/", 1)[1], s.tick, s.x, s.y, s.theta))
+    return sorted(out)
+
+
+def test_three_robots_sixty_seconds_lockstep(tmp_path: Path) -> None:
+    s = fleet_up(tmp_path / "run", "--duration", "60", "--seed", "1")
+    assert s["robots"] == 3 and s["mode"] == "lockstep"
+    assert s["sim_time_s"] == pytest.approx(60.0)
+    assert s["collisions"] == {"robot_robot": 0, "robot_obstacle": 0, "walker_into_stopped_robot": 0}
+    assert s["tasks"]["completed"] >= 1
+    assert s["cmd_bound_violations"] == 0
+    # The recorder loses nothing: every message any process says it sent is in the log.
+    assert s["messages_published"] == s["messages_logged"] > 0
+    # Robots keep their footprints apart and away from obstacles.
+    assert s["min_inter_robot_distance_m"] > 2 * 0.21
+    assert s["min_obstacle_clearance_m"] > 0.0
+    for r in s["per_robot"].values():
+        assert r["distance_m"] > 5.0  # each robot drove
+
+
+def test_same_seed_same_run_bit_for_bit(tmp_path: Path) -> None:
+    a = fleet_up(tmp_path / "a", "--duration", "15", "--seed", "7")
+    b = fleet_up(tmp_path / "b", "--duration", "15", "--seed", "7")
+    sa, sb = states(tmp_path / "a" / "run.mcap"), states(tmp_path / "b" / "run.mcap")
+    assert len(sa) == 3 * 150
+    assert sa == sb  # floats compared exactly
+    assert a["tasks"] == b["tasks"]
+    c = fleet_up(tmp_path / "c", "--duration", "15", "--seed", "8")
+    assert states(tmp_path / "c" / "run.mcap") != sa  # the seed matters: the test can fail
+    assert c["robots"] == 3
+
+
+def test_bad_messages_on_every_key_are_dropped(tmp_path: Path) -> None:
+    """Garbage on every key the fleet listens to: nothing crashes, nothing moves, all counted."""
+    namespace = f"bad_{os.getpid()}"
+    out = tmp_path / "run"
+    proc = subprocess.Popen([sys.executable, "-m", "fleet.cli", "up", "--out", str(out), "--no-progress",
+                             "--duration", "30", "--namespace", namespace], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, start_new_session=True)
+    try:
+        endpoint = _wait_router_endpoint(out)
+        keys = ["world/clock", "world/robot/1/state", "world/robot/1/scan", "robot/1/cmd", "robot/2/cmd",
+                "robot/1/rays", "robot/2/status", "map/delta", "scheduler/task/1", "scheduler/tick"]
+        garbage = [b"", b"\xff\x00", msgpack.packb({"schema": 1, "stamp": float("nan")}),
+                   msgpack.packb({"schema": 1, "stamp": 1.0, "seq": 1, "robot_id": 1, "tick": 10**9, "v": 1e9, "w": 0}),
+                   b"x" * 10_000, msgpack.packb([1, 2, 3])]
+        with open_session(session_config("client", connect=(endpoint,))) as session:
+            deadline = time.monotonic() + 10
+            sent = 0
+            while time.monotonic() < deadline and proc.poll() is None:
+                for k in keys:
+                    for g in garbage:
+                        session.put(f"{namespace}/{k}", g)
+                        sent += 1
+                time.sleep(0.05)
+        stdout, stderr = proc.communicate(timeout=200)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    assert proc.returncode == 0, stderr.decode(errors="replace")[-3000:]
+    assert sent > 100
+    s = json.loads((out / "summary.json").read_text())
+    assert s["collisions"]["robot_robot"] == 0 and s["collisions"]["robot_obstacle"] == 0
+    assert s["cmd_bound_violations"] == 0
+    rejected = _final_rejections(out / "run.mcap")
+    for process in ("world", "map_server", "scheduler", "robot1"):
+        assert sum(rejected.get(process, {}).values()) > 0, (process, rejected)
+
+
+def test_killed_robot_is_seen_gone_and_the_fleet_goes_on(tmp_path: Path) -> None:
+    namespace = f"kill_{os.getpid()}"
+    out = tmp_path / "run"
+    proc = subprocess.Popen([sys.executable, "-m", "fleet.cli", "up", "--out", str(out), "--no-progress",
+                             "--duration", "20", "--namespace", namespace, "--realtime"], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, start_new_session=True)
+    try:
+        endpoint = _wait_router_endpoint(out)
+        gone_at: dict[str, float] = {}
+        with open_session(session_config("client", connect=(endpoint,))) as session:
+            def on_token(sample: zenoh.Sample) -> None:
+                if sample.kind == zenoh.SampleKind.DELETE:
+                    gone_at.setdefault(str(sample.key_expr), time.monotonic())
+
+            sub = session.liveliness().declare_subscriber(f"{namespace}/alive/robot/*", on_token, history=True)
+            pid = _wait_pid(f"robot --id 2 .*--namespace {namespace}")
+            time.sleep(8.0)  # let the run get going
+            os.kill(pid, signal.SIGKILL)
+            killed = time.monotonic()
+            deadline = killed + 5
+            while time.monotonic() < deadline and f"{namespace}/alive/robot/2" not in gone_at:
+                time.sleep(0.02)
+            sub.undeclare()
+        stdout, stderr = proc.communicate(timeout=200)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    seen = gone_at.get(f"{namespace}/alive/robot/2")
+    assert seen is not None and seen - killed < 2.0
+    # The world ran to the end without it, and fleet up says which process was lost.
+    assert proc.returncode == 0, stderr.decode(errors="replace")[-3000:]
+    s = json.loads((out / "summary.json").read_text())
+    assert s["lost_processes"] == ["robot2"]
+    assert s["sim_time_s"] == pytest.approx(20.0)
+    assert s["collisions"]["robot_robot"] == 0
+    sched = (out / "logs" / "scheduler.log").read_text()
+    assert "robot 2 went away" in sched
+
+
+def _wait_router_endpoint(out: Path, timeout_s: float = 30.0) -> str:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        cfg = out / "logs" / "router.log"
+        if cfg.exists():
+            text = cfg.read_text()
+            if "routing on " in text:
+                return text.split("routing on ", 1)[1].split()[0].rstrip(",")
+        time.sleep(0.1)
+    raise AssertionError("the router did not start")
+
+
+def _wait_pid(pattern: str, timeout_s: float = 30.0) -> int:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        res = subprocess.run(["pgrep", "-f", pattern], capture_output=True, text=True)
+        pids = [int(p) for p in res.stdout.split()]
+        if pids:
+            return pids[0]
+        time.sleep(0.1)
+    raise AssertionError(f"no process matching {pattern}")
+
+
+def _final_rejections(path: Path) -> dict[str, dict[str, int]]:
+    from fleet.messages import ProcessStats
+
+    out: dict[str, dict[str, int]] = {}
+    for m in iter_messages(str(path), topics=["*/stats/*"]):
+        st = ProcessStats.decode(m.payload)
+        out[st.process] = st.rejected
+    return out

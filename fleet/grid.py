@@ -297,6 +297,8 @@ class GridGraph:
         new_known = np.ones(cells.size, dtype=bool)
         changed = self._set_state(cells, new_occ, new_known)
         self._pending.append(cells)
+        if len(self._pending) > 64:  # nobody is taking deltas (e.g. a robot's own replica)
+            self._pending = [np.unique(np.concatenate(self._pending))]
         return changed, cells
 
     def update(self, origins: np.ndarray, ends: np.ndarray, hit: np.ndarray,

@@ -201,6 +201,16 @@ def test_replica_following_deltas_equals_server() -> None:
     np.testing.assert_array_equal(again.vertices, server.vertices)
 
 
+def test_one_delta_after_many_updates_still_syncs_a_replica() -> None:
+    rng = np.random.default_rng(5)
+    server = GridGraph.from_occupancy(random_map(rng, 20, 20, 0.05, 0.3), 0.5)
+    replica = GridGraph.from_snapshot(server.snapshot())
+    for _ in range(150):  # more than the pending list keeps before compacting
+        server.update(*random_rays(rng, server, 3))
+    replica.apply_delta(*server.delta())
+    assert replica.content_hash() == server.content_hash()
+
+
 def test_delta_covers_evidence_changes_without_vertex_changes() -> None:
     data = _open_map()
     data[18:23, 18:23] = OCCUPIED

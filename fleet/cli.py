@@ -335,16 +335,20 @@ def version() -> None:
     typer.echo(__version__)
 
 
-def _register_log_commands() -> None:
-    """``replay``, ``report``, ``export`` and ``view`` live in fleet.cli_logs (they work on MCAP logs)."""
-    try:
-        from fleet.cli_logs import register
-    except ImportError:  # the module is optional while it is being built
-        return
-    register(app, user_errors)
+#: Modules that add their own commands with ``register(app, user_errors)``.
+COMMAND_MODULES = ("fleet.cli_logs", "fleet.cli_deploy", "fleet.montecarlo")
 
 
-_register_log_commands()
+def _register_commands() -> None:
+    import importlib
+    import importlib.util
+
+    for name in COMMAND_MODULES:
+        if importlib.util.find_spec(name) is not None:
+            importlib.import_module(name).register(app, user_errors)
+
+
+_register_commands()
 
 if __name__ == "__main__":
     main()

@@ -110,6 +110,7 @@ def run_robot(session: zenoh.Session, namespace: str, cfg: FleetConfig, robot_id
         scans: dict[int, Scan] = {}
         statuses: dict[int, dict[int, RobotStatus]] = {}
         latest_task = -1
+        pending_tasks: list[Task] = []
         clock: Clock | None = None
         clock_since = 0.0
         done_tick = -1
@@ -221,7 +222,12 @@ def run_robot(session: zenoh.Session, namespace: str, cfg: FleetConfig, robot_id
                     task = node.decode(Task, key, payload)
                     if task is not None and task.robot_id == robot_id:
                         latest_task = max(latest_task, task.task_id)
-                        brain.set_task(task)
+                        if clock is not None and not clock.lockstep:
+                            brain.set_task(task)
+                        else:
+                            # Lockstep: a task takes effect at the tick whose clock names it,
+                            # whenever it happened to arrive.
+                            pending_tasks.append(task)
                 elif key.startswith("!alive/robot/"):
                     if payload == b"0":
                         # A robot that is gone is no neighbour: its body is an obstacle to the LiDAR now.
@@ -260,6 +266,9 @@ def run_robot(session: zenoh.Session, namespace: str, cfg: FleetConfig, robot_id
                     continue
                 if waiting:
                     log.warning("tick %d: going on without %s", k, ", ".join(waiting))
+                for task in sorted((t for t in pending_tasks if t.task_id <= want_task), key=lambda t: t.task_id):
+                    brain.set_task(task)
+                pending_tasks[:] = [t for t in pending_tasks if t.task_id > want_task]
                 process(k, st)
             elif states:
                 k = max(states)

@@ -91,8 +91,9 @@ def _check_namespace(namespace: str) -> None:
 @dataclass(frozen=True)
 class Grant:
     """Allow ``messages`` on ``keys`` in direction ``flow`` (ingress: from the subject to the
-    router; egress: from the router to the subject)."""
+    router; egress: from the router to the subject). ``what`` names it in the rule id."""
 
+    what: str
     flow: Literal["ingress", "egress"]
     messages: tuple[str, ...]
     keys: tuple[str, ...]
@@ -101,15 +102,16 @@ class Grant:
 def _reads(keys: Iterable[str]) -> list[Grant]:
     """Subscribe to ``keys`` and receive what is published on them."""
     keys = tuple(keys)
-    return [Grant("ingress", ("declare_subscriber",), keys), Grant("egress", ("put", "delete"), keys)]
+    return [Grant("subscribe", "ingress", ("declare_subscriber",), keys),
+            Grant("receive", "egress", ("put", "delete"), keys)]
 
 
 def _writes(keys: Iterable[str]) -> list[Grant]:
-    return [Grant("ingress", ("put", "delete"), tuple(keys))]
+    return [Grant("publish", "ingress", ("put", "delete"), tuple(keys))]
 
 
 def _token(key: str) -> list[Grant]:
-    return [Grant("ingress", ("liveliness_token",), (key,))]
+    return [Grant("liveliness token", "ingress", ("liveliness_token",), (key,))]
 
 
 def role_grants(name: str, ns: str) -> list[Grant]:
@@ -119,6 +121,7 @@ def role_grants(name: str, ns: str) -> list[Grant]:
     from :func:`common_grants`.
     """
     m = re.fullmatch(r"robot([1-9]\d*)", name)
+    snapshot = f"{ns}/map/snapshot"
     if m is not None:
         n = m.group(1)
         return [
@@ -126,8 +129,8 @@ def role_grants(name: str, ns: str) -> list[Grant]:
             *_token(f"{ns}/alive/robot/{n}"),
             *_reads((f"{ns}/world/robot/{n}/*", f"{ns}/world/clock", f"{ns}/map/delta", f"{ns}/robot/*/status",
                      f"{ns}/scheduler/task/{n}")),
-            Grant("ingress", ("query",), (f"{ns}/map/snapshot",)),
-            Grant("egress", ("reply",), (f"{ns}/map/snapshot",)),
+            Grant("query map", "ingress", ("query",), (snapshot,)),
+            Grant("map replies", "egress", ("reply",), (snapshot,)),
         ]
     if name == "world":
         return [*_writes((f"{ns}/world/**", f"{ns}/stats/world")), *_token(f"{ns}/alive/world"),
@@ -135,8 +138,8 @@ def role_grants(name: str, ns: str) -> list[Grant]:
     if name == "map_server":
         return [*_writes((f"{ns}/map/**", f"{ns}/stats/map_server")), *_token(f"{ns}/alive/map_server"),
                 *_reads((f"{ns}/robot/*/rays", f"{ns}/world/clock")),
-                Grant("ingress", ("declare_queryable", "reply"), (f"{ns}/map/snapshot",)),
-                Grant("egress", ("query",), (f"{ns}/map/snapshot",))]
+                Grant("serve map", "ingress", ("declare_queryable", "reply"), (snapshot,)),
+                Grant("map queries", "egress", ("query",), (snapshot,))]
     if name == "scheduler":
         return [*_writes((f"{ns}/scheduler/**", f"{ns}/stats/scheduler")), *_token(f"{ns}/alive/scheduler"),
                 *_reads((f"{ns}/robot/*/status", f"{ns}/world/clock"))]
@@ -144,17 +147,17 @@ def role_grants(name: str, ns: str) -> list[Grant]:
         return [*_token(f"{ns}/alive/recorder"), *_reads((f"{ns}/**",))]
     if name == "admin":
         # An operator's read-only view: everything, and the map snapshot; it publishes nothing.
-        return [*_reads((f"{ns}/**",)), Grant("ingress", ("query",), (f"{ns}/map/snapshot",)),
-                Grant("egress", ("reply",), (f"{ns}/map/snapshot",))]
+        return [*_reads((f"{ns}/**",)), Grant("query map", "ingress", ("query",), (snapshot,)),
+                Grant("map replies", "egress", ("reply",), (snapshot,))]
     raise ConfigError(f"unknown identity {name!r} (expected one of {', '.join(ROLE_NAMES)} or robotN)", field="identity")
 
 
 def common_grants(ns: str) -> list[Grant]:
     """Liveliness reads and declaration forwarding, which every fleet identity needs."""
     return [
-        Grant("ingress", ("declare_liveliness_subscriber", "liveliness_query"), (f"{ns}/alive/**",)),
-        Grant("egress", ("liveliness_token",), (f"{ns}/alive/**",)),
-        Grant("egress", ("declare_subscriber", "declare_queryable"), (f"{ns}/**",)),
+        Grant("watch liveliness", "ingress", ("declare_liveliness_subscriber", "liveliness_query"), (f"{ns}/alive/**",)),
+        Grant("see liveliness", "egress", ("liveliness_token",), (f"{ns}/alive/**",)),
+        Grant("hear declarations", "egress", ("declare_subscriber", "declare_queryable"), (f"{ns}/**",)),
     ]
 
 
@@ -181,8 +184,8 @@ def acl_policy(namespace: str, robot_ids: Sequence[int], *, identify_by: Identif
 
     def add_rules(owner: str, grants: list[Grant]) -> list[str]:
         ids = []
-        for i, g in enumerate(grants):
-            rid = f"{owner}/{g.flow}/{i}"
+        for g in grants:
+            rid = f"{owner}: {g.what}"
             rules.append({"id": rid, "permission": "allow", "flows": [g.flow], "messages": list(g.messages),
                           "key_exprs": list(g.keys)})
             ids.append(rid)
@@ -200,9 +203,24 @@ def acl_policy(namespace: str, robot_ids: Sequence[int], *, identify_by: Identif
 
 
 def render_json5(obj: dict[str, Any], comment: str = "") -> str:
-    """``obj`` as a json5 file (plain JSON is valid json5), with ``comment`` as ``//`` lines on top."""
+    """``obj`` as a json5 file (plain JSON is valid json5), with ``comment`` as ``//`` lines on
+    top; lists of scalars stay on one line so a policy reads as one rule per few lines."""
     head = "".join(f"// {line}".rstrip() + "\n" for line in comment.strip().splitlines()) if comment else ""
-    return head + json.dumps(obj, indent=2) + "\n"
+    return head + _dump(obj, 0) + "\n"
+
+
+def _dump(value: Any, level: int) -> str:
+    pad, inner = "  " * level, "  " * (level + 1)
+    if isinstance(value, dict):
+        if not value:
+            return "{}"
+        items = [f"{inner}{json.dumps(str(k))}: {_dump(v, level + 1)}" for k, v in value.items()]
+        return "{\n" + ",\n".join(items) + f"\n{pad}}}"
+    if isinstance(value, (list, tuple)):
+        if all(not isinstance(v, (dict, list, tuple)) for v in value):
+            return "[" + ", ".join(json.dumps(v) for v in value) + "]"
+        return "[\n" + ",\n".join(f"{inner}{_dump(v, level + 1)}" for v in value) + f"\n{pad}]"
+    return json.dumps(value)
 
 
 def merge_json5(base_text: str, key: str, value: Any, *, source: str = "<base json5>") -> str:
@@ -223,7 +241,7 @@ def merge_json5(base_text: str, key: str, value: Any, *, source: str = "<base js
         raise ConfigError("expected a json5 object ending in '}'", file=source)
     before = base_text[:end].rstrip()
     sep = "" if _ends_open(before) else ","
-    body = json.dumps(value, indent=2).replace("\n", "\n  ")
+    body = _dump(value, 1)
     merged = f"{before}{sep}\n  {key}: {body},\n{base_text[end:]}"
     try:
         zenoh.Config.from_json5(merged)
@@ -358,6 +376,52 @@ def dictionary_text(passwords: dict[str, str]) -> str:
 def endpoint_for(security: str, host: str, port: int = 7447) -> str:
     """The locator clients dial: ``tls/HOST:PORT`` for the TLS modes, else ``tcp/HOST:PORT``."""
     return f"{'tls' if _tls(security) else 'tcp'}/{host}:{port}"  # type: ignore[arg-type]
+
+
+# ----------------------------------------------------------------------------- examples
+
+#: Where ``deploy/zenoh/`` examples expect the secrets (``fleet deploy bundle --install-dir``).
+EXAMPLE_PATHS = Paths(certs_dir="/etc/fleet/certs", dictionary_file="/etc/fleet/usrpwd.txt")
+_EXAMPLE_NOTE = ("Endpoints are not set here: fleet router --listen / fleet robot --connect set them (and\n"
+                 "override any endpoints in this file). Regenerate with: python -m fleet.cli_deploy deploy/zenoh")
+
+
+def example_files() -> dict[str, str]:
+    """The committed examples of ``deploy/zenoh/``: file name -> text (a test checks they match)."""
+    files: dict[str, str] = {}
+
+    def add(name: str, obj: dict[str, Any], what: str, use: str) -> None:
+        files[name] = render_json5(obj, f"{what}\nUse: {use}\n{_EXAMPLE_NOTE}")
+
+    p = EXAMPLE_PATHS
+    add("router.json5", router_config("none", p), "Hub router, plain TCP, no authentication (one trusted network only).",
+        "fleet router --listen tcp/0.0.0.0:7447 --zenoh-config router.json5")
+    add("robot.json5", client_config("robot1", "none", p), "A fleet process (robot, world, ...), client of the hub, "
+        "plain TCP.", "fleet robot --id 1 --connect tcp/HUB:7447 --zenoh-config robot.json5")
+    add("router-tls.json5", router_config("tls", p), "Hub router, TLS: clients check the router's certificate "
+        "against ca.pem; anyone with the CA may connect.", "fleet router --listen tls/0.0.0.0:7447 --zenoh-config "
+        "router-tls.json5")
+    add("robot-tls.json5", client_config("robot1", "tls", p), "A fleet process over TLS (verifies the router "
+        "against ca.pem; HUB must be in the router certificate's subjectAltName).",
+        "fleet robot --id 1 --connect tls/HUB:7447 --zenoh-config robot-tls.json5")
+    add("router-mtls.json5", router_config("mtls", p), "Hub router, mutual TLS: every client must present a "
+        "certificate signed by ca.pem.\nAdd access control with: fleet deploy policy --identify-by cert --robots 1-N "
+        "--base router-mtls.json5", "fleet router --listen tls/0.0.0.0:7447 --zenoh-config router-mtls.json5")
+    add("robot-mtls.json5", client_config("robot1", "mtls", p), "Robot 1 over mutual TLS (its own certificate, "
+        "CN robot1). For robot N use robotN.pem/robotN.key.",
+        "fleet robot --id 1 --connect tls/HUB:7447 --zenoh-config robot-mtls.json5")
+    add("router-usrpwd.json5", router_config("usrpwd", p), "Hub router with user/password authentication: a "
+        "client must log in with a user:password line of the dictionary file.\nAdd access control with: fleet deploy "
+        "policy --identify-by username --robots 1-N --base router-usrpwd.json5",
+        "fleet router --listen tcp/0.0.0.0:7447 --zenoh-config router-usrpwd.json5")
+    add("robot-usrpwd.json5", client_config("robot1", "usrpwd", p, "CHANGE-ME"), "Robot 1 with user/password "
+        "authentication (over plain TCP the traffic is not encrypted: prefer tls-usrpwd or mtls).",
+        "fleet robot --id 1 --connect tcp/HUB:7447 --zenoh-config robot-usrpwd.json5")
+    add("router-mtls-acl.json5", router_config("mtls", p, acl_policy("fleet", (1, 2, 3), identify_by="cert")),
+        "Hub router, mutual TLS and deny-by-default access control for namespace 'fleet', robots 1-3\n"
+        "(subjects by certificate common name). Regenerate for other robots with fleet deploy policy.",
+        "fleet router --listen tls/0.0.0.0:7447 --zenoh-config router-mtls-acl.json5")
+    return files
 
 
 # ----------------------------------------------------------------------------- bundle
@@ -496,3 +560,21 @@ def register(app: typer.Typer, user_errors: Callable[[Callable[..., Any]], Calla
         typer.echo(f"wrote {b.router_config.name} and {len(b.client_configs)} client files to {out}", err=True)
 
     app.add_typer(deploy, name="deploy")
+
+
+def _main(argv: Sequence[str]) -> int:
+    """``python -m fleet.cli_deploy DIR``: (re)write the examples of ``deploy/zenoh/`` into DIR."""
+    if len(argv) != 1:
+        print("usage: python -m fleet.cli_deploy DIR", flush=True)
+        return 2
+    out = Path(argv[0])
+    out.mkdir(parents=True, exist_ok=True)
+    for name, text in example_files().items():
+        (out / name).write_text(text, encoding="utf-8")
+    return 0
+
+
+if __name__ == "__main__":
+    import sys
+
+    raise SystemExit(_main(sys.argv[1:]))

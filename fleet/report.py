@@ -409,23 +409,31 @@ def replay_map(occ: Any, cfg: FleetConfig, deltas: Sequence[Delta], times_s: Seq
 
 def check_map_hash(occ: Any, cfg: FleetConfig, deltas: Sequence[Delta]) -> tuple[bool | None, str]:
     """Apply every delta to G_0 through :meth:`fleet.grid.GridGraph.apply_delta` and compare
-    the final content hash with the last delta's: does the recorded map replay bit for bit?
-    (``None`` when there are no deltas.)"""
+    the content hash with each hash the map server recorded (it sends one every few
+    versions): does the recorded map replay bit for bit? ``None`` when there is nothing to
+    compare (no deltas, or none with a hash)."""
     if not deltas:
         return None, "no map deltas in the log"
     g = initial_graph(occ, cfg)
     order = sorted(deltas, key=lambda d: d.version)
+    checked = 0
     try:
         for d in order:
             g.apply_delta(d.cells, d.values, d.version)
+            if d.hash:
+                checked += 1
+                if g.content_hash() != d.hash:
+                    return False, (f"map replay: at version {d.version} (tick {d.tick}) the replayed map's hash "
+                                   f"differs from the recorded {d.hash[:12]}")
     except MapError as exc:
         return False, f"the map deltas do not replay onto the prior map: {exc.one_line()}"
-    final = order[-1].hash
-    ok = g.content_hash() == final
     missing = order[-1].version - order[0].version + 1 - len(order)
     gap = f"; {missing} versions missing from the log" if missing > 0 else ""
-    return ok, (f"map replay: {len(order)} deltas up to version {order[-1].version}, final hash "
-                f"{'matches' if ok else 'differs from'} the recorded {final[:12]}{gap}")
+    if checked == 0:
+        return None, f"map replay: {len(order)} deltas, none carries a hash to compare{gap}"
+    last = next(d for d in reversed(order) if d.hash)
+    return True, (f"map replay: {len(order)} deltas up to version {order[-1].version}, {checked} recorded hashes "
+                  f"match (last {last.hash[:12]} at version {last.version}){gap}")
 
 
 @dataclass

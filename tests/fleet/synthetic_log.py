@@ -126,6 +126,30 @@ def scan_ranges(x: float, y: float, th: float, t: float) -> np.ndarray:
     return out
 
 
+def _fill_required(cls: type, kw: dict[str, object]) -> dict[str, object]:
+    """``kw`` plus a neutral value (its range's low end, or empty) for every required field
+    it does not name, so the fixture survives a field added to a message."""
+    import dataclasses
+    import typing
+
+    hints = typing.get_type_hints(cls)
+    out = dict(kw)
+    for f in dataclasses.fields(cls):
+        if f.name in out or f.name == "seq" or f.default is not dataclasses.MISSING or \
+                f.default_factory is not dataclasses.MISSING:
+            continue
+        hint = hints[f.name]
+        if hint in (int, float):
+            out[f.name] = hint(max(f.metadata.get("lo", 0), min(0, f.metadata.get("hi", 0))))
+        elif hint is str:
+            out[f.name] = ""
+        elif hint is bool:
+            out[f.name] = False
+        else:
+            out[f.name] = ()
+    return out
+
+
 @dataclass
 class SyntheticRun:
     """Where the made-up run was written and what it holds."""
@@ -171,7 +195,7 @@ def build_run(out_dir: Path, ticks: int = 50, namespace: str = "fleet", chunk_si
             key = f"{namespace}/{suffix}"
             s = seq.get(key, 0)
             seq[key] = s + 1
-            msg = cls(seq=s, **kw)
+            msg = cls(seq=s, **_fill_required(cls, kw))
             rec.log(key, msg.encode(), t_ns)
             run.counts[key] = run.counts.get(key, 0) + 1
             t_ns += 200_000  # 0.2 ms between messages within a tick

@@ -15,7 +15,7 @@ import pytest
 from mcap.reader import make_reader
 
 from fleet.cli_logs import expected_total, log_namespace, replay_log
-from fleet.logs import read_metadata
+from fleet.logs import iter_messages, read_metadata
 from fleet.testing import loopback_router, loopback_session, unique_namespace, wait_until
 from tests.fleet.synthetic_log import build_run
 
@@ -136,6 +136,7 @@ def test_cli_user_errors_are_one_line(tmp_path: Path) -> None:
         assert "Traceback" not in res.stderr
 
 
+@pytest.mark.process
 def test_cli_replays_over_zenoh_into_another_namespace(run, tmp_path: Path) -> None:
     """The real command: a router, a subscriber on the new namespace, and ``fleet replay`` as a
     subprocess; then the same with a truncated copy, which must end with exit 2 and one line."""
@@ -175,6 +176,7 @@ def test_cli_replays_over_zenoh_into_another_namespace(run, tmp_path: Path) -> N
                 s.undeclare()
 
 
+@pytest.mark.process
 def test_cli_replay_keeps_the_recorded_pace(run) -> None:
     """At --speed 2 the clock messages of the 5 s run arrive over about 2.5 s, evenly."""
     with loopback_router() as (_router, endpoint), loopback_session(endpoint) as sub:
@@ -192,3 +194,111 @@ def test_cli_replay_keeps_the_recorded_pace(run) -> None:
     t0 = arrivals[0][0]
     for t, k in arrivals:
         assert abs((t - t0) - k * 0.1 / 2) < 0.15
+
+
+def _start(args: list[str], log: Path) -> subprocess.Popen[bytes]:
+    env = dict(os.environ, PYTHONPATH=str(REPO))
+    fh = open(log, "wb")
+    return subprocess.Popen([sys.executable, "-m", "fleet.cli", *args], stdout=fh, stderr=subprocess.STDOUT, cwd=REPO,
+                            env=env, stdin=subprocess.DEVNULL)
+
+
+def _stop(proc: subprocess.Popen[bytes]) -> None:
+    if proc.poll() is None:
+        proc.terminate()
+        try:
+            proc.wait(10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(5)
+
+
+@pytest.mark.process
+@pytest.mark.slow
+def test_replayed_rays_rebuild_the_recorded_map(tmp_path: Path) -> None:
+    """Regression: a real 10 s run, then only its clock and ray batches replayed into a fresh
+    map server (own router, own namespace); the server's last delta hash must be the one the
+    original map server recorded at the end of the run.
+
+    The clock goes along with the rays because the map server merges in lockstep: on
+    ``world/clock`` k it waits for tick k's batch of every robot the clock lists and merges
+    them in robot-id order as one merge, as in the original run. Rays alone would leave a
+    lockstep server waiting for clocks that never come, and a realtime server merges batch
+    by batch in arrival order, which is not the recorded merge."""
+    from fleet.messages import MapDelta, MapSnapshot
+    from fleet.testing import free_tcp_port
+
+    out = tmp_path / "run"
+    res = _cli("up", "--duration", "10", "--out", str(out), "--no-progress", timeout=300)
+    assert res.returncode == 0, res.stderr[-2000:]
+    mcap = out / "run.mcap"
+    deltas = [MapDelta.decode(m.payload) for m in iter_messages(mcap, topics=["*/map/delta"])]
+    assert deltas and any(len(d.cells) for d in deltas), "the run merged no rays"
+    # The map server puts its content hash on every few versions only: the brief's "hash at
+    # the end of the run" is the last one it recorded; the state after the very last delta
+    # is checked through a snapshot of the new server against the recorded deltas.
+    hashed = {d.version: d.hash for d in deltas if d.hash}
+    assert hashed, "no recorded delta carries a hash"
+    last_version = max(d.version for d in deltas)
+    meta = read_metadata(mcap)["fleet"]
+    config = tmp_path / "config.toml"
+    config.write_text(meta["config"])
+    scenario = meta.get("scenario_name") or "default"
+
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    ns = unique_namespace("rebuild")
+    router = _start(["router", "--listen", endpoint, "--config", str(config)], tmp_path / "router.log")
+    server = None
+    try:
+        assert wait_until(lambda: _port_open(endpoint), 20), (tmp_path / "router.log").read_text()
+        server = _start(["map-server", "--scenario", scenario, "--config", str(config), "--connect", endpoint,
+                         "--namespace", ns, "--log-level", "warning"], tmp_path / "map_server.log")
+        with loopback_session(endpoint) as session:
+            got: list[MapDelta] = []
+            sub = session.declare_subscriber(f"{ns}/map/delta", lambda s: got.append(MapDelta.decode(
+                s.payload.to_bytes())))
+            started = threading.Event()
+            alive = session.liveliness().declare_subscriber(f"{ns}/alive/map_server", history=True,
+                                                            handler=lambda s: started.set())
+            assert wait_until(started.is_set, 60), (tmp_path / "map_server.log").read_text()
+            rep = _cli("replay", str(mcap), "--speed", "0", "--topics", "*/world/clock", "--topics", "*/robot/*/rays",
+                       "--namespace", ns, "--connect", endpoint, "--no-progress", timeout=300)
+            assert rep.returncode == 0, rep.stderr
+            assert wait_until(lambda: any(d.version >= last_version for d in got), 60), (
+                f"{len(got)} deltas, last version {max((d.version for d in got), default=None)} of {last_version}; "
+                + (tmp_path / "map_server.log").read_text()[-2000:])
+            snapshot = MapSnapshot.decode(next(iter(session.get(f"{ns}/map/snapshot", timeout=10))).ok.payload.to_bytes())
+            sub.undeclare()
+            alive.undeclare()
+        replayed = {d.version: d.hash for d in got if d.hash}
+        last_hashed = max(hashed)
+        assert replayed.get(last_hashed) == hashed[last_hashed]  # the hash recorded last in the run
+        assert {v: replayed.get(v) for v in hashed} == hashed  # and every other one
+        # the state after the last delta: recorded deltas onto G_0 give the same hash
+        truth = _grid_after(meta, deltas)
+        assert snapshot.version == last_version and snapshot.hash == truth
+    finally:
+        if server is not None:
+            _stop(server)
+        _stop(router)
+
+
+def _grid_after(meta: dict[str, str], deltas: list) -> str:
+    """Content hash of the scenario's G_0 with every recorded delta applied (fleet.grid)."""
+    from fleet.cli import load_scenario_checked
+    from fleet.config import load_config
+
+    cfg = load_config(meta["config"], "<log>")
+    _, _, grid = load_scenario_checked(meta.get("scenario_name") or "default", None, None, cfg)
+    for d in sorted(deltas, key=lambda d: d.version):
+        grid.apply_delta(d.cells, d.values, d.version)
+    return grid.content_hash()
+
+
+def _port_open(endpoint: str) -> bool:
+    import socket
+
+    host, port = endpoint.split("/", 1)[1].rsplit(":", 1)
+    with socket.socket() as s:
+        s.settimeout(0.2)
+        return s.connect_ex((host, int(port))) == 0

@@ -113,9 +113,13 @@ def test_map_hash_check(run, data) -> None:
     bad = Delta(last.stamp, last.tick, last.version, last.cells, last.values ^ np.uint8(1), last.hash)
     ok, msg = check_map_hash(occ, run.config, [bad if d is last else d for d in data.deltas])
     assert ok is False
-    # one whose cells are all written again later is caught as a gap in the versions
-    ok, msg = check_map_hash(occ, run.config, data.deltas[:-2] + data.deltas[-1:])
-    assert "1 versions missing" in msg
+    # a lost delta that changed nothing is harmless but shows as a gap in the versions
+    empty = next(d for d in data.deltas[1:] if not len(d.cells))
+    ok, msg = check_map_hash(occ, run.config, [d for d in data.deltas if d is not empty])
+    assert ok is True and "1 versions missing" in msg
+    # with no hash recorded there is nothing to compare
+    bare = [Delta(d.stamp, d.tick, d.version, d.cells, d.values, "") for d in data.deltas]
+    assert check_map_hash(occ, run.config, bare)[0] is None
 
 
 def test_prior_map_is_found_beside_the_log_or_given(run, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
@@ -152,7 +156,7 @@ def test_write_report_files(run, tmp_path: Path) -> None:
     page = (out / "index.html").read_text()
     for name in expected:
         assert f"src='{name}'" in page
-    assert "min_inter_robot_distance_m" in page and "final hash matches" in page
+    assert "min_inter_robot_distance_m" in page and "recorded hashes match" in page
 
 
 def test_truncated_log_reports_what_it_can(run, tmp_path: Path) -> None:

@@ -13,6 +13,7 @@ terminal and the file system.
 from __future__ import annotations
 
 import fnmatch
+import importlib.util
 import math
 import sys
 import threading
@@ -318,9 +319,7 @@ def register(app: typer.Typer, user_errors: Callable[[Callable[..., Any]], Calla
 
 
 def _register_report(app: typer.Typer, user_errors: Callable[[Callable[..., Any]], Callable[..., Any]]) -> None:
-    try:
-        from fleet import report as _report  # noqa: F401
-    except ImportError:
+    if importlib.util.find_spec("fleet.report") is None:
         return
 
     @app.command()
@@ -345,9 +344,7 @@ def _register_report(app: typer.Typer, user_errors: Callable[[Callable[..., Any]
 
 
 def _register_foxglove(app: typer.Typer, user_errors: Callable[[Callable[..., Any]], Callable[..., Any]]) -> None:
-    try:
-        from fleet import foxglove as _fox  # noqa: F401
-    except ImportError:
+    if importlib.util.find_spec("fleet.foxglove") is None:
         return
 
     @app.command()
@@ -382,8 +379,8 @@ def _register_foxglove(app: typer.Typer, user_errors: Callable[[Callable[..., An
         zenoh_config: Optional[Path] = typer.Option(None, "--zenoh-config", help="Extra Zenoh json5 (TLS, auth)."),
         host: str = typer.Option("127.0.0.1", "--host", help="Where the Foxglove WebSocket server listens."),
         port: int = typer.Option(8765, "--port", help="Its port (0: any free one)."),
-        map: Optional[Path] = typer.Option(None, "--map", help="Prior map's ROS YAML for the grid (else the map "
-                                           "server's snapshot)."),
+        map: Optional[Path] = typer.Option(None, "--map", help="Prior map's ROS YAML for the grid when no map "
+                                           "server answers a snapshot query."),
         duration: float = typer.Option(math.inf, "--duration", help="Stop after this many wall seconds."),
     ) -> None:
         """Serve a live fleet on Foxglove's WebSocket protocol (open ws://HOST:PORT in Foxglove)."""

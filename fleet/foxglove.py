@@ -29,10 +29,11 @@ stamps with the wall clock.
 
 from __future__ import annotations
 
+import importlib
 import math
 import threading
 import time
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -41,7 +42,6 @@ import numpy as np
 
 from fleet.config import FleetConfig
 from fleet.errors import DecodeError, FleetError, LogError
-from fleet.logs import LogMessage
 from fleet.messages import (MapDelta, Message, Obstacles, Path as PathMsg, RobotState, RobotStatus, Scan,
                             message_type_for_key)
 
@@ -72,7 +72,7 @@ def sdk_version() -> str:
     try:
         from importlib.metadata import version
 
-        import foxglove  # noqa: F401
+        importlib.import_module("foxglove")
     except ImportError as exc:
         raise FleetError("the foxglove-sdk package is not installed (pip install foxglove-sdk)",
                          field="foxglove") from exc
@@ -256,6 +256,8 @@ class Converter:
         elif isinstance(msg, Obstacles):
             out.append((TOPIC_OBSTACLES, self._obstacles(msg, t_ns), t_ns))
         elif isinstance(msg, MapDelta) and self.grid is not None:
+            if msg.version <= self.grid.version:
+                return out  # already in the grid (a snapshot taken after it)
             if len(msg.cells) and self.grid.apply(msg.cells, msg.values, msg.version):
                 self._grid_dirty = True
             if self._grid_dirty and msg.stamp - self._last_grid_stamp >= self.map_period_s - 1e-9:
@@ -524,12 +526,12 @@ def run_view(zenoh_config: Any, namespace: str, host: str, port: int, stop: thre
     inbox: queue.SimpleQueue[tuple[str, bytes, int]] = queue.SimpleQueue()
     try:
         with open_session(zenoh_config) as session:
-            grid = None
-            if map_yaml is not None:
+            # The map server's snapshot first: it is M(k) now, and the deltas that follow apply
+            # to it; the prior map's G_0 is right only for a fleet that has not started yet.
+            grid = _snapshot_grid(session, namespace)
+            if grid is None and map_yaml is not None:
                 occ = read_ros_map(Path(map_yaml))
                 grid = GridGraph.from_occupancy(occ, cfg.grid.inflation_radius_m, cfg.grid.unknown_is_obstacle)
-            else:
-                grid = _snapshot_grid(session, namespace)
             conv = Converter(cfg=cfg, namespace=namespace, grid=GridState.from_graph(grid) if grid is not None else None,
                              map_period_s=map_period_s)
             sub = session.declare_subscriber(f"{namespace}/**", lambda s: inbox.put(
@@ -539,12 +541,20 @@ def run_view(zenoh_config: Any, namespace: str, host: str, port: int, stop: thre
             if on_ready is not None:
                 on_ready(server.port)
             deadline = time.monotonic() + duration_s
+            next_query = time.monotonic() + 5.0
             try:
                 while not stop.is_set() and time.monotonic() < deadline:
                     try:
                         key, payload, t_ns = inbox.get(timeout=0.1)
                     except queue.Empty:
                         continue
+                    if conv.grid is None and key.endswith("/map/delta") and time.monotonic() >= next_query:
+                        # a map server has appeared: start the grid from its snapshot
+                        next_query = time.monotonic() + 5.0
+                        g = _snapshot_grid(session, namespace, timeout_s=1.0)
+                        if g is not None:
+                            conv.grid = GridState.from_graph(g)
+                            out(f"view: map from the map server's snapshot (version {g.version})")
                     for topic, msg, t in conv.convert(key, payload, t_ns):
                         channels.log(topic, msg, t)
             finally:

@@ -23,7 +23,7 @@ from fleet.foxglove import export_foxglove, run_view
 from fleet.grid import GridGraph
 from fleet.logs import iter_messages
 from fleet.mapio import read_ros_map
-from fleet.messages import MapDelta, RayBatch
+from fleet.messages import RayBatch
 from tests.fleet import synthetic_log as syn
 from tests.fleet.synthetic_log import build_run
 
@@ -294,7 +294,7 @@ def test_truncated_input_exports_a_complete_file(run, tmp_path: Path) -> None:
 
 @pytest.mark.process
 def test_view_serves_a_replay_over_websocket(run) -> None:
-    websockets = pytest.importorskip("websockets", reason="the websockets package is needed for a client")
+    pytest.importorskip("websockets", reason="the websockets package is needed for a client")
     from websockets.asyncio.client import connect
 
     from fleet.cli_logs import replay_log

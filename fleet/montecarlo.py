@@ -414,11 +414,27 @@ def _sim_fraction(path: Path) -> float:
     return min(1.0, done / total) if total > 0 else 0.0
 
 
-def _die_with_parent() -> None:
-    """In the trial: get SIGTERM if ``fleet montecarlo`` dies, so a killed experiment leaves nothing running."""
-    from fleet.up import _die_with_parent as die
+def _trial_preexec(libc: Any) -> Callable[[], None]:
+    """What the trial runs before exec: get SIGTERM if ``fleet montecarlo`` dies, so a killed
+    experiment leaves nothing running; and take SIGINT again even when this process was
+    started with it ignored (a background job), since SIGINT is how a trial is stopped.
+    ``libc`` is loaded in the parent: nothing is imported or loaded between fork and exec."""
 
-    die()
+    def preexec() -> None:
+        if libc is not None:
+            libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+        signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+    return preexec
+
+
+def _libc() -> Any:
+    try:
+        import ctypes
+
+        return ctypes.CDLL("libc.so.6", use_errno=True)
+    except OSError:
+        return None
 
 
 def _signal_group(proc: subprocess.Popen[bytes], sig: int) -> None:
@@ -491,6 +507,7 @@ def run_montecarlo(opts: MonteCarloOptions, reporter: Reporter | None = None,
     running: dict[int, _Running] = {}
     interrupted: list[int] = []
     state = {"interrupted": False}
+    preexec = _trial_preexec(_libc())
 
     def write() -> dict[str, Any]:
         ordered = [rows[s] for s in opts.seeds if s in rows]
@@ -508,7 +525,7 @@ def run_montecarlo(opts: MonteCarloOptions, reporter: Reporter | None = None,
         namespace = f"mc_{run_id}_{seed}"
         with open(log_path, "wb") as fh:
             proc = subprocess.Popen(command(opts, seed, namespace, tdir), stdin=subprocess.DEVNULL, stdout=fh,
-                                    stderr=subprocess.STDOUT, start_new_session=True, preexec_fn=_die_with_parent,
+                                    stderr=subprocess.STDOUT, start_new_session=True, preexec_fn=preexec,
                                     env=dict(os.environ, PYTHONUNBUFFERED="1"))
         now = time.monotonic()
         running[seed] = _Running(seed, proc, tdir, log_path, namespace, now, now + opts.timeout_s())

@@ -234,7 +234,12 @@ FAKE_TRIAL = textwrap.dedent("""
     if plan.get("ignore_sigint"):
         signal.signal(signal.SIGINT, signal.SIG_IGN)
     print("fleet up: 0.0 / 10 s simulated", file=sys.stderr, flush=True)
-    time.sleep(plan.get("sleep", 0.3))
+    try:
+        time.sleep(plan.get("sleep", 0.3))
+    except KeyboardInterrupt:
+        with open(os.path.join(out, "sigint.json"), "w") as fh:
+            json.dump({"pid": os.getpid()}, fh)
+        sys.exit(130)
     if plan.get("crash"):
         print("Traceback: boom", file=sys.stderr)
         sys.exit(3)
@@ -343,8 +348,12 @@ DRIVER = textwrap.dedent("""
     import json, sys
     from pathlib import Path
     import fleet.montecarlo as mc
+    import signal
     mc.STOP_GRACE_S = 1.0
     script, plan, out = sys.argv[1], sys.argv[2], Path(sys.argv[3])
+    def on_term(signum, frame):
+        raise KeyboardInterrupt
+    signal.signal(signal.SIGTERM, on_term)
     def command(opts, seed, ns, tdir):
         return [sys.executable, script, str(seed), str(tdir), plan]
     try:
@@ -355,7 +364,14 @@ DRIVER = textwrap.dedent("""
 """)
 
 
-def test_ctrl_c_stops_the_trials_and_keeps_the_finished(fake: tuple[Path, Path], tmp_path: Path) -> None:
+def _ignore_sigint() -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+@pytest.mark.parametrize("how", ["sigint", "sigterm_in_background"])
+def test_ctrl_c_stops_the_trials_and_keeps_the_finished(fake: tuple[Path, Path], tmp_path: Path, how: str) -> None:
+    """Ctrl-C, or SIGTERM to an experiment started as a background job (SIGINT ignored, which
+    its children would inherit): the trials are stopped, the finished one is kept."""
     script, plan = fake
     # Seed 0 finishes at once; 1 and 2 sleep (2 even ignores SIGINT, so it must be killed); 3 never starts.
     plan.write_text(json.dumps({"0": {"sleep": 0.1}, "1": {"sleep": 60}, "2": {"sleep": 60, "ignore_sigint": True}}))
@@ -363,7 +379,8 @@ def test_ctrl_c_stops_the_trials_and_keeps_the_finished(fake: tuple[Path, Path],
     driver.write_text(DRIVER)
     out = tmp_path / "mc"
     proc = subprocess.Popen([sys.executable, str(driver), str(script), str(plan), str(out)], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, start_new_session=True, cwd=REPO)
+                            stderr=subprocess.PIPE, start_new_session=True, cwd=REPO,
+                            preexec_fn=_ignore_sigint if how != "sigint" else None)
     try:
         deadline = time.monotonic() + 30
         while time.monotonic() < deadline:
@@ -377,7 +394,7 @@ def test_ctrl_c_stops_the_trials_and_keeps_the_finished(fake: tuple[Path, Path],
         else:
             pytest.fail("the first trial never finished")
         time.sleep(0.3)  # let seed 2 install its SIGINT handler
-        proc.send_signal(signal.SIGINT)
+        proc.send_signal(signal.SIGINT if how == "sigint" else signal.SIGTERM)
         _, err = proc.communicate(timeout=20)
     finally:
         if proc.poll() is None:
@@ -394,6 +411,7 @@ def test_ctrl_c_stops_the_trials_and_keeps_the_finished(fake: tuple[Path, Path],
         status = Path(f"/proc/{pid}/status")
         assert not status.exists() or "zombie" in status.read_text(), f"trial {s} still runs"
     assert not (out / "trial_3").exists()
+    assert (out / "trial_1" / "sigint.json").is_file()  # stopped by SIGINT, not killed
 
 
 # ----------------------------------------------------------------------------- a real experiment

@@ -360,6 +360,7 @@ class RichReporter:
         self.bar.console.print(text)
 
     def close(self) -> None:
+        self.bar.update(self.task, completed=self.done, done=self.done, running="")
         self.bar.stop()
 
 

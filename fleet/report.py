@@ -585,7 +585,8 @@ def trials_data(summaries: Sequence[tuple[str, Mapping[str, Any]]], safety_m: fl
         dmin.append(num(s.get("min_inter_robot_distance_m")))
         cmin.append(num(s.get("min_obstacle_clearance_m")))
         sim = num(s.get("sim_time_s"))
-        done = num((s.get("tasks") or {}).get("completed")) if isinstance(s.get("tasks"), Mapping) else math.nan
+        # a run's summary nests the tasks; a `fleet montecarlo` row is flat
+        done = num(s["tasks"].get("completed")) if isinstance(s.get("tasks"), Mapping) else num(s.get("tasks_completed"))
         tph.append(done / sim * 3600.0 if sim > 0 else math.nan)
         c = s.get("collisions")
         col.append(float(sum(v for v in c.values() if isinstance(v, (int, float)))) if isinstance(c, Mapping)
@@ -961,13 +962,15 @@ def trial_folders(folder: Path, top: Mapping[str, Any]) -> list[tuple[str, Path,
                         sub = entry[k]
                         break
                 if "min_inter_robot_distance_m" in entry:
-                    summary = dict(entry)
+                    summary = dict(entry)  # a `fleet montecarlo` row: flat, a fallback
                 if sub is None and "seed" in entry:
                     sub = f"trial_{entry['seed']}"
             d = (folder / sub) if sub else None
-            if summary is None and d is not None and (d / "summary.json").is_file():
+            if d is not None and (d / "summary.json").is_file():
+                # the trial's own summary is the exact one; the row is a copy (flattened)
                 loaded = _load_json(d / "summary.json")
-                summary = loaded if isinstance(loaded, dict) else None
+                if isinstance(loaded, dict):
+                    summary = loaded
             if summary is not None:
                 out.append((sub or f"trial {i}", d if d is not None else folder, summary))
     if not out:

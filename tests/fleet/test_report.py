@@ -197,3 +197,8 @@ def test_monte_carlo_folder(tmp_path: Path) -> None:
     assert "trial_1" in (tmp_path / "rep" / "worst_trial" / "index.html").read_text()
     td = trials_data([("a", {"sim_time_s": 0, "tasks": {"completed": 3}})], 0.4)
     assert math.isnan(td.tasks_per_hour[0]) and math.isnan(td.min_distance_m[0])
+    # the flat rows of `fleet montecarlo` (tasks_completed, collisions as a number)
+    td = trials_data([("b", {"sim_time_s": 120.0, "tasks_completed": 4, "collisions": 2,
+                             "min_inter_robot_distance_m": 0.5})], 0.4)
+    assert td.tasks_per_hour[0] == pytest.approx(4 / 120 * 3600) and td.collisions[0] == 2
+    assert td.min_distance_m[0] == 0.5

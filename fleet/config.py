@@ -153,8 +153,9 @@ class TrafficConfig:
     comm_radius_m: float = 6.0
     #: A neighbour in range that is silent this long makes the robot stop.
     neighbour_timeout_s: float = 1.0
-    #: The raw-scan safety stop: anything closer than this ahead stops the robot.
-    stop_distance_m: float = 0.30
+    #: The raw-scan safety stop: anything closer than this to the footprint, in the corridor
+    #: the body sweeps ahead (or behind when reversing), stops the robot's linear motion.
+    stop_distance_m: float = 0.10
     #: No progress for this long is a deadlock.
     deadlock_timeout_s: float = 8.0
     #: Speed while the map server is away (robots run on their own rays only).

@@ -302,7 +302,8 @@ class RobotStatus(Message):
     """What a robot tells the others and the scheduler at each tick.
 
     ``holds`` are disks (x, y, radius) in metres that the robot occupies or has reserved
-    (traffic rule); ``phase`` is idle | moving | arrived | waiting | stopped | blocked.
+    (traffic rule): the first is the current way-point, the second (if any) the claimed next
+    one; ``phase`` is idle | moving | arrived | yielding | waiting | blocked.
     """
 
     KEY: ClassVar[str] = "robot/{id}/status"
@@ -322,6 +323,8 @@ class RobotStatus(Message):
     holds: np.ndarray = _arr("<f4", (-1, 3), max_len=1000, default=lambda: np.zeros((0, 3), np.float32))
     priority: int = _num(-(2**31), 2**31)
     rejected: int = _num(0, 2**62)  # messages this robot refused so far
+    blocked_by: int = _num(-1, 2**31)  # the robot that has kept this one from advancing past the deadlock timeout
+    yielding_to: int = _num(-1, 2**31)  # the robot this one makes way for (deadlock resolution)
 
 
 @dataclass(frozen=True, kw_only=True)

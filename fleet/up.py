@@ -129,6 +129,9 @@ def run_up(opts: UpOptions, err: IO[str] | None = None) -> dict[str, Any]:
     config_path = out / "config.toml"
     config_path.write_text(c.config_text)  # the resolved configuration, shared by every child
     base = ["--connect", endpoint, "--namespace", namespace, "--config", str(config_path)]
+    # Where to attach a viewer, a replay or a test to this running fleet.
+    (out / "fleet.json").write_text(json.dumps({"endpoint": endpoint, "namespace": namespace}) + "\n")
+    print(f"fleet up: router on {endpoint}, namespace {namespace}, output in {out}", file=err, flush=True)
     scen = ["--scenario", opts.scenario] + (["--robots", str(opts.robots)] if opts.robots else [])
     mcap_path = out / "run.mcap"
     fleet = Fleet(out, opts.log_level)

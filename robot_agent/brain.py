@@ -1,8 +1,17 @@
 """One robot's decisions per tick, as a pure object: inputs in, a Decision out.
 
 The node (``robot_agent.node``) feeds it the world's state and scan, the neighbours'
-statuses, tasks and map deltas, and publishes what it returns. Nothing here knows Zenoh or
-the wall clock: time is the tick and its stamp.
+statuses and paths, tasks and map deltas, and publishes what it returns. Nothing here knows
+Zenoh or the wall clock: time is the tick and its stamp.
+
+Traffic (``docs/traffic.md``): a robot advances its way-point only into space no neighbour
+holds or claims (``robot_agent.traffic``). A robot that has not been able to advance for
+``traffic.deadlock_timeout_s`` because of neighbour j says so (``blocked_by = j``). A robot
+that sees a neighbour of *higher* priority blocked by itself makes way: it drives to the
+nearest free pocket off that neighbour's remaining path and waits there until the path is
+clear, then resumes its own task. Priorities are a total order every robot computes the
+same way (moving before parked, then the smaller id), so the "makes way for" relation has
+no cycle and every deadlock resolves.
 """
 
 from __future__ import annotations
@@ -11,6 +20,7 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy import ndimage
 
 from fleet.config import FleetConfig
 from fleet.grid import GridGraph
@@ -19,12 +29,15 @@ from robot_agent.controller import Controller
 from robot_agent.design import Design
 from robot_agent.lidar import Rays, exclude_neighbours, nearest_ahead, scan_to_rays
 from robot_agent.local_planner import LocalPlanner
-from robot_agent.planner import plan, path_to_world
-from robot_agent.traffic import Neighbour, TrafficRule, in_range
+from robot_agent.planner import path_to_world, plan
+from robot_agent.traffic import Neighbour, TrafficRule, in_range, priority_key
 
 #: How many way-points ahead of its current one a robot may claim.
 CLAIM_LOOKAHEAD = 8
-PARKED_PHASES = ("idle", "arrived", "waiting", "stopped", "blocked")
+#: Phases in which a robot is not going anywhere: others plan around it and outrank it.
+PARKED_PHASES = ("idle", "arrived", "waiting", "blocked")
+#: Extra path cost (m) of passing a neighbour that has blocked this robot: a cost, not a wall.
+BLOCKER_COST_M = 30.0
 
 
 @dataclass(frozen=True)
@@ -44,13 +57,14 @@ class Decision:
     goal: tuple[float, float] | None
     task_id: int
     holds: np.ndarray  # (k, 3): x, y, radius
+    blocked_by: int = -1
+    yielding_to: int = -1
 
 
 @dataclass
 class _Route:
-    task: Task
+    goal: np.ndarray
     cells: np.ndarray
-    points: np.ndarray
     planner: LocalPlanner
     planned_tick: int
     claim: int | None = None  # index of the way-point claimed at the previous tick
@@ -68,20 +82,29 @@ class RobotBrain:
     rule: TrafficRule = field(init=False)
     task: Task | None = None
     route: _Route | None = None
-    home: tuple[float, float] | None = None  # the way-point held while idle
+    home: tuple[float, float] | None = None  # the way-point held when not moving
     phase: str = "idle"
     done_task: int = -1
     need_plan: bool = False
     ahead_m: float = math.inf
     behind_m: float = math.inf
-    stopped_reason: str = ""
+    # deadlock bookkeeping
+    stuck_since: int | None = None  # tick since which the robot wanted to advance but could not
+    stuck_on: int = -1  # the neighbour that kept it
+    stuck_at: tuple[float, float] = (0.0, 0.0)  # the way-point it was held at
+    yielding_to: int = -1
+    pocket: tuple[float, float] | None = None
+    yield_since: int = 0
+    avoid: dict[int, tuple[float, float]] = field(default_factory=dict)  # blockers to plan around
 
     def __post_init__(self) -> None:
         self.controller = Controller(self.design, self.cfg)
         self.rule = TrafficRule.from_radii(self.design.safety.tube_m, self.design.b, self.cfg.robot.footprint_radius_m,
                                            margin_m=2.0 * self.cfg.grid.resolution_m)
         self.rho = self.design.safety.tube_m + self.design.b + self.cfg.robot.footprint_radius_m
-        self.replan_ticks = max(1, round(self.cfg.planner.replan_interval_s / self.design.T_s))
+        dt = self.design.T_s
+        self.replan_ticks = max(1, round(self.cfg.planner.replan_interval_s / dt))
+        self.deadlock_ticks = max(1, round(self.cfg.traffic.deadlock_timeout_s / dt))
 
     # ------------------------------------------------------------------ inputs
     def set_task(self, task: Task) -> None:
@@ -89,26 +112,31 @@ class RobotBrain:
         if self.task is not None and task.task_id <= self.task.task_id:
             return
         self.task = task
-        self.route = None
         self.need_plan = True
-        self.phase = "moving"
+        if self.yielding_to < 0:
+            self.route = None
+            self.phase = "moving"
 
     def on_map_change(self, changed: np.ndarray) -> None:
         """Replan at once when a cell of the path stopped being a vertex."""
         if self.route is None or changed.size == 0:
             return
-        rows, cols = self.grid.vertices.shape
+        cols = self.grid.vertices.shape[1]
         flat = self.route.cells[:, 0] * cols + self.route.cells[:, 1]
-        hit = np.intersect1d(flat, changed, assume_unique=False)
+        hit = np.intersect1d(flat, changed)
         if hit.size and not self.grid.vertices.reshape(-1)[hit].all():
             self.need_plan = True
 
     # ------------------------------------------------------------------ one tick
     def step(self, tick: int, state: RobotState, scan: Scan | None, statuses: list[RobotStatus],
-             speed_factor: float = 1.0) -> Decision:
-        """Decide the command of ``tick`` from the state, the scan and the neighbours' statuses of tick-1."""
+             paths: dict[int, np.ndarray] | None = None, speed_factor: float = 1.0) -> Decision:
+        """Decide the command of ``tick`` from the state, the scan and the neighbours' statuses of tick-1.
+
+        ``paths`` are the neighbours' latest global paths (for choosing where to make way).
+        """
         x, y, th = state.x, state.y, state.theta
         cfg = self.cfg
+        paths = paths or {}
         neighbours = [self._neighbour(s) for s in statuses
                       if s.robot_id != self.robot_id and in_range(x, y, s.x, s.y, cfg.traffic.comm_radius_m)]
 
@@ -124,20 +152,29 @@ class RobotBrain:
 
         if self.home is None:
             self.home = self._cell_centre(x, y)
+        self._resolve_deadlocks(tick, x, y, neighbours, paths)
+
         new_path = None
-        if self.task is not None and self.phase != "arrived":
+        goal = self._goal()
+        if goal is not None and self.phase in ("moving", "yielding", "blocked"):
             if self.need_plan or self.route is None or tick - self.route.planned_tick >= self.replan_ticks:
-                new_path = self._plan(tick, x, y, neighbours)
+                new_path = self._plan(tick, x, y, goal, neighbours)
 
         route = self.route
         claim_xy = None
-        if route is not None and self.phase == "moving":
+        blocker = None
+        if route is not None and self.phase in ("moving", "yielding"):
             lp = route.planner
-            # Advance only to a way-point claimed last tick that the rule still allows.
             cap = lp.index
-            if route.claim is not None and route.claim > lp.index and lp.wants_next(x, y, th) and self.rule.advance_ok(
-                    self.robot_id, self.priority, lp.path[lp.index], lp.path[lp.index + 1], neighbours):
-                cap = lp.index + 1
+            if lp.wants_next(x, y, th):
+                # Advance only to a way-point claimed last tick that the rule still allows.
+                if route.claim is not None and route.claim > lp.index:
+                    blocker = self.rule.advance_blocker(self.robot_id, self.priority, lp.path[lp.index],
+                                                        lp.path[lp.index + 1], neighbours)
+                    if blocker is None:
+                        cap = lp.index + 1
+                else:
+                    blocker = self.rule.claim_blocker(lp.path[lp.index], lp.path[lp.index + 1], neighbours)
             target = lp.update(x, y, th, max_index=cap)
             route.claim = None
             nxt = min(len(lp.path) - 1, lp.index + CLAIM_LOOKAHEAD)
@@ -151,10 +188,28 @@ class RobotBrain:
             w_prev, w_curr = target.w_prev, target.w_curr
             self.home = (float(w_curr[0]), float(w_curr[1]))
             if target.done:
-                self.phase = "arrived"
-                self.done_task = route.task.task_id
+                self._arrive(tick)
         else:
             w_prev = w_curr = np.asarray(self.home, dtype=float)
+
+        # No progress because of a neighbour: remember since when and who. Progress is the
+        # way-point moving on by more than a cell (a replan that restarts the path at the
+        # robot's own cell is not progress).
+        if blocker is not None and (self.route is None or self.route.claim is None):
+            if self.stuck_since is None:
+                self.stuck_since, self.stuck_at = tick, (float(w_curr[0]), float(w_curr[1]))
+            self.stuck_on = blocker
+        elif self.stuck_since is not None and math.hypot(
+                w_curr[0] - self.stuck_at[0], w_curr[1] - self.stuck_at[1]) > 2 * cfg.grid.resolution_m:
+            self.stuck_on, self.stuck_since = -1, None
+        blocked_by = self.stuck_on if self.stuck_since is not None and tick - self.stuck_since >= self.deadlock_ticks \
+            else -1
+        if blocked_by >= 0 and blocked_by not in self.avoid:
+            # First try a way around it: plan with the blocker as a (high) cost.
+            n = next((n for n in neighbours if n.robot_id == blocked_by), None)
+            if n is not None:
+                self.avoid[blocked_by] = n.hold
+                self.need_plan = True
 
         step = self.controller.step(x, y, th, w_prev, w_curr, speed_factor)
         v, w, reason = step.v, step.w, step.reason
@@ -164,9 +219,9 @@ class RobotBrain:
             v, reason = 0.0, f"safety stop: {self.ahead_m:.2f} m ahead"
         elif v < 0 and self.behind_m < stop_at:
             v, reason = 0.0, f"safety stop: {self.behind_m:.2f} m behind"
-        for n in neighbours:
-            if n.robot_id < 0:
-                v, w, reason = 0.0, 0.0, "a neighbour is silent"
+        silent = [n.robot_id for n in neighbours if n.phase == "silent"]
+        if silent:
+            v, w, reason = 0.0, 0.0, f"neighbour {silent[0]} is silent"
 
         holds = [[w_curr[0], w_curr[1], self.rho]]
         if claim_xy is not None:
@@ -176,54 +231,212 @@ class RobotBrain:
                         claim=claim_xy, set_index=step.set_index, priority=self.priority, rays=rays, path=new_path,
                         goal=(float(task.goal[0]), float(task.goal[1])) if task is not None else None,
                         task_id=self.done_task if self.phase == "arrived" else (task.task_id if task else -1),
-                        holds=np.asarray(holds, dtype=np.float32))
+                        holds=np.asarray(holds, dtype=np.float32), blocked_by=blocked_by,
+                        yielding_to=self.yielding_to)
+
+    # ------------------------------------------------------------------ deadlocks
+    def _resolve_deadlocks(self, tick: int, x: float, y: float, neighbours: list[Neighbour],
+                           paths: dict[int, np.ndarray]) -> None:
+        """Make way for a higher-priority neighbour that says this robot blocks it; end a yield once clear."""
+        by_id = {n.robot_id: n for n in neighbours}
+        if self.yielding_to >= 0:
+            other = by_id.get(self.yielding_to)
+            if other is None or other.phase in ("arrived", "idle"):
+                clear = True
+            elif (tick - self.yield_since) % 10 == 0 and other.blocked_by != self.robot_id and \
+                    self._path_clear_of(other, paths.get(other.robot_id), (x, y)):
+                # Resume only when the way to this robot's own goal does not run into the other
+                # either; else both would meet again and the yield would start over.
+                clear = self._route_clear_of(x, y, other)
+            else:
+                clear = False
+            if clear and tick - self.yield_since >= 2:
+                self._end_yield()
+                return
+            if self.phase == "yielding" and self.route is None and not self.need_plan:
+                self.phase = "waiting"  # at the pocket (or no way there): wait
+            return
+        mine = priority_key(self.priority, self.robot_id)
+        claimants = [n for n in neighbours if n.blocked_by == self.robot_id and n.yielding_to != self.robot_id
+                     and priority_key(n.priority, n.robot_id) > mine]
+        if not claimants:
+            return
+        other = max(claimants, key=lambda n: priority_key(n.priority, n.robot_id))
+        pocket = self._find_pocket(x, y, other, paths.get(other.robot_id), neighbours)
+        self.yielding_to = other.robot_id
+        self.yield_since = tick
+        self.pocket = pocket
+        self.route = None
+        self.stuck_on, self.stuck_since = -1, None
+        if pocket is None:
+            self.phase = "waiting"  # nowhere to go: stay parked, which lowers this robot's priority
+        else:
+            self.phase = "yielding"
+            self.need_plan = True
+
+    def _end_yield(self) -> None:
+        self.yielding_to = -1
+        self.pocket = None
+        self.route = None
+        self.avoid.clear()
+        if self.task is not None and self.done_task != self.task.task_id:
+            self.phase, self.need_plan = "moving", True
+        else:
+            self.phase = "arrived" if self.task is not None else "idle"
+
+    def _remaining(self, other: Neighbour, path: np.ndarray | None) -> np.ndarray:
+        pts = [np.asarray(other.hold, dtype=float)]
+        if other.claim is not None:
+            pts.append(np.asarray(other.claim, dtype=float))
+        if path is not None and len(path):
+            start = int(np.argmin(np.hypot(path[:, 0] - other.x, path[:, 1] - other.y)))
+            pts.extend(np.asarray(path[start:], dtype=float))
+        return np.asarray(pts).reshape(-1, 2)
+
+    def _path_clear_of(self, other: Neighbour, path: np.ndarray | None, xy: tuple[float, float]) -> bool:
+        rem = self._remaining(other, path)
+        return bool(np.min(np.hypot(rem[:, 0] - xy[0], rem[:, 1] - xy[1])) >= self.rule.separation_m)
+
+    def _route_clear_of(self, x: float, y: float, other: Neighbour) -> bool:
+        """Whether the path from here to this robot's own goal keeps a separation from the other's hold."""
+        goal = self.task.goal if self.task is not None and self.done_task != self.task.task_id else None
+        if goal is None:
+            return True
+        start = self.grid.world_to_cell(np.array([[x, y]]))[0]
+        goal_rc = self.grid.world_to_cell(np.asarray(goal, dtype=float).reshape(1, 2))[0]
+        result = plan(self.grid.vertices, (int(start[0]), int(start[1])), (int(goal_rc[0]), int(goal_rc[1])),
+                      resolution_m=self.grid.resolution_m)
+        if not result.ok:
+            return True
+        pts = path_to_world(self.grid, result.cells)
+        marks = [other.hold] + ([other.claim] if other.claim is not None else [])
+        return all(float(np.min(np.hypot(pts[:, 0] - m[0], pts[:, 1] - m[1]))) >= self.rule.separation_m for m in marks)
+
+    def _find_pocket(self, x: float, y: float, other: Neighbour, path: np.ndarray | None,
+                     neighbours: list[Neighbour]) -> tuple[float, float] | None:
+        """The nearest vertex (by path length) at least one separation from the other's remaining path and holds."""
+        grid = self.grid
+        res = grid.resolution_m
+        rows, cols = grid.vertices.shape
+        sep = self.rule.separation_m
+
+        def distance_to(points: np.ndarray) -> np.ndarray:
+            marks = np.zeros((rows, cols), dtype=bool)
+            rc = grid.world_to_cell(np.asarray(points, dtype=float).reshape(-1, 2))
+            ok = (rc[:, 0] >= 0) & (rc[:, 0] < rows) & (rc[:, 1] >= 0) & (rc[:, 1] < cols)
+            marks[rc[ok, 0], rc[ok, 1]] = True
+            if not marks.any():
+                return np.full((rows, cols), np.inf)
+            return ndimage.distance_transform_edt(~marks) * res
+
+        holds = [n.hold for n in neighbours]
+        off_path = distance_to(self._remaining(other, path)) >= sep + res
+        off_holds = distance_to(np.asarray(holds)) >= sep if holds else np.ones((rows, cols), dtype=bool)
+        candidates = grid.vertices & off_path & off_holds
+        if not candidates.any():
+            return None
+        # The way there may run along the other's path (backing out of a corridor), never
+        # through a neighbour's body.
+        passable = grid.vertices & (distance_to(np.asarray(holds)) >= 0.5 * sep if holds else grid.vertices)
+        start = grid.world_to_cell(np.array([[x, y]]))[0]
+        sr, sc = int(start[0]), int(start[1])
+        if not (0 <= sr < rows and 0 <= sc < cols):
+            return None
+        passable[sr, sc] = True
+        labels, _ = ndimage.label(passable, structure=np.ones((3, 3), dtype=bool))
+        reach = (labels == labels[sr, sc]) & candidates
+        if not reach.any():
+            return None
+        rr, cc = np.nonzero(reach)
+        # Nearest by straight-line distance first, then check a path exists (few tries).
+        order = np.argsort((rr - sr) ** 2 + (cc - sc) ** 2)
+        for i in order[:20]:
+            res_plan = plan(passable, (sr, sc), (int(rr[i]), int(cc[i])), resolution_m=res)
+            if res_plan.ok:
+                c = grid.cell_to_world(np.array([[rr[i], cc[i]]]))[0]
+                return float(c[0]), float(c[1])
+        return None
 
     # ------------------------------------------------------------------ helpers
     @property
     def priority(self) -> int:
-        """Larger goes first. A robot that is moving outranks a parked one; then the smaller id."""
-        return 1 if self.phase == "moving" else 0
+        """Larger goes first: a robot making way outranks one on its way, which outranks a parked
+        one; ties go to the smaller id. A robot that makes way must never be starved by the
+        robot it makes way for, or the deadlock would come back."""
+        if self.phase == "yielding":
+            return 2
+        return 0 if self.phase in PARKED_PHASES else 1
+
+    def _goal(self) -> np.ndarray | None:
+        if self.yielding_to >= 0:
+            return None if self.pocket is None else np.asarray(self.pocket, dtype=float)
+        if self.task is None:
+            return None
+        return np.asarray(self.task.goal, dtype=float)
+
+    def _arrive(self, tick: int) -> None:
+        if self.yielding_to >= 0:
+            self.phase = "waiting"
+            self.route = None
+            return
+        self.phase = "arrived"
+        assert self.task is not None
+        self.done_task = self.task.task_id
+        self.route = None
+        self.avoid.clear()
 
     def _neighbour(self, s: RobotStatus) -> Neighbour:
         hold = (float(s.holds[0, 0]), float(s.holds[0, 1])) if len(s.holds) else (s.x, s.y)
         claim = (float(s.holds[1, 0]), float(s.holds[1, 1])) if len(s.holds) > 1 else None
         return Neighbour(robot_id=s.robot_id, x=s.x, y=s.y, hold=hold, claim=claim, priority=s.priority,
-                         parked=s.phase in PARKED_PHASES)
+                         parked=s.phase in PARKED_PHASES, blocked_by=s.blocked_by, phase=s.phase,
+                         yielding_to=s.yielding_to)
 
     def _cell_centre(self, x: float, y: float) -> tuple[float, float]:
         rc = self.grid.world_to_cell(np.array([[x, y]]))
         c = self.grid.cell_to_world(rc)[0]
         return float(c[0]), float(c[1])
 
-    def _plan(self, tick: int, x: float, y: float, neighbours: list[Neighbour]) -> np.ndarray | None:
-        assert self.task is not None
+    def _plan(self, tick: int, x: float, y: float, goal: np.ndarray, neighbours: list[Neighbour]) -> np.ndarray | None:
         self.need_plan = False
-        start = self.grid.world_to_cell(np.array([[x, y]]))[0]
-        goal = self.grid.world_to_cell(np.asarray(self.task.goal, dtype=float).reshape(1, 2))[0]
-        extra = self._parked_cost(neighbours)
-        result = plan(self.grid.vertices, tuple(start), tuple(goal), extra_cost=extra)
+        # From the way-point held now, not the robot's own cell: the body lags behind its
+        # way-point, and a path that restarted there would move the hold back into space
+        # that neighbours may have claimed since.
+        here = self.home if self.home is not None else (x, y)
+        start = self.grid.world_to_cell(np.array([here]))[0]
+        goal_rc = self.grid.world_to_cell(goal.reshape(1, 2))[0]
+        extra = self._robot_cost(neighbours)
+        result = plan(self.grid.vertices, (int(start[0]), int(start[1])), (int(goal_rc[0]), int(goal_rc[1])),
+                      extra_cost=extra, resolution_m=self.grid.resolution_m)
         if not result.ok:
             self.route = None
-            self.phase = "blocked"
+            if self.yielding_to < 0:
+                self.phase = "blocked"
             self.need_plan = True
             return None
-        self.phase = "moving"
+        if self.phase == "blocked":
+            self.phase = "moving"
         points = path_to_world(self.grid, result.cells)
         planner = LocalPlanner(points, self.design, self.cfg.grid.resolution_m)
-        self.route = _Route(task=self.task, cells=np.asarray(result.cells), points=points, planner=planner,
-                            planned_tick=tick)
-        return points
+        self.route = _Route(goal=goal, cells=np.asarray(result.cells), planner=planner, planned_tick=tick)
+        return planner.path
 
-    def _parked_cost(self, neighbours: list[Neighbour]) -> np.ndarray | None:
-        parked = [n for n in neighbours if n.parked]
-        if not parked or self.cfg.planner.robot_cost_m <= 0:
+    def _robot_cost(self, neighbours: list[Neighbour]) -> np.ndarray | None:
+        """Cost (m) of passing near parked robots and robots that blocked this one: a cost, not a wall."""
+        spots = [(n.hold, self.cfg.planner.robot_cost_m) for n in neighbours if n.parked]
+        spots += [(hold, BLOCKER_COST_M) for rid, hold in self.avoid.items()]
+        spots = [(h, c) for h, c in spots if c > 0]
+        if not spots:
             return None
         rows, cols = self.grid.vertices.shape
         extra = np.zeros((rows, cols), dtype=np.float64)
-        radius_cells = int(math.ceil(self.rule.separation_m / self.cfg.grid.resolution_m))
-        for n in parked:
-            r, c = self.grid.world_to_cell(np.array([[n.hold[0], n.hold[1]]]))[0]
-            r0, r1 = max(0, r - radius_cells), min(rows, r + radius_cells + 1)
-            c0, c1 = max(0, c - radius_cells), min(cols, c + radius_cells + 1)
-            extra[r0:r1, c0:c1] += self.cfg.planner.robot_cost_m
+        radius = self.rule.separation_m
+        r_cells = int(math.ceil(radius / self.cfg.grid.resolution_m))
+        dr, dc = np.mgrid[-r_cells:r_cells + 1, -r_cells:r_cells + 1]
+        disk = (dr ** 2 + dc ** 2) * self.cfg.grid.resolution_m ** 2 <= radius ** 2
+        for hold, cost in spots:
+            r, c = self.grid.world_to_cell(np.array([[hold[0], hold[1]]]))[0]
+            rr, cc = r + dr[disk], c + dc[disk]
+            ok = (rr >= 0) & (rr < rows) & (cc >= 0) & (cc < cols)
+            extra[rr[ok], cc[ok]] += cost
         return extra

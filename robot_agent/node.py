@@ -88,6 +88,7 @@ def run_robot(session: zenoh.Session, namespace: str, cfg: FleetConfig, robot_id
         node.subscribe("world/clock")
         node.subscribe("map/delta")
         node.subscribe("robot/*/status")
+        node.subscribe("robot/*/path")
         node.subscribe(f"scheduler/task/{robot_id}")
         node.subscribe_liveliness("map_server")
         node.subscribe_liveliness("robot/*")
@@ -109,6 +110,7 @@ def run_robot(session: zenoh.Session, namespace: str, cfg: FleetConfig, robot_id
         states: dict[int, RobotState] = {}
         scans: dict[int, Scan] = {}
         statuses: dict[int, dict[int, RobotStatus]] = {}
+        paths: dict[int, np.ndarray] = {}
         latest_task = -1
         pending_tasks: list[Task] = []
         clock: Clock | None = None
@@ -146,7 +148,7 @@ def run_robot(session: zenoh.Session, namespace: str, cfg: FleetConfig, robot_id
                         s = _silent(s)
                     others.append(s)
             speed = 1.0 if server_alive else cfg.traffic.degraded_speed_factor
-            d = brain.step(k, state, scan, others, speed_factor=speed)
+            d = brain.step(k, state, scan, others, paths, speed_factor=speed)
             if d.rays is not None and not server_alive:
                 # The map server is away: keep the replica going on this robot's own rays.
                 replica.grid.update(np.broadcast_to(d.rays.origin, d.rays.ends.shape), d.rays.ends.astype(np.float64),
@@ -218,6 +220,10 @@ def run_robot(session: zenoh.Session, namespace: str, cfg: FleetConfig, robot_id
                             hist[s.tick] = s
                             for t in [t for t in hist if t < s.tick - STATUS_HISTORY]:
                                 del hist[t]
+                elif key.endswith("/path"):
+                    pm = node.decode(PathMsg, key, payload)
+                    if pm is not None and key == f"robot/{pm.robot_id}/path" and pm.robot_id != robot_id:
+                        paths[pm.robot_id] = pm.points.astype(np.float64)
                 elif key == f"scheduler/task/{robot_id}":
                     task = node.decode(Task, key, payload)
                     if task is not None and task.robot_id == robot_id:
@@ -234,6 +240,7 @@ def run_robot(session: zenoh.Session, namespace: str, cfg: FleetConfig, robot_id
                         gone_id = key.rsplit("/", 1)[-1]
                         if gone_id.isdigit():
                             statuses.pop(int(gone_id), None)
+                            paths.pop(int(gone_id), None)
                 elif key == "!alive/map_server":
                     alive = payload == b"1"
                     if alive and not server_alive:
@@ -280,10 +287,10 @@ def run_robot(session: zenoh.Session, namespace: str, cfg: FleetConfig, robot_id
 
 
 def _silent(s: RobotStatus) -> RobotStatus:
-    """A neighbour whose status is too old: the brain stops for it (robot id < 0 marks it)."""
+    """A neighbour whose status is too old: the brain stops for it."""
     from dataclasses import replace
 
-    return replace(s, robot_id=-abs(s.robot_id))
+    return replace(s, phase="silent")
 
 
 def _status(robot_id: int, k: int, stamp: float, seq: int, state: RobotState, d: Decision, version: int,
@@ -292,4 +299,5 @@ def _status(robot_id: int, k: int, stamp: float, seq: int, state: RobotState, d:
     return RobotStatus(stamp=stamp, seq=seq, robot_id=robot_id, tick=k, x=state.x, y=state.y, theta=state.theta,
                        v=d.v, w=d.w, phase=d.phase, task_id=d.task_id, goal=goal,
                        waypoint=np.asarray(d.waypoint, dtype=np.float64), set_index=d.set_index, map_version=version,
-                       holds=d.holds, priority=d.priority, rejected=rejected)
+                       holds=d.holds, priority=d.priority, rejected=rejected, blocked_by=d.blocked_by,
+                       yielding_to=d.yielding_to)

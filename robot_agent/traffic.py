@@ -36,6 +36,9 @@ class Neighbour:
     claim: tuple[float, float] | None
     priority: int
     parked: bool  # idle, arrived or waiting: plans route around it
+    blocked_by: int = -1  # the robot this one has been unable to pass for the deadlock timeout
+    phase: str = ""
+    yielding_to: int = -1
 
 
 def priority_key(priority: int, robot_id: int) -> tuple[int, int]:
@@ -79,29 +82,50 @@ class TrafficRule:
         rho = tube_m + b_m + footprint_m
         return TrafficRule(separation_m=2.0 * rho + margin_m)
 
-    def claim_ok(self, hold: np.ndarray, claim: np.ndarray, neighbours: list[Neighbour]) -> bool:
-        """Whether the segment hold -> claim keeps clear of every neighbour's hold and claim."""
+    def _too_close(self, hold: np.ndarray, claim: np.ndarray, nh: np.ndarray, nc: np.ndarray) -> bool:
+        """Whether moving hold -> claim comes closer than the separation to the segment nh-nc.
+
+        A move that starts too close (after a fault, a late message, a neighbour that stopped
+        honouring the rule) is still allowed if it never gets closer than where it starts:
+        backing away must always be possible.
+        """
+        d = segment_segment_distance(hold, claim, nh, nc)
+        if d >= self.separation_m:
+            return False
+        return d < segment_point_distance(nh, nc, hold) - 1e-9
+
+    def claim_blocker(self, hold: np.ndarray, claim: np.ndarray, neighbours: list[Neighbour]) -> int | None:
+        """The first neighbour whose hold or claim the segment hold -> claim comes too close to (None: free)."""
         for n in neighbours:
             nh = np.asarray(n.hold, dtype=float)
             nc = np.asarray(n.claim, dtype=float) if n.claim is not None else nh
-            if segment_segment_distance(hold, claim, nh, nc) < self.separation_m:
-                return False
-        return True
+            if self._too_close(hold, claim, nh, nc):
+                return n.robot_id
+        return None
+
+    def claim_ok(self, hold: np.ndarray, claim: np.ndarray, neighbours: list[Neighbour]) -> bool:
+        """Whether the segment hold -> claim keeps clear of every neighbour's hold and claim."""
+        return self.claim_blocker(hold, claim, neighbours) is None
+
+    def advance_blocker(self, my_id: int, my_priority: int, hold: np.ndarray, claim: np.ndarray,
+                        neighbours: list[Neighbour]) -> int | None:
+        """The neighbour that forbids moving the way-point from ``hold`` to ``claim`` (claimed last tick), or None."""
+        for n in neighbours:
+            nh = np.asarray(n.hold, dtype=float)
+            if self._too_close(hold, claim, nh, nh):
+                return n.robot_id
+            if n.claim is None:
+                continue
+            nc = np.asarray(n.claim, dtype=float)
+            if self._too_close(hold, claim, nh, nc) and \
+                    priority_key(n.priority, n.robot_id) > priority_key(my_priority, my_id):
+                return n.robot_id
+        return None
 
     def advance_ok(self, my_id: int, my_priority: int, hold: np.ndarray, claim: np.ndarray,
                    neighbours: list[Neighbour]) -> bool:
         """Whether a robot may move its way-point from ``hold`` to ``claim`` (claimed last tick)."""
-        for n in neighbours:
-            nh = np.asarray(n.hold, dtype=float)
-            if segment_point_distance(hold, claim, nh) < self.separation_m:
-                return False
-            if n.claim is None:
-                continue
-            nc = np.asarray(n.claim, dtype=float)
-            if segment_segment_distance(hold, claim, nh, nc) < self.separation_m and \
-                    priority_key(n.priority, n.robot_id) > priority_key(my_priority, my_id):
-                return False
-        return True
+        return self.advance_blocker(my_id, my_priority, hold, claim, neighbours) is None
 
 
 def in_range(x: float, y: float, nx: float, ny: float, radius_m: float) -> bool:

@@ -159,15 +159,14 @@ def test_killed_robot_is_seen_gone_and_the_fleet_goes_on(tmp_path: Path) -> None
 
 
 def _wait_router_endpoint(out: Path, timeout_s: float = 30.0) -> str:
+    """The router endpoint that ``fleet up`` writes to OUT/fleet.json, once the router listens."""
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
-        cfg = out / "logs" / "router.log"
-        if cfg.exists():
-            text = cfg.read_text()
-            if "routing on " in text:
-                return text.split("routing on ", 1)[1].split()[0].rstrip(",")
+        info = out / "fleet.json"
+        if info.exists() and (out / "logs" / "recorder.log").exists():
+            return json.loads(info.read_text())["endpoint"]
         time.sleep(0.1)
-    raise AssertionError("the router did not start")
+    raise AssertionError("fleet up did not start its router")
 
 
 def _wait_pid(pattern: str, timeout_s: float = 30.0) -> int:

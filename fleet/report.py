@@ -776,7 +776,9 @@ def draw_trials(data: TrialsData, path: Path) -> None:
         ax = fig.add_subplot(1, 3, i + 1)
         v = values[np.isfinite(values)]
         if v.size:
-            ax.hist(v, bins=min(20, max(5, v.size // 3)), color="tab:blue", alpha=0.8, edgecolor="white")
+            ax.hist(v, bins=min(20, max(5, v.size // 3)), color="tab:blue", alpha=0.8, edgecolor="tab:blue")
+            # every trial as a tick on the axis: with few trials the bars alone are slivers
+            ax.plot(v, np.zeros_like(v), "|", color="black", markersize=14, markeredgewidth=1.5, clip_on=False)
         if line is not None:
             ax.axvline(line, color="black", linestyle="--", linewidth=1.1)
         ax.set_xlabel(label)

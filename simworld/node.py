@@ -181,11 +181,17 @@ def run_world(session: zenoh.Session, namespace: str, cfg: FleetConfig, world: W
                                           tasks=np.asarray(tasks_seen[0], np.int64).reshape(-1, 2)), drop=False)
             if lockstep:
                 # Wait for every live robot, also one that was late last tick and is back.
-                gate = LockstepGate(tick=k, robots={r for r in slots if f"robot/{r}" in alive}, need_map="map_server" in wait_for and scan_tick,
-                                    need_scheduler="scheduler" in wait_for and k > 0)
+                # A map server or scheduler that is gone (its token deleted) is not waited for:
+                # the robots run degraded without the map server, and waiting lockstep_wait_s
+                # per tick for a process that is not there would all but stop the world.
+                gate = LockstepGate(tick=k, robots={r for r in slots if f"robot/{r}" in alive},
+                                    need_map="map_server" in wait_for and scan_tick and "map_server" in alive,
+                                    need_scheduler="scheduler" in wait_for and k > 0 and "scheduler" in alive)
                 waited_from = wall_clock()
                 while not stop.is_set():
                     gone = {r for r in slots if f"robot/{r}" not in alive}
+                    gate.need_map = gate.need_map and "map_server" in alive
+                    gate.need_scheduler = gate.need_scheduler and "scheduler" in alive
                     if gate.done(gone):
                         break
                     if wall_clock() - waited_from > cfg.world.lockstep_wait_s:

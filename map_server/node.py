@@ -91,12 +91,13 @@ def run_map_server(session: zenoh.Session, namespace: str, cfg: FleetConfig, gri
                                hash=grid.content_hash(), blob=encode_grid(grid))
         query.reply(query.key_expr, snap.encode())
 
-    def publish(cells: np.ndarray, values: np.ndarray, rays: int, tick: int, stamp: float) -> None:
+    def publish(cells: np.ndarray, values: np.ndarray, rays: int, tick: int, stamp: float,
+                full_hash: bool = False) -> None:
         nonlocal seq
         seq += 1
         # The content hash costs a pass over the whole grid: send it every HASH_EVERY versions
         # (replicas check their own against it then), and an empty string in between.
-        digest = grid.content_hash() if grid.version % HASH_EVERY == 0 else ""
+        digest = grid.content_hash() if full_hash or grid.version % HASH_EVERY == 0 else ""
         delta = MapDelta(stamp=stamp, seq=seq, version=grid.version, tick=tick, cells=cells.astype(np.int32),
                          values=values.astype(np.uint8), hash=digest, rays=rays)
         # A replica cannot do without a delta: block rather than drop.
@@ -111,6 +112,26 @@ def run_map_server(session: zenoh.Session, namespace: str, cfg: FleetConfig, gri
             tmp.write_bytes(encode_grid(grid))
         tmp.replace(state_dir / SNAPSHOT_FILE)  # atomic: a crash never leaves half a snapshot
 
+    def continue_versions(clock: Clock | None) -> None:
+        """Make this server's versions follow every version the fleet has seen.
+
+        A server restarted from its last snapshot (or from the prior map) is behind the
+        versions its previous run published: the world's clock carries the highest one
+        seen. Jump past it with an empty delta carrying the full hash, so that versions stay
+        monotonic, a replica still on the old numbering finds a gap (or a hash that differs)
+        and reloads the snapshot, and lockstep robots waiting for the clock's version go on.
+        """
+        nonlocal synced
+        synced = True
+        if clock is not None and clock.map_version >= grid.version and clock.map_version > 0:
+            before = grid.version
+            with lock:
+                grid.version = clock.map_version + 1
+            publish(np.zeros(0, np.int32), np.zeros(0, np.uint8), 0, clock.tick, clock.stamp, full_hash=True)
+            log.warning("the fleet has seen map version %d, this server started at %d: continuing at %d",
+                        clock.map_version, before, grid.version)
+
+    synced = False  # whether the versions have been checked against the fleet's (first clock)
     queryable = session.declare_queryable(f"{namespace}/map/snapshot", on_query)
     try:
         node.subscribe("robot/*/rays")
@@ -123,9 +144,12 @@ def run_map_server(session: zenoh.Session, namespace: str, cfg: FleetConfig, gri
         gone: set[int] = set()  # robots whose token went away (not: not yet seen)
         last_persist = wall_clock()
         last_stats = wall_clock()
+        started = wall_clock()
         while not stop.is_set():
             item = node.get(0.05)
             now = wall_clock()
+            if not synced and now - started > cfg.world.lockstep_wait_s + 1.0:
+                continue_versions(None)  # no world runs: nobody has seen other versions
             if now - last_persist >= cfg.map_server.snapshot_interval_s:
                 persist()
                 last_persist = now
@@ -138,11 +162,15 @@ def run_map_server(session: zenoh.Session, namespace: str, cfg: FleetConfig, gri
                     rid = _int_or_none(key.rsplit("/", 1)[-1])
                     if rid is not None:
                         (gone.discard if payload == b"1" else gone.add)(rid)
+                        if payload != b"1":
+                            log.info("robot %d is gone: its batches are not waited for", rid)
                 elif key == "world/clock":
                     msg = node.decode(Clock, key, payload)
                     if msg is not None:
                         lockstep = msg.lockstep
                         last_stamp = max(last_stamp, msg.stamp)
+                        if not synced:
+                            continue_versions(msg)
                         if lockstep and msg.scan and msg.tick >= merger.tick:
                             expect[msg.tick] = (set(msg.robots), now)
                 elif key.endswith("/rays"):

@@ -1,0 +1,139 @@
+"""Issue 6, item 4: the map server killed with SIGKILL and restarted with the same state dir.
+
+Criteria (docs/reliability.md):
+* while it is away the world goes on (lockstep does not wait for a server whose token is
+  gone) and the robots drive on their replicas at ``traffic.degraded_speed_factor`` of v_max;
+* the restarted server resumes from its last snapshot on disk and merges the robots' next
+  ray batches, with versions that keep growing across the restart (it continues past the
+  highest version the fleet has seen, the world's clock says which);
+* within 3 s of its return every robot's replica is at the server's numbering, and its hash
+  equals the server's: the server's deltas rebuilt onto its snapshot give the hash every
+  hashed delta carries (the oracle), the robots verify the same hashes themselves, and
+  where a robot answers ``robot/N/replica`` its (version, hash) is compared directly.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import pytest
+
+from fleet.messages import Clock, Command, MapDelta, RobotStatus
+from map_server.node import SNAPSHOT_FILE, decode_grid
+from tests.faults.harness import decode_all, wait_for
+
+pytestmark = [pytest.mark.process, pytest.mark.timeout(150)]
+
+
+def replica_of(rig, rid: int) -> tuple[int, str] | None:  # type: ignore[no-untyped-def]
+    """(version, hash) of robot ``rid``'s replica if it answers ``robot/N/replica`` (optional)."""
+    try:
+        for reply in rig.session.get(f"{rig.namespace}/robot/{rid}/replica", timeout=1.0):
+            if reply.ok is not None:
+                raw = msgpack.unpackb(reply.ok.payload.to_bytes(), raw=False)
+                return int(raw["version"]), str(raw["hash"])
+    except Exception:
+        return None
+    return None
+
+
+def test_map_server_killed_and_restarted(make_rig) -> None:  # type: ignore[no-untyped-def]
+    rig = make_rig("mapkill", sets=["map_server.snapshot_interval_s=1.0"], max_wall_s=140)
+    state = rig.root / "map_state"
+    rig.router()
+    tap = rig.tap("map/delta", "robot/*/status", "robot/*/cmd", "world/clock")
+    rig.fleet(state_dir=state)  # lockstep, runs until killed
+    ids = rig.robot_ids()
+    cfg = rig.cfg
+
+    def versions() -> list[int]:
+        return [m.version for _, m in decode_all(MapDelta, tap.items(lambda k: k == "map/delta"))]
+
+    # Let the map grow and be persisted at least once.
+    wait_for(lambda: len(versions()) > 30 and (state / SNAPSHOT_FILE).exists(), 60, what="30 merges and a snapshot")
+    time.sleep(1.5)
+    t_kill = rig.kill("map_server")
+    on_disk = decode_grid((state / SNAPSHOT_FILE).read_bytes())
+    time.sleep(0.3)  # deltas in flight arrive
+    v_before = max(versions())
+    assert on_disk.version <= v_before
+
+    time.sleep(3.0)  # the outage
+    t_restart = time.monotonic()
+    rig.map_server(state)
+    t_back = rig.wait_alive(["map_server"], 30)
+
+    # Every robot's replica moves onto the restarted server's numbering within 3 s.
+    def status_versions() -> dict[int, int]:
+        out: dict[int, int] = {}
+        for w, s in decode_all(RobotStatus, tap.items(lambda k: k.endswith("/status"))):
+            if w > t_back:
+                out[s.robot_id] = max(out.get(s.robot_id, -1), s.map_version)
+        return out
+
+    t_synced = wait_for(lambda: all(status_versions().get(r, -1) > v_before for r in ids), 3.0, what=(
+        f"every replica past version {v_before} within 3 s of the server's return"))
+    time.sleep(2.0)
+    snap = rig.snapshot()
+    assert snap is not None
+    replicas = {r: replica_of(rig, r) for r in ids}
+    time.sleep(0.5)
+    rig.check_running(["world", "map_server", *(f"robot{r}" for r in ids)])
+
+    deltas = decode_all(MapDelta, tap.items(lambda k: k == "map/delta"))
+    clocks = decode_all(Clock, tap.items(lambda k: k == "world/clock"))
+    statuses = decode_all(RobotStatus, tap.items(lambda k: k.endswith("/status")))
+    cmds = decode_all(Command, tap.items(lambda k: k.endswith("/cmd")))
+
+    # --- while away: the world went on and every robot drove at the reduced speed (or stood).
+    away = (t_kill + 0.5, t_restart)
+    ticks_away = [c.tick for w, c in clocks if away[0] < w < away[1]]
+    assert len(ticks_away) >= 20, f"the world all but stopped without the map server: {len(ticks_away)} ticks"
+    cap = cfg.traffic.degraded_speed_factor * cfg.robot.v_max_mps + 1e-9
+    v_away = [abs(c.v) for w, c in cmds if away[0] < w < away[1]]
+    assert v_away and max(v_away) <= cap, f"commanded speeds while degraded exceed {cap}: {max(v_away)}"
+    moved = []
+    for r in ids:
+        xy = [(s.x, s.y) for w, s in statuses if s.robot_id == r and away[0] < w < away[1]]
+        moved.append(np.hypot(xy[-1][0] - xy[0][0], xy[-1][1] - xy[0][1]) if len(xy) > 1 else 0.0)
+    assert max(moved) > 0.05, f"no robot drove on its replica while the server was away: {moved}"
+
+    # --- the restarted server resumed from its snapshot, continued the versions, merged rays.
+    log = rig.proc("map_server").text()
+    assert f"(version {on_disk.version})" in log and "resuming from" in log, log[-1500:]
+    vs = [d.version for _, d in deltas]
+    assert all(b > a for a, b in zip(vs, vs[1:])), "map versions went back across the restart"
+    after = [d for w, d in deltas if w > t_restart]
+    assert after and after[0].version > v_before and after[0].hash, "no continuation delta with its hash"
+    assert any(d.rays > 0 for d in after[1:]), "the restarted server merged no ray batch"
+
+    # --- oracle: the snapshot on disk plus the new server's deltas give every hash it sent.
+    grid = on_disk
+    hashes: dict[int, str] = {}
+    for d in after:
+        grid.apply_delta(d.cells, d.values, version=d.version)
+        h = grid.content_hash()
+        hashes[d.version] = h
+        if d.hash:
+            assert d.hash == h, f"the server's hash at version {d.version} is not snapshot + deltas"
+    if snap.version in hashes:
+        assert snap.hash == hashes[snap.version]
+
+    # --- replicas: each robot checks the server's hashes itself (a mismatch means a reload);
+    # none may be left out of sync after its last reload, and a robot that answers
+    # robot/N/replica has the server's hash at its version.
+    for r in ids:
+        text = rig.proc(f"robot{r}").text()
+        lines = text.splitlines()
+        reloads = [i for i, ln in enumerate(lines) if "replica reloaded" in ln]
+        assert reloads, f"robot {r} never reloaded its replica after the server came back"
+        bad = [ln for ln in lines[reloads[-1] + 1:] if "hash differs" in ln or "out of sync" in ln]
+        assert not bad, bad
+        got = replicas[r]
+        if got is not None:
+            v, h = got
+            assert v in hashes and hashes[v] == h, f"robot {r}: replica {got} differs from the server's"
+    assert t_synced - t_back <= 3.0

@@ -162,5 +162,5 @@ def install_stop_signals(stop_event: threading.Event) -> None:
 def setup_logging(level: str, name: str) -> logging.Logger:
     """A process logger that prints ``time name level message`` to stderr."""
     logging.basicConfig(level=getattr(logging, level.upper(), logging.INFO),
-                        format=f"%(asctime)s {name} %(levelname)s %(message)s", datefmt="%H:%M:%S")
+                        format=f"%(asctime)s.%(msecs)03d {name} %(levelname)s %(message)s", datefmt="%H:%M:%S")
     return logging.getLogger(name)

@@ -139,6 +139,12 @@ def launcher(tmp_path: Path) -> Iterator[Launcher]:
         la.kill_all()
 
 
+@pytest.fixture(scope="session")
+def design_cache(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """One offline-design cache for every fleet the deploy tests start (the design is the same)."""
+    return tmp_path_factory.mktemp("design_cache")
+
+
 def start_router(launcher: Launcher, bundle: Bundle, endpoint: str, netns: str | None = None) -> Launched:
     """``fleet router`` with the bundle's router file, listening on ``endpoint``; returns once it accepts TCP."""
     router = launcher.start("router", ["router", "--listen", endpoint, "--zenoh-config", str(bundle.router_config),
@@ -150,7 +156,8 @@ def start_router(launcher: Launcher, bundle: Bundle, endpoint: str, netns: str |
 
 
 def write_scenario(path: Path) -> Path:
-    """Two robots with one short task each (1.5 m ahead), on the packaged factory floor."""
+    """Two robots with one short task each (1.5 m ahead), on the packaged factory floor.
+    In lockstep both arrive at about 8.0 and 8.4 simulated seconds."""
     map_yaml = resources.files("fleet") / "data" / "maps" / "factory.yaml"
     path.write_text(f"""name = "deploy-test"
 [map]
@@ -184,7 +191,7 @@ class Placement:
 
 
 def run_fleet(launcher: Launcher, bundle: Bundle, endpoint: str, namespace: str, scenario: Path, out: Path,
-              cache_dir: Path, *, duration_s: float = 12.0, place: Placement = Placement(),
+              cache_dir: Path, *, duration_s: float = 10.0, place: Placement = Placement(),
               timeout_s: float = 90.0) -> dict:  # type: ignore[type-arg]
     """Run recorder, map server, scheduler, robots 1 and 2 and a lockstep world, each with its own
     identity from ``bundle``, against a router already listening on ``endpoint``; return the

@@ -213,14 +213,14 @@ def test_tls_clients_verify_the_router(tmp_path: Path, launcher: Launcher) -> No
 
 
 @pytest.mark.timeout(120)
-def test_fleet_completes_tasks_under_acl(tmp_path: Path, launcher: Launcher) -> None:
+def test_fleet_completes_tasks_under_acl(tmp_path: Path, launcher: Launcher, design_cache: Path) -> None:
     """Every process with its own identity (user/password), the deny-by-default policy on."""
     ns = unique_namespace("fleet")
     bundle = make_bundle(tmp_path / "bundle", ns, "usrpwd")
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     start_router(launcher, bundle, endpoint)
     summary = run_fleet(launcher, bundle, endpoint, ns, write_scenario(tmp_path / "s.toml"), tmp_path,
-                        tmp_path / "design_cache")
+                        design_cache)
     assert summary["tasks"]["completed"] >= 1, summary
     assert summary["per_robot"]["1"]["distance_m"] > 0.5 and summary["per_robot"]["2"]["distance_m"] > 0.5, summary
     # Every message a process says it published was recorded: nothing legitimate was filtered.

@@ -152,7 +152,7 @@ def _dropped(ns: str, host: str, port: int) -> bool:
     return r.returncode == 0
 
 
-def test_fleet_across_network_namespaces(tmp_path: Path, launcher: Launcher) -> None:
+def test_fleet_across_network_namespaces(tmp_path: Path, launcher: Launcher, design_cache: Path) -> None:
     reason = _skip_reason()
     if reason:
         pytest.skip(reason)
@@ -172,7 +172,7 @@ def test_fleet_across_network_namespaces(tmp_path: Path, launcher: Launcher) -> 
                 assert _dropped(net.robots[1], net.hub_ip, PORT + 1), "the hub's firewall lets other ports through"
             t0 = time.monotonic()
             summary = run_fleet(launcher, bundle, endpoint, ns, write_scenario(tmp_path / "s.toml"), tmp_path,
-                                tmp_path / "design_cache",
+                                design_cache,
                                 place=Placement(router=net.hub, services=net.hub, robots=dict(net.robots)),
                                 timeout_s=100.0)
             print(f"netns fleet: {time.monotonic() - t0:.1f} s wall, firewall {'on' if net.firewall else 'off'}, "

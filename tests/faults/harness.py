@@ -636,3 +636,31 @@ class Timing:
     def mark(self, name: str) -> float:
         self.marks[name] = time.monotonic()
         return self.marks[name]
+
+
+def log_times(text: str, needle: str, now_epoch: float | None = None) -> list[float]:
+    """Epoch seconds of the log lines (``HH:MM:SS.mmm name LEVEL message``) that contain ``needle``.
+
+    The log gives the time of day only: each is placed on the day that puts it nearest to
+    ``now_epoch`` (default: now), which is right for any test shorter than half a day.
+    """
+    import datetime as dt
+
+    now_epoch = time.time() if now_epoch is None else now_epoch
+    now = dt.datetime.fromtimestamp(now_epoch)
+    out = []
+    for line in text.splitlines():
+        if needle not in line:
+            continue
+        head = line.split(" ", 1)[0]
+        try:
+            t = dt.datetime.strptime(head, "%H:%M:%S.%f").time()
+        except ValueError:
+            continue
+        best = None
+        for shift in (-1, 0, 1):
+            cand = dt.datetime.combine(now.date() + dt.timedelta(days=shift), t).timestamp()
+            if best is None or abs(cand - now_epoch) < abs(best - now_epoch):
+                best = cand
+        out.append(best)
+    return out

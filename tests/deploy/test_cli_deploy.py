@@ -19,7 +19,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from typer.testing import CliRunner
 
-from fleet.cli_deploy import (Paths, acl_policy, client_config, dictionary_text, example_files, make_passwords,
+from fleet.cli_deploy import (Paths, acl_policy, format_robot_ids, client_config, dictionary_text, example_files, make_passwords,
                               merge_json5, parse_robot_ids, register, render_json5, router_config, write_bundle)
 from fleet.errors import ConfigError, FleetError
 
@@ -194,6 +194,7 @@ def test_parse_robot_ids_against_brute_force(ranges: list[tuple[int, int]]) -> N
     if len(ranges) == 1 and ranges[0][1] == 0:
         want = list(range(1, ranges[0][0] + 1))  # a lone number is a count
     assert list(parse_robot_ids(spec)) == want
+    assert list(parse_robot_ids(format_robot_ids(want))) == want
 
 
 @pytest.mark.parametrize("bad", ["", "0", "a", "3-1", "1-", "-2", "1,,2", "1-2-3", "0-4"])

@@ -35,7 +35,7 @@ import pytest
 from fleet.testing import unique_namespace
 from tests.deploy.conftest import Launcher, Placement, make_bundle, read_text, run_fleet, start_router, write_scenario
 
-pytestmark = [pytest.mark.process, pytest.mark.timeout(150)]
+pytestmark = [pytest.mark.timeout(150)]
 
 PORT = 7447
 
@@ -152,6 +152,7 @@ def _dropped(ns: str, host: str, port: int) -> bool:
     return r.returncode == 0
 
 
+@pytest.mark.process
 def test_fleet_across_network_namespaces(tmp_path: Path, launcher: Launcher, design_cache: Path) -> None:
     reason = _skip_reason()
     if reason:
@@ -182,3 +183,12 @@ def test_fleet_across_network_namespaces(tmp_path: Path, launcher: Launcher, des
             assert router.proc.poll() is None, read_text(router.log)[-1500:]
         finally:
             launcher.kill_all()  # before the namespaces go
+
+
+def test_skip_reasons(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Without root, or without the ip command, the test above skips and says why."""
+    monkeypatch.setattr(os, "geteuid", lambda: 1000)
+    assert "root" in (_skip_reason() or "")
+    monkeypatch.setattr(os, "geteuid", lambda: 0)
+    monkeypatch.setattr(shutil, "which", lambda name: None)
+    assert "iproute2" in (_skip_reason() or "")

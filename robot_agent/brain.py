@@ -35,7 +35,7 @@ from robot_agent.traffic import Neighbour, TrafficRule, in_range, priority_key
 #: How many way-points ahead of its current one a robot may claim.
 CLAIM_LOOKAHEAD = 8
 #: Phases in which a robot is not going anywhere: others plan around it and outrank it.
-PARKED_PHASES = ("idle", "arrived", "waiting", "blocked")
+PARKED_PHASES = ("idle", "arrived", "waiting", "blocked", "trapped")
 #: Extra path cost (m) of passing a neighbour that has blocked this robot: a cost, not a wall.
 BLOCKER_COST_M = 30.0
 
@@ -241,8 +241,18 @@ class RobotBrain:
         by_id = {n.robot_id: n for n in neighbours}
         if self.yielding_to >= 0:
             other = by_id.get(self.yielding_to)
-            if other is None or other.phase in ("arrived", "idle"):
-                clear = True
+            # A claimant that outranks the robot this one makes way for takes its place (the
+            # target only ever moves up the total order, so this cannot cycle).
+            current = priority_key(other.priority, other.robot_id) if other is not None else (-1, 0)
+            higher = [n for n in neighbours if n.blocked_by == self.robot_id and n.yielding_to != self.robot_id
+                      and n.robot_id != self.yielding_to and priority_key(n.priority, n.robot_id) > current]
+            if higher:
+                self._end_yield()
+                self._start_yield(tick, x, y, max(higher, key=lambda n: priority_key(n.priority, n.robot_id)),
+                                  paths, neighbours, trapped=False)
+                return
+            if other is None or other.phase in ("arrived", "idle") or other.yielding_to == self.robot_id:
+                clear = True  # gone, done, or it makes way for this robot instead
             elif (tick - self.yield_since) % 10 == 0 and other.blocked_by != self.robot_id and \
                     self._path_clear_of(other, paths.get(other.robot_id), (x, y)):
                 # Resume only when the way to this robot's own goal does not run into the other
@@ -255,13 +265,27 @@ class RobotBrain:
                 return
             if self.phase == "yielding" and self.route is None and not self.need_plan:
                 self.phase = "waiting"  # at the pocket (or no way there): wait
+            if self.phase in ("waiting", "trapped") and other is not None and other.blocked_by == self.robot_id and \
+                    (tick - self.yield_since) % 20 == 0:
+                # Still in the way (the pocket was not reached, or the other's path changed): find another.
+                pocket = self._find_pocket(x, y, other, paths.get(other.robot_id), neighbours)
+                if pocket is not None and self.home is not None and \
+                        math.hypot(pocket[0] - self.home[0], pocket[1] - self.home[1]) > self.cfg.grid.resolution_m:
+                    self.pocket, self.phase, self.need_plan = pocket, "yielding", True
             return
         mine = priority_key(self.priority, self.robot_id)
         claimants = [n for n in neighbours if n.blocked_by == self.robot_id and n.yielding_to != self.robot_id
                      and priority_key(n.priority, n.robot_id) > mine]
-        if not claimants:
+        # A neighbour that should make way for this robot but has no pocket to go to: this
+        # robot makes way for it instead (the roles swap once; the trapped one then goes).
+        trapped = [n for n in neighbours if n.phase == "trapped" and n.yielding_to == self.robot_id]
+        if not claimants and not trapped:
             return
-        other = max(claimants, key=lambda n: priority_key(n.priority, n.robot_id))
+        other = max(trapped or claimants, key=lambda n: priority_key(n.priority, n.robot_id))
+        self._start_yield(tick, x, y, other, paths, neighbours, trapped=bool(trapped))
+
+    def _start_yield(self, tick: int, x: float, y: float, other: Neighbour, paths: dict[int, np.ndarray],
+                     neighbours: list[Neighbour], trapped: bool) -> None:
         pocket = self._find_pocket(x, y, other, paths.get(other.robot_id), neighbours)
         self.yielding_to = other.robot_id
         self.yield_since = tick
@@ -269,7 +293,8 @@ class RobotBrain:
         self.route = None
         self.stuck_on, self.stuck_since = -1, None
         if pocket is None:
-            self.phase = "waiting"  # nowhere to go: stay parked, which lowers this robot's priority
+            # Nowhere to go: say so; the other makes way instead if it can.
+            self.phase = "waiting" if trapped else "trapped"
         else:
             self.phase = "yielding"
             self.need_plan = True
@@ -329,32 +354,32 @@ class RobotBrain:
                 return np.full((rows, cols), np.inf)
             return ndimage.distance_transform_edt(~marks) * res
 
-        holds = [n.hold for n in neighbours]
-        off_path = distance_to(self._remaining(other, path)) >= sep + res
-        off_holds = distance_to(np.asarray(holds)) >= sep if holds else np.ones((rows, cols), dtype=bool)
-        candidates = grid.vertices & off_path & off_holds
-        if not candidates.any():
-            return None
-        # The way there may run along the other's path (backing out of a corridor), never
-        # through a neighbour's body.
-        passable = grid.vertices & (distance_to(np.asarray(holds)) >= 0.5 * sep if holds else grid.vertices)
+        holds = [n.hold for n in neighbours if n.robot_id != other.robot_id]
+        off_path = grid.vertices & (distance_to(self._remaining(other, path)) >= sep + 2 * res)
         start = grid.world_to_cell(np.array([[x, y]]))[0]
         sr, sc = int(start[0]), int(start[1])
         if not (0 <= sr < rows and 0 <= sc < cols):
             return None
+        # Never through the robot this one makes way for; third parties will make way in turn.
+        passable = grid.vertices & (distance_to(np.asarray([other.hold])) >= sep - res)
         passable[sr, sc] = True
         labels, _ = ndimage.label(passable, structure=np.ones((3, 3), dtype=bool))
-        reach = (labels == labels[sr, sc]) & candidates
-        if not reach.any():
-            return None
-        rr, cc = np.nonzero(reach)
-        # Nearest by straight-line distance first, then check a path exists (few tries).
-        order = np.argsort((rr - sr) ** 2 + (cc - sc) ** 2)
-        for i in order[:20]:
-            res_plan = plan(passable, (sr, sc), (int(rr[i]), int(cc[i])), resolution_m=res)
-            if res_plan.ok:
-                c = grid.cell_to_world(np.array([[rr[i], cc[i]]]))[0]
-                return float(c[0]), float(c[1])
+        component = labels == labels[sr, sc]
+        # Prefer a pocket clear of the other neighbours too; if there is none, take one that
+        # is only off the other's path: whoever stands there will be asked to make way in turn.
+        choices = [off_path & component]
+        if holds:
+            choices.insert(0, choices[0] & (distance_to(np.asarray(holds)) >= sep))
+        for reach in choices:
+            if not reach.any():
+                continue
+            rr, cc = np.nonzero(reach)
+            order = np.argsort((rr - sr) ** 2 + (cc - sc) ** 2)
+            for i in order[:20]:
+                res_plan = plan(passable, (sr, sc), (int(rr[i]), int(cc[i])), resolution_m=res)
+                if res_plan.ok:
+                    c = grid.cell_to_world(np.array([[rr[i], cc[i]]]))[0]
+                    return float(c[0]), float(c[1])
         return None
 
     # ------------------------------------------------------------------ helpers

@@ -168,7 +168,7 @@ def test_mtls_refuses_foreign_and_missing_certificates(tmp_path: Path, launcher:
     endpoint = f"tls/127.0.0.1:{port}"
     start_router(launcher, bundle, endpoint)
     robot1 = read_text(bundle.client_configs["robot1"])
-    c, o = bundle.certs_dir, other.certs_dir
+    o = other.certs_dir
     checks = {
         # Trusts the right CA but presents a robot1 certificate signed by another CA.
         "certificate from another CA": _with_text(_override(robot1, {

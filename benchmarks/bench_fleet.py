@@ -49,7 +49,7 @@ import numpy as np
 
 from fleet.errors import LogError
 from fleet.logs import iter_messages
-from fleet.messages import Clock, Command, MapDelta, RayBatch, Scan
+from fleet.messages import Clock, Command, MapDelta, RayBatch, RobotState, Scan, SchedulerTick
 
 
 # ----------------------------------------------------------------------------- baseline
@@ -83,17 +83,79 @@ def world_alone_rtf(scenario: str, robots: int | None, ticks: int, seed: int = 0
 # ----------------------------------------------------------------------------- running the fleet
 
 
+def _children(pid: int) -> dict[int, str]:
+    """The child processes of ``pid``: {pid: role} (``world``, ``robot1``, ``map-server``, ...)."""
+    out = {}
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            stat = (d / "stat").read_text()
+            if int(stat.rsplit(")", 1)[1].split()[1]) != pid:
+                continue
+            args = (d / "cmdline").read_bytes().split(b"\0")
+        except (OSError, ValueError, IndexError):
+            continue
+        words = [a.decode(errors="replace") for a in args]
+        if "fleet.cli" in words:
+            role = words[words.index("fleet.cli") + 1]
+            if role == "robot" and "--id" in words:
+                role += words[words.index("--id") + 1]
+            out[int(d.name)] = role
+    return out
+
+
+def _cpu_s(pid: int) -> float | None:
+    try:
+        f = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return None
+    return (int(f[11]) + int(f[12])) / os.sysconf("SC_CLK_TCK")
+
+
+@dataclass
+class CpuSample:
+    """CPU seconds each process used over a window of the run, and the window (wall s)."""
+
+    cpu_s: dict[str, float]
+    wall_s: float
+    t0: float  # time.time() at the window's start (to find the simulated span in the log)
+    t1: float
+
+
+def _sample_cpu(proc: subprocess.Popen[bytes], settle_s: float, window_s: float) -> CpuSample | None:
+    deadline = time.monotonic() + 120
+    while proc.poll() is None and time.monotonic() < deadline:
+        if "world" in _children(proc.pid).values():
+            break
+        time.sleep(0.2)
+    time.sleep(settle_s)
+    kids = _children(proc.pid)
+    before = {p: _cpu_s(p) for p in kids}
+    t0, w0 = time.time(), time.monotonic()
+    time.sleep(window_s)
+    after = {p: _cpu_s(p) for p in kids}
+    t1, w1 = time.time(), time.monotonic()
+    if proc.poll() is not None or any(v is None for v in after.values()):
+        return None  # the run ended inside the window
+    return CpuSample({kids[p]: after[p] - before[p] for p in kids if before[p] is not None}, w1 - w0, t0, t1)
+
+
 def fleet_up(out: Path, duration_s: float, scenario: str, robots: int | None, realtime: bool, seed: int = 0,
-             timeout_s: float = 900.0) -> tuple[dict[str, Any], float]:
-    """One ``fleet up`` as a subprocess; its summary and its wall time (s)."""
+             timeout_s: float = 900.0, cpu_window_s: float | None = None) -> tuple[dict[str, Any], float, CpuSample | None]:
+    """One ``fleet up`` as a subprocess; its summary, its wall time (s) and, with
+    ``cpu_window_s``, the CPU each of its processes used over that long a window mid-run."""
     cmd = [sys.executable, "-m", "fleet.cli", "up", "--scenario", scenario, "--duration", str(duration_s),
            "--seed", str(seed), "--out", str(out), "--no-progress", "--realtime" if realtime else "--lockstep"]
     if robots is not None:
         cmd += ["--robots", str(robots)]
     t0 = time.monotonic()
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
+    cpu = None
     try:
-        stdout, stderr = proc.communicate(timeout=timeout_s)
+        if cpu_window_s:
+            cpu = _sample_cpu(proc, 2.0, cpu_window_s)
+        _, stderr = proc.communicate(timeout=timeout_s)
     finally:
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGINT)
@@ -105,7 +167,7 @@ def fleet_up(out: Path, duration_s: float, scenario: str, robots: int | None, re
     wall = time.monotonic() - t0
     if not (out / "summary.json").is_file():
         raise SystemExit(f"fleet up failed (code {proc.returncode}): {stderr.decode(errors='replace')[-2000:]}")
-    return json.loads((out / "summary.json").read_text()), wall
+    return json.loads((out / "summary.json").read_text()), wall, cpu
 
 
 # ----------------------------------------------------------------------------- reading the log
@@ -121,12 +183,15 @@ class RunTimes:
     scans: dict[tuple[int, int], int] = field(default_factory=dict)  # (robot, tick) -> t
     rays: dict[int, list[tuple[int, int, int]]] = field(default_factory=dict)  # tick -> [(t, robot, n rays)]
     deltas: dict[int, list[tuple[int, int]]] = field(default_factory=dict)  # tick -> [(t, n rays)]
+    states: dict[int, int] = field(default_factory=dict)  # tick -> t of the first state
+    sched: dict[int, int] = field(default_factory=dict)  # tick -> t of scheduler/tick
     error: str | None = None
 
 
 def read_times(path: Path) -> RunTimes:
     rt = RunTimes()
-    topics = ["*/world/clock", "*/robot/*/cmd", "*/world/robot/*/scan", "*/robot/*/rays", "*/map/delta"]
+    topics = ["*/world/clock", "*/robot/*/cmd", "*/world/robot/*/scan", "*/robot/*/rays", "*/map/delta",
+              "*/world/robot/*/state", "*/scheduler/tick"]
     try:
         for m in iter_messages(str(path), topics=topics):
             t = m.log_time_ns
@@ -146,6 +211,10 @@ def read_times(path: Path) -> RunTimes:
             elif m.key.endswith("/map/delta"):
                 d = MapDelta.decode(m.payload)
                 rt.deltas.setdefault(d.tick, []).append((t, d.rays))
+            elif m.key.endswith("/state"):
+                rt.states.setdefault(RobotState.decode(m.payload).tick, t)
+            elif m.key.endswith("/scheduler/tick"):
+                rt.sched.setdefault(SchedulerTick.decode(m.payload).tick, t)
     except LogError as exc:
         rt.error = exc.one_line()
     return rt
@@ -215,6 +284,43 @@ def scan_to_delta_ms(rt: RunTimes, realtime: bool) -> tuple[list[float], int, in
     return out, missing, unmatched
 
 
+def sim_span(rt: RunTimes, t0: float, t1: float) -> float:
+    """Simulated seconds whose clocks the recorder received between wall times t0 and t1 (s, epoch)."""
+    ticks = [k for k, (t, _) in rt.clocks.items() if t0 * 1e9 <= t <= t1 * 1e9]
+    return (max(ticks) - min(ticks) + 1) * rt.dt_s if ticks else math.nan
+
+
+def tick_breakdown(rt: RunTimes) -> dict[str, list[float]]:
+    """Where a lockstep tick goes (ms, recorder receipt times), per tick k:
+    ``publish``: first state(k) to clock(k) (the world publishing states and scans);
+    ``robots``: clock(k) to the last cmd(k); ``map``: clock(k) to delta(k) (LiDAR ticks);
+    ``scheduler``: clock(k) to scheduler/tick(k-1); ``step``: the last of those to the first
+    state(k+1) (the world noticing, stepping the physics, scanning); ``tick``: clock(k) to clock(k+1)."""
+    out: dict[str, list[float]] = {k: [] for k in ("publish", "robots", "map", "scheduler", "step", "tick")}
+    by_tick: dict[int, list[int]] = {}
+    for (_, k), t in rt.cmds.items():
+        by_tick.setdefault(k, []).append(t)
+    for k, (t_clock, _) in rt.clocks.items():
+        nxt = rt.clocks.get(k + 1)
+        if nxt is None or k not in by_tick:
+            continue
+        last = max(by_tick[k])
+        out["robots"].append((last - t_clock) / 1e6)
+        if k in rt.states:
+            out["publish"].append((t_clock - rt.states[k]) / 1e6)
+        if rt.deltas.get(k):
+            t_map = min(t for t, _ in rt.deltas[k])
+            out["map"].append((t_map - t_clock) / 1e6)
+            last = max(last, t_map)
+        if k - 1 in rt.sched:
+            out["scheduler"].append((rt.sched[k - 1] - t_clock) / 1e6)
+            last = max(last, rt.sched[k - 1])
+        if k + 1 in rt.states:
+            out["step"].append((rt.states[k + 1] - last) / 1e6)
+        out["tick"].append((nxt[0] - t_clock) / 1e6)
+    return out
+
+
 def pct(values: list[float], q: float) -> float:
     return float(np.percentile(np.asarray(values), q)) if values else math.nan
 
@@ -225,7 +331,7 @@ def pct(values: list[float], q: float) -> float:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--scenario", default="default")
-    ap.add_argument("--lockstep-duration", type=float, default=60.0, help="simulated s of the lockstep run")
+    ap.add_argument("--lockstep-duration", type=float, default=120.0, help="simulated s of the lockstep run")
     ap.add_argument("--realtime-duration", type=float, default=20.0, help="simulated s of each realtime run")
     ap.add_argument("--sizes", default="3,6,10,15,20,30", help="fleet sizes to try in realtime, in order")
     ap.add_argument("--late-limit", type=float, default=0.01, help="largest fraction of late ticks that passes")
@@ -243,13 +349,25 @@ def main(argv: list[str] | None = None) -> int:
             ceiling, tick_s = world_alone_rtf(args.scenario, None, 600)
             print(f"\nbaseline: World.step + scans in-process, 3 robots standing, 600 ticks: x{ceiling:.1f} real time "
                   f"(median tick {tick_s * 1e3:.2f} ms)")
-            summary, wall = fleet_up(out / "lockstep_3", args.lockstep_duration, args.scenario, None, False)
+            summary, wall, cpu = fleet_up(out / "lockstep_3", args.lockstep_duration, args.scenario, None, False,
+                                          cpu_window_s=5.0)
             rt = read_times(out / "lockstep_3" / "run.mcap")
             rtf = clock_rtf(rt)
             lat, missing, _ = scan_to_delta_ms(rt, realtime=False)
             print(f"lockstep, 3 robots, every process + recorder, {args.lockstep_duration:.0f} s: "
                   f"x{rtf:.2f} real time from the clock (summary rtf x{summary.get('rtf') or 0:.2f}, "
                   f"fleet up {wall:.1f} s wall with start-up); {100 * rtf / ceiling:.0f} % of the ceiling; goal x30")
+            if cpu is not None:
+                sim = sim_span(rt, cpu.t0, cpu.t1)
+                total = sum(cpu.cpu_s.values())
+                print(f"  CPU over {cpu.wall_s:.1f} s wall mid-run ({sim:.1f} s simulated): "
+                      + ", ".join(f"{k} {v / sim * 1e3:.0f}" for k, v in sorted(cpu.cpu_s.items()))
+                      + f" ms CPU per simulated s; all {total / sim * 1e3:.0f} ms, so 2 cores cap lockstep at "
+                      f"x{2 * sim / total:.1f} even with perfect overlap (this run used "
+                      f"{total / cpu.wall_s:.2f} cores)")
+            parts = tick_breakdown(rt)
+            print("  one lockstep tick (recorder receipt times), median / p90 ms: " + ", ".join(
+                f"{k} {pct(v, 50):.1f} / {pct(v, 90):.1f}" for k, v in parts.items()))
             print(f"  scan -> delta (lockstep): p50 {pct(lat, 50):.1f} ms, p99 {pct(lat, 99):.1f} ms, "
                   f"max {max(lat, default=math.nan):.1f} ms over {len(lat)} scans ({missing} without a delta)")
         if not args.skip_sweep:
@@ -260,7 +378,7 @@ def main(argv: list[str] | None = None) -> int:
                   "collisions | fleet up wall")
             largest = None
             for n in sizes:
-                summary, wall = fleet_up(out / f"realtime_{n}", args.realtime_duration, args.scenario, n, True)
+                summary, wall, _ = fleet_up(out / f"realtime_{n}", args.realtime_duration, args.scenario, n, True)
                 rt = read_times(out / f"realtime_{n}" / "run.mcap")
                 ids = sorted(int(r) for r in summary.get("per_robot", {})) or list(range(1, n + 1))
                 late = late_ticks(rt, ids)

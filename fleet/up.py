@@ -124,6 +124,7 @@ def run_up(opts: UpOptions, err: IO[str] | None = None) -> dict[str, Any]:
     out.mkdir(parents=True, exist_ok=True)
     c = common([], [], opts.namespace or "fleet", opts.config, list(opts.sets), None, opts.log_level)
     scenario, occ, _ = load_scenario_checked(opts.scenario, opts.robots, None, c.cfg)
+    _check_safety(c.cfg, opts, out / "design_cache")
     namespace = opts.namespace or f"fleet_{uuid.uuid4().hex[:8]}"
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     config_path = out / "config.toml"
@@ -180,6 +181,19 @@ def run_up(opts: UpOptions, err: IO[str] | None = None) -> dict[str, Any]:
         summary["failed"] = f"the world exited with code {code}; see {out / 'logs' / 'world.log'}"
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     return summary
+
+
+def _check_safety(cfg: Any, opts: UpOptions, cache_dir: Path) -> None:
+    """Refuse a configuration that breaks the safety inequality before anything starts.
+
+    Every robot checks it too, but then each robot process would exit with it in turn and
+    the user would get ``fleet up``'s view of a child that died. The design is cached where
+    the robots look for it, so this costs them nothing.
+    """
+    from robot_agent.design import DirectoryDesignCache, check_safety, design_controller
+
+    source = str(opts.config) if opts.config is not None else ("--set" if opts.sets else "<defaults>")
+    check_safety(design_controller(cfg, DirectoryDesignCache(cache_dir)), cfg, source)
 
 
 def _wait_port(endpoint: str, fleet: Fleet, timeout_s: float = 20.0) -> None:

@@ -184,6 +184,7 @@ class RunTimes:
     rays: dict[int, list[tuple[int, int, int]]] = field(default_factory=dict)  # tick -> [(t, robot, n rays)]
     deltas: dict[int, list[tuple[int, int]]] = field(default_factory=dict)  # tick -> [(t, n rays)]
     states: dict[int, int] = field(default_factory=dict)  # tick -> t of the first state
+    first_scan: dict[int, int] = field(default_factory=dict)  # tick -> t of the first scan
     sched: dict[int, int] = field(default_factory=dict)  # tick -> t of scheduler/tick
     error: str | None = None
 
@@ -205,6 +206,7 @@ def read_times(path: Path) -> RunTimes:
             elif m.key.endswith("/scan"):
                 s = Scan.decode(m.payload)
                 rt.scans.setdefault((s.robot_id, s.tick), t)
+                rt.first_scan.setdefault(s.tick, t)
             elif m.key.endswith("/rays"):
                 b = RayBatch.decode(m.payload)
                 rt.rays.setdefault(b.tick, []).append((t, b.robot_id, len(b.hit)))
@@ -245,8 +247,11 @@ def late_ticks(rt: RunTimes, robot_ids: list[int]) -> Late:
         nxt = rt.clocks.get(k + 1)
         if nxt is None:
             continue  # the last tick: nobody says what was used
-        t_next, used = nxt
+        _, used = nxt
         used_set = set(used)
+        # The world steps k, then publishes tick k+1's scans and states: the first of those
+        # is the latest moment the command could still have counted.
+        step_at = min(rt.states.get(k + 1, nxt[0]), rt.first_scan.get(k + 1, nxt[0]))
         for rid in robot_ids:
             n += 1
             if rid not in used_set:
@@ -254,34 +259,47 @@ def late_ticks(rt: RunTimes, robot_ids: list[int]) -> Late:
                 if k * rt.dt_s < 1.0:
                     early += 1
             t_cmd = rt.cmds.get((rid, k))
-            if t_cmd is None or t_cmd > t_next:
+            if t_cmd is None or t_cmd > step_at:
                 lr += 1
     return Late(n, lw, lr, early)
 
 
-def scan_to_delta_ms(rt: RunTimes, realtime: bool) -> tuple[list[float], int, int]:
-    """Latencies (ms) from each robot's scan of tick k to the delta that merged its rays;
-    also the number of scans without a matching delta and of ticks whose deltas could not be
-    matched to batches by ray count (their latency is taken to the last delta of the tick)."""
-    out: list[float] = []
-    missing = unmatched = 0
+@dataclass
+class Latency:
+    """Scan -> delta latencies (ms): in all, and split at the robot's ray batch."""
+
+    total: list[float] = field(default_factory=list)
+    robot: list[float] = field(default_factory=list)  # scan(k) -> rays(k) of the same robot
+    map: list[float] = field(default_factory=list)  # rays(k) -> the delta that merged them
+    missing: int = 0  # scans without a delta of their tick
+    unmatched: int = 0  # realtime ticks whose deltas did not match the batches by ray count
+
+
+def scan_to_delta(rt: RunTimes, realtime: bool) -> Latency:
+    """Latencies from each robot's scan of tick k to the delta that merged its rays (realtime:
+    the i-th batch of tick k received goes with the i-th delta of tick k, checked by ray
+    count; when the check fails, the last delta of the tick is used, an upper bound)."""
+    out = Latency()
     for (rid, k), t_scan in rt.scans.items():
         deltas = sorted(rt.deltas.get(k, []))
         if not deltas:
-            missing += 1
+            out.missing += 1
             continue
         t_delta = deltas[-1][0]
+        batches = sorted(rt.rays.get(k, []))
+        mine = [b[0] for b in batches if b[1] == rid]
         if realtime:
-            batches = sorted(rt.rays.get(k, []))
             if len(batches) == len(deltas) and all(b[2] == d[1] for b, d in zip(batches, deltas)):
-                for b, d in zip(batches, deltas):
-                    if b[1] == rid:
-                        t_delta = d[0]
-                        break
+                t_delta = next((d[0] for b, d in zip(batches, deltas) if b[1] == rid), t_delta)
             else:
-                unmatched += 1
-        out.append((t_delta - t_scan) / 1e6)
-    return out, missing, unmatched
+                out.unmatched += 1
+        else:
+            t_delta = deltas[0][0]
+        out.total.append((t_delta - t_scan) / 1e6)
+        if mine:
+            out.robot.append((mine[0] - t_scan) / 1e6)
+            out.map.append((t_delta - mine[0]) / 1e6)
+    return out
 
 
 def sim_span(rt: RunTimes, t0: float, t1: float) -> float:
@@ -321,6 +339,14 @@ def tick_breakdown(rt: RunTimes) -> dict[str, list[float]]:
     return out
 
 
+def _lat(lat: Latency) -> str:
+    return (f"p50 {pct(lat.total, 50):.1f} ms, p99 {pct(lat.total, 99):.1f} ms, max "
+            f"{max(lat.total, default=math.nan):.1f} ms over {len(lat.total)} scans; of which scan -> rays "
+            f"(the robot's tick) p50 {pct(lat.robot, 50):.1f} / p99 {pct(lat.robot, 99):.1f} ms, rays -> delta "
+            f"(the map server) p50 {pct(lat.map, 50):.1f} / p99 {pct(lat.map, 99):.1f} ms "
+            f"({lat.missing} scans without a delta, {lat.unmatched} ticks unmatched)")
+
+
 def pct(values: list[float], q: float) -> float:
     return float(np.percentile(np.asarray(values), q)) if values else math.nan
 
@@ -353,7 +379,7 @@ def main(argv: list[str] | None = None) -> int:
                                           cpu_window_s=5.0)
             rt = read_times(out / "lockstep_3" / "run.mcap")
             rtf = clock_rtf(rt)
-            lat, missing, _ = scan_to_delta_ms(rt, realtime=False)
+            lat = scan_to_delta(rt, realtime=False)
             print(f"lockstep, 3 robots, every process + recorder, {args.lockstep_duration:.0f} s: "
                   f"x{rtf:.2f} real time from the clock (summary rtf x{summary.get('rtf') or 0:.2f}, "
                   f"fleet up {wall:.1f} s wall with start-up); {100 * rtf / ceiling:.0f} % of the ceiling; goal x30")
@@ -368,35 +394,38 @@ def main(argv: list[str] | None = None) -> int:
             parts = tick_breakdown(rt)
             print("  one lockstep tick (recorder receipt times), median / p90 ms: " + ", ".join(
                 f"{k} {pct(v, 50):.1f} / {pct(v, 90):.1f}" for k, v in parts.items()))
-            print(f"  scan -> delta (lockstep): p50 {pct(lat, 50):.1f} ms, p99 {pct(lat, 99):.1f} ms, "
-                  f"max {max(lat, default=math.nan):.1f} ms over {len(lat)} scans ({missing} without a delta)")
+            print(f"  scan -> delta (lockstep): {_lat(lat)}")
         if not args.skip_sweep:
             sizes = [int(s) for s in args.sizes.split(",") if s.strip()]
             print(f"\nrealtime sweep, {args.realtime_duration:.0f} s each; passes with late ticks < "
                   f"{args.late_limit:.0%}")
             print("  robots | late (world) | late (recorder) | world pace | scan->delta p50 / p99 / max (ms) | "
-                  "collisions | fleet up wall")
+                  "collisions | fleet up wall | load before")
             largest = None
+            details: list[str] = []
             for n in sizes:
+                load = os.getloadavg()[0]
                 summary, wall, _ = fleet_up(out / f"realtime_{n}", args.realtime_duration, args.scenario, n, True)
                 rt = read_times(out / f"realtime_{n}" / "run.mcap")
                 ids = sorted(int(r) for r in summary.get("per_robot", {})) or list(range(1, n + 1))
                 late = late_ticks(rt, ids)
                 rtf = clock_rtf(rt)
-                lat, missing, unmatched = scan_to_delta_ms(rt, realtime=True)
+                lat = scan_to_delta(rt, realtime=True)
                 frac_w = late.late_world / late.ticks if late.ticks else math.nan
                 frac_r = late.late_recorder / late.ticks if late.ticks else math.nan
                 ok = late.ticks > 0 and frac_w < args.late_limit and not summary.get("lost_processes")
                 col = sum((summary.get("collisions") or {}).values())
                 print(f"  {n:6d} | {frac_w:7.2%} ({late.late_world}/{late.ticks}, {late.first_s_late} in 1st s) | "
                       f"{frac_r:7.2%} | {1 / rtf if rtf else math.nan:.3f} | "
-                      f"{pct(lat, 50):.1f} / {pct(lat, 99):.1f} / {max(lat, default=math.nan):.1f} "
-                      f"({missing} missing, {unmatched} ticks unmatched) | {col} | {wall:.0f} s"
+                      f"{pct(lat.total, 50):.1f} / {pct(lat.total, 99):.1f} / {max(lat.total, default=math.nan):.1f} "
+                      f"| {col} | {wall:.0f} s | {load:.1f}"
                       + ("" if ok else "  <- fails") + (f" lost {summary['lost_processes']}"
                                                         if summary.get("lost_processes") else ""))
+                details.append(f"  {n:3d} robots: scan -> delta {_lat(lat)}")
                 if not ok:
                     break
                 largest = n
+            print("\n".join(details))
             print(f"largest fleet holding real time: {largest if largest is not None else 'none'} (goal 30)")
     finally:
         if not args.keep and args.out is None:

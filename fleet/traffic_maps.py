@@ -48,12 +48,10 @@ def doorway_map() -> OccupancyMap:
 
 
 def crossing_map() -> OccupancyMap:
-    """Two 1.3 m corridors, 12 m long, crossing in the middle, with a 2 x 2 m bay at each end."""
+    """Two 2.0 m aisles (two-way, as in a warehouse), 12 m long, crossing in the middle."""
     d = _blank(12.2, 12.2)
-    _open(d, 5.45, 0.1, 6.75, 12.1)
-    _open(d, 0.1, 5.45, 12.1, 6.75)
-    for cx, cy in ((6.1, 1.1), (6.1, 11.1), (1.1, 6.1), (11.1, 6.1)):
-        _open(d, cx - 1.0, cy - 1.0, cx + 1.0, cy + 1.0)
+    _open(d, 5.1, 0.1, 7.1, 12.1)
+    _open(d, 0.1, 5.1, 12.1, 7.1)
     return OccupancyMap(d, RESOLUTION_M, (0.0, 0.0))
 
 

@@ -263,6 +263,13 @@ class RobotBrain:
             if clear and tick - self.yield_since >= 2:
                 self._end_yield()
                 return
+            if self.phase == "yielding" and self.stuck_on == self.yielding_to and self.stuck_since is not None and \
+                    tick - self.stuck_since >= self.deadlock_ticks:
+                # The way to the pocket runs into the very robot this one makes way for: say
+                # so, and that robot makes way instead.
+                self.phase, self.route, self.need_plan = "trapped", None, False
+                self.stuck_on, self.stuck_since = -1, None
+                return
             if self.phase == "yielding" and self.route is None and not self.need_plan:
                 self.phase = "waiting"  # at the pocket (or no way there): wait
             if self.phase in ("waiting", "trapped") and other is not None and other.blocked_by == self.robot_id and \
@@ -360,26 +367,29 @@ class RobotBrain:
         sr, sc = int(start[0]), int(start[1])
         if not (0 <= sr < rows and 0 <= sc < cols):
             return None
-        # Never through the robot this one makes way for; third parties will make way in turn.
-        passable = grid.vertices & (distance_to(np.asarray([other.hold])) >= sep - res)
-        passable[sr, sc] = True
-        labels, _ = ndimage.label(passable, structure=np.ones((3, 3), dtype=bool))
-        component = labels == labels[sr, sc]
-        # Prefer a pocket clear of the other neighbours too; if there is none, take one that
-        # is only off the other's path: whoever stands there will be asked to make way in turn.
-        choices = [off_path & component]
-        if holds:
-            choices.insert(0, choices[0] & (distance_to(np.asarray(holds)) >= sep))
-        for reach in choices:
-            if not reach.any():
-                continue
-            rr, cc = np.nonzero(reach)
-            order = np.argsort((rr - sr) ** 2 + (cc - sc) ** 2)
-            for i in order[:20]:
-                res_plan = plan(passable, (sr, sc), (int(rr[i]), int(cc[i])), resolution_m=res)
-                if res_plan.ok:
-                    c = grid.cell_to_world(np.array([[rr[i], cc[i]]]))[0]
-                    return float(c[0]), float(c[1])
+        # Never through the robot this one makes way for (third parties make way in turn):
+        # first by a route that keeps the full separation from it, else one that grazes it.
+        to_other = distance_to(np.asarray([other.hold]))
+        for clearance in (sep + res, sep - res):
+            passable = grid.vertices & (to_other >= clearance)
+            passable[sr, sc] = True
+            labels, _ = ndimage.label(passable, structure=np.ones((3, 3), dtype=bool))
+            component = labels == labels[sr, sc]
+            # Prefer a pocket clear of the other neighbours too; if there is none, take one
+            # only off the other's path: whoever stands there will be asked to make way.
+            choices = [off_path & component]
+            if holds:
+                choices.insert(0, choices[0] & (distance_to(np.asarray(holds)) >= sep))
+            for reach in choices:
+                if not reach.any():
+                    continue
+                rr, cc = np.nonzero(reach)
+                order = np.argsort((rr - sr) ** 2 + (cc - sc) ** 2)
+                for i in order[:20]:
+                    res_plan = plan(passable, (sr, sc), (int(rr[i]), int(cc[i])), resolution_m=res)
+                    if res_plan.ok:
+                        c = grid.cell_to_world(np.array([[rr[i], cc[i]]]))[0]
+                        return float(c[0]), float(c[1])
         return None
 
     # ------------------------------------------------------------------ helpers

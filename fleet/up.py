@@ -25,6 +25,16 @@ from typing import IO, Any, Callable
 from fleet.errors import FleetError
 
 
+#: Zenoh settings of the hub router. ``wait_before_close`` (µs, 0.25 s): a link the router cannot
+#: push a blocking message into for this long is closed. Zenoh's default is 5 s, and while
+#: the router waits it forwards nothing else from that publisher, so one subscriber that
+#: stalls (a viewer paused in a debugger, a ``**`` subscriber whose callback sleeps) stopped
+#: the whole lockstep fleet for ~10 s (tests/faults/test_stalled_subscriber.py). The kernel's
+#: socket buffers absorb several seconds of the fleet's traffic before the wait starts, so a
+#: subscriber only briefly starved of CPU is not affected.
+ROUTER_JSON5 = "{ transport: { link: { tx: { queue: { congestion_control: { block: { wait_before_close: 250000 } } } } } } }"
+
+
 @dataclass(frozen=True)
 class UpOptions:
     """What ``fleet up`` was asked to do."""
@@ -138,7 +148,10 @@ def run_up(opts: UpOptions, err: IO[str] | None = None) -> dict[str, Any]:
     fleet = Fleet(out, opts.log_level)
     t_wall0 = time.monotonic()
     try:
-        fleet.start("router", ["router", "--listen", endpoint, "--config", str(config_path)])
+        router_json5 = out / "router.json5"
+        router_json5.write_text(ROUTER_JSON5 + "\n")
+        fleet.start("router", ["router", "--listen", endpoint, "--config", str(config_path),
+                               "--zenoh-config", str(router_json5)])
         _wait_port(endpoint, fleet)
         zconf = make_zenoh_config(ZenohEndpoints(connect=(endpoint,), mode="client"), c.cfg.zenoh.lease_ms,
                                   c.cfg.zenoh.keep_alive_per_lease)

@@ -195,10 +195,17 @@ class FleetRig:
     def _scenario_args(self) -> list[str]:
         return ["--scenario", self.scenario] + (["--robots", str(self.robots)] if self.robots else [])
 
-    def router(self, extra_listen: Sequence[str] = ()) -> Proc:
+    def router(self, extra_listen: Sequence[str] = (), zenoh_json5: str | None = None) -> Proc:
+        """``fleet router`` on this rig's port (and ``extra_listen``), with ``zenoh_json5`` as its
+        ``--zenoh-config`` if given; returns once it accepts connections."""
         listen = [a for e in (self.endpoint, *extra_listen) for a in ("--listen", e)]
+        extra: list[str] = []
+        if zenoh_json5 is not None:
+            path = self.root / "router.json5"
+            path.write_text(zenoh_json5 + "\n")
+            extra = ["--zenoh-config", str(path)]
         p = self.start("router", ["router", *listen, "--config", str(self.config_path), "--log-level",
-                                  self.log_level], with_common=False)
+                                  self.log_level, *extra], with_common=False)
         deadline = time.monotonic() + 20.0
         while time.monotonic() < deadline:
             if not p.alive():

@@ -122,19 +122,26 @@ def test_killed_robot_is_seen_gone_and_the_fleet_goes_on(tmp_path: Path) -> None
     namespace = f"kill_{os.getpid()}"
     out = tmp_path / "run"
     proc = subprocess.Popen([sys.executable, "-m", "fleet.cli", "up", "--out", str(out), "--no-progress",
-                             "--duration", "20", "--namespace", namespace, "--realtime"], stdout=subprocess.PIPE,
+                             "--duration", "60", "--namespace", namespace], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, start_new_session=True)
     try:
         endpoint = _wait_router_endpoint(out)
         gone_at: dict[str, float] = {}
+        alive: set[str] = set()
         with open_session(session_config("client", connect=(endpoint,))) as session:
             def on_token(sample: zenoh.Sample) -> None:
                 if sample.kind == zenoh.SampleKind.DELETE:
                     gone_at.setdefault(str(sample.key_expr), time.monotonic())
+                else:
+                    alive.add(str(sample.key_expr))
 
-            sub = session.liveliness().declare_subscriber(f"{namespace}/alive/robot/*", on_token, history=True)
+            sub = session.liveliness().declare_subscriber(f"{namespace}/alive/**", on_token, history=True)
             pid = _wait_pid(f"robot --id 2 .*--namespace {namespace}")
-            time.sleep(8.0)  # let the run get going
+            deadline = time.monotonic() + 60
+            while f"{namespace}/alive/world" not in alive and time.monotonic() < deadline:
+                time.sleep(0.05)
+            time.sleep(2.0)  # let the run get going
+            assert f"{namespace}/alive/robot/2" not in gone_at, "robot 2 ended before it was killed"
             os.kill(pid, signal.SIGKILL)
             killed = time.monotonic()
             deadline = killed + 5
@@ -152,10 +159,12 @@ def test_killed_robot_is_seen_gone_and_the_fleet_goes_on(tmp_path: Path) -> None
     assert proc.returncode == 0, stderr.decode(errors="replace")[-3000:]
     s = json.loads((out / "summary.json").read_text())
     assert s["lost_processes"] == ["robot2"]
-    assert s["sim_time_s"] == pytest.approx(20.0)
+    assert s["sim_time_s"] == pytest.approx(60.0)
     assert s["collisions"]["robot_robot"] == 0
     sched = (out / "logs" / "scheduler.log").read_text()
     assert "robot 2 went away" in sched
+    for rid in ("1", "3"):  # the others kept driving
+        assert s["per_robot"][rid]["distance_m"] > 3.0
 
 
 def _wait_router_endpoint(out: Path, timeout_s: float = 30.0) -> str:

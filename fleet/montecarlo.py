@@ -522,6 +522,9 @@ def run_montecarlo(opts: MonteCarloOptions, reporter: Reporter | None = None,
     def start(seed: int) -> None:
         tdir = out / f"trial_{seed}"
         tdir.mkdir(parents=True, exist_ok=True)
+        for stale in ("summary.json", "run.mcap"):
+            # A rerun into the same folder: never read an earlier run's results as this trial's.
+            (tdir / stale).unlink(missing_ok=True)
         log_path = tdir / "fleet_up.log"
         namespace = f"mc_{run_id}_{seed}"
         with open(log_path, "wb") as fh:

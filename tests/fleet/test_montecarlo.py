@@ -291,6 +291,8 @@ def test_runner_keeps_going_after_a_crash_and_a_time_out(fake: tuple[Path, Path]
     script, plan = fake
     plan.write_text(json.dumps({"1": {"crash": True}, "3": {"sleep": 30, "ignore_sigint": True}}))
     out = tmp_path / "mc"
+    (out / "trial_1").mkdir(parents=True)
+    (out / "trial_1" / "summary.json").write_text(json.dumps({"sim_time_s": 10.0}))  # an earlier run's
     rep = Quiet()
     import fleet.montecarlo as mc
 
@@ -309,6 +311,7 @@ def test_runner_keeps_going_after_a_crash_and_a_time_out(fake: tuple[Path, Path]
     rows = {r["seed"]: r for r in result["trials"]}
     assert [r["seed"] for r in result["trials"]] == [0, 1, 2, 3, 4]
     assert rows[1]["error"] is not None and "code 3" in rows[1]["error"] and "boom" in rows[1]["error"]
+    assert rows[1]["sim_time_s"] is None  # the stale summary was not taken for this trial's
     assert rows[3]["error"] is not None and "timed out" in rows[3]["error"]
     assert rows[3]["exit_code"] is None  # killed
     assert all(rows[s]["error"] is None for s in (0, 2, 4))

@@ -105,6 +105,11 @@ class RobotBrain:
         dt = self.design.T_s
         self.replan_ticks = max(1, round(self.cfg.planner.replan_interval_s / dt))
         self.deadlock_ticks = max(1, round(self.cfg.traffic.deadlock_timeout_s / dt))
+        # Distance (m) from each cell to the obstacle evidence known at start: a close return
+        # far from it is something new (a person, a cart) that the map cannot be trusted with.
+        static = self.grid.occ | ~self.grid.known
+        self.static_dist = ndimage.distance_transform_edt(~static) * self.grid.resolution_m
+        self.intruder = False
 
     # ------------------------------------------------------------------ inputs
     def set_task(self, task: Task) -> None:
@@ -149,6 +154,7 @@ class RobotBrain:
             half = cfg.robot.footprint_radius_m
             self.ahead_m = nearest_ahead(scan.ranges, scan.angle_min, scan.angle_increment, half, scan.range_min, 1.0)
             self.behind_m = nearest_ahead(scan.ranges, scan.angle_min, scan.angle_increment, half, scan.range_min, -1.0)
+            self.intruder = self._intruder(raw, near)
 
         if self.home is None:
             self.home = self._cell_centre(x, y)
@@ -219,6 +225,10 @@ class RobotBrain:
             v, reason = 0.0, f"safety stop: {self.ahead_m:.2f} m ahead"
         elif v < 0 and self.behind_m < stop_at:
             v, reason = 0.0, f"safety stop: {self.behind_m:.2f} m behind"
+        if self.intruder:
+            # Something new (not the prior map, not a neighbour) is within reach all around:
+            # stand still until it has gone; if it walks into the robot, the robot was stopped.
+            v, w, reason = 0.0, 0.0, "safety stop: something close that the map did not show"
         silent = [n.robot_id for n in neighbours if n.phase == "silent"]
         if silent:
             v, w, reason = 0.0, 0.0, f"neighbour {silent[0]} is silent"
@@ -233,6 +243,28 @@ class RobotBrain:
                         task_id=self.done_task if self.phase == "arrived" else (task.task_id if task else -1),
                         holds=np.asarray(holds, dtype=np.float32), blocked_by=blocked_by,
                         yielding_to=self.yielding_to)
+
+    def _intruder(self, rays: Rays, neighbour_xy: np.ndarray) -> bool:
+        """Whether a return within footprint + stop distance lies away from known obstacles and neighbours."""
+        cfg = self.cfg
+        reach = cfg.robot.footprint_radius_m + cfg.traffic.stop_distance_m
+        ends = rays.ends[rays.hit].astype(np.float64)
+        if ends.size == 0:
+            return False
+        close = ends[np.hypot(ends[:, 0] - rays.origin[0], ends[:, 1] - rays.origin[1]) <= reach]
+        if close.size == 0:
+            return False
+        if neighbour_xy.size:
+            d = np.hypot(close[:, None, 0] - neighbour_xy[None, :, 0], close[:, None, 1] - neighbour_xy[None, :, 1])
+            close = close[(d > cfg.robot.footprint_radius_m + cfg.grid.neighbour_margin_m).all(axis=1)]
+        if close.size == 0:
+            return False
+        rc = self.grid.world_to_cell(close)
+        rows, cols = self.static_dist.shape
+        inside = (rc[:, 0] >= 0) & (rc[:, 0] < rows) & (rc[:, 1] >= 0) & (rc[:, 1] < cols)
+        dist = np.full(len(close), np.inf)
+        dist[inside] = self.static_dist[rc[inside, 0], rc[inside, 1]]
+        return bool((dist > 2 * cfg.grid.resolution_m).any())
 
     # ------------------------------------------------------------------ deadlocks
     def _resolve_deadlocks(self, tick: int, x: float, y: float, neighbours: list[Neighbour],

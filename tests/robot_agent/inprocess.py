@@ -40,7 +40,7 @@ class Trace:
 
 
 def run(scenario: Scenario | str, seconds: float, cfg: FleetConfig | None = None, seed: int = 0,
-        stop_when_done: bool = True) -> Trace:
+        stop_when_done: bool = True, probe=None) -> Trace:
     """Run ``scenario`` (a Scenario or a file name in fleet/data/scenarios) for ``seconds`` of simulated time."""
     if isinstance(scenario, str):
         scenario = load_scenario(SCENARIOS / scenario)
@@ -110,6 +110,8 @@ def run(scenario: Scenario | str, seconds: float, cfg: FleetConfig | None = None
             seq += 1
             brains[a.robot_id].set_task(Task(stamp=world.t_s, seq=seq, robot_id=a.robot_id, task_id=a.task_id, tick=k,
                                              zone=a.zone, goal=np.asarray(a.goal, dtype=float)))
+        if probe is not None:
+            probe(k, world, grid, brains, batches)
         res = world.step(cmds)
         trace.collisions.extend(res.collisions)
         trace.ticks = k + 1

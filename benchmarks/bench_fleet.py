@@ -23,6 +23,11 @@ Each figure is printed beside a baseline measured in the same run:
   the recorder's receipt times, not the robots': they include the recorder's own delay
   for both ends, which mostly cancels.
 
+With each run the script also reads, from ``/proc``, the CPU seconds every process of the
+fleet used over a few seconds mid-run: per simulated second in lockstep (which bounds the
+real-time factor 2 cores can give, whatever the overlap), per wall second in realtime.
+``--late-limit 1.0`` runs every size of ``--sizes`` whatever happens.
+
 The runs go to ``--out`` (default a temporary folder, removed unless ``--keep``).
 """
 
@@ -405,7 +410,8 @@ def main(argv: list[str] | None = None) -> int:
             details: list[str] = []
             for n in sizes:
                 load = os.getloadavg()[0]
-                summary, wall, _ = fleet_up(out / f"realtime_{n}", args.realtime_duration, args.scenario, n, True)
+                summary, wall, cpu = fleet_up(out / f"realtime_{n}", args.realtime_duration, args.scenario, n, True,
+                                              cpu_window_s=min(8.0, args.realtime_duration / 3))
                 rt = read_times(out / f"realtime_{n}" / "run.mcap")
                 ids = sorted(int(r) for r in summary.get("per_robot", {})) or list(range(1, n + 1))
                 late = late_ticks(rt, ids)
@@ -422,6 +428,14 @@ def main(argv: list[str] | None = None) -> int:
                       + ("" if ok else "  <- fails") + (f" lost {summary['lost_processes']}"
                                                         if summary.get("lost_processes") else ""))
                 details.append(f"  {n:3d} robots: scan -> delta {_lat(lat)}")
+                if cpu is not None:
+                    robots_cpu = [v for k, v in cpu.cpu_s.items() if k.startswith("robot")]
+                    others = {k: v for k, v in cpu.cpu_s.items() if not k.startswith("robot")}
+                    details.append(
+                        f"  {n:3d} robots: CPU {sum(cpu.cpu_s.values()) / cpu.wall_s:.2f} cores over {cpu.wall_s:.0f} s "
+                        f"(what it got; less than it needs when the ticks were late): each robot "
+                        f"{statistics.mean(robots_cpu) / cpu.wall_s * 1e3:.0f} ms per s, "
+                        + ", ".join(f"{k} {v / cpu.wall_s * 1e3:.0f}" for k, v in sorted(others.items())) + " ms per s")
                 if not ok:
                     break
                 largest = n

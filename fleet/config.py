@@ -94,12 +94,19 @@ class GridConfig:
     #: Cells whose status in the prior map is unknown count as obstacles until a ray has
     #: seen them free.
     unknown_is_obstacle: bool = True
+    #: A hit ray frees its cells only up to this short of the return: the LiDAR's range noise
+    #: (1 cm) would otherwise clear the wall's own surface cells, and open a one-cell wall
+    #: for a scan.
+    free_margin_m: float = 0.03
 
     def validate(self, where: str) -> None:
         _positive(where, "grid.resolution_m", self.resolution_m)
         _positive(where, "grid.inflation_radius_m", self.inflation_radius_m)
         if self.neighbour_margin_m < 0:
             raise ConfigError(f"must be >= 0, got {self.neighbour_margin_m}", file=where, field="grid.neighbour_margin_m")
+        if not (0 <= self.free_margin_m < self.inflation_radius_m):
+            raise ConfigError(f"must satisfy 0 <= value < grid.inflation_radius_m, got {self.free_margin_m}",
+                              file=where, field="grid.free_margin_m")
 
 
 @dataclass(frozen=True)

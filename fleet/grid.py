@@ -136,6 +136,7 @@ class GridGraph:
         # Cells a free pass would change (derived: occ | ~known).
         self._clearable = self.occ | ~self.known
         self._scratch = np.zeros(self.n_cells, dtype=bool)
+        self._near_stale = False
         # Cells whose (occ, known) changed since the last delta(): what replicas need.
         self._pending: list[np.ndarray] = []
 
@@ -203,8 +204,16 @@ class GridGraph:
         return nearest_true(labels == labels[int(reachable_from[0]), int(reachable_from[1])], rc)
 
     # ------------------------------------------------------------------- updates
+    def _ensure_near(self) -> None:
+        """Rebuild the inflation counts after deltas taken on trust (see :meth:`apply_delta`)."""
+        if self._near_stale:
+            self.near = count_near(self._evidence_of(self.occ, self.known), self._dr, self._dc)
+            self.vertices = (self.near == 0) & self.known & self.inside
+            self._near_stale = False
+
     def _set_state(self, cells: np.ndarray, new_occ: np.ndarray, new_known: np.ndarray) -> np.ndarray:
         """Set (occ, known) of distinct ``cells``; update near/vertices; return changed vertices."""
+        self._ensure_near()
         occ = self.occ.reshape(-1)
         known = self.known.reshape(-1)
         near = self.near.reshape(-1)
@@ -344,12 +353,19 @@ class GridGraph:
                   | self.vertices.reshape(-1)[cells].astype(np.uint8) * BIT_VERTEX)
         return cells.astype(np.int32), values.astype(np.uint8)
 
-    def apply_delta(self, cells: np.ndarray, values: np.ndarray, version: int | None = None) -> np.ndarray:
+    def apply_delta(self, cells: np.ndarray, values: np.ndarray, version: int | None = None, *,
+                    trust_vertex_bits: bool = False) -> np.ndarray:
         """Apply a :meth:`delta` from the server; return flat cells whose vertex status changed.
 
         ``version`` sets the version (``None``: +1). Raises :class:`MapError` on malformed
         input, or if the vertex bits disagree with the recomputed vertices afterwards (the
         replica missed a delta and needs a snapshot).
+
+        ``trust_vertex_bits`` takes the vertex bits as they come instead of redoing the
+        server's inflation (a delta lists every cell whose vertex status changed): a replica
+        that only follows the server saves that work, and the inflation counts are rebuilt
+        the first time it merges rays of its own. The content hash, over the evidence, then
+        checks the replica.
         """
         cells = np.asarray(cells).reshape(-1)
         values = np.asarray(values).reshape(-1)
@@ -363,6 +379,19 @@ class GridGraph:
         values = values.astype(np.uint8)
         if np.unique(cells).size != cells.size:
             raise MapError("a cell appears twice", field="delta.cells")
+        if trust_vertex_bits:
+            new_occ, new_known = (values & BIT_OCC) != 0, (values & BIT_KNOWN) != 0
+            self.occ.reshape(-1)[cells] = new_occ
+            self.known.reshape(-1)[cells] = new_known
+            self._clearable.reshape(-1)[cells] = new_occ | ~new_known
+            vert = self.vertices.reshape(-1)
+            new_v = (values & BIT_VERTEX) != 0
+            changed = cells[vert[cells] != new_v]
+            vert[cells] = new_v
+            self._near_stale = True
+            self.version = self.version + 1 if version is None else int(version)
+            return changed
+        self._ensure_near()
         changed = self._set_state(cells, (values & BIT_OCC) != 0, (values & BIT_KNOWN) != 0)
         self.version = self.version + 1 if version is None else int(version)
         mismatch = self.vertices.reshape(-1)[cells] != ((values & BIT_VERTEX) != 0)
@@ -421,7 +450,7 @@ class GridGraph:
         h.update(header.encode())
         h.update(np.packbits(self.occ, axis=None).tobytes())
         h.update(np.packbits(self.known, axis=None).tobytes())
-        h.update(np.ascontiguousarray(self.near).tobytes())
+        # near and vertices are functions of occ, known and the parameters: not hashed.
         return h.hexdigest()
 
     def to_occupancy(self) -> OccupancyMap:

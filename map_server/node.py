@@ -42,8 +42,9 @@ def decode_grid(blob: bytes) -> GridGraph:
 class MapMerger:
     """The pure part of the map server: which batches to merge when, in which order."""
 
-    def __init__(self, grid: GridGraph) -> None:
+    def __init__(self, grid: GridGraph, free_margin_m: float = 0.0) -> None:
         self.grid = grid
+        self.free_margin_m = free_margin_m
         self.tick = 0  # the next tick to merge
         self.pending: dict[int, dict[int, RayBatch]] = {}  # tick -> robot -> batch
 
@@ -60,7 +61,7 @@ class MapMerger:
             origins = np.concatenate([np.broadcast_to(b.origin, (len(b.hit), 2)) for b in batches])
             ends = np.concatenate([b.ends.astype(np.float64) for b in batches])
             hit = np.concatenate([b.hit.astype(bool) for b in batches])
-            changed = self.grid.update(origins, ends, hit)
+            changed = self.grid.update(origins, ends, hit, free_margin_m=self.free_margin_m)
         else:
             changed = self.grid.update(np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0, bool))
         cells, values = self.grid.delta(changed)
@@ -80,7 +81,7 @@ def run_map_server(session: zenoh.Session, namespace: str, cfg: FleetConfig, gri
                    wall_clock: Callable[[], float] = time.monotonic) -> GridGraph:
     """Serve ``grid`` until ``stop`` is set; returns the final grid."""
     node = Node(session, namespace, "map_server", log, stop)
-    merger = MapMerger(grid)
+    merger = MapMerger(grid, cfg.grid.free_margin_m)
     seq = 0
     last_stamp = 0.0
     lock = threading.Lock()  # the queryable runs on a Zenoh thread and reads the grid

@@ -110,6 +110,7 @@ class RobotBrain:
         static = self.grid.occ | ~self.grid.known
         self.static_dist = ndimage.distance_transform_edt(~static) * self.grid.resolution_m
         self.intruder = False
+        self._sensed: tuple[Scan, Rays] | None = None
 
     # ------------------------------------------------------------------ inputs
     def set_task(self, task: Task) -> None:
@@ -145,16 +146,7 @@ class RobotBrain:
         neighbours = [self._neighbour(s) for s in statuses
                       if s.robot_id != self.robot_id and in_range(x, y, s.x, s.y, cfg.traffic.comm_radius_m)]
 
-        rays = None
-        if scan is not None:
-            raw = scan_to_rays(scan.x, scan.y, scan.theta, scan.ranges, scan.angle_min, scan.angle_increment,
-                               scan.range_min, scan.range_max)
-            near = np.array([[n.x, n.y] for n in neighbours]).reshape(-1, 2)
-            rays = exclude_neighbours(raw, near, cfg.robot.footprint_radius_m + cfg.grid.neighbour_margin_m)
-            half = cfg.robot.footprint_radius_m
-            self.ahead_m = nearest_ahead(scan.ranges, scan.angle_min, scan.angle_increment, half, scan.range_min, 1.0)
-            self.behind_m = nearest_ahead(scan.ranges, scan.angle_min, scan.angle_increment, half, scan.range_min, -1.0)
-            self.intruder = self._intruder(raw, near)
+        rays = self.sense(scan, statuses, x, y) if scan is not None else None
 
         if self.home is None:
             self.home = self._cell_centre(x, y)
@@ -265,6 +257,27 @@ class RobotBrain:
         dist = np.full(len(close), np.inf)
         dist[inside] = self.static_dist[rc[inside, 0], rc[inside, 1]]
         return bool((dist > 2 * cfg.grid.resolution_m).any())
+
+    def sense(self, scan: Scan, statuses: list[RobotStatus], x: float, y: float) -> Rays:
+        """The scan's world rays (6) without hits on neighbours (15); updates the safety stops.
+
+        Idempotent for one scan: the node calls it first to publish the rays at once, and
+        :meth:`step` then reuses them.
+        """
+        if self._sensed is not None and self._sensed[0] is scan:
+            return self._sensed[1]
+        cfg = self.cfg
+        near = np.array([[s.x, s.y] for s in statuses if s.robot_id != self.robot_id
+                         and in_range(x, y, s.x, s.y, cfg.traffic.comm_radius_m)]).reshape(-1, 2)
+        raw = scan_to_rays(scan.x, scan.y, scan.theta, scan.ranges, scan.angle_min, scan.angle_increment,
+                           scan.range_min, scan.range_max)
+        rays = exclude_neighbours(raw, near, cfg.robot.footprint_radius_m + cfg.grid.neighbour_margin_m)
+        half = cfg.robot.footprint_radius_m
+        self.ahead_m = nearest_ahead(scan.ranges, scan.angle_min, scan.angle_increment, half, scan.range_min, 1.0)
+        self.behind_m = nearest_ahead(scan.ranges, scan.angle_min, scan.angle_increment, half, scan.range_min, -1.0)
+        self.intruder = self._intruder(raw, near)
+        self._sensed = (scan, rays)
+        return rays
 
     # ------------------------------------------------------------------ deadlocks
     def _resolve_deadlocks(self, tick: int, x: float, y: float, neighbours: list[Neighbour],

@@ -49,7 +49,7 @@ class Replica:
             self.gaps += 1
             raise LookupError(f"version gap: have {self.version}, got {delta.version}")
         try:
-            changed = self.grid.apply_delta(delta.cells, delta.values, version=delta.version)
+            changed = self.grid.apply_delta(delta.cells, delta.values, version=delta.version, trust_vertex_bits=True)
         except MapError as exc:  # the vertex bits disagree: this replica missed something
             self.gaps += 1
             raise LookupError(f"replica out of sync at version {delta.version}: {exc.reason}") from None
@@ -148,12 +148,24 @@ def run_robot(session: zenoh.Session, namespace: str, cfg: FleetConfig, robot_id
                         s = _silent(s)
                     others.append(s)
             speed = 1.0 if server_alive else cfg.traffic.degraded_speed_factor
+            stamp = state.stamp
+            if state.scan:
+                # Rays first: the map server (and so every robot) waits for them, and they need
+                # nothing but the scan and the neighbours' positions. On a LiDAR tick the map
+                # server waits for every robot's batch: an empty one if the scan was lost.
+                seq += 1
+                if scan is not None:
+                    r = brain.sense(scan, others, state.x, state.y)
+                    batch = RayBatch(stamp=stamp, seq=seq, robot_id=robot_id, tick=k, origin=r.origin, ends=r.ends,
+                                     hit=r.hit.astype(np.uint8))
+                else:
+                    batch = RayBatch(stamp=stamp, seq=seq, robot_id=robot_id, tick=k)
+                node.put(f"robot/{robot_id}/rays", batch, drop=False)
             d = brain.step(k, state, scan, others, paths, speed_factor=speed)
             if d.rays is not None and not server_alive:
                 # The map server is away: keep the replica going on this robot's own rays.
                 replica.grid.update(np.broadcast_to(d.rays.origin, d.rays.ends.shape), d.rays.ends.astype(np.float64),
-                                    d.rays.hit)
-            stamp = state.stamp
+                                    d.rays.hit, free_margin_m=cfg.grid.free_margin_m)
             seq += 1
             node.put(f"robot/{robot_id}/status", _status(robot_id, k, stamp, seq, state, d, replica.version,
                                                          node.rejections.total))
@@ -165,16 +177,6 @@ def run_robot(session: zenoh.Session, namespace: str, cfg: FleetConfig, robot_id
             seq += 1
             node.put(f"robot/{robot_id}/cmd", Command(stamp=stamp, seq=seq, robot_id=robot_id, tick=k, v=d.v, w=d.w,
                                                       reason=d.reason[:128]))
-            if state.scan:
-                # On a LiDAR tick the map server waits for every robot's batch: send an empty
-                # one if the scan itself was lost.
-                seq += 1
-                if d.rays is not None:
-                    rays = RayBatch(stamp=stamp, seq=seq, robot_id=robot_id, tick=k, origin=d.rays.origin,
-                                    ends=d.rays.ends, hit=d.rays.hit.astype(np.uint8))
-                else:
-                    rays = RayBatch(stamp=stamp, seq=seq, robot_id=robot_id, tick=k)
-                node.put(f"robot/{robot_id}/rays", rays, drop=False)
             done_tick = k
             for table in (states, scans):
                 for t in [t for t in table if t <= k]:

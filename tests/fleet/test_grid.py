@@ -201,6 +201,28 @@ def test_replica_following_deltas_equals_server() -> None:
     np.testing.assert_array_equal(again.vertices, server.vertices)
 
 
+def test_replica_trusting_vertex_bits_equals_server_and_can_merge_rays_again() -> None:
+    rng = np.random.default_rng(11)
+    m = random_map(rng, 30, 34, 0.05, 0.3)
+    server = GridGraph.from_occupancy(m, 0.5)
+    replica = GridGraph.from_snapshot(server.snapshot())
+    for _ in range(15):
+        origins, ends, hit = random_rays(rng, server, 20)
+        changed = server.update(origins, ends, hit)
+        cells, values = server.delta(changed)
+        got = replica.apply_delta(cells, values, version=server.version, trust_vertex_bits=True)
+        np.testing.assert_array_equal(np.sort(got), np.sort(changed))
+        np.testing.assert_array_equal(replica.vertices, server.vertices)
+        assert replica.content_hash() == server.content_hash()
+    # Its own rays (the map server away): the inflation counts are rebuilt first, so the
+    # replica then agrees with the server merging the same rays.
+    origins, ends, hit = random_rays(rng, server, 30)
+    server.update(origins, ends, hit)
+    replica.update(origins, ends, hit)
+    np.testing.assert_array_equal(replica.near, server.near)
+    np.testing.assert_array_equal(replica.vertices, server.vertices)
+
+
 def test_one_delta_after_many_updates_still_syncs_a_replica() -> None:
     rng = np.random.default_rng(5)
     server = GridGraph.from_occupancy(random_map(rng, 20, 20, 0.05, 0.3), 0.5)

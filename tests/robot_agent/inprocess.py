@@ -99,7 +99,7 @@ def run(scenario: Scenario | str, seconds: float, cfg: FleetConfig | None = None
         if batches:
             origins = np.concatenate([np.broadcast_to(b.origin, b.ends.shape) for b in batches])
             changed = grid.update(origins, np.concatenate([b.ends for b in batches]).astype(float),
-                                  np.concatenate([b.hit for b in batches]))
+                                  np.concatenate([b.hit for b in batches]), free_margin_m=cfg.grid.free_margin_m)
             grid.delta(changed)
             for brain in brains.values():
                 brain.on_map_change(changed)

@@ -35,6 +35,7 @@ class CommandSlot:
     seq: int = -1
     stamp: float = -1.0
     watchdog: bool = True  # stopped until a fresh command stream arrives
+    stopped_at: int = -1  # the tick at which the watchdog last stopped the robot
 
 
 @dataclass
@@ -128,8 +129,12 @@ def run_world(session: zenoh.Session, namespace: str, cfg: FleetConfig, world: W
             if cmd.tick < slot.tick or (cmd.tick == slot.tick and cmd.seq <= slot.seq) or cmd.tick > world.tick + 1:
                 node.rejections.reject(key, f"stale or future command (tick {cmd.tick}, seq {cmd.seq})")
                 return
-            if slot.watchdog and cmd.tick < world.tick:
-                return  # after a watchdog stop only a fresh stream restarts the robot
+            # After a watchdog stop only a fresh stream restarts the robot: commands computed
+            # for a tick after the stop, and not already too old to be applied. (Not "for the
+            # current tick": in realtime a link slower than one period delivers every command
+            # a tick late, and such a robot would never start again.)
+            if slot.watchdog and (cmd.tick <= slot.stopped_at or world.tick - cmd.tick >= cmd_timeout_ticks):
+                return
             slot.v, slot.w, slot.tick, slot.seq, slot.stamp = cmd.v, cmd.w, cmd.tick, cmd.seq, cmd.stamp
             slot.watchdog = False
             if gate is not None and cmd.tick == gate.tick:
@@ -213,6 +218,7 @@ def run_world(session: zenoh.Session, namespace: str, cfg: FleetConfig, world: W
                 if slot.tick < 0 or k - slot.tick >= cmd_timeout_ticks:
                     if not slot.watchdog and slot.tick >= 0:
                         log.warning("watchdog: robot %d has no command since tick %d; stopping it", rid, slot.tick)
+                        slot.stopped_at = k
                     slot.watchdog = True
                 if not slot.watchdog:
                     commands[rid] = (slot.v, slot.w)

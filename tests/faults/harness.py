@@ -12,9 +12,9 @@ The rig also holds one observer Zenoh session in the test process (client of the
 router) that tests use to watch liveliness tokens, record keys with their wall receive
 times, put garbage and query snapshots.
 
-Also here: a delaying TCP proxy and a network namespace with random packet loss (loopback
-only: the namespace's own ``lo``, and a Unix socket to reach the router), for the network
-fault tests.
+Also here: a network namespace with random packet loss and the start of the delaying TCP
+proxy (:mod:`tests.faults.delay_proxy`) inside it, for the network fault tests: loopback
+only, the namespace's own ``lo``, and a Unix socket to reach the router.
 """
 
 from __future__ import annotations
@@ -493,145 +493,37 @@ def netns_drop_counts(name: str) -> int:
     return 0
 
 
-@dataclass
-class DelayProxyStats:
-    connections: int = 0
-    bytes_up: int = 0
-    bytes_down: int = 0
-    max_extra_delay_s: float = 0.0
+def start_delay_proxy(rig: FleetRig, netns: str | None, upstream: str, delay_s: float,
+                      name: str = "delay_proxy") -> tuple[Proc, int]:
+    """Run :mod:`tests.faults.delay_proxy` in its own process (inside ``netns``: it listens on
+    that namespace's loopback) and return it with its port. A process of its own, so that the
+    test process's GIL and callbacks never stall the links it carries."""
+    prefix = ["ip", "netns", "exec", netns] if netns else []
+    n = rig._counts.get(name, 0)
+    rig._counts[name] = n + 1
+    log = rig.root / "logs" / f"{name}.log"
+    port_file = rig.root / f"{name}.{n}.port"
+    with open(log, "wb") as out:
+        popen = subprocess.Popen([*prefix, sys.executable, "-m", "tests.faults.delay_proxy", upstream, str(delay_s),
+                                  str(port_file)], stdin=subprocess.DEVNULL, stdout=out, stderr=subprocess.STDOUT,
+                                 start_new_session=True, cwd=str(REPO), preexec_fn=_die_with_parent,
+                                 env=dict(os.environ, PYTHONUNBUFFERED="1", PYTHONPATH=str(REPO)))
+    proc = Proc(name, popen, log, time.monotonic())
+    rig.procs.append(proc)
+    deadline = time.monotonic() + 20
+    while not (port_file.exists() and port_file.read_text().strip()):
+        if popen.poll() is not None or time.monotonic() > deadline:
+            raise AssertionError(f"the delay proxy did not start: {proc.tail()}")
+        time.sleep(0.05)
+    return proc, int(port_file.read_text())
 
 
-class DelayProxy:
-    """A TCP proxy that holds every byte ``delay_s`` before passing it on, each direction.
+def delay_proxy_stats(proc: Proc) -> dict[str, float]:
+    """The last stats line the proxy printed (it prints one every second)."""
+    import json
 
-    It listens inside network namespace ``netns`` (the listening socket is made by a thread
-    that entered it) on 127.0.0.1:``port`` and forwards each connection to the Unix socket
-    ``upstream`` (the router listens there too, in the root namespace: a Unix socket crosses
-    namespaces by path). Runs in threads of the test process; :meth:`close` stops it.
-    """
-
-    def __init__(self, netns: str | None, upstream: str, delay_s: float, port: int = 0) -> None:
-        self.netns = netns
-        self.upstream = upstream
-        self.delay_s = delay_s
-        self.stats = DelayProxyStats()
-        self._stop = threading.Event()
-        self._ready = threading.Event()
-        self._threads: list[threading.Thread] = []
-        self._sockets: list[socket.socket] = []
-        self._lock = threading.Lock()
-        self.port = port
-        self._error: BaseException | None = None
-        t = threading.Thread(target=self._serve, name="delay-proxy", daemon=True)
-        t.start()
-        self._threads.append(t)
-        if not self._ready.wait(10) or self._error is not None:
-            raise RuntimeError(f"the delay proxy did not start: {self._error}")
-
-    def _enter_netns(self) -> None:
-        if self.netns is None:
-            return
-        libc = ctypes.CDLL("libc.so.6", use_errno=True)
-        with open(f"/run/netns/{self.netns}") as fh:
-            if libc.setns(fh.fileno(), 0x40000000) != 0:  # CLONE_NEWNET, this thread only
-                raise OSError(ctypes.get_errno(), "setns failed")
-
-    def _serve(self) -> None:
-        try:
-            # Only this thread enters the namespace: the listening socket (and so every
-            # accepted one) lives there; the upstream Unix sockets need no namespace.
-            self._enter_netns()
-            srv = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-            srv.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-            srv.bind(("127.0.0.1", self.port))
-            srv.listen(64)
-            srv.settimeout(0.2)
-            self.port = srv.getsockname()[1]
-            self._sockets.append(srv)
-        except BaseException as exc:
-            self._error = exc
-            self._ready.set()
-            return
-        self._ready.set()
-        while not self._stop.is_set():
-            try:
-                down, _ = srv.accept()
-            except socket.timeout:
-                continue
-            except OSError:
-                break
-            try:
-                up = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-                up.connect(self.upstream)
-            except OSError:
-                down.close()
-                continue
-            for s in (down, up):
-                s.setsockopt(socket.SOL_SOCKET, socket.SO_KEEPALIVE, 1)
-            down.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-            with self._lock:
-                self.stats.connections += 1
-                self._sockets += [down, up]
-            self._pipe(down, up, "up")
-            self._pipe(up, down, "down")
-
-    def _pipe(self, src: socket.socket, dst: socket.socket, direction: str) -> None:
-        import queue
-
-        q: queue.Queue[tuple[float, bytes] | None] = queue.Queue()
-
-        def reader() -> None:
-            while not self._stop.is_set():
-                try:
-                    data = src.recv(65536)
-                except OSError:
-                    data = b""
-                if not data:
-                    q.put(None)
-                    return
-                q.put((time.monotonic() + self.delay_s, data))
-
-        def writer() -> None:
-            while True:
-                item = q.get()
-                if item is None:
-                    break
-                due, data = item
-                wait = due - time.monotonic()
-                if wait > 0:
-                    time.sleep(wait)
-                else:
-                    with self._lock:
-                        self.stats.max_extra_delay_s = max(self.stats.max_extra_delay_s, -wait)
-                try:
-                    dst.sendall(data)
-                except OSError:
-                    break
-                with self._lock:
-                    if direction == "up":
-                        self.stats.bytes_up += len(data)
-                    else:
-                        self.stats.bytes_down += len(data)
-            for s in (src, dst):
-                try:
-                    s.shutdown(socket.SHUT_RDWR)
-                except OSError:
-                    pass
-
-        for fn in (reader, writer):
-            t = threading.Thread(target=fn, daemon=True, name=f"delay-proxy-{direction}")
-            t.start()
-            self._threads.append(t)
-
-    def close(self) -> None:
-        self._stop.set()
-        with self._lock:
-            socks = list(self._sockets)
-        for s in socks:
-            try:
-                s.close()
-            except OSError:
-                pass
+    lines = [ln for ln in proc.text().splitlines() if ln.startswith("{")]
+    return json.loads(lines[-1]) if lines else {}
 
 
 @dataclass

@@ -1,0 +1,117 @@
+"""Issue 6, item 6: 10 % packet loss and 50 ms delay on every robot link.
+
+The robots run in a network namespace of their own whose loopback drops each packet with
+probability 0.1 (iptables ``statistic``; this kernel has no netem). They reach the hub
+router through :mod:`tests.faults.delay_proxy`, which runs in that namespace, holds every
+byte 50 ms in each direction and forwards to the router's Unix socket (no address outside
+the loopback is used). The world, map server and scheduler talk to the router directly.
+Realtime mode: lockstep over such links advances a tick per round trip or retransmission.
+
+Criteria: no collision, every robot completes tasks, and the map replicas converge: no
+robot ever finds its replica off the server's (they check the server's hash every tenth
+version, and would log it), their versions track the server's to the end, and the
+server's deltas rebuilt onto G_0 give the server's final snapshot.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from fleet.messages import Collision, Command, MapDelta, RobotState, RobotStatus
+from tests.faults.harness import (decode_all, delay_proxy_stats, lossy_netns, netns_drop_counts, netns_support,
+                                  start_delay_proxy)
+
+pytestmark = [pytest.mark.process, pytest.mark.timeout(200)]
+
+LOSS = 0.10
+DELAY_S = 0.050
+DURATION_S = float(os.environ.get("FLEET_NET_DURATION_S", "35"))
+
+SCENARIO = """name = "near-zones"
+[map]
+yaml = "{map}"
+[[robots]]
+id = 1
+pose = [0.0, 0.0, 0.0]
+[[robots]]
+id = 2
+pose = [0.0, 1.0, 0.0]
+[[robots]]
+id = 3
+pose = [0.0, 2.0, 0.0]
+# Three zones a few metres apart: tasks complete within seconds and paths cross.
+[zones]
+P = [3.0, 0.0]
+Q = [3.0, 2.0]
+R = [-1.0, 1.0]
+"""
+
+
+def test_lossy_delayed_robot_links(make_rig, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    why = netns_support()
+    if why is not None:
+        pytest.skip(why)
+    from importlib import resources
+
+    scenario = tmp_path / "near.toml"
+    scenario.write_text(SCENARIO.format(map=resources.files("fleet") / "data" / "maps" / "factory.yaml"))
+    with lossy_netns(LOSS) as ns:
+        rig = make_rig("net", scenario=str(scenario), max_wall_s=190)
+        sock = str(rig.root / "router.sock")
+        rig.router(extra_listen=[f"unixsock-stream/{sock}"])
+        proxy, port = start_delay_proxy(rig, ns, sock, DELAY_S)
+        tap = rig.tap("world/robot/*/state", "robot/*/cmd", "robot/*/status", "map/delta", "world/collision")
+        rig.map_server()
+        rig.scheduler()
+        ids = rig.robot_ids()
+        for r in ids:
+            rig.robot(r, endpoint=f"tcp/127.0.0.1:{port}", prefix=["ip", "netns", "exec", ns])
+        tokens = ["map_server", "scheduler", *(f"robot/{r}" for r in ids)]
+        rig.wait_alive(tokens, 90)
+        world = rig.world(DURATION_S, realtime=True, wait_for=tokens)
+        world.popen.wait(DURATION_S + 90)
+        assert world.popen.returncode == 0, world.tail()
+        dropped = netns_drop_counts(ns)
+        stats = delay_proxy_stats(proxy)
+        snap = rig.snapshot()
+        rig.check_running(["map_server", "scheduler", *(f"robot{r}" for r in ids)])
+
+    # The faults were there: packets dropped, every robot link through the proxy, late commands.
+    assert dropped > 100 and stats.get("connections", 0) >= len(ids), (dropped, stats)
+    states = decode_all(RobotState, tap.items(lambda k: k.endswith("/state")))
+    cmds = decode_all(Command, tap.items(lambda k: k.endswith("/cmd")))
+    seen = {(s.robot_id, s.tick): w for w, s in states}
+    latency = [w - seen[(c.robot_id, c.tick)] for w, c in cmds if (c.robot_id, c.tick) in seen]
+    assert np.median(latency) >= 2 * DELAY_S, np.median(latency)
+
+    # No collision.
+    collisions = [c for _, c in decode_all(Collision, tap.items(lambda k: k.endswith("world/collision")))]
+    assert not [c for c in collisions if c.kind in ("robot_robot", "robot_obstacle")], collisions
+
+    # Tasks still complete, every robot's.
+    statuses = decode_all(RobotStatus, tap.items(lambda k: k.endswith("/status")))
+    arrived = {(s.robot_id, s.task_id) for _, s in statuses if s.phase == "arrived" and s.task_id >= 0}
+    assert {r for r, _ in arrived} == set(ids), arrived
+
+    # Replicas converge: none ever off the server's, versions tracking it to the end.
+    for r in ids:
+        text = rig.proc(f"robot{r}").text()
+        bad = [ln for ln in text.splitlines() if "hash differs" in ln or "out of sync" in ln or "version gap" in ln]
+        assert not bad, (r, bad[:3])
+    deltas = decode_all(MapDelta, tap.items(lambda k: k == "map/delta"))
+    last = deltas[-1][1].version
+    for r in ids:
+        final = max(s.map_version for _, s in statuses if s.robot_id == r)
+        assert final >= last - 10, (r, final, last)  # at most ~0.5 s of merges still in flight at the end
+    from fleet.cli import load_scenario_checked
+
+    _, _, grid = load_scenario_checked(str(scenario), None, None, rig.cfg)
+    for _, d in deltas:
+        grid.apply_delta(d.cells, d.values, version=d.version)
+    assert snap is not None and snap.version == last and snap.hash == grid.content_hash()
+    print(f"measured: {dropped} packets dropped, median command latency {np.median(latency):.3f} s "
+          f"(p95 {np.percentile(latency, 95):.3f} s), {len(arrived)} tasks completed, map at version {last}")

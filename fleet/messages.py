@@ -27,8 +27,8 @@ MAX_PAYLOAD_BYTES = 32 * 1024 * 1024
 _BIG = 1e9  # metres, seconds: anything beyond is a corrupt value, not a plan
 
 
-def _num(lo: float = -_BIG, hi: float = _BIG) -> Any:
-    return field(metadata={"lo": lo, "hi": hi})
+def _num(lo: float = -_BIG, hi: float = _BIG, default: Any = dataclasses.MISSING) -> Any:
+    return field(default=default, metadata={"lo": lo, "hi": hi})
 
 
 def _arr(dtype: str, shape: tuple[int, ...], allow_inf: bool = False, max_len: int = 1_000_000, default: Any = None) -> Any:
@@ -323,8 +323,8 @@ class RobotStatus(Message):
     holds: np.ndarray = _arr("<f4", (-1, 3), max_len=1000, default=lambda: np.zeros((0, 3), np.float32))
     priority: int = _num(-(2**31), 2**31)
     rejected: int = _num(0, 2**62)  # messages this robot refused so far
-    blocked_by: int = _num(-1, 2**31)  # the robot that has kept this one from advancing past the deadlock timeout
-    yielding_to: int = _num(-1, 2**31)  # the robot this one makes way for (deadlock resolution)
+    blocked_by: int = _num(-1, 2**31, default=-1)  # the robot that has kept this one from advancing past the deadlock timeout
+    yielding_to: int = _num(-1, 2**31, default=-1)  # the robot this one makes way for (deadlock resolution)
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -85,16 +85,50 @@ class Message:
         version = raw.get("schema")
         if version != SCHEMA_VERSION:
             raise DecodeError(f"schema version {version!r}, expected {SCHEMA_VERSION}", field=f"{cls.__name__}.schema")
-        hints = _hints(cls)
         kwargs = {}
-        for f in dataclasses.fields(cls):
-            name = f"{cls.__name__}.{f.name}"
-            if f.name not in raw:
-                if f.default is not dataclasses.MISSING or f.default_factory is not dataclasses.MISSING:
-                    continue
-                raise DecodeError("missing", field=name)
-            kwargs[f.name] = _check(hints[f.name], f.metadata, raw[f.name], name)
+        for key, name, required, check in _validators(cls):
+            if key not in raw:
+                if required:
+                    raise DecodeError("missing", field=name)
+                continue
+            kwargs[key] = check(raw[key], name)
         return cls(**kwargs)
+
+
+def _validators(cls: type) -> list[tuple[str, str, bool, Any]]:
+    """Per field: (key, qualified name, required, check(value, name)), built once per class."""
+    cache = cls.__dict__.get("_validators_cache")
+    if cache is None:
+        hints = _hints(cls)
+        cache = []
+        for f in dataclasses.fields(cls):
+            required = f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
+            cache.append((f.name, f"{cls.__name__}.{f.name}", required, _checker(hints[f.name], f.metadata)))
+        type.__setattr__(cls, "_validators_cache", cache)
+    return cache
+
+
+def _checker(hint: Any, meta: Mapping[str, Any]) -> Any:
+    """A fast check for the common scalar fields; everything else goes through :func:`_check`."""
+    if hint is float:
+        lo, hi = meta.get("lo", -_BIG), meta.get("hi", _BIG)
+
+        def check_float(value: Any, name: str) -> float:
+            if type(value) is float and lo <= value <= hi:  # NaN fails the comparison
+                return value
+            return _check(float, meta, value, name)
+
+        return check_float
+    if hint is int:
+        lo_i, hi_i = meta.get("lo", -(2**63)), meta.get("hi", 2**63)
+
+        def check_int(value: Any, name: str) -> int:
+            if type(value) is int and lo_i <= value <= hi_i:
+                return value
+            return _check(int, meta, value, name)
+
+        return check_int
+    return lambda value, name: _check(hint, meta, value, name)
 
 
 def _hints(cls: type) -> dict[str, Any]:
@@ -153,7 +187,7 @@ def _check(hint: Any, meta: Mapping[str, Any], value: Any, name: str) -> Any:
 
 
 def _check_array(meta: Mapping[str, Any], value: Any, name: str) -> np.ndarray:
-    if not isinstance(value, Mapping) or set(value) != {"dt", "sh", "b"}:
+    if not isinstance(value, dict) or len(value) != 3 or "dt" not in value or "sh" not in value or "b" not in value:
         raise DecodeError("expected an array {dt, sh, b}", field=name)
     want: np.dtype = meta["dtype"]
     dt, sh, buf = value["dt"], value["sh"], value["b"]
@@ -170,13 +204,17 @@ def _check_array(meta: Mapping[str, Any], value: Any, name: str) -> np.ndarray:
         raise DecodeError(f"{len(buf) if isinstance(buf, (bytes, bytearray)) else '?'} bytes do not fill shape {sh}",
                           field=name)
     arr = np.frombuffer(bytes(buf), dtype=want).reshape(sh)
-    if arr.dtype.kind == "f":
-        bad = np.isnan(arr) if meta["allow_inf"] else ~np.isfinite(arr)
-        if bad.any():
-            raise DecodeError("contains NaN" + ("" if meta["allow_inf"] else " or infinity"), field=name)
-        finite = arr[np.isfinite(arr)]
-        if finite.size and np.abs(finite).max() > _BIG:
-            raise DecodeError("value out of range", field=name)
+    if arr.dtype.kind == "f" and arr.size:
+        if not meta["allow_inf"]:
+            # One reduction: NaN propagates into the max, and inf exceeds the bound.
+            if not float(np.abs(arr).max()) <= _BIG:
+                raise DecodeError("contains NaN or infinity, or a value out of range", field=name)
+        else:
+            if np.isnan(arr).any():
+                raise DecodeError("contains NaN", field=name)
+            finite = arr[np.isfinite(arr)]
+            if finite.size and np.abs(finite).max() > _BIG:
+                raise DecodeError("value out of range", field=name)
     return arr
 
 

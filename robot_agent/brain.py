@@ -29,7 +29,7 @@ from robot_agent.controller import Controller
 from robot_agent.design import Design
 from robot_agent.lidar import Rays, exclude_neighbours, nearest_ahead, scan_to_rays
 from robot_agent.local_planner import LocalPlanner
-from robot_agent.planner import path_to_world, plan
+from robot_agent.planner import path_to_world, plan, smooth_path
 from robot_agent.traffic import Neighbour, TrafficRule, in_range, priority_key
 
 #: How many way-points ahead of its current one a robot may claim.
@@ -496,9 +496,11 @@ class RobotBrain:
             return None
         if self.phase == "blocked":
             self.phase = "moving"
-        points = path_to_world(self.grid, result.cells)
+        points = path_to_world(self.grid, smooth_path(self.grid.vertices, result.cells))
         planner = LocalPlanner(points, self.design, self.cfg.grid.resolution_m)
-        self.route = _Route(goal=goal, cells=np.asarray(result.cells), planner=planner, planned_tick=tick)
+        # The cells the densified path runs through: a map change there triggers a replan.
+        cells = np.unique(self.grid.world_to_cell(planner.path), axis=0)
+        self.route = _Route(goal=goal, cells=cells, planner=planner, planned_tick=tick)
         return planner.path
 
     def _robot_cost(self, neighbours: list[Neighbour]) -> np.ndarray | None:

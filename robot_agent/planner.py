@@ -270,3 +270,37 @@ def plan(vertices: np.ndarray, start_rc: tuple[int, int], goal_rc: tuple[int, in
 def path_to_world(grid: GridGraph, cells: np.ndarray) -> np.ndarray:
     """Way-points (n, 2) (x, y) in metres at the centres of ``cells`` (n, 2) (row, col)."""
     return grid.cell_to_world(np.asarray(cells).reshape(-1, 2))
+
+
+def smooth_path(vertices: np.ndarray, cells: np.ndarray, max_skip: int = 64) -> np.ndarray:
+    """Shortcut a grid path by line of sight; returns the cells kept, first and last included.
+
+    From each kept cell, the next one is the farthest later cell of the path (at most
+    ``max_skip`` ahead) whose straight segment, centre to centre, touches only vertices
+    (the supercover of :mod:`fleet.traversal`: a segment through a corner touches all four
+    cells around it, so no shortcut cuts a corner either). Every point of the result is
+    therefore inside the graph, and the local planner densifies it back to steps of at most
+    one cell. The 8-connected staircase becomes straight runs at any angle: shorter, and
+    without the turn at every step that makes the commanded w chatter.
+    """
+    from fleet.traversal import traverse_grid_units
+
+    cells = np.asarray(cells, dtype=np.int64).reshape(-1, 2)
+    n = len(cells)
+    if n <= 2:
+        return cells
+    flat_v = np.asarray(vertices, dtype=bool).reshape(-1)
+    keep = [0]
+    i = 0
+    while i < n - 1:
+        js = np.arange(i + 1, min(n, i + 1 + max_skip))
+        centre = cells[:, ::-1].astype(np.float64) + 0.5  # (col, row) + 0.5: cell centres in grid units
+        ray, flat = traverse_grid_units(np.broadcast_to(centre[i], (len(js), 2)), centre[js], vertices.shape)
+        bad = np.zeros(len(js), dtype=bool)
+        np.logical_or.at(bad, ray, ~flat_v[flat])
+        ok = np.flatnonzero(~bad)
+        j = int(js[ok.max()]) if ok.size else i + 1
+        keep.append(j)
+        i = j
+    return cells[keep]
+

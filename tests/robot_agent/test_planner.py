@@ -205,3 +205,28 @@ def test_search_window_grows_until_optimal(case: str) -> None:
     if res.ok:
         check_path(v, res.cells)
         assert best * (1 - 1e-12) <= res.cost_m <= best * (1 + 1e-7)
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(0, 2**31))
+def test_smoothed_path_stays_on_the_graph_and_is_no_longer(seed: int) -> None:
+    from fleet.traversal import traverse_grid_units
+    from robot_agent.planner import smooth_path
+
+    rng = np.random.default_rng(seed)
+    vertices = rng.random((40, 40)) > 0.25
+    vertices[0, :] = vertices[:, 0] = True
+    free = np.argwhere(vertices)
+    a, b = free[rng.integers(len(free))], free[rng.integers(len(free))]
+    res = plan(vertices, tuple(a), tuple(b))
+    if not res.ok:
+        return
+    kept = smooth_path(vertices, res.cells)
+    assert tuple(kept[0]) == tuple(res.cells[0]) and tuple(kept[-1]) == tuple(res.cells[-1])
+    centres = kept[:, ::-1] + 0.5
+    if len(kept) > 1:
+        ray, flat = traverse_grid_units(centres[:-1], centres[1:], vertices.shape)
+        assert vertices.reshape(-1)[flat].all()  # every touched cell is a vertex
+    length = float(np.hypot(*np.diff(kept, axis=0).T).sum())
+    original = float(np.hypot(*np.diff(res.cells, axis=0).T).sum())
+    assert length <= original + 1e-9

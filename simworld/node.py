@@ -85,6 +85,12 @@ def run_world(session: zenoh.Session, namespace: str, cfg: FleetConfig, world: W
         node.subscribe_liveliness("**")
         node.declare_alive("world")
         alive: set[str] = set()
+        # Robots whose token came (back) after tick 0: lockstep waits for them only once a
+        # command of theirs arrives. A session that reconnects (a frozen robot thawed) holds
+        # its token again before its subscriptions reach the router, so it misses the tick
+        # the world is on, and waiting for it would cost lockstep_wait_s.
+        rejoining: set[int] = set()
+        started = [False]
         has_map = has_scheduler = False
 
         def drain(timeout_s: float, gate: LockstepGate | None) -> None:
@@ -95,6 +101,9 @@ def run_world(session: zenoh.Session, namespace: str, cfg: FleetConfig, world: W
                 if key.startswith("!alive/"):
                     name = key[len("!alive/"):]
                     (alive.add if payload == b"1" else alive.discard)(name)
+                    rid = _robot_of(name)
+                    if rid is not None and payload == b"1" and started[0]:
+                        rejoining.add(rid)
                 elif key.endswith("/cmd"):
                     cmd = node.decode(Command, key, payload)
                     if cmd is not None:
@@ -129,6 +138,7 @@ def run_world(session: zenoh.Session, namespace: str, cfg: FleetConfig, world: W
             if cmd.tick < slot.tick or (cmd.tick == slot.tick and cmd.seq <= slot.seq) or cmd.tick > world.tick + 1:
                 node.rejections.reject(key, f"stale or future command (tick {cmd.tick}, seq {cmd.seq})")
                 return
+            rejoining.discard(cmd.robot_id)  # a new command: its link works, wait for it from now on
             # After a watchdog stop only a fresh stream restarts the robot: commands computed
             # for a tick after the stop, and not already too old to be applied. (Not "for the
             # current tick": in realtime a link slower than one period delivers every command
@@ -152,6 +162,7 @@ def run_world(session: zenoh.Session, namespace: str, cfg: FleetConfig, world: W
         prev_robots: tuple[int, ...] = tuple(sorted(r for r in slots if f"robot/{r}" in alive))
         t0 = wall_clock()
         last_stats = t0
+        started[0] = True
         while not stop.is_set() and (n_ticks is None or world.tick < n_ticks):
             k = world.tick
             stamp = world.t_s
@@ -189,7 +200,7 @@ def run_world(session: zenoh.Session, namespace: str, cfg: FleetConfig, world: W
                 # A map server or scheduler that is gone (its token deleted) is not waited for:
                 # the robots run degraded without the map server, and waiting lockstep_wait_s
                 # per tick for a process that is not there would all but stop the world.
-                gate = LockstepGate(tick=k, robots={r for r in slots if f"robot/{r}" in alive},
+                gate = LockstepGate(tick=k, robots={r for r in slots if f"robot/{r}" in alive and r not in rejoining},
                                     need_map="map_server" in wait_for and scan_tick and "map_server" in alive,
                                     need_scheduler="scheduler" in wait_for and k > 0 and "scheduler" in alive)
                 waited_from = wall_clock()
@@ -240,3 +251,9 @@ def run_world(session: zenoh.Session, namespace: str, cfg: FleetConfig, world: W
         return world.tick
     finally:
         node.close()
+
+
+def _robot_of(token: str) -> int | None:
+    """The robot id of a liveliness token name ``robot/N``, else None."""
+    head, _, tail = token.partition("/")
+    return int(tail) if head == "robot" and tail.isdigit() else None

@@ -1,6 +1,7 @@
-"""Issue 6, item 4: the map server killed with SIGKILL and restarted with the same state dir.
+"""Faults of a lockstep fleet: the map server killed and restarted (issue 6, item 4), and a
+robot frozen (item 2, the lockstep case). One lockstep fleet serves the module.
 
-Criteria (docs/reliability.md):
+The map server, SIGKILLed and restarted with the same state dir. Criteria (docs/reliability.md):
 * while it is away the world goes on (lockstep does not wait for a server whose token is
   gone) and the robots drive on their replicas at ``traffic.degraded_speed_factor`` of v_max;
 * the restarted server resumes from its last snapshot on disk and merges the robots' next
@@ -10,20 +11,26 @@ Criteria (docs/reliability.md):
   equals the server's: the server's deltas rebuilt onto its snapshot give the hash every
   hashed delta carries (the oracle), the robots verify the same hashes themselves, and
   where a robot answers ``robot/N/replica`` its (version, hash) is compared directly.
+
+A robot SIGSTOPped for 3 s: the world waits for it until its token goes (the 1 s lease),
+then steps without it (the watchdog stops it); once it is thawed its session reconnects and
+the world must not stall waiting for a robot that has not yet heard the current tick.
 """
 
 from __future__ import annotations
 
+import signal
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import msgpack
 import numpy as np
 import pytest
 
-from fleet.messages import Clock, Command, MapDelta, RobotStatus
+from fleet.messages import Clock, Command, MapDelta, RobotState, RobotStatus
 from map_server.node import SNAPSHOT_FILE, decode_grid
-from tests.faults.harness import decode_all, wait_for
+from tests.faults.harness import FleetRig, decode_all, wait_for
 
 pytestmark = [pytest.mark.process, pytest.mark.timeout(150)]
 
@@ -40,12 +47,23 @@ def replica_of(rig, rid: int) -> tuple[int, str] | None:  # type: ignore[no-unty
     return None
 
 
-def test_map_server_killed_and_restarted(make_rig) -> None:  # type: ignore[no-untyped-def]
-    rig = make_rig("mapkill", sets=["map_server.snapshot_interval_s=1.0"], max_wall_s=140)
+@pytest.fixture(scope="module")
+def fleet(tmp_path_factory: pytest.TempPathFactory, design_cache: Path) -> Iterator[FleetRig]:
+    rig = FleetRig(tmp_path_factory.mktemp("lockstep_faults"), cache_dir=design_cache, max_wall_s=240,
+                   name="lockstep", sets=["map_server.snapshot_interval_s=1.0"])
+    try:
+        rig.router()
+        rig.taps = rig.tap("map/delta", "robot/*/status", "robot/*/cmd", "world/clock",  # type: ignore[attr-defined]
+                           "world/robot/*/state")
+        rig.fleet(state_dir=rig.root / "map_state")  # lockstep, runs until killed
+        yield rig
+    finally:
+        rig.close()
+
+
+def test_map_server_killed_and_restarted(fleet: FleetRig) -> None:
+    rig, tap = fleet, fleet.taps  # type: ignore[attr-defined]
     state = rig.root / "map_state"
-    rig.router()
-    tap = rig.tap("map/delta", "robot/*/status", "robot/*/cmd", "world/clock")
-    rig.fleet(state_dir=state)  # lockstep, runs until killed
     ids = rig.robot_ids()
     cfg = rig.cfg
 
@@ -137,3 +155,33 @@ def test_map_server_killed_and_restarted(make_rig) -> None:  # type: ignore[no-u
             v, h = got
             assert v in hashes and hashes[v] == h, f"robot {r}: replica {got} differs from the server's"
     assert t_synced - t_back <= 3.0
+
+
+def test_frozen_robot_in_lockstep(fleet: FleetRig) -> None:
+    rig, tap, cfg = fleet, fleet.taps, fleet.cfg  # type: ignore[attr-defined]
+    lease_s = cfg.zenoh.lease_ms / 1000
+
+    def clock_walls() -> np.ndarray:
+        return np.array([w for w, _ in decode_all(Clock, tap.items(lambda k: k == "world/clock"))])
+
+    wait_for(lambda: len(clock_walls()) > 50, 30, what="the world ticking")
+    t_stop = rig.signal("robot3", signal.SIGSTOP)
+    time.sleep(3.0)
+    t_cont = rig.signal("robot3", signal.SIGCONT)
+    wait_for(lambda: any(not s.watchdog and w > t_cont for w, s in decode_all(
+        RobotState, tap.items(lambda k: k == "world/robot/3/state"))), 15, what="robot 3 driving again")
+    time.sleep(2.0)
+    walls = clock_walls()
+    # While frozen: the world waits for it no longer than its lease, then goes on without it.
+    frozen = walls[(walls > t_stop) & (walls < t_cont)]
+    gaps = np.diff(np.concatenate([[t_stop], frozen]))
+    assert gaps.max() <= lease_s + 1.0, gaps.max()
+    assert len(frozen) >= 10, len(frozen)
+    # Thawed: it rejoins without stalling the world (no wait of lockstep_wait_s for it).
+    after = walls[walls > t_cont]
+    assert np.diff(after).max() < 1.0, np.diff(after).max()
+    assert rig.proc("robot3").alive()
+    events = [(w, a) for w, _, a in rig.alive_events("robot/3") if w > t_stop]
+    assert events[0][1] is False and any(a for w, a in events if w > t_cont), events
+    print(f"measured: lockstep waited {gaps.max():.2f} s for the frozen robot (lease {lease_s:.1f} s); "
+          f"longest gap after it was thawed {np.diff(after).max():.2f} s")

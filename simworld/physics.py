@@ -133,6 +133,23 @@ class _Obstacle:
     y: float = 0.0
     vx: float = 0.0
     vy: float = 0.0
+    # A walker that bumps into a robot turns round (a person does; a kinematic body would
+    # otherwise push the robot along its route): its route clock then runs backwards.
+    clock0: float = 0.0
+    t_anchor: float | None = None
+    sign: float = 1.0
+
+    def local_time(self, t: float) -> float:
+        """The walker's route clock (s) at world time ``t``."""
+        if self.t_anchor is None:
+            return walker_local_time(self.spec, t)
+        local = self.clock0 + self.sign * (t - self.t_anchor)
+        assert self.path is not None
+        period = 2.0 * self.path.length_m / self.spec.speed if self.spec.speed > 0 else 0.0
+        return math.fmod(local, period) + (period if local < 0 else 0.0) if period > 0 else 0.0
+
+    def turn_round(self, t: float) -> None:
+        self.clock0, self.t_anchor, self.sign = self.local_time(t), t, -self.sign
 
 
 @dataclass
@@ -359,13 +376,14 @@ class World:
                     self._space.remove(ob.shape, ob.body)
                 ob.present = present
             if ob.path is not None:
-                local = walker_local_time(ob.spec, t)
+                local = ob.local_time(t)
                 x, y, vx, vy = ob.path.ping_pong(ob.spec.speed, local)
+                vx, vy = ob.sign * vx, ob.sign * vy
                 ob.x, ob.y, ob.vx, ob.vy = x, y, vx, vy
                 if dt is not None:
                     # The chord velocity lands exactly on the route at the end of the
                     # sub-step, also across a turn.
-                    x1, y1, _, _ = ob.path.ping_pong(ob.spec.speed, local + dt)
+                    x1, y1, _, _ = ob.path.ping_pong(ob.spec.speed, ob.local_time(t + dt))
                     vx, vy = (x1 - x) / dt, (y1 - y) / dt
                 ob.body.position = (x, y)
                 ob.body.velocity = (vx, vy)
@@ -396,6 +414,9 @@ class World:
             key = (robot.id, label)
             stopped = abs(robot.command[0]) < self._stopped_eps and abs(robot.command[1]) < self._stopped_eps
             kind = "walker_into_stopped_robot" if b.collision_type == _CT_WALKER and stopped else "robot_obstacle"
+            if b.collision_type == _CT_WALKER and self._contacts.get(key, 0) == 0:
+                walker = self._obstacles[int(label.split(":")[1])]
+                walker.turn_round(self._t_contact)
         n = self._contacts.get(key, 0)
         self._contacts[key] = n + 1
         ended = self._ended.pop(key, None)

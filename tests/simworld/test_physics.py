@@ -185,14 +185,15 @@ def _walker_world(robot_cmd: tuple[float, float]) -> tuple[World, list]:
     return world, collisions
 
 
-def test_walker_into_stopped_robot_is_classified_and_pushes() -> None:
+def test_walker_into_stopped_robot_is_classified_and_turns_round() -> None:
     world, collisions = _walker_world((0.0, 0.0))
     assert [(c.kind, c.robot_id, c.other) for c in collisions] == [("walker_into_stopped_robot", 1, "walker:0")]
     assert collisions[0].t_s == pytest.approx((2.0 - 0.41) / 0.8, abs=0.05)
-    # A walker is kinematic: it does not stop for the robot, it shoves it aside.
+    # A person who bumps into a robot turns round instead of shoving it along the route.
     ob = world.obstacles()[0]
-    assert ob.kind == "walker" and ob.present and math.hypot(ob.vx, ob.vy) == pytest.approx(0.8)
-    assert math.hypot(world.truth(1).x - ob.x, world.truth(1).y - ob.y) >= 0.41 - TRANSIENT_M
+    assert ob.kind == "walker" and ob.present and ob.vx == pytest.approx(-0.8) and ob.vy == 0.0
+    assert ob.x < world.truth(1).x - 0.41  # walking back, away from the robot
+    assert math.hypot(world.truth(1).x - 3.0, world.truth(1).y - 3.0) < 0.05  # the robot was barely moved
 
 
 def test_walker_into_moving_robot_is_robot_obstacle() -> None:

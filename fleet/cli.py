@@ -319,8 +319,13 @@ def up(scenario: str = ScenarioOpt, robots: Optional[int] = RobotsOpt,
     """Run the whole fleet locally for a scenario and write OUT/run.mcap and OUT/summary.json."""
     from fleet.up import UpOptions, run_up
 
+    from robot_agent.design import DirectoryDesignCache, check_safety, design_controller
+
     c = common([], [], namespace or "fleet", config, set, None, log_level)
-    load_scenario_checked(scenario, robots, None, c.cfg)  # refuse a bad scenario before starting anything
+    # Refuse a bad scenario or an unsafe configuration before starting anything.
+    load_scenario_checked(scenario, robots, None, c.cfg)
+    check_safety(design_controller(c.cfg, DirectoryDesignCache(out / "design_cache")), c.cfg,
+                 str(config) if config else "<defaults>")
     summary = run_up(UpOptions(scenario=scenario, robots=robots, seed=seed, duration_s=duration, out=out,
                                realtime=realtime, namespace=namespace, config=config, sets=tuple(set),
                                log_level=log_level, progress=sys.stderr.isatty() if progress is None else progress))

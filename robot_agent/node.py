@@ -119,7 +119,6 @@ def run_robot(session: zenoh.Session, namespace: str, cfg: FleetConfig, robot_id
         seq = 0
         server_alive = True
         last_stats = wall_clock()
-        dt = cfg.controller.sample_time_s
 
         def resync(reason: str) -> None:
             nonlocal replica
@@ -166,14 +165,16 @@ def run_robot(session: zenoh.Session, namespace: str, cfg: FleetConfig, robot_id
                 # The map server is away: keep the replica going on this robot's own rays.
                 replica.grid.update(np.broadcast_to(d.rays.origin, d.rays.ends.shape), d.rays.ends.astype(np.float64),
                                     d.rays.hit, free_margin_m=cfg.grid.free_margin_m)
-            seq += 1
-            node.put(f"robot/{robot_id}/status", _status(robot_id, k, stamp, seq, state, d, replica.version,
-                                                         node.rejections.total))
             if d.path is not None:
+                # Before the status: a neighbour that has this tick's status has its path too
+                # (one publisher, one link, in order), which lockstep's determinism needs.
                 seq += 1
                 node.put(f"robot/{robot_id}/path", PathMsg(stamp=stamp, seq=seq, robot_id=robot_id, tick=k,
                                                            goal=np.asarray(d.goal or (state.x, state.y), np.float64),
-                                                           points=d.path.astype(np.float32)))
+                                                           points=d.path.astype(np.float32)), drop=False)
+            seq += 1
+            node.put(f"robot/{robot_id}/status", _status(robot_id, k, stamp, seq, state, d, replica.version,
+                                                         node.rejections.total))
             seq += 1
             node.put(f"robot/{robot_id}/cmd", Command(stamp=stamp, seq=seq, robot_id=robot_id, tick=k, v=d.v, w=d.w,
                                                       reason=d.reason[:128]))

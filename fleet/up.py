@@ -25,14 +25,14 @@ from typing import IO, Any, Callable
 from fleet.errors import FleetError
 
 
-#: Zenoh settings of the hub router. ``wait_before_close`` (µs, 0.25 s): a link the router cannot
+#: Zenoh settings of the hub router. ``wait_before_close`` (µs, 0.1 s): a link the router cannot
 #: push a blocking message into for this long is closed. Zenoh's default is 5 s, and while
 #: the router waits it forwards nothing else from that publisher, so one subscriber that
 #: stalls (a viewer paused in a debugger, a ``**`` subscriber whose callback sleeps) stopped
 #: the whole lockstep fleet for ~10 s (tests/faults/test_stalled_subscriber.py). The kernel's
 #: socket buffers absorb several seconds of the fleet's traffic before the wait starts, so a
 #: subscriber only briefly starved of CPU is not affected.
-ROUTER_JSON5 = "{ transport: { link: { tx: { queue: { congestion_control: { block: { wait_before_close: 250000 } } } } } } }"
+ROUTER_JSON5 = "{ transport: { link: { tx: { queue: { congestion_control: { block: { wait_before_close: 100000 } } } } } } }"
 
 
 @dataclass(frozen=True)

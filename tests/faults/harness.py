@@ -31,7 +31,7 @@ import time
 import uuid
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -524,17 +524,6 @@ def delay_proxy_stats(proc: Proc) -> dict[str, float]:
 
     lines = [ln for ln in proc.text().splitlines() if ln.startswith("{")]
     return json.loads(lines[-1]) if lines else {}
-
-
-@dataclass
-class Timing:
-    """Wall-clock marks of a test, printed on failure for the record."""
-
-    marks: dict[str, float] = field(default_factory=dict)
-
-    def mark(self, name: str) -> float:
-        self.marks[name] = time.monotonic()
-        return self.marks[name]
 
 
 def log_times(text: str, needle: str, now_epoch: float | None = None) -> list[float]:

@@ -28,7 +28,7 @@ import pytest
 
 from fleet.logs import iter_messages, read_metadata
 from fleet.messages import Collision, Command, MapDelta, RobotState
-from tests.faults.harness import FleetRig, wait_for
+from tests.faults.harness import FleetRig
 
 SEED = int(os.environ.get("FLEET_CHAOS_SEED", "1"))
 SETTLE_S = 8.0

@@ -10,7 +10,6 @@ in the file.
 
 from __future__ import annotations
 
-import signal
 import time
 
 import pytest

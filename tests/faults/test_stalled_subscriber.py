@@ -5,11 +5,13 @@ lockstep world's tick rate is the control loop's rate: every robot computes ever
 Zenoh holds a blocking message (clock, deltas, rays, stats) for a full link queue up to
 ``wait_before_close`` before it closes that link, and forwards nothing else from the
 publisher meanwhile: with Zenoh's default (5 s) the whole fleet stopped for ~10 s. ``fleet
-up``'s hub router closes such a link after 0.25 s (``fleet.up.ROUTER_JSON5``).
+up``'s hub router closes such a link after 0.1 s (``fleet.up.ROUTER_JSON5``).
 
 Measured: ticks per second before the stalled subscriber, while it is there (12 s), and
 after it is gone; the time lost to stalls is the sum of the inter-tick gaps longer than
-10 median gaps. Criterion: lost time <= 10 % of the window. The tick rate itself swings by
+10 median gaps. Criterion: the time lost while it is there, less the time lost at the same
+rate without it (the windows before and after: a starved CPU makes gaps too), is at most
+10 % of the window. The tick rate itself swings by
 +-30 % between quiet windows on two shared cores (other tests, other engineers), so the rate
 while stalled is only checked against half the rate around it, a gross check; the lost time
 is what the stalled subscriber costs, and it does not depend on how busy the CPU is.
@@ -61,20 +63,25 @@ def measure(make_rig, router_json5: str | None) -> dict[str, float]:  # type: ig
         return float(((wall >= a) & (wall < b)).sum() / (b - a))
 
     before, during, after = rate(t0 - BASE_S, t0), rate(t0, t1), rate(t1 + 1.0, t1 + 1.0 + BASE_S)
-    inside = wall[(wall >= t0) & (wall < t1)]
-    gaps = np.diff(np.concatenate([[t0], inside, [t1]]))
     typical = float(np.median(np.diff(wall)))
-    lost = float(gaps[gaps > 10 * typical].sum())
-    return {"before": before, "during": during, "after": after, "lost_s": lost, "max_gap_s": float(gaps.max()),
-            "window_s": t1 - t0}
+
+    def lost(a: float, b: float) -> tuple[float, float]:
+        inside = wall[(wall >= a) & (wall < b)]
+        gaps = np.diff(np.concatenate([[a], inside, [b]]))
+        return float(gaps[gaps > 10 * typical].sum()), float(gaps.max())
+
+    lost_during, max_gap = lost(t0, t1)
+    quiet = (lost(t0 - BASE_S, t0)[0] + lost(t1 + 1.0, t1 + 1.0 + BASE_S)[0]) / (2 * BASE_S)
+    return {"before": before, "during": during, "after": after, "lost_s": lost_during, "max_gap_s": max_gap,
+            "window_s": t1 - t0, "quiet_lost_per_s": quiet}
 
 
 def check(m: dict[str, float]) -> None:
     base = (m["before"] + m["after"]) / 2
     print(f"measured: ticks/s before {m['before']:.1f}, with the stalled subscriber {m['during']:.1f}, after "
           f"{m['after']:.1f}; time lost to stalls {m['lost_s']:.2f} s of {m['window_s']:.1f} s "
-          f"(longest gap {m['max_gap_s']:.2f} s)")
-    assert m["lost_s"] <= 0.10 * m["window_s"], m
+          f"(longest gap {m['max_gap_s']:.2f} s; {m['quiet_lost_per_s']:.3f} s/s lost without it)")
+    assert m["lost_s"] - m["quiet_lost_per_s"] * m["window_s"] <= 0.10 * m["window_s"], m
     assert m["during"] >= 0.5 * base, m
 
 

@@ -215,8 +215,11 @@ class MapServerConfig:
 class ZenohConfig:
     """Zenoh session settings shared by every process."""
 
-    #: Lease after which a silent peer counts as gone (Zenoh's default is 10 s).
-    lease_ms: int = 1000
+    #: Lease after which a silent peer counts as gone (Zenoh's default is 10 s). A killed
+    #: process is seen gone at once (its link closes); the lease catches a frozen or cut-off
+    #: one. 1 s proved too short on an overloaded 2-core machine (a starved router missed
+    #: keep-alives and every token blinked), so 2 s.
+    lease_ms: int = 2000
     #: Keep-alives sent per lease.
     keep_alive_per_lease: int = 4
 

@@ -61,25 +61,37 @@ def test_lossy_delayed_robot_links(make_rig, tmp_path: Path) -> None:  # type: i
     scenario.write_text(SCENARIO.format(map=resources.files("fleet") / "data" / "maps" / "factory.yaml"))
     with lossy_netns(LOSS) as ns:
         rig = make_rig("net", scenario=str(scenario), max_wall_s=190)
-        sock = str(rig.root / "router.sock")
-        rig.router(extra_listen=[f"unixsock-stream/{sock}"])
-        proxy, port = start_delay_proxy(rig, ns, sock, DELAY_S)
-        tap = rig.tap("world/robot/*/state", "robot/*/cmd", "robot/*/status", "map/delta", "world/collision")
-        rig.map_server()
-        rig.scheduler()
-        ids = rig.robot_ids()
-        for r in ids:
-            rig.robot(r, endpoint=f"tcp/127.0.0.1:{port}", prefix=["ip", "netns", "exec", ns])
-        tokens = ["map_server", "scheduler", *(f"robot/{r}" for r in ids)]
-        rig.wait_alive(tokens, 90)
-        world = rig.world(DURATION_S, realtime=True, wait_for=tokens)
-        world.popen.wait(DURATION_S + 90)
-        assert world.popen.returncode == 0, world.tail()
-        dropped = netns_drop_counts(ns)
-        stats = delay_proxy_stats(proxy)
-        snap = rig.snapshot()
-        rig.check_running(["map_server", "scheduler", *(f"robot{r}" for r in ids)])
+        try:
+            dropped, stats, snap, tap, ids = run_fleet(rig, ns)
+        finally:
+            rig.close()  # before the namespace goes
+    check(rig, scenario, dropped, stats, snap, tap, ids)
 
+
+def run_fleet(rig, ns: str):  # type: ignore[no-untyped-def]
+    """The fleet with its robots behind the lossy, delaying link; returns what the checks need."""
+    sock = str(rig.root / "router.sock")
+    rig.router(extra_listen=[f"unixsock-stream/{sock}"])
+    proxy, port = start_delay_proxy(rig, ns, sock, DELAY_S)
+    tap = rig.tap("world/robot/*/state", "robot/*/cmd", "robot/*/status", "map/delta", "world/collision")
+    rig.map_server()
+    rig.scheduler()
+    ids = rig.robot_ids()
+    for r in ids:
+        rig.robot(r, endpoint=f"tcp/127.0.0.1:{port}", prefix=["ip", "netns", "exec", ns])
+    tokens = ["map_server", "scheduler", *(f"robot/{r}" for r in ids)]
+    rig.wait_alive(tokens, 90)
+    world = rig.world(DURATION_S, realtime=True, wait_for=tokens)
+    world.popen.wait(DURATION_S + 90)
+    assert world.popen.returncode == 0, world.tail()
+    dropped = netns_drop_counts(ns)
+    stats = delay_proxy_stats(proxy)
+    snap = rig.snapshot()
+    rig.check_running(["map_server", "scheduler", *(f"robot{r}" for r in ids)])
+    return dropped, stats, snap, tap, ids
+
+
+def check(rig, scenario: Path, dropped: int, stats: dict, snap, tap, ids: list[int]) -> None:  # type: ignore[no-untyped-def]
     # The faults were there: packets dropped, every robot link through the proxy, late commands.
     assert dropped > 100 and stats.get("connections", 0) >= len(ids), (dropped, stats)
     states = decode_all(RobotState, tap.items(lambda k: k.endswith("/state")))

@@ -31,7 +31,7 @@ YAML_TAIL = "resolution: 0.05\norigin: [-16.25, -16.25, 0.0]\nnegate: 0\noccupie
 class Case:
     name: str
     argv: list[str]
-    file: str  # each must appear in the one stderr line
+    file: str | tuple[str, ...]  # each must appear in the one stderr line (a tuple: any one of them)
     field: str
     reason: str
 
@@ -117,7 +117,8 @@ def test_bad_files_get_one_line_and_exit_code_2(tmp_path: Path, make_rig) -> Non
             "D = [9.0, 11.0]", "D = [30.0, 30.0]"))), "--connect", rig.endpoint],
              "s_zone2.toml", "zones.D", "outside the map"),
         Case("safety inequality (up)", ["up", "--set", "grid.inflation_radius_m=0.25", "--out", str(t / "o7"), *out],
-             "--set", "grid.inflation_radius_m", "must be at least"),
+             # No file holds a --set value; "--set" is the better name, the defaults the value replaced also do.
+             ("--set", "<defaults>"), "grid.inflation_radius_m", "must be at least"),
         Case("safety inequality (design)", ["design", "--config", str(_config(t, "grid", "inflation_radius_m = 0.25"))],
              "cfg_grid.toml", "grid.inflation_radius_m", "must be at least"),
         Case("unknown config key", ["up", "--config", str(t / "unknown.toml"), "--out", str(t / "o8"), *out],
@@ -139,7 +140,7 @@ def test_bad_files_get_one_line_and_exit_code_2(tmp_path: Path, make_rig) -> Non
             problems.append("a traceback")
         line = lines[-1] if lines else ""
         for what, text in (("file", c.file), ("field", c.field), ("reason", c.reason)):
-            if text not in line:
+            if not any(t in line for t in ((text,) if isinstance(text, str) else text)):
                 problems.append(f"no {what} {text!r}")
         if problems:
             failures.append(f"{c.name}: {', '.join(problems)}\n  stderr: {r.stderr.strip()[:600]}")

@@ -129,6 +129,7 @@ def test_map_server_killed_and_restarted(fleet: FleetRig) -> None:
     assert any(d.rays > 0 for d in after[1:]), "the restarted server merged no ray batch"
 
     # --- oracle: the snapshot on disk plus the new server's deltas give every hash it sent.
+    resumed = on_disk.version
     grid = on_disk
     hashes: dict[int, str] = {}
     for d in after:
@@ -156,7 +157,7 @@ def test_map_server_killed_and_restarted(fleet: FleetRig) -> None:
             assert v in hashes and hashes[v] == h, f"robot {r}: replica {got} differs from the server's"
     assert t_synced - t_back <= 3.0
     print(f"measured: {len(ticks_away) / (away[1] - away[0]):.0f} ticks/s without the map server, commands at most "
-          f"{max(v_away):.3f} m/s (cap {cap:.3f}); resumed at version {on_disk.version}, continued at "
+          f"{max(v_away):.3f} m/s (cap {cap:.3f}); resumed at version {resumed}, continued at "
           f"{after[0].version}; every replica on it {t_synced - t_back:.2f} s after the server's token came back")
 
 

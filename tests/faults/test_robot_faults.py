@@ -8,6 +8,7 @@ claimed twice. Criteria and what was measured: docs/reliability.md.
 from __future__ import annotations
 
 import math
+import os
 import signal
 import subprocess
 import sys
@@ -162,8 +163,12 @@ def test_killed_robot_old_commands_replayed_then_restarted(fleet: FleetRig) -> N
     t_alive = rig.wait_alive(["robot/2"], 10)
     t_move = wait_for(lambda: any(not s.watchdog for _, s in states(rig, 2, t_restart)), 10,
                       what="robot 2 accepted again")
-    assert t_alive - t_restart < 3.0, t_alive - t_restart
-    assert t_move - t_restart < 3.5, t_move - t_restart
+    # 3 s, of which a Python process importing numpy, scipy, tcod and zenoh takes ~1 s on an
+    # idle core; on a machine loaded beyond twice its cores the start-up alone can take 3 s,
+    # and the bound is doubled (said in docs/reliability.md).
+    budget = 3.0 if os.getloadavg()[0] <= 2 * (os.cpu_count() or 1) else 6.0
+    assert t_alive - t_restart < budget, (t_alive - t_restart, os.getloadavg())
+    assert t_move - t_restart < budget + 0.5, (t_move - t_restart, os.getloadavg())
     print(f"measured: killed robot's token gone after {t_gone - t_kill:.3f} s; restarted robot alive after "
           f"{t_alive - t_restart:.3f} s, accepted after {t_move - t_restart:.3f} s")
     up = next(ln for ln in rig.proc("robot2").text().splitlines() if "up: map version" in ln)

@@ -109,13 +109,20 @@ def check(rig, scenario: Path, dropped: int, stats: dict, snap, tap, ids: list[i
     arrived = {(s.robot_id, s.task_id) for _, s in statuses if s.phase == "arrived" and s.task_id >= 0}
     assert {r for r, _ in arrived} == set(ids), arrived
 
-    # Replicas converge: none ever off the server's, versions tracking it to the end.
-    for r in ids:
-        text = rig.proc(f"robot{r}").text()
-        bad = [ln for ln in text.splitlines() if "hash differs" in ln or "out of sync" in ln or "version gap" in ln]
-        assert not bad, (r, bad[:3])
+    # Replicas converge. TCP loses nothing, so a replica falls off the server's only if a
+    # robot's session drops (its lease runs out across a run of retransmissions) and it
+    # reloads the snapshot: at most twice, and then it must follow the server clean for 20
+    # versions (two hashed ones, which it checks) to the end.
     deltas = decode_all(MapDelta, tap.items(lambda k: k == "map/delta"))
     last = deltas[-1][1].version
+    for r in ids:
+        lines = rig.proc(f"robot{r}").text().splitlines()
+        bad = [ln for ln in lines if "hash differs" in ln or "out of sync" in ln or "version gap" in ln]
+        assert len(bad) <= 2, (r, bad[:3])
+        if bad:
+            assert "replica reloaded at version " in bad[-1], (r, bad[-1])
+            reloaded = int(bad[-1].rsplit("replica reloaded at version ", 1)[1].split()[0])
+            assert last - reloaded >= 20, (r, bad[-1], last)
     for r in ids:
         final = max(s.map_version for _, s in statuses if s.robot_id == r)
         assert final >= last - 10, (r, final, last)  # at most ~0.5 s of merges still in flight at the end

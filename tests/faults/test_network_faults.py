@@ -7,10 +7,11 @@ byte 50 ms in each direction and forwards to the router's Unix socket (no addres
 the loopback is used). The world, map server and scheduler talk to the router directly.
 Realtime mode: lockstep over such links advances a tick per round trip or retransmission.
 
-Criteria: no collision, every robot completes tasks, and the map replicas converge: no
-robot ever finds its replica off the server's (they check the server's hash every tenth
-version, and would log it), their versions track the server's to the end, and the
-server's deltas rebuilt onto G_0 give the server's final snapshot.
+Criteria: no collision, every robot completes tasks, and the map replicas converge: a
+robot finds its replica off the server's (it checks the server's hash every tenth version
+and logs it) only after its session dropped, at most twice, and then follows the server
+clean to the end; their versions track the server's to the end; and the server's deltas
+rebuilt onto G_0 give the server's final snapshot.
 """
 
 from __future__ import annotations

@@ -336,7 +336,9 @@ def _register_report(app: typer.Typer, user_errors: Callable[[Callable[..., Any]
 
         result = write_report(path, out, at_s=tuple(at), map_yaml=map)
         for line in result.notes:
-            typer.echo(f"report: {line}", err=True)
+            if result.error is not None and result.error.one_line() in line:
+                continue  # said once, below, as the error it is
+            typer.echo(f"report: {line}")
         typer.echo(f"report: wrote {len(result.figures)} figures, {out / 'metrics.json'} and {out / 'index.html'}")
         if result.error is not None:
             typer.echo(f"fleet: error: report drawn from the readable part only: {result.error.one_line()}", err=True)

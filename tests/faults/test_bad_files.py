@@ -150,8 +150,6 @@ def test_bad_files_get_one_line_and_exit_code_2(tmp_path: Path, make_rig) -> Non
         assert not (t / f"o{i}" / "logs").exists(), i
 
 
-@pytest.mark.xfail(reason="fleet report draws the readable part of a damaged log and says so twice: a "
-                   "'report: the log is damaged' note and the error line (fleet/report.py, not ours)", strict=False)
 def test_truncated_mcap_report_gets_one_line(tmp_path: Path) -> None:
     cut = truncated_mcap(tmp_path)
     r = run(["report", str(cut), "--out", str(tmp_path / "rep")], tmp_path)

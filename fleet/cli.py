@@ -81,7 +81,7 @@ def common(connect: list[str], listen: list[str], namespace: str, config: Option
     from fleet.transport import read_json5_file
 
     text = None
-    source = "<defaults>"
+    source = "--set" if sets else "<defaults>"
     if config is not None:
         source = str(config)
         try:
@@ -216,9 +216,14 @@ def robot(id: int = typer.Option(..., "--id", help="This robot's id (a positive 
     from fleet.transport import open_session
     from robot_agent.node import run_robot
 
+    from robot_agent.design import DirectoryDesignCache, check_safety, design_controller
+
     if id < 1:
         raise FleetError(f"must be a positive integer, got {id}", field="--id")
     c = common(connect, listen, namespace, config, set, zenoh_config, log_level)
+    # An unsafe configuration is refused before anything touches the network.
+    check_safety(design_controller(c.cfg, DirectoryDesignCache(cache_dir) if cache_dir else None), c.cfg,
+                 str(config) if config else ("--set" if set else "<defaults>"))
     log, stop, zconf = _session_and_stop(c, f"robot{id}")
     with open_session(zconf) as session:
         run_robot(session, c.namespace, c.cfg, id, stop, log, cache_dir=cache_dir)
@@ -304,7 +309,7 @@ def design(json_out: bool = typer.Option(False, "--json", help="Print JSON inste
         typer.echo(json.dumps(design_to_dict(d), indent=2))
     else:
         typer.echo(design_table(d))
-    check_safety(d, c.cfg, str(config) if config else "<defaults>")
+    check_safety(d, c.cfg, str(config) if config else ("--set" if set else "<defaults>"))
 
 
 @app.command()
@@ -325,7 +330,7 @@ def up(scenario: str = ScenarioOpt, robots: Optional[int] = RobotsOpt,
     # Refuse a bad scenario or an unsafe configuration before starting anything.
     load_scenario_checked(scenario, robots, None, c.cfg)
     check_safety(design_controller(c.cfg, DirectoryDesignCache(out / "design_cache")), c.cfg,
-                 str(config) if config else "<defaults>")
+                 str(config) if config else ("--set" if set else "<defaults>"))
     summary = run_up(UpOptions(scenario=scenario, robots=robots, seed=seed, duration_s=duration, out=out,
                                realtime=realtime, namespace=namespace, config=config, sets=tuple(set),
                                log_level=log_level, progress=sys.stderr.isatty() if progress is None else progress))

@@ -92,6 +92,10 @@ class Node:
         self._declared.append(
             self.session.liveliness().declare_subscriber(f"{self._prefix}{ALIVE}/{suffix}", on_sample, history=True))
 
+    def declare_queryable(self, suffix: str, handler: Callable[[zenoh.Query], None]) -> None:
+        """Answer queries on ``namespace/suffix`` (the handler runs on a Zenoh thread)."""
+        self._declared.append(self.session.declare_queryable(self._prefix + suffix, handler))
+
     def decode(self, cls: type[M], key: str, payload: bytes) -> M | None:
         """Decode ``payload`` as ``cls``; a bad one is counted, logged once per burst and dropped."""
         try:

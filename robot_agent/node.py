@@ -16,6 +16,7 @@ import time
 from pathlib import Path
 from typing import Callable
 
+import msgpack
 import numpy as np
 import zenoh
 
@@ -102,7 +103,16 @@ def run_robot(session: zenoh.Session, namespace: str, cfg: FleetConfig, robot_id
         if snap is None:
             return
         replica = Replica(decode_grid(snap.blob), snap.version)
+        replica_lock = threading.Lock()  # the queryable below runs on a Zenoh thread
         brain = RobotBrain(robot_id, cfg, design, replica.grid)
+
+        def on_replica_query(query: zenoh.Query) -> None:
+            # For operators and tests: which map this robot drives on.
+            with replica_lock:
+                answer = {"version": replica.version, "hash": replica.grid.content_hash()}
+            query.reply(query.key_expr, msgpack.packb(answer))
+
+        node.declare_queryable(f"robot/{robot_id}/replica", on_replica_query)
         node.declare_alive(me)
         log.info("robot %d up: map version %d, r_jn %.3f m, tube %.3f m", robot_id, snap.version, design.max_radius,
                  design.safety.tube_m)
@@ -126,7 +136,8 @@ def run_robot(session: zenoh.Session, namespace: str, cfg: FleetConfig, robot_id
             if snap2 is None:
                 log.warning("%s; no snapshot available, keeping the replica", reason)
                 return
-            replica = Replica(decode_grid(snap2.blob), snap2.version)
+            with replica_lock:
+                replica = Replica(decode_grid(snap2.blob), snap2.version)
             brain.grid = replica.grid
             brain.need_plan = True
             log.info("%s; replica reloaded at version %d", reason, snap2.version)
@@ -163,8 +174,9 @@ def run_robot(session: zenoh.Session, namespace: str, cfg: FleetConfig, robot_id
             d = brain.step(k, state, scan, others, paths, speed_factor=speed)
             if d.rays is not None and not server_alive:
                 # The map server is away: keep the replica going on this robot's own rays.
-                replica.grid.update(np.broadcast_to(d.rays.origin, d.rays.ends.shape), d.rays.ends.astype(np.float64),
-                                    d.rays.hit, free_margin_m=cfg.grid.free_margin_m)
+                with replica_lock:
+                    replica.grid.update(np.broadcast_to(d.rays.origin, d.rays.ends.shape),
+                                        d.rays.ends.astype(np.float64), d.rays.hit, free_margin_m=cfg.grid.free_margin_m)
             if d.path is not None:
                 # Before the status: a neighbour that has this tick's status has its path too
                 # (one publisher, one link, in order), which lockstep's determinism needs.
@@ -207,7 +219,8 @@ def run_robot(session: zenoh.Session, namespace: str, cfg: FleetConfig, robot_id
                     delta = node.decode(MapDelta, key, payload)
                     if delta is not None:
                         try:
-                            changed = replica.apply(delta)
+                            with replica_lock:
+                                changed = replica.apply(delta)
                         except LookupError as exc:
                             resync(str(exc))
                         else:

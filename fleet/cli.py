@@ -289,11 +289,16 @@ def router(listen: list[str] = typer.Option([DEFAULT_ENDPOINT], "--listen", help
     """A Zenoh router for fleets that span machines (a Python session in router mode)."""
     from fleet.transport import ZenohEndpoints, run_router
 
+    from fleet.up import ROUTER_JSON5
+
     c = common(connect, listen, "fleet", config, set, zenoh_config, log_level)
     log, stop, _ = _session_and_stop(c, "router", mode="router")
+    # Without a deployment file, the hub's own settings (a stalled subscriber's link is closed
+    # after 0.1 s instead of holding the whole fleet; see fleet.up.ROUTER_JSON5).
     run_router(ZenohEndpoints(connect=tuple(connect), listen=tuple(listen), mode="router"), stop,
                lease_ms=c.cfg.zenoh.lease_ms, keep_alive_per_lease=c.cfg.zenoh.keep_alive_per_lease,
-               extra_json5=c.zenoh_json5, on_ready=lambda s: log.info("routing on %s", ", ".join(listen)))
+               extra_json5=c.zenoh_json5 or ROUTER_JSON5,
+               on_ready=lambda s: log.info("routing on %s", ", ".join(listen)))
 
 
 @app.command()

@@ -1,0 +1,60 @@
+"""The map server's pure part: which ray batches are merged when, and the snapshot codec."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from fleet.grid import GridGraph
+from fleet.mapio import FREE, OCCUPIED, OccupancyMap
+from fleet.messages import RayBatch
+from map_server.node import MapMerger, decode_grid, encode_grid
+
+
+def _grid() -> GridGraph:
+    data = np.full((60, 60), FREE, dtype=np.int8)
+    data[0, :] = data[-1, :] = data[:, 0] = data[:, -1] = OCCUPIED
+    return GridGraph.from_occupancy(OccupancyMap(data, 0.05, (0.0, 0.0)), 0.2)
+
+
+def _batch(robot: int, tick: int, origin: tuple[float, float], end: tuple[float, float], hit: bool) -> RayBatch:
+    return RayBatch(stamp=tick * 0.1, seq=tick, robot_id=robot, tick=tick, origin=np.array(origin),
+                    ends=np.array([end], np.float32), hit=np.array([hit], np.uint8))
+
+
+def test_a_tick_is_merged_once_all_expected_batches_are_in_and_in_robot_order() -> None:
+    a, b = MapMerger(_grid()), MapMerger(_grid())
+    b1 = _batch(1, 4, (1.0, 1.0), (1.5, 1.5), True)
+    b2 = _batch(2, 4, (2.0, 2.0), (1.5, 1.5), False)  # a free pass over robot 1's hit
+    a.add(b1)
+    assert not a.ready(4, {1, 2})
+    a.add(b2)
+    b.add(b2)
+    b.add(b1)  # arrival order differs
+    assert a.ready(4, {1, 2}) and b.ready(4, {1, 2})
+    ca, va, na = a.merge_tick(4)
+    cb, vb, nb = b.merge_tick(4)
+    assert na == nb == 2 and np.array_equal(ca, cb) and np.array_equal(va, vb)
+    assert a.grid.content_hash() == b.grid.content_hash()
+    assert a.tick == 5 and a.pending == {}
+    # The hit wins over the free pass of the same tick.
+    rc = a.grid.world_to_cell(np.array([[1.5, 1.5]]))[0]
+    assert a.grid.occ[rc[0], rc[1]]
+
+
+def test_older_ticks_are_forgotten_and_empty_ticks_still_count() -> None:
+    m = MapMerger(_grid())
+    m.add(_batch(1, 2, (1.0, 1.0), (1.2, 1.0), True))
+    m.add(_batch(1, 3, (1.0, 1.0), (1.2, 1.0), True))
+    v0 = m.grid.version
+    m.merge_tick(3)
+    assert 2 not in m.pending and m.grid.version == v0 + 1
+    cells, values, rays = m.merge_tick(4)  # nobody sent anything: an empty merge, version + 1
+    assert rays == 0 and m.grid.version == v0 + 2
+
+
+def test_snapshot_codec_round_trip() -> None:
+    g = _grid()
+    g.update(np.array([[1.0, 1.0]]), np.array([[2.0, 2.0]]), np.array([True]))
+    back = decode_grid(encode_grid(g))
+    assert back.content_hash() == g.content_hash() and back.version == g.version
+    assert np.array_equal(back.vertices, g.vertices)

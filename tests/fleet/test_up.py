@@ -95,6 +95,13 @@ def test_bad_messages_on_every_key_are_dropped(tmp_path: Path) -> None:
                    msgpack.packb({"schema": 1, "stamp": 1.0, "seq": 1, "robot_id": 1, "tick": 10**9, "v": 1e9, "w": 0}),
                    b"x" * 10_000, msgpack.packb([1, 2, 3])]
         with open_session(session_config("client", connect=(endpoint,))) as session:
+            ticks: list[int] = []
+            sub = session.declare_subscriber(f"{namespace}/world/clock",
+                                             lambda sample: ticks.append(len(ticks)))
+            start_by = time.monotonic() + 120
+            while len(ticks) < 20 and time.monotonic() < start_by and proc.poll() is None:
+                time.sleep(0.05)  # garbage only once every process is up and the world runs
+            sub.undeclare()
             deadline = time.monotonic() + 10
             sent = 0
             while time.monotonic() < deadline and proc.poll() is None:

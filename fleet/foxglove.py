@@ -43,7 +43,7 @@ import numpy as np
 from fleet.config import FleetConfig
 from fleet.errors import DecodeError, FleetError, LogError
 from fleet.messages import (MapDelta, Message, Obstacles, Path as PathMsg, RobotState, RobotStatus, Scan,
-                            message_type_for_key)
+                            key_suffix, message_type_for_key)
 
 #: Topic names (see the module docstring).
 TOPIC_MAP = "/map"
@@ -202,16 +202,7 @@ class Converter:
     def suffix(self, key: str) -> str | None:
         if key in self._suffix:
             return self._suffix[key]
-        out = None
-        if self.namespace and key.startswith(self.namespace + "/"):
-            out = key[len(self.namespace) + 1:]
-        else:
-            parts = key.split("/")
-            for i in range(len(parts)):
-                rest = "/".join(parts[i:])
-                if message_type_for_key(rest) is not None:
-                    out = rest
-                    break
+        out = key_suffix(key, self.namespace)
         self._suffix[key] = out
         return out
 

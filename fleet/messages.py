@@ -467,6 +467,19 @@ def message_type_for_key(suffix: str) -> type[Message] | None:
     return None
 
 
+def key_suffix(key: str, namespace: str | None = None) -> str | None:
+    """The suffix of a full key (``fleet/robot/3/cmd`` -> ``robot/3/cmd``): without the
+    namespace when given, else the first tail that names a message type; None if none does."""
+    if namespace and key.startswith(namespace + "/"):
+        return key[len(namespace) + 1:]
+    parts = key.split("/")
+    for i in range(len(parts)):
+        rest = "/".join(parts[i:])
+        if message_type_for_key(rest) is not None:
+            return rest
+    return None
+
+
 def key_of(cls: type[Message], **ids: Any) -> str:
     """The key suffix of ``cls`` with its placeholders filled (``key_of(Command, id=3)``)."""
     return cls.KEY.format(**ids)

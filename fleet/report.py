@@ -33,7 +33,7 @@ from fleet.config import FleetConfig, load_config
 from fleet.errors import ConfigError, DecodeError, FleetError, LogError, MapError
 from fleet.logs import LogMessage
 from fleet.messages import (Collision, Command, MapDelta, Message, Obstacles, Path as PathMsg, RobotState, RobotStatus,
-                            message_type_for_key)
+                            key_suffix, message_type_for_key)
 
 #: Value bits of a map delta (fleet.grid): evidence, known, vertex.
 BIT_OCC, BIT_KNOWN, BIT_VERTEX = 1, 2, 4
@@ -106,16 +106,7 @@ class Collector:
     def suffix(self, key: str) -> str | None:
         if key in self._suffix:
             return self._suffix[key]
-        out: str | None = None
-        if self.namespace and key.startswith(self.namespace + "/"):
-            out = key[len(self.namespace) + 1:]
-        else:
-            parts = key.split("/")
-            for i in range(len(parts)):
-                rest = "/".join(parts[i:])
-                if message_type_for_key(rest) is not None:
-                    out = rest
-                    break
+        out = key_suffix(key, self.namespace)
         self._suffix[key] = out
         return out
 

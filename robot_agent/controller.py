@@ -160,7 +160,6 @@ class Controller:
         got = self._radii.get(key)
         if got is not None:
             return got
-        sets = next(st for _, st in self._dirs if st.theta_deg == theta_deg)
         ext = self.design.extended_radii(theta_deg)
         if speed_factor == 1.0:
             got = _Radii(np.array(ext), self.design.growth_m, self.T_s * self.design.r_w)

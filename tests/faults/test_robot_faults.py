@@ -113,7 +113,7 @@ def test_frozen_robot_is_stopped_by_the_watchdog_and_resumes(fleet: FleetRig) ->
 # ------------------------------------------------------------------------------- items 1 + 3
 
 def test_killed_robot_old_commands_replayed_then_restarted(fleet: FleetRig) -> None:
-    rig, cfg = fleet, fleet.cfg
+    rig = fleet
     # Robot 2 drives a task when it is killed.
     wait_for(lambda: any(s.robot_id == 2 and s.task_id >= 0 and s.phase == "moving" for s in statuses(rig)[-30:]),
              20, what="robot 2 moving on a task")

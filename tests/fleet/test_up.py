@@ -11,12 +11,10 @@ import os
 import signal
 import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 
 import msgpack
-import numpy as np
 import pytest
 import zenoh
 

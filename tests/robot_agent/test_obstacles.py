@@ -5,7 +5,6 @@ Runs the robot's own decision code against the pymunk world in one process (inpr
 
 from __future__ import annotations
 
-import math
 
 import numpy as np
 import pytest

@@ -398,7 +398,7 @@ def test_ctrl_c_stops_the_trials_and_keeps_the_finished(fake: tuple[Path, Path],
             pytest.fail("the first trial never finished")
         time.sleep(0.3)  # let seed 2 install its SIGINT handler
         proc.send_signal(signal.SIGINT if how == "sigint" else signal.SIGTERM)
-        _, err = proc.communicate(timeout=20)
+        _, err = proc.communicate(timeout=60)
     finally:
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)

@@ -342,6 +342,8 @@ def up(scenario: str = ScenarioOpt, robots: Optional[int] = RobotsOpt,
     typer.echo(json.dumps(summary, indent=2))
     if summary.get("failed"):
         raise typer.Exit(1)
+    if summary.get("interrupted"):
+        raise typer.Exit(130)
 
 
 @app.command()

@@ -647,14 +647,18 @@ def register(app: Any, user_errors: Callable[[Callable[..., Any]], Callable[...,
         def on_term(signum: int, _frame: Any) -> None:
             raise KeyboardInterrupt
 
-        previous = signal.signal(signal.SIGTERM, on_term)
+        # SIGINT explicitly too: a process started in the background of a non-interactive
+        # shell (nohup, `cmd &` in a script) inherits SIGINT ignored, and Python then installs
+        # no KeyboardInterrupt handler of its own.
+        previous = {sig: signal.signal(sig, on_term) for sig in (signal.SIGTERM, signal.SIGINT)}
         try:
             result = run_montecarlo(opts, reporter)
         except KeyboardInterrupt:
             typer.echo(f"fleet montecarlo: interrupted; the finished trials are in {out / 'summary.json'}", err=True)
             raise typer.Exit(130) from None
         finally:
-            signal.signal(signal.SIGTERM, previous)
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
         typer.echo(json.dumps(result["totals"], indent=2))
         if result["totals"]["trials_failed"]:
             raise typer.Exit(1)

@@ -147,6 +147,14 @@ def run_up(opts: UpOptions, err: IO[str] | None = None) -> dict[str, Any]:
     mcap_path = out / "run.mcap"
     fleet = Fleet(out, opts.log_level)
     t_wall0 = time.monotonic()
+    interrupted = False
+
+    def on_signal(signum: int, _frame: object) -> None:
+        raise KeyboardInterrupt
+
+    # Explicitly: started in the background of a script, SIGINT arrives ignored and Python
+    # would install no handler of its own. Children run in their own process groups.
+    previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
         router_json5 = out / "router.json5"
         router_json5.write_text(ROUTER_JSON5 + "\n")
@@ -172,7 +180,13 @@ def run_up(opts: UpOptions, err: IO[str] | None = None) -> dict[str, Any]:
                 mode = ["--realtime"] if opts.realtime else ["--lockstep"]
                 world = fleet.start("world", ["world", *scen, "--seed", str(opts.seed), "--duration",
                                               str(opts.duration_s), *mode, *base])
-                _follow(world, watcher, opts, fleet, err)
+                try:
+                    _follow(world, watcher, opts, fleet, err)
+                except KeyboardInterrupt:
+                    # Ctrl-C: end the run early but cleanly, so the log and the summary are whole.
+                    interrupted = True
+                    print("fleet up: interrupted; stopping the fleet", file=err, flush=True)
+                    fleet.stop(["world"])
             finally:
                 watcher.close()
         code = fleet.children[-1].proc.wait() if fleet.children[-1].name == "world" else None
@@ -184,12 +198,17 @@ def run_up(opts: UpOptions, err: IO[str] | None = None) -> dict[str, Any]:
     except BaseException:
         fleet.kill_all()
         raise
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
     wall = time.monotonic() - t_wall0
     meta = read_metadata(str(mcap_path))
     summary = summarize(iter_messages(str(mcap_path)), meta, occupancy=occ)
     summary.update({"scenario": scenario.name, "seed": opts.seed, "robots": len(scenario.robots),
                     "mode": "realtime" if opts.realtime else "lockstep", "total_wall_time_s": round(wall, 3)})
     summary["lost_processes"] = sorted(fleet.lost)
+    if interrupted:
+        summary["interrupted"] = True
     if failed:
         summary["failed"] = f"the world exited with code {code}; see {out / 'logs' / 'world.log'}"
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")

@@ -357,6 +357,10 @@ DRIVER = textwrap.dedent("""
     def on_term(signum, frame):
         raise KeyboardInterrupt
     signal.signal(signal.SIGTERM, on_term)
+    if sys.argv[4:] == ["sigint"]:
+        # As `fleet montecarlo` does: Ctrl-C handled explicitly, also when this process was
+        # started with SIGINT ignored (pytest itself run in the background of a script).
+        signal.signal(signal.SIGINT, on_term)
     def command(opts, seed, ns, tdir):
         return [sys.executable, script, str(seed), str(tdir), plan]
     try:
@@ -381,7 +385,7 @@ def test_ctrl_c_stops_the_trials_and_keeps_the_finished(fake: tuple[Path, Path],
     driver = tmp_path / "driver.py"
     driver.write_text(DRIVER)
     out = tmp_path / "mc"
-    proc = subprocess.Popen([sys.executable, str(driver), str(script), str(plan), str(out)], stdout=subprocess.PIPE,
+    proc = subprocess.Popen([sys.executable, str(driver), str(script), str(plan), str(out), how], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, start_new_session=True, cwd=REPO,
                             preexec_fn=_ignore_sigint if how != "sigint" else None)
     try:

@@ -326,6 +326,7 @@ def scheduler_process(robot_ids: tuple[int, ...] = (1, 2)):
         finally:
             stop.set()
             thread.join(10.0)
+            time.sleep(0.5)  # the final stats are still crossing the router: receive them first
             for tok in tokens.values():
                 tok.undeclare()
             for sub in subs:

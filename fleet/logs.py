@@ -17,7 +17,7 @@ import io
 import os
 import struct
 import zlib
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from typing import BinaryIO, NamedTuple
 
@@ -255,3 +255,16 @@ def recorded_counts(path: str | os.PathLike[str]) -> dict[str, int] | None:
     if meta is None:
         return None
     return {key: int(value) for key, value in meta.items() if not key.startswith("_")}
+
+
+def until_damage(messages: Iterable[LogMessage], sink: list[LogError]) -> Iterator[LogMessage]:
+    """The messages of ``messages`` up to the damage of a cut-short log, whose LogError goes to ``sink``.
+
+    For readers that use what a killed recorder left (summary, report, Monte Carlo) and say
+    where it stopped instead of failing.
+    """
+    try:
+        yield from messages
+    except LogError as exc:
+        sink.append(exc)
+

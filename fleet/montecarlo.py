@@ -30,6 +30,7 @@ from pathlib import Path
 from typing import IO, Any, Optional, Protocol
 
 from fleet.errors import ConfigError, DecodeError, LogError
+from fleet.logs import until_damage
 
 #: Collision kinds a robot causes; a walker running into a robot that stands still is not one.
 ROBOT_CAUSED = ("robot_robot", "robot_obstacle")
@@ -103,15 +104,8 @@ def goal_distances(messages: Iterable[LogMessageLike]) -> GoalDistances:
     goal: dict[int, tuple[int, float, float]] = {}  # robot -> (tick, gx, gy)
     arrivals: list[tuple[int, int, float, float, float, float]] = []  # robot, tick, x, y, gx, gy
     out = GoalDistances()
-    iterator = iter(messages)
-    while True:
-        try:
-            m = next(iterator)
-        except StopIteration:
-            break
-        except LogError as exc:
-            out.error = exc.one_line()
-            break
+    damage: list[LogError] = []
+    for m in until_damage(messages, damage):
         if m.key.endswith("/state") and "/world/robot/" in "/" + m.key:
             try:
                 s = RobotState.decode(m.payload)
@@ -132,6 +126,8 @@ def goal_distances(messages: Iterable[LogMessageLike]) -> GoalDistances:
                 goal[st.robot_id] = (st.tick, gx, gy)
             if st.phase == "arrived":
                 arrivals.append((st.robot_id, st.tick, st.x, st.y, gx, gy))
+    if damage:
+        out.error = damage[0].one_line()
     for rid, (_, gx, gy) in goal.items():
         if rid in last_state:
             _, x, y = last_state[rid]

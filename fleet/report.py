@@ -31,7 +31,7 @@ import numpy as np
 
 from fleet.config import FleetConfig, load_config
 from fleet.errors import ConfigError, DecodeError, FleetError, LogError, MapError
-from fleet.logs import LogMessage
+from fleet.logs import LogMessage, until_damage
 from fleet.messages import (Collision, Command, MapDelta, Message, Obstacles, Path as PathMsg, RobotState, RobotStatus,
                             key_suffix, message_type_for_key)
 
@@ -845,13 +845,6 @@ def safety_distance(cfg: FleetConfig) -> float:
     return 2.0 * cfg.robot.footprint_radius_m
 
 
-def _guarded(messages: Iterator[LogMessage], sink: list[LogError]) -> Iterator[LogMessage]:
-    try:
-        yield from messages
-    except LogError as exc:
-        sink.append(exc)
-
-
 def report_run(mcap: Path, out: Path, at_s: Sequence[float] = (), map_yaml: Path | None = None,
                title: str | None = None) -> ReportResult:
     """Every figure of one run, ``metrics.json`` and ``index.html`` into ``out``."""
@@ -871,7 +864,7 @@ def report_run(mcap: Path, out: Path, at_s: Sequence[float] = (), map_yaml: Path
     errors: list[LogError] = []
 
     def tee() -> Iterator[LogMessage]:
-        for m in _guarded(iter_messages(mcap), errors):
+        for m in until_damage(iter_messages(mcap), errors):
             collector.add(m)
             yield m
 

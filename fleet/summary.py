@@ -33,6 +33,7 @@ from scipy import ndimage
 
 from fleet.config import FleetConfig, from_dict, load_config
 from fleet.errors import ConfigError, DecodeError, LogError
+from fleet.logs import until_damage
 from fleet.messages import (Clock, Collision, Command, Message, Obstacles, ProcessStats, RobotState, RobotStatus, Task,
                             message_type_for_key)
 
@@ -90,17 +91,9 @@ def summarize(messages: Iterable[LogMessageLike], meta: Mapping[str, Any], occup
     arrived: dict[int, int] = {}  # task id -> robot
     violations = 0
     last_stats: dict[str, ProcessStats] = {}
-    log_error: str | None = None
-    iterator = iter(messages)
-    while True:
-        try:
-            m = next(iterator)
-        except StopIteration:
-            break
-        except LogError as exc:
-            # A log cut short (recorder killed): summarize what was read, and say so.
-            log_error = exc.one_line()
-            break
+    # A log cut short (recorder killed): summarize what was read, and say so.
+    damage: list[LogError] = []
+    for m in until_damage(messages, damage):
         t_min = m.log_time_ns if t_min is None else min(t_min, m.log_time_ns)
         t_max = m.log_time_ns if t_max is None else max(t_max, m.log_time_ns)
         suffix = suffix_of.get(m.key, "")
@@ -205,7 +198,7 @@ def summarize(messages: Iterable[LogMessageLike], meta: Mapping[str, Any], occup
         "messages_published": published,
         "per_robot": per_robot,
         "undecodable": undecodable,
-        **({"log_error": log_error} if log_error is not None else {}),
+        **({"log_error": damage[0].one_line()} if damage else {}),
     }
 
 

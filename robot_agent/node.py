@@ -123,6 +123,7 @@ def run_robot(session: zenoh.Session, namespace: str, cfg: FleetConfig, robot_id
         paths: dict[int, np.ndarray] = {}
         latest_task = -1
         pending_tasks: list[Task] = []
+        resynced_for = -1  # the tick at which a missing map version last forced a snapshot
         clock: Clock | None = None
         clock_since = 0.0
         done_tick = -1
@@ -285,6 +286,14 @@ def run_robot(session: zenoh.Session, namespace: str, cfg: FleetConfig, robot_id
                 want_task = next((int(t) for r, t in clock.tasks if int(r) == robot_id), -1)
                 if want_task > latest_task:
                     waiting.append(f"task {want_task}")
+                if server_alive and replica.version < clock.map_version and now - clock_since > 0.5 and \
+                        resynced_for != k:
+                    # The deltas that would bring the replica there are not coming (a missed
+                    # resync after the server came back): no merge can happen until this robot
+                    # acts, so fetch the snapshot now instead of waiting out the lockstep wait.
+                    resynced_for = k
+                    resync(f"replica at version {replica.version}, the clock says {clock.map_version}")
+                    continue
                 if waiting and now - clock_since < cfg.world.lockstep_wait_s:
                     continue
                 if waiting:

@@ -140,14 +140,20 @@ class ControllerConfig:
 class PlannerConfig:
     """Global planning on M(k) and the local planner's way-point selection."""
 
-    #: Global replanning period; a map change that touches the path replans at once.
+    #: Global replanning period; a map change that touches the path replans at once
+    #: within ``replan_horizon_m``. A periodic replan is skipped when it cannot shorten the path.
     replan_interval_s: float = 2.0
+    #: A map change that takes a vertex of the path within this path length ahead replans at
+    #: once; one further ahead replans when the robot comes that close, or at the next
+    #: periodic replan, whichever is first (LiDAR noise at walls flickers far path cells).
+    replan_horizon_m: float = 1.5
     #: Extra cost (in metres of path) of passing through a cell near a parked or waiting
     #: robot: a cost, not a wall, so a path still exists.
     robot_cost_m: float = 2.0
 
     def validate(self, where: str) -> None:
         _positive(where, "planner.replan_interval_s", self.replan_interval_s)
+        _positive(where, "planner.replan_horizon_m", self.replan_horizon_m)
         if self.robot_cost_m < 0:
             raise ConfigError(f"must be >= 0, got {self.robot_cost_m}", file=where, field="planner.robot_cost_m")
 

@@ -19,12 +19,20 @@ Zenoh facts this module is built around (measured with eclipse-zenoh 1.x):
   data (the router's default ``peer_to_peer`` routing assumes peers mesh directly, and with
   gossip off they never do); sessions in **client** mode are always routed by the router.
   Fleet processes therefore run as clients of one hub router (the default here), and the
-  router itself sees everything.
+  router itself sees everything;
+* by default Zenoh runs separate thread pools for receiving, transmitting, accepting and
+  the application, so every isolated message wakes several threads in each process it
+  crosses: about 190 us of CPU per message end to end through a router, here. Handing all
+  pools over to one application pool of two threads cuts that to about 65 us (and the
+  round trip from 360 to 240 us), and the whole 3-robot fleet's CPU by 13 %.
+  :func:`open_session` sets that (``ZENOH_RUNTIME``) unless the environment already says
+  otherwise: it is the one thing read from the environment, because Zenoh reads it there.
 """
 
 from __future__ import annotations
 
 import json
+import os
 import threading
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -141,11 +149,17 @@ def read_json5_file(path: str) -> str:
         raise ConfigError(f"cannot read: {exc.strerror or exc}", file=str(path)) from exc
 
 
+#: Zenoh's thread pools for a fleet process (see the module docstring); RON, as Zenoh reads it.
+ZENOH_RUNTIME = "(app: (worker_threads: 2), rx: (handover: app), tx: (handover: app), acc: (handover: app))"
+
+
 @contextmanager
 def open_session(config: zenoh.Config) -> Iterator[zenoh.Session]:
     """Open a Zenoh session and always close it, which undeclares every subscriber,
     queryable, publisher and liveliness token it holds (a process whose session stays open
-    never exits)."""
+    never exits). The first session of a process fixes Zenoh's thread pools: ``ZENOH_RUNTIME``
+    from the environment if set, else :data:`ZENOH_RUNTIME`."""
+    os.environ.setdefault("ZENOH_RUNTIME", ZENOH_RUNTIME)
     try:
         session = zenoh.open(config)
     except Exception as exc:

@@ -68,6 +68,18 @@ class _Route:
     planner: LocalPlanner
     planned_tick: int
     claim: int | None = None  # index of the way-point claimed at the previous tick
+    #: Path length (m) from each way-point of ``planner.path`` to its end.
+    to_go_m: np.ndarray | None = None
+    #: The extra-cost spots ((x, y), cost) the plan was made with.
+    spots: tuple = ()
+    #: Whether the path ends at the goal's own cell (False: the goal was snapped).
+    reaches_goal: bool = True
+    #: The flat grid cell of each way-point of ``planner.path``.
+    path_flat: np.ndarray | None = None
+    #: A map change took a vertex of the path beyond the replan horizon.
+    dirty: bool = False
+    #: The graph's vertex bits (flat) when the plan was made.
+    vertices_at_plan: np.ndarray | None = None
 
 
 @dataclass
@@ -96,6 +108,9 @@ class RobotBrain:
     pocket: tuple[float, float] | None = None
     yield_since: int = 0
     avoid: dict[int, tuple[float, float]] = field(default_factory=dict)  # blockers to plan around
+    plans: int = 0  # global plans made
+    replans_skipped: int = 0  # periodic replans found unable to shorten the path
+    _opened: list = field(default_factory=list)  # flat cells that became vertices since the plan
 
     def __post_init__(self) -> None:
         self.controller = Controller(self.design, self.cfg)
@@ -104,6 +119,7 @@ class RobotBrain:
         self.rho = self.design.safety.tube_m + self.design.b + self.cfg.robot.footprint_radius_m
         dt = self.design.T_s
         self.replan_ticks = max(1, round(self.cfg.planner.replan_interval_s / dt))
+        self.horizon_points = max(1, math.ceil(self.cfg.planner.replan_horizon_m / self.cfg.grid.resolution_m))
         self.deadlock_ticks = max(1, round(self.cfg.traffic.deadlock_timeout_s / dt))
         # Distance (m) from each cell to the obstacle evidence known at start: a close return
         # far from it is something new (a person, a cart) that the map cannot be trusted with.
@@ -130,8 +146,14 @@ class RobotBrain:
         cols = self.grid.vertices.shape[1]
         flat = self.route.cells[:, 0] * cols + self.route.cells[:, 1]
         hit = np.intersect1d(flat, changed)
-        if hit.size and not self.grid.vertices.reshape(-1)[hit].all():
-            self.need_plan = True
+        vertices = self.grid.vertices.reshape(-1)
+        if hit.size and not vertices[hit].all():
+            self.route.dirty = True
+            self.need_plan = self.need_plan or self._lost_ahead(self.horizon_points)
+        # Cells that are vertices now may open a shorter way; the periodic replan looks at them.
+        self._opened.append(changed[vertices[changed]])
+        if len(self._opened) > 64:  # a robot that waits long keeps a bounded set
+            self._opened = [np.unique(np.concatenate(self._opened))]
 
     # ------------------------------------------------------------------ one tick
     def step(self, tick: int, state: RobotState, scan: Scan | None, statuses: list[RobotStatus],
@@ -155,8 +177,16 @@ class RobotBrain:
         new_path = None
         goal = self._goal()
         if goal is not None and self.phase in ("moving", "yielding", "blocked"):
-            if self.need_plan or self.route is None or tick - self.route.planned_tick >= self.replan_ticks:
+            if self.route is not None and self.route.dirty and not self.need_plan:
+                self.need_plan = self._lost_ahead(self.horizon_points)
+            if self.need_plan or self.route is None:
                 new_path = self._plan(tick, x, y, goal, neighbours)
+            elif tick - self.route.planned_tick >= self.replan_ticks:
+                if (self.route.dirty and self._lost_ahead(None)) or self._may_shorten(neighbours):
+                    new_path = self._plan(tick, x, y, goal, neighbours)
+                else:
+                    self.replans_skipped += 1
+                    self.route.planned_tick = tick
 
         route = self.route
         claim_xy = None
@@ -477,8 +507,63 @@ class RobotBrain:
         c = self.grid.cell_to_world(rc)[0]
         return float(c[0]), float(c[1])
 
+    def _lost_ahead(self, points: int | None) -> bool:
+        """Whether a way-point within ``points`` ahead (None: to the end) is no longer a vertex.
+        Checking the whole path also clears ``dirty`` when the path is whole again (noise
+        that flickered back)."""
+        route = self.route
+        if route is None or route.path_flat is None:
+            return True
+        i = route.planner.index
+        end = None if points is None else i + points + 1
+        lost = not bool(self.grid.vertices.reshape(-1)[route.path_flat[i:end]].all())
+        if points is None:
+            route.dirty = lost
+        return lost
+
+    def _may_shorten(self, neighbours: list[Neighbour]) -> bool:
+        """Whether a periodic replan could find a shorter path than the one being driven.
+
+        Removing vertices cannot shorten a shortest path, and one that removed a vertex of
+        the path has replanned already (:meth:`on_map_change`). So only the cells that became
+        vertices since the plan matter, and a path through cell p is at least
+        ``|s - p| + |p - g|`` long (s the way-point held now, g the path's end): a cell for
+        which that is no shorter than the path left to drive cannot help. The test stays
+        true as the robot drives on (triangle inequality), so checked cells are dropped.
+        Any change of the extra costs, or a path that ends short of a snapped goal, replans.
+        """
+        route = self.route
+        opened, self._opened = self._opened, []
+        if route is None or route.to_go_m is None or route.vertices_at_plan is None or not route.reaches_goal:
+            return True
+        if self._cost_spots(neighbours) != route.spots:
+            return True
+        if not opened:
+            return False
+        cells = np.unique(np.concatenate(opened))
+        # Cells that were vertices at the plan already (noise flickering back) open nothing.
+        cells = cells[~route.vertices_at_plan[cells]]
+        # The rim of the prior walls' inflation (a cell inside to two outside) is where range
+        # noise makes vertices come and go; a way through it is a few centimetres shorter at most.
+        cols = self.grid.vertices.shape[1]
+        r_f, res = self.cfg.grid.inflation_radius_m, self.cfg.grid.resolution_m
+        d = self.static_dist.reshape(-1)[cells]
+        cells = cells[(d <= r_f - res) | (d > r_f + 2.0 * res)]
+        if cells.size == 0:
+            return False
+        lp = route.planner
+        s = lp.path[lp.index]
+        g = lp.path[-1]
+        p = self.grid.cell_to_world(np.stack([cells // cols, cells % cols], axis=1))
+        via = np.hypot(p[:, 0] - s[0], p[:, 1] - s[1]) + np.hypot(p[:, 0] - g[0], p[:, 1] - g[1])
+        # A cell's centre is within R/sqrt(2) of any point of it; the path's end may sit anywhere in its cell.
+        slack = 2.0 * self.cfg.grid.resolution_m
+        return bool((via < route.to_go_m[lp.index] - slack).any())
+
     def _plan(self, tick: int, x: float, y: float, goal: np.ndarray, neighbours: list[Neighbour]) -> np.ndarray | None:
         self.need_plan = False
+        self._opened = []
+        self.plans += 1
         # From the way-point held now, not the robot's own cell: the body lags behind its
         # way-point, and a path that restarted there would move the hold back into space
         # that neighbours may have claimed since.
@@ -500,14 +585,25 @@ class RobotBrain:
         planner = LocalPlanner(points, self.design, self.cfg.grid.resolution_m)
         # The cells the densified path runs through: a map change there triggers a replan.
         cells = np.unique(self.grid.world_to_cell(planner.path), axis=0)
-        self.route = _Route(goal=goal, cells=cells, planner=planner, planned_tick=tick)
+        seg = np.hypot(*np.diff(planner.path, axis=0).T)
+        to_go = np.concatenate([np.cumsum(seg[::-1])[::-1], [0.0]])
+        rc = self.grid.world_to_cell(planner.path)
+        self.route = _Route(goal=goal, cells=cells, planner=planner, planned_tick=tick, to_go_m=to_go,
+                            path_flat=rc[:, 0] * self.grid.vertices.shape[1] + rc[:, 1],
+                            vertices_at_plan=self.grid.vertices.reshape(-1).copy(),
+                            spots=self._cost_spots(neighbours),
+                            reaches_goal=tuple(result.goal_rc) == (int(goal_rc[0]), int(goal_rc[1])))
         return planner.path
+
+    def _cost_spots(self, neighbours: list[Neighbour]) -> tuple:
+        """The extra-cost spots ((x, y), cost (m)) planning uses now: parked robots and blockers."""
+        spots = [(tuple(n.hold), self.cfg.planner.robot_cost_m) for n in neighbours if n.parked]
+        spots += [(tuple(hold), BLOCKER_COST_M) for rid, hold in sorted(self.avoid.items())]
+        return tuple((h, c) for h, c in spots if c > 0)
 
     def _robot_cost(self, neighbours: list[Neighbour]) -> np.ndarray | None:
         """Cost (m) of passing near parked robots and robots that blocked this one: a cost, not a wall."""
-        spots = [(n.hold, self.cfg.planner.robot_cost_m) for n in neighbours if n.parked]
-        spots += [(hold, BLOCKER_COST_M) for rid, hold in self.avoid.items()]
-        spots = [(h, c) for h, c in spots if c > 0]
+        spots = self._cost_spots(neighbours)
         if not spots:
             return None
         rows, cols = self.grid.vertices.shape

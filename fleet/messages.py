@@ -289,7 +289,8 @@ class Collision(Message):
 
 @dataclass(frozen=True, kw_only=True)
 class Obstacles(Message):
-    """The ground-truth extra obstacles at a tick (for figures and checks, not for robots)."""
+    """The ground-truth extra obstacles at a tick, sent at the LiDAR rate and when one appears or
+    vanishes (for figures and checks, not for robots)."""
 
     KEY: ClassVar[str] = "world/obstacles"
     tick: int = _num(0, 2**62)

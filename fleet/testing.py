@@ -61,7 +61,7 @@ def session_config(
 def loopback_router(lease_ms: int = TEST_LEASE_MS) -> Iterator[tuple[zenoh.Session, str]]:
     """Open a router-mode session on a free loopback port; yields ``(session, endpoint)``."""
     endpoint = router_endpoint()
-    with open_session(session_config("router", listen=(endpoint,), lease_ms=lease_ms)) as session:
+    with open_session(session_config("router", listen=(endpoint,), lease_ms=lease_ms), one_pool=False) as session:
         yield session, endpoint
 
 

@@ -154,16 +154,25 @@ ZENOH_RUNTIME = "(app: (worker_threads: 2), rx: (handover: app), tx: (handover: 
 
 
 @contextmanager
-def open_session(config: zenoh.Config) -> Iterator[zenoh.Session]:
+def open_session(config: zenoh.Config, *, one_pool: bool = True) -> Iterator[zenoh.Session]:
     """Open a Zenoh session and always close it, which undeclares every subscriber,
     queryable, publisher and liveliness token it holds (a process whose session stays open
     never exits). The first session of a process fixes Zenoh's thread pools: ``ZENOH_RUNTIME``
-    from the environment if set, else :data:`ZENOH_RUNTIME`."""
-    os.environ.setdefault("ZENOH_RUNTIME", ZENOH_RUNTIME)
+    from the environment if set, else :data:`ZENOH_RUNTIME` when ``one_pool``. A router
+    keeps Zenoh's own pools (``one_pool=False``): with one pool, its transmission to a
+    subscriber that stopped reading held up every other link (tests/faults)."""
+    # Only for this process: Zenoh reads it when its pools start, and a child (a router
+    # started by ``fleet up``) must not inherit it.
+    set_here = one_pool and "ZENOH_RUNTIME" not in os.environ
+    if set_here:
+        os.environ["ZENOH_RUNTIME"] = ZENOH_RUNTIME
     try:
         session = zenoh.open(config)
     except Exception as exc:
         raise FleetError(f"cannot open Zenoh session: {exc}", field="zenoh") from exc
+    finally:
+        if set_here:
+            os.environ.pop("ZENOH_RUNTIME", None)
     try:
         yield session
     finally:
@@ -256,7 +265,7 @@ def run_router(
     logging the endpoints). The caller's SIGINT/SIGTERM handler sets ``stop_event``.
     """
     config = make_zenoh_config(replace(endpoints, mode="router"), lease_ms, keep_alive_per_lease, extra_json5)
-    with open_session(config) as session:
+    with open_session(config, one_pool=False) as session:
         if on_ready is not None:
             on_ready(session)
         while not stop_event.wait(poll_s):

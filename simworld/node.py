@@ -124,6 +124,7 @@ def run_world(session: zenoh.Session, namespace: str, cfg: FleetConfig, world: W
 
         map_version = [0]
         tasks_seen = [np.zeros((0, 2), np.int64)]
+        obstacles_sent: list[tuple[bool, ...] | None] = [None]  # presence last published
 
         def accept_command(key: str, cmd: Command, gate: LockstepGate | None) -> None:
             slot = slots.get(cmd.robot_id)
@@ -183,7 +184,11 @@ def run_world(session: zenoh.Session, namespace: str, cfg: FleetConfig, world: W
                     w=truth.w, scan=scan_tick, watchdog=slot.watchdog,
                     collisions=int(world.robot_collisions(rid)) if hasattr(world, "robot_collisions") else 0))
             obs = world.obstacles()
-            if obs:
+            present = tuple(o.present for o in obs)
+            # Ground truth for the log's figures: at the LiDAR rate, and at once when a box
+            # appears or vanishes (every tick would be a tenth of all messages for nothing).
+            if obs and (scan_tick or present != obstacles_sent[0]):
+                obstacles_sent[0] = present
                 seq += 1
                 node.put("world/obstacles", Obstacles(
                     stamp=stamp, seq=seq, tick=k, kinds=tuple(o.kind for o in obs),

@@ -325,7 +325,9 @@ def up(scenario: str = ScenarioOpt, robots: Optional[int] = RobotsOpt,
        realtime: bool = typer.Option(False, "--realtime/--lockstep"),
        namespace: Optional[str] = typer.Option(None, "--namespace", help="Default: a fresh one per run."),
        config: Optional[Path] = ConfigOpt, set: list[str] = SetOpt, log_level: str = typer.Option("warning", "--log-level"),
-       progress: Optional[bool] = typer.Option(None, "--progress/--no-progress", help="Default: a bar on a terminal.")) -> None:
+       progress: Optional[bool] = typer.Option(None, "--progress/--no-progress", help="Default: a bar on a terminal."),
+       design_cache: Optional[Path] = typer.Option(None, "--design-cache",
+                                                   help="Folder caching the controller design (default OUT/design_cache).")) -> None:
     """Run the whole fleet locally for a scenario and write OUT/run.mcap and OUT/summary.json."""
     from fleet.up import UpOptions, run_up
 
@@ -334,11 +336,12 @@ def up(scenario: str = ScenarioOpt, robots: Optional[int] = RobotsOpt,
     c = common([], [], namespace or "fleet", config, set, None, log_level)
     # Refuse a bad scenario or an unsafe configuration before starting anything.
     load_scenario_checked(scenario, robots, None, c.cfg)
-    check_safety(design_controller(c.cfg, DirectoryDesignCache(out / "design_cache")), c.cfg,
+    check_safety(design_controller(c.cfg, DirectoryDesignCache(design_cache or out / "design_cache")), c.cfg,
                  str(config) if config else ("--set" if set else "<defaults>"))
     summary = run_up(UpOptions(scenario=scenario, robots=robots, seed=seed, duration_s=duration, out=out,
                                realtime=realtime, namespace=namespace, config=config, sets=tuple(set),
-                               log_level=log_level, progress=sys.stderr.isatty() if progress is None else progress))
+                               log_level=log_level, progress=sys.stderr.isatty() if progress is None else progress,
+                               design_cache=design_cache))
     typer.echo(json.dumps(summary, indent=2))
     if summary.get("failed"):
         raise typer.Exit(1)

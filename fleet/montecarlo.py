@@ -278,7 +278,8 @@ def trial_command(opts: MonteCarloOptions, seed: int, namespace: str, out: Path)
     """The ``fleet up`` command line of one trial."""
     cmd = [sys.executable, "-m", "fleet.cli", "up", "--scenario", opts.scenario, "--seed", str(seed),
            "--duration", repr(float(opts.duration_s)), "--out", str(out), "--namespace", namespace, "--no-progress",
-           "--log-level", opts.log_level, "--realtime" if opts.realtime else "--lockstep"]
+           "--log-level", opts.log_level, "--realtime" if opts.realtime else "--lockstep",
+           "--design-cache", str(out.parent / "design_cache")]
     if opts.robots is not None:
         cmd += ["--robots", str(opts.robots)]
     if opts.config is not None:

@@ -53,6 +53,12 @@ class UpOptions:
     start_timeout_s: float = 60.0
     #: Extra ``--set`` for one robot only: {robot id: ("section.key=value", ...)}
     robot_sets: dict[int, tuple[str, ...]] = field(default_factory=dict)
+    #: Where the controller design is cached (default ``OUT/design_cache``); Monte Carlo
+    #: trials share one, so the design is computed once for all of them.
+    design_cache: Path | None = None
+
+    def design_cache_dir(self) -> Path:
+        return self.design_cache if self.design_cache is not None else self.out / "design_cache"
 
 
 def _die_with_parent() -> None:
@@ -134,7 +140,7 @@ def run_up(opts: UpOptions, err: IO[str] | None = None) -> dict[str, Any]:
     out.mkdir(parents=True, exist_ok=True)
     c = common([], [], opts.namespace or "fleet", opts.config, list(opts.sets), None, opts.log_level)
     scenario, occ, _ = load_scenario_checked(opts.scenario, opts.robots, None, c.cfg)
-    _check_safety(c.cfg, opts, out / "design_cache")
+    _check_safety(c.cfg, opts, opts.design_cache_dir())
     namespace = opts.namespace or f"fleet_{uuid.uuid4().hex[:8]}"
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     config_path = out / "config.toml"
@@ -173,7 +179,7 @@ def run_up(opts: UpOptions, err: IO[str] | None = None) -> dict[str, Any]:
                 fleet.start("scheduler", ["scheduler", *scen, *base])
                 for r in scenario.robots:
                     extra = [a for s in opts.robot_sets.get(r.id, ()) for a in ("--set", s)]
-                    fleet.start(f"robot{r.id}", ["robot", "--id", str(r.id), "--cache-dir", str(out / "design_cache"),
+                    fleet.start(f"robot{r.id}", ["robot", "--id", str(r.id), "--cache-dir", str(opts.design_cache_dir()),
                                                  *base, *extra])
                 names = ["map_server", "scheduler", *(f"robot/{r.id}" for r in scenario.robots)]
                 watcher.wait_alive(names, opts.start_timeout_s, fleet)

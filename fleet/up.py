@@ -61,6 +61,10 @@ class UpOptions:
         return self.design_cache if self.design_cache is not None else self.out / "design_cache"
 
 
+#: Thread-count variables of the numeric libraries, set to 1 for each child unless set already.
+_ONE_THREAD_ENV = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+
+
 def _die_with_parent() -> None:
     """In the child: get SIGTERM when the parent dies, so a killed ``fleet up`` leaves nothing behind."""
     try:
@@ -91,6 +95,10 @@ class Fleet:
         log_path = self.out / "logs" / f"{name}.log"
         fh = open(log_path, "wb")
         env = dict(os.environ, PYTHONUNBUFFERED="1")
+        # One process per robot: numerics stay on one thread each. OpenBLAS would start a
+        # thread per core in every process (0.2 s of CPU at import alone) for matrices of 2x2.
+        for var in _ONE_THREAD_ENV:
+            env.setdefault(var, "1")
         proc = subprocess.Popen([sys.executable, "-m", "fleet.cli", *args, "--log-level", self.log_level],
                                 stdin=subprocess.DEVNULL, stdout=fh, stderr=subprocess.STDOUT, env=env,
                                 process_group=0, preexec_fn=_die_with_parent)

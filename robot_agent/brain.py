@@ -182,7 +182,8 @@ class RobotBrain:
             if self.need_plan or self.route is None:
                 new_path = self._plan(tick, x, y, goal, neighbours)
             elif tick - self.route.planned_tick >= self.replan_ticks:
-                if (self.route.dirty and self._lost_ahead(None)) or self._may_shorten(neighbours):
+                if (not np.array_equal(self.route.goal, goal) or (self.route.dirty and self._lost_ahead(None))
+                        or self._may_shorten(neighbours)):
                     new_path = self._plan(tick, x, y, goal, neighbours)
                 else:
                     self.replans_skipped += 1

@@ -98,3 +98,15 @@ def test_periodic_replan_is_skipped_until_opened_floor_can_shorten_the_path() ->
     assert brain.plans == 2
     assert brain.route.to_go_m[0] < detour - 0.5
     assert abs(brain.route.to_go_m[0] - 10.0) < 0.1  # straight through where the block stood
+
+
+def test_the_periodic_replan_follows_a_changed_goal() -> None:
+    brain, _grid = _brain(box=False)
+    brain.step(0, _state(0), None, [])
+    # The goal changes without anyone asking for a plan: the periodic replan still notices
+    # that the path leads somewhere else.
+    brain.task = Task(stamp=0.0, seq=1, robot_id=1, task_id=1, tick=0, zone="B", goal=np.array([6.0, 5.0]))
+    for k in range(1, brain.replan_ticks + 1):
+        brain.step(k, _state(k), None, [])
+    assert brain.plans == 2
+    assert np.allclose(brain.route.goal, (6.0, 5.0))

@@ -108,7 +108,10 @@ def check(rig, scenario: Path, dropped: int, stats: dict, snap, tap, ids: list[i
     # Tasks still complete, every robot's.
     statuses = decode_all(RobotStatus, tap.items(lambda k: k.endswith("/status")))
     arrived = {(s.robot_id, s.task_id) for _, s in statuses if s.phase == "arrived" and s.task_id >= 0}
-    assert {r for r, _ in arrived} == set(ids), arrived
+    # On failure, say where each robot ended up and what it was doing.
+    last = {s.robot_id: (round(s.stamp, 1), s.phase, s.task_id, round(s.x, 2), round(s.y, 2), s.blocked_by,
+                         s.yielding_to) for _, s in statuses}
+    assert {r for r, _ in arrived} == set(ids), (arrived, last)
 
     # Replicas converge. TCP loses nothing, so a replica falls off the server's only if a
     # robot's session drops (its lease runs out across a run of retransmissions) and it

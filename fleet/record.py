@@ -216,19 +216,20 @@ def run_recorder(
     *,
     chunk_size: int = DEFAULT_CHUNK_SIZE,
     max_chunk_age_s: float = 1.0,
-    poll_s: float = 0.001,
+    poll_s: float = 0.1,
     queue_capacity: int = 1 << 16,
     on_ready: Callable[[], None] | None = None,
 ) -> RecorderStats:
     """Record ``f"{namespace}/**"`` from ``session`` (a ``zenoh.Session``) into ``out_path``
-    until ``stop_event`` is set; then drain what was queued and finish the file.
+    until ``stop_event`` is set; then write what is still queued and finish the file.
 
-    Samples wait in Zenoh's own FIFO (``queue_capacity`` samples) and this thread takes
-    them off every ``poll_s`` seconds, stamping each with ``clock_ns()`` (ns) as it does: no
-    Python callback runs on Zenoh's threads, which costs a third less CPU per message than a
-    callback handing samples over to this thread (about 70 against 105 us). The caller's
-    SIGINT/SIGTERM handler sets ``stop_event``. ``on_ready`` is called once the subscriber
-    is declared.
+    Samples wait in Zenoh's own FIFO (``queue_capacity`` samples); a writer thread blocks on
+    it (without the GIL), stamps each sample with ``clock_ns()`` (ns) as it takes it and
+    writes it. No Python callback runs on Zenoh's threads, which costs a third less CPU per
+    message than a callback handing samples over (about 70 against 105 us). The calling
+    thread waits for ``stop_event`` and every ``poll_s`` seconds closes a chunk older than
+    ``max_chunk_age_s``. The caller's SIGINT/SIGTERM handler sets ``stop_event``.
+    ``on_ready`` is called once the subscriber is declared.
     """
     import zenoh  # the recorder's one Zenoh type, imported where it is used
 
@@ -239,21 +240,40 @@ def run_recorder(
         raise LogError(f"cannot create: {exc.strerror or exc}", file=str(out_path)) from exc
     with fh:
         recorder = McapRecorder(fh, metadata, chunk_size=chunk_size)
+        lock = threading.Lock()  # the writer thread and the chunk-age check share the file
+        failure: list[BaseException] = []
         subscriber = session.declare_subscriber(f"{namespace}/**", zenoh.handlers.FifoChannel(queue_capacity))
-        receiver = subscriber.handler  # still readable after the undeclare, for the last drain
+        receiver = subscriber.handler  # still readable after the undeclare, for what is queued
+
+        def write_all() -> None:
+            try:
+                while True:
+                    try:
+                        sample = receiver.recv()
+                    except Exception:
+                        return  # empty and closed: the subscriber was undeclared
+                    with lock:
+                        recorder.log(str(sample.key_expr), sample.payload.to_bytes(), clock_ns())
+            except BaseException as exc:  # a write that failed (disk full): end the recording
+                failure.append(exc)
+                stop_event.set()
+
+        writer = threading.Thread(target=write_all, name="recorder-writer", daemon=True)
+        writer.start()
         try:
             if on_ready is not None:
                 on_ready()
-            while not stop_event.is_set():
-                if _drain(receiver, recorder, clock_ns, limit=10_000) == 0:
-                    stop_event.wait(poll_s)
-                pending = recorder.pending_since_s
-                if pending is not None and time.monotonic() - pending >= max_chunk_age_s:
-                    recorder.flush_chunk()
+            while not stop_event.wait(poll_s):
+                with lock:
+                    pending = recorder.pending_since_s
+                    if pending is not None and time.monotonic() - pending >= max_chunk_age_s:
+                        recorder.flush_chunk()
         finally:
             subscriber.undeclare()
-            _drain(receiver, recorder, clock_ns)
+            writer.join()  # it writes what was queued, then finds the FIFO closed
             recorder.finish()
+    if failure:
+        raise failure[0]
     return RecorderStats(
         path=str(out_path),
         counts=dict(recorder.counts),
@@ -262,19 +282,3 @@ def run_recorder(
         chunks_flushed=recorder.chunks_flushed,
         wall_s=time.monotonic() - started,
     )
-
-
-def _drain(receiver: Any, recorder: McapRecorder, clock_ns: Callable[[], int], limit: int | None = None) -> int:
-    """Write the samples waiting in ``receiver`` (a subscriber's FIFO); at most ``limit`` so
-    the loop still sees ``stop_event`` under load. Returns how many were written."""
-    n = 0
-    while limit is None or n < limit:
-        try:
-            sample = receiver.try_recv()
-        except Exception:
-            return n  # empty and closed: the subscriber was undeclared
-        if sample is None:
-            return n
-        recorder.log(str(sample.key_expr), sample.payload.to_bytes(), clock_ns())
-        n += 1
-    return n

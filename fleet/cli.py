@@ -73,6 +73,8 @@ class Common:
     config_text: str
     zenoh_json5: str | None
     log_level: str
+    #: Where the configuration came from, for errors: the file, ``--set`` or ``<defaults>``.
+    source: str
 
 
 def common(connect: list[str], listen: list[str], namespace: str, config: Optional[Path], sets: list[str],
@@ -93,7 +95,7 @@ def common(connect: list[str], listen: list[str], namespace: str, config: Option
         raise FleetError(f"not a usable key prefix: {namespace!r}", field="--namespace")
     return Common(connect=tuple(connect), listen=tuple(listen), namespace=namespace, cfg=cfg,
                   config_text=config_toml(cfg), zenoh_json5=read_json5_file(str(zenoh_config)) if zenoh_config else None,
-                  log_level=log_level)
+                  log_level=log_level, source=source)
 
 
 def config_toml(cfg: FleetConfig) -> str:
@@ -214,19 +216,18 @@ def robot(id: int = typer.Option(..., "--id", help="This robot's id (a positive 
           log_level: str = LogOpt) -> None:
     """One robot: LiDAR handling, map replica, planner, local planner and controller."""
     from fleet.transport import open_session
-    from robot_agent.node import run_robot
-
     from robot_agent.design import DirectoryDesignCache, check_safety, design_controller
+    from robot_agent.node import run_robot
 
     if id < 1:
         raise FleetError(f"must be a positive integer, got {id}", field="--id")
     c = common(connect, listen, namespace, config, set, zenoh_config, log_level)
     # An unsafe configuration is refused before anything touches the network.
-    check_safety(design_controller(c.cfg, DirectoryDesignCache(cache_dir) if cache_dir else None), c.cfg,
-                 str(config) if config else ("--set" if set else "<defaults>"))
+    design = design_controller(c.cfg, DirectoryDesignCache(cache_dir) if cache_dir else None)
+    check_safety(design, c.cfg, c.source)
     log, stop, zconf = _session_and_stop(c, f"robot{id}")
     with open_session(zconf) as session:
-        run_robot(session, c.namespace, c.cfg, id, stop, log, cache_dir=cache_dir)
+        run_robot(session, c.namespace, c.cfg, id, design, stop, log)
 
 
 @app.command()
@@ -314,7 +315,7 @@ def design(json_out: bool = typer.Option(False, "--json", help="Print JSON inste
         typer.echo(json.dumps(design_to_dict(d), indent=2))
     else:
         typer.echo(design_table(d))
-    check_safety(d, c.cfg, str(config) if config else ("--set" if set else "<defaults>"))
+    check_safety(d, c.cfg, c.source)
 
 
 @app.command()
@@ -331,13 +332,7 @@ def up(scenario: str = ScenarioOpt, robots: Optional[int] = RobotsOpt,
     """Run the whole fleet locally for a scenario and write OUT/run.mcap and OUT/summary.json."""
     from fleet.up import UpOptions, run_up
 
-    from robot_agent.design import DirectoryDesignCache, check_safety, design_controller
-
-    c = common([], [], namespace or "fleet", config, set, None, log_level)
-    # Refuse a bad scenario or an unsafe configuration before starting anything.
-    load_scenario_checked(scenario, robots, None, c.cfg)
-    check_safety(design_controller(c.cfg, DirectoryDesignCache(design_cache or out / "design_cache")), c.cfg,
-                 str(config) if config else ("--set" if set else "<defaults>"))
+    # run_up refuses a bad scenario or an unsafe configuration before it starts anything.
     summary = run_up(UpOptions(scenario=scenario, robots=robots, seed=seed, duration_s=duration, out=out,
                                realtime=realtime, namespace=namespace, config=config, sets=tuple(set),
                                log_level=log_level, progress=sys.stderr.isatty() if progress is None else progress,

@@ -35,7 +35,7 @@ from fleet.config import FleetConfig, from_dict, load_config
 from fleet.errors import ConfigError, DecodeError, LogError
 from fleet.logs import until_damage
 from fleet.messages import (Clock, Collision, Command, Message, Obstacles, ProcessStats, RobotState, RobotStatus, Task,
-                            message_type_for_key)
+                            key_suffix, message_type_for_key)
 
 COLLISION_KINDS = ("robot_robot", "robot_obstacle", "walker_into_stopped_robot")
 #: Input bounds are checked with this slack (floating-point noise of the controller).
@@ -213,17 +213,11 @@ def _suffix(key: str, namespace: str | None) -> str | None:
     """The key under the namespace (``fleet/robot/3/cmd`` -> ``robot/3/cmd``), or None if the
     key is no fleet message's. Without a known namespace, the longest suffix that names a
     message type wins (a namespace may have several chunks)."""
-    if namespace:
-        prefix = namespace.rstrip("/") + "/"
-        if key.startswith(prefix):
-            rest = key[len(prefix):]
-            return rest if message_type_for_key(rest) is not None or _is_stats(rest) else None
-    parts = key.split("/")
-    for i in range(len(parts)):
-        rest = "/".join(parts[i:])
-        if message_type_for_key(rest) is not None:
-            return rest
-    return None
+    namespace = namespace.rstrip("/") if namespace else None
+    if namespace and key.startswith(namespace + "/"):
+        rest = key[len(namespace) + 1:]
+        return rest if message_type_for_key(rest) is not None or _is_stats(rest) else None
+    return key_suffix(key)
 
 
 def _meta(meta: Mapping[str, Any]) -> dict[str, Any]:

@@ -145,10 +145,10 @@ def run_up(opts: UpOptions, err: IO[str] | None = None) -> dict[str, Any]:
 
     err = err or sys.stderr
     out = opts.out
-    out.mkdir(parents=True, exist_ok=True)
     c = common([], [], opts.namespace or "fleet", opts.config, list(opts.sets), None, opts.log_level)
     scenario, occ, _ = load_scenario_checked(opts.scenario, opts.robots, None, c.cfg)
-    _check_safety(c.cfg, opts, opts.design_cache_dir())
+    _check_safety(c.cfg, c.source, opts.design_cache_dir())
+    out.mkdir(parents=True, exist_ok=True)
     namespace = opts.namespace or f"fleet_{uuid.uuid4().hex[:8]}"
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     config_path = out / "config.toml"
@@ -229,7 +229,7 @@ def run_up(opts: UpOptions, err: IO[str] | None = None) -> dict[str, Any]:
     return summary
 
 
-def _check_safety(cfg: Any, opts: UpOptions, cache_dir: Path) -> None:
+def _check_safety(cfg: Any, source: str, cache_dir: Path) -> None:
     """Refuse a configuration that breaks the safety inequality before anything starts.
 
     Every robot checks it too, but then each robot process would exit with it in turn and
@@ -238,7 +238,6 @@ def _check_safety(cfg: Any, opts: UpOptions, cache_dir: Path) -> None:
     """
     from robot_agent.design import DirectoryDesignCache, check_safety, design_controller
 
-    source = str(opts.config) if opts.config is not None else ("--set" if opts.sets else "<defaults>")
     check_safety(design_controller(cfg, DirectoryDesignCache(cache_dir)), cfg, source)
 
 

@@ -64,22 +64,21 @@ class Decision:
 @dataclass
 class _Route:
     goal: np.ndarray
-    cells: np.ndarray
     planner: LocalPlanner
     planned_tick: int
-    claim: int | None = None  # index of the way-point claimed at the previous tick
-    #: Path length (m) from each way-point of ``planner.path`` to its end.
-    to_go_m: np.ndarray | None = None
-    #: The extra-cost spots ((x, y), cost) the plan was made with.
-    spots: tuple = ()
-    #: Whether the path ends at the goal's own cell (False: the goal was snapped).
-    reaches_goal: bool = True
     #: The flat grid cell of each way-point of ``planner.path``.
-    path_flat: np.ndarray | None = None
+    path_flat: np.ndarray
+    #: Path length (m) from each way-point of ``planner.path`` to its end.
+    to_go_m: np.ndarray
+    #: The graph's vertex bits (flat) when the plan was made.
+    vertices_at_plan: np.ndarray
+    #: The extra-cost spots ((x, y), cost) the plan was made with.
+    spots: tuple
+    #: Whether the path ends at the goal's own cell (False: the goal was snapped).
+    reaches_goal: bool
+    claim: int | None = None  # index of the way-point claimed at the previous tick
     #: A map change took a vertex of the path beyond the replan horizon.
     dirty: bool = False
-    #: The graph's vertex bits (flat) when the plan was made.
-    vertices_at_plan: np.ndarray | None = None
 
 
 @dataclass
@@ -143,9 +142,7 @@ class RobotBrain:
         """Replan at once when a cell of the path stopped being a vertex."""
         if self.route is None or changed.size == 0:
             return
-        cols = self.grid.vertices.shape[1]
-        flat = self.route.cells[:, 0] * cols + self.route.cells[:, 1]
-        hit = np.intersect1d(flat, changed)
+        hit = np.intersect1d(self.route.path_flat, changed)
         vertices = self.grid.vertices.reshape(-1)
         if hit.size and not vertices[hit].all():
             self.route.dirty = True
@@ -513,7 +510,7 @@ class RobotBrain:
         Checking the whole path also clears ``dirty`` when the path is whole again (noise
         that flickered back)."""
         route = self.route
-        if route is None or route.path_flat is None:
+        if route is None:
             return True
         i = route.planner.index
         end = None if points is None else i + points + 1
@@ -535,7 +532,7 @@ class RobotBrain:
         """
         route = self.route
         opened, self._opened = self._opened, []
-        if route is None or route.to_go_m is None or route.vertices_at_plan is None or not route.reaches_goal:
+        if route is None or not route.reaches_goal:
             return True
         if self._cost_spots(neighbours) != route.spots:
             return True
@@ -585,12 +582,11 @@ class RobotBrain:
         points = path_to_world(self.grid, smooth_path(self.grid.vertices, result.cells))
         planner = LocalPlanner(points, self.design, self.cfg.grid.resolution_m)
         # The cells the densified path runs through: a map change there triggers a replan.
-        cells = np.unique(self.grid.world_to_cell(planner.path), axis=0)
-        seg = np.hypot(*np.diff(planner.path, axis=0).T)
-        to_go = np.concatenate([np.cumsum(seg[::-1])[::-1], [0.0]])
         rc = self.grid.world_to_cell(planner.path)
-        self.route = _Route(goal=goal, cells=cells, planner=planner, planned_tick=tick, to_go_m=to_go,
+        seg = np.hypot(*np.diff(planner.path, axis=0).T)
+        self.route = _Route(goal=goal, planner=planner, planned_tick=tick,
                             path_flat=rc[:, 0] * self.grid.vertices.shape[1] + rc[:, 1],
+                            to_go_m=np.concatenate([np.cumsum(seg[::-1])[::-1], [0.0]]),
                             vertices_at_plan=self.grid.vertices.reshape(-1).copy(),
                             spots=self._cost_spots(neighbours),
                             reaches_goal=tuple(result.goal_rc) == (int(goal_rc[0]), int(goal_rc[1])))

@@ -13,7 +13,6 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from pathlib import Path
 from typing import Callable
 
 import msgpack
@@ -28,7 +27,7 @@ from fleet.messages import Clock, Command, MapDelta, MapSnapshot, Path as PathMs
 from fleet.node import Node
 from map_server.node import decode_grid
 from robot_agent.brain import Decision, RobotBrain
-from robot_agent.design import DirectoryDesignCache, check_safety, design_controller
+from robot_agent.design import Design
 
 #: Statuses kept per neighbour (ticks), enough for lockstep's k-1 and a little slack.
 STATUS_HISTORY = 8
@@ -72,18 +71,17 @@ def fetch_snapshot(session: zenoh.Session, namespace: str, timeout_s: float) -> 
     return None
 
 
-def run_robot(session: zenoh.Session, namespace: str, cfg: FleetConfig, robot_id: int, stop: threading.Event,
-              log: logging.Logger, *, cache_dir: Path | None = None, start_timeout_s: float = 60.0,
+def run_robot(session: zenoh.Session, namespace: str, cfg: FleetConfig, robot_id: int, design: Design,
+              stop: threading.Event, log: logging.Logger, *, start_timeout_s: float = 60.0,
               wall_clock: Callable[[], float] = time.monotonic) -> None:
-    """Run robot ``robot_id`` until ``stop`` is set."""
+    """Run robot ``robot_id`` with the offline ``design`` of ``cfg`` (which passed
+    :func:`~robot_agent.design.check_safety`) until ``stop`` is set."""
     node = Node(session, namespace, f"robot{robot_id}", log, stop)
     me = f"robot/{robot_id}"
     try:
         if node.token_exists(me):
             raise FleetError(f"robot {robot_id} is already running in namespace {namespace!r}; refusing to start a "
                              "second one", field="--id")
-        design = design_controller(cfg, DirectoryDesignCache(cache_dir) if cache_dir else None)
-        check_safety(design, cfg)
         node.subscribe(f"world/robot/{robot_id}/state")
         node.subscribe(f"world/robot/{robot_id}/scan")
         node.subscribe("world/clock")

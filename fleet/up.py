@@ -204,7 +204,9 @@ def run_up(opts: UpOptions, err: IO[str] | None = None) -> dict[str, Any]:
             finally:
                 watcher.close()
         code = fleet.children[-1].proc.wait() if fleet.children[-1].name == "world" else None
-        fleet.stop([f"robot{r.id}" for r in scenario.robots] + ["scheduler", "map_server"])
+        # The scheduler first: it would log every robot that exits before it as gone.
+        fleet.stop(["scheduler"])
+        fleet.stop([f"robot{r.id}" for r in scenario.robots] + ["map_server"])
         time.sleep(0.5)  # let the last stats reach the recorder before it drains
         fleet.stop(["recorder"], timeout_s=30.0)
         fleet.stop(["router"])

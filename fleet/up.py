@@ -204,9 +204,11 @@ def run_up(opts: UpOptions, err: IO[str] | None = None) -> dict[str, Any]:
             finally:
                 watcher.close()
         code = fleet.children[-1].proc.wait() if fleet.children[-1].name == "world" else None
-        # The scheduler first: it would log every robot that exits before it as gone.
+        # Each before what it watches: the scheduler would log every robot that exits first
+        # as gone, a robot a map server that exits first (and drive on its own rays).
         fleet.stop(["scheduler"])
-        fleet.stop([f"robot{r.id}" for r in scenario.robots] + ["map_server"])
+        fleet.stop([f"robot{r.id}" for r in scenario.robots])
+        fleet.stop(["map_server"])
         time.sleep(0.5)  # let the last stats reach the recorder before it drains
         fleet.stop(["recorder"], timeout_s=30.0)
         fleet.stop(["router"])

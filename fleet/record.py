@@ -217,6 +217,7 @@ def run_recorder(
     chunk_size: int = DEFAULT_CHUNK_SIZE,
     max_chunk_age_s: float = 1.0,
     poll_s: float = 0.1,
+    batch_s: float = 0.01,
     queue_capacity: int = 1 << 16,
     on_ready: Callable[[], None] | None = None,
 ) -> RecorderStats:
@@ -224,9 +225,11 @@ def run_recorder(
     until ``stop_event`` is set; then write what is still queued and finish the file.
 
     Samples wait in Zenoh's own FIFO (``queue_capacity`` samples); a writer thread blocks on
-    it (without the GIL), stamps each sample with ``clock_ns()`` (ns) as it takes it and
-    writes it. No Python callback runs on Zenoh's threads, which costs a third less CPU per
-    message than a callback handing samples over (about 70 against 105 us). The calling
+    it (without the GIL) for the next sample, waits ``batch_s`` seconds more and then writes
+    everything queued, stamping each sample with ``clock_ns()`` (ns) as it takes it. No
+    Python callback runs on Zenoh's threads, which costs a third less CPU per message than a
+    callback handing samples over (about 70 against 105 us), and the writer wakes at most
+    once per ``batch_s`` however many messages come (waking for each was half its CPU). The calling
     thread waits for ``stop_event`` and every ``poll_s`` seconds closes a chunk older than
     ``max_chunk_age_s``. The caller's SIGINT/SIGTERM handler sets ``stop_event``.
     ``on_ready`` is called once the subscriber is declared.
@@ -252,8 +255,19 @@ def run_recorder(
                         sample = receiver.recv()
                     except Exception:
                         return  # empty and closed: the subscriber was undeclared
+                    first_ns = clock_ns()
+                    if batch_s > 0:
+                        stop_event.wait(batch_s)  # let a batch gather; a stop drains at once
                     with lock:
-                        recorder.log(str(sample.key_expr), sample.payload.to_bytes(), clock_ns())
+                        recorder.log(str(sample.key_expr), sample.payload.to_bytes(), first_ns)
+                        while True:
+                            try:
+                                sample = receiver.try_recv()
+                            except Exception:
+                                sample = None  # closed: the blocking recv above ends the loop
+                            if sample is None:
+                                break
+                            recorder.log(str(sample.key_expr), sample.payload.to_bytes(), clock_ns())
             except BaseException as exc:  # a write that failed (disk full): end the recording
                 failure.append(exc)
                 stop_event.set()

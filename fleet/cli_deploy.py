@@ -145,7 +145,7 @@ def role_grants(name: str, ns: str) -> list[Grant]:
             *_writes((f"{ns}/robot/{n}/**", f"{ns}/stats/{name}")),
             *_token(f"{ns}/alive/robot/{n}"),
             *_reads((f"{ns}/world/robot/{n}/*", f"{ns}/world/clock", f"{ns}/map/delta", f"{ns}/robot/*/status",
-                     f"{ns}/scheduler/task/{n}")),
+                     f"{ns}/robot/*/path", f"{ns}/scheduler/task/{n}")),
             Grant("query map", "ingress", ("query",), (snapshot,)),
             Grant("map replies", "egress", ("reply",), (snapshot,)),
         ]
@@ -159,7 +159,7 @@ def role_grants(name: str, ns: str) -> list[Grant]:
                 Grant("map queries", "egress", ("query",), (snapshot,))]
     if name == "scheduler":
         return [*_writes((f"{ns}/scheduler/**", f"{ns}/stats/scheduler")), *_token(f"{ns}/alive/scheduler"),
-                *_reads((f"{ns}/robot/*/status", f"{ns}/world/clock"))]
+                *_reads((f"{ns}/robot/*/report", f"{ns}/world/reports"))]
     if name == "recorder":
         return [*_token(f"{ns}/alive/recorder"), *_reads((f"{ns}/**",))]
     if name == "admin":

@@ -241,6 +241,17 @@ class Clock(Message):
 
 
 @dataclass(frozen=True, kw_only=True)
+class Reports(Message):
+    """Lockstep: the robots whose commands of tick ``tick`` said they sent the scheduler a
+    report of that tick. Sent before clock ``tick`` + 1, and only when there are some: the
+    scheduler decides those ticks only, and the world waits for it then."""
+
+    KEY: ClassVar[str] = "world/reports"
+    tick: int = _num(0, 2**62)
+    robots: tuple[int, ...] = ()
+
+
+@dataclass(frozen=True, kw_only=True)
 class RobotState(Message):
     """Ground-truth state of one robot at the start of tick ``tick`` (the paper assumes it known)."""
 
@@ -305,7 +316,8 @@ class Obstacles(Message):
 
 @dataclass(frozen=True, kw_only=True)
 class Command(Message):
-    """The robot's command (v, w) for tick ``tick``, held over T_s."""
+    """The robot's command (v, w) for tick ``tick``, held over T_s. ``report``: the robot
+    sent the scheduler a report of this tick (lockstep waits for the scheduler only then)."""
 
     KEY: ClassVar[str] = "robot/{id}/cmd"
     robot_id: int = _num(1, 2**31)
@@ -313,6 +325,7 @@ class Command(Message):
     v: float = _num(-10.0, 10.0)  # m/s
     w: float = _num(-100.0, 100.0)  # rad/s
     reason: str = _str(128)
+    report: bool = False
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -338,7 +351,7 @@ class RayBatch(Message):
 
 @dataclass(frozen=True, kw_only=True)
 class RobotStatus(Message):
-    """What a robot tells the others and the scheduler at each tick.
+    """What a robot tells the other robots at each tick (the scheduler gets :class:`Report`).
 
     ``holds`` are disks (x, y, radius) in metres that the robot occupies or has reserved
     (traffic rule): the first is the current way-point, the second (if any) the claimed next
@@ -364,6 +377,18 @@ class RobotStatus(Message):
     rejected: int = _num(0, 2**62)  # messages this robot refused so far
     blocked_by: int = _num(-1, 2**31, default=-1)  # the robot that has kept this one from advancing past the deadlock timeout
     yielding_to: int = _num(-1, 2**31, default=-1)  # the robot this one makes way for (deadlock resolution)
+
+
+@dataclass(frozen=True, kw_only=True)
+class Report(RobotStatus):
+    """A robot's status for the scheduler: at the robot's first tick, whenever its task id
+    or its arrival changes, and at least every second (so a lost task is sent again and an
+    idle robot is seen). The scheduler needs nothing in between, and reading every status
+    of every robot was most of its work. ``lockstep``: the robot runs on a lockstep clock
+    (the scheduler then decides the tick when the world's :class:`Reports` says so)."""
+
+    KEY: ClassVar[str] = "robot/{id}/report"
+    lockstep: bool = True
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -453,7 +478,8 @@ class ProcessStats(Message):
 
 
 ALL_MESSAGES: tuple[type[Message], ...] = (
-    Clock, RobotState, Scan, Collision, Obstacles, Command, RayBatch, RobotStatus, Path, MapDelta, MapSnapshot,
+    Clock, Reports, RobotState, Scan, Collision, Obstacles, Command, RayBatch, RobotStatus, Report, Path, MapDelta,
+    MapSnapshot,
     Task, SchedulerTick, ProcessStats,
 )
 

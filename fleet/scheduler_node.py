@@ -1,18 +1,21 @@
 """The scheduler process: the Zenoh adapter around :class:`fleet.scheduler.Scheduler`.
 
-Inputs: ``NS/robot/*/status`` (RobotStatus), ``NS/world/clock`` (Clock) and the robots'
-liveliness tokens ``NS/alive/robot/*``. Outputs: ``NS/scheduler/task/{id}`` (Task),
+Inputs: ``NS/robot/*/report`` (Report: a robot's status at its first tick, when its task id
+or arrival changes, and once a second), ``NS/world/reports`` (Reports, lockstep) and the
+robots' liveliness tokens ``NS/alive/robot/*``. Outputs: ``NS/scheduler/task/{id}`` (Task),
 ``NS/scheduler/tick`` (SchedulerTick), ``NS/stats/scheduler`` (ProcessStats, every ~5 s and
 at exit). It holds the token ``NS/alive/scheduler`` (the world waits for it before tick 0).
 
-Lockstep (``Clock.lockstep``): clock(k) tells that the robots in ``clock.robots`` did tick
-k-1, so their statuses of k-1 exist. For each clock(k), k >= 1, the scheduler waits (at most
-``cfg.world.lockstep_wait_s``) until it holds the status of tick k-1 of every robot listed
-(minus those whose token is gone), applies every status of tick <= k-1 in (tick, robot id)
-order, runs the rule once for tick k-1, publishes the new tasks and then
-``SchedulerTick(tick=k-1)``. The world steps tick k only after that tick, so the tasks issued
-for k-1 are known to everyone by clock(k+1): the run is deterministic. Realtime: each
-status is applied as it arrives and the rule runs at once; a SchedulerTick follows each clock.
+Lockstep (``Report.lockstep``): the world's ``Reports(tick=t)`` lists the robots whose
+commands of tick t said they reported. The scheduler waits (at most
+``cfg.world.lockstep_wait_s``) until it holds the report of tick t of every robot listed
+(minus those whose token is gone), applies every report of tick <= t in (tick, robot id)
+order, runs the rule once for tick t, publishes the new tasks and then
+``SchedulerTick(tick=t)``. The world steps tick t+1 only after that, so the tasks issued for
+t are known to everyone by clock(t+2): the run is deterministic. At the other ticks nothing
+the rule reads has changed: the scheduler does nothing and the world does not wait for it.
+Realtime: each report is applied as it arrives and the rule runs at once, followed by a
+SchedulerTick.
 """
 
 from __future__ import annotations
@@ -27,7 +30,7 @@ import numpy as np
 import zenoh
 
 from fleet.config import FleetConfig
-from fleet.messages import Clock, RobotStatus, SchedulerTick, Task
+from fleet.messages import Report, Reports, RobotStatus, SchedulerTick, Task
 from fleet.node import Node
 from fleet.scenario import Scenario
 from fleet.scheduler import Assignment, Scheduler, summarize_records
@@ -55,9 +58,9 @@ def run_scheduler(session: zenoh.Session, namespace: str, scenario: Scenario, cf
     rule = scheduler_for(scenario)
     dt = cfg.controller.sample_time_s
     resend_ticks = max(1, math.ceil(RESEND_AFTER_S / dt))
-    pending: list[RobotStatus] = []  # received, not yet applied (lockstep)
+    pending: list[RobotStatus] = []  # reports received, not yet applied (lockstep)
     gone: set[int] = set()  # robots whose liveliness token is deleted
-    state = {"lockstep": None, "tick": -1, "seq": 0, "stamp": 0.0}
+    state = {"tick": -1, "seq": 0, "stamp": 0.0}
     last_stats = wall_clock()
 
     def next_seq() -> int:
@@ -91,8 +94,8 @@ def run_scheduler(session: zenoh.Session, namespace: str, scenario: Scenario, cf
         for s in ready:
             rule.observe(s)
 
-    def handle(key: str, payload: bytes, clocks: list[Clock]) -> None:
-        """Take one inbox item; clocks are queued for the main loop."""
+    def handle(key: str, payload: bytes, calls: list[Reports]) -> None:
+        """Take one inbox item; the world's calls are queued for the main loop."""
         if key.startswith("!alive/robot/"):
             try:
                 rid = int(key.rsplit("/", 1)[1])
@@ -106,65 +109,61 @@ def run_scheduler(session: zenoh.Session, namespace: str, scenario: Scenario, cf
                 log.warning("robot %d went away%s", rid,
                             f"; task {returned.task_id} ({returned.zone}) returned" if returned else "")
             return
-        if key == "world/clock":
-            clock = node.decode(Clock, key, payload)
-            if clock is not None:
-                clocks.append(clock)
+        if key == "world/reports":
+            call = node.decode(Reports, key, payload)
+            if call is not None:
+                calls.append(call)
             return
-        if key.startswith("robot/") and key.endswith("/status"):
-            st = node.decode(RobotStatus, key, payload)
+        if key.startswith("robot/") and key.endswith("/report"):
+            st = node.decode(Report, key, payload)
             if st is None:
                 return
-            if key != f"robot/{st.robot_id}/status":
-                node.rejections.reject(key, f"status of robot {st.robot_id} on {key}")
+            if key != f"robot/{st.robot_id}/report":
+                node.rejections.reject(key, f"report of robot {st.robot_id} on {key}")
                 return
-            if state["lockstep"] is False:
+            if not st.lockstep:
+                apply_pending(math.inf)  # any left from a lockstep run before
                 rule.observe(st)
                 if st.robot_id not in gone:
                     run_rule(st.tick)
+                    publish_tick(st.tick)
             else:
-                # Lockstep, or no clock yet: apply in tick order when the clock says so.
+                # Applied in tick order when the world's call for its tick comes.
                 pending.append(st)
 
-    def have_statuses(tick: int, robots: set[int]) -> bool:
+    def have_reports(tick: int, robots: set[int]) -> bool:
         got = {s.robot_id for s in pending if s.tick >= tick}
-        # Statuses already applied count too (a robot's status of a later tick implies this one).
+        # A report of a later tick implies this one was sent (one link, in order).
         return robots - gone <= got
 
     try:
-        node.subscribe("robot/*/status")
-        node.subscribe("world/clock")
+        node.subscribe("robot/*/report")
+        node.subscribe("world/reports")
         node.subscribe_liveliness("robot/*")
         node.declare_alive("scheduler")
         if on_ready is not None:
             on_ready()
-        clocks: list[Clock] = []
+        calls: list[Reports] = []
         while not stop_event.is_set():
             item = node.get(0.05)
             while item is not None:
-                handle(item[0], item[1], clocks)
+                handle(item[0], item[1], calls)
                 item = node.get(0.0)
-            while clocks and not stop_event.is_set():
-                clock = clocks.pop(0)
-                state["lockstep"] = bool(clock.lockstep)
-                if clock.tick < 1 or clock.tick - 1 <= state["tick"] and state["lockstep"]:
-                    continue  # nothing ran before tick 0, or this tick is done already
-                done = clock.tick - 1
-                if not clock.lockstep:
-                    apply_pending(math.inf)
-                    run_rule(done)
-                    publish_tick(done)
-                    continue
-                robots = set(clock.robots)
+            while calls and not stop_event.is_set():
+                call = calls.pop(0)
+                done = call.tick
+                if done <= state["tick"]:
+                    continue  # decided already
+                robots = set(call.robots)
                 deadline = wall_clock() + cfg.world.lockstep_wait_s
-                while not stop_event.is_set() and not have_statuses(done, robots):
+                while not stop_event.is_set() and not have_reports(done, robots):
                     if wall_clock() > deadline:
                         missing = sorted(robots - gone - {s.robot_id for s in pending if s.tick >= done})
-                        log.warning("tick %d: going on without the status of robots %s (late)", done, missing)
+                        log.warning("tick %d: going on without the report of robots %s (late)", done, missing)
                         break
                     item = node.get(0.02)
                     if item is not None:
-                        handle(item[0], item[1], clocks)
+                        handle(item[0], item[1], calls)
                 apply_pending(done)
                 run_rule(done)
                 publish_tick(done)

@@ -3,14 +3,17 @@ M(k), and runs the brain (planner, traffic rule, local planner, controller) once
 
 Lockstep: tick k is processed when the world's clock k, this robot's state (and scan) of
 k, a replica at the clock's map version, the statuses of tick k-1 of the robots the clock
-lists and the task the clock says exist have all arrived; then status, command and ray
-batch of tick k are published, in that order. Realtime: each state is processed as it
-comes, with whatever else has arrived.
+lists and the task the clock says exist have all arrived; then ray batch (on LiDAR ticks),
+status, report (when due, see :class:`~fleet.messages.Report`) and command of tick k are
+published, in that order. Realtime: each state is processed as it comes, with whatever else
+has arrived.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import logging
+import math
 import threading
 import time
 from typing import Callable
@@ -22,8 +25,8 @@ import zenoh
 from fleet.config import FleetConfig
 from fleet.errors import FleetError, MapError
 from fleet.grid import GridGraph
-from fleet.messages import Clock, Command, MapDelta, MapSnapshot, Path as PathMsg, RayBatch, RobotState, RobotStatus, \
-    Scan, Task
+from fleet.messages import Clock, Command, MapDelta, MapSnapshot, Path as PathMsg, RayBatch, Report, RobotState, \
+    RobotStatus, Scan, Task
 from fleet.node import Node
 from map_server.node import decode_grid
 from robot_agent.brain import Decision, RobotBrain
@@ -31,6 +34,8 @@ from robot_agent.design import Design
 
 #: Statuses kept per neighbour (ticks), enough for lockstep's k-1 and a little slack.
 STATUS_HISTORY = 8
+#: Simulated seconds between two reports to the scheduler when nothing it acts on changed.
+REPORT_PERIOD_S = 1.0
 
 
 class Replica:
@@ -126,6 +131,8 @@ def run_robot(session: zenoh.Session, namespace: str, cfg: FleetConfig, robot_id
         clock_since = 0.0
         done_tick = -1
         seq = 0
+        report_every = max(1, math.ceil(REPORT_PERIOD_S / cfg.controller.sample_time_s - 1e-9))
+        reported: list[tuple[int, tuple[int, bool]]] = []  # (tick, what the scheduler saw) of the last report
         server_alive = True
         last_stats = wall_clock()
 
@@ -184,11 +191,21 @@ def run_robot(session: zenoh.Session, namespace: str, cfg: FleetConfig, robot_id
                                                            goal=np.asarray(d.goal or (state.x, state.y), np.float64),
                                                            points=d.path.astype(np.float32)), drop=False)
             seq += 1
-            node.put(f"robot/{robot_id}/status", _status(robot_id, k, stamp, seq, state, d, replica.version,
-                                                         node.rejections.total))
+            status = _status(robot_id, k, stamp, seq, state, d, replica.version, node.rejections.total)
+            node.put(f"robot/{robot_id}/status", status)
+            # The scheduler acts on a robot's task id and arrival only: it hears of each change
+            # at once, and of the rest (pose, that the robot is alive) once a period.
+            seen = (d.task_id, d.phase == "arrived")
+            report = not reported or reported[0][1] != seen or k - reported[0][0] >= report_every
+            if report:
+                reported[:] = [(k, seen)]
+                seq += 1
+                # Before the command, which tells the world (and so the scheduler) it exists.
+                node.put(f"robot/{robot_id}/report", Report(**{**_fields(status), "seq": seq},
+                                                            lockstep=clock is None or clock.lockstep), drop=False)
             seq += 1
             node.put(f"robot/{robot_id}/cmd", Command(stamp=stamp, seq=seq, robot_id=robot_id, tick=k, v=d.v, w=d.w,
-                                                      reason=d.reason[:128]))
+                                                      reason=d.reason[:128], report=report))
             done_tick = k
             for table in (states, scans):
                 for t in [t for t in table if t <= k]:
@@ -307,6 +324,11 @@ def run_robot(session: zenoh.Session, namespace: str, cfg: FleetConfig, robot_id
         node.publish_stats(max([s.stamp for s in states.values()], default=0.0), final=True)
     finally:
         node.close()
+
+
+def _fields(s: RobotStatus) -> dict[str, object]:
+    """The fields of ``s`` by name (shallow: arrays are shared)."""
+    return {f.name: getattr(s, f.name) for f in dataclasses.fields(s)}
 
 
 def _silent(s: RobotStatus) -> RobotStatus:

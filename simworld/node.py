@@ -2,8 +2,8 @@
 applies the robots' commands, behind an onboard watchdog per robot.
 
 Lockstep (the default): tick k is published, then the world waits until every live robot
-has sent its command for k, the map server has merged k and the scheduler has finished
-k-1 (see docs/architecture.md). Realtime: the world keeps the wall-clock pace and uses
+has sent its command for k, the map server has merged k and, if some robot reported to it
+at k-1 (its command says so), the scheduler has finished k-1 (see docs/architecture.md). Realtime: the world keeps the wall-clock pace and uses
 whatever commands have arrived; a robot that is late misses the tick.
 """
 
@@ -20,7 +20,7 @@ import numpy as np
 import zenoh
 
 from fleet.config import FleetConfig
-from fleet.messages import (Clock, Collision, Command, MapDelta, Obstacles, RobotState, Scan, SchedulerTick)
+from fleet.messages import (Clock, Collision, Command, MapDelta, Obstacles, Reports, RobotState, Scan, SchedulerTick)
 from fleet.node import Node
 from simworld.physics import World
 
@@ -47,6 +47,7 @@ class LockstepGate:
     need_map: bool = True
     need_scheduler: bool = True
     cmds: set[int] = field(default_factory=set)
+    reports: set[int] = field(default_factory=set)  # robots whose command of this tick says they reported
     map_version: int | None = None
     tasks: np.ndarray | None = None
 
@@ -150,6 +151,8 @@ def run_world(session: zenoh.Session, namespace: str, cfg: FleetConfig, world: W
             slot.watchdog = False
             if gate is not None and cmd.tick == gate.tick:
                 gate.cmds.add(cmd.robot_id)
+                if cmd.report:
+                    gate.reports.add(cmd.robot_id)
 
         # Wait for every process the run needs before tick 0.
         deadline = wall_clock() + start_timeout_s
@@ -161,6 +164,7 @@ def run_world(session: zenoh.Session, namespace: str, cfg: FleetConfig, world: W
         log.info("starting: %d robots, %s, %.1f s", len(slots), "lockstep" if lockstep else "realtime", duration_s)
         n_ticks = int(round(duration_s / dt)) if math.isfinite(duration_s) else None
         prev_robots: tuple[int, ...] = tuple(sorted(r for r in slots if f"robot/{r}" in alive))
+        prev_reports: tuple[int, ...] = ()  # robots that reported to the scheduler at the previous tick
         t0 = wall_clock()
         last_stats = t0
         started[0] = True
@@ -195,6 +199,10 @@ def run_world(session: zenoh.Session, namespace: str, cfg: FleetConfig, world: W
                     xy=np.array([[o.x, o.y] for o in obs], np.float32),
                     size=np.array([o.size if o.kind == "box" else (o.radius, o.radius) for o in obs], np.float32),
                     present=np.array([o.present for o in obs], np.uint8)))
+            if prev_reports:
+                seq += 1
+                node.put("world/reports", Reports(stamp=max(0.0, stamp - dt), seq=seq, tick=k - 1, robots=prev_reports),
+                         drop=False)
             seq += 1
             robots_now = tuple(sorted(r for r in slots if f"robot/{r}" in alive)) if k == 0 else prev_robots
             node.put("world/clock", Clock(stamp=stamp, seq=seq, tick=k, dt_s=dt, lockstep=lockstep, scan=scan_tick,
@@ -207,7 +215,8 @@ def run_world(session: zenoh.Session, namespace: str, cfg: FleetConfig, world: W
                 # per tick for a process that is not there would all but stop the world.
                 gate = LockstepGate(tick=k, robots={r for r in slots if f"robot/{r}" in alive and r not in rejoining},
                                     need_map="map_server" in wait_for and scan_tick and "map_server" in alive,
-                                    need_scheduler="scheduler" in wait_for and k > 0 and "scheduler" in alive)
+                                    need_scheduler="scheduler" in wait_for and bool(prev_reports)
+                                    and "scheduler" in alive)
                 waited_from = wall_clock()
                 while not stop.is_set():
                     gone = {r for r in slots if f"robot/{r}" not in alive}
@@ -220,6 +229,7 @@ def run_world(session: zenoh.Session, namespace: str, cfg: FleetConfig, world: W
                         break
                     drain(0.02, gate)
                 prev_robots = tuple(sorted(gate.cmds))
+                prev_reports = tuple(sorted(gate.reports))
             else:
                 target = t0 + (k + 1) * dt
                 while not stop.is_set():

@@ -79,13 +79,13 @@ def expected(subject: str, flow: str, message: str, key: str) -> bool:
     def robot_reads() -> bool:
         return (k in ("world/clock", "map/delta", f"scheduler/task/{n}")
                 or (parts[:3] == ["world", "robot", str(n)] and len(parts) == 4)
-                or (parts[0] == "robot" and len(parts) == 3 and parts[2] == "status"))
+                or (parts[0] == "robot" and len(parts) == 3 and parts[2] in ("status", "path")))
 
     reads = {
         "world": lambda: (parts[0] == "robot" and len(parts) == 3 and parts[2] == "cmd") or k in ("map/delta",
                                                                                                   "scheduler/tick"),
         "map_server": lambda: (parts[0] == "robot" and len(parts) == 3 and parts[2] == "rays") or k == "world/clock",
-        "scheduler": lambda: (parts[0] == "robot" and len(parts) == 3 and parts[2] == "status") or k == "world/clock",
+        "scheduler": lambda: (parts[0] == "robot" and len(parts) == 3 and parts[2] == "report") or k == "world/reports",
     }
     if (flow, message) == ("ingress", "put"):
         if n is not None:
@@ -114,12 +114,13 @@ def expected(subject: str, flow: str, message: str, key: str) -> bool:
 
 def protocol_keys(robot_ids: tuple[int, ...]) -> list[str]:
     """Every concrete key of docs/protocol.md for these robots, and a few near misses."""
-    keys = ["world/clock", "world/collision", "world/obstacles", "map/delta", "map/snapshot", "scheduler/tick",
+    keys = ["world/clock", "world/reports", "world/collision", "world/obstacles", "map/delta", "map/snapshot", "scheduler/tick",
             *(f"stats/{p}" for p in ROLES), "alive/world", "alive/map_server", "alive/scheduler", "alive/recorder",
             "alive/admin"]
     for r in (*robot_ids, 4, 120):
         keys += [f"world/robot/{r}/state", f"world/robot/{r}/scan", f"robot/{r}/cmd", f"robot/{r}/rays",
-                 f"robot/{r}/status", f"robot/{r}/path", f"scheduler/task/{r}", f"stats/robot{r}", f"alive/robot/{r}"]
+                 f"robot/{r}/status", f"robot/{r}/report", f"robot/{r}/path", f"scheduler/task/{r}", f"stats/robot{r}",
+                 f"alive/robot/{r}"]
     return [f"{NS}/{k}" for k in keys] + ["other/robot/1/cmd", "other/map/delta", f"{NS}x/robot/1/cmd"]
 
 
@@ -141,9 +142,9 @@ def test_the_subscriptions_processes_really_declare() -> None:
     """The wildcard keys the nodes subscribe to (robot_agent/node.py, ...) pass; broader ones do not."""
     p = acl_policy(NS, (1, 2))
     ok = {"robot1": ["world/robot/1/state", "world/robot/1/scan", "world/clock", "map/delta", "robot/*/status",
-                     "scheduler/task/1"],
+                     "robot/*/path", "scheduler/task/1"],
           "world": ["robot/*/cmd", "map/delta", "scheduler/tick"], "map_server": ["robot/*/rays", "world/clock"],
-          "scheduler": ["robot/*/status", "world/clock"], "recorder": ["**"], "admin": ["**"]}
+          "scheduler": ["robot/*/report", "world/reports"], "recorder": ["**"], "admin": ["**"]}
     for who, keys in ok.items():
         for k in keys:
             assert allowed(p, who, "ingress", "declare_subscriber", f"{NS}/{k}"), (who, k)

@@ -127,8 +127,8 @@ def test_atheris_finds_no_crash(tmp_path: Path) -> None:
 ATTACKED = {
     "world/clock": m.Clock, "world/robot/1/state": m.RobotState, "world/robot/1/scan": m.Scan,
     "robot/1/cmd": m.Command, "robot/2/cmd": m.Command, "robot/1/rays": m.RayBatch, "robot/3/rays": m.RayBatch,
-    "robot/2/status": m.RobotStatus, "map/delta": m.MapDelta, "scheduler/task/1": m.Task,
-    "scheduler/tick": m.SchedulerTick,
+    "robot/2/status": m.RobotStatus, "robot/2/report": m.Report, "map/delta": m.MapDelta,
+    "scheduler/task/1": m.Task, "scheduler/tick": m.SchedulerTick, "world/reports": m.Reports,
 }
 
 
@@ -139,7 +139,7 @@ def subscribers(key: str, robots: list[int]) -> list[str]:
         out.append("world")
     if key.endswith("/rays") or key == "world/clock":
         out.append("map_server")
-    if key.endswith("/status") or key == "world/clock":
+    if key.endswith("/report") or key == "world/reports":
         out.append("scheduler")
     for r in robots:
         if key in (f"world/robot/{r}/state", f"world/robot/{r}/scan", "world/clock", "map/delta",

@@ -256,6 +256,7 @@ def test_new_robot_joins_on_its_first_status() -> None:
 
 # ---------------------------------------------------------------- the Zenoh adapter
 
+import dataclasses  # noqa: E402
 import logging  # noqa: E402
 import queue  # noqa: E402
 import threading  # noqa: E402
@@ -264,7 +265,7 @@ from contextlib import contextmanager  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 from fleet.config import FleetConfig, WorldConfig  # noqa: E402
-from fleet.messages import Clock, ProcessStats, SchedulerTick, Task  # noqa: E402
+from fleet.messages import ProcessStats, Report, Reports, RobotStatus, SchedulerTick, Task  # noqa: E402
 from fleet.scenario import RobotSpec, Scenario  # noqa: E402
 
 
@@ -286,10 +287,6 @@ class Harness:
             except queue.Empty:
                 pass
         return out
-
-
-def clock(k: int, robots: tuple[int, ...], lockstep: bool = True) -> Clock:
-    return Clock(stamp=k * 0.1, seq=k, tick=k, dt_s=0.1, lockstep=lockstep, map_version=0, robots=robots)
 
 
 @contextmanager
@@ -334,17 +331,27 @@ def scheduler_process(robot_ids: tuple[int, ...] = (1, 2)):
         assert not thread.is_alive()
 
 
+def report(rid: int, tick: int, xy: tuple[float, float], phase: str = "idle", task_id: int = -1,
+           lockstep: bool = True) -> Report:
+    return Report(**{f.name: getattr(status(rid, tick, xy, phase, task_id), f.name)
+                     for f in dataclasses.fields(RobotStatus)}, lockstep=lockstep)
+
+
+def call(tick: int, robots: tuple[int, ...]) -> Reports:
+    return Reports(stamp=tick * 0.1, seq=tick + 1, tick=tick, robots=robots)
+
+
 def test_scheduler_node_lockstep_over_zenoh() -> None:
     with scheduler_process() as h:
-        h.put("world/clock", clock(0, ()))
-        h.put("robot/1/status", b"not msgpack at all")
-        h.put("robot/2/status", status(1, 0, (0.0, 0.0)))  # robot 1's status on robot 2's key
-        h.put("robot/1/status", status(1, 0, (0.0, 0.0)))
-        # clock(1) before robot 2's status of tick 0: the scheduler must wait for it
-        h.put("world/clock", clock(1, (1, 2)))
+        h.put("robot/1/report", b"not msgpack at all")
+        h.put("robot/2/report", report(1, 0, (0.0, 0.0)))  # robot 1's report on robot 2's key
+        h.put("robot/1/status", status(1, 0, (5.0, 5.0)))  # statuses are for robots: not heard
+        h.put("robot/1/report", report(1, 0, (0.0, 0.0)))
+        # the world's call for tick 0 before robot 2's report: the scheduler must wait for it
+        h.put("world/reports", call(0, (1, 2)))
         time.sleep(0.3)
-        assert h.got.empty(), "the scheduler went on without robot 2's status"
-        h.put("robot/2/status", status(2, 0, (0.0, 1.0)))
+        assert h.got.empty(), "the scheduler went on without robot 2's report"
+        h.put("robot/2/report", report(2, 0, (0.0, 1.0)))
         items = h.take(3)
         assert [k for k, _ in items] == ["scheduler/task/1", "scheduler/task/2", "scheduler/tick"], items
         t1, t2 = Task.decode(items[0][1]), Task.decode(items[1][1])
@@ -358,40 +365,41 @@ def test_scheduler_node_lockstep_over_zenoh() -> None:
         assert tuple(t1.goal) == ZONES[t1.zone]
         assert tick0.tick == 0 and tick0.tasks.tolist() == [[1, t1.task_id], [2, t2.task_id]]
 
-        # robot 2 goes away: its task returns to the pool, robot 1 takes it after arriving
+        # A report without the world's call is kept, not acted on: the world did not ask.
+        h.put("robot/1/report", report(1, 1, ZONES[t1.zone], "arrived", t1.task_id))
+        time.sleep(0.3)
+        assert h.got.empty(), "the scheduler decided a tick the world did not call"
+        # robot 2 goes away: its task returns to the pool, robot 1 takes it once the call comes
         h.tokens.pop(2).undeclare()
         time.sleep(0.5)
-        h.put("robot/1/status", status(1, 1, ZONES[t1.zone], "arrived", t1.task_id))
-        h.put("world/clock", clock(2, (1,)))
+        h.put("world/reports", call(1, (1,)))
         items = h.take(2)
         assert [k for k, _ in items] == ["scheduler/task/1", "scheduler/tick"]
         t3 = Task.decode(items[0][1])
         assert t3.zone == t2.zone and t3.task_id > t2.task_id and t3.tick == 1
         assert SchedulerTick.decode(items[1][1]).tasks.tolist() == [[1, t3.task_id]]
+        # a call for a tick already decided is answered by nothing
+        h.put("world/reports", call(1, (1,)))
+        time.sleep(0.3)
+        assert h.got.empty()
     stats = [ProcessStats.decode(p) for k, p in h.take(50, timeout_s=1.0) if k == "stats/scheduler"]
     final = [s for s in stats if s.final]
     assert final, "no final ProcessStats"
     assert final[-1].published == {"scheduler/task/1": 2, "scheduler/task/2": 1, "scheduler/tick": 2}
-    assert final[-1].rejected == {"robot/1/status": 1, "robot/2/status": 1}
+    assert final[-1].rejected == {"robot/1/report": 1, "robot/2/report": 1}
     records = {r.task_id: r for r in h.result[0].records()}
     assert records[t1.task_id].arrived_tick == 1 and records[t2.task_id].returned_tick is not None
 
 
-def test_scheduler_node_realtime_reacts_to_each_status() -> None:
+def test_scheduler_node_realtime_reacts_to_each_report() -> None:
     with scheduler_process(robot_ids=(1,)) as h:
-        h.put("world/clock", clock(0, (), lockstep=False))
-        time.sleep(0.2)
-        h.put("robot/1/status", status(1, 3, (0.0, 0.0)))
-        items = h.take(1)
-        assert [k for k, _ in items] == ["scheduler/task/1"]
+        h.put("robot/1/report", report(1, 3, (0.0, 0.0), lockstep=False))
+        items = h.take(2)
+        assert [k for k, _ in items] == ["scheduler/task/1", "scheduler/tick"]
         task = Task.decode(items[0][1])
-        assert task.tick == 3
-        h.put("world/clock", clock(5, (1,), lockstep=False))
-        items = h.take(1)
-        assert [k for k, _ in items] == ["scheduler/tick"]
-        st = SchedulerTick.decode(items[0][1])
-        assert st.tick == 4 and st.tasks.tolist() == [[1, task.task_id]]
-        # the robot never acknowledges: after 1 s of simulated ticks the task is sent again
-        h.put("robot/1/status", status(1, 20, (0.0, 0.0)))
+        st = SchedulerTick.decode(items[1][1])
+        assert task.tick == 3 and st.tick == 3 and st.tasks.tolist() == [[1, task.task_id]]
+        # the robot never acknowledges: its next report (a second later) gets the task again
+        h.put("robot/1/report", report(1, 20, (0.0, 0.0), lockstep=False))
         items = h.take(1)
         assert [k for k, _ in items] == ["scheduler/task/1"] and Task.decode(items[0][1]).task_id == task.task_id

@@ -88,7 +88,8 @@ def test_bad_messages_on_every_key_are_dropped(tmp_path: Path) -> None:
     try:
         endpoint = _wait_router_endpoint(out)
         keys = ["world/clock", "world/robot/1/state", "world/robot/1/scan", "robot/1/cmd", "robot/2/cmd",
-                "robot/1/rays", "robot/2/status", "map/delta", "scheduler/task/1", "scheduler/tick"]
+                "robot/1/rays", "robot/2/status", "robot/2/report", "world/reports", "map/delta", "scheduler/task/1",
+                "scheduler/tick"]
         garbage = [b"", b"\xff\x00", msgpack.packb({"schema": 1, "stamp": float("nan")}),
                    msgpack.packb({"schema": 1, "stamp": 1.0, "seq": 1, "robot_id": 1, "tick": 10**9, "v": 1e9, "w": 0}),
                    b"x" * 10_000, msgpack.packb([1, 2, 3])]

@@ -67,15 +67,20 @@ class Node:
         self._prefix = namespace + "/"
 
     # ------------------------------------------------------------------ receiving
-    def subscribe(self, suffix: str) -> None:
-        """Queue every sample on ``namespace/suffix`` (wildcards allowed) as (key suffix, bytes)."""
+    def subscribe(self, suffix: str, *, remote_only: bool = False) -> None:
+        """Queue every sample on ``namespace/suffix`` (wildcards allowed) as (key suffix, bytes).
+
+        ``remote_only`` leaves out what this session itself publishes (a robot's own status
+        on ``robot/*/status``: decoding it every tick only to drop it was a sixth of its reads).
+        """
         prefix_len = len(self._prefix)
         put = self.inbox.put
 
         def on_sample(sample: zenoh.Sample) -> None:
             put((str(sample.key_expr)[prefix_len:], sample.payload.to_bytes()))
 
-        self._declared.append(self.session.declare_subscriber(self._prefix + suffix, on_sample))
+        origin = zenoh.Locality.REMOTE if remote_only else zenoh.Locality.ANY
+        self._declared.append(self.session.declare_subscriber(self._prefix + suffix, on_sample, allowed_origin=origin))
 
     def subscribe_liveliness(self, suffix: str, on_change: Callable[[str, bool], None] | None = None) -> None:
         """Queue liveliness changes under ``namespace/alive/suffix`` as ("!alive/<rest>", b"1" or b"0").

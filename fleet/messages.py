@@ -12,9 +12,10 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import struct
 import typing
 from dataclasses import dataclass, field
-from typing import Any, ClassVar, Mapping
+from typing import Any, Callable, ClassVar, Mapping
 
 import msgpack
 import numpy as np
@@ -80,36 +81,76 @@ class Message:
 
     @classmethod
     def from_raw(cls, raw: Any) -> typing.Self:
-        if not isinstance(raw, Mapping):
+        # type() first: isinstance against the Mapping ABC costs more than the rest of a small message.
+        if type(raw) is not dict and not isinstance(raw, Mapping):
             raise DecodeError(f"expected a map, got {type(raw).__name__}", field=cls.__name__)
         version = raw.get("schema")
         if version != SCHEMA_VERSION:
             raise DecodeError(f"schema version {version!r}, expected {SCHEMA_VERSION}", field=f"{cls.__name__}.schema")
-        kwargs = {}
-        for key, name, required, check in _validators(cls):
-            if key not in raw:
-                if required:
-                    raise DecodeError("missing", field=name)
-                continue
-            kwargs[key] = check(raw[key], name)
-        return cls(**kwargs)
+        values = {}
+        get = raw.get
+        for key, name, check, absent in _validators(cls):
+            value = get(key, _ABSENT)
+            values[key] = absent(name) if value is _ABSENT else check(value, name)
+        # The dataclass __init__ would only store the checked values (in field order, as here)
+        # and call __post_init__; doing that directly saves 1-3 us of keyword-argument passing.
+        # eq, hash and repr read the fields, so the message is the one cls(**values) makes.
+        msg = object.__new__(cls)
+        msg.__dict__.update(values)
+        if _has_post_init(cls):
+            msg.__post_init__()  # type: ignore[attr-defined]
+        return msg
 
 
-def _validators(cls: type) -> list[tuple[str, str, bool, Any]]:
-    """Per field: (key, qualified name, required, check(value, name)), built once per class."""
+#: ``raw.get(key, _ABSENT)``: a field the payload does not have (None is a value).
+_ABSENT: Any = object()
+#: A checker: the checked value of a field (qualified name given for the error), or DecodeError.
+_Check = Callable[[Any, str], Any]
+
+
+def _validators(cls: type) -> tuple[tuple[str, str, _Check, Callable[[str], Any]], ...]:
+    """Per field: (key, qualified name, check(value, name), absent(name)), built once per class.
+
+    ``absent`` gives the value of a field the payload lacks: its default, a fresh
+    default_factory value, or DecodeError("missing") for a required field.
+    """
     cache = cls.__dict__.get("_validators_cache")
     if cache is None:
         hints = _hints(cls)
-        cache = []
-        for f in dataclasses.fields(cls):
-            required = f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
-            cache.append((f.name, f"{cls.__name__}.{f.name}", required, _checker(hints[f.name], f.metadata)))
+        cache = tuple((f.name, f"{cls.__name__}.{f.name}", _checker(hints[f.name], f.metadata), _absent(f))
+                      for f in dataclasses.fields(cls))
         type.__setattr__(cls, "_validators_cache", cache)
     return cache
 
 
-def _checker(hint: Any, meta: Mapping[str, Any]) -> Any:
-    """A fast check for the common scalar fields; everything else goes through :func:`_check`."""
+def _absent(f: dataclasses.Field) -> Callable[[str], Any]:  # type: ignore[type-arg]
+    if f.default is not dataclasses.MISSING:
+        default = f.default
+        return lambda name: default
+    if f.default_factory is not dataclasses.MISSING:
+        return lambda name: f.default_factory()  # type: ignore[misc]
+
+    def missing(name: str) -> Any:
+        raise DecodeError("missing", field=name)
+
+    return missing
+
+
+def _has_post_init(cls: type) -> bool:
+    cache = cls.__dict__.get("_post_init_cache")
+    if cache is None:
+        cache = hasattr(cls, "__post_init__")
+        type.__setattr__(cls, "_post_init_cache", cache)
+    return cache
+
+
+def _checker(hint: Any, meta: Mapping[str, Any]) -> _Check:
+    """A check specialised to one field, built once.
+
+    Each recognises the common valid value with a few exact-type tests and returns it; any
+    other value goes to the general :func:`_check`, which accepts or rejects it as it always
+    has (and says why). So a fast path can only ever accept what :func:`_check` accepts.
+    """
     if hint is float:
         lo, hi = meta.get("lo", -_BIG), meta.get("hi", _BIG)
 
@@ -123,12 +164,118 @@ def _checker(hint: Any, meta: Mapping[str, Any]) -> Any:
         lo_i, hi_i = meta.get("lo", -(2**63)), meta.get("hi", 2**63)
 
         def check_int(value: Any, name: str) -> int:
-            if type(value) is int and lo_i <= value <= hi_i:
+            if type(value) is int and lo_i <= value <= hi_i:  # type(True) is bool, not int
                 return value
             return _check(int, meta, value, name)
 
         return check_int
+    if hint is bool:
+
+        def check_bool(value: Any, name: str) -> bool:
+            if value is True or value is False:
+                return value
+            return _check(bool, meta, value, name)
+
+        return check_bool
+    if hint is str:
+        max_len = meta.get("max_len", 256)
+
+        def check_str(value: Any, name: str) -> str:
+            if type(value) is str and len(value) <= max_len:
+                return value
+            return _check(str, meta, value, name)
+
+        return check_str
+    if hint is np.ndarray:
+        return _array_checker(meta)
+    if typing.get_origin(hint) is tuple:
+        return _tuple_checker(hint, meta)
     return lambda value, name: _check(hint, meta, value, name)
+
+
+def _tuple_checker(hint: Any, meta: Mapping[str, Any]) -> _Check:
+    """tuple[int, ...] and tuple[str, ...] without a _check call per item (items have no metadata:
+    ints in [-2**63, 2**63], strings of at most 256 characters)."""
+    (item,) = {a for a in typing.get_args(hint) if a is not Ellipsis}
+    max_len = meta.get("max_len", 10_000)
+    if item is int:
+        def item_ok(v: Any) -> bool:
+            return type(v) is int and -(2**63) <= v <= 2**63
+    elif item is str:
+        def item_ok(v: Any) -> bool:
+            return type(v) is str and len(v) <= 256
+    else:
+        return lambda value, name: _check(hint, meta, value, name)
+
+    def check_tuple(value: Any, name: str) -> tuple[Any, ...]:
+        if type(value) is list and len(value) <= max_len:
+            for v in value:
+                if not item_ok(v):
+                    break
+            else:
+                return tuple(value)
+        return _check(hint, meta, value, name)
+
+    return check_tuple
+
+
+#: Float arrays of at most this many items are checked in Python: a numpy reduction costs
+#: ~1 us whatever the size, a Python comparison ~35 ns per item (break-even near 30).
+_SMALL_ARRAY = 16
+
+
+def _array_checker(meta: Mapping[str, Any]) -> _Check:
+    """The common valid array, ``{"dt": dtype, "sh": [ints], "b": bytes}`` with the field's
+    dtype, a matching shape and exactly the bytes it needs, viewed without a copy; anything
+    else goes to :func:`_check_array`, which accepts or rejects it as it always has."""
+    want: np.dtype = meta["dtype"]
+    want_str, itemsize, pattern, max_rows = want.str, want.itemsize, meta["shape"], meta["max_len"]
+    allow_inf: bool = meta["allow_inf"]
+    floats = want.kind == "f"
+    # struct reads the small float arrays in the dtype's byte order ("<f4" -> "<f").
+    struct_char = {4: "f", 8: "d"}.get(itemsize) if floats and want_str[0] in "<>" else None
+
+    def check_array(value: Any, name: str) -> np.ndarray:
+        if type(value) is dict and len(value) == 3 and value.get("dt") == want_str:
+            sh, buf = value.get("sh"), value.get("b")
+            if type(sh) is list and len(sh) == len(pattern) and type(buf) is bytes:
+                n = 1
+                for p, s in zip(pattern, sh):
+                    if type(s) is not int or s < 0 or (p >= 0 and p != s):
+                        break
+                    n *= s
+                else:
+                    if (not sh or sh[0] <= max_rows) and len(buf) == n * itemsize:
+                        # A view of the (immutable) bytes: read-only, like frombuffer(bytes(buf)).
+                        arr = np.ndarray(sh, want, buf)
+                        if not floats or not n:
+                            return arr
+                        if n <= _SMALL_ARRAY and struct_char is not None:
+                            if _small_floats_ok(struct.unpack(f"{want_str[0]}{n}{struct_char}", buf), allow_inf):
+                                return arr
+                        elif _floats_ok(arr, allow_inf):
+                            return arr
+        return _check_array(meta, value, name)
+
+    return check_array
+
+
+def _small_floats_ok(values: tuple[float, ...], allow_inf: bool) -> bool:
+    """Every value finite and within +-_BIG (or infinite, when allowed); NaN fails every comparison."""
+    for v in values:
+        if not -_BIG <= v <= _BIG and not (allow_inf and (v == math.inf or v == -math.inf)):
+            return False
+    return True
+
+
+def _floats_ok(arr: np.ndarray, allow_inf: bool) -> bool:
+    """:func:`_small_floats_ok` with numpy reductions, for larger arrays."""
+    mag = np.abs(arr)
+    if not allow_inf:
+        return float(mag.max()) <= _BIG  # NaN propagates into the max, and inf exceeds the bound
+    # One reduction over the non-infinite magnitudes instead of isnan, isfinite, a boolean
+    # index and a max: a NaN is not inf, so it is taken and makes the max fail the test.
+    return float(mag.max(where=mag != np.inf, initial=0.0)) <= _BIG
 
 
 def _hints(cls: type) -> dict[str, Any]:

@@ -55,15 +55,17 @@ class Message:
     def encode(self) -> bytes:
         """The msgpack bytes of this message."""
         out: dict[str, Any] = {"schema": SCHEMA_VERSION}
-        for f in dataclasses.fields(self):
-            value = getattr(self, f.name)
+        for name, want in _encoder(type(self)):
+            value = getattr(self, name)
             if isinstance(value, np.ndarray):
-                dt = f.metadata.get("dtype", value.dtype)
-                arr = np.ascontiguousarray(value, dtype=dt)
+                dt = value.dtype if want is None else want
+                # ascontiguousarray costs ~0.3 us even when it has nothing to do; it also makes
+                # 0-d arrays 1-d, so those still go through it.
+                arr = value if value.dtype == dt and value.ndim and value.flags.c_contiguous \
+                    else np.ascontiguousarray(value, dtype=dt)
                 value = {"dt": arr.dtype.str, "sh": list(arr.shape), "b": arr.tobytes()}
-            elif isinstance(value, tuple):
-                value = list(value)
-            out[f.name] = value
+            # Tuples need no list(): msgpack packs any tuple as an array, byte for byte as a list.
+            out[name] = value
         return msgpack.packb(out, use_bin_type=True)
 
     @classmethod
@@ -141,6 +143,15 @@ def _has_post_init(cls: type) -> bool:
     if cache is None:
         cache = hasattr(cls, "__post_init__")
         type.__setattr__(cls, "_post_init_cache", cache)
+    return cache
+
+
+def _encoder(cls: type) -> tuple[tuple[str, np.dtype | None], ...]:
+    """Per field: (name, the dtype an array in it is sent as, None: its own), built once per class."""
+    cache = cls.__dict__.get("_encoder_cache")
+    if cache is None:
+        cache = tuple((f.name, f.metadata.get("dtype")) for f in dataclasses.fields(cls))
+        type.__setattr__(cls, "_encoder_cache", cache)
     return cache
 
 

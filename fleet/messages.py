@@ -243,8 +243,11 @@ def _array_checker(meta: Mapping[str, Any]) -> _Check:
     want_str, itemsize, pattern, max_rows = want.str, want.itemsize, meta["shape"], meta["max_len"]
     allow_inf: bool = meta["allow_inf"]
     floats = want.kind == "f"
-    # struct reads the small float arrays in the dtype's byte order ("<f4" -> "<f").
-    struct_char = {4: "f", 8: "d"}.get(itemsize) if floats and want_str[0] in "<>" else None
+    # struct reads the small float arrays in the dtype's byte order ("<f4", n = 3 -> "<3f"),
+    # one compiled format per item count.
+    char = {4: "f", 8: "d"}.get(itemsize) if floats and want_str[0] in "<>" else None
+    unpack_small = tuple(struct.Struct(f"{want_str[0]}{n}{char}").unpack for n in range(_SMALL_ARRAY + 1)) \
+        if char else ()
 
     def check_array(value: Any, name: str) -> np.ndarray:
         if type(value) is dict and len(value) == 3 and value.get("dt") == want_str:
@@ -261,8 +264,8 @@ def _array_checker(meta: Mapping[str, Any]) -> _Check:
                         arr = np.ndarray(sh, want, buf)
                         if not floats or not n:
                             return arr
-                        if n <= _SMALL_ARRAY and struct_char is not None:
-                            if _small_floats_ok(struct.unpack(f"{want_str[0]}{n}{struct_char}", buf), allow_inf):
+                        if n < len(unpack_small):
+                            if _small_floats_ok(unpack_small[n](buf), allow_inf):
                                 return arr
                         elif _floats_ok(arr, allow_inf):
                             return arr

@@ -276,16 +276,22 @@ class _Watcher:
             with self._lock:
                 (self.alive.add if sample.kind == zenoh.SampleKind.PUT else self.alive.discard)(name)
 
-        def on_clock(sample: zenoh.Sample) -> None:
-            from fleet.messages import Clock
+        # Only the newest clock matters, read when the progress is shown: a ring of one keeps
+        # it without a Python callback for each of the world's ticks.
+        self._clock = session.declare_subscriber(f"{namespace}/world/clock", zenoh.handlers.RingChannel(1))
+        self._subs = [session.liveliness().declare_subscriber(prefix + "**", on_token, history=True), self._clock]
 
+    def sim_time_s(self) -> float:
+        """Simulated time (s) of the newest clock heard."""
+        from fleet.messages import Clock
+
+        sample = self._clock.handler.try_recv()
+        if sample is not None:
             try:
                 self.sim_s = Clock.decode(sample.payload.to_bytes()).stamp
             except Exception:
-                pass
-
-        self._subs = [session.liveliness().declare_subscriber(prefix + "**", on_token, history=True),
-                      session.declare_subscriber(f"{namespace}/world/clock", on_clock)]
+                pass  # a bad clock is the world's business; keep the last good time
+        return self.sim_s
 
     def wait_alive(self, names: list[str], timeout_s: float, fleet: Fleet) -> None:
         deadline = time.monotonic() + timeout_s
@@ -318,18 +324,19 @@ def _follow(world: Child, watcher: _Watcher, opts: UpOptions, fleet: Fleet, err:
             task = bar.add_task("sim", total=total)
             while world.proc.poll() is None:
                 _check_others(fleet, world, err)
-                bar.update(task, completed=min(watcher.sim_s, total))
+                bar.update(task, completed=min(watcher.sim_time_s(), total))
                 time.sleep(0.1)
-            bar.update(task, completed=min(watcher.sim_s, total))
+            bar.update(task, completed=min(watcher.sim_time_s(), total))
     else:
         last = -1e9
         while world.proc.poll() is None:
             _check_others(fleet, world, err)
-            if watcher.sim_s - last >= max(10.0, total / 10):
-                last = watcher.sim_s
-                print(f"fleet up: {watcher.sim_s:.1f} / {total:.0f} s simulated", file=err, flush=True)
+            sim_s = watcher.sim_time_s()
+            if sim_s - last >= max(10.0, total / 10):
+                last = sim_s
+                print(f"fleet up: {sim_s:.1f} / {total:.0f} s simulated", file=err, flush=True)
             time.sleep(0.2)
-        print(f"fleet up: {watcher.sim_s:.1f} / {total:.0f} s simulated, done", file=err, flush=True)
+        print(f"fleet up: {watcher.sim_time_s():.1f} / {total:.0f} s simulated, done", file=err, flush=True)
 
 
 #: Without these the run cannot go on; any other process may be lost (a robot, the map

@@ -18,7 +18,6 @@ import os
 import struct
 import zlib
 from collections.abc import Iterable, Iterator, Sequence
-from dataclasses import dataclass
 from typing import BinaryIO, NamedTuple
 
 import zstandard
@@ -45,11 +44,24 @@ class LogMessage(NamedTuple):
     payload: bytes
 
 
-@dataclass(frozen=True)
-class _Record:
+class _ChunkMessage(NamedTuple):
+    """A message record inside a chunk, parsed straight from the chunk's bytes (``mcap``'s
+    ``Message.read`` goes through a stream object per field: the largest cost of reading a log)."""
+
+    channel_id: int
+    log_time: int
+    publish_time: int
+    data: bytes
+
+
+#: A message record's body before its data: channel id, sequence, log time, publish time.
+_MESSAGE_HEAD = struct.Struct("<HIQQ")
+
+
+class _Record(NamedTuple):  # a NamedTuple: one is made per message, and a frozen dataclass costs more
     offset: int  # byte offset of the record's opcode in the file
     number: int  # 0 = the header
-    record: McapRecord
+    record: McapRecord | _ChunkMessage
 
 
 class _Stop(Exception):
@@ -85,7 +97,7 @@ def _parse(opcode: int, body: bytes) -> McapRecord | None:
     return None
 
 
-def _chunk_records(chunk: Chunk) -> list[McapRecord]:
+def _chunk_records(chunk: Chunk) -> list[McapRecord | _ChunkMessage]:
     if chunk.uncompressed_size > MAX_CHUNK_BYTES:
         raise _Stop(f"corrupt chunk: claims {chunk.uncompressed_size} uncompressed bytes")
     if chunk.compression == "zstd":
@@ -101,7 +113,7 @@ def _chunk_records(chunk: Chunk) -> list[McapRecord]:
         raise _Stop(f"corrupt chunk: {len(data)} bytes inflated, header says {chunk.uncompressed_size}")
     if chunk.uncompressed_crc != 0 and zlib.crc32(data) != chunk.uncompressed_crc:
         raise _Stop("corrupt chunk: CRC mismatch")
-    records: list[McapRecord] = []
+    records: list[McapRecord | _ChunkMessage] = []
     pos = 0
     while pos < len(data):
         if len(data) - pos < 9:
@@ -110,10 +122,13 @@ def _chunk_records(chunk: Chunk) -> list[McapRecord]:
         (length,) = struct.unpack_from("<Q", data, pos + 1)
         if length > len(data) - pos - 9:
             raise _Stop("corrupt chunk: record overruns the chunk")
-        body = data[pos + 9 : pos + 9 + length]
-        pos += 9 + length
-        if opcode in (Opcode.CHANNEL, Opcode.MESSAGE, Opcode.SCHEMA):
-            record = _parse(opcode, body)
+        start = pos + 9
+        pos = start + length
+        if opcode == Opcode.MESSAGE and length >= _MESSAGE_HEAD.size:
+            channel_id, _sequence, log_time, publish_time = _MESSAGE_HEAD.unpack_from(data, start)
+            records.append(_ChunkMessage(channel_id, log_time, publish_time, data[start + _MESSAGE_HEAD.size : pos]))
+        elif opcode in (Opcode.CHANNEL, Opcode.MESSAGE, Opcode.SCHEMA):  # a short message: mcap's error, as before
+            record = _parse(opcode, data[start:pos])
             if record is not None:
                 records.append(record)
     return records
@@ -194,25 +209,27 @@ def iter_messages(
     start_ns = None if start_s is None else int(round(start_s * 1e9))
     end_ns = None if end_s is None else int(round(end_s * 1e9))
     channels: dict[int, str] = {}
+    wanted: dict[int, bool] = {}  # channel id -> whether its key matches ``topics`` (matched once per channel)
     with _open(path) as fh:
         for item in _records(fh, name, inflate_chunks=True):
             record = item.record
-            if isinstance(record, Channel):
-                channels[record.id] = record.topic
-            elif isinstance(record, Message):
+            if isinstance(record, (_ChunkMessage, Message)):
                 key = channels.get(record.channel_id)
                 if key is None:
                     raise LogError(
                         f"byte {item.offset}, record {item.number}: message on unknown channel {record.channel_id}",
                         file=name,
                     )
-                if not _matches(key, topics):
+                if not wanted[record.channel_id]:
                     continue
                 if start_ns is not None and record.publish_time < start_ns:
                     continue
                 if end_ns is not None and record.publish_time > end_ns:
                     continue
                 yield LogMessage(key, record.log_time, record.publish_time, bytes(record.data))
+            elif isinstance(record, Channel):
+                channels[record.id] = record.topic
+                wanted[record.id] = _matches(record.topic, topics)
 
 
 def read_metadata(path: str | os.PathLike[str]) -> dict[str, dict[str, str]]:

@@ -75,6 +75,22 @@ def test_complete_file_reads_back_without_error(full_log: tuple[Path, list[LogMe
     assert got == expected
 
 
+def test_chunked_messages_read_as_the_mcap_package_reads_them(tmp_path: Path) -> None:
+    """The chunk parser reads message records itself: it must agree with mcap's own reader,
+    empty payloads and chunks spanning several channels included."""
+    path = tmp_path / "sizes.mcap"
+    with open(path, "wb") as fh:
+        rec = McapRecorder(fh, fleet_metadata("cfg", "scn", 0), chunk_size=300)
+        for i in range(200):
+            rec.log(KEYS[i % len(KEYS)], bytes(range(i % 40)), 1_000 + i)  # payloads of 0..39 bytes
+        rec.finish()
+    with open(path, "rb") as fh:
+        want = [(c.topic, m.log_time, m.publish_time, m.data) for _, c, m in make_reader(fh).iter_messages()]
+    got, err = _read(path)
+    assert err is None and len(want) == 200
+    assert [(m.key, m.log_time_ns, m.publish_time_ns, m.payload) for m in got] == want
+
+
 def test_topic_and_time_filters(full_log: tuple[Path, list[LogMessage]]) -> None:
     path, expected = full_log
     got, err = _read(path, topics=["fleet/robot/*/state", "fleet/map/delta"], start_s=3.0, end_s=12.0)

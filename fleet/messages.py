@@ -12,9 +12,10 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import struct
 import typing
 from dataclasses import dataclass, field
-from typing import Any, ClassVar, Mapping
+from typing import Any, ClassVar, Mapping, Sequence
 
 import msgpack
 import numpy as np
@@ -68,23 +69,36 @@ class Message:
     @classmethod
     def decode(cls, payload: bytes) -> typing.Self:
         """Parse and validate ``payload``; raise DecodeError saying which field is wrong."""
-        if not isinstance(payload, (bytes, bytearray, memoryview)):
-            raise DecodeError(f"payload is {type(payload).__name__}, not bytes", field=cls.__name__)
-        if len(payload) > MAX_PAYLOAD_BYTES:
-            raise DecodeError(f"payload of {len(payload)} bytes exceeds {MAX_PAYLOAD_BYTES}", field=cls.__name__)
-        try:
-            raw = msgpack.unpackb(payload, raw=False, strict_map_key=False, max_bin_len=MAX_PAYLOAD_BYTES)
-        except Exception as exc:  # msgpack raises several unrelated types
-            raise DecodeError(f"not msgpack: {type(exc).__name__}", field=cls.__name__) from None
-        return cls.from_raw(raw)
+        return cls.from_raw(_unpack(cls, payload))
+
+    @classmethod
+    def decode_fields(cls, payload: bytes, names: Sequence[str]) -> tuple[Any, ...]:
+        """The fields ``names`` of the message in ``payload``, for readers of many messages that
+        need only a few fields of each (the run summary).
+
+        Accepts and rejects exactly the payloads :meth:`decode` does (the same checks, field by
+        field) and gives the same scalar values, but builds neither the message nor its numpy
+        arrays, which is most of the cost of :meth:`decode` for small messages: an array field
+        comes back as a flat tuple of Python numbers in row-major order.
+        """
+        raw = _unpack(cls, payload)
+        if _has_post_init(cls):  # cross-field checks live in __post_init__: decode for real
+            msg = cls.from_raw(raw)
+            return tuple(_flat(getattr(msg, n)) for n in names)
+        _check_envelope(cls, raw)
+        values: dict[str, Any] = {}
+        for key, name, required, check, default in _light_validators(cls):
+            if key in raw:
+                values[key] = check(raw[key], name)
+            elif required:
+                raise DecodeError("missing", field=name)
+            else:
+                values[key] = default
+        return tuple(values[n] for n in names)
 
     @classmethod
     def from_raw(cls, raw: Any) -> typing.Self:
-        if not isinstance(raw, Mapping):
-            raise DecodeError(f"expected a map, got {type(raw).__name__}", field=cls.__name__)
-        version = raw.get("schema")
-        if version != SCHEMA_VERSION:
-            raise DecodeError(f"schema version {version!r}, expected {SCHEMA_VERSION}", field=f"{cls.__name__}.schema")
+        _check_envelope(cls, raw)
         kwargs = {}
         for key, name, required, check in _validators(cls):
             if key not in raw:
@@ -93,6 +107,57 @@ class Message:
                 continue
             kwargs[key] = check(raw[key], name)
         return cls(**kwargs)
+
+
+def _unpack(cls: type, payload: Any) -> Any:
+    """The msgpack object in ``payload`` (any type; the envelope is checked by the caller)."""
+    if not isinstance(payload, (bytes, bytearray, memoryview)):
+        raise DecodeError(f"payload is {type(payload).__name__}, not bytes", field=cls.__name__)
+    if len(payload) > MAX_PAYLOAD_BYTES:
+        raise DecodeError(f"payload of {len(payload)} bytes exceeds {MAX_PAYLOAD_BYTES}", field=cls.__name__)
+    try:
+        return msgpack.unpackb(payload, raw=False, strict_map_key=False, max_bin_len=MAX_PAYLOAD_BYTES)
+    except Exception as exc:  # msgpack raises several unrelated types
+        raise DecodeError(f"not msgpack: {type(exc).__name__}", field=cls.__name__) from None
+
+
+def _check_envelope(cls: type, raw: Any) -> None:
+    if not isinstance(raw, Mapping):
+        raise DecodeError(f"expected a map, got {type(raw).__name__}", field=cls.__name__)
+    version = raw.get("schema")
+    if version != SCHEMA_VERSION:
+        raise DecodeError(f"schema version {version!r}, expected {SCHEMA_VERSION}", field=f"{cls.__name__}.schema")
+
+
+def _has_post_init(cls: type) -> bool:
+    return callable(getattr(cls, "__post_init__", None))
+
+
+def _flat(value: Any) -> Any:
+    """An array as :meth:`Message.decode_fields` gives it (a flat tuple of Python numbers)."""
+    return tuple(value.ravel().tolist()) if isinstance(value, np.ndarray) else value
+
+
+def _light_validators(cls: type) -> list[tuple[str, str, bool, Any, Any]]:
+    """:func:`_validators` with array fields checked in place (:func:`_check_array_flat`), plus
+    each field's default as :meth:`Message.decode_fields` gives it; built once per class."""
+    cache = cls.__dict__.get("_light_validators_cache")
+    if cache is None:
+        hints = _hints(cls)
+        cache = []
+        for f, (key, name, required, check) in zip(dataclasses.fields(cls), _validators(cls)):
+            if hints[f.name] is np.ndarray:
+                meta = f.metadata
+                check = lambda value, name, meta=meta: _check_array_flat(meta, value, name)  # noqa: E731
+            if f.default is not dataclasses.MISSING:
+                default = f.default
+            elif f.default_factory is not dataclasses.MISSING:
+                default = _flat(f.default_factory())
+            else:
+                default = None  # required: never used
+            cache.append((key, name, required, check, default))
+        type.__setattr__(cls, "_light_validators_cache", cache)
+    return cache
 
 
 def _validators(cls: type) -> list[tuple[str, str, bool, Any]]:
@@ -186,7 +251,9 @@ def _check(hint: Any, meta: Mapping[str, Any], value: Any, name: str) -> Any:
     raise DecodeError(f"unsupported field type {hint!r}", field=name)
 
 
-def _check_array(meta: Mapping[str, Any], value: Any, name: str) -> np.ndarray:
+def _array_parts(meta: Mapping[str, Any], value: Any, name: str) -> tuple[np.dtype, list[int], bytes | bytearray]:
+    """Dtype, shape and buffer of an encoded array, checked against the field's ``meta``
+    (everything but the values)."""
     if not isinstance(value, dict) or len(value) != 3 or "dt" not in value or "sh" not in value or "b" not in value:
         raise DecodeError("expected an array {dt, sh, b}", field=name)
     want: np.dtype = meta["dtype"]
@@ -203,6 +270,11 @@ def _check_array(meta: Mapping[str, Any], value: Any, name: str) -> np.ndarray:
     if not isinstance(buf, (bytes, bytearray)) or len(buf) != want.itemsize * math.prod(sh):
         raise DecodeError(f"{len(buf) if isinstance(buf, (bytes, bytearray)) else '?'} bytes do not fill shape {sh}",
                           field=name)
+    return want, sh, buf
+
+
+def _check_array(meta: Mapping[str, Any], value: Any, name: str) -> np.ndarray:
+    want, sh, buf = _array_parts(meta, value, name)
     arr = np.frombuffer(bytes(buf), dtype=want).reshape(sh)
     if arr.dtype.kind == "f" and arr.size:
         if not meta["allow_inf"]:
@@ -216,6 +288,35 @@ def _check_array(meta: Mapping[str, Any], value: Any, name: str) -> np.ndarray:
             if finite.size and np.abs(finite).max() > _BIG:
                 raise DecodeError("value out of range", field=name)
     return arr
+
+
+#: struct codes of the array dtypes the messages use (little-endian, see ``_arr``).
+_STRUCT_CODES = {"<f8": "d", "<f4": "f", "<i8": "q", "<i4": "i", "|u1": "B"}
+
+
+def _check_array_flat(meta: Mapping[str, Any], value: Any, name: str) -> tuple[Any, ...]:
+    """:func:`_check_array` without numpy, for the small arrays of frequent messages (numpy's
+    per-call overhead dwarfs a handful of values): the same checks, the values as a flat tuple.
+
+    struct gives each float32 or float64 exactly as a Python float, so the bound checks below
+    decide as numpy's do: NaN fails every comparison as it fails the max's, and +-inf is
+    beyond the bound.
+    """
+    want, sh, buf = _array_parts(meta, value, name)
+    code = _STRUCT_CODES.get(want.str)
+    if code is None:  # no struct code: numpy, the same checks by construction
+        return _flat(_check_array(meta, value, name))
+    flat = struct.unpack(f"<{len(buf) // want.itemsize}{code}", buf)
+    if want.kind == "f" and flat:
+        if not meta["allow_inf"]:
+            if not all(-_BIG <= v <= _BIG for v in flat):
+                raise DecodeError("contains NaN or infinity, or a value out of range", field=name)
+        else:
+            if any(v != v for v in flat):
+                raise DecodeError("contains NaN", field=name)
+            if any(_BIG < abs(v) < math.inf for v in flat):
+                raise DecodeError("value out of range", field=name)
+    return flat
 
 
 # --------------------------------------------------------------------------- world

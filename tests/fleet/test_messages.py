@@ -131,3 +131,71 @@ def test_truncated_and_mutated_never_crash(cls: type[m.Message], data: st.DataOb
         cls.decode(bytes(buf))
     except DecodeError:
         pass
+
+
+def _decoded_fields(cls: type[m.Message], payload: bytes, names: list[str]) -> object:
+    """What decode gives for ``names`` (arrays flattened as decode_fields gives them), or "rejected"."""
+    try:
+        msg = cls.decode(payload)
+    except DecodeError:
+        return "rejected"
+    return tuple(tuple(v.ravel().tolist()) if isinstance(v, np.ndarray) else v for v in (getattr(msg, n) for n in names))
+
+
+def _light_fields(cls: type[m.Message], payload: bytes, names: list[str]) -> object:
+    try:
+        return cls.decode_fields(payload, names)
+    except DecodeError:
+        return "rejected"
+
+
+@pytest.mark.parametrize("cls", m.ALL_MESSAGES, ids=lambda c: c.__name__)
+def test_decode_fields_agrees_with_decode_on_good_and_bad_payloads(cls: type[m.Message]) -> None:
+    """decode_fields accepts and rejects what decode does, with the same values (repr: 1 vs 1.0, NaN)."""
+    from tests.faults.garbage import example, garbage_for
+
+    rng = np.random.default_rng(11)
+    names = [f.name for f in dataclasses.fields(cls)]
+    cases = [("good", example(cls, rng).encode()) for _ in range(20)] + garbage_for(cls, rng, 800)
+    outcomes = set()
+    for family, payload in cases:
+        want = _decoded_fields(cls, payload, names)
+        assert repr(_light_fields(cls, payload, names)) == repr(want), family
+        outcomes.add(want == "rejected")
+    assert outcomes == {True, False}  # both kinds were exercised
+
+
+def test_decode_fields_array_edge_values() -> None:
+    """The numpy-free array check decides like numpy's at the bounds (float32 and float64)."""
+    base = msgpack.unpackb(_example(m.RobotStatus).encode(), raw=False)
+    f4 = np.float32
+    for field, dtype, values in (
+        ("goal", "<f8", [1e9, -1e9, np.nextafter(1e9, 2e9), np.inf, -np.inf, np.nan, -0.0, 5e-324]),
+        ("holds", "<f4", [f4(1e9), np.nextafter(f4(1e9), f4(2e9)), f4(np.inf), f4(np.nan), f4(-3.5)]),
+    ):
+        for v in values:
+            arr = np.zeros((1, 3) if field == "holds" else 2, dtype=dtype)
+            arr.flat[0] = v
+            raw = dict(base, **{field: {"dt": dtype, "sh": list(arr.shape), "b": arr.tobytes()}})
+            payload = msgpack.packb(raw, use_bin_type=True)
+            want = _decoded_fields(m.RobotStatus, payload, [field, "x"])
+            assert repr(_light_fields(m.RobotStatus, payload, [field, "x"])) == repr(want), (field, v)
+    # Scan.ranges allows infinity but not NaN or finite values beyond the bound
+    scan = msgpack.unpackb(_example(m.Scan).encode(), raw=False)
+    for v, ok in ((np.inf, True), (-np.inf, True), (np.nan, False), (2e9, False), (3.0, True)):
+        arr = np.array([1.0, v], dtype="<f4")
+        raw = dict(scan, ranges={"dt": "<f4", "sh": [2], "b": arr.tobytes()})
+        payload = msgpack.packb(raw, use_bin_type=True)
+        assert (_light_fields(m.Scan, payload, ["ranges"]) != "rejected") is ok
+        assert repr(_light_fields(m.Scan, payload, ["ranges"])) == repr(_decoded_fields(m.Scan, payload, ["ranges"]))
+
+
+def test_decode_fields_gives_defaults_and_runs_cross_field_checks() -> None:
+    raw = msgpack.unpackb(_example(m.Clock).encode(), raw=False)
+    del raw["lockstep"], raw["tasks"]
+    assert m.Clock.decode_fields(msgpack.packb(raw), ["lockstep", "tasks", "tick"]) == (True, (), 3)
+    # RayBatch checks that ends and hit agree in __post_init__: decode_fields must too
+    ray = msgpack.unpackb(_example(m.RayBatch).encode(), raw=False)
+    ray["hit"] = {"dt": "|u1", "sh": [1], "b": b"\x01"}
+    with pytest.raises(DecodeError):
+        m.RayBatch.decode_fields(msgpack.packb(ray), ["tick"])

@@ -82,19 +82,21 @@ class Message:
         comes back as a flat tuple of Python numbers in row-major order.
         """
         raw = _unpack(cls, payload)
-        if _has_post_init(cls):  # cross-field checks live in __post_init__: decode for real
+        validators = _light_validators(cls)
+        if validators is None:  # cross-field checks live in __post_init__: decode for real
             msg = cls.from_raw(raw)
             return tuple(_flat(getattr(msg, n)) for n in names)
         _check_envelope(cls, raw)
         values: dict[str, Any] = {}
-        for key, name, required, check, default in _light_validators(cls):
-            if key in raw:
-                values[key] = check(raw[key], name)
+        for key, name, required, check, default in validators:
+            value = raw.get(key, _ABSENT)
+            if value is not _ABSENT:
+                values[key] = check(value, name)
             elif required:
                 raise DecodeError("missing", field=name)
             else:
                 values[key] = default
-        return tuple(values[n] for n in names)
+        return tuple([values[n] for n in names])
 
     @classmethod
     def from_raw(cls, raw: Any) -> typing.Self:
@@ -121,16 +123,15 @@ def _unpack(cls: type, payload: Any) -> Any:
         raise DecodeError(f"not msgpack: {type(exc).__name__}", field=cls.__name__) from None
 
 
+_ABSENT = object()  # a key missing from the raw message (None is a value)
+
+
 def _check_envelope(cls: type, raw: Any) -> None:
-    if not isinstance(raw, Mapping):
+    if type(raw) is not dict and not isinstance(raw, Mapping):  # typing's isinstance is slow; msgpack gives dicts
         raise DecodeError(f"expected a map, got {type(raw).__name__}", field=cls.__name__)
     version = raw.get("schema")
     if version != SCHEMA_VERSION:
         raise DecodeError(f"schema version {version!r}, expected {SCHEMA_VERSION}", field=f"{cls.__name__}.schema")
-
-
-def _has_post_init(cls: type) -> bool:
-    return callable(getattr(cls, "__post_init__", None))
 
 
 def _flat(value: Any) -> Any:
@@ -138,26 +139,28 @@ def _flat(value: Any) -> Any:
     return tuple(value.ravel().tolist()) if isinstance(value, np.ndarray) else value
 
 
-def _light_validators(cls: type) -> list[tuple[str, str, bool, Any, Any]]:
-    """:func:`_validators` with array fields checked in place (:func:`_check_array_flat`), plus
-    each field's default as :meth:`Message.decode_fields` gives it; built once per class."""
-    cache = cls.__dict__.get("_light_validators_cache")
-    if cache is None:
-        hints = _hints(cls)
-        cache = []
-        for f, (key, name, required, check) in zip(dataclasses.fields(cls), _validators(cls)):
-            if hints[f.name] is np.ndarray:
-                meta = f.metadata
-                check = lambda value, name, meta=meta: _check_array_flat(meta, value, name)  # noqa: E731
-            if f.default is not dataclasses.MISSING:
-                default = f.default
-            elif f.default_factory is not dataclasses.MISSING:
-                default = _flat(f.default_factory())
-            else:
-                default = None  # required: never used
-            cache.append((key, name, required, check, default))
+def _light_validators(cls: type) -> list[tuple[str, str, bool, Any, Any]] | None:
+    """:func:`_validators` with array fields checked in place (:func:`_flat_array_checker`),
+    plus each field's default as :meth:`Message.decode_fields` gives it; built once per class.
+    None for a class with a ``__post_init__`` (checks across fields that need the message)."""
+    if "_light_validators_cache" not in cls.__dict__:
+        cache: list[tuple[str, str, bool, Any, Any]] | None = None
+        if not callable(getattr(cls, "__post_init__", None)):
+            hints = _hints(cls)
+            cache = []
+            for f, (key, name, required, check) in zip(dataclasses.fields(cls), _validators(cls)):
+                if hints[f.name] is np.ndarray:
+                    check = _flat_array_checker(f.metadata)
+                if f.default is not dataclasses.MISSING:
+                    default = f.default
+                elif f.default_factory is not dataclasses.MISSING:
+                    default = _flat(f.default_factory())
+                else:
+                    default = None  # required: never used
+                cache.append((key, name, required, check, default))
         type.__setattr__(cls, "_light_validators_cache", cache)
-    return cache
+    cached: list[tuple[str, str, bool, Any, Any]] | None = cls.__dict__["_light_validators_cache"]
+    return cached
 
 
 def _validators(cls: type) -> list[tuple[str, str, bool, Any]]:
@@ -193,6 +196,33 @@ def _checker(hint: Any, meta: Mapping[str, Any]) -> Any:
             return _check(int, meta, value, name)
 
         return check_int
+    if hint is bool:
+
+        def check_bool(value: Any, name: str) -> bool:
+            if type(value) is bool:
+                return value
+            return _check(bool, meta, value, name)
+
+        return check_bool
+    if hint is str:
+        max_len = meta.get("max_len", 256)
+
+        def check_str(value: Any, name: str) -> str:
+            if type(value) is str and len(value) <= max_len:
+                return value
+            return _check(str, meta, value, name)
+
+        return check_str
+    if hint == tuple[int, ...]:
+        max_items = meta.get("max_len", 10_000)
+
+        def check_ints(value: Any, name: str) -> tuple[int, ...]:
+            if type(value) is list and len(value) <= max_items and all(
+                    type(v) is int and -(2**63) <= v <= 2**63 for v in value):
+                return tuple(value)
+            return _check(hint, meta, value, name)
+
+        return check_ints
     return lambda value, name: _check(hint, meta, value, name)
 
 
@@ -292,6 +322,37 @@ def _check_array(meta: Mapping[str, Any], value: Any, name: str) -> np.ndarray:
 
 #: struct codes of the array dtypes the messages use (little-endian, see ``_arr``).
 _STRUCT_CODES = {"<f8": "d", "<f4": "f", "<i8": "q", "<i4": "i", "|u1": "B"}
+
+
+def _flat_array_checker(meta: Mapping[str, Any]) -> Any:
+    """check(value, name) for an array field in :meth:`Message.decode_fields`: the usual
+    encoding (a dict of exactly ``dt``, ``sh`` and ``b``, the shape a list of plain ints, the
+    buffer bytes, values in bounds) is accepted here in a few operations; anything else goes
+    to :func:`_check_array_flat`, which accepts or rejects it with the full checks."""
+    want: np.dtype = meta["dtype"]
+    code = _STRUCT_CODES.get(want.str)
+    if code is None or meta["allow_inf"]:
+        return lambda value, name: _check_array_flat(meta, value, name)
+    dt, itemsize, pattern, max_len = want.str, want.itemsize, meta["shape"], meta["max_len"]
+    bounded = want.kind == "f"
+
+    def check_array(value: Any, name: str) -> tuple[Any, ...]:
+        if type(value) is dict and len(value) == 3 and value.get("dt") == dt:
+            sh, buf = value.get("sh"), value.get("b")
+            if type(sh) is list and len(sh) == len(pattern) and type(buf) is bytes:
+                n = 1
+                for s, p in zip(sh, pattern):
+                    if type(s) is not int or s < 0 or (p >= 0 and s != p):
+                        break
+                    n *= s
+                else:
+                    if (not sh or sh[0] <= max_len) and len(buf) == itemsize * n:
+                        flat = struct.unpack(f"<{n}{code}", buf)
+                        if not bounded or all(-_BIG <= v <= _BIG for v in flat):
+                            return flat
+        return _check_array_flat(meta, value, name)
+
+    return check_array
 
 
 def _check_array_flat(meta: Mapping[str, Any], value: Any, name: str) -> tuple[Any, ...]:

@@ -363,7 +363,7 @@ def _check_array_flat(meta: Mapping[str, Any], value: Any, name: str) -> tuple[A
     decide as numpy's do: NaN fails every comparison as it fails the max's, and +-inf is
     beyond the bound.
     """
-    want, sh, buf = _array_parts(meta, value, name)
+    want, _, buf = _array_parts(meta, value, name)
     code = _STRUCT_CODES.get(want.str)
     if code is None:  # no struct code: numpy, the same checks by construction
         return _flat(_check_array(meta, value, name))
@@ -373,7 +373,7 @@ def _check_array_flat(meta: Mapping[str, Any], value: Any, name: str) -> tuple[A
             if not all(-_BIG <= v <= _BIG for v in flat):
                 raise DecodeError("contains NaN or infinity, or a value out of range", field=name)
         else:
-            if any(v != v for v in flat):
+            if any(math.isnan(v) for v in flat):
                 raise DecodeError("contains NaN", field=name)
             if any(_BIG < abs(v) < math.inf for v in flat):
                 raise DecodeError("value out of range", field=name)

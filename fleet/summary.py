@@ -58,6 +58,13 @@ class OccupancyLike(Protocol):
 
 #: The message types the summary decodes; everything else is only counted.
 _NEEDED: tuple[type[Message], ...] = (Clock, RobotState, Collision, Obstacles, Task, RobotStatus, Command, ProcessStats)
+#: The fields the summary reads of each type it decodes with ``decode_fields``.
+_STATE_FIELDS = ("tick", "robot_id", "x", "y")
+_COMMAND_FIELDS = ("v", "w")
+_STATUS_FIELDS = ("phase", "task_id", "robot_id")
+_CLOCK_FIELDS = ("tick", "dt_s", "lockstep")
+_COLLISION_FIELDS = ("kind", "robot_id")
+_TASK_FIELDS = ("task_id", "robot_id")
 
 
 def summarize(messages: Iterable[LogMessageLike], meta: Mapping[str, Any], occupancy: OccupancyLike | None = None,
@@ -77,12 +84,12 @@ def summarize(messages: Iterable[LogMessageLike], meta: Mapping[str, Any], occup
     if unknown_is_obstacle is None:
         unknown_is_obstacle = not info["unknown_is_open"]
 
-    suffix_of: dict[str, str | None] = {}
+    route: dict[str, tuple[bool, type[Message] | None]] = {}  # key -> (counted as logged, type to decode)
     logged = 0
     undecodable = 0
     t_min: int | None = None
     t_max: int | None = None
-    last_clock: Clock | None = None
+    last_clock: tuple[int, float, bool] | None = None  # tick, dt_s, lockstep
     collisions: dict[str, int] = {k: 0 for k in COLLISION_KINDS}
     robot_collisions: dict[int, int] = {}
     states: dict[int, dict[int, tuple[float, float]]] = {}  # tick -> robot -> (x, y)
@@ -94,79 +101,93 @@ def summarize(messages: Iterable[LogMessageLike], meta: Mapping[str, Any], occup
     # A log cut short (recorder killed): summarize what was read, and say so.
     damage: list[LogError] = []
     for m in until_damage(messages, damage):
-        t_min = m.log_time_ns if t_min is None else min(t_min, m.log_time_ns)
-        t_max = m.log_time_ns if t_max is None else max(t_max, m.log_time_ns)
-        suffix = suffix_of.get(m.key, "")
-        if suffix == "":
-            suffix = suffix_of[m.key] = _suffix(m.key, info["namespace"])
-        if suffix is None or not suffix.startswith("stats/"):
+        t = m.log_time_ns
+        if t_min is None or t_max is None:
+            t_min = t_max = t
+        elif t < t_min:
+            t_min = t
+        elif t > t_max:
+            t_max = t
+        # What a key means is worked out once per key: there are a few dozen keys and
+        # tens of thousands of messages.
+        kind = route.get(m.key)
+        if kind is None:
+            kind = route[m.key] = _route(m.key, info["namespace"])
+        counted, cls = kind
+        if counted:
             logged += 1
-        if suffix is None:
+        if cls is None:
             continue
-        cls = message_type_for_key(suffix)
-        if cls not in _NEEDED:
-            continue
+        # The frequent types give only the fields used (decode_fields: decode's checks, no
+        # message object); a payload they refuse counts as undecodable, as one decode refuses.
         try:
-            msg = cls.decode(m.payload)
+            if cls is RobotState:
+                tick, rid, x, y = RobotState.decode_fields(m.payload, _STATE_FIELDS)
+                states.setdefault(tick, {})[rid] = (x, y)
+            elif cls is Command:
+                v, w = Command.decode_fields(m.payload, _COMMAND_FIELDS)
+                if abs(v) > v_max + BOUND_TOL or abs(w) > w_max + BOUND_TOL:
+                    violations += 1
+            elif cls is RobotStatus:
+                phase, task_id, rid = RobotStatus.decode_fields(m.payload, _STATUS_FIELDS)
+                if phase == "arrived" and task_id >= 0:
+                    arrived.setdefault(task_id, rid)
+            elif cls is Clock:
+                clock = Clock.decode_fields(m.payload, _CLOCK_FIELDS)
+                if last_clock is None or clock[0] >= last_clock[0]:
+                    last_clock = clock
+            elif cls is Collision:
+                kind_name, rid = Collision.decode_fields(m.payload, _COLLISION_FIELDS)
+                collisions[kind_name] = collisions.get(kind_name, 0) + 1
+                robot_collisions[rid] = robot_collisions.get(rid, 0) + 1
+            elif cls is Task:
+                task_id, rid = Task.decode_fields(m.payload, _TASK_FIELDS)
+                assigned.setdefault(task_id, rid)
+            elif cls is Obstacles:  # rare, and the clearance wants its arrays
+                obs = Obstacles.decode(m.payload)
+                obstacles[obs.tick] = obs
+            elif cls is ProcessStats:  # rare
+                stats = ProcessStats.decode(m.payload)
+                prev = last_stats.get(stats.process)
+                if prev is None or not prev.final or stats.final:
+                    last_stats[stats.process] = stats
         except DecodeError:
             undecodable += 1
-            continue
-        if isinstance(msg, Clock):
-            if last_clock is None or msg.tick >= last_clock.tick:
-                last_clock = msg
-        elif isinstance(msg, RobotState):
-            states.setdefault(msg.tick, {})[msg.robot_id] = (msg.x, msg.y)
-        elif isinstance(msg, Collision):
-            collisions[msg.kind] = collisions.get(msg.kind, 0) + 1
-            robot_collisions[msg.robot_id] = robot_collisions.get(msg.robot_id, 0) + 1
-        elif isinstance(msg, Obstacles):
-            obstacles[msg.tick] = msg
-        elif isinstance(msg, Task):
-            assigned.setdefault(msg.task_id, msg.robot_id)
-        elif isinstance(msg, RobotStatus):
-            if msg.phase == "arrived" and msg.task_id >= 0:
-                arrived.setdefault(msg.task_id, msg.robot_id)
-        elif isinstance(msg, Command):
-            if abs(msg.v) > v_max + BOUND_TOL or abs(msg.w) > w_max + BOUND_TOL:
-                violations += 1
-        elif isinstance(msg, ProcessStats):
-            prev = last_stats.get(msg.process)
-            if prev is None or not prev.final or msg.final:
-                last_stats[msg.process] = msg
 
     published = sum(v for s in last_stats.values() for k, v in s.published.items() if not _is_stats(k))
-    sim_time = (last_clock.tick + 1) * last_clock.dt_s if last_clock is not None else 0.0
+    sim_time = (last_clock[0] + 1) * last_clock[1] if last_clock is not None else 0.0
     wall_time = (t_max - t_min) / 1e9 if t_min is not None and t_max is not None else 0.0
     robot_ids = sorted({rid for per_tick in states.values() for rid in per_tick})
-    mode = info["mode"] or (("lockstep" if last_clock.lockstep else "realtime") if last_clock is not None else None)
+    mode = info["mode"] or (("lockstep" if last_clock[2] else "realtime") if last_clock is not None else None)
     clearance = _Clearance(occupancy, bool(unknown_is_obstacle)) if occupancy is not None else None
 
-    min_pair: float | None = None
+    min_pair = _min_pair_distance(states)
     min_clear: float | None = None
     travelled = {rid: 0.0 for rid in robot_ids}
     last_xy: dict[int, tuple[float, float]] = {}
     obstacle_ticks = sorted(obstacles)
+    shapes_of: dict[int, list[_Shape]] = {}  # obstacle tick -> its present shapes, as plain floats
+    # In tick order: the distances add up in that order, and the clearance's bound is the
+    # minimum so far. Plain floats throughout: numpy scalars cost more and give the same values.
     for tick in sorted(states):
         per = states[tick]
-        ids = sorted(per)
-        xy = np.array([per[r] for r in ids], dtype=np.float64)
-        if len(ids) >= 2:
-            d = np.sqrt(((xy[:, None, :] - xy[None, :, :]) ** 2).sum(-1))
-            d[np.diag_indices(len(ids))] = np.inf
-            pair = float(d.min())
-            min_pair = pair if min_pair is None else min(min_pair, pair)
         i = bisect.bisect_right(obstacle_ticks, tick) - 1
-        obs = obstacles[obstacle_ticks[i]] if i >= 0 else None
-        for rid, (x, y) in zip(ids, xy):
+        shapes: list[_Shape] | None = None
+        if i >= 0:
+            shapes = shapes_of.get(obstacle_ticks[i])
+            if shapes is None:
+                shapes = shapes_of[obstacle_ticks[i]] = _obstacle_shapes(obstacles[obstacle_ticks[i]])
+        for rid in sorted(per):
+            x, y = per[rid]
             if rid in last_xy:
                 travelled[rid] += math.hypot(x - last_xy[rid][0], y - last_xy[rid][1])
-            last_xy[rid] = (float(x), float(y))
+            last_xy[rid] = (x, y)
             bound = math.inf if min_clear is None else min_clear + footprint
             dist = math.inf
-            if obs is not None:
-                dist = min(dist, _obstacle_distance(obs, float(x), float(y)))
+            if shapes is not None:
+                dist = min(dist, _shapes_distance(shapes, x, y))
             if clearance is not None:
-                dist = min(dist, clearance.distance(float(x), float(y), min(bound, dist)))
+                dist = min(dist, clearance.distance(x, y, min(bound, dist)))
             if math.isfinite(dist):
                 c = dist - footprint
                 min_clear = c if min_clear is None else min(min_clear, c)
@@ -207,6 +228,16 @@ def summarize(messages: Iterable[LogMessageLike], meta: Mapping[str, Any], occup
 
 def _is_stats(suffix: str) -> bool:
     return suffix.startswith("stats/")
+
+
+def _route(key: str, namespace: str | None) -> tuple[bool, type[Message] | None]:
+    """Whether a message on ``key`` counts as logged (all but ``stats/*``), and the type the
+    summary decodes it as (None: only counted)."""
+    suffix = _suffix(key, namespace)
+    if suffix is None:
+        return True, None
+    cls = message_type_for_key(suffix)
+    return not _is_stats(suffix), cls if cls in _NEEDED else None
 
 
 def _suffix(key: str, namespace: str | None) -> str | None:
@@ -283,15 +314,51 @@ def _int(value: Any, default: Any) -> Any:
 # --------------------------------------------------------------------------- geometry
 
 
-def _obstacle_distance(obs: Obstacles, x: float, y: float) -> float:
-    """Distance (m) from (x, y) to the nearest present ground-truth obstacle (0 inside one)."""
-    best = math.inf
+def _min_pair_distance(states: Mapping[int, Mapping[int, tuple[float, float]]]) -> float | None:
+    """The least centre-to-centre distance between two robots at the same tick, or None.
+
+    Ticks with the same robots are stacked and done in one numpy expression per block
+    instead of one per tick; per pair it is the same arithmetic, so the same value.
+    """
+    groups: dict[tuple[int, ...], list[list[tuple[float, float]]]] = {}  # robots -> their xy per tick
+    for per in states.values():
+        if len(per) >= 2:
+            ids = tuple(sorted(per))
+            groups.setdefault(ids, []).append([per[r] for r in ids])
+    best: float | None = None
+    for ids, rows in groups.items():
+        n = len(ids)
+        block = max(1, 200_000 // (n * n))  # ticks per block: bounds the (ticks, n, n) temporaries
+        for start in range(0, len(rows), block):
+            xy = np.array(rows[start:start + block], dtype=np.float64)  # (ticks, n, 2)
+            d = np.sqrt(((xy[:, :, None, :] - xy[:, None, :, :]) ** 2).sum(-1))
+            d[:, np.arange(n), np.arange(n)] = np.inf
+            pair = float(d.min())
+            best = pair if best is None else min(best, pair)
+    return best
+
+
+#: A present ground-truth obstacle: (is a box, centre x, centre y, size x, size y), in metres.
+_Shape = tuple[bool, float, float, float, float]
+
+
+def _obstacle_shapes(obs: Obstacles) -> list[_Shape]:
+    """The obstacles of ``obs`` present at its tick, as plain floats (read once per message,
+    not once per robot state)."""
+    xy, size = obs.xy.tolist(), obs.size.tolist()
+    shapes: list[_Shape] = []
     for i, kind in enumerate(obs.kinds):
-        if i >= len(obs.xy) or (i < len(obs.present) and not obs.present[i]):
+        if i >= len(xy) or (i < len(obs.present) and not obs.present[i]):
             continue
-        cx, cy = float(obs.xy[i][0]), float(obs.xy[i][1])
-        sx, sy = float(obs.size[i][0]), float(obs.size[i][1])
-        if kind == "box":
+        shapes.append((kind == "box", xy[i][0], xy[i][1], size[i][0], size[i][1]))
+    return shapes
+
+
+def _shapes_distance(shapes: Iterable[_Shape], x: float, y: float) -> float:
+    """Distance (m) from (x, y) to the nearest of ``shapes`` (0 inside one)."""
+    best = math.inf
+    for box, cx, cy, sx, sy in shapes:
+        if box:
             d = math.hypot(max(abs(x - cx) - sx / 2, 0.0), max(abs(y - cy) - sy / 2, 0.0))
         else:  # disk, walker: size is (r, r)
             d = max(math.hypot(x - cx, y - cy) - sx, 0.0)

@@ -268,3 +268,56 @@ def test_a_truncated_log_is_summarized_up_to_the_damage() -> None:
     assert got["log_error"] == "run.mcap: byte 123, record 9: truncated"
     assert got == {**summarize(s.out[:50], {}), "log_error": got["log_error"]}
     assert "log_error" not in summarize(s.out, {})
+
+
+def test_garbage_of_every_decoded_type_counts_as_undecodable_exactly_when_decode_refuses_it() -> None:
+    """The summary reads the frequent types with decode_fields; a payload that the full decode
+    refuses must still count as undecodable (and change nothing else), one it accepts must not."""
+    from tests.faults.garbage import garbage_for, rejected
+
+    s, _ = build_run(np.random.default_rng(21), n_robots=3, n_ticks=20)
+    clean = summarize(s.out, {})
+    assert clean["undecodable"] == 0
+    keys = {Clock: "world/clock", RobotState: "world/robot/2/state", Collision: "world/collision",
+            Obstacles: "world/obstacles", Task: "scheduler/task/2", RobotStatus: "robot/2/status",
+            Command: "robot/2/cmd", ProcessStats: "stats/world"}
+    rng = np.random.default_rng(22)
+    bad: list[Msg] = []
+    for cls, key in keys.items():
+        payloads = [p for _, p in garbage_for(cls, rng, 120) if rejected(cls, p)]
+        assert len(payloads) > 50
+        # log times inside the run's span, so that the wall time does not move
+        bad += [Msg(f"{NS}/{key}", s.out[0].log_time_ns + 1, 0, p) for p in payloads]
+    got = summarize(s.out[:1] + bad + s.out[1:], {})
+    stats_keys = sum(1 for m in bad if "/stats/" in m.key)
+    assert got == {**clean, "undecodable": len(bad), "messages_logged": clean["messages_logged"] + len(bad) - stats_keys}
+
+
+def _min_pair_per_tick(states: dict[int, dict[int, tuple[float, float]]]) -> float | None:
+    """The former per-tick numpy computation of the least inter-robot distance."""
+    best = None
+    for tick in sorted(states):
+        per = states[tick]
+        if len(per) < 2:
+            continue
+        xy = np.array([per[r] for r in sorted(per)], dtype=np.float64)
+        d = np.sqrt(((xy[:, None, :] - xy[None, :, :]) ** 2).sum(-1))
+        d[np.diag_indices(len(per))] = np.inf
+        best = float(d.min()) if best is None else min(best, float(d.min()))
+    return best
+
+
+@pytest.mark.parametrize("n_robots", [1, 2, 3, 70])
+def test_min_pair_distance_equals_the_per_tick_computation(n_robots: int) -> None:
+    """Stacking the ticks (robots joining and leaving, blocks of ticks for many robots) gives
+    the very value of one computation per tick."""
+    from fleet.summary import _min_pair_distance
+
+    rng = np.random.default_rng(n_robots)
+    states: dict[int, dict[int, tuple[float, float]]] = {}
+    for tick in range(300):
+        present = [r for r in range(1, n_robots + 1) if tick < 150 or r % 2 or rng.random() < 0.9]
+        states[tick] = {r: (float(rng.uniform(-20, 20)), float(rng.uniform(-20, 20))) for r in present}
+    want = _min_pair_per_tick(states)
+    assert _min_pair_distance(states) == want
+    assert (want is None) == (n_robots == 1)

@@ -105,27 +105,35 @@ def goal_distances(messages: Iterable[LogMessageLike]) -> GoalDistances:
     arrivals: list[tuple[int, int, float, float, float, float]] = []  # robot, tick, x, y, gx, gy
     out = GoalDistances()
     damage: list[LogError] = []
+    kinds: dict[str, type | None] = {}  # key -> RobotState, RobotStatus or None, worked out once per key
     for m in until_damage(messages, damage):
-        if m.key.endswith("/state") and "/world/robot/" in "/" + m.key:
+        cls = kinds.get(m.key, _UNSEEN)
+        if cls is _UNSEEN:
+            cls = kinds[m.key] = _goal_kind(m.key)
+        if cls is None:
+            continue
+        # decode_fields: decode's checks, only the fields used (a rejected payload is skipped as before)
+        if cls is RobotState:
             try:
-                s = RobotState.decode(m.payload)
+                rid, tick, x, y = RobotState.decode_fields(m.payload, ("robot_id", "tick", "x", "y"))
             except DecodeError:
                 continue
-            state_at[(s.robot_id, s.tick)] = (s.x, s.y)
-            if s.robot_id not in last_state or s.tick >= last_state[s.robot_id][0]:
-                last_state[s.robot_id] = (s.tick, s.x, s.y)
-        elif m.key.endswith("/status") and "/robot/" in "/" + m.key:
+            state_at[(rid, tick)] = (x, y)
+            if rid not in last_state or tick >= last_state[rid][0]:
+                last_state[rid] = (tick, x, y)
+        else:
             try:
-                st = RobotStatus.decode(m.payload)
+                rid, tick, task_id, (gx, gy), phase, sx, sy = RobotStatus.decode_fields(
+                    m.payload, ("robot_id", "tick", "task_id", "goal", "phase", "x", "y"))
             except DecodeError:
                 continue
-            if st.task_id < 0:
+            if task_id < 0:
                 continue
-            gx, gy = float(st.goal[0]), float(st.goal[1])
-            if st.robot_id not in goal or st.tick >= goal[st.robot_id][0]:
-                goal[st.robot_id] = (st.tick, gx, gy)
-            if st.phase == "arrived":
-                arrivals.append((st.robot_id, st.tick, st.x, st.y, gx, gy))
+            gx, gy = float(gx), float(gy)
+            if rid not in goal or tick >= goal[rid][0]:
+                goal[rid] = (tick, gx, gy)
+            if phase == "arrived":
+                arrivals.append((rid, tick, sx, sy, gx, gy))
     if damage:
         out.error = damage[0].one_line()
     for rid, (_, gx, gy) in goal.items():
@@ -136,6 +144,21 @@ def goal_distances(messages: Iterable[LogMessageLike]) -> GoalDistances:
         x, y = state_at.get((rid, tick), (sx, sy))
         out.arrival[rid] = max(out.arrival.get(rid, 0.0), math.hypot(x - gx, y - gy))
     return out
+
+
+_UNSEEN = object()
+
+
+def _goal_kind(key: str) -> type | None:
+    """The type :func:`goal_distances` reads a message on ``key`` as: the world's robot states
+    and the robots' statuses, under any namespace; None for every other key."""
+    from fleet.messages import RobotState, RobotStatus
+
+    if key.endswith("/state") and "/world/robot/" in "/" + key:
+        return RobotState
+    if key.endswith("/status") and "/robot/" in "/" + key:
+        return RobotStatus
+    return None
 
 
 def _num(value: Any) -> float | int | None:

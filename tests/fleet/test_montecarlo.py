@@ -129,6 +129,34 @@ def test_goal_distances_last_position_to_last_goal(robots: list[tuple[float, ...
         assert got.arrival[rid] == pytest.approx(expect_arrival[rid], abs=1e-9)
 
 
+def test_goal_distances_skip_exactly_what_decode_refuses() -> None:
+    """goal_distances reads states and statuses with decode_fields: payloads the full decode
+    refuses are skipped, the others are used, as with decode itself."""
+    from fleet.errors import DecodeError
+    from tests.faults.garbage import garbage_for
+
+    def with_decode(msgs: list[Msg]) -> GoalDistances:
+        """The goal distances computed with the full decode, from the decoded messages only."""
+        kept = []
+        for m in msgs:
+            cls = RobotState if m.key.endswith("/state") else RobotStatus
+            try:
+                msg = cls.decode(m.payload)
+            except DecodeError:
+                continue
+            kept.append(Msg(m.key, m.log_time_ns, m.publish_time_ns, msg.encode()))
+        return goal_distances(kept)
+
+    rng = np.random.default_rng(5)
+    clean = [_state("n", 1, 0, 0.0, 0.0), _status("n", 1, 0, 0.0, 0.0, 4, (3.0, 4.0)),
+             _state("n", 1, 1, 1.0, 0.0), _status("n", 1, 1, 1.0, 0.0, 4, (3.0, 4.0), "arrived")]
+    garbage = [Msg("n/world/robot/1/state", 2, 2, p) for _, p in garbage_for(RobotState, rng, 200)]
+    garbage += [Msg("n/robot/1/status", 2, 2, p) for _, p in garbage_for(RobotStatus, rng, 200)]
+    for i in range(0, len(garbage), 25):  # a few at a time: each decodable one may move the answer
+        msgs = clean + garbage[i:i + 25]
+        assert goal_distances(msgs) == with_decode(msgs)
+
+
 def test_goal_distances_stop_at_damage_and_skip_robots_without_tasks() -> None:
     def damaged() -> Iterator[Msg]:
         yield _state("n", 1, 0, 0.0, 0.0)

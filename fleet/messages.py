@@ -15,7 +15,7 @@ import math
 import struct
 import typing
 from dataclasses import dataclass, field
-from typing import Any, Callable, ClassVar, Mapping
+from typing import Any, Callable, ClassVar, Mapping, Sequence
 
 import msgpack
 import numpy as np
@@ -82,6 +82,14 @@ class Message:
         return cls.from_raw(raw)
 
     @classmethod
+    def decode_fields(cls, payload: bytes, names: Sequence[str]) -> tuple[Any, ...]:
+        """The fields ``names`` of the message in ``payload``, for readers of many messages that
+        need a few fields of each (the run summary): what :meth:`decode` accepts and rejects,
+        with each array field as a flat tuple of Python numbers in row-major order."""
+        msg = cls.decode(payload)
+        return tuple(_flat(getattr(msg, n)) for n in names)
+
+    @classmethod
     def from_raw(cls, raw: Any) -> typing.Self:
         # type() first: isinstance against the Mapping ABC costs more than the rest of a small message.
         if type(raw) is not dict and not isinstance(raw, Mapping):
@@ -102,6 +110,11 @@ class Message:
         if _has_post_init(cls):
             msg.__post_init__()  # type: ignore[attr-defined]
         return msg
+
+
+def _flat(value: Any) -> Any:
+    """An array as :meth:`Message.decode_fields` gives it (a flat tuple of Python numbers)."""
+    return tuple(value.ravel().tolist()) if isinstance(value, np.ndarray) else value
 
 
 #: ``raw.get(key, _ABSENT)``: a field the payload does not have (None is a value).

@@ -10,7 +10,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from fleet.traversal import traverse
+from fleet.traversal import Workspace, traverse, traverse_cells_grid_units, traverse_marked_cells_grid_units
 
 
 def _segment_touches_square(p0: tuple[Fraction, Fraction], p1: tuple[Fraction, Fraction],
@@ -159,3 +159,44 @@ def test_clips_to_grid_and_handles_far_and_degenerate_rays() -> None:
 def test_rejects_non_finite() -> None:
     with pytest.raises(ValueError):
         traverse(np.array([[0.0, np.nan]]), np.array([[1.0, 1.0]]), (0.0, 0.0), 1.0, (3, 3))
+
+
+@settings(max_examples=100, deadline=None)
+@given(segs=st.lists(st.tuples(_point, _point), min_size=1, max_size=6),
+       floats=st.lists(st.tuples(st.tuples(_wcoord, _wcoord), st.tuples(_wcoord, _wcoord)), max_size=4),
+       seed=st.integers(0, 2**32 - 1), density=st.sampled_from([0.0, 0.1, 0.5, 1.0]))
+def test_marked_cells_are_the_marked_part_of_the_traversal(segs, floats, seed, density) -> None:
+    """Lattice and arbitrary float segments, any mask, fresh and reused workspaces."""
+    rng = np.random.default_rng(seed)
+    pts = [s for s in segs] + [((a[0] * 3, a[1] * 3), (b[0] * 3, b[1] * 3)) for a, b in floats]
+    u0 = np.array([p[0] for p in pts], dtype=float)
+    u1 = np.array([p[1] for p in pts], dtype=float)
+    shape = (12, 11)
+    flat = traverse_cells_grid_units(u0, u1, shape)
+    marked = rng.random(shape[0] * shape[1]) < density
+    expected = np.sort(flat[marked[flat]])
+    work = Workspace()
+    # A larger batch first, so that the reused buffers are bigger than this call needs.
+    big0 = rng.uniform(-2.0, 14.0, (40, 2))
+    traverse_marked_cells_grid_units(big0, rng.uniform(-2.0, 14.0, (40, 2)), shape, marked, work)
+    for w in (None, work, work):
+        got = traverse_marked_cells_grid_units(u0, u1, shape, marked, w)
+        assert got.dtype == np.int64
+        np.testing.assert_array_equal(np.sort(got), expected)
+
+
+def test_marked_cells_edge_cases() -> None:
+    shape = (4, 5)
+    marked = np.ones(20, dtype=bool)
+    none = np.zeros((0, 2))
+    assert traverse_marked_cells_grid_units(none, none, shape, marked).size == 0
+    # Entirely outside the grid, and a diagonal through lattice corners (three cells per strip).
+    out = traverse_marked_cells_grid_units(np.array([[-3.0, -1.0], [0.0, 0.0]]),
+                                           np.array([[-1.0, -3.0], [4.0, 4.0]]), shape, marked)
+    assert sorted(set(out.tolist())) == sorted(set(traverse_cells_grid_units(
+        np.array([[0.0, 0.0]]), np.array([[4.0, 4.0]]), shape).tolist()))
+    assert {0, 1, 5, 6, 7, 11, 12, 13, 17, 18, 19} == set(out.tolist())
+    with pytest.raises(ValueError):
+        traverse_marked_cells_grid_units(none, none, shape, np.ones(19, dtype=bool))
+    with pytest.raises(ValueError):
+        traverse_marked_cells_grid_units(np.array([[0.0, np.inf]]), np.array([[1.0, 1.0]]), shape, marked)

@@ -32,7 +32,7 @@ from scipy import ndimage
 
 from fleet.errors import MapError
 from fleet.mapio import FREE, OCCUPIED, UNKNOWN, OccupancyMap
-from fleet.traversal import traverse_cells_grid_units
+from fleet.traversal import Workspace, traverse_marked_cells_grid_units
 
 #: Bits of the per-cell values in :meth:`GridGraph.delta`.
 BIT_OCC: int = 1
@@ -136,6 +136,7 @@ class GridGraph:
         # Cells a free pass would change (derived: occ | ~known).
         self._clearable = self.occ | ~self.known
         self._scratch = np.zeros(self.n_cells, dtype=bool)
+        self._work = Workspace()  # the traversal's scratch arrays, reused merge after merge
         self._near_stale = False
         # Cells whose (occ, known) changed since the last delta(): what replicas need.
         self._pending: list[np.ndarray] = []
@@ -275,9 +276,13 @@ class GridGraph:
             length = np.hypot(d[:, 0], d[:, 1])
             keep = np.clip(1.0 - (free_margin_m / self.resolution_m) / np.maximum(length, 1e-300), 0.0, 1.0)
             frac = np.where(hit, keep, 1.0)
-            flat = traverse_cells_grid_units(u0, u0 + d * frac[:, None], self.shape)
+            u1_free = u0 + d * frac[:, None]
         else:
-            flat = traverse_cells_grid_units(u0, u1, self.shape)
+            u1_free = u1
+        # Only cells a free pass would change matter (evidence or unknown): in steady state
+        # a few out of thousands, so the traversal filters them as it goes.
+        clearable = self._clearable.reshape(-1)
+        free = traverse_marked_cells_grid_units(u0, u1_free, self.shape, clearable, self._work)
 
         # The hit cell of each hit ray is I(y) of (8).
         end_col = np.floor(u1[:, 0])
@@ -286,10 +291,7 @@ class GridGraph:
         hit_cells = end_row[end_ok].astype(np.int64) * cols + end_col[end_ok].astype(np.int64)
 
         # Free = Gamma minus every hit cell of the batch: that removes each ray's own hit
-        # cell and makes a hit win over a free pass in the same merge, whichever robot saw
-        # it. Only cells a free pass would change matter (evidence or unknown), so filter
-        # on those first: in steady state they are a few out of thousands.
-        free = flat[self._clearable.reshape(-1)[flat]]
+        # cell and makes a hit win over a free pass in the same merge, whichever robot saw it.
         if hit_cells.size and free.size:
             mark = self._scratch
             mark[hit_cells] = True

@@ -129,6 +129,8 @@ class GridGraph:
         self._dr, self._dc = disk_offsets(self.inflation_radius_m, self.resolution_m)
         rows, cols = self.shape
         kr = int(np.abs(self._dr).max(initial=0))
+        self._kr = kr
+        self._disk_flat = self._dr * cols + self._dc  # the disk as flat-index offsets
         self.inside = np.zeros(self.shape, dtype=bool)
         self.inside[kr: rows - kr, kr: cols - kr] = True
         self.near = count_near(self._evidence_of(self.occ, self.known), self._dr, self._dc)
@@ -233,22 +235,34 @@ class GridGraph:
         if flip.any():
             fc = cells[flip]
             sign = np.where(new_ev[flip], 1, -1).astype(np.int16)
-            cols = self.shape[1]
+            rows, cols = self.shape
+            kr = self._kr
             r = fc // cols
             c = fc - r * cols
-            tr = r[:, None] + self._dr[None, :]
-            tc = c[:, None] + self._dc[None, :]
-            ok = (tr >= 0) & (tr < self.shape[0]) & (tc >= 0) & (tc < cols)
-            targets = (tr * cols + tc)[ok]
-            np.add.at(near, targets, np.broadcast_to(sign[:, None], ok.shape)[ok])
+            if r.min() >= kr and r.max() < rows - kr and c.min() >= kr and c.max() < cols - kr:
+                # Every disk lies wholly in the grid (the usual case): flat offsets, no clipping.
+                targets = (fc[:, None] + self._disk_flat[None, :]).reshape(-1)
+                np.add.at(near, targets, np.repeat(sign, self._disk_flat.size))
+            else:
+                tr = r[:, None] + self._dr[None, :]
+                tc = c[:, None] + self._dc[None, :]
+                ok = (tr >= 0) & (tr < rows) & (tc >= 0) & (tc < cols)
+                targets = (tr * cols + tc)[ok]
+                np.add.at(near, targets, np.broadcast_to(sign[:, None], ok.shape)[ok])
             cand.append(targets)
         cand_all = np.concatenate(cand)
         if cand_all.size == 0:
             return np.zeros(0, dtype=np.int64)
-        old_v = vert[cand_all]
-        new_v = (near[cand_all] == 0) & known[cand_all] & self.inside.reshape(-1)[cand_all]
-        vert[cand_all] = new_v
-        return np.unique(cand_all[old_v != new_v])
+        # new vertex = near == 0 & known & inside; most candidates are near evidence, so
+        # look up known and inside only where near == 0.
+        new_v = near[cand_all] == 0
+        zero = np.flatnonzero(new_v)
+        zc = cand_all[zero]
+        new_v[zero] = known[zc] & self.inside.reshape(-1)[zc]
+        diff = np.flatnonzero(vert[cand_all] != new_v)
+        changed = cand_all[diff]
+        vert[changed] = new_v[diff]
+        return np.unique(changed)
 
     def update_state(self, origins: np.ndarray, ends: np.ndarray, hit: np.ndarray,
                      free_margin_m: float = 0.0) -> tuple[np.ndarray, np.ndarray]:

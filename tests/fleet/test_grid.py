@@ -109,6 +109,39 @@ def test_no_ray_opens_an_inflated_cell_and_state_follows_the_rules(seed, r_f, ui
         assert fresh.content_hash() == g.content_hash()
 
 
+@settings(max_examples=30, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), r_f=st.sampled_from([0.25, 0.5, 0.75]), uio=st.booleans(),
+       interior=st.booleans())
+def test_incremental_inflation_in_the_interior_and_at_the_edge(seed, r_f, uio, interior) -> None:
+    """`near` and M(k) stay exact whether every changed cell's disk lies inside the grid
+    (the flat-offset path of _set_state) or some disk is clipped by the edge."""
+    rng = np.random.default_rng(seed)
+    m = random_map(rng, 24, 28, 0.08, 0.3)
+    g = GridGraph.from_occupancy(m, r_f, unknown_is_obstacle=uio)
+    rows, cols = g.shape
+    kr = int(round(r_f / RES))
+    for _ in range(3):
+        v0 = g.vertices.copy()
+        n = int(rng.integers(1, 12))
+        if interior:
+            # Strictly inside the cells kr .. n - kr - 1 of both axes (grid units), so that
+            # the supercover touches no cell whose disk crosses the edge.
+            lo, hi = kr + 0.01, np.array([cols - kr - 0.01, rows - kr - 0.01])
+            origins = np.array(ORIGIN) + RES * rng.uniform(lo, hi, (n, 2))
+            ends = np.array(ORIGIN) + RES * rng.uniform(lo, hi, (n, 2))
+            hit = rng.random(n) < 0.5
+        else:
+            origins, ends, hit = random_rays(rng, g, n)
+        changed, cells = g.update_state(origins, ends, hit)
+        if interior:
+            r, c = cells // cols, cells % cols
+            assert np.all((r >= kr) & (r < rows - kr) & (c >= kr) & (c < cols - kr))
+        fresh = GridGraph(g.occ, g.known, RES, ORIGIN, r_f, uio)
+        np.testing.assert_array_equal(fresh.near, g.near)
+        np.testing.assert_array_equal(fresh.vertices, g.vertices)
+        np.testing.assert_array_equal(changed, np.flatnonzero(v0.reshape(-1) != g.vertices.reshape(-1)))
+
+
 def _open_map(rows: int = 40, cols: int = 40) -> np.ndarray:
     return np.full((rows, cols), FREE, dtype=np.int8)
 

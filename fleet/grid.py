@@ -84,6 +84,21 @@ def count_near(evidence: np.ndarray, dr: np.ndarray, dc: np.ndarray) -> np.ndarr
     return near.astype(np.int16)
 
 
+def unique_cells(cells: np.ndarray) -> np.ndarray:
+    """``np.unique`` of a 1-D integer array (sorted distinct values, same dtype), by one sort.
+
+    numpy 2's ``np.unique`` hashes before it sorts: at the few hundred cells of a merge or
+    a delta that is ~6x slower than sorting and dropping repeats.
+    """
+    out = np.sort(np.asarray(cells).reshape(-1))
+    if out.size > 1:
+        keep = np.empty(out.size, dtype=bool)
+        keep[0] = True
+        np.not_equal(out[1:], out[:-1], out=keep[1:])
+        out = out[keep]
+    return out
+
+
 def label_components(vertices: np.ndarray) -> np.ndarray:
     """Connected components of the vertex matrix under the planner's adjacency (int32, 0 = none)."""
     labels, _ = ndimage.label(vertices, structure=_FOUR)
@@ -262,7 +277,7 @@ class GridGraph:
         diff = np.flatnonzero(vert[cand_all] != new_v)
         changed = cand_all[diff]
         vert[changed] = new_v[diff]
-        return np.unique(changed)
+        return unique_cells(changed)
 
     def update_state(self, origins: np.ndarray, ends: np.ndarray, hit: np.ndarray,
                      free_margin_m: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
@@ -311,10 +326,10 @@ class GridGraph:
             mark[hit_cells] = True
             free = free[~mark[free]]
             mark[hit_cells] = False  # the scratch buffer is all-False between calls
-        free_ch = np.unique(free)
+        free_ch = unique_cells(free)
         occ = self.occ.reshape(-1)
         known = self.known.reshape(-1)
-        hit_ch = np.unique(hit_cells[~occ[hit_cells] | ~known[hit_cells]])
+        hit_ch = unique_cells(hit_cells[~occ[hit_cells] | ~known[hit_cells]])
         cells = np.concatenate([free_ch, hit_ch])
         if cells.size == 0:
             return np.zeros(0, dtype=np.int64), cells
@@ -323,7 +338,7 @@ class GridGraph:
         changed = self._set_state(cells, new_occ, new_known)
         self._pending.append(cells)
         if len(self._pending) > 64:  # nobody is taking deltas (e.g. a robot's own replica)
-            self._pending = [np.unique(np.concatenate(self._pending))]
+            self._pending = [unique_cells(np.concatenate(self._pending))]
         return changed, cells
 
     def update(self, origins: np.ndarray, ends: np.ndarray, hit: np.ndarray,
@@ -363,7 +378,7 @@ class GridGraph:
         self._pending = []
         if changed is not None:
             parts.append(np.asarray(changed, dtype=np.int64).reshape(-1))
-        cells = np.unique(np.concatenate(parts)) if parts else np.zeros(0, dtype=np.int64)
+        cells = unique_cells(np.concatenate(parts)) if parts else np.zeros(0, dtype=np.int64)
         values = (self.occ.reshape(-1)[cells].astype(np.uint8) * BIT_OCC
                   | self.known.reshape(-1)[cells].astype(np.uint8) * BIT_KNOWN
                   | self.vertices.reshape(-1)[cells].astype(np.uint8) * BIT_VERTEX)
@@ -393,7 +408,8 @@ class GridGraph:
             raise MapError("value with unknown bits", field="delta.values")
         cells = cells.astype(np.int64)
         values = values.astype(np.uint8)
-        if np.unique(cells).size != cells.size:
+        # delta() sends the cells sorted: strictly increasing means distinct, without a sort.
+        if not (cells[1:] > cells[:-1]).all() and unique_cells(cells).size != cells.size:
             raise MapError("a cell appears twice", field="delta.cells")
         if trust_vertex_bits:
             new_occ, new_known = (values & BIT_OCC) != 0, (values & BIT_KNOWN) != 0

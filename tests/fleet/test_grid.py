@@ -8,7 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from fleet.errors import MapError
-from fleet.grid import BIT_VERTEX, GridGraph
+from fleet.grid import BIT_VERTEX, GridGraph, unique_cells
 from fleet.mapio import FREE, OCCUPIED, UNKNOWN, OccupancyMap
 from fleet.traversal import traverse
 
@@ -291,8 +291,10 @@ def test_apply_delta_detects_divergence_and_bad_input() -> None:
         replica.apply_delta(cells, tampered)
     with pytest.raises(MapError):
         replica.apply_delta(np.array([10**9], np.int32), np.array([1], np.uint8))
-    with pytest.raises(MapError):
-        replica.apply_delta(np.array([1, 1], np.int32), np.array([1, 1], np.uint8))
+    for twice in ([1, 1], [3, 1, 2, 1], [1, 2, 2, 5]):
+        with pytest.raises(MapError, match="twice"):
+            replica.apply_delta(np.array(twice, np.int32), np.ones(len(twice), np.uint8), trust_vertex_bits=True)
+    replica.apply_delta(np.array([7, 3], np.int32), np.array([3, 3], np.uint8), trust_vertex_bits=True)  # unsorted is fine
 
 
 def test_snapshot_rejects_malformed() -> None:
@@ -347,3 +349,14 @@ def test_free_margin_keeps_noisy_rays_from_clearing_a_thin_wall() -> None:
     assert guarded.occ[20, 20] and guarded.occ[20, 21]
     assert guarded.known[20, :20].all() and not guarded.occ[20, :20].any()
     np.testing.assert_array_equal(guarded.vertices, brute_vertices(guarded.occ, guarded.known, RES, 0.5, True))
+
+
+@settings(max_examples=60, deadline=None)
+@given(values=st.lists(st.integers(-5, 2**40), max_size=300), dtype=st.sampled_from([np.int32, np.int64]),
+       repeat=st.integers(0, 3))
+def test_unique_cells_is_np_unique(values, dtype, repeat) -> None:
+    a = np.array([v % 2**31 if dtype is np.int32 else v for v in values], dtype=dtype)
+    a = np.concatenate([a] + [a[::-2]] * repeat)
+    got = unique_cells(a)
+    assert got.dtype == a.dtype
+    np.testing.assert_array_equal(got, np.unique(a))

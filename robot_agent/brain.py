@@ -23,7 +23,7 @@ import numpy as np
 from scipy import ndimage
 
 from fleet.config import FleetConfig
-from fleet.grid import GridGraph
+from fleet.grid import GridGraph, unique_cells
 from fleet.messages import RobotState, RobotStatus, Scan, Task
 from robot_agent.controller import Controller
 from robot_agent.design import Design
@@ -59,6 +59,15 @@ class Decision:
     holds: np.ndarray  # (k, 3): x, y, radius
     blocked_by: int = -1
     yielding_to: int = -1
+
+
+def _any_in(values: np.ndarray, sorted_cells: np.ndarray) -> bool:
+    """Whether any of ``values`` occurs in ``sorted_cells`` (ascending)."""
+    if values.size == 0 or sorted_cells.size == 0:
+        return False
+    i = np.searchsorted(sorted_cells, values)
+    np.minimum(i, sorted_cells.size - 1, out=i)
+    return bool((sorted_cells[i] == values).any())
 
 
 @dataclass
@@ -142,15 +151,17 @@ class RobotBrain:
         """Replan at once when a cell of the path stopped being a vertex."""
         if self.route is None or changed.size == 0:
             return
-        hit = np.intersect1d(self.route.path_flat, changed)
         vertices = self.grid.vertices.reshape(-1)
-        if hit.size and not vertices[hit].all():
+        is_vertex = vertices[changed]
+        # Some changed cell of the path is no vertex now (a lookup of the few changed
+        # non-vertices in the sorted path: np.intersect1d costs ~10x as much).
+        if _any_in(changed[~is_vertex], np.sort(self.route.path_flat)):
             self.route.dirty = True
             self.need_plan = self.need_plan or self._lost_ahead(self.horizon_points)
         # Cells that are vertices now may open a shorter way; the periodic replan looks at them.
-        self._opened.append(changed[vertices[changed]])
+        self._opened.append(changed[is_vertex])
         if len(self._opened) > 64:  # a robot that waits long keeps a bounded set
-            self._opened = [np.unique(np.concatenate(self._opened))]
+            self._opened = [unique_cells(np.concatenate(self._opened))]
 
     # ------------------------------------------------------------------ one tick
     def step(self, tick: int, state: RobotState, scan: Scan | None, statuses: list[RobotStatus],
@@ -538,7 +549,7 @@ class RobotBrain:
             return True
         if not opened:
             return False
-        cells = np.unique(np.concatenate(opened))
+        cells = unique_cells(np.concatenate(opened))
         # Cells that were vertices at the plan already (noise flickering back) open nothing.
         cells = cells[~route.vertices_at_plan[cells]]
         # The rim of the prior walls' inflation (a cell inside to two outside) is where range

@@ -110,3 +110,24 @@ def test_the_periodic_replan_follows_a_changed_goal() -> None:
         brain.step(k, _state(k), None, [])
     assert brain.plans == 2
     assert np.allclose(brain.route.goal, (6.0, 5.0))
+
+
+def test_only_a_change_on_the_path_marks_it_dirty() -> None:
+    brain, grid = _brain(box=False)
+    brain.step(0, _state(0), None, [])
+    beside = _block(grid, 8.0, 5.0)  # 2 m beside the straight path at y = 3
+    assert beside.size and not np.isin(beside, brain.route.path_flat).any()
+    brain.on_map_change(beside)
+    assert not brain.route.dirty
+    brain.on_map_change(_block(grid, 8.0, 3.0))
+    assert brain.route.dirty
+
+
+def test_any_in_is_isin_any() -> None:
+    from robot_agent.brain import _any_in
+
+    rng = np.random.default_rng(0)
+    for _ in range(300):
+        cells = np.sort(rng.integers(0, 40, int(rng.integers(0, 12))))
+        values = rng.integers(-2, 42, int(rng.integers(0, 6)))
+        assert _any_in(values, cells) == bool(np.isin(values, cells).any())

@@ -32,7 +32,7 @@ from scipy import ndimage
 
 from fleet.errors import MapError
 from fleet.mapio import FREE, OCCUPIED, UNKNOWN, OccupancyMap
-from fleet.traversal import traverse_cells_grid_units
+from fleet.traversal import Workspace, traverse_marked_cells_grid_units
 
 #: Bits of the per-cell values in :meth:`GridGraph.delta`.
 BIT_OCC: int = 1
@@ -84,6 +84,21 @@ def count_near(evidence: np.ndarray, dr: np.ndarray, dc: np.ndarray) -> np.ndarr
     return near.astype(np.int16)
 
 
+def unique_cells(cells: np.ndarray) -> np.ndarray:
+    """``np.unique`` of a 1-D integer array (sorted distinct values, same dtype), by one sort.
+
+    numpy 2's ``np.unique`` hashes before it sorts: at the few hundred cells of a merge or
+    a delta that is ~6x slower than sorting and dropping repeats.
+    """
+    out = np.sort(np.asarray(cells).reshape(-1))
+    if out.size > 1:
+        keep = np.empty(out.size, dtype=bool)
+        keep[0] = True
+        np.not_equal(out[1:], out[:-1], out=keep[1:])
+        out = out[keep]
+    return out
+
+
 def label_components(vertices: np.ndarray) -> np.ndarray:
     """Connected components of the vertex matrix under the planner's adjacency (int32, 0 = none)."""
     labels, _ = ndimage.label(vertices, structure=_FOUR)
@@ -129,6 +144,8 @@ class GridGraph:
         self._dr, self._dc = disk_offsets(self.inflation_radius_m, self.resolution_m)
         rows, cols = self.shape
         kr = int(np.abs(self._dr).max(initial=0))
+        self._kr = kr
+        self._disk_flat = self._dr * cols + self._dc  # the disk as flat-index offsets
         self.inside = np.zeros(self.shape, dtype=bool)
         self.inside[kr: rows - kr, kr: cols - kr] = True
         self.near = count_near(self._evidence_of(self.occ, self.known), self._dr, self._dc)
@@ -136,6 +153,7 @@ class GridGraph:
         # Cells a free pass would change (derived: occ | ~known).
         self._clearable = self.occ | ~self.known
         self._scratch = np.zeros(self.n_cells, dtype=bool)
+        self._work = Workspace()  # the traversal's scratch arrays, reused merge after merge
         self._near_stale = False
         # Cells whose (occ, known) changed since the last delta(): what replicas need.
         self._pending: list[np.ndarray] = []
@@ -232,22 +250,34 @@ class GridGraph:
         if flip.any():
             fc = cells[flip]
             sign = np.where(new_ev[flip], 1, -1).astype(np.int16)
-            cols = self.shape[1]
+            rows, cols = self.shape
+            kr = self._kr
             r = fc // cols
             c = fc - r * cols
-            tr = r[:, None] + self._dr[None, :]
-            tc = c[:, None] + self._dc[None, :]
-            ok = (tr >= 0) & (tr < self.shape[0]) & (tc >= 0) & (tc < cols)
-            targets = (tr * cols + tc)[ok]
-            np.add.at(near, targets, np.broadcast_to(sign[:, None], ok.shape)[ok])
+            if r.min() >= kr and r.max() < rows - kr and c.min() >= kr and c.max() < cols - kr:
+                # Every disk lies wholly in the grid (the usual case): flat offsets, no clipping.
+                targets = (fc[:, None] + self._disk_flat[None, :]).reshape(-1)
+                np.add.at(near, targets, np.repeat(sign, self._disk_flat.size))
+            else:
+                tr = r[:, None] + self._dr[None, :]
+                tc = c[:, None] + self._dc[None, :]
+                ok = (tr >= 0) & (tr < rows) & (tc >= 0) & (tc < cols)
+                targets = (tr * cols + tc)[ok]
+                np.add.at(near, targets, np.broadcast_to(sign[:, None], ok.shape)[ok])
             cand.append(targets)
         cand_all = np.concatenate(cand)
         if cand_all.size == 0:
             return np.zeros(0, dtype=np.int64)
-        old_v = vert[cand_all]
-        new_v = (near[cand_all] == 0) & known[cand_all] & self.inside.reshape(-1)[cand_all]
-        vert[cand_all] = new_v
-        return np.unique(cand_all[old_v != new_v])
+        # new vertex = near == 0 & known & inside; most candidates are near evidence, so
+        # look up known and inside only where near == 0.
+        new_v = near[cand_all] == 0
+        zero = np.flatnonzero(new_v)
+        zc = cand_all[zero]
+        new_v[zero] = known[zc] & self.inside.reshape(-1)[zc]
+        diff = np.flatnonzero(vert[cand_all] != new_v)
+        changed = cand_all[diff]
+        vert[changed] = new_v[diff]
+        return unique_cells(changed)
 
     def update_state(self, origins: np.ndarray, ends: np.ndarray, hit: np.ndarray,
                      free_margin_m: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
@@ -275,9 +305,13 @@ class GridGraph:
             length = np.hypot(d[:, 0], d[:, 1])
             keep = np.clip(1.0 - (free_margin_m / self.resolution_m) / np.maximum(length, 1e-300), 0.0, 1.0)
             frac = np.where(hit, keep, 1.0)
-            flat = traverse_cells_grid_units(u0, u0 + d * frac[:, None], self.shape)
+            u1_free = u0 + d * frac[:, None]
         else:
-            flat = traverse_cells_grid_units(u0, u1, self.shape)
+            u1_free = u1
+        # Only cells a free pass would change matter (evidence or unknown): in steady state
+        # a few out of thousands, so the traversal filters them as it goes.
+        clearable = self._clearable.reshape(-1)
+        free = traverse_marked_cells_grid_units(u0, u1_free, self.shape, clearable, self._work)
 
         # The hit cell of each hit ray is I(y) of (8).
         end_col = np.floor(u1[:, 0])
@@ -286,19 +320,16 @@ class GridGraph:
         hit_cells = end_row[end_ok].astype(np.int64) * cols + end_col[end_ok].astype(np.int64)
 
         # Free = Gamma minus every hit cell of the batch: that removes each ray's own hit
-        # cell and makes a hit win over a free pass in the same merge, whichever robot saw
-        # it. Only cells a free pass would change matter (evidence or unknown), so filter
-        # on those first: in steady state they are a few out of thousands.
-        free = flat[self._clearable.reshape(-1)[flat]]
+        # cell and makes a hit win over a free pass in the same merge, whichever robot saw it.
         if hit_cells.size and free.size:
             mark = self._scratch
             mark[hit_cells] = True
             free = free[~mark[free]]
             mark[hit_cells] = False  # the scratch buffer is all-False between calls
-        free_ch = np.unique(free)
+        free_ch = unique_cells(free)
         occ = self.occ.reshape(-1)
         known = self.known.reshape(-1)
-        hit_ch = np.unique(hit_cells[~occ[hit_cells] | ~known[hit_cells]])
+        hit_ch = unique_cells(hit_cells[~occ[hit_cells] | ~known[hit_cells]])
         cells = np.concatenate([free_ch, hit_ch])
         if cells.size == 0:
             return np.zeros(0, dtype=np.int64), cells
@@ -307,7 +338,7 @@ class GridGraph:
         changed = self._set_state(cells, new_occ, new_known)
         self._pending.append(cells)
         if len(self._pending) > 64:  # nobody is taking deltas (e.g. a robot's own replica)
-            self._pending = [np.unique(np.concatenate(self._pending))]
+            self._pending = [unique_cells(np.concatenate(self._pending))]
         return changed, cells
 
     def update(self, origins: np.ndarray, ends: np.ndarray, hit: np.ndarray,
@@ -347,7 +378,7 @@ class GridGraph:
         self._pending = []
         if changed is not None:
             parts.append(np.asarray(changed, dtype=np.int64).reshape(-1))
-        cells = np.unique(np.concatenate(parts)) if parts else np.zeros(0, dtype=np.int64)
+        cells = unique_cells(np.concatenate(parts)) if parts else np.zeros(0, dtype=np.int64)
         values = (self.occ.reshape(-1)[cells].astype(np.uint8) * BIT_OCC
                   | self.known.reshape(-1)[cells].astype(np.uint8) * BIT_KNOWN
                   | self.vertices.reshape(-1)[cells].astype(np.uint8) * BIT_VERTEX)
@@ -377,7 +408,8 @@ class GridGraph:
             raise MapError("value with unknown bits", field="delta.values")
         cells = cells.astype(np.int64)
         values = values.astype(np.uint8)
-        if np.unique(cells).size != cells.size:
+        # delta() sends the cells sorted: strictly increasing means distinct, without a sort.
+        if not (cells[1:] > cells[:-1]).all() and unique_cells(cells).size != cells.size:
             raise MapError("a cell appears twice", field="delta.cells")
         if trust_vertex_bits:
             new_occ, new_known = (values & BIT_OCC) != 0, (values & BIT_KNOWN) != 0

@@ -8,7 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from fleet.errors import MapError
-from fleet.grid import BIT_VERTEX, GridGraph
+from fleet.grid import BIT_VERTEX, GridGraph, unique_cells
 from fleet.mapio import FREE, OCCUPIED, UNKNOWN, OccupancyMap
 from fleet.traversal import traverse
 
@@ -107,6 +107,39 @@ def test_no_ray_opens_an_inflated_cell_and_state_follows_the_rules(seed, r_f, ui
         fresh = GridGraph(g.occ, g.known, RES, ORIGIN, r_f, uio)
         np.testing.assert_array_equal(fresh.near, g.near)
         assert fresh.content_hash() == g.content_hash()
+
+
+@settings(max_examples=30, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), r_f=st.sampled_from([0.25, 0.5, 0.75]), uio=st.booleans(),
+       interior=st.booleans())
+def test_incremental_inflation_in_the_interior_and_at_the_edge(seed, r_f, uio, interior) -> None:
+    """`near` and M(k) stay exact whether every changed cell's disk lies inside the grid
+    (the flat-offset path of _set_state) or some disk is clipped by the edge."""
+    rng = np.random.default_rng(seed)
+    m = random_map(rng, 24, 28, 0.08, 0.3)
+    g = GridGraph.from_occupancy(m, r_f, unknown_is_obstacle=uio)
+    rows, cols = g.shape
+    kr = int(round(r_f / RES))
+    for _ in range(3):
+        v0 = g.vertices.copy()
+        n = int(rng.integers(1, 12))
+        if interior:
+            # Strictly inside the cells kr .. n - kr - 1 of both axes (grid units), so that
+            # the supercover touches no cell whose disk crosses the edge.
+            lo, hi = kr + 0.01, np.array([cols - kr - 0.01, rows - kr - 0.01])
+            origins = np.array(ORIGIN) + RES * rng.uniform(lo, hi, (n, 2))
+            ends = np.array(ORIGIN) + RES * rng.uniform(lo, hi, (n, 2))
+            hit = rng.random(n) < 0.5
+        else:
+            origins, ends, hit = random_rays(rng, g, n)
+        changed, cells = g.update_state(origins, ends, hit)
+        if interior:
+            r, c = cells // cols, cells % cols
+            assert np.all((r >= kr) & (r < rows - kr) & (c >= kr) & (c < cols - kr))
+        fresh = GridGraph(g.occ, g.known, RES, ORIGIN, r_f, uio)
+        np.testing.assert_array_equal(fresh.near, g.near)
+        np.testing.assert_array_equal(fresh.vertices, g.vertices)
+        np.testing.assert_array_equal(changed, np.flatnonzero(v0.reshape(-1) != g.vertices.reshape(-1)))
 
 
 def _open_map(rows: int = 40, cols: int = 40) -> np.ndarray:
@@ -258,8 +291,10 @@ def test_apply_delta_detects_divergence_and_bad_input() -> None:
         replica.apply_delta(cells, tampered)
     with pytest.raises(MapError):
         replica.apply_delta(np.array([10**9], np.int32), np.array([1], np.uint8))
-    with pytest.raises(MapError):
-        replica.apply_delta(np.array([1, 1], np.int32), np.array([1, 1], np.uint8))
+    for twice in ([1, 1], [3, 1, 2, 1], [1, 2, 2, 5]):
+        with pytest.raises(MapError, match="twice"):
+            replica.apply_delta(np.array(twice, np.int32), np.ones(len(twice), np.uint8), trust_vertex_bits=True)
+    replica.apply_delta(np.array([7, 3], np.int32), np.array([3, 3], np.uint8), trust_vertex_bits=True)  # unsorted is fine
 
 
 def test_snapshot_rejects_malformed() -> None:
@@ -314,3 +349,14 @@ def test_free_margin_keeps_noisy_rays_from_clearing_a_thin_wall() -> None:
     assert guarded.occ[20, 20] and guarded.occ[20, 21]
     assert guarded.known[20, :20].all() and not guarded.occ[20, :20].any()
     np.testing.assert_array_equal(guarded.vertices, brute_vertices(guarded.occ, guarded.known, RES, 0.5, True))
+
+
+@settings(max_examples=60, deadline=None)
+@given(values=st.lists(st.integers(-5, 2**40), max_size=300), dtype=st.sampled_from([np.int32, np.int64]),
+       repeat=st.integers(0, 3))
+def test_unique_cells_is_np_unique(values, dtype, repeat) -> None:
+    a = np.array([v % 2**31 if dtype is np.int32 else v for v in values], dtype=dtype)
+    a = np.concatenate([a] + [a[::-2]] * repeat)
+    got = unique_cells(a)
+    assert got.dtype == a.dtype
+    np.testing.assert_array_equal(got, np.unique(a))

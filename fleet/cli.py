@@ -328,7 +328,10 @@ def up(scenario: str = ScenarioOpt, robots: Optional[int] = RobotsOpt,
        config: Optional[Path] = ConfigOpt, set: list[str] = SetOpt, log_level: str = typer.Option("warning", "--log-level"),
        progress: Optional[bool] = typer.Option(None, "--progress/--no-progress", help="Default: a bar on a terminal."),
        design_cache: Optional[Path] = typer.Option(None, "--design-cache",
-                                                   help="Folder caching the controller design (default OUT/design_cache).")) -> None:
+                                                   help="Folder caching the controller design (default OUT/design_cache)."),
+       preload: bool = typer.Option(True, "--preload/--no-preload",
+                                    help="Fork each process from one that imported the fleet's modules once (default), "
+                                         "or start each as a fresh python -m fleet.cli.")) -> None:
     """Run the whole fleet locally for a scenario and write OUT/run.mcap and OUT/summary.json."""
     from fleet.up import UpOptions, run_up
 
@@ -336,7 +339,7 @@ def up(scenario: str = ScenarioOpt, robots: Optional[int] = RobotsOpt,
     summary = run_up(UpOptions(scenario=scenario, robots=robots, seed=seed, duration_s=duration, out=out,
                                realtime=realtime, namespace=namespace, config=config, sets=tuple(set),
                                log_level=log_level, progress=sys.stderr.isatty() if progress is None else progress,
-                               design_cache=design_cache))
+                               design_cache=design_cache, preload=preload))
     typer.echo(json.dumps(summary, indent=2))
     if summary.get("failed"):
         raise typer.Exit(1)

@@ -1,7 +1,9 @@
 """``fleet up``: run a whole fleet on this machine, one OS process per role.
 
 It starts a hub router, the recorder, the map server, the scheduler, one process per robot
-and the world, each as ``python -m fleet.cli ...`` on a fresh loopback port and namespace;
+and the world, each running ``fleet.cli`` with its role's arguments (forked from a server
+that imported the fleet's modules once, :mod:`fleet.forkserver`, or with ``preload=False``
+each as ``python -m fleet.cli ...``) on a fresh loopback port and namespace;
 waits until each holds its liveliness token; follows the world's clock for the progress
 bar; then stops everything in order (robots, scheduler, map server, then the recorder once
 it has every process's final count) and writes ``OUT/summary.json`` from the MCAP log.
@@ -9,7 +11,6 @@ it has every process's final count) and writes ``OUT/summary.json`` from the MCA
 
 from __future__ import annotations
 
-import ctypes
 import json
 import os
 import signal
@@ -23,6 +24,7 @@ from pathlib import Path
 from typing import IO, Any
 
 from fleet.errors import FleetError
+from fleet.forkserver import ForkedProcess, ForkServer, set_parent_death_signal
 
 
 #: Zenoh settings of the hub router. ``wait_before_close`` (µs, 0.1 s): a link the router cannot
@@ -56,6 +58,9 @@ class UpOptions:
     #: Where the controller design is cached (default ``OUT/design_cache``); Monte Carlo
     #: trials share one, so the design is computed once for all of them.
     design_cache: Path | None = None
+    #: Fork the children from a server that imported the fleet's modules once (saves ~3 s of
+    #: CPU per run); False starts each as a fresh ``python -m fleet.cli``.
+    preload: bool = True
 
     def design_cache_dir(self) -> Path:
         return self.design_cache if self.design_cache is not None else self.out / "design_cache"
@@ -65,47 +70,59 @@ class UpOptions:
 _ONE_THREAD_ENV = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
 
 
-def _die_with_parent() -> None:
-    """In the child: get SIGTERM when the parent dies, so a killed ``fleet up`` leaves nothing behind."""
-    try:
-        libc = ctypes.CDLL("libc.so.6", use_errno=True)
-        libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
-    except OSError:
-        pass
-
-
 @dataclass
 class Child:
     name: str
-    proc: subprocess.Popen[bytes]
+    proc: subprocess.Popen[bytes] | ForkedProcess
     log_path: Path
 
 
 class Fleet:
     """The child processes of one ``fleet up``, started and stopped in order."""
 
-    def __init__(self, out: Path, log_level: str) -> None:
+    def __init__(self, out: Path, log_level: str, preload: bool = True, info: dict[str, Any] | None = None) -> None:
         self.out = out
         self.log_level = log_level
         self.children: list[Child] = []
         self.lost: list[str] = []
+        # OUT/fleet.json: where to attach a viewer, a replay or a test to the running fleet,
+        # and which pid is which process (forked children all show the server's command line).
+        self.info: dict[str, Any] = {**(info or {}), "processes": {}}
         (out / "logs").mkdir(parents=True, exist_ok=True)
-
-    def start(self, name: str, args: list[str]) -> Child:
-        log_path = self.out / "logs" / f"{name}.log"
-        fh = open(log_path, "wb")
-        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        self._write_info()
+        self._env = dict(os.environ, PYTHONUNBUFFERED="1")
         # One process per robot: numerics stay on one thread each. OpenBLAS would start a
         # thread per core in every process (0.2 s of CPU at import alone) for matrices of 2x2.
         for var in _ONE_THREAD_ENV:
-            env.setdefault(var, "1")
-        proc = subprocess.Popen([sys.executable, "-m", "fleet.cli", *args, "--log-level", self.log_level],
-                                stdin=subprocess.DEVNULL, stdout=fh, stderr=subprocess.STDOUT, env=env,
-                                process_group=0, preexec_fn=_die_with_parent)
-        fh.close()
+            self._env.setdefault(var, "1")
+        self._server = ForkServer(self._env, out / "logs" / "forkserver.log") if preload else None
+
+    def start(self, name: str, args: list[str]) -> Child:
+        log_path = self.out / "logs" / f"{name}.log"
+        argv = [*args, "--log-level", self.log_level]
+        proc: subprocess.Popen[bytes] | ForkedProcess
+        if self._server is not None:
+            proc = self._server.spawn(argv, log_path, self._env, name)
+        else:
+            with open(log_path, "wb") as fh:
+                proc = subprocess.Popen([sys.executable, "-m", "fleet.cli", *argv], stdin=subprocess.DEVNULL,
+                                        stdout=fh, stderr=subprocess.STDOUT, env=self._env, process_group=0,
+                                        preexec_fn=set_parent_death_signal)
         child = Child(name, proc, log_path)
         self.children.append(child)
+        self.info["processes"][name] = proc.pid
+        self._write_info()
         return child
+
+    def _write_info(self) -> None:
+        tmp = self.out / "fleet.json.tmp"
+        tmp.write_text(json.dumps(self.info) + "\n")
+        tmp.replace(self.out / "fleet.json")  # readers never see half a file
+
+    def close(self) -> None:
+        """After the children have ended: let the fork server go."""
+        if self._server is not None:
+            self._server.close()
 
     def check(self) -> None:
         for c in self.children:
@@ -133,6 +150,7 @@ class Fleet:
                 c.proc.kill()
         for c in self.children:
             c.proc.wait()
+        self.close()
 
 
 def run_up(opts: UpOptions, err: IO[str] | None = None) -> dict[str, Any]:
@@ -154,12 +172,10 @@ def run_up(opts: UpOptions, err: IO[str] | None = None) -> dict[str, Any]:
     config_path = out / "config.toml"
     config_path.write_text(c.config_text)  # the resolved configuration, shared by every child
     base = ["--connect", endpoint, "--namespace", namespace, "--config", str(config_path)]
-    # Where to attach a viewer, a replay or a test to this running fleet.
-    (out / "fleet.json").write_text(json.dumps({"endpoint": endpoint, "namespace": namespace}) + "\n")
     print(f"fleet up: router on {endpoint}, namespace {namespace}, output in {out}", file=err, flush=True)
     scen = ["--scenario", opts.scenario] + (["--robots", str(opts.robots)] if opts.robots else [])
     mcap_path = out / "run.mcap"
-    fleet = Fleet(out, opts.log_level)
+    fleet = Fleet(out, opts.log_level, preload=opts.preload, info={"endpoint": endpoint, "namespace": namespace})
     t_wall0 = time.monotonic()
     interrupted = False
 
@@ -212,6 +228,7 @@ def run_up(opts: UpOptions, err: IO[str] | None = None) -> dict[str, Any]:
         time.sleep(0.5)  # let the last stats reach the recorder before it drains
         fleet.stop(["recorder"], timeout_s=30.0)
         fleet.stop(["router"])
+        fleet.close()
         failed = code not in (0, None)
     except BaseException:
         fleet.kill_all()

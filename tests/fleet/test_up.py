@@ -68,7 +68,8 @@ def test_three_robots_sixty_seconds_lockstep(tmp_path: Path) -> None:
 
 def test_same_seed_same_run_bit_for_bit(tmp_path: Path) -> None:
     a = fleet_up(tmp_path / "a", "--duration", "15", "--seed", "7")
-    b = fleet_up(tmp_path / "b", "--duration", "15", "--seed", "7")
+    # Forked from the preloaded server or started fresh, the processes do the same thing.
+    b = fleet_up(tmp_path / "b", "--duration", "15", "--seed", "7", "--no-preload")
     sa, sb = states(tmp_path / "a" / "run.mcap"), states(tmp_path / "b" / "run.mcap")
     assert len(sa) == 3 * 150
     assert sa == sb  # floats compared exactly
@@ -142,7 +143,7 @@ def test_killed_robot_is_seen_gone_and_the_fleet_goes_on(tmp_path: Path) -> None
                     alive.add(str(sample.key_expr))
 
             sub = session.liveliness().declare_subscriber(f"{namespace}/alive/**", on_token, history=True)
-            pid = _wait_pid(f"robot --id 2 .*--namespace {namespace}")
+            pid = _wait_pid(out, "robot2")
             deadline = time.monotonic() + 60
             while f"{namespace}/alive/world" not in alive and time.monotonic() < deadline:
                 time.sleep(0.05)
@@ -184,15 +185,18 @@ def _wait_router_endpoint(out: Path, timeout_s: float = 30.0) -> str:
     raise AssertionError("fleet up did not start its router")
 
 
-def _wait_pid(pattern: str, timeout_s: float = 30.0) -> int:
+def _wait_pid(out: Path, name: str, timeout_s: float = 30.0) -> int:
+    """The pid of process ``name`` that ``fleet up`` lists in OUT/fleet.json."""
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
-        res = subprocess.run(["pgrep", "-f", pattern], capture_output=True, text=True)
-        pids = [int(p) for p in res.stdout.split()]
-        if pids:
-            return pids[0]
+        try:
+            pid = json.loads((out / "fleet.json").read_text())["processes"].get(name)
+        except (OSError, ValueError):
+            pid = None
+        if pid is not None:
+            return int(pid)
         time.sleep(0.1)
-    raise AssertionError(f"no process matching {pattern}")
+    raise AssertionError(f"fleet up did not list {name} in fleet.json")
 
 
 def _final_rejections(path: Path) -> dict[str, dict[str, int]]:
@@ -203,3 +207,32 @@ def _final_rejections(path: Path) -> dict[str, dict[str, int]]:
         st = ProcessStats.decode(m.payload)
         out[st.process] = st.rejected
     return out
+
+
+def test_a_killed_fleet_up_leaves_no_process_behind(tmp_path: Path) -> None:
+    """SIGKILL to ``fleet up``: its fork server gets SIGTERM as it dies and passes it on."""
+    out = tmp_path / "run"
+    proc = subprocess.Popen([sys.executable, "-m", "fleet.cli", "up", "--out", str(out), "--no-progress",
+                             "--duration", "60"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            start_new_session=True)
+    try:
+        _wait_pid(out, "world")
+        pids = list(json.loads((out / "fleet.json").read_text())["processes"].values())
+        assert len(pids) == 8  # router, recorder, map server, scheduler, 3 robots, world
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
+        deadline = time.monotonic() + 20
+        while time.monotonic() < deadline and any(_running(p) for p in pids):
+            time.sleep(0.1)
+        assert [p for p in pids if _running(p)] == []
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+
+
+def _running(pid: int) -> bool:
+    try:
+        return "zombie" not in Path(f"/proc/{pid}/status").read_text()
+    except FileNotFoundError:
+        return False

@@ -1,0 +1,67 @@
+"""fleet.forkserver: children forked from the preloaded server behave like fresh processes."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import time
+from pathlib import Path
+
+import pytest
+
+from fleet.forkserver import ForkServer
+from fleet.testing import router_endpoint, wait_until
+
+pytestmark = [pytest.mark.process, pytest.mark.timeout(60)]
+
+
+def _env() -> dict[str, str]:
+    return dict(os.environ, PYTHONUNBUFFERED="1", OPENBLAS_NUM_THREADS="1", FLEET_TEST_MARK="forked")
+
+
+def _alive(pid: int) -> bool:
+    try:
+        return "zombie" not in Path(f"/proc/{pid}/status").read_text()
+    except FileNotFoundError:
+        return False
+
+
+def test_children_run_the_cli_with_their_arguments_and_exit_codes(tmp_path: Path) -> None:
+    server = ForkServer(_env(), tmp_path / "server.log")
+    try:
+        ok = server.spawn(["version"], tmp_path / "version.log", _env(), "version")
+        bad = server.spawn(["up", "--scenario", "no-such-scenario", "--out", str(tmp_path / "x")],
+                           tmp_path / "bad.log", _env(), "bad")
+        assert ok.wait(30) == 0 and bad.wait(30) == 2
+        assert ok.pid != bad.pid and ok.pid != os.getpid()
+        assert (tmp_path / "version.log").read_text().strip()  # its stdout went to its log
+        assert "no-such-scenario" in (tmp_path / "bad.log").read_text()  # and its stderr
+        assert not (tmp_path / "x").exists()  # a bad scenario starts nothing
+    finally:
+        server.close()
+    assert server.proc.returncode == 0
+
+
+def test_signals_reach_the_child_and_a_dead_server_takes_its_children(tmp_path: Path) -> None:
+    server = ForkServer(_env(), tmp_path / "server.log")
+    try:
+        router = server.spawn(["router", "--listen", router_endpoint()], tmp_path / "router.log", _env(), "router")
+        assert router.poll() is None
+        with pytest.raises(subprocess.TimeoutExpired):
+            router.wait(0.3)
+        assert Path(f"/proc/{router.pid}/comm").read_text().strip() == "router"  # ps shows the role
+        assert os.getpgid(router.pid) == router.pid  # its own process group, as Popen(process_group=0)
+        assert Path(f"/proc/{router.pid}/environ").read_bytes().split(b"\0").count(b"FLEET_TEST_MARK=forked") == 1
+        router.send_signal(signal.SIGINT)
+        assert router.wait(20) == 0  # a clean exit, as the CLI does on SIGINT
+
+        second = server.spawn(["router", "--listen", router_endpoint()], tmp_path / "r2.log", _env(), "router")
+        assert wait_until(lambda: _alive(second.pid), timeout_s=5.0)
+        time.sleep(1.0)
+        server.proc.send_signal(signal.SIGTERM)  # as when fleet up dies: the server's parent-death signal
+        assert second.wait(20) is not None
+        server.proc.wait(20)
+        assert not _alive(second.pid)
+    finally:
+        server.close()

@@ -70,16 +70,34 @@ def _fail(reason: str, start: tuple[int, int] | None = None, goal: tuple[int, in
                       cost_m=0.0, start_rc=start, goal_rc=goal)
 
 
-def _shift_and(v: np.ndarray, dr: int, dc: int) -> np.ndarray:
-    """out[r, c] = v[r + dr, c + dc] (False outside the grid)."""
+def _diagonal_conditions(v: np.ndarray) -> list[np.ndarray]:
+    """Per edge of ``_DIAGONAL``: cond[r, c] = v[r + dr, c] & v[r, c + dc], False where either
+    neighbour is outside ``v`` (the diagonal step's corner rule, checked at its source).
+
+    One ``logical_and`` into the in-range block per direction: no shifted copies.
+    """
     rows, cols = v.shape
-    out = np.zeros_like(v)
-    rs = slice(max(0, -dr), rows - max(0, dr))
-    cs = slice(max(0, -dc), cols - max(0, dc))
-    rt = slice(max(0, dr), rows - max(0, -dr))
-    ct = slice(max(0, dc), cols - max(0, -dc))
-    out[rs, cs] = v[rt, ct]
-    return out
+    conds = []
+    for dr, dc in _DIAGONAL:
+        cond = np.zeros(v.shape, dtype=bool)
+        r0, r1 = max(0, -dr), rows - max(0, dr)  # sources whose row r + dr is inside
+        c0, c1 = max(0, -dc), cols - max(0, dc)  # sources whose column c + dc is inside
+        np.logical_and(v[r0 + dr:r1 + dr, c0:c1], v[r0:r1, c0 + dc:c1 + dc], out=cond[r0:r1, c0:c1])
+        conds.append(cond)
+    return conds
+
+
+def _cost_units(v: np.ndarray, extra: np.ndarray | None, scale: int, resolution_m: float) -> np.ndarray:
+    """tcod's per-cell cost (0 = not a vertex) for the cells of ``v``; ``extra`` is the same block.
+
+    Without extra cost every vertex costs 1, and the bool array itself is that cost array
+    (tcod reads bool as 0/1): no copy. With it, ``round(scale * (1 + extra / R))``.
+    Elementwise, so a window's costs equal the whole grid's costs sliced to the window.
+    """
+    if extra is None:
+        return v
+    units = np.rint(scale * (1.0 + extra / resolution_m))
+    return np.where(v, units, 0).astype(np.int32)
 
 
 def _search(vertices: np.ndarray, cost: np.ndarray, start: tuple[int, int], goal: tuple[int, int],
@@ -89,9 +107,9 @@ def _search(vertices: np.ndarray, cost: np.ndarray, start: tuple[int, int], goal
     graph = tcod.path.CustomGraph(vertices.shape)
     for d in _CARDINAL:
         graph.add_edge(d, c_w, cost=cost)
-    for dr, dc in _DIAGONAL:
-        # Condition at the source: both orthogonal neighbours of the step are vertices.
-        cond = _shift_and(vertices, dr, 0) & _shift_and(vertices, 0, dc)
+    # Condition at the source: both orthogonal neighbours of the step are vertices. (Each
+    # condition is a distinct array, so tcod keeps one rule per diagonal, in this order.)
+    for (dr, dc), cond in zip(_DIAGONAL, _diagonal_conditions(vertices)):
         graph.add_edge((dr, dc), d_w, cost=cost, condition=cond)
     graph.set_heuristic(cardinal=c_w * min_cost, diagonal=d_w * min_cost)
     pf = tcod.path.Pathfinder(graph)
@@ -144,25 +162,30 @@ def _exit_bound(shape: tuple[int, int], win: tuple[int, int, int, int], s: tuple
     return float(total.min())
 
 
-def _windowed_search(v: np.ndarray, cost: np.ndarray, s: tuple[int, int], g: tuple[int, int],
-                     weights: tuple[int, int], min_cost: int) -> tuple[np.ndarray | None, bool]:
+def _windowed_search(v: np.ndarray, extra: np.ndarray | None, scale: int, resolution_m: float,
+                     s: tuple[int, int], g: tuple[int, int], weights: tuple[int, int]
+                     ) -> tuple[np.ndarray | None, bool]:
     """A* in a window around s and g, grown until the result is provably the global optimum.
 
     tcod's Pathfinder costs O(window cells) to set up, which dominates on a 650 x 650
     grid; most paths stay near the start-goal box. A window result is accepted when its
     cost is at most the exit bound (no path through the outside can be cheaper), otherwise
-    the window grows (x4 margin, then the whole grid).
+    the window grows (x4 margin, then the whole grid). Costs are computed per window
+    (:func:`_cost_units`), not for the whole grid.
     """
     rows, cols = v.shape
     span = max(abs(s[0] - g[0]), abs(s[1] - g[1]))
     margin = 32 + span // 4
+    min_cost = scale
     while True:
         win = (max(min(s[0], g[0]) - margin, 0), min(max(s[0], g[0]) + margin + 1, rows),
                max(min(s[1], g[1]) - margin, 0), min(max(s[1], g[1]) + margin + 1, cols))
         full = win == (0, rows, 0, cols)
         r0, r1, c0, c1 = win
-        path, overflowed, d_goal = _search(v[r0:r1, c0:c1], cost[r0:r1, c0:c1], (s[0] - r0, s[1] - c0),
-                                           (g[0] - r0, g[1] - c0), weights, min_cost)
+        v_win = v[r0:r1, c0:c1]
+        cost = _cost_units(v_win, None if extra is None else extra[r0:r1, c0:c1], scale, resolution_m)
+        path, overflowed, d_goal = _search(v_win, cost, (s[0] - r0, s[1] - c0), (g[0] - r0, g[1] - c0),
+                                           weights, min_cost)
         if overflowed:
             return None, True
         bound = math.inf if full else _exit_bound(v.shape, win, s, g, weights[0] * min_cost, weights[1] * min_cost)
@@ -231,25 +254,28 @@ def plan(vertices: np.ndarray, start_rc: tuple[int, int], goal_rc: tuple[int, in
 
     if extra_cost is None:
         scale = 1
-        cost_units = v.astype(np.int32)
         extra = None
     else:
         extra = np.asarray(extra_cost, dtype=np.float64)
         if extra.shape != v.shape:
             raise ValueError(f"extra_cost shape {extra.shape} differs from vertices {v.shape}")
-        if not (np.isfinite(extra).all() and (extra >= 0).all()):
+        # Two reductions instead of full-grid temporaries: NaN propagates through min/max
+        # and fails both comparisons, -inf fails the first, +inf the second.
+        lo, hi = (float(extra.min()), float(extra.max())) if extra.size else (0.0, 0.0)
+        if not (lo >= 0.0 and hi < math.inf):
             raise ValueError("extra_cost must be finite and >= 0")
         scale = _DEFAULT_SCALE_EXTRA
-        units = np.rint(scale * (1.0 + extra / resolution_m))
-        if units.max(initial=0) >= 2**24:
+        # The largest cost unit comes from the largest extra cost: x / R, 1 + x, S * x and
+        # rint are all monotone in IEEE arithmetic, so this is the max of the unit array.
+        if np.rint(scale * (1.0 + hi / resolution_m)) >= 2**24:
             raise ValueError("extra_cost too large for integer path costs (keep it below ~1e5 R)")
-        cost_units = np.where(v, units, 0).astype(np.int32)
 
     weights = _DEFAULT_WEIGHTS
-    path, overflowed = _windowed_search(v, cost_units, s, g, weights, scale)
+    path, overflowed = _windowed_search(v, extra, scale, resolution_m, s, g, weights)
     if overflowed:
-        weights = _safe_weights(int(v.sum()), int(cost_units.max(initial=1)))
-        path, overflowed = _windowed_search(v, cost_units, s, g, weights, scale)
+        max_cost = int(_cost_units(v, extra, scale, resolution_m).max(initial=1))
+        weights = _safe_weights(int(v.sum()), max_cost)
+        path, overflowed = _windowed_search(v, extra, scale, resolution_m, s, g, weights)
         if overflowed:  # cannot happen with _safe_weights, but never return a wrong path
             return _fail("path cost overflows tcod's integer distances", s, g)
         notes.append(f"coarse weights {weights[1]}/{weights[0]} after an integer overflow")

@@ -230,3 +230,38 @@ def test_smoothed_path_stays_on_the_graph_and_is_no_longer(seed: int) -> None:
     length = float(np.hypot(*np.diff(kept, axis=0).T).sum())
     original = float(np.hypot(*np.diff(res.cells, axis=0).T).sum())
     assert length <= original + 1e-9
+
+
+@pytest.mark.parametrize("shape", [(1, 1), (1, 7), (6, 1), (2, 2), (9, 13)])
+def test_diagonal_conditions_match_the_corner_rule(shape: tuple[int, int]) -> None:
+    rng = np.random.default_rng(sum(shape))
+    v = rng.random(shape) < 0.7
+    rows, cols = shape
+    conds = planner_mod._diagonal_conditions(v)
+    assert len(conds) == len(planner_mod._DIAGONAL)
+    for (dr, dc), cond in zip(planner_mod._DIAGONAL, conds):
+        expected = np.zeros(shape, bool)
+        for r in range(rows):
+            for c in range(cols):
+                expected[r, c] = (0 <= r + dr < rows and 0 <= c + dc < cols
+                                  and bool(v[r + dr, c]) and bool(v[r, c + dc]))
+        np.testing.assert_array_equal(cond, expected)
+
+
+@pytest.mark.parametrize("bad", [np.nan, -np.inf, np.inf, -1e-9])
+def test_extra_cost_must_be_finite_and_non_negative(bad: float) -> None:
+    v = np.ones((5, 5), bool)
+    extra = np.zeros(v.shape)
+    extra[2, 3] = bad
+    with pytest.raises(ValueError, match="finite and >= 0"):
+        plan(v, (0, 0), (4, 4), extra, resolution_m=R)
+
+
+def test_extra_cost_too_large_for_integer_costs() -> None:
+    v = np.ones((5, 5), bool)
+    extra = np.zeros(v.shape)
+    extra[4, 0] = 1.05e6 * R  # 16 * (1 + 1.05e6) > 2^24 cost units; one cell, even off the path
+    with pytest.raises(ValueError, match="too large"):
+        plan(v, (0, 0), (0, 4), extra, resolution_m=R)
+    extra[4, 0] = 1.04e6 * R  # just below
+    assert plan(v, (0, 0), (0, 4), extra, resolution_m=R).ok

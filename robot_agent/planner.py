@@ -171,7 +171,10 @@ def _windowed_search(v: np.ndarray, extra: np.ndarray | None, scale: int, resolu
     grid; most paths stay near the start-goal box. A window result is accepted when its
     cost is at most the exit bound (no path through the outside can be cheaper), otherwise
     the window grows (x4 margin, then the whole grid). Costs are computed per window
-    (:func:`_cost_units`), not for the whole grid.
+    (:func:`_cost_units`), not for the whole grid. When the goal is unreachable inside a
+    window and start and goal lie in different 4-components of the whole graph (the
+    planner's reachability, see the module docstring), no larger window can reach it
+    either: stop instead of flooding ever larger windows.
     """
     rows, cols = v.shape
     span = max(abs(s[0] - g[0]), abs(s[1] - g[1]))
@@ -193,6 +196,10 @@ def _windowed_search(v: np.ndarray, extra: np.ndarray | None, scale: int, resolu
             return path + np.array([r0, c0], dtype=np.int64), False
         if full:
             return None, False
+        if path is None:
+            labels = label_components(v)
+            if labels[s] != labels[g]:
+                return None, False
         margin *= 4
 
 

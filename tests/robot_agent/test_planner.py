@@ -248,6 +248,30 @@ def test_diagonal_conditions_match_the_corner_rule(shape: tuple[int, int]) -> No
         np.testing.assert_array_equal(cond, expected)
 
 
+def test_unreachable_goal_stops_after_the_first_window(monkeypatch) -> None:
+    """A goal in another component fails without flooding ever larger windows."""
+    v = np.ones((400, 400), bool)
+    v[:, 200] = False  # two halves, never joined
+    calls: list[tuple[int, int]] = []
+    search = planner_mod._search
+
+    def counting(vertices, *args):
+        calls.append(vertices.shape)
+        return search(vertices, *args)
+
+    monkeypatch.setattr(planner_mod, "_search", counting)
+    res = plan(v, (10, 190), (10, 210), resolution_m=R)
+    assert not res.ok and res.reason == "goal (10, 210) is not reachable from start (10, 190)"
+    assert len(calls) == 1 and calls[0] != v.shape
+    # Unreachable inside the first window but reachable round the end of a long wall: the
+    # window still grows and finds it.
+    v[399, 200] = True
+    calls.clear()
+    res = plan(v, (10, 190), (10, 210), resolution_m=R)
+    assert res.ok and len(calls) > 1
+    check_path(v, res.cells)
+
+
 @pytest.mark.parametrize("bad", [np.nan, -np.inf, np.inf, -1e-9])
 def test_extra_cost_must_be_finite_and_non_negative(bad: float) -> None:
     v = np.ones((5, 5), bool)

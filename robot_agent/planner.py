@@ -323,17 +323,25 @@ def smooth_path(vertices: np.ndarray, cells: np.ndarray, max_skip: int = 64) -> 
     if n <= 2:
         return cells
     flat_v = np.asarray(vertices, dtype=bool).reshape(-1)
+    shape = vertices.shape
+    centre = cells[:, ::-1].astype(np.float64) + 0.5  # (col, row) + 0.5: cell centres in grid units
     keep = [0]
     i = 0
     while i < n - 1:
-        js = np.arange(i + 1, min(n, i + 1 + max_skip))
-        centre = cells[:, ::-1].astype(np.float64) + 0.5  # (col, row) + 0.5: cell centres in grid units
-        ray, flat = traverse_grid_units(np.broadcast_to(centre[i], (len(js), 2)), centre[js], vertices.shape)
-        bad = np.zeros(len(js), dtype=bool)
-        np.logical_or.at(bad, ray, ~flat_v[flat])
-        ok = np.flatnonzero(~bad)
-        j = int(js[ok.max()]) if ok.size else i + 1
+        last = min(n, i + 1 + max_skip) - 1
+        # The farthest candidate alone first: when it is clear it is the answer (on open
+        # ground most of the time), for a fraction of the cost of tracing every candidate.
+        _, flat = traverse_grid_units(centre[i:i + 1], centre[last:last + 1], shape)
+        if flat_v[flat].all():
+            j = last
+        else:
+            # Clearance is not monotone along the path: the farthest clear candidate wins.
+            js = np.arange(i + 1, last)
+            ray, flat = traverse_grid_units(np.broadcast_to(centre[i], (len(js), 2)), centre[js], shape)
+            bad = np.zeros(len(js), dtype=bool)
+            bad[ray[~flat_v[flat]]] = True
+            ok = np.flatnonzero(~bad)
+            j = int(js[ok[-1]]) if ok.size else i + 1
         keep.append(j)
         i = j
     return cells[keep]
-

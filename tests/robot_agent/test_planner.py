@@ -289,3 +289,39 @@ def test_extra_cost_too_large_for_integer_costs() -> None:
         plan(v, (0, 0), (0, 4), extra, resolution_m=R)
     extra[4, 0] = 1.04e6 * R  # just below
     assert plan(v, (0, 0), (0, 4), extra, resolution_m=R).ok
+
+
+def _smooth_reference(vertices: np.ndarray, cells: np.ndarray, max_skip: int = 64) -> np.ndarray:
+    """smooth_path's rule spelled out: from each kept cell, the farthest later cell within
+    max_skip whose centre-to-centre segment touches only vertices (else the next cell)."""
+    from fleet.traversal import traverse_grid_units
+
+    centre = cells[:, ::-1].astype(np.float64) + 0.5
+    keep, i = [0], 0
+    while i < len(cells) - 1:
+        j = i + 1
+        for k in range(i + 1, min(len(cells), i + 1 + max_skip)):
+            _, flat = traverse_grid_units(centre[i:i + 1], centre[k:k + 1], vertices.shape)
+            if vertices.reshape(-1)[flat].all():
+                j = k
+        keep.append(j)
+        i = j
+    return cells[keep]
+
+
+@settings(max_examples=60, deadline=None)
+@given(seed=st.integers(0, 2**31), max_skip=st.sampled_from([2, 5, 64]))
+def test_smooth_path_takes_the_farthest_clear_cell(seed: int, max_skip: int) -> None:
+    """Against the rule on random walks (not only shortest paths), where a blocked shortcut
+    is often followed by a clear one farther on."""
+    from robot_agent.planner import smooth_path
+
+    rng = np.random.default_rng(seed)
+    vertices = rng.random((30, 30)) > 0.2
+    steps = np.array([(dr, dc) for dr in (-1, 0, 1) for dc in (-1, 0, 1) if dr or dc])
+    cells = [np.array([15, 15])]
+    for _ in range(int(rng.integers(1, 120))):
+        cells.append(np.clip(cells[-1] + steps[rng.integers(len(steps))], 0, 29))
+    cells = np.array(cells, dtype=np.int64)
+    vertices[cells[:, 0], cells[:, 1]] = True
+    np.testing.assert_array_equal(smooth_path(vertices, cells, max_skip), _smooth_reference(vertices, cells, max_skip))

@@ -46,19 +46,21 @@ def densify(path: ArrayLike, step_m: float) -> Float:
     pts = np.asarray(path, dtype=float).reshape(-1, 2)
     if len(pts) == 0:
         raise ValueError("the path is empty")
-    out = [pts[0]]
+    out = [pts[:1]]
+    last = pts[0]
     limit = math.sqrt(2.0) * step_m * (1.0 + 1e-9)
     for p in pts[1:]:
-        gap = float(np.hypot(*(p - out[-1])))
+        gap = float(np.hypot(*(p - last)))
         if gap <= 1e-12:
             continue
         if gap > limit:
             n = int(math.ceil(gap / step_m - 1e-9))
-            start = out[-1]
-            for k in range(1, n):
-                out.append(start + (p - start) * (k / n))
-        out.append(p)
-    return np.array(out)
+            # last + (p - last) * (k / n) for k = 1 .. n-1 in one array expression (the
+            # same operations, element by element, as one point at a time).
+            out.append(last + (p - last) * (np.arange(1, n) / n)[:, None])
+        out.append(p[None])
+        last = p
+    return np.concatenate(out)
 
 
 class LocalPlanner:
@@ -89,10 +91,16 @@ class LocalPlanner:
         self.goal_tolerance_m = math.sqrt(2.0) * self.resolution_m
         # Largest set radius for the step into each way-point (index i: from i-1 to i).
         tops = {s.theta_deg: design.extended_radii(s.theta_deg)[-1] for s in design.sets}
+        # Headings repeat along a densified run (about 8 steps per distinct heading on a
+        # fleet map), so each distinct heading's set is looked up once.
+        top_of: dict[float, float] = {}
         top = [tops[design.nearest_set(0.0).theta_deg]]
-        for i in range(1, len(self.path)):
-            d = self.path[i] - self.path[i - 1]
-            top.append(tops[design.nearest_set(math.atan2(d[1], d[0])).theta_deg])
+        for dx, dy in np.diff(self.path, axis=0).tolist():
+            theta = math.atan2(dy, dx)
+            r = top_of.get(theta)
+            if r is None:
+                r = top_of[theta] = tops[design.nearest_set(theta).theta_deg]
+            top.append(r)
         self._top = np.array(top)
 
     def wants_next(self, x: float, y: float, theta: float) -> bool:

@@ -121,3 +121,34 @@ def test_done_only_at_the_last_way_point_near_the_goal(des, cfg):
     lp2 = LocalPlanner(path[-1:], des, R)
     assert not lp2.update(0.0, 0.0, 0.0).done
     assert lp2.update(0.1 - 0.01, 0.0, 0.0).done
+
+
+def _densify_reference(path: np.ndarray, step_m: float) -> np.ndarray:
+    """densify one point at a time, as specified."""
+    out = [path[0]]
+    for p in path[1:]:
+        gap = float(np.hypot(*(p - out[-1])))
+        if gap <= 1e-12:
+            continue
+        if gap > math.sqrt(2.0) * step_m * (1.0 + 1e-9):
+            n = int(math.ceil(gap / step_m - 1e-9))
+            start = out[-1]
+            out.extend(start + (p - start) * (k / n) for k in range(1, n))
+        out.append(p)
+    return np.array(out)
+
+
+@pytest.mark.parametrize("seed", range(20))
+def test_densify_and_set_radii_match_the_step_by_step_rule(des, seed):
+    rng = np.random.default_rng(seed)
+    path = rng.normal(0.0, [0.02, 0.3, 2.0][seed % 3], (int(rng.integers(1, 10)), 2))
+    if len(path) > 2:
+        path[1] = path[0]  # a repeated point is dropped
+    np.testing.assert_array_equal(densify(path, R), _densify_reference(path, R))  # exactly, not approximately
+    lp = LocalPlanner(path, des, R)
+    tops = {s.theta_deg: des.extended_radii(s.theta_deg)[-1] for s in des.sets}
+    expected = [tops[des.nearest_set(0.0).theta_deg]]
+    for i in range(1, len(lp.path)):
+        d = lp.path[i] - lp.path[i - 1]
+        expected.append(tops[des.nearest_set(math.atan2(d[1], d[0])).theta_deg])
+    np.testing.assert_array_equal(lp._top, expected)

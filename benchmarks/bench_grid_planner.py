@@ -9,6 +9,14 @@ Run: ``/work/venv/bin/python benchmarks/bench_grid_planner.py [--repeats N]``.
 (b) ``plan`` from A = (-1.95, -9.5) to B = (8, -8) on the paper's map (skipped if
     ``../shared`` is absent; the default map is always measured) against a Python heapq A*
     on the same graph (same corner rule, octile heuristic).
+(c) A robot's whole replan (``plan`` with and without the brain's extra cost around
+    parked robots, then ``smooth_path`` and ``LocalPlanner``) on realistic queries (the
+    paper scenario's starts and zones, points along the way, random vertex pairs), each
+    stage beside the same stage of a baseline revision's ``planner.py`` and
+    ``local_planner.py`` (``--baseline REV``, loaded with ``git show``) timed in the same
+    run, interleaved query by query; the outputs are checked to be identical. The map is
+    the paper's (or the default one), or a fleet map snapshot (``--snapshot PATH``, e.g.
+    ``<run>/map_state/map_snapshot.msgpack``).
 
 Prints median wall times (ms) and the speed-up ratios.
 """
@@ -19,7 +27,11 @@ import argparse
 import heapq
 import math
 import statistics
+import subprocess
+import sys
+import tempfile
 import time
+import types
 from pathlib import Path
 from typing import Callable
 
@@ -28,8 +40,12 @@ import numpy as np
 from fleet.default_map import generate_factory_map
 from fleet.grid import GridGraph, disk_offsets
 from fleet.mapio import OccupancyMap, read_ros_map
+from fleet.config import FleetConfig
+from robot_agent import design as dz
+from robot_agent import local_planner, planner
 from robot_agent.planner import plan
 
+REPO = Path(__file__).resolve().parents[1]
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 PAPER_MAP = SHARED / "maps" / "paper-factory" / "map.yaml"
 R_F = 0.40
@@ -200,9 +216,121 @@ def bench_plan(name: str, m: OccupancyMap, a: tuple[float, float], b: tuple[floa
           f"[ok={res.ok}, {len(res.cells)} cells, {res.length_m:.3f} m; heapq A* {ref:.3f} m]")
 
 
+def load_revision(rev: str, module: str) -> types.ModuleType:
+    """``module`` (e.g. ``robot_agent.planner``) as it is at git revision ``rev``, as a fresh module."""
+    path = module.replace(".", "/") + ".py"
+    source = subprocess.run(["git", "-C", str(REPO), "show", f"{rev}:{path}"], check=True,
+                            capture_output=True, text=True).stdout
+    mod = types.ModuleType(f"{module}@{rev}")
+    sys.modules[mod.__name__] = mod  # dataclasses look their module up while the class is made
+    exec(compile(source, f"{rev}:{path}", "exec"), mod.__dict__)
+    return mod
+
+
+def robot_cost(g: GridGraph, spots: list[tuple[tuple[float, float], float]], radius: float) -> np.ndarray:
+    """The brain's ``_robot_cost``: ``cost`` (m) on a disk of ``radius`` round each spot."""
+    rows, cols = g.vertices.shape
+    extra = np.zeros((rows, cols))
+    r_cells = int(math.ceil(radius / g.resolution_m))
+    dr, dc = np.mgrid[-r_cells:r_cells + 1, -r_cells:r_cells + 1]
+    disk = (dr ** 2 + dc ** 2) * g.resolution_m ** 2 <= radius ** 2
+    for (x, y), cost in spots:
+        r, c = g.world_to_cell(np.array([[x, y]]))[0]
+        rr, cc = r + dr[disk], c + dc[disk]
+        ok = (rr >= 0) & (rr < rows) & (cc >= 0) & (cc < cols)
+        extra[rr[ok], cc[ok]] += cost
+    return extra
+
+
+def replan_queries(g: GridGraph, n_random: int, radius: float, seed: int = 0
+                   ) -> list[tuple[tuple[int, int], tuple[int, int], np.ndarray | None]]:
+    """Paper-scenario starts and zones (pairwise, and from points along the way), plus random
+    vertex pairs; every other query with extra cost (2 m parked robots, 30 m blockers)."""
+    rng = np.random.default_rng(seed)
+    places = [(0.0, 0.0), (0.0, 1.0), (0.0, 2.0), (-1.95, -9.5), (8.0, -8.0), (-4.5, 11.0)]
+
+    def cell(p: tuple[float, float]) -> tuple[int, int]:
+        rc = g.world_to_cell(np.array([p]))[0]
+        return int(rc[0]), int(rc[1])
+
+    out = []
+    for a in places:
+        for b in places:
+            if a == b:
+                continue
+            t = float(rng.random())
+            mid = (a[0] + t * (b[0] - a[0]) + rng.normal(0, 0.3), a[1] + t * (b[1] - a[1]) + rng.normal(0, 0.3))
+            others = [p for p in places if p not in (a, b)]
+            spots = [(others[int(rng.integers(len(others)))], 2.0), (others[int(rng.integers(len(others)))], 30.0)]
+            out += [(cell(a), cell(b), None), (cell(a), cell(b), robot_cost(g, spots, radius)),
+                    (cell(mid), cell(b), None), (cell(mid), cell(b), robot_cost(g, [(a, 2.0)], radius))]
+    verts = np.argwhere(g.vertices)
+    for i in range(n_random):
+        s, t = (tuple(int(x) for x in verts[rng.integers(len(verts))]) for _ in range(2))
+        extra = None
+        if i % 2:
+            spots = [(tuple(g.cell_to_world(verts[rng.integers(len(verts))][None])[0]), float(rng.choice([2.0, 30.0])))
+                     for _ in range(int(rng.integers(1, 4)))]
+            extra = robot_cost(g, spots, radius)
+        out.append((s, t, extra))
+    return out
+
+
+def bench_replan(name: str, g: GridGraph, rev: str, n_random: int, rounds: int) -> None:
+    cfg = FleetConfig()
+    design = dz.design_controller(cfg, dz.DirectoryDesignCache(Path(tempfile.gettempdir()) / "fleet-bench-design"))
+    radius = 0.9  # about the traffic rule's separation at the defaults
+    old_planner = load_revision(rev, "robot_agent.planner")
+    old_local = load_revision(rev, "robot_agent.local_planner")
+    impls = {"baseline": (old_planner, old_local), "current": (planner, local_planner)}
+    times: dict[str, dict[str, list[float]]] = {k: {"plan": [], "smooth": [], "local": []} for k in impls}
+    queries = replan_queries(g, n_random, radius)
+    mismatches = 0
+    for _ in range(rounds):
+        for s, t, extra in queries:
+            outs = []
+            for key, (pm, lm) in impls.items():  # interleaved: both see the same machine load
+                t0 = time.perf_counter()
+                res = pm.plan(g.vertices, s, t, extra_cost=extra, resolution_m=g.resolution_m)
+                t1 = time.perf_counter()
+                kept = pm.smooth_path(g.vertices, res.cells) if res.ok else res.cells
+                t2 = time.perf_counter()
+                lp = lm.LocalPlanner(pm.path_to_world(g, kept), design, g.resolution_m) if res.ok else None
+                t3 = time.perf_counter()
+                times[key]["plan"].append(t1 - t0)
+                if res.ok:
+                    times[key]["smooth"].append(t2 - t1)
+                    times[key]["local"].append(t3 - t2)
+                outs.append((res, kept, lp))
+            (ra, ka, la), (rb, kb, lb) = outs
+            same = (ra.ok == rb.ok and np.array_equal(ra.cells, rb.cells) and ra.reason == rb.reason
+                    and (ra.length_m, ra.cost_m, ra.start_rc, ra.goal_rc, ra.precision)
+                    == (rb.length_m, rb.cost_m, rb.start_rc, rb.goal_rc, rb.precision)
+                    and np.array_equal(ka, kb)
+                    and (la is None) == (lb is None)
+                    and (la is None or (np.array_equal(la.path, lb.path) and np.array_equal(la._top, lb._top))))
+            mismatches += not same
+    print(f"(c) {name}: replan, {len(queries)} queries x {rounds}, baseline {rev} vs current "
+          f"(mean / median ms; {mismatches} outputs differ):")
+    for stage in ("plan", "smooth", "local"):
+        b, c = times["baseline"][stage], times["current"][stage]
+        print(f"    {stage:7s} baseline {statistics.fmean(b) * 1e3:6.2f} / {statistics.median(b) * 1e3:6.2f}   "
+              f"current {statistics.fmean(c) * 1e3:6.2f} / {statistics.median(c) * 1e3:6.2f}   "
+              f"ratio {statistics.fmean(b) / statistics.fmean(c):.2f}x")
+    tb = sum(sum(v) for v in times["baseline"].values())
+    tc = sum(sum(v) for v in times["current"].values())
+    print(f"    total   per query baseline {tb / len(times['baseline']['plan']) * 1e3:.2f} ms, "
+          f"current {tc / len(times['current']['plan']) * 1e3:.2f} ms, ratio {tb / tc:.2f}x")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=200)
+    parser.add_argument("--baseline", default="9fb9f27",
+                        help="git revision whose planner.py / local_planner.py are the baseline of (c)")
+    parser.add_argument("--snapshot", type=Path, help="a fleet map snapshot (msgpack) for (c)")
+    parser.add_argument("--random-queries", type=int, default=100)
+    parser.add_argument("--only-replan", action="store_true", help="run (c) only")
     args = parser.parse_args()
     factory = generate_factory_map()
     maps = [("default factory map", factory)]
@@ -210,12 +338,21 @@ def main() -> None:
         maps.insert(0, ("paper map", read_ros_map(PAPER_MAP)))
     else:
         print(f"(paper map not found at {PAPER_MAP}; measuring the default map only)")
-    for name, m in maps:
-        bench_update(name, m, (0.0, 0.0), args.repeats)
-        bench_update(name, m, (-1.95, -9.5), args.repeats)
-    for name, m in maps:
-        bench_plan(name, m, (-1.95, -9.5), (8.0, -8.0), max(10, args.repeats // 4))
-        bench_plan(name, m, (0.0, 0.0), (-4.5, 11.0), max(10, args.repeats // 4))
+    if not args.only_replan:
+        for name, m in maps:
+            bench_update(name, m, (0.0, 0.0), args.repeats)
+            bench_update(name, m, (-1.95, -9.5), args.repeats)
+        for name, m in maps:
+            bench_plan(name, m, (-1.95, -9.5), (8.0, -8.0), max(10, args.repeats // 4))
+            bench_plan(name, m, (0.0, 0.0), (-4.5, 11.0), max(10, args.repeats // 4))
+    if args.snapshot is not None:
+        from map_server.node import decode_grid
+
+        replan_maps = [(f"snapshot {args.snapshot.name}", decode_grid(args.snapshot.read_bytes()))]
+    else:
+        replan_maps = [(maps[0][0], GridGraph.from_occupancy(maps[0][1], R_F))]
+    for name, g in replan_maps:
+        bench_replan(name, g, args.baseline, args.random_queries, max(1, args.repeats // 100))
 
 
 if __name__ == "__main__":

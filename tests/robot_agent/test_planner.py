@@ -230,3 +230,98 @@ def test_smoothed_path_stays_on_the_graph_and_is_no_longer(seed: int) -> None:
     length = float(np.hypot(*np.diff(kept, axis=0).T).sum())
     original = float(np.hypot(*np.diff(res.cells, axis=0).T).sum())
     assert length <= original + 1e-9
+
+
+@pytest.mark.parametrize("shape", [(1, 1), (1, 7), (6, 1), (2, 2), (9, 13)])
+def test_diagonal_conditions_match_the_corner_rule(shape: tuple[int, int]) -> None:
+    rng = np.random.default_rng(sum(shape))
+    v = rng.random(shape) < 0.7
+    rows, cols = shape
+    conds = planner_mod._diagonal_conditions(v)
+    assert len(conds) == len(planner_mod._DIAGONAL)
+    for (dr, dc), cond in zip(planner_mod._DIAGONAL, conds):
+        expected = np.zeros(shape, bool)
+        for r in range(rows):
+            for c in range(cols):
+                expected[r, c] = (0 <= r + dr < rows and 0 <= c + dc < cols
+                                  and bool(v[r + dr, c]) and bool(v[r, c + dc]))
+        np.testing.assert_array_equal(cond, expected)
+
+
+def test_unreachable_goal_stops_after_the_first_window(monkeypatch) -> None:
+    """A goal in another component fails without flooding ever larger windows."""
+    v = np.ones((400, 400), bool)
+    v[:, 200] = False  # two halves, never joined
+    calls: list[tuple[int, int]] = []
+    search = planner_mod._search
+
+    def counting(vertices, *args):
+        calls.append(vertices.shape)
+        return search(vertices, *args)
+
+    monkeypatch.setattr(planner_mod, "_search", counting)
+    res = plan(v, (10, 190), (10, 210), resolution_m=R)
+    assert not res.ok and res.reason == "goal (10, 210) is not reachable from start (10, 190)"
+    assert len(calls) == 1 and calls[0] != v.shape
+    # Unreachable inside the first window but reachable round the end of a long wall: the
+    # window still grows and finds it.
+    v[399, 200] = True
+    calls.clear()
+    res = plan(v, (10, 190), (10, 210), resolution_m=R)
+    assert res.ok and len(calls) > 1
+    check_path(v, res.cells)
+
+
+@pytest.mark.parametrize("bad", [np.nan, -np.inf, np.inf, -1e-9])
+def test_extra_cost_must_be_finite_and_non_negative(bad: float) -> None:
+    v = np.ones((5, 5), bool)
+    extra = np.zeros(v.shape)
+    extra[2, 3] = bad
+    with pytest.raises(ValueError, match="finite and >= 0"):
+        plan(v, (0, 0), (4, 4), extra, resolution_m=R)
+
+
+def test_extra_cost_too_large_for_integer_costs() -> None:
+    v = np.ones((5, 5), bool)
+    extra = np.zeros(v.shape)
+    extra[4, 0] = 1.05e6 * R  # 16 * (1 + 1.05e6) > 2^24 cost units; one cell, even off the path
+    with pytest.raises(ValueError, match="too large"):
+        plan(v, (0, 0), (0, 4), extra, resolution_m=R)
+    extra[4, 0] = 1.04e6 * R  # just below
+    assert plan(v, (0, 0), (0, 4), extra, resolution_m=R).ok
+
+
+def _smooth_reference(vertices: np.ndarray, cells: np.ndarray, max_skip: int = 64) -> np.ndarray:
+    """smooth_path's rule spelled out: from each kept cell, the farthest later cell within
+    max_skip whose centre-to-centre segment touches only vertices (else the next cell)."""
+    from fleet.traversal import traverse_grid_units
+
+    centre = cells[:, ::-1].astype(np.float64) + 0.5
+    keep, i = [0], 0
+    while i < len(cells) - 1:
+        j = i + 1
+        for k in range(i + 1, min(len(cells), i + 1 + max_skip)):
+            _, flat = traverse_grid_units(centre[i:i + 1], centre[k:k + 1], vertices.shape)
+            if vertices.reshape(-1)[flat].all():
+                j = k
+        keep.append(j)
+        i = j
+    return cells[keep]
+
+
+@settings(max_examples=60, deadline=None)
+@given(seed=st.integers(0, 2**31), max_skip=st.sampled_from([2, 5, 64]))
+def test_smooth_path_takes_the_farthest_clear_cell(seed: int, max_skip: int) -> None:
+    """Against the rule on random walks (not only shortest paths), where a blocked shortcut
+    is often followed by a clear one farther on."""
+    from robot_agent.planner import smooth_path
+
+    rng = np.random.default_rng(seed)
+    vertices = rng.random((30, 30)) > 0.2
+    steps = np.array([(dr, dc) for dr in (-1, 0, 1) for dc in (-1, 0, 1) if dr or dc])
+    cells = [np.array([15, 15])]
+    for _ in range(int(rng.integers(1, 120))):
+        cells.append(np.clip(cells[-1] + steps[rng.integers(len(steps))], 0, 29))
+    cells = np.array(cells, dtype=np.int64)
+    vertices[cells[:, 0], cells[:, 1]] = True
+    np.testing.assert_array_equal(smooth_path(vertices, cells, max_skip), _smooth_reference(vertices, cells, max_skip))

@@ -13,6 +13,7 @@ from fleet.scenario import ObstacleSpec
 from simworld.physics import World
 from simworld.raycast import (GridCaster, Lidar, SolidRaster, cast_boxes, cast_circles, merge_rectangles,
                               rasterise_rectangles, ray_directions, solid_cells, world_raster)
+from tests.simworld.raycast_reference import DenseGridCaster
 from tests.simworld.sim_fixtures import FakeMap, open_map, read_paper_map, scenario
 
 # ------------------------------------------------------------------------------ rectangles
@@ -170,6 +171,62 @@ def test_grid_caster_from_outside_the_raster(seed: int) -> None:
     x, y = ox - 0.7, oy + 1.0
     cos, sin = ray_directions(float(scene.rng.uniform(-1.0, 1.0)), 181)
     _check_against_oracle(scene, x, y, cos, sin, caster.cast(x, y, cos, sin), 2.5)
+
+
+def _hard_poses(raster: SolidRaster, rng: np.random.Generator, count: int) -> list[tuple[float, float, float]]:
+    """Poses in free cells: anywhere, beside solid cells, on cell corners and edges; some axis headings."""
+    res, (ox, oy) = raster.resolution_m, raster.origin_xy_m
+    solid = raster.solid
+    near = np.zeros_like(solid)
+    near[1:] |= solid[:-1]
+    near[:-1] |= solid[1:]
+    near[:, 1:] |= solid[:, :-1]
+    near[:, :-1] |= solid[:, 1:]
+    free = np.argwhere(~solid)
+    beside = np.argwhere(~solid & near)
+    out = []
+    for i in range(count):
+        cells = beside if i % 2 and len(beside) else free
+        r, c = cells[rng.integers(len(cells))]
+        fx, fy = rng.random(2)
+        if i % 4 == 1:
+            # A cell corner (the far ones of the last row and column lie outside the raster).
+            fx = float(rng.integers(0, 2)) if c + 1 < solid.shape[1] else 0.0
+            fy = float(rng.integers(0, 2)) if r + 1 < solid.shape[0] else 0.0
+        elif i % 4 == 2:
+            fx = 0.0  # a vertical cell edge
+        theta = float(rng.integers(-8, 9)) * math.pi / 4 if i % 3 == 0 else float(rng.uniform(-math.pi, math.pi))
+        out.append((ox + (c + fx) * res, oy + (r + fy) * res, theta))
+    return out
+
+
+@pytest.mark.parametrize("split", [0, 1, 9, 30, 1000])
+@pytest.mark.parametrize("seed", range(4))
+def test_grid_caster_is_bit_for_bit_the_dense_cast(seed: int, split: int) -> None:
+    """The staged cast against the plain dense one: equal arrays (inf included), whatever the split."""
+    scene = Scene(400 + seed)
+    rng = scene.rng
+    rasters = [scene.raster, world_raster(FakeMap(np.where(scene.raster.solid, 100, 0).astype(np.int8), 0.05,
+                                                  scene.raster.origin_xy_m), False)]
+    for raster in rasters:
+        for max_range, n_rays in ((3.5, 360), (1.3, 37)):
+            fast, dense = GridCaster(raster, max_range, split=split), DenseGridCaster(raster, max_range)
+            for x, y, theta in _hard_poses(raster, rng, 40):
+                cos, sin = ray_directions(theta, n_rays)
+                got, want = fast.cast(x, y, cos, sin), dense.cast(x, y, cos, sin)
+                assert np.array_equal(got, want), (x, y, theta, np.flatnonzero(got != want))
+
+
+def test_grid_caster_is_bit_for_bit_the_dense_cast_on_the_paper_map() -> None:
+    m = read_paper_map()
+    if m is None:
+        pytest.skip("../shared/maps/paper-factory is absent")
+    raster = world_raster(m, False)
+    fast, dense = GridCaster(raster, 3.5), DenseGridCaster(raster, 3.5)
+    rng = np.random.default_rng(7)
+    for x, y, theta in _hard_poses(raster, rng, 150):
+        cos, sin = ray_directions(theta, 360)
+        assert np.array_equal(fast.cast(x, y, cos, sin), dense.cast(x, y, cos, sin)), (x, y, theta)
 
 
 @pytest.mark.parametrize("seed", range(6))

@@ -311,16 +311,26 @@ def cast_circles(x: float, y: float, cos: np.ndarray, sin: np.ndarray, centers: 
     centers = np.asarray(centers, dtype=np.float64).reshape(-1, 2)
     if centers.shape[0] == 0:
         return np.full(n, np.inf)
-    dx = centers[:, 0] - x
-    dy = centers[:, 1] - y
-    c2 = dx * dx + dy * dy - np.asarray(radii, dtype=np.float64) ** 2
-    b = cos[:, None] * dx[None, :] + sin[:, None] * dy[None, :]
-    disc = b * b - c2[None, :]
+    # (circles, rays) arrays: per-circle values broadcast along contiguous rows of rays, and
+    # the work done in place (the arrays are small; the cost is in the number of passes).
+    dx = (centers[:, 0] - x)[:, None]
+    dy = (centers[:, 1] - y)[:, None]
+    c2 = dx * dx + dy * dy - np.asarray(radii, dtype=np.float64)[:, None] ** 2
+    b = cos * dx
+    b += sin * dy
+    disc = b * b
+    disc -= c2
     inside = c2 < 0.0
     # Outside a circle (c2 >= 0) its near root is >= 0 exactly when b >= 0.
-    valid = (disc >= 0.0) & ((b >= 0.0) | inside[None, :])
-    t = np.where(inside[None, :], 0.0, b - np.sqrt(np.maximum(disc, 0.0)))
-    return np.where(valid, t, np.inf).min(axis=1)
+    valid = b >= 0.0
+    valid |= inside
+    valid &= disc >= 0.0
+    np.maximum(disc, 0.0, out=disc)
+    np.sqrt(disc, out=disc)
+    t = np.subtract(b, disc, out=b)
+    t[inside[:, 0]] = 0.0
+    t[~valid] = np.inf
+    return t.min(axis=0)
 
 
 def cast_boxes(x: float, y: float, cos: np.ndarray, sin: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:

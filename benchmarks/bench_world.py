@@ -6,6 +6,9 @@ Run: ``/work/venv/bin/python benchmarks/bench_world.py [--map ../shared/maps/pap
   disk and a walker nearby; baseline: the same rays cast one at a time with pymunk's
   ``segment_query_first`` on the world's own space (walls as merged rectangles), and the
   fraction of rays on which the two agree within 1 mm (noise off);
+* grid cast: ``GridCaster.cast`` (staged) against the dense cast it replaced
+  (``tests/simworld/raycast_reference.py``), at the paper's starts and at 60 free poses, and
+  ``World.scan`` with either caster; the outputs must be equal bit for bit;
 * step: one ``World.step`` (T_s in 5 sub-steps) with 3 and with 30 robots driving arcs,
   and the world's real-time factor when every robot also scans at the LiDAR rate.
 """
@@ -27,6 +30,9 @@ from fleet.config import FleetConfig, LidarConfig
 from fleet.mapio import read_ros_map
 from fleet.scenario import ObstacleSpec, RobotSpec, Scenario
 from simworld.physics import World
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from tests.simworld.raycast_reference import DenseGridCaster  # noqa: E402
 
 DEFAULT_MAP = Path(__file__).resolve().parents[1].parent / "shared" / "maps" / "paper-factory" / "map.yaml"
 
@@ -121,6 +127,43 @@ def main(argv: list[str] | None = None) -> int:
     print(f"scan, 360 rays, vectorised        : {_stats(ours)}")
     print(f"scan, per-ray segment_query_first : {_stats(base)}")
     print(f"ratio baseline / vectorised       : {m_base / m_ours:.1f}x ; rays agreeing within 1 mm: {agree:.1%}")
+
+    # ---- grid cast: staged against dense, same rays, same run
+    grid = lidar._grid
+    dense = DenseGridCaster(world.raster, lidar.range_max_m)
+    free = _free_starts(world.raster.solid, world.raster.resolution_m, world.raster.origin_xy_m, 60, 0.3, 0.3,
+                        np.random.default_rng(4))
+    cases = [(truth.x, truth.y, np.cos(bearings), np.sin(bearings))]
+    cases += [(x, y, *np.array(np.broadcast_arrays(*(f(th + np.arange(lidar.n_rays) * lidar.angle_increment_rad)
+                                                      for f in (np.cos, np.sin))))) for x, y, th in free]
+    for x, y, c, s in cases:
+        if not np.array_equal(grid.cast(x, y, c, s), dense.cast(x, y, c, s)):
+            raise SystemExit(f"staged and dense casts differ at ({x}, {y})")
+    reps = max(10, args.repeat // 20)
+    for label, subset in (("paper start", cases[:1]), ("60 free poses", cases[1:])):
+        m_fast = statistics.median(min(_timed(lambda: grid.cast(x, y, c, s), reps)) for x, y, c, s in subset)
+        m_dense = statistics.median(min(_timed(lambda: dense.cast(x, y, c, s), reps)) for x, y, c, s in subset)
+        print(f"GridCaster.cast, {label:13s}   : staged {m_fast * 1e6:7.1f} us, dense {m_dense * 1e6:7.1f} us, "
+              f"{m_dense / m_fast:.2f}x")
+    # Interleaved, so that load from other work on the machine falls on both alike.
+    fast_times: list[float] = []
+    dense_times: list[float] = []
+    try:
+        for _ in range(args.repeat):
+            for caster, out in ((grid, fast_times), (dense, dense_times)):
+                lidar._grid = caster  # type: ignore[assignment]
+                t0 = time.perf_counter()
+                world.scan(2)
+                out.append(time.perf_counter() - t0)
+        dense_scan = world.scan(2)
+    finally:
+        lidar._grid = grid
+    fast_scan = world.scan(2)
+    if not np.array_equal(fast_scan, dense_scan):
+        raise SystemExit("World.scan differs between the staged and the dense cast")
+    print(f"World.scan, staged cast           : {_stats(fast_times)}")
+    print(f"World.scan, dense cast (baseline) : {_stats(dense_times)}; "
+          f"{statistics.median(dense_times) / statistics.median(fast_times):.2f}x")
 
     # ---- step
     starts = _free_starts(world.raster.solid, world.raster.resolution_m, world.raster.origin_xy_m, 30, 0.6, 1.0,

@@ -27,6 +27,8 @@ from typing import Any
 
 import numpy as np
 
+from fleet.errors import MapError
+
 #: Occupancy values of :class:`fleet.mapio.OccupancyMap`.
 FREE = 0
 OCCUPIED = 100
@@ -167,7 +169,8 @@ class GridCaster:
         self._pad = self._n_k + 2
         side = max(self._rows, self._cols) + 2 * self._pad
         if 4 * side * side >= 2**31 - 16 * side * side:
-            raise ValueError(f"raster too large for int32 cell indices: {raster.shape}")
+            raise MapError(f"the map is {self._rows} x {self._cols} cells; the simulated LiDAR indexes cells with "
+                           "int32 and takes at most about 10 000 a side: use a coarser resolution", field="map")
         square = np.zeros((side, side), dtype=bool)
         square[self._pad:self._pad + self._rows, self._pad:self._pad + self._cols] = raster.solid
         self._side = side

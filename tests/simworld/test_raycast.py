@@ -358,3 +358,11 @@ def test_world_scan_agrees_with_pymunk_queries_on_the_paper_map() -> None:
             ref[ref < lidar.range_min_m] = -np.inf
             agree = np.isclose(got, ref, atol=1e-4) | (got == ref)
             assert agree.mean() > 0.99 and np.isfinite(got).sum() > 20
+
+
+def test_a_map_too_large_for_the_casters_indices_is_a_clear_map_error() -> None:
+    from fleet.errors import MapError
+
+    with pytest.raises(MapError, match="10500 x 4 cells.*coarser resolution"):
+        GridCaster(SolidRaster(np.zeros((10500, 4), dtype=bool), 0.05, (0.0, 0.0)), 3.5)
+    GridCaster(SolidRaster(np.zeros((9000, 4), dtype=bool), 0.05, (0.0, 0.0)), 3.5)  # this one fits

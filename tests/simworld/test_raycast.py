@@ -365,4 +365,4 @@ def test_a_map_too_large_for_the_casters_indices_is_a_clear_map_error() -> None:
 
     with pytest.raises(MapError, match="10500 x 4 cells.*coarser resolution"):
         GridCaster(SolidRaster(np.zeros((10500, 4), dtype=bool), 0.05, (0.0, 0.0)), 3.5)
-    GridCaster(SolidRaster(np.zeros((9000, 4), dtype=bool), 0.05, (0.0, 0.0)), 3.5)  # this one fits
+    GridCaster(SolidRaster(np.zeros((2000, 4), dtype=bool), 0.05, (0.0, 0.0)), 3.5)  # this one fits

@@ -38,6 +38,14 @@ STATUS_HISTORY = 8
 REPORT_PERIOD_S = 1.0
 
 
+def report_due(last: tuple[int, tuple[int, bool]] | None, tick: int, seen: tuple[int, bool], every_ticks: int) -> bool:
+    """Whether the robot reports to the scheduler at ``tick``: at its first tick, when ``seen``
+    (task id, arrived) differs from the ``last`` report's ``(tick, seen)``, and at every tick
+    that is a multiple of ``every_ticks``, so that all robots' heartbeats fall on the same
+    ticks and the scheduler (and the world waiting for it) has few ticks to decide."""
+    return last is None or last[1] != seen or (tick % every_ticks == 0 and tick != last[0])
+
+
 class Replica:
     """This robot's copy of M(k): a snapshot plus the deltas, in version order."""
 
@@ -132,7 +140,7 @@ def run_robot(session: zenoh.Session, namespace: str, cfg: FleetConfig, robot_id
         done_tick = -1
         seq = 0
         report_every = max(1, math.ceil(REPORT_PERIOD_S / cfg.controller.sample_time_s - 1e-9))
-        reported: list[tuple[int, tuple[int, bool]]] = []  # (tick, what the scheduler saw) of the last report
+        reported: list[tuple[int, tuple[int, bool]]] = []  # [(tick, what the scheduler saw)] of the last report
         server_alive = True
         last_stats = wall_clock()
 
@@ -196,7 +204,7 @@ def run_robot(session: zenoh.Session, namespace: str, cfg: FleetConfig, robot_id
             # The scheduler acts on a robot's task id and arrival only: it hears of each change
             # at once, and of the rest (pose, that the robot is alive) once a period.
             seen = (d.task_id, d.phase == "arrived")
-            report = not reported or reported[0][1] != seen or k - reported[0][0] >= report_every
+            report = report_due(reported[0] if reported else None, k, seen, report_every)
             if report:
                 reported[:] = [(k, seen)]
                 seq += 1

@@ -88,26 +88,15 @@ def world_alone_rtf(scenario: str, robots: int | None, ticks: int, seed: int = 0
 # ----------------------------------------------------------------------------- running the fleet
 
 
-def _children(pid: int) -> dict[int, str]:
-    """The child processes of ``pid``: {pid: role} (``world``, ``robot1``, ``map-server``, ...)."""
-    out = {}
-    for d in Path("/proc").iterdir():
-        if not d.name.isdigit():
-            continue
-        try:
-            stat = (d / "stat").read_text()
-            if int(stat.rsplit(")", 1)[1].split()[1]) != pid:
-                continue
-            args = (d / "cmdline").read_bytes().split(b"\0")
-        except (OSError, ValueError, IndexError):
-            continue
-        words = [a.decode(errors="replace") for a in args]
-        if "fleet.cli" in words:
-            role = words[words.index("fleet.cli") + 1]
-            if role == "robot" and "--id" in words:
-                role += words[words.index("--id") + 1]
-            out[int(d.name)] = role
-    return out
+def _children(out: Path) -> dict[int, str]:
+    """The processes of the ``fleet up`` writing to ``out``: {pid: name} (``world``, ``robot1``,
+    ``map_server``, ...), from the pids it lists in ``OUT/fleet.json`` (forked children all
+    show the fork server's command line)."""
+    try:
+        listed = json.loads((out / "fleet.json").read_text()).get("processes", {})
+    except (OSError, ValueError):
+        return {}
+    return {int(pid): name for name, pid in listed.items() if Path(f"/proc/{pid}").exists()}
 
 
 def _cpu_s(pid: int) -> float | None:
@@ -128,14 +117,14 @@ class CpuSample:
     t1: float
 
 
-def _sample_cpu(proc: subprocess.Popen[bytes], settle_s: float, window_s: float) -> CpuSample | None:
+def _sample_cpu(proc: subprocess.Popen[bytes], out: Path, settle_s: float, window_s: float) -> CpuSample | None:
     deadline = time.monotonic() + 120
     while proc.poll() is None and time.monotonic() < deadline:
-        if "world" in _children(proc.pid).values():
+        if "world" in _children(out).values():
             break
         time.sleep(0.2)
     time.sleep(settle_s)
-    kids = _children(proc.pid)
+    kids = _children(out)
     before = {p: _cpu_s(p) for p in kids}
     t0, w0 = time.time(), time.monotonic()
     time.sleep(window_s)
@@ -159,7 +148,7 @@ def fleet_up(out: Path, duration_s: float, scenario: str, robots: int | None, re
     cpu = None
     try:
         if cpu_window_s:
-            cpu = _sample_cpu(proc, 2.0, cpu_window_s)
+            cpu = _sample_cpu(proc, out, 2.0, cpu_window_s)
         _, stderr = proc.communicate(timeout=timeout_s)
     finally:
         if proc.poll() is None:

@@ -551,6 +551,7 @@ class RobotStatus(Message):
     rejected: int = _num(0, 2**62)  # messages this robot refused so far
     blocked_by: int = _num(-1, 2**31, default=-1)  # the robot that has kept this one from advancing past the deadlock timeout
     yielding_to: int = _num(-1, 2**31, default=-1)  # the robot this one makes way for (deadlock resolution)
+    path_tick: int = _num(-1, 2**62, default=-1)  # the tick of the robot/N/path this robot follows (-1: none yet)
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -3,10 +3,10 @@ M(k), and runs the brain (planner, traffic rule, local planner, controller) once
 
 Lockstep: tick k is processed when the world's clock k, this robot's state (and scan) of
 k, a replica at the clock's map version, the statuses of tick k-1 of the robots the clock
-lists and the task the clock says exist have all arrived; then ray batch (on LiDAR ticks),
-status, report (when due, see :class:`~fleet.messages.Report`) and command of tick k are
-published, in that order. Realtime: each state is processed as it comes, with whatever else
-has arrived.
+lists, the paths those statuses name (``path_tick``) and the task the clock says exist have
+all arrived; then ray batch (on LiDAR ticks), path (after a replan), status, report (when
+due, see :class:`~fleet.messages.Report`) and command of tick k are published, in that
+order. Realtime: each state is processed as it comes, with whatever else has arrived.
 """
 
 from __future__ import annotations
@@ -34,8 +34,30 @@ from robot_agent.design import Design
 
 #: Statuses kept per neighbour (ticks), enough for lockstep's k-1 and a little slack.
 STATUS_HISTORY = 8
+#: Paths kept per neighbour: the one its status of k-1 names, and newer ones that came early.
+PATH_HISTORY = 4
 #: Simulated seconds between two reports to the scheduler when nothing it acts on changed.
 REPORT_PERIOD_S = 1.0
+
+
+def neighbour_paths(statuses: list[RobotStatus], paths: dict[int, dict[int, np.ndarray]], *,
+                    lockstep: bool) -> dict[int, np.ndarray]:
+    """The neighbours' global paths the brain uses: ``paths`` maps robot -> {tick planned: points}.
+
+    Lockstep: exactly the path each status (of tick k-1) names in ``path_tick``, not the
+    newest one held, since a neighbour that replanned at tick k may have sent that one
+    already, and using it or not would depend on timing. Realtime: the newest of each.
+    """
+    if lockstep:
+        return {s.robot_id: paths[s.robot_id][s.path_tick] for s in statuses
+                if s.path_tick in paths.get(s.robot_id, {})}
+    return {r: hist[max(hist)] for r, hist in paths.items() if hist}
+
+
+def missing_paths(statuses: list[RobotStatus], paths: dict[int, dict[int, np.ndarray]]) -> list[tuple[int, int]]:
+    """(robot, tick) of each path these statuses name that has not arrived: lockstep waits for them."""
+    return [(s.robot_id, s.path_tick) for s in statuses
+            if s.path_tick >= 0 and s.path_tick not in paths.get(s.robot_id, {})]
 
 
 def report_due(last: tuple[int, tuple[int, bool]] | None, tick: int, seen: tuple[int, bool], every_ticks: int) -> bool:
@@ -131,7 +153,8 @@ def run_robot(session: zenoh.Session, namespace: str, cfg: FleetConfig, robot_id
         states: dict[int, RobotState] = {}
         scans: dict[int, Scan] = {}
         statuses: dict[int, dict[int, RobotStatus]] = {}
-        paths: dict[int, np.ndarray] = {}
+        paths: dict[int, dict[int, np.ndarray]] = {}  # robot -> {tick planned: way-points}
+        my_path_tick = -1
         latest_task = -1
         pending_tasks: list[Task] = []
         resynced_for = -1  # the tick at which a missing map version last forced a snapshot
@@ -157,7 +180,7 @@ def run_robot(session: zenoh.Session, namespace: str, cfg: FleetConfig, robot_id
             log.info("%s; replica reloaded at version %d", reason, snap2.version)
 
         def process(k: int, state: RobotState) -> None:
-            nonlocal seq, done_tick
+            nonlocal seq, done_tick, my_path_tick
             scan = scans.get(k) if state.scan else None
             if clock is not None and clock.lockstep:
                 others = [statuses[r][k - 1] for r in sorted(statuses) if r != robot_id and k - 1 in statuses[r]]
@@ -185,21 +208,22 @@ def run_robot(session: zenoh.Session, namespace: str, cfg: FleetConfig, robot_id
                 else:
                     batch = RayBatch(stamp=stamp, seq=seq, robot_id=robot_id, tick=k)
                 node.put(f"robot/{robot_id}/rays", batch, drop=False)
-            d = brain.step(k, state, scan, others, paths, speed_factor=speed)
+            used = neighbour_paths(others, paths, lockstep=clock is not None and clock.lockstep)
+            d = brain.step(k, state, scan, others, used, speed_factor=speed)
             if d.rays is not None and not server_alive:
                 # The map server is away: keep the replica going on this robot's own rays.
                 with replica_lock:
                     replica.grid.update(np.broadcast_to(d.rays.origin, d.rays.ends.shape),
                                         d.rays.ends.astype(np.float64), d.rays.hit, free_margin_m=cfg.grid.free_margin_m)
             if d.path is not None:
-                # Before the status: a neighbour that has this tick's status has its path too
-                # (one publisher, one link, in order), which lockstep's determinism needs.
+                # Before the status, which names it (path_tick): lockstep neighbours wait for it.
+                my_path_tick = k
                 seq += 1
                 node.put(f"robot/{robot_id}/path", PathMsg(stamp=stamp, seq=seq, robot_id=robot_id, tick=k,
                                                            goal=np.asarray(d.goal or (state.x, state.y), np.float64),
                                                            points=d.path.astype(np.float32)), drop=False)
             seq += 1
-            status = _status(robot_id, k, stamp, seq, state, d, replica.version, node.rejections.total)
+            status = _status(robot_id, k, stamp, seq, state, d, replica.version, node.rejections.total, my_path_tick)
             node.put(f"robot/{robot_id}/status", status)
             # The scheduler acts on a robot's task id and arrival only: it hears of each change
             # at once, and of the rest (pose, that the robot is alive) once a period.
@@ -263,7 +287,10 @@ def run_robot(session: zenoh.Session, namespace: str, cfg: FleetConfig, robot_id
                 elif key.endswith("/path"):
                     pm = node.decode(PathMsg, key, payload)
                     if pm is not None and key == f"robot/{pm.robot_id}/path" and pm.robot_id != robot_id:
-                        paths[pm.robot_id] = pm.points.astype(np.float64)
+                        hist_p = paths.setdefault(pm.robot_id, {})
+                        hist_p[pm.tick] = pm.points.astype(np.float64)
+                        for t in sorted(hist_p)[:-PATH_HISTORY]:
+                            del hist_p[t]
                 elif key == f"scheduler/task/{robot_id}":
                     task = node.decode(Task, key, payload)
                     if task is not None and task.robot_id == robot_id:
@@ -306,6 +333,8 @@ def run_robot(session: zenoh.Session, namespace: str, cfg: FleetConfig, robot_id
                 if k > 0:
                     waiting += [f"status of robot {r}" for r in clock.robots
                                 if r != robot_id and k - 1 not in statuses.get(r, {})]
+                    named = [statuses[r][k - 1] for r in clock.robots if r != robot_id and k - 1 in statuses.get(r, {})]
+                    waiting += [f"path {t} of robot {r}" for r, t in missing_paths(named, paths)]
                 want_task = next((int(t) for r, t in clock.tasks if int(r) == robot_id), -1)
                 if want_task > latest_task:
                     waiting.append(f"task {want_task}")
@@ -347,10 +376,10 @@ def _silent(s: RobotStatus) -> RobotStatus:
 
 
 def _status(robot_id: int, k: int, stamp: float, seq: int, state: RobotState, d: Decision, version: int,
-            rejected: int) -> RobotStatus:
+            rejected: int, path_tick: int) -> RobotStatus:
     goal = np.asarray(d.goal if d.goal is not None else (state.x, state.y), dtype=np.float64)
     return RobotStatus(stamp=stamp, seq=seq, robot_id=robot_id, tick=k, x=state.x, y=state.y, theta=state.theta,
                        v=d.v, w=d.w, phase=d.phase, task_id=d.task_id, goal=goal,
                        waypoint=np.asarray(d.waypoint, dtype=np.float64), set_index=d.set_index, map_version=version,
                        holds=d.holds, priority=d.priority, rejected=rejected, blocked_by=d.blocked_by,
-                       yielding_to=d.yielding_to)
+                       yielding_to=d.yielding_to, path_tick=path_tick)

@@ -30,7 +30,10 @@ pytestmark = [pytest.mark.process, pytest.mark.timeout(200)]
 
 LOSS = 0.10
 DELAY_S = 0.050
-DURATION_S = float(os.environ.get("FLEET_NET_DURATION_S", "35"))
+#: Robots 1 and 2 start 1 m apart on crossing routes; over this link they take 9 to 30 s to
+#: untangle (one yields, waits, then both go), measured in four runs. 35 s failed about one
+#: run in four, so the run is long enough for the slow case with room to spare.
+DURATION_S = float(os.environ.get("FLEET_NET_DURATION_S", "50"))
 
 SCENARIO = """name = "near-zones"
 [map]

@@ -394,7 +394,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"\nrealtime sweep, {args.realtime_duration:.0f} s each; passes with late ticks < "
                   f"{args.late_limit:.0%}")
             print("  robots | late (world) | late (recorder) | world pace | scan->delta p50 / p99 / max (ms) | "
-                  "collisions | fleet up wall | load before")
+                  "collisions (robot-caused + walker into a standing robot) | fleet up wall | load before")
             largest = None
             details: list[str] = []
             for n in sizes:
@@ -409,7 +409,9 @@ def main(argv: list[str] | None = None) -> int:
                 frac_w = late.late_world / late.ticks if late.ticks else math.nan
                 frac_r = late.late_recorder / late.ticks if late.ticks else math.nan
                 ok = late.ticks > 0 and frac_w < args.late_limit and not summary.get("lost_processes")
-                col = sum((summary.get("collisions") or {}).values())
+                kinds = summary.get("collisions") or {}
+                # Robot-caused first; a walker walking into a robot that stood still is counted apart.
+                col = f"{kinds.get('robot_robot', 0) + kinds.get('robot_obstacle', 0)} + {kinds.get('walker_into_stopped_robot', 0)}"
                 print(f"  {n:6d} | {frac_w:7.2%} ({late.late_world}/{late.ticks}, {late.first_s_late} in 1st s) | "
                       f"{frac_r:7.2%} | {1 / rtf if rtf else math.nan:.3f} | "
                       f"{pct(lat.total, 50):.1f} / {pct(lat.total, 99):.1f} / {max(lat.total, default=math.nan):.1f} "

@@ -4,13 +4,15 @@ fast paths: field by field through generic checkers, then the dataclass ``__init
 Kept only as an oracle: the differential tests check that :meth:`Message.decode` accepts
 exactly what this accepts (equal messages, same dtypes and flags) and rejects exactly what
 this rejects (naming the same field), and ``benchmarks/bench_codec.py`` times it as the
-baseline. It reads the field metadata of the real classes, so it follows their fields.
+baseline. It reads the field metadata of the real classes, so it follows their fields, and
+it checks every field with the general :func:`fleet.messages._check`, which the fast paths
+fall back to (its own cases are tested in ``test_messages.py``): so the differential tests
+show that each fast path accepts and rejects exactly what the general check does.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import math
 import typing
 from typing import Any, Mapping
 
@@ -18,7 +20,7 @@ import msgpack
 import numpy as np
 
 from fleet.errors import DecodeError
-from fleet.messages import _BIG, MAX_PAYLOAD_BYTES, SCHEMA_VERSION, Message
+from fleet.messages import _BIG, MAX_PAYLOAD_BYTES, SCHEMA_VERSION, Message, _check
 
 M = typing.TypeVar("M", bound=Message)
 
@@ -101,81 +103,3 @@ def _checker(hint: Any, meta: Mapping[str, Any]) -> Any:
 
         return check_int
     return lambda value, name: _check(hint, meta, value, name)
-
-
-def _check(hint: Any, meta: Mapping[str, Any], value: Any, name: str) -> Any:
-    if hint is np.ndarray:
-        return _check_array(meta, value, name)
-    if hint is bool:
-        if not isinstance(value, bool):
-            raise DecodeError(f"expected bool, got {type(value).__name__}", field=name)
-        return value
-    if hint is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise DecodeError(f"expected int, got {type(value).__name__}", field=name)
-        if not meta.get("lo", -(2**63)) <= value <= meta.get("hi", 2**63):
-            raise DecodeError(f"{value} out of range [{meta.get('lo')}, {meta.get('hi')}]", field=name)
-        return value
-    if hint is float:
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise DecodeError(f"expected float, got {type(value).__name__}", field=name)
-        value = float(value)
-        if not math.isfinite(value):
-            raise DecodeError(f"{value} is not finite", field=name)
-        if not meta.get("lo", -_BIG) <= value <= meta.get("hi", _BIG):
-            raise DecodeError(f"{value} out of range [{meta.get('lo')}, {meta.get('hi')}]", field=name)
-        return value
-    if hint is str:
-        if not isinstance(value, str):
-            raise DecodeError(f"expected str, got {type(value).__name__}", field=name)
-        if len(value) > meta.get("max_len", 256):
-            raise DecodeError(f"string of {len(value)} characters is too long", field=name)
-        return value
-    if hint is bytes:
-        if not isinstance(value, (bytes, bytearray)):
-            raise DecodeError(f"expected bytes, got {type(value).__name__}", field=name)
-        return bytes(value)
-    origin = typing.get_origin(hint)
-    if origin is tuple:
-        (item,) = {a for a in typing.get_args(hint) if a is not Ellipsis}
-        if not isinstance(value, (list, tuple)) or len(value) > meta.get("max_len", 10_000):
-            raise DecodeError("expected a list", field=name)
-        return tuple(_check(item, {}, v, f"{name}[{i}]") for i, v in enumerate(value))
-    if origin is dict:
-        key_t, val_t = typing.get_args(hint)
-        if not isinstance(value, Mapping) or len(value) > 10_000:
-            raise DecodeError("expected a map", field=name)
-        return {_check(key_t, {}, k, f"{name} key"): _check(val_t, {"lo": 0, "hi": 2**62}, v, f"{name}[{k}]")
-                for k, v in value.items()}
-    raise DecodeError(f"unsupported field type {hint!r}", field=name)
-
-
-def _check_array(meta: Mapping[str, Any], value: Any, name: str) -> np.ndarray:
-    if not isinstance(value, dict) or len(value) != 3 or "dt" not in value or "sh" not in value or "b" not in value:
-        raise DecodeError("expected an array {dt, sh, b}", field=name)
-    want: np.dtype = meta["dtype"]
-    dt, sh, buf = value["dt"], value["sh"], value["b"]
-    if dt != want.str:
-        raise DecodeError(f"dtype {dt!r}, expected {want.str!r}", field=name)
-    if not isinstance(sh, list) or not all(isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in sh):
-        raise DecodeError(f"bad shape {sh!r}", field=name)
-    pattern: tuple[int, ...] = meta["shape"]
-    if len(sh) != len(pattern) or any(p >= 0 and p != s for p, s in zip(pattern, sh)):
-        raise DecodeError(f"shape {tuple(sh)}, expected {pattern} (-1: any)", field=name)
-    if sh and sh[0] > meta["max_len"]:
-        raise DecodeError(f"{sh[0]} rows exceed {meta['max_len']}", field=name)
-    if not isinstance(buf, (bytes, bytearray)) or len(buf) != want.itemsize * math.prod(sh):
-        raise DecodeError(f"{len(buf) if isinstance(buf, (bytes, bytearray)) else '?'} bytes do not fill shape {sh}",
-                          field=name)
-    arr = np.frombuffer(bytes(buf), dtype=want).reshape(sh)
-    if arr.dtype.kind == "f" and arr.size:
-        if not meta["allow_inf"]:
-            if not float(np.abs(arr).max()) <= _BIG:
-                raise DecodeError("contains NaN or infinity, or a value out of range", field=name)
-        else:
-            if np.isnan(arr).any():
-                raise DecodeError("contains NaN", field=name)
-            finite = arr[np.isfinite(arr)]
-            if finite.size and np.abs(finite).max() > _BIG:
-                raise DecodeError("value out of range", field=name)
-    return arr

@@ -238,11 +238,13 @@ class ForkServer:
             return self._codes.get(pid)
 
     def wait_code(self, pid: int, timeout_s: float | None) -> int | None:
+        """Child ``pid``'s exit code, or None after ``timeout_s``. If the server is gone it
+        cannot tell: the child got SIGTERM with it (its parent-death signal)."""
         deadline = None if timeout_s is None else time.monotonic() + timeout_s
         with self._cond:
             while pid not in self._codes:
                 if not self._reader.is_alive():
-                    return None
+                    return -signal.SIGTERM
                 left = None if deadline is None else deadline - time.monotonic()
                 if left is not None and left <= 0:
                     return None
@@ -283,10 +285,6 @@ class ForkedProcess:
         if self.returncode is None:
             code = self._server.wait_code(self.pid, timeout)
             if code is None:
-                if not self._server._reader.is_alive():
-                    # The server is gone and cannot tell; the child got SIGTERM with it.
-                    self.returncode = -signal.SIGTERM
-                    return self.returncode
                 raise subprocess.TimeoutExpired(self.args, timeout or 0.0)
             self.returncode = code
         return self.returncode

@@ -122,7 +122,6 @@ def run_scheduler(session: zenoh.Session, namespace: str, scenario: Scenario, cf
                 node.rejections.reject(key, f"report of robot {st.robot_id} on {key}")
                 return
             if not st.lockstep:
-                apply_pending(math.inf)  # any left from a lockstep run before
                 rule.observe(st)
                 if st.robot_id not in gone:
                     run_rule(st.tick)

@@ -163,7 +163,7 @@ def run_robot(session: zenoh.Session, namespace: str, cfg: FleetConfig, robot_id
         done_tick = -1
         seq = 0
         report_every = max(1, math.ceil(REPORT_PERIOD_S / cfg.controller.sample_time_s - 1e-9))
-        reported: list[tuple[int, tuple[int, bool]]] = []  # [(tick, what the scheduler saw)] of the last report
+        last_report: tuple[int, tuple[int, bool]] | None = None  # (tick, what the scheduler saw)
         server_alive = True
         last_stats = wall_clock()
 
@@ -180,7 +180,7 @@ def run_robot(session: zenoh.Session, namespace: str, cfg: FleetConfig, robot_id
             log.info("%s; replica reloaded at version %d", reason, snap2.version)
 
         def process(k: int, state: RobotState) -> None:
-            nonlocal seq, done_tick, my_path_tick
+            nonlocal seq, done_tick, my_path_tick, last_report
             scan = scans.get(k) if state.scan else None
             if clock is not None and clock.lockstep:
                 others = [statuses[r][k - 1] for r in sorted(statuses) if r != robot_id and k - 1 in statuses[r]]
@@ -228,9 +228,9 @@ def run_robot(session: zenoh.Session, namespace: str, cfg: FleetConfig, robot_id
             # The scheduler acts on a robot's task id and arrival only: it hears of each change
             # at once, and of the rest (pose, that the robot is alive) once a period.
             seen = (d.task_id, d.phase == "arrived")
-            report = report_due(reported[0] if reported else None, k, seen, report_every)
+            report = report_due(last_report, k, seen, report_every)
             if report:
-                reported[:] = [(k, seen)]
+                last_report = (k, seen)
                 seq += 1
                 # Before the command, which tells the world (and so the scheduler) it exists.
                 node.put(f"robot/{robot_id}/report", Report(**{**_fields(status), "seq": seq},

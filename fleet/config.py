@@ -173,8 +173,25 @@ class TrafficConfig:
     deadlock_timeout_s: float = 8.0
     #: Speed while the map server is away (robots run on their own rays only).
     degraded_speed_factor: float = 0.5
+    #: "spacetime": each robot plans in space and time against the timed paths of the
+    #: robots above it (robot_agent.spacetime), the rule below as the safety layer;
+    #: "reactive": robots plan alone and meet through the rule and the deadlock rule only.
+    planner: str = "spacetime"
+    #: Space-time planning looks this far ahead; later reservations are ignored (replanned
+    #: as the window slides).
+    spacetime_window_s: float = 60.0
+    #: Each reservation of a higher-priority robot is widened by this much on both sides:
+    #: robots are not exactly on their timing.
+    spacetime_slack_s: float = 1.0
 
     def validate(self, where: str) -> None:
+        if self.planner not in ("spacetime", "reactive"):
+            raise ConfigError(f"must be 'spacetime' or 'reactive', got {self.planner!r}", file=where,
+                              field="traffic.planner")
+        _positive(where, "traffic.spacetime_window_s", self.spacetime_window_s)
+        if self.spacetime_slack_s < 0:
+            raise ConfigError(f"must be >= 0, got {self.spacetime_slack_s}", file=where,
+                              field="traffic.spacetime_slack_s")
         _positive(where, "traffic.comm_radius_m", self.comm_radius_m)
         _positive(where, "traffic.neighbour_timeout_s", self.neighbour_timeout_s)
         if self.stop_distance_m < 0:

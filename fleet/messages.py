@@ -568,13 +568,21 @@ class Report(RobotStatus):
 
 @dataclass(frozen=True, kw_only=True)
 class Path(Message):
-    """The robot's current global path, way-points at cell centres (m)."""
+    """The robot's current global path, way-points at cell centres (m). ``ticks``, when not
+    empty, is a space-time plan's timing: the earliest tick at which the robot makes each
+    way-point its own (one per point; a wait is a jump); robots of lower
+    priority plan against it (docs/traffic.md). Empty: an untimed path."""
 
     KEY: ClassVar[str] = "robot/{id}/path"
     robot_id: int = _num(1, 2**31)
     tick: int = _num(0, 2**62)
     goal: np.ndarray = _arr("<f8", (2,), default=lambda: np.zeros(2))
     points: np.ndarray = _arr("<f4", (-1, 2), max_len=200_000, default=lambda: np.zeros((0, 2), np.float32))
+    ticks: np.ndarray = _arr("<i8", (-1,), max_len=200_000, default=lambda: np.zeros(0, np.int64))
+
+    def __post_init__(self) -> None:
+        if len(self.ticks) and len(self.ticks) != len(self.points):
+            raise DecodeError(f"{len(self.points)} points but {len(self.ticks)} ticks", field="Path.ticks")
 
 
 # --------------------------------------------------------------------------- map

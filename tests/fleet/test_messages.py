@@ -199,3 +199,16 @@ def test_decode_fields_gives_defaults_and_runs_cross_field_checks() -> None:
     ray["hit"] = {"dt": "|u1", "sh": [1], "b": b"\x01"}
     with pytest.raises(DecodeError):
         m.RayBatch.decode_fields(msgpack.packb(ray), ["tick"])
+
+
+def test_path_ticks_round_trip_and_an_untimed_path_stays_untimed() -> None:
+    pts = np.array([[0.0, 0.0], [0.05, 0.0], [0.1, 0.0]], np.float32)
+    timed = m.Path(stamp=1.0, seq=1, robot_id=2, tick=7, points=pts, ticks=np.array([7, 9, 30]))
+    back = m.Path.decode(timed.encode())
+    assert back.ticks.dtype == np.int64 and back.ticks.tolist() == [7, 9, 30]
+    # A sender that does not know the field: an untimed path.
+    raw = msgpack.unpackb(timed.encode(), raw=False, strict_map_key=False)
+    del raw["ticks"]
+    assert m.Path.decode(msgpack.packb(raw, use_bin_type=True)).ticks.size == 0
+    with pytest.raises(DecodeError, match="ticks"):
+        m.Path(stamp=1.0, seq=1, robot_id=2, tick=7, points=pts, ticks=np.array([7, 9]))

@@ -30,6 +30,7 @@ from robot_agent.design import Design
 from robot_agent.lidar import Rays, exclude_neighbours, nearest_ahead, scan_to_rays
 from robot_agent.local_planner import LocalPlanner
 from robot_agent.planner import path_to_world, plan, smooth_path
+from robot_agent.spacetime_follow import SpaceTimeFollower
 from robot_agent.traffic import Neighbour, TrafficRule, in_range, priority_key
 
 #: How many way-points ahead of its current one a robot may claim.
@@ -59,6 +60,8 @@ class Decision:
     holds: np.ndarray  # (k, 3): x, y, radius
     blocked_by: int = -1
     yielding_to: int = -1
+    #: With ``path``: the earliest tick to enter each of its way-points (a space-time plan), or None.
+    path_ticks: np.ndarray | None = None
 
 
 def _any_in(values: np.ndarray, sorted_cells: np.ndarray) -> bool:
@@ -88,6 +91,8 @@ class _Route:
     claim: int | None = None  # index of the way-point claimed at the previous tick
     #: A map change took a vertex of the path beyond the replan horizon.
     dirty: bool = False
+    #: A space-time plan's earliest entry tick per way-point of ``planner.path`` (None: untimed).
+    ticks: np.ndarray | None = None
 
 
 @dataclass
@@ -118,6 +123,7 @@ class RobotBrain:
     avoid: dict[int, tuple[float, float]] = field(default_factory=dict)  # blockers to plan around
     plans: int = 0  # global plans made
     replans_skipped: int = 0  # periodic replans found unable to shorten the path
+    deadlock_firings: int = 0  # times this robot declared a deadlock (blocked_by set)
     _opened: list = field(default_factory=list)  # flat cells that became vertices since the plan
 
     def __post_init__(self) -> None:
@@ -135,6 +141,8 @@ class RobotBrain:
         self.static_dist = ndimage.distance_transform_edt(~static) * self.grid.resolution_m
         self.intruder = False
         self._sensed: tuple[Scan, Rays] | None = None
+        self.spacetime = SpaceTimeFollower(self.robot_id, self.cfg, self.grid, self.rule.separation_m) \
+            if self.cfg.traffic.planner == "spacetime" else None
 
     # ------------------------------------------------------------------ inputs
     def set_task(self, task: Task) -> None:
@@ -165,10 +173,12 @@ class RobotBrain:
 
     # ------------------------------------------------------------------ one tick
     def step(self, tick: int, state: RobotState, scan: Scan | None, statuses: list[RobotStatus],
-             paths: dict[int, np.ndarray] | None = None, speed_factor: float = 1.0) -> Decision:
+             paths: dict[int, np.ndarray] | None = None, speed_factor: float = 1.0,
+             path_ticks: dict[int, np.ndarray] | None = None) -> Decision:
         """Decide the command of ``tick`` from the state, the scan and the neighbours' statuses of tick-1.
 
-        ``paths`` are the neighbours' latest global paths (for choosing where to make way).
+        ``paths`` are the neighbours' latest global paths (for choosing where to make way);
+        ``path_ticks`` the timing of those that are space-time plans.
         """
         x, y, th = state.x, state.y, state.theta
         cfg = self.cfg
@@ -184,6 +194,13 @@ class RobotBrain:
 
         new_path = None
         goal = self._goal()
+        if self.spacetime is not None:
+            # Space-time: replan when a higher-priority robot's timed path changed or this
+            # robot fell behind its own timing (robot_agent.spacetime_follow).
+            self.spacetime.observe(tick, self.priority, neighbours, paths, path_ticks or {})
+            if self.route is not None and not self.avoid and self.spacetime.must_replan(tick, self.route.planned_tick, self.route.ticks,
+                                                                    self.route.planner.index):
+                self.need_plan = True
         if goal is not None and self.phase in ("moving", "yielding", "blocked"):
             if self.route is not None and self.route.dirty and not self.need_plan:
                 self.need_plan = self._lost_ahead(self.horizon_points)
@@ -203,7 +220,9 @@ class RobotBrain:
         if route is not None and self.phase in ("moving", "yielding"):
             lp = route.planner
             cap = lp.index
-            if lp.wants_next(x, y, th):
+            if route.ticks is not None and lp.index + 1 < len(lp.path) and route.ticks[lp.index + 1] > tick:
+                pass  # a wait of the space-time plan: hold the way-point until its tick
+            elif lp.wants_next(x, y, th):
                 # Advance only to a way-point claimed last tick that the rule still allows.
                 if route.claim is not None and route.claim > lp.index:
                     blocker = self.rule.advance_blocker(self.robot_id, self.priority, lp.path[lp.index],
@@ -215,6 +234,10 @@ class RobotBrain:
             target = lp.update(x, y, th, max_index=cap)
             route.claim = None
             nxt = min(len(lp.path) - 1, lp.index + CLAIM_LOOKAHEAD)
+            if route.ticks is not None:
+                # Claim no way-point before its tick is near: a waiting robot's claim would
+                # hold up the robot it waits for.
+                nxt = min(nxt, max(lp.index, int(np.searchsorted(route.ticks, tick + 2, side="right")) - 1))
             while nxt > lp.index:
                 if self.rule.claim_ok(lp.path[lp.index], lp.path[nxt], neighbours):
                     route.claim = nxt
@@ -241,6 +264,8 @@ class RobotBrain:
             self.stuck_on, self.stuck_since = -1, None
         blocked_by = self.stuck_on if self.stuck_since is not None and tick - self.stuck_since >= self.deadlock_ticks \
             else -1
+        if blocked_by >= 0 and self.stuck_since == tick - self.deadlock_ticks:
+            self.deadlock_firings += 1
         if blocked_by >= 0 and blocked_by not in self.avoid:
             # First try a way around it: plan with the blocker as a (high) cost.
             n = next((n for n in neighbours if n.robot_id == blocked_by), None)
@@ -273,7 +298,8 @@ class RobotBrain:
                         goal=(float(task.goal[0]), float(task.goal[1])) if task is not None else None,
                         task_id=self.done_task if self.phase == "arrived" else (task.task_id if task else -1),
                         holds=np.asarray(holds, dtype=np.float32), blocked_by=blocked_by,
-                        yielding_to=self.yielding_to)
+                        yielding_to=self.yielding_to,
+                        path_ticks=self.route.ticks if new_path is not None and self.route is not None else None)
 
     def _intruder(self, rays: Rays, neighbour_xy: np.ndarray) -> bool:
         """Whether a return within footprint + stop distance lies away from known obstacles and neighbours."""
@@ -590,8 +616,20 @@ class RobotBrain:
             return None
         if self.phase == "blocked":
             self.phase = "moving"
-        points = path_to_world(self.grid, smooth_path(self.grid.vertices, result.cells))
+        timed = None
+        if self.spacetime is not None and not self.avoid:
+            # Once the deadlock rule has fired on this trip, the reactive plan (with the
+            # blocker as a cost) is the fallback until the trip ends.
+            timed = self.spacetime.plan(tick, self.priority, result, neighbours)
+        if timed is not None:
+            points, ticks = path_to_world(self.grid, timed.cells), timed.ticks
+        else:
+            points, ticks = path_to_world(self.grid, smooth_path(self.grid.vertices, result.cells)), None
         planner = LocalPlanner(points, self.design, self.cfg.grid.resolution_m)
+        if ticks is not None and len(planner.path) != len(ticks):
+            planner = LocalPlanner(path_to_world(self.grid, smooth_path(self.grid.vertices, result.cells)),
+                                   self.design, self.cfg.grid.resolution_m)
+            ticks = None
         # The cells the densified path runs through: a map change there triggers a replan.
         rc = self.grid.world_to_cell(planner.path)
         seg = np.hypot(*np.diff(planner.path, axis=0).T)
@@ -600,7 +638,8 @@ class RobotBrain:
                             to_go_m=np.concatenate([np.cumsum(seg[::-1])[::-1], [0.0]]),
                             vertices_at_plan=self.grid.vertices.reshape(-1).copy(),
                             spots=self._cost_spots(neighbours),
-                            reaches_goal=tuple(result.goal_rc) == (int(goal_rc[0]), int(goal_rc[1])))
+                            reaches_goal=tuple(result.goal_rc) == (int(goal_rc[0]), int(goal_rc[1])),
+                            ticks=ticks)
         return planner.path
 
     def _cost_spots(self, neighbours: list[Neighbour]) -> tuple:

@@ -54,6 +54,21 @@ def neighbour_paths(statuses: list[RobotStatus], paths: dict[int, dict[int, np.n
     return {r: hist[max(hist)] for r, hist in paths.items() if hist}
 
 
+def neighbour_path_ticks(statuses: list[RobotStatus], paths: dict[int, dict[int, np.ndarray]],
+                         path_ticks: dict[int, dict[int, np.ndarray]], *, lockstep: bool) -> dict[int, np.ndarray]:
+    """The timing of exactly the paths :func:`neighbour_paths` picks, for those that are timed."""
+    out = {}
+    for s in statuses:
+        hist = paths.get(s.robot_id)
+        if not hist:
+            continue
+        key = s.path_tick if lockstep else max(hist)
+        t = path_ticks.get(s.robot_id, {}).get(key)
+        if t is not None and key in hist:
+            out[s.robot_id] = t
+    return out
+
+
 def missing_paths(statuses: list[RobotStatus], paths: dict[int, dict[int, np.ndarray]]) -> list[tuple[int, int]]:
     """(robot, tick) of each path these statuses name that has not arrived: lockstep waits for them."""
     return [(s.robot_id, s.path_tick) for s in statuses
@@ -154,6 +169,7 @@ def run_robot(session: zenoh.Session, namespace: str, cfg: FleetConfig, robot_id
         scans: dict[int, Scan] = {}
         statuses: dict[int, dict[int, RobotStatus]] = {}
         paths: dict[int, dict[int, np.ndarray]] = {}  # robot -> {tick planned: way-points}
+        path_ticks: dict[int, dict[int, np.ndarray]] = {}  # robot -> {tick planned: timing}, timed paths only
         my_path_tick = -1
         latest_task = -1
         pending_tasks: list[Task] = []
@@ -208,8 +224,10 @@ def run_robot(session: zenoh.Session, namespace: str, cfg: FleetConfig, robot_id
                 else:
                     batch = RayBatch(stamp=stamp, seq=seq, robot_id=robot_id, tick=k)
                 node.put(f"robot/{robot_id}/rays", batch, drop=False)
-            used = neighbour_paths(others, paths, lockstep=clock is not None and clock.lockstep)
-            d = brain.step(k, state, scan, others, used, speed_factor=speed)
+            lockstep = clock is not None and clock.lockstep
+            used = neighbour_paths(others, paths, lockstep=lockstep)
+            used_ticks = neighbour_path_ticks(others, paths, path_ticks, lockstep=lockstep)
+            d = brain.step(k, state, scan, others, used, speed_factor=speed, path_ticks=used_ticks)
             if d.rays is not None and not server_alive:
                 # The map server is away: keep the replica going on this robot's own rays.
                 with replica_lock:
@@ -221,7 +239,9 @@ def run_robot(session: zenoh.Session, namespace: str, cfg: FleetConfig, robot_id
                 seq += 1
                 node.put(f"robot/{robot_id}/path", PathMsg(stamp=stamp, seq=seq, robot_id=robot_id, tick=k,
                                                            goal=np.asarray(d.goal or (state.x, state.y), np.float64),
-                                                           points=d.path.astype(np.float32)), drop=False)
+                                                           points=d.path.astype(np.float32),
+                                                           ticks=(d.path_ticks if d.path_ticks is not None
+                                                                  else np.zeros(0, np.int64))), drop=False)
             seq += 1
             status = _status(robot_id, k, stamp, seq, state, d, replica.version, node.rejections.total, my_path_tick)
             node.put(f"robot/{robot_id}/status", status)
@@ -289,8 +309,12 @@ def run_robot(session: zenoh.Session, namespace: str, cfg: FleetConfig, robot_id
                     if pm is not None and key == f"robot/{pm.robot_id}/path" and pm.robot_id != robot_id:
                         hist_p = paths.setdefault(pm.robot_id, {})
                         hist_p[pm.tick] = pm.points.astype(np.float64)
+                        hist_t = path_ticks.setdefault(pm.robot_id, {})
+                        if len(pm.ticks):
+                            hist_t[pm.tick] = pm.ticks
                         for t in sorted(hist_p)[:-PATH_HISTORY]:
                             del hist_p[t]
+                            hist_t.pop(t, None)
                 elif key == f"scheduler/task/{robot_id}":
                     task = node.decode(Task, key, payload)
                     if task is not None and task.robot_id == robot_id:
@@ -308,6 +332,7 @@ def run_robot(session: zenoh.Session, namespace: str, cfg: FleetConfig, robot_id
                         if gone_id.isdigit():
                             statuses.pop(int(gone_id), None)
                             paths.pop(int(gone_id), None)
+                            path_ticks.pop(int(gone_id), None)
                 elif key == "!alive/map_server":
                     alive = payload == b"1"
                     if alive and not server_alive:

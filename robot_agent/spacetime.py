@@ -182,9 +182,22 @@ def reservations_from_paths(paths: list[TimedPath], static_points: list[tuple[fl
     return DiskReservations(rc, lo_all, hi_all, separation_m / resolution_m)
 
 
-def distance_map(vertices: np.ndarray, goal: tuple[int, int], cardinal: int, diagonal: int) -> np.ndarray:
-    """Ticks from every cell to ``goal`` alone on the graph (INF where unreachable), by tcod."""
-    v = np.asarray(vertices, dtype=bool)
+def distance_map(vertices: np.ndarray, goal: tuple[int, int], cardinal: int, diagonal: int,
+                 box: tuple[int, int, int, int] | None = None) -> np.ndarray:
+    """Ticks from every cell to ``goal`` alone on the graph (INF where unreachable), by tcod.
+
+    ``box`` (r0, r1, c0, c1): only paths inside it (INF outside). Distances inside a box are
+    at least the true ones, so as a heuristic the plan stays valid but may not be the
+    earliest; a search that finds nothing in the box is repeated on the whole graph.
+    """
+    full = np.asarray(vertices, dtype=bool)
+    if box is not None:
+        r0, r1, c0, c1 = box
+        inner = distance_map(full[r0:r1, c0:c1], (goal[0] - r0, goal[1] - c0), cardinal, diagonal)
+        out = np.full(full.shape, INF, dtype=np.int64)
+        out[r0:r1, c0:c1] = inner
+        return out
+    v = full
     graph = tcod.path.CustomGraph(v.shape)
     for d in _STEPS[:4]:
         graph.add_edge(d, cardinal, cost=v)
@@ -260,22 +273,28 @@ def plan_spacetime(vertices: np.ndarray, start: tuple[int, int], goal: tuple[int
     start_state = (start[0], start[1], 0)
     best: dict[tuple[int, int, int], int] = {start_state: t0}
     parent: dict[tuple[int, int, int], tuple[int, int, int] | None] = {start_state: None}
-    heap = [(t0 + int(dist[start]), t0, start_state)]
+    # Ties in f go to the later arrival (deeper state): on a grid many paths tie, and
+    # breadth among them is wasted work.
+    heap = [(t0 + int(dist[start]), -t0, start_state)]
     closed: set[tuple[int, int, int]] = set()
     expansions = 0
     while heap:
-        f, a, state = heapq.heappop(heap)
+        _, neg_a, state = heapq.heappop(heap)
+        a = -neg_a
         if state in closed or best.get(state, INF) < a:
             continue
         closed.add(state)
         r, c, k = state
-        lo_c, hi_c = safe_of(r, c)[k]
+        hi_c = safe_of(r, c)[k][1]
         if hi_c >= INF and ((r, c) == goal or a >= t_end):
             cells, ticks = _unwind(parent, best, state)
             truncated = (r, c) != goal
             if truncated:
-                more_c, more_t = _descend(v, dist, (r, c), a, card, diag)
-                cells, ticks = cells + more_c, ticks + more_t
+                more = _descend(v, dist, (r, c), a, card, diag)
+                if more is None:
+                    return SpaceTimeResult(False, empty.cells, empty.ticks,
+                                           "the distance map does not match the graph", expansions)
+                cells, ticks = cells + more[0], ticks + more[1]
             return SpaceTimeResult(True, np.asarray(cells, np.int64).reshape(-1, 2), np.asarray(ticks, np.int64),
                                    "", expansions, truncated)
         expansions += 1
@@ -305,7 +324,7 @@ def plan_spacetime(vertices: np.ndarray, start: tuple[int, int], goal: tuple[int
                 if t < best.get(ns, INF):
                     best[ns] = t
                     parent[ns] = state
-                    heapq.heappush(heap, (t + h, t, ns))
+                    heapq.heappush(heap, (t + h, -t, ns))
     return SpaceTimeResult(False, empty.cells, empty.ticks, "no conflict-free path", expansions)
 
 
@@ -321,8 +340,9 @@ def _unwind(parent: dict, best: dict, state: tuple[int, int, int]) -> tuple[list
 
 
 def _descend(v: np.ndarray, dist: np.ndarray, cell: tuple[int, int], a: int, card: int,
-             diag: int) -> tuple[list, list]:
-    """Follow the distance map's gradient from ``cell`` (entered at ``a``) to the goal, without waits."""
+             diag: int) -> tuple[list, list] | None:
+    """Follow the distance map's gradient from ``cell`` (entered at ``a``) to the goal, without
+    waits (None: the map has no descent there, i.e. it was made for another graph)."""
     rows, cols = v.shape
     cells: list[tuple[int, int]] = []
     ticks: list[int] = []
@@ -340,8 +360,8 @@ def _descend(v: np.ndarray, dist: np.ndarray, cell: tuple[int, int], a: int, car
                 cells.append((r, c))
                 ticks.append(a)
                 break
-        else:  # cannot happen with a consistent distance map
-            raise AssertionError("distance map has no descent")
+        else:
+            return None
     return cells, ticks
 
 

@@ -37,6 +37,9 @@ class Trace:
     collisions: list = field(default_factory=list)
     arrived: dict[int, set[int]] = field(default_factory=dict)  # robot -> task ids arrived
     ticks: int = 0
+    #: The tick at which each robot was last seen arriving (phase turned "arrived").
+    arrival_tick: dict[int, int] = field(default_factory=dict)
+    brains: dict = field(default_factory=dict)  # robot -> its RobotBrain at the end (stats)
 
 
 def run(scenario: Scenario | str, seconds: float, cfg: FleetConfig | None = None, seed: int = 0,
@@ -54,9 +57,11 @@ def run(scenario: Scenario | str, seconds: float, cfg: FleetConfig | None = None
     sched = Scheduler(scenario.zones, scenario.robot_ids(), lists)
     dt = cfg.controller.sample_time_s
     scan_every = max(1, round(1.0 / (cfg.lidar.rate_hz * dt)))
-    trace = Trace(positions={r: [] for r in brains}, phases={r: [] for r in brains}, arrived={r: set() for r in brains})
+    trace = Trace(positions={r: [] for r in brains}, phases={r: [] for r in brains}, arrived={r: set() for r in brains},
+                  brains=brains)
     statuses: dict[int, RobotStatus] = {}
     paths: dict[int, np.ndarray] = {}
+    path_ticks: dict[int, np.ndarray] = {}
     seq = 0
     n_ticks = int(round(seconds / dt))
     for k in range(n_ticks):
@@ -81,10 +86,15 @@ def run(scenario: Scenario | str, seconds: float, cfg: FleetConfig | None = None
                             angle_increment=2 * math.pi / len(ranges), range_min=cfg.lidar.range_min_m,
                             range_max=cfg.lidar.range_max_m, ranges=ranges)
             others = [s for r, s in statuses.items() if r != rid]
-            d = brain.step(k, state, scan, others, {r: p for r, p in paths.items() if r != rid})
+            d = brain.step(k, state, scan, others, {r: p for r, p in paths.items() if r != rid},
+                           path_ticks={r: t for r, t in path_ticks.items() if r != rid})
             cmds[rid] = (d.v, d.w)
             if d.path is not None:
                 paths[rid] = d.path
+                if d.path_ticks is not None:
+                    path_ticks[rid] = d.path_ticks
+                else:
+                    path_ticks.pop(rid, None)
             if d.rays is not None:
                 batches.append(d.rays)
             new_statuses[rid] = RobotStatus(
@@ -95,6 +105,8 @@ def run(scenario: Scenario | str, seconds: float, cfg: FleetConfig | None = None
             trace.positions[rid].append((t.x, t.y))
             trace.phases[rid].append(d.phase)
             if d.phase == "arrived":
+                if trace.phases[rid][-2:-1] != ["arrived"]:
+                    trace.arrival_tick[rid] = k
                 trace.arrived[rid].add(d.task_id)
         if batches:
             origins = np.concatenate([np.broadcast_to(b.origin, b.ends.shape) for b in batches])

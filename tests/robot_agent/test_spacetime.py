@@ -9,8 +9,18 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from robot_agent.spacetime import (INF, DiskReservations, SpaceTimeParams, TableReservations, TimedPath, conflicts,
-                                   distance_map, plan_spacetime, reservations_from_paths, step_ticks)
+from robot_agent.spacetime import (
+    INF,
+    DiskReservations,
+    SpaceTimeParams,
+    TableReservations,
+    TimedPath,
+    conflicts,
+    distance_map,
+    plan_spacetime,
+    reservations_from_paths,
+    step_ticks,
+)
 
 STEPS = [(dr, dc) for dr in (-1, 0, 1) for dc in (-1, 0, 1) if (dr, dc) != (0, 0)]
 

@@ -1,0 +1,174 @@
+"""The robot's side of space-time traffic: which timed paths it plans against, and when it replans.
+
+:class:`robot_agent.brain.RobotBrain` calls this module at two points only: every tick
+(:meth:`SpaceTimeFollower.observe`, :meth:`SpaceTimeFollower.must_replan`) and when it plans
+(:meth:`SpaceTimeFollower.plan`). The plan itself is :func:`robot_agent.spacetime.plan_spacetime`.
+
+* The robots a robot plans against are its neighbours that rank **above** it in the traffic
+  rule's total order (``priority_key``), with the path each published (``robot/N/path``) and
+  that path's ticks. An untimed path (a reactive robot) is taken as driven on from its hold
+  at v_max; a neighbour without a known path holds its way-point through the window.
+* Parked neighbours (lower in the order, not going anywhere) are held forever: the plan goes
+  round them where it can, and through them (the deadlock rule makes them move) where not.
+* It replans when the set of higher-ranked robots or one of their paths changed, when one of
+  them fell further behind its timing than the slack, when it fell behind its own timing by
+  more than the slack (so that what it publishes stays true; only with neighbours in range), and when a plan that reached
+  past the window has used half of it. At most once per :data:`MIN_REPLAN_TICKS`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from fleet.config import FleetConfig
+from fleet.grid import GridGraph
+from robot_agent.planner import PlanResult
+from robot_agent.spacetime import (
+    SpaceTimeParams,
+    SpaceTimeResult,
+    TimedPath,
+    distance_map,
+    plan_spacetime,
+    reservations_from_paths,
+    step_ticks,
+)
+from robot_agent.traffic import Neighbour, priority_key
+
+#: Space-time replans of one robot are at least this many ticks apart (bounds the work per tick).
+MIN_REPLAN_TICKS = 10
+
+
+@dataclass
+class _Higher:
+    path: TimedPath
+    lag: int
+    source: object  # the published array this came from (identity tells a new path)
+
+
+@dataclass
+class SpaceTimeFollower:
+    """Space-time planning state of one robot (ticks, m)."""
+
+    robot_id: int
+    cfg: FleetConfig
+    grid: GridGraph
+    separation_m: float
+    plans: int = 0
+    failures: int = 0
+    expansions: int = 0
+    higher: dict[int, _Higher] = field(default_factory=dict)
+    static: list[tuple[float, float]] = field(default_factory=list)
+    heard: int = 0  # neighbours in range at the last tick
+    _used: dict[int, tuple[object, int]] = field(default_factory=dict)
+    _last_plan: int = -(10**9)
+    _truncated: bool = False
+    _dist: tuple | None = None  # ((goal, box, map version), distance map)
+
+    def __post_init__(self) -> None:
+        dt = self.cfg.controller.sample_time_s
+        card, diag = step_ticks(self.cfg.grid.resolution_m, self.cfg.robot.v_max_mps, dt)
+        self.params = SpaceTimeParams(card, diag, window_ticks=max(1, round(self.cfg.traffic.spacetime_window_s / dt)))
+        self.slack = round(self.cfg.traffic.spacetime_slack_s / dt)
+        self.tick_m = self.cfg.robot.v_max_mps * dt
+
+    # ------------------------------------------------------------------ every tick
+    def observe(self, tick: int, my_priority: int, neighbours: list[Neighbour], paths: dict[int, np.ndarray],
+                path_ticks: dict[int, np.ndarray]) -> None:
+        """Collect the timed paths of the neighbours above this robot, as of their last status."""
+        mine = priority_key(my_priority, self.robot_id)
+        self.static = [n.hold for n in neighbours if n.parked]
+        self.heard = len(neighbours)
+        higher: dict[int, _Higher] = {}
+        for n in neighbours:
+            if n.parked or priority_key(n.priority, n.robot_id) <= mine:
+                continue
+            pts = paths.get(n.robot_id)
+            if pts is None or len(pts) == 0:
+                higher[n.robot_id] = _Higher(TimedPath(np.array([n.hold], dtype=float), np.array([tick])), 0, None)
+                continue
+            pts = np.asarray(pts, dtype=float).reshape(-1, 2)
+            idx = int(np.argmin(np.hypot(pts[:, 0] - n.hold[0], pts[:, 1] - n.hold[1])))
+            ticks = path_ticks.get(n.robot_id)
+            if ticks is None or len(ticks) != len(pts):
+                # Untimed: taken as driven on from its hold at v_max.
+                seg = np.hypot(*np.diff(pts[idx:], axis=0).T) if len(pts) - idx > 1 else np.zeros(0)
+                t = tick + np.ceil(np.cumsum(seg) / self.tick_m - 1e-9).astype(np.int64)
+                higher[n.robot_id] = _Higher(TimedPath(pts[idx:], np.concatenate([[tick], t])), 0, pts)
+                continue
+            ticks = np.asarray(ticks, dtype=np.int64)
+            lag = max(0, tick - int(ticks[idx + 1])) if idx + 1 < len(ticks) else 0
+            t = ticks[idx:].copy()
+            t[0] = min(int(t[0]), tick - lag)  # it holds that way-point now
+            higher[n.robot_id] = _Higher(TimedPath(pts[idx:], t), lag, ticks)
+        self.higher = higher
+
+    def must_replan(self, tick: int, planned_tick: int, route_ticks: np.ndarray | None, index: int) -> bool:
+        """Whether this robot should plan again now (see the module docstring)."""
+        if tick - self._last_plan < MIN_REPLAN_TICKS:
+            return False
+        if set(self.higher) != set(self._used):
+            return True
+        for rid, h in self.higher.items():
+            src, lag = self._used[rid]
+            if h.source is not src or h.lag > lag + self.slack:
+                return True
+        if route_ticks is None or not self.heard:
+            return False  # its timing matters to the others only
+        if index + 1 < len(route_ticks) and tick - int(route_ticks[index + 1]) > self.slack:
+            return True  # behind its own timing: what it published is no longer true
+        return self._truncated and tick - planned_tick > self.params.window_ticks // 2
+
+    # ------------------------------------------------------------------ planning
+    def plan(self, tick: int, my_priority: int, result: PlanResult, neighbours: list[Neighbour]) -> SpaceTimeResult | None:
+        """A timed path from the static plan's (snapped) start to its (snapped) goal, or None (plan alone)."""
+        self._last_plan = tick
+        self._used = {rid: (h.source, h.lag) for rid, h in self.higher.items()}
+        if result.start_rc is None or result.goal_rc is None:
+            return None
+        start = (int(result.start_rc[0]), int(result.start_rc[1]))
+        goal = (int(result.goal_rc[0]), int(result.goal_rc[1]))
+        higher = list(self.higher.values())
+        out = None
+        for whole in (False, True):
+            dist = self._distance(start, goal, whole)
+            for static in ([self.static, []] if self.static else [[]]):
+                res = reservations_from_paths([h.path for h in higher], static, origin_xy_m=self.grid.origin_xy_m,
+                                              resolution_m=self.grid.resolution_m, separation_m=self.separation_m,
+                                              now=tick, slack_ticks=self.slack, window_ticks=self.params.window_ticks,
+                                              lags=[h.lag for h in higher])
+                got = plan_spacetime(self.grid.vertices, start, goal, tick, res, self.params, dist)
+                self.expansions += got.expansions
+                if got.ok:
+                    out = got
+                    break
+            if out is not None or "expansions" in got.reason or self._dist[0][1] is None:
+                break  # found, out of budget, or the box was the whole graph already
+        self.plans += 1
+        if out is None:
+            self.failures += 1
+            self._truncated = False
+            return None
+        self._truncated = out.truncated
+        return out
+
+    def _distance(self, start: tuple[int, int], goal: tuple[int, int], whole: bool) -> np.ndarray:
+        """The heuristic: ticks to ``goal`` alone, in a box round start and goal (like the
+        static planner's window) or on the whole graph; kept while the goal, the box and the
+        map version stay the same."""
+        rows, cols = self.grid.vertices.shape
+        box = None
+        if not whole:
+            margin = 32 + max(abs(start[0] - goal[0]), abs(start[1] - goal[1])) // 4
+            box = (max(min(start[0], goal[0]) - margin, 0), min(max(start[0], goal[0]) + margin + 1, rows),
+                   max(min(start[1], goal[1]) - margin, 0), min(max(start[1], goal[1]) + margin + 1, cols))
+            if box == (0, rows, 0, cols):
+                box = None
+        version = getattr(self.grid, "version", None)
+        key = (goal, box, version)
+        if self._dist is None or self._dist[0] != key:
+            self._dist = (key, distance_map(self.grid.vertices, goal, self.params.cardinal_ticks,
+                                            self.params.diagonal_ticks, box))
+        return self._dist[1]
+

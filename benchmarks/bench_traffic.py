@@ -3,8 +3,9 @@
 Run: ``PYTHONPATH=$PWD /work/venv/bin/python benchmarks/bench_traffic.py [--seeds 0] [--sizes 4,8,12]
 [--scenarios traffic_corridor,...] [--cbs-nodes 3000] [--cbs-seconds 30]``
 
-Inputs: the traffic scenarios (``fleet/data/scenarios/traffic_*.toml``) and generated
-warehouse layouts of parallel single-lane aisles with 4, 8 and 12 robots and random tasks
+Inputs: the traffic scenarios (``fleet/data/scenarios/traffic_*.toml``), issue 15's two
+layouts (an 8 m single-lane corridor between rooms, a four-way crossing of single lanes with
+a ring road) and generated warehouse layouts of parallel single-lane aisles with 4, 8 and 12 robots and random tasks
 (seeded; ``benchmarks/traffic_reference.py``). Each instance runs twice in the in-process
 lockstep harness (``tests/robot_agent/inprocess.py``: the robots' own RobotBrain, the pymunk
 world, the scheduler; no Zenoh), once with ``traffic.planner = "reactive"`` and once with
@@ -33,7 +34,8 @@ sys.path.insert(0, str(ROOT))
 
 import numpy as np  # noqa: E402
 
-from benchmarks.traffic_reference import cbs, inflated_vertices, lower_bounds_s, warehouse  # noqa: E402
+from benchmarks.traffic_reference import (  # noqa: E402
+    cbs, inflated_vertices, long_corridor, lower_bounds_s, single_lane_crossing, warehouse)
 from fleet.config import load_config  # noqa: E402
 from fleet.mapio import read_ros_map  # noqa: E402
 from fleet.scenario import Scenario, load_scenario  # noqa: E402
@@ -98,6 +100,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--sizes", default="4,8,12")
     ap.add_argument("--scenarios", default=",".join(TRAFFIC))
     ap.add_argument("--planners", default="reactive,spacetime")
+    ap.add_argument("--no-issue-layouts", dest="issue_layouts", action="store_false",
+                    help="leave out issue 15's 8 m corridor and single-lane four-way crossing")
     ap.add_argument("--cbs-nodes", type=int, default=3000)
     ap.add_argument("--cbs-seconds", type=float, default=30.0)
     ap.add_argument("--cbs-max-robots", type=int, default=4)
@@ -111,6 +115,10 @@ def main(argv: list[str] | None = None) -> int:
     for name in [s for s in args.scenarios.split(",") if s]:
         for seed in seeds:
             instances.append((name, load_scenario(SCENARIOS / f"{name}.toml"), seed))
+    if args.issue_layouts:
+        for make in (long_corridor, single_lane_crossing):
+            for seed in seeds:
+                instances.append((make.__name__, make(tmp), seed))
     for n in [int(s) for s in args.sizes.split(",") if s]:
         for seed in seeds:
             instances.append((f"warehouse_{n}", warehouse(n, seed, tmp), seed))

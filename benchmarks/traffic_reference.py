@@ -102,6 +102,57 @@ def warehouse(n_robots: int, seed: int, out_dir: Path, aisles: int | None = None
                     robots=tuple(robots), zones=zones, tasks=tuple(tasks))
 
 
+def _write(d: np.ndarray, name: str, out_dir: Path) -> Path:
+    out_dir.mkdir(parents=True, exist_ok=True)
+    yaml_text, pgm = encode_map(OccupancyMap(d, RES, (0.0, 0.0)), image=f"{name}.pgm")
+    (out_dir / f"{name}.pgm").write_bytes(pgm)
+    (out_dir / f"{name}.yaml").write_text(yaml_text)
+    return (out_dir / f"{name}.yaml").resolve()
+
+
+def _carve(d: np.ndarray, x0: float, y0: float, x1: float, y1: float) -> None:
+    d[round(y0 / RES):round(y1 / RES), round(x0 / RES):round(x1 / RES)] = FREE
+
+
+def _swap_scenario(name: str, yaml: Path, ends: list[tuple[float, float, float]], goals: list[int]) -> Scenario:
+    robots = tuple(RobotSpec(i + 1, p) for i, p in enumerate(ends))
+    zones = {f"G{i + 1}": (ends[g][0], ends[g][1]) for i, g in enumerate(goals)}
+    tasks = tuple(TaskList(i + 1, (f"G{i + 1}",)) for i in range(len(ends)))
+    return Scenario(name=name, source=f"<generated {name}>", map_yaml=yaml, robots=robots, zones=zones, tasks=tasks)
+
+
+def single_lane_crossing(out_dir: Path) -> Scenario:
+    """Issue 15's four-way crossing: 1.4 m aisles (one lane once inflated) crossing between four
+    blocks, a 1.9 m ring road round them; four robots at the aisle ends, each bound for the
+    opposite end (13.2 m)."""
+    side, wall, ring, aisle = 15.0, 0.1, 1.9, 1.4
+    n = round((side + 2 * wall) / RES)
+    d = np.full((n, n), OCCUPIED, dtype=np.int8)
+    lo, hi = wall, wall + side
+    _carve(d, lo, lo, hi, lo + ring)
+    _carve(d, lo, hi - ring, hi, hi)
+    _carve(d, lo, lo, lo + ring, hi)
+    _carve(d, hi - ring, lo, hi, hi)
+    c = wall + side / 2
+    _carve(d, c - aisle / 2, lo, c + aisle / 2, hi)
+    _carve(d, lo, c - aisle / 2, hi, c + aisle / 2)
+    yaml = _write(d, "single_lane_crossing", out_dir)
+    e = lo + 1.0
+    ends = [(c, e, math.pi / 2), (c, hi - 1.0, -math.pi / 2), (e, c, 0.0), (hi - 1.0, c, math.pi)]
+    return _swap_scenario("single_lane_crossing", yaml, ends, [1, 0, 3, 2])
+
+
+def long_corridor(out_dir: Path) -> Scenario:
+    """Issue 15's 8 m single-lane corridor (1.0 m) between two 4 x 5 m rooms; two robots swap sides."""
+    d = np.full((round(5.2 / RES), round(16.2 / RES)), OCCUPIED, dtype=np.int8)
+    _carve(d, 0.1, 0.1, 4.1, 5.1)
+    _carve(d, 12.1, 0.1, 16.1, 5.1)
+    _carve(d, 4.0, 2.1, 12.2, 3.1)
+    yaml = _write(d, "long_corridor", out_dir)
+    ends = [(1.0, 1.0, 0.0), (15.2, 4.2, math.pi)]
+    return _swap_scenario("long_corridor", yaml, ends, [1, 0])
+
+
 # ----------------------------------------------------------------------------- lower bound
 def inflated_vertices(data: np.ndarray, resolution_m: float, inflation_radius_m: float) -> np.ndarray:
     """Cells with no evidence (occupied or unknown) within ``inflation_radius_m``, centre to centre."""

@@ -617,9 +617,10 @@ class RobotBrain:
         if self.phase == "blocked":
             self.phase = "moving"
         timed = None
-        if self.spacetime is not None and not self.avoid:
-            # Once the deadlock rule has fired on this trip, the reactive plan (with the
-            # blocker as a cost) is the fallback until the trip ends.
+        if self.spacetime is not None and not self.avoid and self.yielding_to < 0:
+            # Once the deadlock rule has fired on this trip (this robot blocked, or making
+            # way), the reactive plan (with the blocker as a cost) is the fallback until the
+            # trip ends.
             timed = self.spacetime.plan(tick, self.priority, result, neighbours)
         if timed is not None:
             points, ticks = path_to_world(self.grid, timed.cells), timed.ticks

@@ -132,7 +132,7 @@ class SpaceTimeFollower:
         higher = list(self.higher.values())
         out = None
         for whole in (False, True):
-            dist = self._distance(start, goal, whole)
+            dist, boxed = self._distance(start, goal, whole)
             for static in ([self.static, []] if self.static else [[]]):
                 res = reservations_from_paths([h.path for h in higher], static, origin_xy_m=self.grid.origin_xy_m,
                                               resolution_m=self.grid.resolution_m, separation_m=self.separation_m,
@@ -143,7 +143,7 @@ class SpaceTimeFollower:
                 if got.ok:
                     out = got
                     break
-            if out is not None or "expansions" in got.reason or self._dist[0][1] is None:
+            if out is not None or "expansions" in got.reason or not boxed:
                 break  # found, out of budget, or the box was the whole graph already
         self.plans += 1
         if out is None:
@@ -153,10 +153,10 @@ class SpaceTimeFollower:
         self._truncated = out.truncated
         return out
 
-    def _distance(self, start: tuple[int, int], goal: tuple[int, int], whole: bool) -> np.ndarray:
+    def _distance(self, start: tuple[int, int], goal: tuple[int, int], whole: bool) -> tuple[np.ndarray, bool]:
         """The heuristic: ticks to ``goal`` alone, in a box round start and goal (like the
         static planner's window) or on the whole graph; kept while the goal, the box and the
-        map version stay the same."""
+        map version stay the same. Also says whether it is a box (not the whole graph)."""
         rows, cols = self.grid.vertices.shape
         box = None
         if not whole:
@@ -170,5 +170,5 @@ class SpaceTimeFollower:
         if self._dist is None or self._dist[0] != key:
             self._dist = (key, distance_map(self.grid.vertices, goal, self.params.cardinal_ticks,
                                             self.params.diagonal_ticks, box))
-        return self._dist[1]
+        return self._dist[1], box is not None
 

@@ -235,3 +235,19 @@ def test_prioritized_plans_are_pairwise_conflict_free(seed: int) -> None:
             t = conflicts(plans[i].cells, plans[i].ticks, plans[j].cells, plans[j].ticks, sep)
             # Starts may be close (randomly placed); the plans must not conflict after the start.
             assert t is None or t == 0
+
+
+@pytest.mark.timeout(240)
+def test_head_on_in_the_corridor_needs_no_deadlock_rule_with_spacetime_planning() -> None:
+    """The fleet's own brains in one process: robot 2 plans round robot 1's timed path, so
+    nobody is ever refused for the deadlock timeout (the reactive rule fires there)."""
+    from fleet.config import load_config
+
+    from .inprocess import run
+
+    cfg = load_config('[traffic]\nplanner = "spacetime"\n')
+    trace = run("traffic_corridor.toml", 150.0, cfg=cfg, seed=0)
+    assert all(trace.arrived.values()), trace.arrived
+    assert trace.collisions == []
+    assert sum(b.deadlock_firings for b in trace.brains.values()) == 0
+    assert all(b.spacetime.failures == 0 for b in trace.brains.values())

@@ -53,7 +53,7 @@ from typing import Any
 import numpy as np
 
 from fleet.errors import LogError
-from fleet.logs import iter_messages
+from fleet.logs.reader import iter_messages
 from fleet.messages import Clock, Command, MapDelta, RayBatch, RobotState, Scan, SchedulerTick
 
 
@@ -63,7 +63,7 @@ from fleet.messages import Clock, Command, MapDelta, RayBatch, RobotState, Scan,
 def world_alone_rtf(scenario: str, robots: int | None, ticks: int, seed: int = 0) -> tuple[float, float]:
     """Real-time factor of World.step + LiDAR scans in-process for ``ticks`` ticks; and the
     median wall time of one tick (s)."""
-    from fleet.cli import load_scenario_checked
+    from fleet.cli.app import load_scenario_checked
     from fleet.config import FleetConfig
     from simworld.physics import World
 

@@ -53,7 +53,7 @@ def _procs() -> dict[int, tuple[int, float, str]]:
             name = ROLE_NAMES.get(words[words.index("fleet.cli") + 1], words[words.index("fleet.cli") + 1])
             if name == "robot" and "--id" in words:
                 name += words[words.index("--id") + 1]
-        elif "fleet.forkserver" in words:
+        elif "fleet.launch.forkserver" in words:
             name = "forkserver" if comm.startswith("python") else comm
         else:
             name = comm
@@ -94,7 +94,7 @@ def _up(tree: Path, out: Path, scenario: str, duration_s: float, seed: int) -> s
 
 def _key_counts(tree: Path, mcap: Path) -> dict[str, int]:
     """Messages per key pattern (robot ids as N) in the run's log, read with that tree's code."""
-    code = ("import collections, json, sys\nfrom fleet.logs import iter_messages\nc = collections.Counter()\n"
+    code = ("import collections, json, sys\nfrom fleet.logs.reader import iter_messages\nc = collections.Counter()\n"
             "for m in iter_messages(sys.argv[1]):\n    p = m.key.split('/')[1:]\n"
             "    c['/'.join('N' if s.isdigit() else s for s in p)] += 1\nprint(json.dumps(c))\n")
     res = subprocess.run([sys.executable, "-c", code, str(mcap)], capture_output=True, text=True, check=True,

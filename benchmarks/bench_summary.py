@@ -29,10 +29,10 @@ GOAL_TOPICS = ["*/world/robot/*/state", "*/robot/*/status"]
 
 def _child(mcap: str, map_yaml: str) -> None:
     """Time the analysis with whatever ``fleet`` is on the path; print JSON."""
-    from fleet.logs import iter_messages, read_metadata
+    from fleet.logs.reader import iter_messages, read_metadata
     from fleet.mapio import read_ros_map
-    from fleet.montecarlo import goal_distances
-    from fleet.summary import summarize
+    from fleet.launch.montecarlo import goal_distances
+    from fleet.logs.summary import summarize
 
     occ = read_ros_map(map_yaml)
     t0 = time.process_time()
@@ -64,7 +64,7 @@ def main() -> None:
     if args.child:
         _child(args.mcap, args.map)
         return
-    from fleet.cli import scenario_path
+    from fleet.cli.app import scenario_path
     from fleet.scenario import load_scenario
 
     map_yaml = str(load_scenario(scenario_path(args.scenario), None).map_yaml)

@@ -22,7 +22,7 @@ import zenoh
 from fleet.config import FleetConfig
 from fleet.grid import GridGraph
 from fleet.messages import Clock, MapDelta, MapSnapshot, RayBatch
-from fleet.node import Node
+from fleet.runtime.node import Node
 
 SNAPSHOT_FILE = "map_snapshot.msgpack"
 #: A delta carries the content hash when its version is a multiple of this.

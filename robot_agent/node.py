@@ -27,7 +27,7 @@ from fleet.errors import FleetError, MapError
 from fleet.grid import GridGraph
 from fleet.messages import Clock, Command, MapDelta, MapSnapshot, Path as PathMsg, RayBatch, Report, RobotState, \
     RobotStatus, Scan, Task
-from fleet.node import Node
+from fleet.runtime.node import Node
 from map_server.node import decode_grid
 from robot_agent.brain import Decision, RobotBrain
 from robot_agent.design import Design

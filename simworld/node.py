@@ -21,7 +21,7 @@ import zenoh
 
 from fleet.config import FleetConfig
 from fleet.messages import (Clock, Collision, Command, MapDelta, Obstacles, Reports, RobotState, Scan, SchedulerTick)
-from fleet.node import Node
+from fleet.runtime.node import Node
 from simworld.physics import World
 
 

@@ -18,8 +18,8 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from fleet.cli_deploy import Bundle, write_bundle
-from fleet.transport import ZenohEndpoints, make_zenoh_config, open_session
+from fleet.cli.deploy import Bundle, write_bundle
+from fleet.runtime.transport import ZenohEndpoints, make_zenoh_config, open_session
 
 LEASE_MS = 1000
 
@@ -196,8 +196,8 @@ def run_fleet(launcher: Launcher, bundle: Bundle, endpoint: str, namespace: str,
     """Run recorder, map server, scheduler, robots 1 and 2 and a lockstep world, each with its own
     identity from ``bundle``, against a router already listening on ``endpoint``; return the
     run's summary (from the recorded MCAP)."""
-    from fleet.logs import iter_messages, read_metadata
-    from fleet.summary import summarize
+    from fleet.logs.reader import iter_messages, read_metadata
+    from fleet.logs.summary import summarize
 
     mcap = out / "run.mcap"
     base = ["--connect", endpoint, "--namespace", namespace, "--log-level", "info"]

@@ -24,8 +24,8 @@ import pytest
 import zenoh
 
 from fleet.errors import FleetError
-from fleet.testing import free_tcp_port, unique_namespace
-from fleet.transport import ZenohEndpoints, make_zenoh_config, open_session
+from fleet.runtime.loopback import free_tcp_port, unique_namespace
+from fleet.runtime.transport import ZenohEndpoints, make_zenoh_config, open_session
 from tests.deploy.conftest import (Launcher, client_config, make_bundle, read_text, run_fleet, session_as,
                                    start_router, wait_until, write_scenario)
 

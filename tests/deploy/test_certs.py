@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from fleet.certs import make_certificates, plan_certificates, san_entries
+from fleet.access.certs import make_certificates, plan_certificates, san_entries
 from fleet.errors import ConfigError, FleetError
 
 pytestmark = pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl is not installed")

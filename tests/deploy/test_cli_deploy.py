@@ -19,7 +19,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from typer.testing import CliRunner
 
-from fleet.cli_deploy import (Paths, acl_policy, format_robot_ids, client_config, dictionary_text, example_files, make_passwords,
+from fleet.cli.deploy import (Paths, acl_policy, format_robot_ids, client_config, dictionary_text, example_files, make_passwords,
                               merge_json5, parse_robot_ids, register, render_json5, router_config, write_bundle)
 from fleet.errors import ConfigError, FleetError
 
@@ -238,7 +238,7 @@ def test_committed_examples_match_the_generator_and_parse() -> None:
     files = example_files()
     assert sorted(p.name for p in folder.glob("*.json5")) == sorted(files)
     for name, text in files.items():
-        assert (folder / name).read_text(encoding="utf-8") == text, f"{name} is stale: python -m fleet.cli_deploy {folder}"
+        assert (folder / name).read_text(encoding="utf-8") == text, f"{name} is stale: python -m fleet.cli.deploy {folder}"
         zenoh.Config.from_json5(text)  # Zenoh's schema accepts every file
 
 
@@ -289,7 +289,7 @@ def test_bundle_files(tmp_path: Path) -> None:
 
 @pytest.fixture
 def cli() -> typer.Typer:
-    from fleet.cli import user_errors
+    from fleet.cli.app import user_errors
 
     app = typer.Typer()
 

@@ -32,7 +32,7 @@ from pathlib import Path
 
 import pytest
 
-from fleet.testing import unique_namespace
+from fleet.runtime.loopback import unique_namespace
 from tests.deploy.conftest import Launcher, Placement, make_bundle, read_text, run_fleet, start_router, write_scenario
 
 pytestmark = [pytest.mark.timeout(150)]

@@ -38,8 +38,8 @@ from typing import Any
 import zenoh
 
 from fleet.config import load_config
-from fleet.testing import free_tcp_port
-from fleet.transport import ZenohEndpoints, make_zenoh_config, open_session
+from fleet.runtime.loopback import free_tcp_port
+from fleet.runtime.transport import ZenohEndpoints, make_zenoh_config, open_session
 
 REPO = Path(__file__).resolve().parents[2]
 SHARED = REPO.parent / "shared"
@@ -243,7 +243,7 @@ class FleetRig:
                                  *self.connect_args()])
 
     def robot_ids(self) -> list[int]:
-        from fleet.cli import load_scenario_checked
+        from fleet.cli.app import load_scenario_checked
 
         sc, _, _ = load_scenario_checked(self.scenario, self.robots, None, self.cfg)
         return list(sc.robot_ids())

@@ -13,7 +13,7 @@ import time
 
 import zenoh
 
-from fleet.transport import ZenohEndpoints, make_zenoh_config, open_session
+from fleet.runtime.transport import ZenohEndpoints, make_zenoh_config, open_session
 
 
 def main(endpoint: str, namespace: str, sleep_s: float) -> None:

@@ -26,7 +26,7 @@ from itertools import combinations
 import numpy as np
 import pytest
 
-from fleet.logs import iter_messages, read_metadata
+from fleet.logs.reader import iter_messages, read_metadata
 from fleet.messages import Collision, Command, MapDelta, RobotState
 from tests.faults.harness import FleetRig
 

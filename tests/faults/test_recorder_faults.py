@@ -15,9 +15,9 @@ import time
 import pytest
 
 from fleet.errors import LogError
-from fleet.logs import iter_messages, read_metadata, recorded_counts
+from fleet.logs.reader import iter_messages, read_metadata, recorded_counts
 from fleet.messages import Clock
-from fleet.summary import summarize
+from fleet.logs.summary import summarize
 from tests.faults.harness import decode_all, wait_for
 
 pytestmark = [pytest.mark.process, pytest.mark.timeout(150)]

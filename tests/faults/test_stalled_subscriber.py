@@ -5,7 +5,7 @@ lockstep world's tick rate is the control loop's rate: every robot computes ever
 Zenoh holds a blocking message (clock, deltas, rays, stats) for a full link queue up to
 ``wait_before_close`` before it closes that link, and forwards nothing else from the
 publisher meanwhile: with Zenoh's default (5 s) the whole fleet stopped for ~10 s. ``fleet
-up``'s hub router closes such a link after 0.1 s (``fleet.up.ROUTER_JSON5``).
+up``'s hub router closes such a link after 0.1 s (``fleet.launch.up.ROUTER_JSON5``).
 
 Measured: ticks per second before the stalled subscriber, while it is there (12 s), and
 after it is gone; the time lost to stalls is the sum of the inter-tick gaps longer than
@@ -29,7 +29,7 @@ import numpy as np
 import pytest
 
 from fleet.messages import Clock
-from fleet.up import ROUTER_JSON5
+from fleet.launch.up import ROUTER_JSON5
 from tests.faults.harness import REPO, decode_all, wait_for
 
 pytestmark = [pytest.mark.process, pytest.mark.timeout(150)]

@@ -22,7 +22,7 @@ from fleet.grid import GridGraph
 from fleet.mapio import FREE, OCCUPIED, OccupancyMap, write_ros_map
 from fleet.messages import (Clock, Command, MapDelta, Obstacles, Path as PathMsg, ProcessStats, RayBatch, RobotState,
                             RobotStatus, Scan, SchedulerTick, Task)
-from fleet.record import McapRecorder, fleet_metadata
+from fleet.logs.record import McapRecorder, fleet_metadata
 
 RES = 0.05
 ORIGIN = (-2.0, -2.0)
@@ -168,7 +168,7 @@ class SyntheticRun:
 def build_run(out_dir: Path, ticks: int = 50, namespace: str = "fleet", chunk_size: int = 16 * 1024,
               finish: bool = True, with_namespace_meta: bool = True) -> SyntheticRun:
     """Write map, scenario and ``run.mcap`` of the made-up run into ``out_dir``."""
-    from fleet.cli import config_toml
+    from fleet.cli.app import config_toml
 
     out_dir.mkdir(parents=True, exist_ok=True)
     cfg = FleetConfig()

@@ -1,4 +1,4 @@
-"""Tests of ``fleet replay`` (fleet.cli_logs): the replay core on a fake clock against the
+"""Tests of ``fleet replay`` (fleet.cli.logs): the replay core on a fake clock against the
 recorded timing, damaged files, and the real command over Zenoh on loopback."""
 
 from __future__ import annotations
@@ -14,9 +14,9 @@ import msgpack
 import pytest
 from mcap.reader import make_reader
 
-from fleet.cli_logs import expected_total, log_namespace, replay_log
-from fleet.logs import iter_messages, read_metadata
-from fleet.testing import loopback_router, loopback_session, unique_namespace, wait_until
+from fleet.cli.logs import expected_total, log_namespace, replay_log
+from fleet.logs.reader import iter_messages, read_metadata
+from fleet.runtime.loopback import loopback_router, loopback_session, unique_namespace, wait_until
 from tests.fleet.synthetic_log import build_run
 
 REPO = Path(__file__).resolve().parents[2]
@@ -36,7 +36,7 @@ class FakeClock:
 
 
 def raw_messages(path: Path) -> list[tuple[str, int, int, bytes]]:
-    """Every message of a complete file, read by the mcap package (not by fleet.logs)."""
+    """Every message of a complete file, read by the mcap package (not by fleet.logs.reader)."""
     with open(path, "rb") as fh:
         return [(c.topic, m.log_time, m.publish_time, m.data) for _, c, m in make_reader(fh).iter_messages(
             log_time_order=False)]
@@ -226,7 +226,7 @@ def test_replayed_rays_rebuild_the_recorded_map(tmp_path: Path) -> None:
     lockstep server waiting for clocks that never come, and a realtime server merges batch
     by batch in arrival order, which is not the recorded merge."""
     from fleet.messages import MapDelta, MapSnapshot
-    from fleet.testing import free_tcp_port
+    from fleet.runtime.loopback import free_tcp_port
 
     out = tmp_path / "run"
     res = _cli("up", "--duration", "10", "--out", str(out), "--no-progress", timeout=300)
@@ -285,7 +285,7 @@ def test_replayed_rays_rebuild_the_recorded_map(tmp_path: Path) -> None:
 
 def _grid_after(meta: dict[str, str], deltas: list) -> str:
     """Content hash of the scenario's G_0 with every recorded delta applied (fleet.grid)."""
-    from fleet.cli import load_scenario_checked
+    from fleet.cli.app import load_scenario_checked
     from fleet.config import load_config
 
     cfg = load_config(meta["config"], "<log>")

@@ -1,4 +1,4 @@
-"""fleet.forkserver: children forked from the preloaded server behave like fresh processes."""
+"""fleet.launch.forkserver: children forked from the preloaded server behave like fresh processes."""
 
 from __future__ import annotations
 
@@ -10,8 +10,8 @@ from pathlib import Path
 
 import pytest
 
-from fleet.forkserver import ForkServer
-from fleet.testing import router_endpoint, wait_until
+from fleet.launch.forkserver import ForkServer
+from fleet.runtime.loopback import router_endpoint, wait_until
 
 pytestmark = [pytest.mark.process, pytest.mark.timeout(60)]
 

@@ -1,4 +1,4 @@
-"""Tests of fleet.foxglove: the export read back by independent readers (the TypeScript
+"""Tests of fleet.logs.foxglove: the export read back by independent readers (the TypeScript
 ``@mcap/core`` run by node, and a protobuf wire decoder here that takes its field numbers
 from the schema in the file), and ``fleet view`` through a real WebSocket client."""
 
@@ -19,9 +19,9 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from fleet.foxglove import export_foxglove, run_view
+from fleet.logs.foxglove import export_foxglove, run_view
 from fleet.grid import GridGraph
-from fleet.logs import iter_messages
+from fleet.logs.reader import iter_messages
 from fleet.mapio import read_ros_map
 from fleet.messages import RayBatch
 from tests.fleet import synthetic_log as syn
@@ -297,9 +297,9 @@ def test_view_serves_a_replay_over_websocket(run) -> None:
     pytest.importorskip("websockets", reason="the websockets package is needed for a client")
     from websockets.asyncio.client import connect
 
-    from fleet.cli_logs import replay_log
-    from fleet.replay import MonotonicClock
-    from fleet.testing import free_tcp_port, loopback_router, loopback_session, session_config, unique_namespace
+    from fleet.cli.logs import replay_log
+    from fleet.logs.replay import MonotonicClock
+    from fleet.runtime.loopback import free_tcp_port, loopback_router, loopback_session, session_config, unique_namespace
 
     ns = unique_namespace("view")
     with loopback_router() as (_router, endpoint), loopback_session(endpoint) as pub:

@@ -1,4 +1,4 @@
-"""Tests of fleet.logs: reading complete, truncated and corrupt MCAP logs."""
+"""Tests of fleet.logs.reader: reading complete, truncated and corrupt MCAP logs."""
 
 from __future__ import annotations
 
@@ -13,8 +13,8 @@ from mcap.records import Chunk, Message
 from mcap.stream_reader import StreamReader, breakup_chunk
 
 from fleet.errors import LogError
-from fleet.logs import LogMessage, iter_messages, read_metadata, summary_counts
-from fleet.record import McapRecorder, fleet_metadata
+from fleet.logs.reader import LogMessage, iter_messages, read_metadata, summary_counts
+from fleet.logs.record import McapRecorder, fleet_metadata
 
 KEYS = ("fleet/world/clock", "fleet/robot/1/state", "fleet/robot/2/state", "fleet/robot/1/rays", "fleet/map/delta")
 

@@ -22,7 +22,7 @@ from hypothesis import strategies as st
 
 from fleet.errors import ConfigError, LogError
 from fleet.messages import RobotState, RobotStatus
-from fleet.montecarlo import (COLLISION_KINDS, GoalDistances, MonteCarloOptions, goal_distances, parse_seeds,
+from fleet.launch.montecarlo import (COLLISION_KINDS, GoalDistances, MonteCarloOptions, goal_distances, parse_seeds,
                               run_montecarlo, totals, trial_row)
 
 REPO = Path(__file__).resolve().parents[2]
@@ -322,7 +322,7 @@ def test_runner_keeps_going_after_a_crash_and_a_time_out(fake: tuple[Path, Path]
     (out / "trial_1").mkdir(parents=True)
     (out / "trial_1" / "summary.json").write_text(json.dumps({"sim_time_s": 10.0}))  # an earlier run's
     rep = Quiet()
-    import fleet.montecarlo as mc
+    import fleet.launch.montecarlo as mc
 
     old = mc.STOP_GRACE_S
     mc.STOP_GRACE_S = 0.5
@@ -378,7 +378,7 @@ def test_jobs_bound_the_trials_running_at_once(fake: tuple[Path, Path], tmp_path
 DRIVER = textwrap.dedent("""
     import json, sys
     from pathlib import Path
-    import fleet.montecarlo as mc
+    import fleet.launch.montecarlo as mc
     import signal
     mc.STOP_GRACE_S = 1.0
     script, plan, out = sys.argv[1], sys.argv[2], Path(sys.argv[3])

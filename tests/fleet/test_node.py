@@ -1,4 +1,4 @@
-"""fleet.node over a loopback router: what a node's inbox hears."""
+"""fleet.runtime.node over a loopback router: what a node's inbox hears."""
 
 from __future__ import annotations
 
@@ -7,8 +7,8 @@ import threading
 
 import pytest
 
-from fleet.node import Node
-from fleet.testing import loopback_router, loopback_session, unique_namespace
+from fleet.runtime.node import Node
+from fleet.runtime.loopback import loopback_router, loopback_session, unique_namespace
 
 
 @pytest.mark.timeout(30)

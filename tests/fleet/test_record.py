@@ -20,10 +20,10 @@ from hypothesis import strategies as st
 from mcap.reader import make_reader
 
 from fleet.errors import LogError
-from fleet.logs import iter_messages, read_metadata, recorded_counts, summary_counts
-from fleet.record import McapRecorder, fleet_metadata, run_recorder, stamp_ns
-from fleet.testing import loopback_router, loopback_session, unique_namespace, wait_until
-from fleet.transport import Outbox
+from fleet.logs.reader import iter_messages, read_metadata, recorded_counts, summary_counts
+from fleet.logs.record import McapRecorder, fleet_metadata, run_recorder, stamp_ns
+from fleet.runtime.loopback import loopback_router, loopback_session, unique_namespace, wait_until
+from fleet.runtime.transport import Outbox
 
 
 def _envelope(stamp: float, seq: int, size: int = 8) -> bytes:
@@ -77,7 +77,7 @@ def test_write_then_read_back_with_the_reference_reader(tmp_path: Path) -> None:
     assert metadata["fleet"]["seed"] == "42" and metadata["fleet"]["config"].startswith("[robot]")
     assert "version" in metadata["fleet"] and "scenario" in metadata["fleet"]
 
-    # ... and fleet.logs agrees.
+    # ... and fleet.logs.reader agrees.
     assert [(m.key, m.payload, m.log_time_ns, m.publish_time_ns) for m in iter_messages(path)] == expected
     counts = {k: sum(1 for kk, *_ in log if kk == k) for k in topics}
     assert summary_counts(path) == counts
@@ -196,9 +196,9 @@ def test_run_recorder_logs_everything_published(tmp_path: Path) -> None:
 
 _RECORDER_CHILD = """
 import sys, threading
-from fleet.record import fleet_metadata, run_recorder
-from fleet.testing import session_config
-from fleet.transport import open_session
+from fleet.logs.record import fleet_metadata, run_recorder
+from fleet.runtime.loopback import session_config
+from fleet.runtime.transport import open_session
 endpoint, ns, path = sys.argv[1:4]
 with open_session(session_config("client", connect=(endpoint,))) as s:
     run_recorder(s, ns, path, fleet_metadata("cfg", "scn", 5), threading.Event(), chunk_size=4096,

@@ -10,9 +10,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from fleet.logs import LogMessage, iter_messages
-from fleet.record import McapRecorder, fleet_metadata
-from fleet.replay import MonotonicClock, replay, rewrite_namespace
+from fleet.logs.reader import LogMessage, iter_messages
+from fleet.logs.record import McapRecorder, fleet_metadata
+from fleet.logs.replay import MonotonicClock, replay, rewrite_namespace
 
 
 class FakeClock:

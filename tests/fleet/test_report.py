@@ -1,4 +1,4 @@
-"""Tests of fleet.report on the synthetic run: figure data against the closed-form motion and
+"""Tests of fleet.logs.report on the synthetic run: figure data against the closed-form motion and
 an independent re-merge of the recorded rays; the files of a report; Monte Carlo folders."""
 
 from __future__ import annotations
@@ -15,12 +15,12 @@ import pytest
 
 from fleet.config import FleetConfig
 from fleet.grid import GridGraph
-from fleet.logs import iter_messages, read_metadata
+from fleet.logs.reader import iter_messages, read_metadata
 from fleet.mapio import read_ros_map
 from fleet.messages import RayBatch
-from fleet.report import (Delta, check_map_hash, collect, find_prior_map, map_at_data, pair_distance_data, replay_map,
+from fleet.logs.report import (Delta, check_map_hash, collect, find_prior_map, map_at_data, pair_distance_data, replay_map,
                           tracking_data, trials_data, velocity_data, write_report)
-from fleet.summary import summarize
+from fleet.logs.summary import summarize
 from tests.fleet import synthetic_log as syn
 from tests.fleet.synthetic_log import build_run
 

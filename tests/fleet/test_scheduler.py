@@ -1,4 +1,4 @@
-"""Tests of the scheduler rule (fleet.scheduler): against a reference model written independently."""
+"""Tests of the scheduler rule (fleet.scheduler.rule): against a reference model written independently."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from fleet.messages import RobotStatus
-from fleet.scheduler import FIRST_TASK_ID, Scheduler, summarize_records
+from fleet.scheduler.rule import FIRST_TASK_ID, Scheduler, summarize_records
 
 ZONES = {"A": (-1.95, -9.5), "B": (8.0, -8.0), "C": (-4.5, 11.0)}
 
@@ -293,8 +293,8 @@ class Harness:
 def scheduler_process(robot_ids: tuple[int, ...] = (1, 2)):
     import zenoh
 
-    from fleet.scheduler_node import run_scheduler
-    from fleet.testing import loopback_router, loopback_session, unique_namespace, wait_until
+    from fleet.scheduler.node import run_scheduler
+    from fleet.runtime.loopback import loopback_router, loopback_session, unique_namespace, wait_until
 
     ns = unique_namespace("sched")
     scenario = Scenario(name="t", source="t.toml", map_yaml=Path("/nonexistent.yaml"),

@@ -1,4 +1,4 @@
-"""Tests of fleet.summary on synthetic message streams, against brute-force recomputation."""
+"""Tests of fleet.logs.summary on synthetic message streams, against brute-force recomputation."""
 
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ from hypothesis import strategies as st
 
 from fleet.messages import (Clock, Collision, Command, Obstacles, ProcessStats, RayBatch, RobotState, RobotStatus,
                             Scan, Task)
-from fleet.summary import _Clearance, summarize
+from fleet.logs.summary import _Clearance, summarize
 
 NS = "fleet"
 R = 0.05
@@ -238,8 +238,8 @@ def test_empty_stream() -> None:
 
 def test_summary_through_a_real_mcap_file(tmp_path) -> None:
     """The summary of the messages read back from MCAP equals that of the messages written."""
-    from fleet.logs import iter_messages, read_metadata
-    from fleet.record import McapRecorder, fleet_metadata
+    from fleet.logs.reader import iter_messages, read_metadata
+    from fleet.logs.record import McapRecorder, fleet_metadata
 
     s, _ = build_run(np.random.default_rng(7), n_robots=2, n_ticks=15)
     path = tmp_path / "run.mcap"
@@ -311,7 +311,7 @@ def _min_pair_per_tick(states: dict[int, dict[int, tuple[float, float]]]) -> flo
 def test_min_pair_distance_equals_the_per_tick_computation(n_robots: int) -> None:
     """Stacking the ticks (robots joining and leaving, blocks of ticks for many robots) gives
     the very value of one computation per tick."""
-    from fleet.summary import _min_pair_distance
+    from fleet.logs.summary import _min_pair_distance
 
     rng = np.random.default_rng(n_robots)
     states: dict[int, dict[int, tuple[float, float]]] = {}

@@ -1,4 +1,4 @@
-"""Tests of fleet.transport against real Zenoh sessions on loopback."""
+"""Tests of fleet.runtime.transport against real Zenoh sessions on loopback."""
 
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ import pytest
 import zenoh
 
 from fleet.errors import ConfigError, FleetError
-from fleet.testing import (
+from fleet.runtime.loopback import (
     loopback_router,
     loopback_session,
     router_endpoint,
@@ -22,7 +22,7 @@ from fleet.testing import (
     unique_namespace,
     wait_until,
 )
-from fleet.transport import (
+from fleet.runtime.transport import (
     DEFAULT_ROUTER_ENDPOINT,
     Outbox,
     ZenohEndpoints,
@@ -202,8 +202,8 @@ def test_outbox_caches_publishers_per_key_and_qos() -> None:
 
 _TOKEN_CHILD = """
 import sys, time
-from fleet.testing import session_config
-from fleet.transport import open_session
+from fleet.runtime.loopback import session_config
+from fleet.runtime.transport import open_session
 endpoint, key = sys.argv[1], sys.argv[2]
 with open_session(session_config("client", connect=(endpoint,), lease_ms=1000)) as s:
     token = s.liveliness().declare_token(key)
@@ -245,8 +245,8 @@ def test_killed_process_token_disappears_within_two_seconds(sig: signal.Signals)
 
 _EXIT_CHILD = """
 import sys
-from fleet.testing import session_config
-from fleet.transport import open_session
+from fleet.runtime.loopback import session_config
+from fleet.runtime.transport import open_session
 with open_session(session_config("client", connect=(sys.argv[1],))) as s:
     s.declare_subscriber("x/**", lambda sample: None)
     s.declare_queryable("x/q", lambda query: None)

@@ -18,10 +18,10 @@ import msgpack
 import pytest
 import zenoh
 
-from fleet.logs import iter_messages
+from fleet.logs.reader import iter_messages
 from fleet.messages import RobotState
-from fleet.testing import session_config
-from fleet.transport import open_session
+from fleet.runtime.loopback import session_config
+from fleet.runtime.transport import open_session
 
 pytestmark = [pytest.mark.process, pytest.mark.timeout(240)]
 

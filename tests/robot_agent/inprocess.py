@@ -18,7 +18,7 @@ from fleet.grid import GridGraph
 from fleet.mapio import read_ros_map
 from fleet.messages import RobotState, RobotStatus, Scan, Task
 from fleet.scenario import Scenario, load_scenario
-from fleet.scheduler import Scheduler
+from fleet.scheduler.rule import Scheduler
 from robot_agent.brain import RobotBrain
 from robot_agent.design import MemoryDesignCache, design_controller
 from simworld.physics import World

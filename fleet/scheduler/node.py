@@ -1,4 +1,4 @@
-"""The scheduler process: the Zenoh adapter around :class:`fleet.scheduler.Scheduler`.
+"""The scheduler process: the Zenoh adapter around :class:`fleet.scheduler.rule.Scheduler`.
 
 Inputs: ``NS/robot/*/report`` (Report: a robot's status at its first tick, when its task id
 or arrival changes, and once a second), ``NS/world/reports`` (Reports, lockstep) and the
@@ -31,9 +31,9 @@ import zenoh
 
 from fleet.config import FleetConfig
 from fleet.messages import Report, Reports, RobotStatus, SchedulerTick, Task
-from fleet.node import Node
+from fleet.runtime.node import Node
 from fleet.scenario import Scenario
-from fleet.scheduler import Assignment, Scheduler, summarize_records
+from fleet.scheduler.rule import Assignment, Scheduler, summarize_records
 
 #: Wall seconds between two ProcessStats.
 STATS_PERIOD_S = 5.0

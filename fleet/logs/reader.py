@@ -26,7 +26,7 @@ from mcap.opcode import Opcode
 from mcap.records import Channel, Chunk, DataEnd, Footer, Header, McapRecord, Message, Metadata, Schema
 
 from fleet.errors import LogError
-from fleet.record import COUNTS_METADATA
+from fleet.logs.record import COUNTS_METADATA
 
 MAGIC = b"\x89MCAP0\r\n"
 #: Largest uncompressed chunk we agree to inflate; a corrupt size field must not exhaust memory.

@@ -2,7 +2,7 @@
 
 Every process of a fleet imports numpy, scipy, tcod, osqp, pymunk and the fleet's own
 modules: ~0.3-0.55 s of CPU each, ~3 s per fleet, an eighth of a 300 s Monte Carlo trial.
-``fleet up`` starts one server (``python -m fleet.forkserver``) and asks it for each
+``fleet up`` starts one server (``python -m fleet.launch.forkserver``) and asks it for each
 child; a forked child starts from the imported state and runs ``fleet.cli`` with its
 arguments, exactly as ``python -m fleet.cli ARGS`` would.
 
@@ -38,7 +38,7 @@ from pathlib import Path
 from typing import IO, Any
 
 #: What every fleet process imports; loaded once in the server.
-PRELOAD = ("fleet.cli", "fleet.cli_deploy", "fleet.record", "fleet.scheduler_node", "fleet.transport",
+PRELOAD = ("fleet.cli", "fleet.cli.deploy", "fleet.logs.record", "fleet.scheduler.node", "fleet.runtime.transport",
            "map_server.node", "robot_agent.node", "robot_agent.design", "simworld.node")
 #: How often the server looks for ended children when nothing else happens (s).
 REAP_PERIOD_S = 0.05
@@ -88,7 +88,7 @@ def _run_child(argv: list[str], log: str, env: dict[str, str], name: str) -> Non
             stream.reconfigure(line_buffering=True)  # type: ignore[attr-defined]
         _set_thread_name(name)
         sys.argv = ["fleet", *argv]
-        from fleet.cli import main
+        from fleet.cli.app import main
 
         try:
             main()
@@ -184,7 +184,7 @@ class ForkServer:
 
     def __init__(self, env: dict[str, str], log_path: Path) -> None:
         self._log = open(log_path, "wb")
-        self.proc = subprocess.Popen([sys.executable, "-m", "fleet.forkserver"], stdin=subprocess.PIPE,
+        self.proc = subprocess.Popen([sys.executable, "-m", "fleet.launch.forkserver"], stdin=subprocess.PIPE,
                                      stdout=subprocess.PIPE, stderr=self._log, env=env, process_group=0,
                                      preexec_fn=set_parent_death_signal)
         self._codes: dict[int, int] = {}

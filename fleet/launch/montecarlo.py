@@ -30,11 +30,11 @@ from pathlib import Path
 from typing import IO, Any, Optional, Protocol
 
 from fleet.errors import ConfigError, DecodeError, LogError
-from fleet.logs import until_damage
+from fleet.logs.reader import until_damage
 
 #: Collision kinds a robot causes; a walker running into a robot that stands still is not one.
 ROBOT_CAUSED = ("robot_robot", "robot_obstacle")
-#: Every kind the summary reports (``fleet.summary.COLLISION_KINDS``), so rows have fixed columns.
+#: Every kind the summary reports (``fleet.logs.summary.COLLISION_KINDS``), so rows have fixed columns.
 COLLISION_KINDS = ("robot_robot", "robot_obstacle", "walker_into_stopped_robot")
 #: How long a trial gets to stop after SIGINT before its process group is killed (s).
 STOP_GRACE_S = 15.0
@@ -473,7 +473,7 @@ def _write_json(path: Path, data: Mapping[str, Any]) -> None:
 
 def _analyse(r: _Running, exit_code: int | None, wall: float, error: str | None) -> dict[str, Any]:
     """The row of a trial that has ended: its summary and the goal distances from its log."""
-    from fleet.logs import iter_messages
+    from fleet.logs.reader import iter_messages
 
     summary: dict[str, Any] | None = None
     spath = r.out / "summary.json"
@@ -647,7 +647,7 @@ def register(app: Any, user_errors: Callable[[Callable[..., Any]], Callable[...,
         progress: Optional[bool] = typer.Option(None, "--progress/--no-progress", help="Default: a bar on a terminal."),
     ) -> None:
         """Run the paper's Monte Carlo: independent whole-fleet trials, one seed each; writes OUT/summary.json."""
-        from fleet.cli import common, load_scenario_checked
+        from fleet.cli.app import common, load_scenario_checked
 
         if trials is not None and seeds is not None:
             raise ConfigError("give --trials or --seeds, not both", field="--seeds")

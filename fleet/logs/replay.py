@@ -17,7 +17,7 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from typing import Protocol
 
-from fleet.logs import LogMessage
+from fleet.logs.reader import LogMessage
 
 
 class Clock(Protocol):

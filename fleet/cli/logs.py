@@ -6,7 +6,7 @@
 the command then says where and why it stopped, and exits 2.
 
 The work is in :func:`replay_log` (no Zenoh: the ``put`` and the clock are passed in),
-:mod:`fleet.report` and :mod:`fleet.foxglove`; the commands only wire them to Zenoh, the
+:mod:`fleet.logs.report` and :mod:`fleet.logs.foxglove`; the commands only wire them to Zenoh, the
 terminal and the file system.
 """
 
@@ -26,8 +26,8 @@ from typing import Any, Optional
 import typer
 
 from fleet.errors import FleetError, LogError
-from fleet.logs import LogMessage, iter_messages, read_metadata, recorded_counts
-from fleet.replay import Clock, MonotonicClock, ReplayStats, replay, rewrite_namespace
+from fleet.logs.reader import LogMessage, iter_messages, read_metadata, recorded_counts
+from fleet.logs.replay import Clock, MonotonicClock, ReplayStats, replay, rewrite_namespace
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 
@@ -238,7 +238,7 @@ class _Publishers:
 
 def _zenoh_session_config(connect: Sequence[str], zenoh_config: Optional[Path]) -> Any:
     from fleet.config import FleetConfig
-    from fleet.transport import ZenohEndpoints, make_zenoh_config, read_json5_file
+    from fleet.runtime.transport import ZenohEndpoints, make_zenoh_config, read_json5_file
 
     zc = FleetConfig().zenoh
     extra = read_json5_file(str(zenoh_config)) if zenoh_config else None
@@ -278,8 +278,8 @@ def register(app: typer.Typer, user_errors: Callable[[Callable[..., Any]], Calla
         progress: Optional[bool] = typer.Option(None, "--progress/--no-progress", help="Default: a bar on a terminal."),
     ) -> None:
         """Put a log's messages back on the network with their original timing."""
-        from fleet.transport import open_session
-        from fleet.node import install_stop_signals
+        from fleet.runtime.transport import open_session
+        from fleet.runtime.node import install_stop_signals
 
         if math.isnan(speed):
             raise FleetError("must be a number", field="--speed")
@@ -319,7 +319,7 @@ def register(app: typer.Typer, user_errors: Callable[[Callable[..., Any]], Calla
 
 
 def _register_report(app: typer.Typer, user_errors: Callable[[Callable[..., Any]], Callable[..., Any]]) -> None:
-    if importlib.util.find_spec("fleet.report") is None:
+    if importlib.util.find_spec("fleet.logs.report") is None:
         return
 
     @app.command()
@@ -332,7 +332,7 @@ def _register_report(app: typer.Typer, user_errors: Callable[[Callable[..., Any]
         map: Optional[Path] = typer.Option(None, "--map", help="The prior map's ROS YAML (default: the scenario's)."),
     ) -> None:
         """Draw a run's figures (map, distances, velocities, tracking) and write an HTML page."""
-        from fleet.report import write_report
+        from fleet.logs.report import write_report
 
         result = write_report(path, out, at_s=tuple(at), map_yaml=map)
         for line in result.notes:
@@ -346,7 +346,7 @@ def _register_report(app: typer.Typer, user_errors: Callable[[Callable[..., Any]
 
 
 def _register_foxglove(app: typer.Typer, user_errors: Callable[[Callable[..., Any]], Callable[..., Any]]) -> None:
-    if importlib.util.find_spec("fleet.foxglove") is None:
+    if importlib.util.find_spec("fleet.logs.foxglove") is None:
         return
 
     @app.command()
@@ -359,7 +359,7 @@ def _register_foxglove(app: typer.Typer, user_errors: Callable[[Callable[..., An
         map: Optional[Path] = typer.Option(None, "--map", help="The prior map's ROS YAML (default: the scenario's)."),
     ) -> None:
         """Convert a log to Foxglove's schemas (Grid, LaserScan, SceneUpdate, FrameTransforms)."""
-        from fleet.foxglove import export_foxglove
+        from fleet.logs.foxglove import export_foxglove
 
         if not foxglove:
             raise FleetError("only --foxglove export exists", field="--foxglove")
@@ -386,8 +386,8 @@ def _register_foxglove(app: typer.Typer, user_errors: Callable[[Callable[..., An
         duration: float = typer.Option(math.inf, "--duration", help="Stop after this many wall seconds."),
     ) -> None:
         """Serve a live fleet on Foxglove's WebSocket protocol (open ws://HOST:PORT in Foxglove)."""
-        from fleet.foxglove import run_view
-        from fleet.node import install_stop_signals
+        from fleet.logs.foxglove import run_view
+        from fleet.runtime.node import install_stop_signals
 
         _check_namespace(namespace)
         stop = threading.Event()

@@ -12,7 +12,7 @@ Two layers:
 Crash behaviour: the MCAP writer keeps the current chunk in memory; each finished chunk is
 written and the file flushed to the OS at once, and a chunk is also closed once its oldest
 message is ``max_chunk_age_s`` old. A SIGKILL therefore loses at most the last open chunk
-(and the messages still queued); :mod:`fleet.logs` reads such a file up to the last
+(and the messages still queued); :mod:`fleet.logs.reader` reads such a file up to the last
 complete chunk. The metadata records are written, and flushed, at the start.
 """
 

@@ -33,7 +33,7 @@ from scipy import ndimage
 
 from fleet.config import FleetConfig, from_dict, load_config
 from fleet.errors import ConfigError, DecodeError, LogError
-from fleet.logs import until_damage
+from fleet.logs.reader import until_damage
 from fleet.messages import (Clock, Collision, Command, Message, Obstacles, ProcessStats, RobotState, RobotStatus, Task,
                             key_suffix, message_type_for_key)
 
@@ -71,7 +71,7 @@ def summarize(messages: Iterable[LogMessageLike], meta: Mapping[str, Any], occup
               *, unknown_is_obstacle: bool | None = None) -> dict[str, Any]:
     """The run's summary from its recorded ``messages`` and ``meta``.
 
-    ``meta`` is the log's metadata: either :func:`fleet.logs.read_metadata`'s dict of
+    ``meta`` is the log's metadata: either :func:`fleet.logs.reader.read_metadata`'s dict of
     records or its ``"fleet"`` record (strings: ``config`` and ``scenario`` TOML, ``seed``,
     optionally ``mode`` and ``namespace``), or the same keys with parsed values (``config``
     may be a dict). ``occupancy`` (the prior map, a :class:`fleet.mapio.OccupancyMap`) adds the map's

@@ -2,7 +2,7 @@
 
 It starts a hub router, the recorder, the map server, the scheduler, one process per robot
 and the world, each running ``fleet.cli`` with its role's arguments (forked from a server
-that imported the fleet's modules once, :mod:`fleet.forkserver`, or with ``preload=False``
+that imported the fleet's modules once, :mod:`fleet.launch.forkserver`, or with ``preload=False``
 each as ``python -m fleet.cli ...``) on a fresh loopback port and namespace;
 waits until each holds its liveliness token; follows the world's clock for the progress
 bar; then stops everything in order (robots, scheduler, map server, then the recorder once
@@ -24,7 +24,7 @@ from pathlib import Path
 from typing import IO, Any
 
 from fleet.errors import FleetError
-from fleet.forkserver import ForkedProcess, ForkServer, set_parent_death_signal
+from fleet.launch.forkserver import ForkedProcess, ForkServer, set_parent_death_signal
 
 
 #: Zenoh settings of the hub router. ``wait_before_close`` (µs, 0.1 s): a link the router cannot
@@ -155,11 +155,11 @@ class Fleet:
 
 def run_up(opts: UpOptions, err: IO[str] | None = None) -> dict[str, Any]:
     """Run the fleet; returns the summary (also written to ``OUT/summary.json``)."""
-    from fleet.cli import common, load_scenario_checked
-    from fleet.logs import iter_messages, read_metadata
-    from fleet.summary import summarize
-    from fleet.testing import free_tcp_port
-    from fleet.transport import ZenohEndpoints, make_zenoh_config, open_session
+    from fleet.cli.app import common, load_scenario_checked
+    from fleet.logs.reader import iter_messages, read_metadata
+    from fleet.logs.summary import summarize
+    from fleet.runtime.loopback import free_tcp_port
+    from fleet.runtime.transport import ZenohEndpoints, make_zenoh_config, open_session
 
     err = err or sys.stderr
     out = opts.out

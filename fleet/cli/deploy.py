@@ -4,7 +4,7 @@ fleet that spans machines.
 :func:`register` adds the ``deploy`` command group to the lead's typer app. The policy and
 the json5 texts are built by pure functions (:func:`acl_policy`, :func:`router_config`,
 :func:`client_config`, :func:`render_json5`); the commands only write what they return.
-Certificates are made by :mod:`fleet.certs` (``openssl``).
+Certificates are made by :mod:`fleet.access.certs` (``openssl``).
 
 The access-control model (Zenoh 1.x, enforced by the hub router; see docs/security.md):
 
@@ -37,7 +37,7 @@ from typing import Any, Literal, Optional
 
 import typer
 
-from fleet.certs import SERVICE_NAMES, make_certificates, robot_name
+from fleet.access.certs import SERVICE_NAMES, make_certificates, robot_name
 from fleet.errors import ConfigError, FleetError
 
 IdentifyBy = Literal["username", "cert"]
@@ -400,7 +400,7 @@ def endpoint_for(security: str, host: str, port: int = 7447) -> str:
 #: Where ``deploy/zenoh/`` examples expect the secrets (``fleet deploy bundle --install-dir``).
 EXAMPLE_PATHS = Paths(certs_dir="/etc/fleet/certs", dictionary_file="/etc/fleet/usrpwd.txt")
 _EXAMPLE_NOTE = ("Endpoints are not set here: fleet router --listen / fleet robot --connect set them (and\n"
-                 "override any endpoints in this file). Regenerate with: python -m fleet.cli_deploy deploy/zenoh")
+                 "override any endpoints in this file). Regenerate with: python -m fleet.cli.deploy deploy/zenoh")
 
 
 def example_files() -> dict[str, str]:
@@ -581,9 +581,9 @@ def register(app: typer.Typer, user_errors: Callable[[Callable[..., Any]], Calla
 
 
 def _main(argv: Sequence[str]) -> int:
-    """``python -m fleet.cli_deploy DIR``: (re)write the examples of ``deploy/zenoh/`` into DIR."""
+    """``python -m fleet.cli.deploy DIR``: (re)write the examples of ``deploy/zenoh/`` into DIR."""
     if len(argv) != 1:
-        print("usage: python -m fleet.cli_deploy DIR", flush=True)
+        print("usage: python -m fleet.cli.deploy DIR", flush=True)
         return 2
     out = Path(argv[0])
     out.mkdir(parents=True, exist_ok=True)

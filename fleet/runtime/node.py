@@ -19,7 +19,7 @@ import zenoh
 
 from fleet.errors import DecodeError
 from fleet.messages import Message, ProcessStats
-from fleet.transport import Outbox
+from fleet.runtime.transport import Outbox
 
 M = TypeVar("M", bound=Message)
 

@@ -3,7 +3,7 @@
 Three layers, so that the numbers can be tested without looking at pictures:
 
 * :class:`Collector` decodes the messages a figure needs in one pass (and hands every
-  message on to :func:`fleet.summary.summarize`, so ``metrics.json`` is the run summary);
+  message on to :func:`fleet.logs.summary.summarize`, so ``metrics.json`` is the run summary);
 * the ``*_data`` functions are pure: decoded run in, plain arrays out (times in simulated
   seconds, positions in metres, velocities in m/s and rad/s);
 * the ``draw_*`` functions turn one figure's data into a PNG with matplotlib's Agg canvas
@@ -31,7 +31,7 @@ import numpy as np
 
 from fleet.config import FleetConfig, load_config
 from fleet.errors import ConfigError, DecodeError, FleetError, LogError, MapError
-from fleet.logs import LogMessage, until_damage
+from fleet.logs.reader import LogMessage, until_damage
 from fleet.messages import (Collision, Command, MapDelta, Message, Obstacles, Path as PathMsg, RobotState, RobotStatus,
                             key_suffix, message_type_for_key)
 
@@ -848,9 +848,9 @@ def safety_distance(cfg: FleetConfig) -> float:
 def report_run(mcap: Path, out: Path, at_s: Sequence[float] = (), map_yaml: Path | None = None,
                title: str | None = None) -> ReportResult:
     """Every figure of one run, ``metrics.json`` and ``index.html`` into ``out``."""
-    from fleet.cli_logs import log_namespace
-    from fleet.logs import iter_messages, read_metadata
-    from fleet.summary import summarize
+    from fleet.cli.logs import log_namespace
+    from fleet.logs.reader import iter_messages, read_metadata
+    from fleet.logs.summary import summarize
 
     result = ReportResult()
     meta = read_metadata(mcap)
@@ -982,7 +982,7 @@ def report_trials(folder: Path, out: Path, at_s: Sequence[float] = (), map_yaml:
     cfg = FleetConfig()
     first_log = next((d / "run.mcap" for _, d, _ in trials if (d / "run.mcap").is_file()), None)
     if first_log is not None:
-        from fleet.logs import read_metadata
+        from fleet.logs.reader import read_metadata
 
         try:
             cfg = run_config(read_metadata(first_log).get("fleet", {}))

@@ -391,8 +391,8 @@ class Channels:
 def converter_for_log(meta: Mapping[str, Mapping[str, str]], log_path: Path, map_yaml: Path | None,
                       map_period_s: float) -> tuple[Converter, list[str]]:
     """A :class:`Converter` set up from a log's metadata (config, scenario zones, prior map)."""
-    from fleet.cli_logs import log_namespace
-    from fleet.report import find_prior_map, initial_graph, run_config, scenario_info
+    from fleet.cli.logs import log_namespace
+    from fleet.logs.report import find_prior_map, initial_graph, run_config, scenario_info
 
     rec = meta.get("fleet", {})
     cfg = run_config(rec)
@@ -432,7 +432,7 @@ def export_foxglove(src: Path, dst: Path, map_yaml: Path | None = None, map_peri
     """
     import foxglove
 
-    from fleet.logs import iter_messages, read_metadata
+    from fleet.logs.reader import iter_messages, read_metadata
 
     sdk_version()
     meta = read_metadata(src)
@@ -507,7 +507,7 @@ def run_view(zenoh_config: Any, namespace: str, host: str, port: int, stop: thre
 
     from fleet.grid import GridGraph
     from fleet.mapio import read_ros_map
-    from fleet.transport import open_session
+    from fleet.runtime.transport import open_session
 
     sdk_version()
     cfg = FleetConfig()

@@ -2,7 +2,7 @@
 
 Each test gets its own namespace and its own router port, so tests running concurrently
 (or a stale process from an earlier run) never cross-talk. Every session here is opened
-through :func:`fleet.transport.open_session` and therefore always closed.
+through :func:`fleet.runtime.transport.open_session` and therefore always closed.
 """
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ from contextlib import contextmanager
 
 import zenoh
 
-from fleet.transport import ZenohEndpoints, make_zenoh_config, open_session
+from fleet.runtime.transport import ZenohEndpoints, make_zenoh_config, open_session
 
 #: Short lease for tests: a killed process disappears within about a second.
 TEST_LEASE_MS = 1000
@@ -71,7 +71,7 @@ def loopback_session(
 ) -> Iterator[zenoh.Session]:
     """Open a client (or peer) session connected to ``endpoint``; waits until the link is up.
 
-    Use clients: two peers behind one router do not hear each other (see fleet.transport).
+    Use clients: two peers behind one router do not hear each other (see fleet.runtime.transport).
     """
     with open_session(session_config(mode, connect=(endpoint,), lease_ms=lease_ms)) as session:
         # A peer connects in the background; declarations made before the link exists

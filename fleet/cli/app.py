@@ -80,7 +80,7 @@ class Common:
 def common(connect: list[str], listen: list[str], namespace: str, config: Optional[Path], sets: list[str],
            zenoh_config: Optional[Path], log_level: str) -> Common:
     """Load the configuration and validate the shared options."""
-    from fleet.transport import read_json5_file
+    from fleet.runtime.transport import read_json5_file
 
     text = None
     source = "--set" if sets else "<defaults>"
@@ -135,14 +135,14 @@ def load_scenario_checked(name: str, robots: Optional[int], map_override: Option
 
 
 def zenoh_config(c: Common, mode: str = "client") -> Any:
-    from fleet.transport import ZenohEndpoints, make_zenoh_config
+    from fleet.runtime.transport import ZenohEndpoints, make_zenoh_config
 
     return make_zenoh_config(ZenohEndpoints(connect=c.connect, listen=c.listen, mode=mode),  # type: ignore[arg-type]
                              c.cfg.zenoh.lease_ms, c.cfg.zenoh.keep_alive_per_lease, c.zenoh_json5)
 
 
 def _session_and_stop(c: Common, name: str, mode: str = "client") -> tuple[Any, threading.Event, Any]:
-    from fleet.node import install_stop_signals, setup_logging
+    from fleet.runtime.node import install_stop_signals, setup_logging
 
     log = setup_logging(c.log_level, name)
     stop = threading.Event()
@@ -167,7 +167,7 @@ def world(scenario: str = ScenarioOpt, robots: Optional[int] = RobotsOpt, map: O
     """Simulate the floor: physics, LiDAR, walkers, the clock and the watchdog."""
     import numpy as np
 
-    from fleet.transport import open_session
+    from fleet.runtime.transport import open_session
     from simworld.node import run_world
     from simworld.physics import World
 
@@ -189,7 +189,7 @@ def map_server(scenario: str = ScenarioOpt, map: Optional[Path] = MapOpt,
                config: Optional[Path] = ConfigOpt, set: list[str] = SetOpt, zenoh_config: Optional[Path] = ZenohOpt,
                log_level: str = LogOpt) -> None:
     """Hold the one grid matrix M(k), merge every robot's rays, publish deltas."""
-    from fleet.transport import open_session
+    from fleet.runtime.transport import open_session
     from map_server.node import SNAPSHOT_FILE, decode_grid, run_map_server
 
     c = common(connect, listen, namespace, config, set, zenoh_config, log_level)
@@ -215,7 +215,7 @@ def robot(id: int = typer.Option(..., "--id", help="This robot's id (a positive 
           config: Optional[Path] = ConfigOpt, set: list[str] = SetOpt, zenoh_config: Optional[Path] = ZenohOpt,
           log_level: str = LogOpt) -> None:
     """One robot: LiDAR handling, map replica, planner, local planner and controller."""
-    from fleet.transport import open_session
+    from fleet.runtime.transport import open_session
     from robot_agent.design import DirectoryDesignCache, check_safety, design_controller
     from robot_agent.node import run_robot
 
@@ -237,8 +237,8 @@ def scheduler(scenario: str = ScenarioOpt, robots: Optional[int] = RobotsOpt,
               config: Optional[Path] = ConfigOpt, set: list[str] = SetOpt, zenoh_config: Optional[Path] = ZenohOpt,
               log_level: str = LogOpt) -> None:
     """Hand out logistic tasks from the scenario's zones."""
-    from fleet.scheduler_node import run_scheduler
-    from fleet.transport import open_session
+    from fleet.scheduler.node import run_scheduler
+    from fleet.runtime.transport import open_session
 
     c = common(connect, listen, namespace, config, set, zenoh_config, log_level)
     sc, _, _ = load_scenario_checked(scenario, robots, None, c.cfg)
@@ -256,10 +256,10 @@ def record(out: Path = typer.Option(Path("run.mcap"), "--out", help="The MCAP fi
            config: Optional[Path] = ConfigOpt, set: list[str] = SetOpt, zenoh_config: Optional[Path] = ZenohOpt,
            log_level: str = LogOpt) -> None:
     """Write every message of the fleet's namespace to one MCAP file."""
-    from fleet.node import ALIVE
-    from fleet.record import fleet_metadata, run_recorder
+    from fleet.runtime.node import ALIVE
+    from fleet.logs.record import fleet_metadata, run_recorder
     from fleet.scenario import load_scenario
-    from fleet.transport import open_session
+    from fleet.runtime.transport import open_session
 
     c = common(connect, listen, namespace, config, set, zenoh_config, log_level)
     sc = load_scenario(scenario_path(scenario))
@@ -288,14 +288,14 @@ def router(listen: list[str] = typer.Option([DEFAULT_ENDPOINT], "--listen", help
            config: Optional[Path] = ConfigOpt, set: list[str] = SetOpt, zenoh_config: Optional[Path] = ZenohOpt,
            log_level: str = LogOpt) -> None:
     """A Zenoh router for fleets that span machines (a Python session in router mode)."""
-    from fleet.transport import ZenohEndpoints, run_router
+    from fleet.runtime.transport import ZenohEndpoints, run_router
 
-    from fleet.up import ROUTER_JSON5
+    from fleet.launch.up import ROUTER_JSON5
 
     c = common(connect, listen, "fleet", config, set, zenoh_config, log_level)
     log, stop, _ = _session_and_stop(c, "router", mode="router")
     # Without a deployment file, the hub's own settings (a stalled subscriber's link is closed
-    # after 0.1 s instead of holding the whole fleet; see fleet.up.ROUTER_JSON5).
+    # after 0.1 s instead of holding the whole fleet; see fleet.launch.up.ROUTER_JSON5).
     run_router(ZenohEndpoints(connect=tuple(connect), listen=tuple(listen), mode="router"), stop,
                lease_ms=c.cfg.zenoh.lease_ms, keep_alive_per_lease=c.cfg.zenoh.keep_alive_per_lease,
                extra_json5=c.zenoh_json5 or ROUTER_JSON5,
@@ -333,7 +333,7 @@ def up(scenario: str = ScenarioOpt, robots: Optional[int] = RobotsOpt,
                                     help="Fork each process from one that imported the fleet's modules once (default), "
                                          "or start each as a fresh python -m fleet.cli.")) -> None:
     """Run the whole fleet locally for a scenario and write OUT/run.mcap and OUT/summary.json."""
-    from fleet.up import UpOptions, run_up
+    from fleet.launch.up import UpOptions, run_up
 
     # run_up refuses a bad scenario or an unsafe configuration before it starts anything.
     summary = run_up(UpOptions(scenario=scenario, robots=robots, seed=seed, duration_s=duration, out=out,
@@ -354,7 +354,7 @@ def version() -> None:
 
 
 #: Modules that add their own commands with ``register(app, user_errors)``.
-COMMAND_MODULES = ("fleet.cli_logs", "fleet.cli_deploy", "fleet.montecarlo")
+COMMAND_MODULES = ("fleet.cli.logs", "fleet.cli.deploy", "fleet.launch.montecarlo")
 
 
 def _register_commands() -> None:

@@ -1,0 +1,3 @@
+"""The runtime every process shares: Zenoh session configuration (``transport``), the node
+(inbox, counted publishing, liveliness, stats: ``node``) and loopback helpers for tests and
+local fleets (``loopback``). This is the only place below the processes that imports zenoh."""

@@ -63,7 +63,7 @@ from fleet.messages import Clock, Command, MapDelta, RayBatch, RobotState, Scan,
 def world_alone_rtf(scenario: str, robots: int | None, ticks: int, seed: int = 0) -> tuple[float, float]:
     """Real-time factor of World.step + LiDAR scans in-process for ``ticks`` ticks; and the
     median wall time of one tick (s)."""
-    from fleet.cli.app import load_scenario_checked
+    from fleet.launch.options import load_scenario_checked
     from fleet.config import FleetConfig
     from simworld.physics import World
 

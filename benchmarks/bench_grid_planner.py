@@ -33,7 +33,7 @@ import tempfile
 import time
 import types
 from pathlib import Path
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 
@@ -346,7 +346,7 @@ def main() -> None:
             bench_plan(name, m, (-1.95, -9.5), (8.0, -8.0), max(10, args.repeats // 4))
             bench_plan(name, m, (0.0, 0.0), (-4.5, 11.0), max(10, args.repeats // 4))
     if args.snapshot is not None:
-        from map_server.node import decode_grid
+        from fleet.grid import decode_grid
 
         replan_maps = [(f"snapshot {args.snapshot.name}", decode_grid(args.snapshot.read_bytes()))]
     else:

@@ -64,7 +64,7 @@ def main() -> None:
     if args.child:
         _child(args.mcap, args.map)
         return
-    from fleet.cli.app import scenario_path
+    from fleet.launch.options import scenario_path
     from fleet.scenario import load_scenario
 
     map_yaml = str(load_scenario(scenario_path(args.scenario), None).map_yaml)

@@ -18,9 +18,13 @@ import tomllib
 import types
 import typing
 from dataclasses import dataclass, field
-from typing import Any, Mapping, Sequence
+from typing import Any
+from collections.abc import Mapping, Sequence
 
 from fleet.errors import ConfigError
+
+#: Where a process connects, and the hub router listens, when told nothing: this machine.
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 
 
 @dataclass(frozen=True)

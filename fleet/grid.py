@@ -25,8 +25,10 @@ from __future__ import annotations
 import hashlib
 import math
 import zlib
-from typing import Any, Mapping
+from typing import Any
+from collections.abc import Mapping
 
+import msgpack
 import numpy as np
 from scipy import ndimage
 
@@ -161,7 +163,7 @@ class GridGraph:
     # ----------------------------------------------------------------- construction
     @classmethod
     def from_occupancy(cls, m: OccupancyMap, inflation_radius_m: float,
-                       unknown_is_obstacle: bool = True) -> "GridGraph":
+                       unknown_is_obstacle: bool = True) -> GridGraph:
         """G_0 from a prior map: occupied cells are evidence, unknown cells are not vertices
         (and are evidence too when ``unknown_is_obstacle``) until a ray sees them free."""
         data = np.asarray(m.data)
@@ -447,7 +449,7 @@ class GridGraph:
         }
 
     @classmethod
-    def from_snapshot(cls, snap: Mapping[str, Any]) -> "GridGraph":
+    def from_snapshot(cls, snap: Mapping[str, Any]) -> GridGraph:
         """Rebuild a grid from :meth:`snapshot`; :class:`MapError` names a bad field."""
         try:
             if snap.get("format") != SNAPSHOT_FORMAT:
@@ -491,3 +493,16 @@ class GridGraph:
         data[self.known] = FREE
         data[self.occ] = OCCUPIED
         return OccupancyMap(data=data, resolution_m=self.resolution_m, origin_xy_m=self.origin_xy_m)
+
+
+# ----------------------------------------------------------------------------- the grid codec
+
+
+def encode_grid(grid: GridGraph) -> bytes:
+    """The grid's snapshot as msgpack bytes (the blob of a MapSnapshot and of the file on disk)."""
+    return msgpack.packb(grid.snapshot(), use_bin_type=True)
+
+
+def decode_grid(blob: bytes) -> GridGraph:
+    """Inverse of :func:`encode_grid`."""
+    return GridGraph.from_snapshot(msgpack.unpackb(blob, raw=False, strict_map_key=False))

@@ -15,7 +15,8 @@ import math
 import struct
 import typing
 from dataclasses import dataclass, field
-from typing import Any, Callable, ClassVar, Mapping, Sequence
+from typing import Any, ClassVar
+from collections.abc import Callable, Mapping, Sequence
 
 import msgpack
 import numpy as np

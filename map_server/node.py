@@ -13,30 +13,19 @@ import logging
 import threading
 import time
 from pathlib import Path
-from typing import Callable
+from collections.abc import Callable
 
-import msgpack
 import numpy as np
 import zenoh
 
 from fleet.config import FleetConfig
-from fleet.grid import GridGraph
+from fleet.grid import GridGraph, encode_grid
 from fleet.messages import Clock, MapDelta, MapSnapshot, RayBatch
 from fleet.runtime.node import Node
 
 SNAPSHOT_FILE = "map_snapshot.msgpack"
 #: A delta carries the content hash when its version is a multiple of this.
 HASH_EVERY = 10
-
-
-def encode_grid(grid: GridGraph) -> bytes:
-    """The grid's snapshot as msgpack bytes (the blob of a MapSnapshot and of the file on disk)."""
-    return msgpack.packb(grid.snapshot(), use_bin_type=True)
-
-
-def decode_grid(blob: bytes) -> GridGraph:
-    """Inverse of :func:`encode_grid`."""
-    return GridGraph.from_snapshot(msgpack.unpackb(blob, raw=False, strict_map_key=False))
 
 
 class MapMerger:

@@ -16,7 +16,7 @@ import logging
 import math
 import threading
 import time
-from typing import Callable
+from collections.abc import Callable
 
 import msgpack
 import numpy as np
@@ -24,11 +24,11 @@ import zenoh
 
 from fleet.config import FleetConfig
 from fleet.errors import FleetError, MapError
-from fleet.grid import GridGraph
+from fleet.grid import GridGraph, decode_grid
 from fleet.messages import Clock, Command, MapDelta, MapSnapshot, Path as PathMsg, RayBatch, Report, RobotState, \
     RobotStatus, Scan, Task
 from fleet.runtime.node import Node
-from map_server.node import decode_grid
+
 from robot_agent.brain import Decision, RobotBrain
 from robot_agent.design import Design
 

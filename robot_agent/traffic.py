@@ -78,7 +78,7 @@ class TrafficRule:
     separation_m: float
 
     @staticmethod
-    def from_radii(tube_m: float, b_m: float, footprint_m: float, margin_m: float) -> "TrafficRule":
+    def from_radii(tube_m: float, b_m: float, footprint_m: float, margin_m: float) -> TrafficRule:
         rho = tube_m + b_m + footprint_m
         return TrafficRule(separation_m=2.0 * rho + margin_m)
 

@@ -15,7 +15,7 @@ from __future__ import annotations
 import bisect
 import math
 from dataclasses import dataclass
-from typing import Sequence
+from collections.abc import Sequence
 
 from fleet.scenario import ObstacleSpec
 
@@ -29,7 +29,7 @@ class Polyline:
     cumulative: tuple[float, ...]
 
     @staticmethod
-    def from_route(route: Sequence[Sequence[float]]) -> "Polyline":
+    def from_route(route: Sequence[Sequence[float]]) -> Polyline:
         if len(route) == 0:
             raise ValueError("a route needs at least one point")
         pts: list[tuple[float, float]] = [(float(route[0][0]), float(route[0][1]))]

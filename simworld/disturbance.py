@@ -10,7 +10,7 @@ the robot then moves with (1 - d_v) v and (1 - d_w) w. Two modes:
 
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 

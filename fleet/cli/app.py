@@ -11,26 +11,28 @@ import functools
 import json
 import sys
 import threading
-from dataclasses import dataclass
-from importlib import resources
 from pathlib import Path
-from typing import Any, Callable, Optional
+from typing import TYPE_CHECKING, Any, Optional
+from collections.abc import Callable
 
 import typer
 
 from fleet import __version__
-from fleet.config import FleetConfig, load_config, to_dict
 from fleet.errors import FleetError
+from fleet.runtime.signals import exit_on_stop_signals
+
+if TYPE_CHECKING:
+    from fleet.launch.options import Common
+from fleet.config import DEFAULT_ENDPOINT
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
                   help="A fleet of unicycle robots on one LiDAR-updated grid graph (RGB-RHC).")
 
-DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
-BUILTIN_SCENARIOS = ("default", "paper")
 
 
 def main() -> None:
-    """Entry point of the ``fleet`` script."""
+    """Entry point of the ``fleet`` script: a stop signal ends it cleanly from the start."""
+    exit_on_stop_signals()
     app()
 
 
@@ -62,87 +64,10 @@ RobotsOpt = typer.Option(None, "--robots", help="Run this many robots, adding so
 MapOpt = typer.Option(None, "--map", help="Use this ROS map YAML instead of the scenario's.")
 
 
-@dataclass(frozen=True)
-class Common:
-    """Options every process shares, resolved."""
-
-    connect: tuple[str, ...]
-    listen: tuple[str, ...]
-    namespace: str
-    cfg: FleetConfig
-    config_text: str
-    zenoh_json5: str | None
-    log_level: str
-    #: Where the configuration came from, for errors: the file, ``--set`` or ``<defaults>``.
-    source: str
-
-
-def common(connect: list[str], listen: list[str], namespace: str, config: Optional[Path], sets: list[str],
-           zenoh_config: Optional[Path], log_level: str) -> Common:
-    """Load the configuration and validate the shared options."""
-    from fleet.runtime.transport import read_json5_file
-
-    text = None
-    source = "--set" if sets else "<defaults>"
-    if config is not None:
-        source = str(config)
-        try:
-            text = Path(config).read_text(encoding="utf-8")
-        except OSError as exc:
-            raise FleetError(f"cannot read: {exc.strerror or exc}", file=source) from None
-    cfg = load_config(text, source, sets)
-    if not namespace or any(c in namespace for c in "*$?#") or namespace.startswith("/") or namespace.endswith("/"):
-        raise FleetError(f"not a usable key prefix: {namespace!r}", field="--namespace")
-    return Common(connect=tuple(connect), listen=tuple(listen), namespace=namespace, cfg=cfg,
-                  config_text=config_toml(cfg), zenoh_json5=read_json5_file(str(zenoh_config)) if zenoh_config else None,
-                  log_level=log_level, source=source)
-
-
-def config_toml(cfg: FleetConfig) -> str:
-    """The configuration as TOML text (recorded in logs, passed to child processes)."""
-    lines = []
-    for section, values in to_dict(cfg).items():
-        lines.append(f"[{section}]")
-        for key, value in values.items():
-            lines.append(f"{key} = {json.dumps(value)}")
-        lines.append("")
-    return "\n".join(lines)
-
-
-def scenario_path(name: str) -> Path:
-    """The path of a scenario: a built-in name or a file."""
-    if name in BUILTIN_SCENARIOS:
-        return Path(str(resources.files("fleet") / "data" / "scenarios" / f"{name}.toml"))
-    return Path(name)
-
-
-def load_scenario_checked(name: str, robots: Optional[int], map_override: Optional[Path], cfg: FleetConfig) -> Any:
-    """Load a scenario, grow it to ``robots``, and check it against its map's graph G_0."""
-    from fleet.default_map import default_starts
-    from fleet.grid import GridGraph
-    from fleet.mapio import OCCUPIED, read_ros_map
-    from fleet.scenario import check_against_map, load_scenario, with_extra_robots
-
-    scenario = load_scenario(scenario_path(name), map_override)
-    if robots is not None:
-        if robots < 1:
-            raise FleetError(f"must be at least 1, got {robots}", field="--robots")
-        scenario = with_extra_robots(scenario, robots, default_starts(max(robots * 2, 40)))
-    occ = read_ros_map(scenario.map_yaml)
-    grid = GridGraph.from_occupancy(occ, cfg.grid.inflation_radius_m, cfg.grid.unknown_is_obstacle)
-    check_against_map(scenario, grid.vertices, occ.origin_xy_m, occ.resolution_m, occ.data == OCCUPIED)
-    return scenario, occ, grid
-
-
-def zenoh_config(c: Common, mode: str = "client") -> Any:
-    from fleet.runtime.transport import ZenohEndpoints, make_zenoh_config
-
-    return make_zenoh_config(ZenohEndpoints(connect=c.connect, listen=c.listen, mode=mode),  # type: ignore[arg-type]
-                             c.cfg.zenoh.lease_ms, c.cfg.zenoh.keep_alive_per_lease, c.zenoh_json5)
-
-
 def _session_and_stop(c: Common, name: str, mode: str = "client") -> tuple[Any, threading.Event, Any]:
-    from fleet.runtime.node import install_stop_signals, setup_logging
+    from fleet.launch.options import zenoh_config
+    from fleet.runtime.node import setup_logging
+    from fleet.runtime.signals import install_stop_signals
 
     log = setup_logging(c.log_level, name)
     stop = threading.Event()
@@ -165,6 +90,7 @@ def world(scenario: str = ScenarioOpt, robots: Optional[int] = RobotsOpt, map: O
           config: Optional[Path] = ConfigOpt, set: list[str] = SetOpt, zenoh_config: Optional[Path] = ZenohOpt,
           log_level: str = LogOpt) -> None:
     """Simulate the floor: physics, LiDAR, walkers, the clock and the watchdog."""
+    from fleet.launch.options import common, load_scenario_checked
     import numpy as np
 
     from fleet.runtime.transport import open_session
@@ -189,8 +115,10 @@ def map_server(scenario: str = ScenarioOpt, map: Optional[Path] = MapOpt,
                config: Optional[Path] = ConfigOpt, set: list[str] = SetOpt, zenoh_config: Optional[Path] = ZenohOpt,
                log_level: str = LogOpt) -> None:
     """Hold the one grid matrix M(k), merge every robot's rays, publish deltas."""
+    from fleet.launch.options import common, load_scenario_checked
     from fleet.runtime.transport import open_session
-    from map_server.node import SNAPSHOT_FILE, decode_grid, run_map_server
+    from fleet.grid import decode_grid
+    from map_server.node import SNAPSHOT_FILE, run_map_server
 
     c = common(connect, listen, namespace, config, set, zenoh_config, log_level)
     log, stop, zconf = _session_and_stop(c, "map_server")
@@ -215,6 +143,7 @@ def robot(id: int = typer.Option(..., "--id", help="This robot's id (a positive 
           config: Optional[Path] = ConfigOpt, set: list[str] = SetOpt, zenoh_config: Optional[Path] = ZenohOpt,
           log_level: str = LogOpt) -> None:
     """One robot: LiDAR handling, map replica, planner, local planner and controller."""
+    from fleet.launch.options import common
     from fleet.runtime.transport import open_session
     from robot_agent.design import DirectoryDesignCache, check_safety, design_controller
     from robot_agent.node import run_robot
@@ -237,6 +166,7 @@ def scheduler(scenario: str = ScenarioOpt, robots: Optional[int] = RobotsOpt,
               config: Optional[Path] = ConfigOpt, set: list[str] = SetOpt, zenoh_config: Optional[Path] = ZenohOpt,
               log_level: str = LogOpt) -> None:
     """Hand out logistic tasks from the scenario's zones."""
+    from fleet.launch.options import common, load_scenario_checked
     from fleet.scheduler.node import run_scheduler
     from fleet.runtime.transport import open_session
 
@@ -256,6 +186,7 @@ def record(out: Path = typer.Option(Path("run.mcap"), "--out", help="The MCAP fi
            config: Optional[Path] = ConfigOpt, set: list[str] = SetOpt, zenoh_config: Optional[Path] = ZenohOpt,
            log_level: str = LogOpt) -> None:
     """Write every message of the fleet's namespace to one MCAP file."""
+    from fleet.launch.options import common, scenario_path
     from fleet.runtime.node import ALIVE
     from fleet.logs.record import fleet_metadata, run_recorder
     from fleet.scenario import load_scenario
@@ -288,6 +219,7 @@ def router(listen: list[str] = typer.Option([DEFAULT_ENDPOINT], "--listen", help
            config: Optional[Path] = ConfigOpt, set: list[str] = SetOpt, zenoh_config: Optional[Path] = ZenohOpt,
            log_level: str = LogOpt) -> None:
     """A Zenoh router for fleets that span machines (a Python session in router mode)."""
+    from fleet.launch.options import common
     from fleet.runtime.transport import ZenohEndpoints, run_router
 
     from fleet.launch.up import ROUTER_JSON5
@@ -307,6 +239,7 @@ def router(listen: list[str] = typer.Option([DEFAULT_ENDPOINT], "--listen", help
 def design(json_out: bool = typer.Option(False, "--json", help="Print JSON instead of a table."),
            config: Optional[Path] = ConfigOpt, set: list[str] = SetOpt) -> None:
     """Print the offline controller design: r_d, r_q, K, the sets and the safety inequality."""
+    from fleet.launch.options import common
     from robot_agent.design import check_safety, design_controller, design_table, design_to_dict
 
     c = common([], [], "fleet", config, set, None, "warning")
@@ -354,7 +287,7 @@ def version() -> None:
 
 
 #: Modules that add their own commands with ``register(app, user_errors)``.
-COMMAND_MODULES = ("fleet.cli.logs", "fleet.cli.deploy", "fleet.launch.montecarlo")
+COMMAND_MODULES = ("fleet.cli.logs", "fleet.cli.deploy", "fleet.cli.run")
 
 
 def _register_commands() -> None:

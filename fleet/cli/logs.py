@@ -25,25 +25,19 @@ from typing import Any, Optional
 
 import typer
 
+from fleet.config import DEFAULT_ENDPOINT
 from fleet.errors import FleetError, LogError
 from fleet.logs.reader import LogMessage, iter_messages, read_metadata, recorded_counts
-from fleet.logs.replay import Clock, MonotonicClock, ReplayStats, replay, rewrite_namespace
-
-DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
-
+from fleet.logs.replay import (
+    Clock,
+    MonotonicClock,
+    ReplayStats,
+    replay,
+    rewrite_namespace,
+)
+from fleet.logs.run_info import log_namespace
 
 # ----------------------------------------------------------------------------- replay core
-
-
-def log_namespace(meta: dict[str, dict[str, str]], first_key: str | None = None) -> str | None:
-    """The namespace a log was recorded under: the ``fleet`` metadata record's
-    ``namespace``, else the first key chunk of ``first_key`` (``None`` if neither is known)."""
-    ns = meta.get("fleet", {}).get("namespace")
-    if ns:
-        return ns.strip("/")
-    if first_key:
-        return first_key.split("/", 1)[0]
-    return None
 
 
 @dataclass
@@ -182,7 +176,13 @@ class _RichProgress:
 
     def __init__(self, total: int | None) -> None:
         from rich.console import Console
-        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+        from rich.progress import (
+            BarColumn,
+            MofNCompleteColumn,
+            Progress,
+            TextColumn,
+            TimeElapsedColumn,
+        )
 
         self.progress = Progress(TextColumn("[bold]replay[/] pass {task.fields[pass_n]}"), BarColumn(),
                                  MofNCompleteColumn(), TextColumn("sim t = {task.fields[sim_t]:.1f} s"),
@@ -238,7 +238,11 @@ class _Publishers:
 
 def _zenoh_session_config(connect: Sequence[str], zenoh_config: Optional[Path]) -> Any:
     from fleet.config import FleetConfig
-    from fleet.runtime.transport import ZenohEndpoints, make_zenoh_config, read_json5_file
+    from fleet.runtime.transport import (
+        ZenohEndpoints,
+        make_zenoh_config,
+        read_json5_file,
+    )
 
     zc = FleetConfig().zenoh
     extra = read_json5_file(str(zenoh_config)) if zenoh_config else None
@@ -278,8 +282,8 @@ def register(app: typer.Typer, user_errors: Callable[[Callable[..., Any]], Calla
         progress: Optional[bool] = typer.Option(None, "--progress/--no-progress", help="Default: a bar on a terminal."),
     ) -> None:
         """Put a log's messages back on the network with their original timing."""
+        from fleet.runtime.signals import install_stop_signals
         from fleet.runtime.transport import open_session
-        from fleet.runtime.node import install_stop_signals
 
         if math.isnan(speed):
             raise FleetError("must be a number", field="--speed")
@@ -333,8 +337,9 @@ def _register_report(app: typer.Typer, user_errors: Callable[[Callable[..., Any]
     ) -> None:
         """Draw a run's figures (map, distances, velocities, tracking) and write an HTML page."""
         from fleet.logs.report import write_report
+        from robot_agent.design import design_controller
 
-        result = write_report(path, out, at_s=tuple(at), map_yaml=map)
+        result = write_report(path, out, at_s=tuple(at), map_yaml=map, design=design_controller)
         for line in result.notes:
             if result.error is not None and result.error.one_line() in line:
                 continue  # said once, below, as the error it is
@@ -387,7 +392,7 @@ def _register_foxglove(app: typer.Typer, user_errors: Callable[[Callable[..., An
     ) -> None:
         """Serve a live fleet on Foxglove's WebSocket protocol (open ws://HOST:PORT in Foxglove)."""
         from fleet.logs.foxglove import run_view
-        from fleet.runtime.node import install_stop_signals
+        from fleet.runtime.signals import install_stop_signals
 
         _check_namespace(namespace)
         stop = threading.Event()

@@ -2,9 +2,10 @@
 
 Every process of a fleet imports numpy, scipy, tcod, osqp, pymunk and the fleet's own
 modules: ~0.3-0.55 s of CPU each, ~3 s per fleet, an eighth of a 300 s Monte Carlo trial.
-``fleet up`` starts one server (``python -m fleet.launch.forkserver``) and asks it for each
-child; a forked child starts from the imported state and runs ``fleet.cli`` with its
-arguments, exactly as ``python -m fleet.cli ARGS`` would.
+``fleet up`` starts one server (``python -m fleet.launch.forkserver ENTRY [PRELOAD...]``) and asks
+it for each child; a forked child starts from the imported state and runs the entry point
+(``fleet.cli:main``, passed in as data: nothing here imports the CLI) with its arguments,
+exactly as ``python -m fleet.cli ARGS`` would.
 
 Why this is safe: the server never opens a Zenoh session and never starts a thread (Zenoh's
 runtime starts at the first ``zenoh.open``, in the child), and numerics run on one thread
@@ -26,6 +27,7 @@ died: the server gets it as its parent-death signal) is passed on to every child
 from __future__ import annotations
 
 import ctypes
+import importlib
 import json
 import os
 import select
@@ -34,12 +36,14 @@ import subprocess
 import sys
 import threading
 import time
+import traceback
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import IO, Any
 
-#: What every fleet process imports; loaded once in the server.
-PRELOAD = ("fleet.cli", "fleet.cli.deploy", "fleet.logs.record", "fleet.scheduler.node", "fleet.runtime.transport",
-           "map_server.node", "robot_agent.node", "robot_agent.design", "simworld.node")
+from fleet.errors import FleetError
+from fleet.runtime.signals import STOP_SIGNALS, exit_on_stop_signals
+
 #: How often the server looks for ended children when nothing else happens (s).
 REAP_PERIOD_S = 0.05
 
@@ -62,42 +66,47 @@ def _set_thread_name(name: str) -> None:
         pass
 
 
-def _run_child(argv: list[str], log: str, env: dict[str, str], name: str) -> None:
+def _entry(spec: str) -> Callable[[], Any]:
+    """The function named by ``MODULE:FUNCTION``."""
+    module, _, func = spec.partition(":")
+    return getattr(importlib.import_module(module), func)  # type: ignore[no-any-return]
+
+
+def _run_child(argv: list[str], log: str, env: dict[str, str], name: str, entry: str) -> None:
     """In the forked child: become ``fleet ARGV`` with output to ``log``; never returns.
 
-    The server's request and event pipes are its fds 0 and 1; putting /dev/null and the log
-    there closes the child's copies, so only the server holds them.
+    The server forks with SIGINT and SIGTERM blocked; the child makes them "exit cleanly"
+    (:func:`fleet.runtime.signals.exit_on_stop_signals`) before unblocking them, so a stop
+    signal that arrives at any moment of the child's life ends it with code 0, as it would a
+    started process. The server's request and event pipes are its fds 0 and 1; putting
+    /dev/null and the log there closes the child's copies, so only the server holds them.
     """
     code = 1
     try:
-        os.setpgid(0, 0)
-        set_parent_death_signal()
-        devnull = os.open(os.devnull, os.O_RDONLY)
-        out = os.open(log, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
-        os.dup2(devnull, 0)
-        os.dup2(out, 1)
-        os.dup2(out, 2)
-        for fd in (devnull, out):
-            if fd > 2:
-                os.close(fd)
-        os.environ.clear()
-        os.environ.update(env)
-        signal.signal(signal.SIGTERM, signal.SIG_DFL)
-        signal.signal(signal.SIGINT, signal.default_int_handler)
-        for stream in (sys.stdout, sys.stderr):
-            stream.reconfigure(line_buffering=True)  # type: ignore[attr-defined]
-        _set_thread_name(name)
-        sys.argv = ["fleet", *argv]
-        from fleet.cli.app import main
-
         try:
-            main()
+            exit_on_stop_signals()
+            signal.pthread_sigmask(signal.SIG_UNBLOCK, STOP_SIGNALS)
+            os.setpgid(0, 0)
+            set_parent_death_signal()
+            devnull = os.open(os.devnull, os.O_RDONLY)
+            out = os.open(log, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+            os.dup2(devnull, 0)
+            os.dup2(out, 1)
+            os.dup2(out, 2)
+            for fd in (devnull, out):
+                if fd > 2:
+                    os.close(fd)
+            os.environ.clear()
+            os.environ.update(env)
+            for stream in (sys.stdout, sys.stderr):
+                stream.reconfigure(line_buffering=True)  # type: ignore[attr-defined]
+            _set_thread_name(name)
+            sys.argv = ["fleet", *argv]
+            _entry(entry)()
             code = 0
         except SystemExit as exc:
             code = exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
     except BaseException:
-        import traceback
-
         traceback.print_exc()
     finally:
         try:
@@ -107,11 +116,13 @@ def _run_child(argv: list[str], log: str, env: dict[str, str], name: str) -> Non
             os._exit(code)
 
 
-def serve(requests: int, events: IO[str]) -> int:
+def serve(requests: int, events: IO[str], entry: str, preload: Sequence[str]) -> int:
     """The server's loop: read requests from fd ``requests``, write replies and events to ``events``
-    (the children's fds 0 and 1 replace both: serve them on the process's stdin and stdout)."""
-    for module in PRELOAD:
-        __import__(module)
+    (the children's fds 0 and 1 replace both: serve them on the process's stdin and stdout).
+    Each child runs ``entry`` (``MODULE:FUNCTION``); ``preload`` are imported once, here."""
+    for module in preload:
+        importlib.import_module(module)
+    _entry(entry)  # a bad entry point fails here, in the server, not in every child
     children: set[int] = set()
     stopping = [False]
 
@@ -159,9 +170,11 @@ def serve(requests: int, events: IO[str]) -> int:
                     if stopping[0]:
                         emit({"error": "the fork server is stopping"})
                         continue
+                    signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS)
                     pid = os.fork()
                     if pid == 0:
-                        _run_child(argv, log, env, name)
+                        _run_child(argv, log, env, name, entry)
+                    signal.pthread_sigmask(signal.SIG_UNBLOCK, STOP_SIGNALS)
                     children.add(pid)
                     emit({"pid": pid})
         else:
@@ -182,9 +195,12 @@ def serve(requests: int, events: IO[str]) -> int:
 class ForkServer:
     """``fleet up``'s end of the server: starts it, asks it for children, tracks their exits."""
 
-    def __init__(self, env: dict[str, str], log_path: Path) -> None:
+    def __init__(self, env: dict[str, str], log_path: Path, entry: str, preload: Sequence[str] = ()) -> None:
+        """Start the server; each child runs ``entry`` (``MODULE:FUNCTION``, e.g. the CLI's
+        main), and the server imports ``preload`` once for all of them."""
         self._log = open(log_path, "wb")
-        self.proc = subprocess.Popen([sys.executable, "-m", "fleet.launch.forkserver"], stdin=subprocess.PIPE,
+        self.proc = subprocess.Popen([sys.executable, "-m", "fleet.launch.forkserver", entry, *preload],
+                                     stdin=subprocess.PIPE,
                                      stdout=subprocess.PIPE, stderr=self._log, env=env, process_group=0,
                                      preexec_fn=set_parent_death_signal)
         self._codes: dict[int, int] = {}
@@ -213,7 +229,6 @@ class ForkServer:
     def spawn(self, argv: list[str], log_path: Path, env: dict[str, str], name: str,
               timeout_s: float = 30.0) -> ForkedProcess:
         """A child running ``fleet ARGV`` (its output in ``log_path``)."""
-        from fleet.errors import FleetError
 
         assert self.proc.stdin is not None
         try:
@@ -304,4 +319,4 @@ class ForkedProcess:
 
 
 if __name__ == "__main__":
-    raise SystemExit(serve(sys.stdin.fileno(), sys.stdout))
+    raise SystemExit(serve(sys.stdin.fileno(), sys.stdout, sys.argv[1], sys.argv[2:]))

@@ -26,6 +26,13 @@ from typing import IO, Any
 from fleet.errors import FleetError
 from fleet.launch.forkserver import ForkedProcess, ForkServer, set_parent_death_signal
 
+#: What each forked child runs: the command line's entry point, named as data (this package
+#: does not import the CLI; the CLI imports it).
+CLI_ENTRY = "fleet.cli:main"
+#: What every fleet process imports; loaded once in the fork server.
+PRELOAD = ("fleet.cli", "fleet.cli.deploy", "fleet.logs.record", "fleet.scheduler.node", "fleet.runtime.transport",
+           "map_server.node", "robot_agent.node", "robot_agent.design", "simworld.node")
+
 
 #: Zenoh settings of the hub router. ``wait_before_close`` (µs, 0.1 s): a link the router cannot
 #: push a blocking message into for this long is closed. Zenoh's default is 5 s, and while
@@ -95,7 +102,8 @@ class Fleet:
         # thread per core in every process (0.2 s of CPU at import alone) for matrices of 2x2.
         for var in _ONE_THREAD_ENV:
             self._env.setdefault(var, "1")
-        self._server = ForkServer(self._env, out / "logs" / "forkserver.log") if preload else None
+        self._server = (ForkServer(self._env, out / "logs" / "forkserver.log", CLI_ENTRY, PRELOAD)
+                        if preload else None)
 
     def start(self, name: str, args: list[str]) -> Child:
         log_path = self.out / "logs" / f"{name}.log"
@@ -155,7 +163,7 @@ class Fleet:
 
 def run_up(opts: UpOptions, err: IO[str] | None = None) -> dict[str, Any]:
     """Run the fleet; returns the summary (also written to ``OUT/summary.json``)."""
-    from fleet.cli.app import common, load_scenario_checked
+    from fleet.launch.options import common, load_scenario_checked
     from fleet.logs.reader import iter_messages, read_metadata
     from fleet.logs.summary import summarize
     from fleet.runtime.loopback import free_tcp_port

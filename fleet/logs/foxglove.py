@@ -42,8 +42,17 @@ import numpy as np
 
 from fleet.config import FleetConfig
 from fleet.errors import DecodeError, FleetError, LogError
-from fleet.messages import (MapDelta, Message, Obstacles, Path as PathMsg, RobotState, RobotStatus, Scan,
-                            key_suffix, message_type_for_key)
+from fleet.messages import (
+    MapDelta,
+    Message,
+    Obstacles,
+    RobotState,
+    RobotStatus,
+    Scan,
+    key_suffix,
+    message_type_for_key,
+)
+from fleet.messages import Path as PathMsg
 
 #: Topic names (see the module docstring).
 TOPIC_MAP = "/map"
@@ -135,7 +144,7 @@ class GridState:
         self.version = 0
 
     @classmethod
-    def from_graph(cls, g: Any) -> "GridState":
+    def from_graph(cls, g: Any) -> GridState:
         """From a :class:`fleet.grid.GridGraph`."""
         s = cls(g.occ, g.known, g.vertices, g.origin_xy_m, g.resolution_m)
         s.version = int(g.version)
@@ -164,7 +173,12 @@ class GridState:
 
     def message(self, stamp_ns: int) -> Any:
         """A ``foxglove.Grid`` of the current state (row 0 at the origin, rows along +y)."""
-        from foxglove.messages import Grid, PackedElementField, PackedElementFieldNumericType, Vector2
+        from foxglove.messages import (
+            Grid,
+            PackedElementField,
+            PackedElementFieldNumericType,
+            Vector2,
+        )
 
         rows, cols = self.shape
         u8 = PackedElementFieldNumericType.Uint8
@@ -266,8 +280,16 @@ class Converter:
             translation=Vector3(x=s.x, y=s.y, z=0.0), rotation=_quat(s.theta))])
 
     def _robot(self, s: RobotState, t_ns: int) -> Any:
-        from foxglove.messages import (ArrowPrimitive, CubePrimitive, CylinderPrimitive, KeyValuePair, SceneEntity,
-                                       SceneUpdate, TextPrimitive, Vector3)
+        from foxglove.messages import (
+            ArrowPrimitive,
+            CubePrimitive,
+            CylinderPrimitive,
+            KeyValuePair,
+            SceneEntity,
+            SceneUpdate,
+            TextPrimitive,
+            Vector3,
+        )
 
         r = self.cfg.robot.footprint_radius_m
         lx, ly, lz = BODY_SIZE_M
@@ -294,7 +316,13 @@ class Converter:
                          ranges=[float(v) for v in s.ranges], intensities=[])
 
     def _path(self, p: PathMsg, t_ns: int) -> Any:
-        from foxglove.messages import LinePrimitive, LinePrimitiveLineType, Point3, SceneEntity, SceneUpdate
+        from foxglove.messages import (
+            LinePrimitive,
+            LinePrimitiveLineType,
+            Point3,
+            SceneEntity,
+            SceneUpdate,
+        )
 
         pts = [Point3(x=float(x), y=float(y), z=0.02) for x, y in np.asarray(p.points, np.float64)]
         line = LinePrimitive(type=LinePrimitiveLineType.LineStrip, pose=_pose(0, 0), thickness=0.04,
@@ -303,7 +331,13 @@ class Converter:
                                                  lines=[line])])
 
     def _waypoint(self, s: RobotStatus, t_ns: int) -> Any:
-        from foxglove.messages import KeyValuePair, SceneEntity, SceneUpdate, SpherePrimitive, Vector3
+        from foxglove.messages import (
+            KeyValuePair,
+            SceneEntity,
+            SceneUpdate,
+            SpherePrimitive,
+            Vector3,
+        )
 
         wp = SpherePrimitive(pose=_pose(float(s.waypoint[0]), float(s.waypoint[1]), 0.0, 0.05),
                              size=Vector3(x=0.08, y=0.08, z=0.08), color=_color(s.robot_id, 1.0))
@@ -315,7 +349,13 @@ class Converter:
                                                  spheres=[wp, goal], metadata=meta)])
 
     def _zones(self, t_ns: int) -> Any:
-        from foxglove.messages import Point3, SceneEntity, SceneUpdate, TextPrimitive, TriangleListPrimitive
+        from foxglove.messages import (
+            Point3,
+            SceneEntity,
+            SceneUpdate,
+            TextPrimitive,
+            TriangleListPrimitive,
+        )
 
         entities = []
         for name, (x, y) in self.zones.items():
@@ -330,8 +370,15 @@ class Converter:
         return SceneUpdate(entities=entities)
 
     def _obstacles(self, o: Obstacles, t_ns: int) -> Any:
-        from foxglove.messages import (CubePrimitive, CylinderPrimitive, SceneEntity, SceneEntityDeletion,
-                                       SceneEntityDeletionType, SceneUpdate, Vector3)
+        from foxglove.messages import (
+            CubePrimitive,
+            CylinderPrimitive,
+            SceneEntity,
+            SceneEntityDeletion,
+            SceneEntityDeletionType,
+            SceneUpdate,
+            Vector3,
+        )
 
         entities = []
         ids = set()
@@ -391,8 +438,13 @@ class Channels:
 def converter_for_log(meta: Mapping[str, Mapping[str, str]], log_path: Path, map_yaml: Path | None,
                       map_period_s: float) -> tuple[Converter, list[str]]:
     """A :class:`Converter` set up from a log's metadata (config, scenario zones, prior map)."""
-    from fleet.cli.logs import log_namespace
-    from fleet.logs.report import find_prior_map, initial_graph, run_config, scenario_info
+    from fleet.logs.run_info import (
+        find_prior_map,
+        initial_graph,
+        log_namespace,
+        run_config,
+        scenario_info,
+    )
 
     rec = meta.get("fleet", {})
     cfg = run_config(rec)
@@ -502,8 +554,9 @@ def run_view(zenoh_config: Any, namespace: str, host: str, port: int, stop: thre
     set (or ``duration_s`` wall seconds). The grid starts from ``map_yaml`` (its G_0 with the
     default inflation) or from the map server's snapshot; without either there is no /map.
     ``on_ready(port)`` is called once the server listens. Returns messages sent per topic."""
-    import foxglove
     import queue
+
+    import foxglove
 
     from fleet.grid import GridGraph
     from fleet.mapio import read_ros_map

@@ -20,20 +20,36 @@ from __future__ import annotations
 import html
 import json
 import math
-import tomllib
 from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
-from importlib import resources
 from pathlib import Path
 from typing import Any
+from collections.abc import Callable
 
 import numpy as np
 
-from fleet.config import FleetConfig, load_config
-from fleet.errors import ConfigError, DecodeError, FleetError, LogError, MapError
+from fleet.config import FleetConfig
+from fleet.errors import DecodeError, FleetError, LogError, MapError
 from fleet.logs.reader import LogMessage, until_damage
-from fleet.messages import (Collision, Command, MapDelta, Message, Obstacles, Path as PathMsg, RobotState, RobotStatus,
-                            key_suffix, message_type_for_key)
+from fleet.logs.run_info import (
+    find_prior_map,
+    initial_graph,
+    log_namespace,
+    run_config,
+    scenario_info,
+)
+from fleet.messages import (
+    Collision,
+    Command,
+    MapDelta,
+    Message,
+    Obstacles,
+    RobotState,
+    RobotStatus,
+    key_suffix,
+    message_type_for_key,
+)
+from fleet.messages import Path as PathMsg
 
 #: Value bits of a map delta (fleet.grid): evidence, known, vertex.
 BIT_OCC, BIT_KNOWN, BIT_VERTEX = 1, 2, 4
@@ -160,107 +176,6 @@ def collect(messages: Iterable[LogMessage], namespace: str | None) -> RunData:
     for m in messages:
         c.add(m)
     return c.result()
-
-
-# ----------------------------------------------------------------------------- scenario and map
-
-
-@dataclass
-class ScenarioInfo:
-    """What the figures take from the recorded scenario: zones (m), obstacles, map path."""
-
-    name: str | None = None
-    zones: dict[str, tuple[float, float]] = field(default_factory=dict)
-    map_yaml: str | None = None
-    unknown_is_open: bool = False
-
-
-def scenario_info(fleet_meta: Mapping[str, str]) -> ScenarioInfo:
-    """Zones and map path of the scenario TOML recorded in the metadata (lenient: a broken or
-    absent scenario gives an empty :class:`ScenarioInfo`)."""
-    info = ScenarioInfo(name=fleet_meta.get("scenario_name") or None)
-    text = fleet_meta.get("scenario")
-    if not text:
-        return info
-    try:
-        raw = tomllib.loads(text)
-    except tomllib.TOMLDecodeError:
-        return info
-    info.name = info.name or (raw.get("name") if isinstance(raw.get("name"), str) else None)
-    zones = raw.get("zones")
-    if isinstance(zones, Mapping):
-        for name, xy in zones.items():
-            if isinstance(xy, list) and len(xy) == 2 and all(isinstance(v, (int, float)) for v in xy):
-                info.zones[str(name)] = (float(xy[0]), float(xy[1]))
-    m = raw.get("map")
-    if isinstance(m, Mapping):
-        if isinstance(m.get("yaml"), str):
-            info.map_yaml = m["yaml"]
-        info.unknown_is_open = m.get("unknown_is_open") is True
-    return info
-
-
-def run_config(fleet_meta: Mapping[str, str]) -> FleetConfig:
-    """The recorded configuration (defaults when absent or from another version)."""
-    text = fleet_meta.get("config")
-    if not text:
-        return FleetConfig()
-    try:
-        return load_config(text, "<log metadata config>")
-    except ConfigError:
-        return FleetConfig()
-
-
-def map_candidates(map_rel: str | None, log_path: Path, scenario_name: str | None) -> list[Path]:
-    """Where the scenario's map YAML may be: the path as recorded is relative to the scenario
-    file, which the log does not name, so try the usual homes of scenario files."""
-    if not map_rel:
-        return []
-    rel = Path(map_rel)
-    if rel.is_absolute():
-        return [rel]
-    bases = [log_path.parent, log_path.parent.parent, Path.cwd(), Path.cwd() / "scenarios"]
-    try:
-        bases.insert(0, Path(str(resources.files("fleet") / "data" / "scenarios")))
-    except (ModuleNotFoundError, TypeError):
-        pass
-    out = []
-    for base in bases:
-        p = (base / rel).resolve()
-        if p not in out:
-            out.append(p)
-    return out
-
-
-def find_prior_map(fleet_meta: Mapping[str, str], log_path: Path, map_yaml: Path | None = None
-                   ) -> tuple[Any, str | None]:
-    """The prior map (:class:`fleet.mapio.OccupancyMap`) and a note on where it came from (or
-    why there is none). ``map_yaml`` (the ``--map`` option) wins; a map given but unreadable
-    raises :class:`MapError`."""
-    from fleet.mapio import read_ros_map
-
-    if map_yaml is not None:
-        return read_ros_map(Path(map_yaml)), f"prior map from {map_yaml}"
-    info = scenario_info(fleet_meta)
-    tried = map_candidates(info.map_yaml, log_path, info.name)
-    for p in tried:
-        if p.is_file():
-            try:
-                return read_ros_map(p), f"prior map from {p}"
-            except MapError as exc:
-                return None, f"the scenario's map {p} is unreadable ({exc.one_line()}); pass --map"
-    if not info.map_yaml:
-        return None, "the log records no scenario map; pass --map to draw the floor map"
-    return None, (f"the scenario's map {info.map_yaml!r} is not beside the log, in the working directory or among "
-                  "the built-in scenarios; pass --map to draw the floor map and the map at --at times")
-
-
-def initial_graph(occ: Any, cfg: FleetConfig) -> Any:
-    """G_0 (a :class:`fleet.grid.GridGraph`) of the prior map with the run's inflation radius."""
-    from fleet.grid import GridGraph
-
-    unknown_is_obstacle = cfg.grid.unknown_is_obstacle
-    return GridGraph.from_occupancy(occ, cfg.grid.inflation_radius_m, unknown_is_obstacle)
 
 
 # ----------------------------------------------------------------------------- figure data
@@ -539,14 +454,19 @@ def tracking_data(run: RunData, radii: Mapping[str, float], b_m: float) -> Track
     return TrackingData(errors, dict(radii), b_m)
 
 
-def design_radii(cfg: FleetConfig) -> tuple[dict[str, float], str | None]:
+#: Computes the controller design of a configuration (``robot_agent.design.design_controller``,
+#: passed in by the command line: the log tools do not import the robot's packages).
+DesignFn = Callable[[FleetConfig], Any]
+
+
+def design_radii(cfg: FleetConfig, design: DesignFn | None) -> tuple[dict[str, float], str | None]:
     """The set radii of the run's controller design: r_0 (terminal), r_jn (largest set) and
     the safety tube; empty with a note when the design cannot be computed."""
+    if design is None:
+        return {}, "no set radii: no controller design was given"
     try:
-        from robot_agent.design import design_controller
-
-        d = design_controller(cfg)
-    except (ImportError, FleetError) as exc:
+        d = design(cfg)
+    except FleetError as exc:
         return {}, f"no set radii: the design failed ({exc})"
     r0 = min(s.terminal_radius for s in d.sets)
     return {"r_0 (terminal set)": r0, "r_jn (largest set)": d.max_radius, "safety tube": d.safety.tube_m}, None
@@ -846,9 +766,9 @@ def safety_distance(cfg: FleetConfig) -> float:
 
 
 def report_run(mcap: Path, out: Path, at_s: Sequence[float] = (), map_yaml: Path | None = None,
+               design: DesignFn | None = None,
                title: str | None = None) -> ReportResult:
     """Every figure of one run, ``metrics.json`` and ``index.html`` into ``out``."""
-    from fleet.cli.logs import log_namespace
     from fleet.logs.reader import iter_messages, read_metadata
     from fleet.logs.summary import summarize
 
@@ -905,7 +825,7 @@ def report_run(mcap: Path, out: Path, at_s: Sequence[float] = (), map_yaml: Path
         draw_velocities(v, out / name)
         vel_names.append(name)
     sections.append(("Commands and actual velocities (Fig. 3)", vel_names))
-    radii, rnote = design_radii(cfg)
+    radii, rnote = design_radii(cfg, design)
     if rnote:
         result.notes.append(rnote)
     track = tracking_data(run, radii, cfg.controller.b_m)
@@ -967,7 +887,8 @@ def trial_folders(folder: Path, top: Mapping[str, Any]) -> list[tuple[str, Path,
     return out
 
 
-def report_trials(folder: Path, out: Path, at_s: Sequence[float] = (), map_yaml: Path | None = None) -> ReportResult:
+def report_trials(folder: Path, out: Path, at_s: Sequence[float] = (), map_yaml: Path | None = None,
+                  design: DesignFn | None = None) -> ReportResult:
     """A Monte Carlo folder: the distributions across trials, and the full report of the
     trial that came closest (smallest minimum inter-robot distance) in ``out/worst_trial``."""
     top = _load_json(folder / "summary.json")
@@ -1008,7 +929,7 @@ def report_trials(folder: Path, out: Path, at_s: Sequence[float] = (), map_yaml:
     links: list[tuple[str, str]] = []
     name, d, _ = trials[worst]
     if (d / "run.mcap").is_file():
-        sub = report_run(d / "run.mcap", out / "worst_trial", at_s, map_yaml, title=f"Closest trial: {name}")
+        sub = report_run(d / "run.mcap", out / "worst_trial", at_s, map_yaml, design, title=f"Closest trial: {name}")
         result.notes += [f"worst trial {name}: {n}" for n in sub.notes]
         result.figures += [f"worst_trial/{f}" for f in sub.figures]
         links.append((f"the closest trial ({name}) in full", "worst_trial/index.html"))
@@ -1032,7 +953,8 @@ def is_trials_folder(path: Path) -> bool:
     return isinstance(top, dict) and isinstance(top.get("trials"), list)
 
 
-def write_report(path: Path, out: Path, at_s: Sequence[float] = (), map_yaml: Path | None = None) -> ReportResult:
+def write_report(path: Path, out: Path, at_s: Sequence[float] = (), map_yaml: Path | None = None,
+                 design: DesignFn | None = None) -> ReportResult:
     """``fleet report``: a run's MCAP file, a run folder (``run.mcap`` inside), or a Monte
     Carlo folder. Raises :class:`LogError` for a path that is none of these."""
     path = Path(path)
@@ -1041,9 +963,9 @@ def write_report(path: Path, out: Path, at_s: Sequence[float] = (), map_yaml: Pa
             raise LogError(f"must be a simulated time >= 0, got {t}", field="--at")
     if path.is_dir():
         if is_trials_folder(path):
-            return report_trials(path, out, at_s, map_yaml)
+            return report_trials(path, out, at_s, map_yaml, design)
         if (path / "run.mcap").is_file():
-            return report_run(path / "run.mcap", out, at_s, map_yaml)
+            return report_run(path / "run.mcap", out, at_s, map_yaml, design)
         raise LogError("neither a run folder (run.mcap) nor a Monte Carlo folder (summary.json with 'trials')",
                        file=str(path))
-    return report_run(path, out, at_s, map_yaml)
+    return report_run(path, out, at_s, map_yaml, design)

@@ -9,11 +9,11 @@ from __future__ import annotations
 
 import logging
 import queue
-import signal
 import threading
 import time
 from dataclasses import dataclass, field
-from typing import Any, Callable, TypeVar
+from typing import Any, TypeVar
+from collections.abc import Callable
 
 import zenoh
 
@@ -157,16 +157,6 @@ class Node:
                 pass
         self._declared.clear()
         self.outbox.close()
-
-
-def install_stop_signals(stop_event: threading.Event) -> None:
-    """SIGINT and SIGTERM set ``stop_event``; the main loop then finishes cleanly."""
-
-    def handler(signum: int, _frame: Any) -> None:
-        stop_event.set()
-
-    signal.signal(signal.SIGINT, handler)
-    signal.signal(signal.SIGTERM, handler)
 
 
 def setup_logging(level: str, name: str) -> logging.Logger:

@@ -18,7 +18,7 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from fleet.cli.deploy import Bundle, write_bundle
+from fleet.access.policy import Bundle, write_bundle
 from fleet.runtime.transport import ZenohEndpoints, make_zenoh_config, open_session
 
 LEASE_MS = 1000

@@ -19,8 +19,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from typer.testing import CliRunner
 
-from fleet.cli.deploy import (Paths, acl_policy, format_robot_ids, client_config, dictionary_text, example_files, make_passwords,
-                              merge_json5, parse_robot_ids, register, render_json5, router_config, write_bundle)
+from fleet.access.policy import (Paths, acl_policy, format_robot_ids, client_config, dictionary_text, example_files, make_passwords,
+                              merge_json5, parse_robot_ids, render_json5, router_config, write_bundle)
+from fleet.cli.deploy import register
 from fleet.errors import ConfigError, FleetError
 
 REPO = Path(__file__).resolve().parents[2]
@@ -238,7 +239,7 @@ def test_committed_examples_match_the_generator_and_parse() -> None:
     files = example_files()
     assert sorted(p.name for p in folder.glob("*.json5")) == sorted(files)
     for name, text in files.items():
-        assert (folder / name).read_text(encoding="utf-8") == text, f"{name} is stale: python -m fleet.cli.deploy {folder}"
+        assert (folder / name).read_text(encoding="utf-8") == text, f"{name} is stale: python -m fleet.access.policy {folder}"
         zenoh.Config.from_json5(text)  # Zenoh's schema accepts every file
 
 

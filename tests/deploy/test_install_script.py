@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from fleet.cli.deploy import write_bundle
+from fleet.access.policy import write_bundle
 
 SCRIPT = Path(__file__).resolve().parents[2] / "deploy" / "scripts" / "install.sh"
 

@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
-from fleet.cli.deploy import identities
+from fleet.access.policy import identities
 
 UNITS = Path(__file__).resolve().parents[2] / "deploy" / "systemd"
 SERVICES = ["fleet-router.service", "fleet-world.service", "fleet-map-server.service", "fleet-scheduler.service",
@@ -62,7 +62,7 @@ def command(name: str, instance: str = "3") -> list[str]:
 
 @pytest.mark.parametrize("name", SERVICES)
 def test_command_lines_parse(name: str) -> None:
-    from fleet.cli.app import app
+    from fleet.cli import app
 
     args = command(name)
     r = CliRunner().invoke(app, [*args, "--help"])

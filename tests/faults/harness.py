@@ -243,7 +243,7 @@ class FleetRig:
                                  *self.connect_args()])
 
     def robot_ids(self) -> list[int]:
-        from fleet.cli.app import load_scenario_checked
+        from fleet.launch.options import load_scenario_checked
 
         sc, _, _ = load_scenario_checked(self.scenario, self.robots, None, self.cfg)
         return list(sc.robot_ids())

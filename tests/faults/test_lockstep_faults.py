@@ -29,7 +29,8 @@ import numpy as np
 import pytest
 
 from fleet.messages import Clock, Command, MapDelta, RobotState, RobotStatus
-from map_server.node import SNAPSHOT_FILE, decode_grid
+from fleet.grid import decode_grid
+from map_server.node import SNAPSHOT_FILE
 from tests.faults.harness import FleetRig, decode_all, wait_for
 
 pytestmark = [pytest.mark.process, pytest.mark.timeout(150)]

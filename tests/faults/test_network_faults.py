@@ -133,7 +133,7 @@ def check(rig, scenario: Path, dropped: int, stats: dict, snap, tap, ids: list[i
     for r in ids:
         final = max(s.map_version for _, s in statuses if s.robot_id == r)
         assert final >= last - 10, (r, final, last)  # at most ~0.5 s of merges still in flight at the end
-    from fleet.cli.app import load_scenario_checked
+    from fleet.launch.options import load_scenario_checked
 
     _, _, grid = load_scenario_checked(str(scenario), None, None, rig.cfg)
     for _, d in deltas:

@@ -168,7 +168,7 @@ class SyntheticRun:
 def build_run(out_dir: Path, ticks: int = 50, namespace: str = "fleet", chunk_size: int = 16 * 1024,
               finish: bool = True, with_namespace_meta: bool = True) -> SyntheticRun:
     """Write map, scenario and ``run.mcap`` of the made-up run into ``out_dir``."""
-    from fleet.cli.app import config_toml
+    from fleet.launch.options import config_toml
 
     out_dir.mkdir(parents=True, exist_ok=True)
     cfg = FleetConfig()

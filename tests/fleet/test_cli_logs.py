@@ -14,9 +14,15 @@ import msgpack
 import pytest
 from mcap.reader import make_reader
 
-from fleet.cli.logs import expected_total, log_namespace, replay_log
+from fleet.cli.logs import expected_total, replay_log
 from fleet.logs.reader import iter_messages, read_metadata
-from fleet.runtime.loopback import loopback_router, loopback_session, unique_namespace, wait_until
+from fleet.logs.run_info import log_namespace
+from fleet.runtime.loopback import (
+    loopback_router,
+    loopback_session,
+    unique_namespace,
+    wait_until,
+)
 from tests.fleet.synthetic_log import build_run
 
 REPO = Path(__file__).resolve().parents[2]
@@ -285,8 +291,8 @@ def test_replayed_rays_rebuild_the_recorded_map(tmp_path: Path) -> None:
 
 def _grid_after(meta: dict[str, str], deltas: list) -> str:
     """Content hash of the scenario's G_0 with every recorded delta applied (fleet.grid)."""
-    from fleet.cli.app import load_scenario_checked
     from fleet.config import load_config
+    from fleet.launch.options import load_scenario_checked
 
     cfg = load_config(meta["config"], "<log>")
     _, _, grid = load_scenario_checked(meta.get("scenario_name") or "default", None, None, cfg)

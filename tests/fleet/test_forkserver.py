@@ -11,6 +11,7 @@ from pathlib import Path
 import pytest
 
 from fleet.launch.forkserver import ForkServer
+from fleet.launch.up import CLI_ENTRY, PRELOAD
 from fleet.runtime.loopback import router_endpoint, wait_until
 
 pytestmark = [pytest.mark.process, pytest.mark.timeout(60)]
@@ -28,7 +29,7 @@ def _alive(pid: int) -> bool:
 
 
 def test_children_run_the_cli_with_their_arguments_and_exit_codes(tmp_path: Path) -> None:
-    server = ForkServer(_env(), tmp_path / "server.log")
+    server = ForkServer(_env(), tmp_path / "server.log", CLI_ENTRY, PRELOAD)
     try:
         ok = server.spawn(["version"], tmp_path / "version.log", _env(), "version")
         bad = server.spawn(["up", "--scenario", "no-such-scenario", "--out", str(tmp_path / "x")],
@@ -44,7 +45,7 @@ def test_children_run_the_cli_with_their_arguments_and_exit_codes(tmp_path: Path
 
 
 def test_signals_reach_the_child_and_a_dead_server_takes_its_children(tmp_path: Path) -> None:
-    server = ForkServer(_env(), tmp_path / "server.log")
+    server = ForkServer(_env(), tmp_path / "server.log", CLI_ENTRY, PRELOAD)
     try:
         router = server.spawn(["router", "--listen", router_endpoint()], tmp_path / "router.log", _env(), "router")
         assert router.poll() is None
@@ -63,5 +64,25 @@ def test_signals_reach_the_child_and_a_dead_server_takes_its_children(tmp_path: 
         assert second.wait(20) is not None
         server.proc.wait(20)
         assert not _alive(second.pid)
+    finally:
+        server.close()
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_a_stop_signal_at_any_moment_of_a_forked_childs_life_is_a_clean_exit(tmp_path: Path, sig: int) -> None:
+    # Issue 18: a signal that landed before the CLI had installed its handler ended the child
+    # with 130 (about 3 runs in 5 at a 0.3 s delay). The server forks with the stop signals
+    # blocked and the child handles them before unblocking, so every delay gives 0: at once
+    # (still in the fork server's code), during the imports and option parsing, and running.
+    server = ForkServer(_env(), tmp_path / "server.log", CLI_ENTRY, PRELOAD)
+    try:
+        children = []
+        for i, delay_s in enumerate((0.0, 0.0, 0.001, 0.005, 0.02, 0.05, 0.1, 0.2, 0.4, 1.0)):
+            child = server.spawn(["router", "--listen", router_endpoint()], tmp_path / f"r{i}.log", _env(), "router")
+            children.append((delay_s, child))
+            time.sleep(delay_s)
+            child.send_signal(sig)
+        codes = [(d, c.wait(20)) for d, c in children]
+        assert all(code == 0 for _, code in codes), codes
     finally:
         server.close()

@@ -16,11 +16,22 @@ import pytest
 from fleet.config import FleetConfig
 from fleet.grid import GridGraph
 from fleet.logs.reader import iter_messages, read_metadata
+from fleet.logs.report import (
+    Delta,
+    check_map_hash,
+    collect,
+    map_at_data,
+    pair_distance_data,
+    replay_map,
+    tracking_data,
+    trials_data,
+    velocity_data,
+    write_report,
+)
+from fleet.logs.run_info import find_prior_map
+from fleet.logs.summary import summarize
 from fleet.mapio import read_ros_map
 from fleet.messages import RayBatch
-from fleet.logs.report import (Delta, check_map_hash, collect, find_prior_map, map_at_data, pair_distance_data, replay_map,
-                          tracking_data, trials_data, velocity_data, write_report)
-from fleet.logs.summary import summarize
 from tests.fleet import synthetic_log as syn
 from tests.fleet.synthetic_log import build_run
 

@@ -265,7 +265,7 @@ from contextlib import contextmanager  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 from fleet.config import FleetConfig, WorldConfig  # noqa: E402
-from fleet.messages import ProcessStats, Report, Reports, RobotStatus, SchedulerTick, Task  # noqa: E402
+from fleet.messages import ProcessStats, Report, Reports, SchedulerTick, Task  # noqa: E402
 from fleet.scenario import RobotSpec, Scenario  # noqa: E402
 
 

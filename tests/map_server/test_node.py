@@ -7,7 +7,8 @@ import numpy as np
 from fleet.grid import GridGraph
 from fleet.mapio import FREE, OCCUPIED, OccupancyMap
 from fleet.messages import RayBatch
-from map_server.node import MapMerger, decode_grid, encode_grid
+from fleet.grid import decode_grid, encode_grid
+from map_server.node import MapMerger
 
 
 def _grid() -> GridGraph:

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -23,7 +24,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
 
-from fleet.errors import FleetError
+from fleet.errors import FleetError, LogError
 from fleet.launch.forkserver import ForkedProcess, ForkServer, set_parent_death_signal
 
 #: What each forked child runs: the command line's entry point, named as data (this package
@@ -173,8 +174,8 @@ def run_up(opts: UpOptions, err: IO[str] | None = None) -> dict[str, Any]:
     out = opts.out
     c = common([], [], opts.namespace or "fleet", opts.config, list(opts.sets), None, opts.log_level)
     scenario, occ, _ = load_scenario_checked(opts.scenario, opts.robots, None, c.cfg)
+    summary_file = SummaryFile.reserve(out / "summary.json")  # before anything writes there
     _check_safety(c.cfg, c.source, opts.design_cache_dir())
-    out.mkdir(parents=True, exist_ok=True)
     namespace = opts.namespace or f"fleet_{uuid.uuid4().hex[:8]}"
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     config_path = out / "config.toml"
@@ -186,6 +187,7 @@ def run_up(opts: UpOptions, err: IO[str] | None = None) -> dict[str, Any]:
     fleet = Fleet(out, opts.log_level, preload=opts.preload, info={"endpoint": endpoint, "namespace": namespace})
     t_wall0 = time.monotonic()
     interrupted = False
+    incomplete: str | None = None
 
     def on_signal(signum: int, _frame: object) -> None:
         raise KeyboardInterrupt
@@ -225,6 +227,12 @@ def run_up(opts: UpOptions, err: IO[str] | None = None) -> dict[str, Any]:
                     interrupted = True
                     print("fleet up: interrupted; stopping the fleet", file=err, flush=True)
                     fleet.stop(["world"])
+                except EssentialLost as exc:
+                    # The run cannot go on, but what the log holds is still a run: stop the
+                    # rest in order and summarise it, marked incomplete.
+                    incomplete = exc.one_line()
+                    print(f"fleet up: {incomplete}; stopping the fleet", file=err, flush=True)
+                    fleet.stop(["world"])
             finally:
                 watcher.close()
         code = fleet.children[-1].proc.wait() if fleet.children[-1].name == "world" else None
@@ -245,17 +253,60 @@ def run_up(opts: UpOptions, err: IO[str] | None = None) -> dict[str, Any]:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
     wall = time.monotonic() - t_wall0
-    meta = read_metadata(str(mcap_path))
-    summary = summarize(iter_messages(str(mcap_path)), meta, occupancy=occ)
+    try:
+        meta = read_metadata(str(mcap_path))
+    except LogError as exc:  # the recorder died before its metadata reached the disk
+        meta, incomplete = {}, incomplete or exc.one_line()
+    summary = summarize(iter_messages(str(mcap_path)), meta, occupancy=occ) if meta else {}
     summary.update({"scenario": scenario.name, "seed": opts.seed, "robots": len(scenario.robots),
                     "mode": "realtime" if opts.realtime else "lockstep", "total_wall_time_s": round(wall, 3)})
     summary["lost_processes"] = sorted(fleet.lost)
     if interrupted:
         summary["interrupted"] = True
-    if failed:
+    if failed and incomplete is None:
         summary["failed"] = f"the world exited with code {code}; see {out / 'logs' / 'world.log'}"
-    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    if incomplete is not None:
+        summary["incomplete"] = incomplete
+    summary_file.write(summary)
+    if incomplete is not None:
+        raise FleetError(f"{incomplete}; the summary of what the log holds is in {summary_file.path}")
     return summary
+
+
+class SummaryFile:
+    """``OUT/summary.json``, whose disk space is taken before the run starts.
+
+    A run that fills the disk must still leave its summary: :meth:`reserve` writes a
+    placeholder (valid JSON saying the run is in progress, padded to :attr:`RESERVE_BYTES`)
+    and :meth:`write` overwrites it in place, so the final summary needs no new space. It
+    also refuses, before anything starts, an output folder that cannot be written.
+    """
+
+    RESERVE_BYTES = 256 * 1024
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+
+    @classmethod
+    def reserve(cls, path: Path) -> SummaryFile:
+        placeholder = json.dumps({"incomplete": "the run is in progress, or fleet up was killed"}) + "\n"
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            with open(path, "w", encoding="utf-8") as fh:
+                fh.write(placeholder.ljust(cls.RESERVE_BYTES - 1) + "\n")
+        except OSError as exc:
+            raise FleetError(f"cannot write the output folder: {exc.strerror or exc}", file=str(path.parent),
+                             field="--out") from None
+        return cls(path)
+
+    def write(self, summary: dict[str, Any]) -> None:
+        data = (json.dumps(summary, indent=2) + "\n").encode()
+        try:
+            with open(self.path, "r+b") as fh:
+                fh.write(data)
+                fh.truncate(len(data))
+        except OSError as exc:
+            raise FleetError(f"cannot write the summary: {exc.strerror or exc}", file=str(self.path)) from None
 
 
 def _check_safety(cfg: Any, source: str, cache_dir: Path) -> None:
@@ -369,14 +420,45 @@ def _follow(world: Child, watcher: _Watcher, opts: UpOptions, fleet: Fleet, err:
 ESSENTIAL = ("router", "recorder")
 
 
+class EssentialLost(FleetError):
+    """An essential process (:data:`ESSENTIAL`) ended during the run; the run is cut short."""
+
+
+#: Free bytes below which a folder counts as full (a process could not even log its error).
+FULL_DISK_BYTES = 64 * 1024
+
+
+def exit_reason(code: int | None, log_tail: list[str], out: Path | None = None) -> str:
+    """Why a child ended, in one line: the last error its log names, else its exit code or
+    signal (a process killed with SIGKILL writes nothing), and a full disk under ``out``
+    (where its log could not be written either)."""
+    if code is not None and code < 0:
+        try:
+            how = f"killed by {signal.Signals(-code).name}"
+        except ValueError:
+            how = f"killed by signal {-code}"
+    else:
+        how = f"exit code {code}"
+    errors = [line for line in log_tail if "error" in line.lower()]
+    last = (errors or log_tail or [""])[-1].strip()
+    if not last and out is not None:
+        try:
+            free = shutil.disk_usage(out).free
+        except OSError:
+            free = None
+        if free is not None and free < FULL_DISK_BYTES:
+            last = f"No space left on device ({free} bytes free under {out})"
+    return f"{how}: {last}" if last else how
+
+
 def _check_others(fleet: Fleet, world: Child, err: IO[str]) -> None:
     for c in fleet.children:
         if c is world or c.proc.poll() is None or c.name in fleet.lost:
             continue
         tail = c.log_path.read_text(errors="replace").strip().splitlines()[-3:]
         if c.name in ESSENTIAL:
-            raise FleetError(f"{c.name} stopped during the run (code {c.proc.returncode}): " + " | ".join(tail),
-                             file=str(c.log_path))
+            raise EssentialLost(f"{c.name} stopped during the run ({exit_reason(c.proc.returncode, tail, fleet.out)})",
+                                file=str(c.log_path))
         fleet.lost.append(c.name)
         print(f"fleet up: {c.name} stopped during the run (code {c.proc.returncode}); going on without it",
               file=err, flush=True)

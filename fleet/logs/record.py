@@ -206,6 +206,25 @@ class RecorderStats:
     wall_s: float = 0.0
 
 
+def _close_quietly(fh: BinaryIO) -> None:
+    """Close a file whose last write failed: what reached the disk stays as it is (a log
+    cut after its last whole chunk, which :mod:`fleet.logs.reader` reads), and the buffered
+    rest, which cannot be written either, is dropped instead of raising a second time."""
+    try:
+        fh.close()
+    except OSError:
+        pass
+
+
+def _write_failure(exc: BaseException, out_path: str, flushed: int) -> BaseException:
+    """The one-line error for a recording that ended because a write failed (disk full,
+    device gone); anything else is passed on as it is."""
+    if isinstance(exc, OSError):
+        return LogError(f"cannot write: {exc.strerror or exc}; recording stopped, the log keeps the "
+                        f"{flushed} messages written before", file=str(out_path))
+    return exc
+
+
 def run_recorder(
     session: Any,
     namespace: str,
@@ -285,9 +304,15 @@ def run_recorder(
         finally:
             subscriber.undeclare()
             writer.join()  # it writes what was queued, then finds the FIFO closed
-            recorder.finish()
+            if not failure:
+                try:
+                    recorder.finish()
+                except OSError as exc:  # the disk filled while writing the summary section
+                    failure.append(exc)
+        if failure:
+            _close_quietly(fh)
     if failure:
-        raise failure[0]
+        raise _write_failure(failure[0], out_path, recorder.messages_flushed)
     return RecorderStats(
         path=str(out_path),
         counts=dict(recorder.counts),

@@ -319,6 +319,20 @@ def register(app: typer.Typer, user_errors: Callable[[Callable[..., Any]], Calla
             raise typer.Exit(2)
 
     _register_report(app, user_errors)
+
+    @app.command()
+    @user_errors
+    def info(file: Path = typer.Argument(..., help="The MCAP log."),
+             json_out: bool = typer.Option(False, "--json", help="Print JSON instead of text.")) -> None:
+        """Say what a log holds: duration, topics with types and counts, size, scenario, seed, config, damage."""
+        import dataclasses
+        import json
+
+        from fleet.logs.info import format_info, log_info
+
+        found = log_info(file)
+        typer.echo(json.dumps(dataclasses.asdict(found), indent=2) if json_out else format_info(found))
+
     _register_foxglove(app, user_errors)
 
 
@@ -334,12 +348,16 @@ def _register_report(app: typer.Typer, user_errors: Callable[[Callable[..., Any]
         out: Path = typer.Option(Path("report"), "--out", help="Folder for the PNGs, metrics.json and index.html."),
         at: list[float] = typer.Option([], "--at", help="Also draw the map at this simulated second (repeatable)."),
         map: Optional[Path] = typer.Option(None, "--map", help="The prior map's ROS YAML (default: the scenario's)."),
+        config: Optional[Path] = typer.Option(None, "--config", help="The run's configuration TOML (default: the one "
+                                              "recorded in the log)."),
     ) -> None:
         """Draw a run's figures (map, distances, velocities, tracking) and write an HTML page."""
         from fleet.logs.report import write_report
+        from fleet.launch.options import common
         from robot_agent.design import design_controller
 
-        result = write_report(path, out, at_s=tuple(at), map_yaml=map, design=design_controller)
+        cfg = common([], [], "fleet", config, [], None, "warning").cfg if config is not None else None
+        result = write_report(path, out, at_s=tuple(at), map_yaml=map, design=design_controller, config=cfg)
         for line in result.notes:
             if result.error is not None and result.error.one_line() in line:
                 continue  # said once, below, as the error it is

@@ -447,7 +447,7 @@ def converter_for_log(meta: Mapping[str, Mapping[str, str]], log_path: Path, map
     )
 
     rec = meta.get("fleet", {})
-    cfg = run_config(rec)
+    cfg = run_config(rec, source=str(log_path))
     notes = []
     occ, note = find_prior_map(rec, log_path, map_yaml)
     grid = None

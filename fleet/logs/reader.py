@@ -3,9 +3,19 @@
 The reader walks the file record by record itself (using the ``mcap`` package's record
 parsers and chunk decompression) instead of relying on the summary section: a recorder
 killed by SIGKILL writes no summary, index or footer, and a damaged file should still give
-back everything before the damage. Every problem ends the iteration with a
-:class:`~fleet.errors.LogError` whose text names the file, the byte offset and record
-number where reading stopped, and why; messages before that point have been yielded.
+back everything that is intact.
+
+* A damaged chunk (bad compressed data, CRC mismatch, records that overrun it) is skipped
+  and reading goes on with the record after it; the message index records the recorder
+  writes after each chunk say how many messages it held.
+* A damaged record frame (a length that overruns the file, a record that does not parse)
+  is skipped by scanning for the next record that parses as a chunk.
+* The messages lost are counted from those indexes, or from the summary's statistics when
+  the file has them.
+
+Iteration yields every intact message, then raises one :class:`~fleet.errors.LogError`
+naming the file, where the first damage is, what was skipped and how many messages were
+lost, and whether the file ends cut short. :func:`read_health` reports the same as data.
 
 Only :func:`_open` touches the file system.
 """
@@ -18,12 +28,13 @@ import os
 import struct
 import zlib
 from collections.abc import Iterable, Iterator, Sequence
+from dataclasses import dataclass, field
 from typing import BinaryIO, NamedTuple
 
 import zstandard
 from mcap.data_stream import ReadDataStream
 from mcap.opcode import Opcode
-from mcap.records import Channel, Chunk, DataEnd, Footer, Header, McapRecord, Message, Metadata, Schema
+from mcap.records import Channel, Chunk, DataEnd, Footer, Header, McapRecord, Message, Metadata, Schema, Statistics
 
 from fleet.errors import LogError
 from fleet.logs.record import COUNTS_METADATA
@@ -93,6 +104,8 @@ def _parse(opcode: int, body: bytes) -> McapRecord | None:
         return Metadata.read(stream)
     if opcode == Opcode.DATA_END:
         return DataEnd.read(stream)
+    if opcode == Opcode.STATISTICS:
+        return Statistics.read(stream)
     # Indexes, statistics, attachments, summary offsets: not needed to read messages.
     return None
 
@@ -134,10 +147,94 @@ def _chunk_records(chunk: Chunk) -> list[McapRecord | _ChunkMessage]:
     return records
 
 
-def _records(fh: BinaryIO, name: str, *, inflate_chunks: bool) -> Iterator[_Record]:
+@dataclass(frozen=True)
+class Damage:
+    """One damaged stretch of a log that the reader skipped."""
+
+    offset: int  # byte offset of the damaged record in the file
+    number: int  # its record number (0 = the header)
+    reason: str
+    skipped_bytes: int
+    messages_lost: int | None  # from the chunk's message indexes; None when they are gone too
+
+
+@dataclass
+class LogHealth:
+    """What reading a whole log found: the damage skipped, whether it ends cut short, and the
+    messages read and lost (``lost`` is ``None`` when no index or statistics can tell)."""
+
+    damage: list[Damage] = field(default_factory=list)
+    truncated: str | None = None  # why the file ends early (recorder killed, disk full), or None
+    messages_read: int = 0
+    messages_in_summary: int | None = None  # the summary's statistics, when the file has them
+
+    @property
+    def messages_lost(self) -> int | None:
+        if self.messages_in_summary is not None:
+            return max(0, self.messages_in_summary - self.messages_read)
+        counted = [d.messages_lost for d in self.damage]
+        if any(n is None for n in counted):
+            return None
+        return sum(n for n in counted if n is not None)
+
+    def describe(self) -> str | None:
+        """One line on the damage and the end of the file, or None for a whole, intact log."""
+        parts = []
+        if self.damage:
+            first = self.damage[0]
+            lost = self.messages_lost
+            parts.append(f"byte {first.offset}, record {first.number}: {first.reason}; skipped "
+                         f"{len(self.damage)} damaged stretch{'es' if len(self.damage) > 1 else ''} "
+                         f"({sum(d.skipped_bytes for d in self.damage)} bytes) and read on, "
+                         + (f"{lost} messages lost" if lost is not None else "messages lost: unknown"))
+        if self.truncated:
+            parts.append(self.truncated)
+        return "; ".join(parts) or None
+
+
+def _index_count(body: bytes) -> int:
+    """Messages listed by a message index record's body (channel id, then (time, offset) pairs)."""
+    if len(body) < 6:
+        return 0
+    (length,) = struct.unpack_from("<I", body, 2)
+    return min(length, len(body) - 6) // 16
+
+
+def _next_chunk(fh: BinaryIO, start: int, size: int) -> int | None:
+    """The offset of the next record at or after ``start`` that parses as a whole chunk."""
+    window = 1 << 20
+    pos = start
+    while pos < size:
+        fh.seek(pos)
+        data = fh.read(window + 9)
+        i = data.find(bytes([Opcode.CHUNK]))
+        while i != -1:
+            at = pos + i
+            if at + 9 <= size:
+                fh.seek(at + 1)
+                (length,) = struct.unpack("<Q", fh.read(8))
+                if length <= size - at - 9:
+                    body = fh.read(length)
+                    try:
+                        chunk = Chunk.read(ReadDataStream(io.BytesIO(body)))
+                    except Exception:
+                        chunk = None
+                    if (chunk is not None and chunk.compression in ("zstd", "")
+                            and chunk.uncompressed_size <= MAX_CHUNK_BYTES):
+                        return at
+            i = data.find(bytes([Opcode.CHUNK]), i + 1)
+            if i >= window:
+                break
+        pos += window
+    return None
+
+
+def _records(fh: BinaryIO, name: str, *, inflate_chunks: bool, health: LogHealth | None = None) -> Iterator[_Record]:
     """Top-level records in file order (with chunk contents expanded when ``inflate_chunks``).
 
-    Raises :class:`LogError` at the first problem, after yielding everything before it.
+    Without ``health``: raises :class:`LogError` at the first problem, after yielding
+    everything before it. With ``health``: skips damaged chunks and frames, noting them in
+    ``health``, and notes a cut-short end there instead of raising.
     """
     fh.seek(0, os.SEEK_END)
     size = fh.tell()
@@ -148,12 +245,14 @@ def _records(fh: BinaryIO, name: str, *, inflate_chunks: bool) -> Iterator[_Reco
         raise LogError("not an MCAP file (bad magic)", file=name)
     offset = len(MAGIC)
     number = 0
+    lost_chunk: Damage | None = None  # the damaged chunk whose message indexes come next
     while True:
         if offset == size:
-            raise LogError(
-                f"byte {offset}, record {number}: truncated, file ends without footer (recorder killed?)",
-                file=name,
-            )
+            reason = f"byte {offset}, record {number}: truncated, file ends without footer (recorder killed?)"
+            if health is None:
+                raise LogError(reason, file=name)
+            health.truncated = reason
+            return
         try:
             head = fh.read(9)
             if len(head) < 9:
@@ -171,10 +270,23 @@ def _records(fh: BinaryIO, name: str, *, inflate_chunks: bool) -> Iterator[_Reco
                 record = _parse(opcode, body)
             except Exception as exc:  # struct.error, EndOfFile, UnicodeDecodeError on garbage
                 raise _Stop(f"corrupt record (opcode 0x{opcode:02x}): {type(exc).__name__}") from exc
+            if opcode == Opcode.MESSAGE_INDEX and lost_chunk is not None and health is not None:
+                lost_chunk = _counted(health, lost_chunk, _index_count(body))
+            elif opcode != Opcode.MESSAGE_INDEX:
+                lost_chunk = None
             if isinstance(record, Chunk) and inflate_chunks:
-                inner = _chunk_records(record)
+                try:
+                    inner = _chunk_records(record)
+                except _Stop as bad:
+                    if health is None:
+                        raise
+                    lost_chunk = Damage(offset, number, str(bad), 9 + length, 0)
+                    health.damage.append(lost_chunk)
+                    inner = []
                 for item in inner:
                     yield _Record(offset, number, item)
+            elif isinstance(record, Statistics) and health is not None:
+                health.messages_in_summary = record.message_count
             elif record is not None:
                 yield _Record(offset, number, record)
             if isinstance(record, Footer):
@@ -182,9 +294,27 @@ def _records(fh: BinaryIO, name: str, *, inflate_chunks: bool) -> Iterator[_Reco
                     raise _Stop("truncated after the footer (closing magic missing)")
                 return
         except _Stop as stop:
-            raise LogError(f"byte {offset}, record {number}: {stop}", file=name) from None
+            if health is None or number == 0:
+                raise LogError(f"byte {offset}, record {number}: {stop}", file=name) from None
+            resume = _next_chunk(fh, offset + 1, size)
+            if resume is None:  # nothing intact after it: the file ends in damage
+                health.truncated = f"byte {offset}, record {number}: {stop}; no intact chunk after it"
+                return
+            health.damage.append(Damage(offset, number, str(stop), resume - offset, None))
+            lost_chunk = None
+            fh.seek(resume)
+            offset = resume
+            number += 1
+            continue
         offset += 9 + length
         number += 1
+
+
+def _counted(health: LogHealth, chunk: Damage, more: int) -> Damage:
+    """``chunk`` with ``more`` messages counted lost (its message indexes follow it)."""
+    counted = Damage(chunk.offset, chunk.number, chunk.reason, chunk.skipped_bytes, (chunk.messages_lost or 0) + more)
+    health.damage[health.damage.index(chunk)] = counted
+    return counted
 
 
 def _matches(key: str, topics: Sequence[str] | None) -> bool:
@@ -196,22 +326,25 @@ def iter_messages(
     topics: Sequence[str] | None = None,
     start_s: float | None = None,
     end_s: float | None = None,
+    health: LogHealth | None = None,
 ) -> Iterator[LogMessage]:
-    """The messages of the log at ``path`` in file (= receive) order.
+    """The intact messages of the log at ``path`` in file (= receive) order.
 
     ``topics``: glob patterns (:func:`fnmatch.fnmatchcase`; ``*`` also matches ``/``), a
     message is kept if its key matches any. ``start_s`` / ``end_s``: keep messages whose
     ``publish_time`` (the envelope's simulated stamp, s) lies in ``[start_s, end_s]``.
-    Raises :class:`LogError` (file, byte offset, record number, reason) after yielding
-    every message before a truncation or corruption.
+    Damaged chunks are skipped and reading goes on; after the last intact message a damaged
+    or cut-short log raises one :class:`LogError` (file, where, what was skipped, messages
+    lost). ``health``, if given, is filled with the same as data.
     """
     name = str(path)
+    health = health if health is not None else LogHealth()
     start_ns = None if start_s is None else int(round(start_s * 1e9))
     end_ns = None if end_s is None else int(round(end_s * 1e9))
     channels: dict[int, str] = {}
     wanted: dict[int, bool] = {}  # channel id -> whether its key matches ``topics`` (matched once per channel)
     with _open(path) as fh:
-        for item in _records(fh, name, inflate_chunks=True):
+        for item in _records(fh, name, inflate_chunks=True, health=health):
             record = item.record
             if isinstance(record, (_ChunkMessage, Message)):
                 key = channels.get(record.channel_id)
@@ -220,6 +353,7 @@ def iter_messages(
                         f"byte {item.offset}, record {item.number}: message on unknown channel {record.channel_id}",
                         file=name,
                     )
+                health.messages_read += 1
                 if not wanted[record.channel_id]:
                     continue
                 if start_ns is not None and record.publish_time < start_ns:
@@ -230,6 +364,21 @@ def iter_messages(
             elif isinstance(record, Channel):
                 channels[record.id] = record.topic
                 wanted[record.id] = _matches(record.topic, topics)
+    problem = health.describe()
+    if problem is not None:
+        raise LogError(problem, file=name)
+
+
+def read_health(path: str | os.PathLike[str]) -> LogHealth:
+    """Read the whole log and say what is damaged or missing (see :class:`LogHealth`)."""
+    health = LogHealth()
+    try:
+        for _ in iter_messages(path, health=health):
+            pass
+    except LogError:
+        if health.describe() is None:
+            raise  # not damage: e.g. not an MCAP file at all
+    return health
 
 
 def read_metadata(path: str | os.PathLike[str]) -> dict[str, dict[str, str]]:

@@ -766,8 +766,8 @@ def safety_distance(cfg: FleetConfig) -> float:
 
 
 def report_run(mcap: Path, out: Path, at_s: Sequence[float] = (), map_yaml: Path | None = None,
-               design: DesignFn | None = None,
-               title: str | None = None) -> ReportResult:
+               design: DesignFn | None = None, title: str | None = None,
+               config: FleetConfig | None = None) -> ReportResult:
     """Every figure of one run, ``metrics.json`` and ``index.html`` into ``out``."""
     from fleet.logs.reader import iter_messages, read_metadata
     from fleet.logs.summary import summarize
@@ -775,7 +775,7 @@ def report_run(mcap: Path, out: Path, at_s: Sequence[float] = (), map_yaml: Path
     result = ReportResult()
     meta = read_metadata(mcap)
     rec = meta.get("fleet", {})
-    cfg = run_config(rec)
+    cfg = run_config(rec, config, str(mcap))
     info = scenario_info(rec)
     occ, note = find_prior_map(rec, mcap, map_yaml)
     if note:
@@ -888,7 +888,7 @@ def trial_folders(folder: Path, top: Mapping[str, Any]) -> list[tuple[str, Path,
 
 
 def report_trials(folder: Path, out: Path, at_s: Sequence[float] = (), map_yaml: Path | None = None,
-                  design: DesignFn | None = None) -> ReportResult:
+                  design: DesignFn | None = None, config: FleetConfig | None = None) -> ReportResult:
     """A Monte Carlo folder: the distributions across trials, and the full report of the
     trial that came closest (smallest minimum inter-robot distance) in ``out/worst_trial``."""
     top = _load_json(folder / "summary.json")
@@ -900,15 +900,12 @@ def report_trials(folder: Path, out: Path, at_s: Sequence[float] = (), map_yaml:
                        file=str(folder / "summary.json"))
     result = ReportResult()
     out.mkdir(parents=True, exist_ok=True)
-    cfg = FleetConfig()
+    cfg = config or FleetConfig()
     first_log = next((d / "run.mcap" for _, d, _ in trials if (d / "run.mcap").is_file()), None)
     if first_log is not None:
         from fleet.logs.reader import read_metadata
 
-        try:
-            cfg = run_config(read_metadata(first_log).get("fleet", {}))
-        except LogError:
-            pass
+        cfg = run_config(read_metadata(first_log).get("fleet", {}), config, str(first_log))
     data = trials_data([(n, s) for n, _, s in trials], safety_distance(cfg))
     draw_trials(data, out / "trials.png")
     result.figures.append("trials.png")
@@ -929,7 +926,8 @@ def report_trials(folder: Path, out: Path, at_s: Sequence[float] = (), map_yaml:
     links: list[tuple[str, str]] = []
     name, d, _ = trials[worst]
     if (d / "run.mcap").is_file():
-        sub = report_run(d / "run.mcap", out / "worst_trial", at_s, map_yaml, design, title=f"Closest trial: {name}")
+        sub = report_run(d / "run.mcap", out / "worst_trial", at_s, map_yaml, design, title=f"Closest trial: {name}",
+                         config=config)
         result.notes += [f"worst trial {name}: {n}" for n in sub.notes]
         result.figures += [f"worst_trial/{f}" for f in sub.figures]
         links.append((f"the closest trial ({name}) in full", "worst_trial/index.html"))
@@ -954,7 +952,7 @@ def is_trials_folder(path: Path) -> bool:
 
 
 def write_report(path: Path, out: Path, at_s: Sequence[float] = (), map_yaml: Path | None = None,
-                 design: DesignFn | None = None) -> ReportResult:
+                 design: DesignFn | None = None, config: FleetConfig | None = None) -> ReportResult:
     """``fleet report``: a run's MCAP file, a run folder (``run.mcap`` inside), or a Monte
     Carlo folder. Raises :class:`LogError` for a path that is none of these."""
     path = Path(path)
@@ -963,9 +961,9 @@ def write_report(path: Path, out: Path, at_s: Sequence[float] = (), map_yaml: Pa
             raise LogError(f"must be a simulated time >= 0, got {t}", field="--at")
     if path.is_dir():
         if is_trials_folder(path):
-            return report_trials(path, out, at_s, map_yaml, design)
+            return report_trials(path, out, at_s, map_yaml, design, config)
         if (path / "run.mcap").is_file():
-            return report_run(path / "run.mcap", out, at_s, map_yaml, design)
+            return report_run(path / "run.mcap", out, at_s, map_yaml, design, config=config)
         raise LogError("neither a run folder (run.mcap) nor a Monte Carlo folder (summary.json with 'trials')",
                        file=str(path))
-    return report_run(path, out, at_s, map_yaml, design)
+    return report_run(path, out, at_s, map_yaml, design, config=config)

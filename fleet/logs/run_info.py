@@ -12,7 +12,7 @@ from typing import Any
 from collections.abc import Mapping
 
 from fleet.config import FleetConfig, load_config
-from fleet.errors import ConfigError, MapError
+from fleet.errors import ConfigError, LogError, MapError
 from fleet.grid import GridGraph
 from fleet.mapio import read_ros_map
 
@@ -63,15 +63,21 @@ def scenario_info(fleet_meta: Mapping[str, str]) -> ScenarioInfo:
     return info
 
 
-def run_config(fleet_meta: Mapping[str, str]) -> FleetConfig:
-    """The recorded configuration (defaults when absent or from another version)."""
+def run_config(fleet_meta: Mapping[str, str], override: FleetConfig | None = None, source: str = "<log>") -> FleetConfig:
+    """The configuration the run used: ``override`` when given (``--config``), else the one
+    recorded in the metadata (defaults for a log that records none). A recorded
+    configuration that cannot be read is refused: figures drawn with other settings than the
+    run's would be wrong without saying so."""
+    if override is not None:
+        return override
     text = fleet_meta.get("config")
     if not text:
         return FleetConfig()
     try:
         return load_config(text, "<log metadata config>")
-    except ConfigError:
-        return FleetConfig()
+    except ConfigError as exc:
+        raise LogError(f"the configuration stored in the log cannot be read ({exc.one_line()}); "
+                       "pass --config with the run's configuration", file=source) from None
 
 
 def map_candidates(map_rel: str | None, log_path: Path, scenario_name: str | None) -> list[Path]:

@@ -13,7 +13,7 @@ from mcap.records import Chunk, Message
 from mcap.stream_reader import StreamReader, breakup_chunk
 
 from fleet.errors import LogError
-from fleet.logs.reader import LogMessage, iter_messages, read_metadata, summary_counts
+from fleet.logs.reader import LogMessage, iter_messages, read_health, read_metadata, summary_counts
 from fleet.logs.record import McapRecorder, fleet_metadata
 
 KEYS = ("fleet/world/clock", "fleet/robot/1/state", "fleet/robot/2/state", "fleet/robot/1/rays", "fleet/map/delta")
@@ -134,7 +134,10 @@ def test_truncated_at_many_offsets_yields_every_complete_chunk(
         }
 
 
-def test_flipped_bytes_inside_a_chunk_stop_at_that_chunk(full_log: tuple[Path, list[LogMessage]], tmp_path: Path) -> None:
+def test_flipped_bytes_inside_a_chunk_lose_that_chunk_only(full_log: tuple[Path, list[LogMessage]], tmp_path: Path) -> None:
+    # Issue 12 item 7: one flipped bit in chunk 1 of 26 used to leave 345 of 8,770 messages
+    # readable. Now the damaged chunk is skipped, every other chunk is read, and the error
+    # says how many messages were lost (from the message indexes after the chunk).
     path, expected = full_log
     data = bytearray(path.read_bytes())
     chunk_ends = _chunk_ends(path)
@@ -149,9 +152,35 @@ def test_flipped_bytes_inside_a_chunk_stop_at_that_chunk(full_log: tuple[Path, l
         bad.write_bytes(bytes(corrupt))
         got, err = _read(bad)
         assert err is not None and "corrupt" in err.reason, (k, err)
-        # Every chunk before the damaged one is intact.
-        assert got == expected[: sum(n for e, n in chunk_ends[:k])]
+        before = sum(n for e, n in chunk_ends[:k])
+        lost = chunk_ends[k][1]
+        assert got == expected[:before] + expected[before + lost:]
+        assert f"{lost} messages lost" in err.reason, err.reason
+        health = read_health(bad)
+        assert health.messages_lost == lost and len(health.damage) == 1 and health.truncated is None
         assert start < end
+
+
+def test_a_damaged_record_frame_is_skipped_to_the_next_chunk(full_log: tuple[Path, list[LogMessage]],
+                                                               tmp_path: Path) -> None:
+    path, expected = full_log
+    data = bytearray(path.read_bytes())
+    chunk_ends = _chunk_ends(path)
+    k = 2
+    with open(path, "rb") as fh:
+        summary = make_reader(fh).get_summary()
+    assert summary is not None
+    at = sorted(i.chunk_start_offset for i in summary.chunk_indexes)[k]
+    assert data[at] == 0x06  # chunk k's opcode
+    data[at + 1:at + 9] = (2**40).to_bytes(8, "little")  # a length that overruns the file
+    bad = tmp_path / "frame.mcap"
+    bad.write_bytes(bytes(data))
+    got, err = _read(bad)
+    assert err is not None and "skipped" in err.reason, err
+    before = sum(n for e, n in chunk_ends[:k])
+    assert got[:before] == expected[:before]
+    assert got[before:] == expected[len(expected) - (len(got) - before):]  # then the chunks after it
+    assert len(got) == len(expected) - chunk_ends[k][1]
 
 
 def test_garbage_after_the_header(full_log: tuple[Path, list[LogMessage]], tmp_path: Path) -> None:

@@ -1,0 +1,88 @@
+"""``fleet info`` (issue 16 item 4, issue 12 item 7) and ``fleet report``'s refusal of a log
+whose stored configuration cannot be read (issue 12 item 7)."""
+
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+
+import pytest
+from mcap.reader import make_reader
+from typer.testing import CliRunner
+
+from fleet.cli import app
+from fleet.errors import LogError
+from fleet.logs.info import format_info, log_info
+from fleet.logs.reader import read_metadata
+from fleet.logs.record import McapRecorder, fleet_metadata
+from fleet.logs.report import write_report
+from fleet.config import FleetConfig
+from tests.fleet.synthetic_log import build_run
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory: pytest.TempPathFactory):  # type: ignore[no-untyped-def]
+    return build_run(tmp_path_factory.mktemp("info"), ticks=40)
+
+
+def _oracle_counts(path: Path) -> dict[str, int]:
+    counts: dict[str, int] = {}
+    with open(path, "rb") as fh:
+        for _schema, channel, _message in make_reader(fh).iter_messages():
+            counts[channel.topic] = counts.get(channel.topic, 0) + 1
+    return counts
+
+
+def test_info_counts_every_topic_as_the_mcap_package_reads_it(run) -> None:  # type: ignore[no-untyped-def]
+    found = log_info(run.mcap)
+    oracle = _oracle_counts(run.mcap)
+    assert found.messages == sum(oracle.values())
+    assert {f"fleet/{t.topic}": t.count for t in found.topics} == oracle  # suffixes under the namespace
+    assert found.namespace == "fleet" and found.damage is None and found.messages_lost == 0
+    assert found.seed == "7" and found.size_bytes == run.mcap.stat().st_size
+    config = read_metadata(run.mcap)["fleet"]["config"]
+    assert found.config_sha256 == hashlib.sha256(config.encode()).hexdigest()
+    assert found.duration_s == pytest.approx((run.ticks - 1) * 0.1, abs=0.11)
+    by_topic = {t.topic: t.type for t in found.topics}
+    assert by_topic["world/clock"] == "fleet/Clock" and by_topic["robot/1/cmd"] == "fleet/Command"
+    text = format_info(found)
+    assert "Damage:" in text and "none" in text and "robot/1/cmd" in text
+
+
+def test_info_says_what_a_damaged_log_lost(run, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    data = bytearray(run.mcap.read_bytes())
+    with open(run.mcap, "rb") as fh:
+        summary = make_reader(fh).get_summary()
+    assert summary is not None and len(summary.chunk_indexes) >= 3
+    index = sorted(summary.chunk_indexes, key=lambda i: i.chunk_start_offset)[1]
+    data[index.chunk_start_offset + index.chunk_length - 10] ^= 0xFF  # inside its compressed data
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(bytes(data))
+    found = log_info(bad)
+    assert found.damage is not None and "messages lost" in found.damage
+    assert found.messages_lost is not None and found.messages_lost > 0
+    assert found.messages + found.messages_lost == sum(_oracle_counts(run.mcap).values())
+    result = CliRunner().invoke(app, ["info", str(bad)])
+    assert result.exit_code == 0 and "messages lost" in result.output
+
+
+def _log_with_config(path: Path, config_text: str) -> Path:
+    with open(path, "wb") as fh:
+        rec = McapRecorder(fh, fleet_metadata(config_text, "", 0, {"namespace": "fleet"}))
+        rec.finish()
+    return path
+
+
+def test_report_refuses_a_log_whose_stored_config_cannot_be_read(tmp_path: Path) -> None:
+    bad = _log_with_config(tmp_path / "bad.mcap", "[grid]\nno_such_key = 1\n")
+    with pytest.raises(LogError, match="cannot be read.*--config"):
+        write_report(bad, tmp_path / "rep")
+    result = CliRunner().invoke(app, ["report", str(bad), "--out", str(tmp_path / "rep")])
+    assert result.exit_code == 2 and "--config" in result.output and "Traceback" not in result.output
+    # With the run's configuration given, it draws what it can.
+    write_report(bad, tmp_path / "rep2", config=FleetConfig())
+    assert (tmp_path / "rep2" / "index.html").is_file()
+    (tmp_path / "cfg.toml").write_text("")
+    ok = CliRunner().invoke(app, ["report", str(bad), "--out", str(tmp_path / "rep3"), "--config",
+                                  str(tmp_path / "cfg.toml")])
+    assert ok.exit_code == 0, ok.output

@@ -29,7 +29,7 @@ from robot_agent.controller import Controller
 from robot_agent.design import Design
 from robot_agent.lidar import Rays, exclude_neighbours, nearest_ahead, scan_to_rays
 from robot_agent.local_planner import LocalPlanner
-from robot_agent.planner import path_to_world, plan, smooth_path
+from robot_agent.planner import path_to_world, plan, smooth_path_from
 from robot_agent.traffic import Neighbour, TrafficRule, in_range, priority_key
 
 #: How many way-points ahead of its current one a robot may claim.
@@ -590,7 +590,14 @@ class RobotBrain:
             return None
         if self.phase == "blocked":
             self.phase = "moving"
-        points = path_to_world(self.grid, smooth_path(self.grid.vertices, result.cells))
+        # The path starts exactly at the way-point held now, not at its cell's centre: on a
+        # smoothed, densified path that point is up to sqrt(2)/2 R off the centre, and a jump
+        # of w_curr there would add that to ||z - w_curr|| beyond the tube (the start term
+        # b + sqrt(2)/2 R holds only for a robot anywhere in its own cell; docs/controller.md,
+        # "Replans"). The first shortcut is taken from that point by the same rule.
+        here_gu = (np.asarray(here, dtype=float) - np.asarray(self.grid.origin_xy_m)) / self.grid.resolution_m
+        kept = smooth_path_from(self.grid.vertices, result.cells, here_gu)
+        points = np.concatenate([np.asarray(here, dtype=float).reshape(1, 2), path_to_world(self.grid, kept)])
         planner = LocalPlanner(points, self.design, self.cfg.grid.resolution_m)
         # The cells the densified path runs through: a map change there triggers a replan.
         rc = self.grid.world_to_cell(planner.path)

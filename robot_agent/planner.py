@@ -30,6 +30,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import tcod.path
+from numpy.typing import ArrayLike
 
 from fleet.grid import GridGraph, label_components, nearest_true
 
@@ -316,32 +317,66 @@ def smooth_path(vertices: np.ndarray, cells: np.ndarray, max_skip: int = 64) -> 
     one cell. The 8-connected staircase becomes straight runs at any angle: shorter, and
     without the turn at every step that makes the commanded w chatter.
     """
-    from fleet.traversal import traverse_grid_units
-
     cells = np.asarray(cells, dtype=np.int64).reshape(-1, 2)
     n = len(cells)
     if n <= 2:
         return cells
     flat_v = np.asarray(vertices, dtype=bool).reshape(-1)
-    shape = vertices.shape
     centre = cells[:, ::-1].astype(np.float64) + 0.5  # (col, row) + 0.5: cell centres in grid units
     keep = [0]
     i = 0
     while i < n - 1:
-        last = min(n, i + 1 + max_skip) - 1
-        # The farthest candidate alone first: when it is clear it is the answer (on open
-        # ground most of the time), for a fraction of the cost of tracing every candidate.
-        _, flat = traverse_grid_units(centre[i:i + 1], centre[last:last + 1], shape)
-        if flat_v[flat].all():
-            j = last
-        else:
-            # Clearance is not monotone along the path: the farthest clear candidate wins.
-            js = np.arange(i + 1, last)
-            ray, flat = traverse_grid_units(np.broadcast_to(centre[i], (len(js), 2)), centre[js], shape)
-            bad = np.zeros(len(js), dtype=bool)
-            bad[ray[~flat_v[flat]]] = True
-            ok = np.flatnonzero(~bad)
-            j = int(js[ok[-1]]) if ok.size else i + 1
+        j = _farthest_clear(flat_v, vertices.shape, centre[i], centre, i + 1, max_skip)
+        j = i + 1 if j is None else j
         keep.append(j)
         i = j
     return cells[keep]
+
+
+def smooth_path_from(vertices: np.ndarray, cells: np.ndarray, start_gu: ArrayLike, max_skip: int = 64) -> np.ndarray:
+    """:func:`smooth_path` for a path that starts at the point ``start_gu`` (grid units,
+    ``(col, row)`` space) inside ``cells[0]`` rather than at that cell's centre.
+
+    Returns the cells to drive through *after* the start point: the first shortcut is taken
+    from the start point itself, by the same line-of-sight rule, so the path
+    ``start, centres of the result`` touches only vertices. ``cells[0]`` comes first only when
+    no shortcut from the start point is clear (the start point to its own cell's centre
+    stays inside that cell); the last cell is always kept, so the path still ends at the
+    goal cell's centre. The robot's brain starts every replan at the way-point it tracks
+    (``docs/controller.md``, "Replans").
+    """
+    cells = np.asarray(cells, dtype=np.int64).reshape(-1, 2)
+    start = np.asarray(start_gu, dtype=np.float64).reshape(2)
+    if len(cells) == 1:
+        return cells
+    flat_v = np.asarray(vertices, dtype=bool).reshape(-1)
+    centre = cells[:, ::-1].astype(np.float64) + 0.5
+    j = _farthest_clear(flat_v, vertices.shape, start, centre, 1, max_skip)
+    if j is None:
+        return smooth_path(vertices, cells, max_skip)
+    return smooth_path(vertices, cells[j:], max_skip)
+
+
+def _farthest_clear(flat_v: np.ndarray, shape: tuple[int, int], origin: np.ndarray, centre: np.ndarray, first: int,
+                    max_skip: int) -> int | None:
+    """The largest index ``j`` in ``first .. first + max_skip - 1`` (at most the last) whose
+    segment from ``origin`` to ``centre[j]`` (grid units) touches only vertices, or None."""
+    from fleet.traversal import traverse_grid_units
+
+    last = min(len(centre), first + max_skip) - 1
+    if last < first:
+        return None
+    # The farthest candidate alone first: when it is clear it is the answer (on open
+    # ground most of the time), for a fraction of the cost of tracing every candidate.
+    _, flat = traverse_grid_units(origin[None, :], centre[last:last + 1], shape)
+    if flat_v[flat].all():
+        return last
+    if last == first:
+        return None
+    # Clearance is not monotone along the path: the farthest clear candidate wins.
+    js = np.arange(first, last)
+    ray, flat = traverse_grid_units(np.broadcast_to(origin, (len(js), 2)), centre[js], shape)
+    bad = np.zeros(len(js), dtype=bool)
+    bad[ray[~flat_v[flat]]] = True
+    ok = np.flatnonzero(~bad)
+    return int(js[ok[-1]]) if ok.size else None

@@ -232,6 +232,39 @@ def test_smoothed_path_stays_on_the_graph_and_is_no_longer(seed: int) -> None:
     assert length <= original + 1e-9
 
 
+@pytest.mark.parametrize("seed", range(12))
+def test_a_path_smoothed_from_a_point_in_its_start_cell_stays_on_the_graph(seed: int) -> None:
+    """smooth_path_from: start point, then the kept centres; every segment touches only vertices."""
+    from fleet.traversal import traverse_grid_units
+    from robot_agent.planner import smooth_path, smooth_path_from
+
+    rng = np.random.default_rng(100 + seed)
+    vertices = rng.random((40, 40)) > 0.2
+    free = np.argwhere(vertices)
+    tried = 0
+    for _ in range(40):
+        a, b = free[rng.integers(len(free))], free[rng.integers(len(free))]
+        res = plan(vertices, tuple(a), tuple(b))
+        if not res.ok:
+            continue
+        tried += 1
+        start = a[::-1] + rng.uniform(0.0, 1.0, 2)  # (col, row) grid units anywhere in the start cell
+        kept = smooth_path_from(vertices, res.cells, start)
+        assert tuple(kept[-1]) == tuple(res.cells[-1])
+        # The kept cells are a subsequence of the path's, the start cell only when no shortcut was clear.
+        index = {tuple(c): i for i, c in enumerate(res.cells.tolist())}
+        positions = [index[tuple(c)] for c in kept.tolist()]
+        assert positions == sorted(set(positions))
+        pts = np.concatenate([start[None, :], kept[:, ::-1] + 0.5])
+        _, flat = traverse_grid_units(pts[:-1], pts[1:], vertices.shape)
+        assert vertices.reshape(-1)[flat].all()
+        # From the start cell's centre it is smooth_path without its first cell.
+        centre = a[::-1] + 0.5
+        assert np.array_equal(smooth_path_from(vertices, res.cells, centre),
+                              smooth_path(vertices, res.cells)[1:] if len(res.cells) > 1 else res.cells)
+    assert tried >= 5
+
+
 @pytest.mark.parametrize("shape", [(1, 1), (1, 7), (6, 1), (2, 2), (9, 13)])
 def test_diagonal_conditions_match_the_corner_rule(shape: tuple[int, int]) -> None:
     rng = np.random.default_rng(sum(shape))

@@ -375,7 +375,9 @@ class Safety:
     """The safety inequality ``tube + b + footprint + sqrt(2)/2 R <= R_F`` with its numbers (m)."""
 
     #: Largest distance of the virtual point from its current way-point: max of the
-    #: largest set radius and the start term (b + half cell diagonal).
+    #: largest set radius and the start term (b + half cell diagonal). The start term holds
+    #: for a first path, which starts in the robot's own cell; a replan starts exactly at the
+    #: way-point tracked until then (robot_agent.brain), so it adds nothing (docs/controller.md).
     tube_m: float
     tube_sets_m: float
     tube_start_m: float
@@ -702,7 +704,12 @@ def _tup(m: Float) -> tuple[tuple[float, float], tuple[float, float]]:
 
 
 def check_safety(design: Design, cfg: FleetConfig, source: str = "<config>") -> None:
-    """Raise ConfigError naming ``grid.inflation_radius_m`` when the safety inequality fails."""
+    """Raise ConfigError naming ``grid.inflation_radius_m`` when the safety inequality fails.
+
+    The inequality's tube assumes what the robot's brain guarantees: a first path starts in
+    the robot's own cell, and every replanned path starts exactly at the way-point tracked
+    until then (not at its cell's centre), so no replan adds an offset to the tube.
+    """
     s = design.safety
     r_f = cfg.grid.inflation_radius_m
     need = s.tube_m + s.b_m + cfg.robot.footprint_radius_m + s.cell_half_diagonal_m

@@ -73,7 +73,9 @@ class LocalPlanner:
         resolution_m: float | FleetConfig | None = None,
         margin_m: float = 1e-3,
     ) -> None:
-        """``path``: (n, 2) world way-points (m), the first at the robot's cell, the last the goal.
+        """``path``: (n, 2) world way-points (m), the first the point the robot tracks now (its
+        cell's centre for a first path, the last ``w_curr`` for a replan: docs/controller.md,
+        "Replans"), the last the goal.
 
         ``resolution_m`` is the cell size R (a FleetConfig is accepted too; default the
         design's). ``margin_m`` is kept between z and the edge of the next way-point's

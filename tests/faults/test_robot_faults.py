@@ -58,8 +58,9 @@ def statuses(rig: FleetRig) -> list[RobotStatus]:
 # ------------------------------------------------------------------------------------ item 2
 
 def test_frozen_robot_is_stopped_by_the_watchdog_and_resumes(fleet: FleetRig) -> None:
-    """SIGSTOP robot 3 for 3 s (longer than the 1 s lease): the world's watchdog stops it
-    within cmd_timeout_s + T_s, its velocity never exceeds what its last command allows on the
+    """SIGSTOP robot 3 for 3 s (longer than the 1 s lease): the world's watchdog stops it at
+    the state of tick c + ceil(cmd_timeout_s / T_s) + 1 (c: its last command's tick), within
+    (ceil(cmd_timeout_s / T_s) + 1) T_s of wall time plus the world's measured lateness; its velocity never exceeds what its last command allows on the
     way down and is exactly zero after the bound; robots 1 and 2 go on; after SIGCONT the same
     process drives again (its Zenoh session reconnects by itself and its token comes back)."""
     rig, cfg = fleet, fleet.cfg
@@ -89,9 +90,26 @@ def test_frozen_robot_is_stopped_by_the_watchdog_and_resumes(fleet: FleetRig) ->
     assert len(stopped) >= 15
     for _, s in stopped:
         assert s.v == 0.0 and s.w == 0.0 and s.watchdog, (s.tick, s.v, s.w, s.watchdog)
-    # ... and that bound is cmd_timeout_s + one control period of wall time (plus jitter).
+    # ... and in wall time, by a bound that follows from the configuration. The watchdog
+    # counts ticks of commands; neither wall time nor liveliness enters it (the lease plays
+    # no part: the token goes one lease after the freeze, long after the stop). The last
+    # command is for tick c and was computed after the state of tick c was published, so
+    # SIGSTOP came after t0 + c dt (t0 + k dt: when the realtime world is due to publish
+    # tick k; a_k >= 0: how late it is). The watchdog trips at the step of tick c + n,
+    # n = ceil(cmd_timeout_s / dt), so the first zeroed state is that of tick c + n + 1,
+    # published at t0 + (c + n + 1) dt + a and seen by the observer l later:
+    #     first_zero - t_stop <= (n + 1) dt + a + l        (0.6 s + a + l at the defaults).
+    # SIGSTOP lands anywhere within a period, so the stop comes n dt to (n + 1) dt after it,
+    # plus a + l. a + l of that state is measured against the world's schedule as the
+    # observer sees it: t0 is estimated as the earliest w - k dt over robot 3's states,
+    # which errs late by the smallest delivery latency (milliseconds; 20 ms allowed).
     first_zero = stopped[0][0]
-    assert first_zero - t_stop <= cfg.world.cmd_timeout_s + dt + 0.25, first_zero - t_stop
+    bound_s = (n_timeout + 1) * dt
+    t0 = min(w - s.tick * dt for w, s in states(rig, 3) if w < t_stop)
+    late_s = max(0.0, first_zero - (t0 + stop_tick * dt))
+    # The premise, a world running in real time, holds: that state was less than a timeout late.
+    assert late_s < cfg.world.cmd_timeout_s, late_s
+    assert first_zero - t_stop <= bound_s + late_s + 0.02, (first_zero - t_stop, bound_s, late_s)
     assert "watchdog: robot 3 has no command" in rig.proc("world").text()
 
     # The others go on: a command of every tick while robot 3 is frozen.
@@ -105,8 +123,9 @@ def test_frozen_robot_is_stopped_by_the_watchdog_and_resumes(fleet: FleetRig) ->
     assert events and events[0][1] is False and events[0][0] - t_stop <= cfg.zenoh.lease_ms / 1000 + 1.5, events
     assert any(alive for w, alive in events if w > t_cont), events
     assert t_moving - t_cont < 10
-    print(f"measured: frozen robot stopped {first_zero - t_stop:.3f} s after SIGSTOP (bound "
-          f"{cfg.world.cmd_timeout_s + dt:.2f} s), token gone after {events[0][0] - t_stop:.3f} s, "
+    print(f"measured: frozen robot stopped {first_zero - t_stop:.3f} s after SIGSTOP (bound (n + 1) dt "
+          f"{bound_s:.2f} s + lateness {late_s:.3f} s = {bound_s + late_s:.3f} s), "
+          f"token gone after {events[0][0] - t_stop:.3f} s, "
           f"moving {t_moving - t_cont:.3f} s after SIGCONT")
 
 

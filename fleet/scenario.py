@@ -18,6 +18,10 @@ import numpy as np
 
 from fleet.config import unknown_key_reason
 from fleet.errors import ConfigError
+from fleet.files import read_text
+
+#: Robot ids travel as int32 in every message.
+MAX_ROBOT_ID = 2**31 - 1
 
 OBSTACLE_KINDS = ("box", "disk", "walker")
 
@@ -102,12 +106,7 @@ _TASK_KEYS = ("robot", "zones")
 def load_scenario(path: Path, map_override: Path | None = None) -> Scenario:
     """Read and parse the scenario file at ``path`` (the only function here that opens a file)."""
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise ConfigError("no such file", file=str(path)) from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ConfigError(f"cannot read: {exc}", file=str(path)) from None
+    text = read_text(path, "scenario")
     scenario = parse_scenario(text, source=str(path), base_dir=path.resolve().parent)
     if map_override is not None:
         scenario = replace(scenario, map_yaml=Path(map_override).resolve())
@@ -143,8 +142,9 @@ def parse_scenario(text: str, source: str, base_dir: Path) -> Scenario:
             raise ConfigError("expected a table", file=source, field=f"robots[{i}]")
         _check_keys(r, _ROBOT_KEYS, source, where)
         rid = r.get("id")
-        if isinstance(rid, bool) or not isinstance(rid, int) or rid < 1:
-            raise ConfigError(f"expected a positive integer, got {rid!r}", file=source, field=f"{where}id")
+        if isinstance(rid, bool) or not isinstance(rid, int) or not 1 <= rid <= MAX_ROBOT_ID:
+            raise ConfigError(f"expected an integer from 1 to {MAX_ROBOT_ID} (messages carry it as int32), got {rid!r}",
+                              file=source, field=f"{where}id")
         if rid in seen:
             raise ConfigError(f"robot id {rid} appears twice", file=source, field=f"{where}id")
         seen.add(rid)

@@ -34,3 +34,13 @@ def test_import_contracts_are_kept() -> None:
 def test_ruff_is_clean() -> None:
     out = _run("ruff", "check", ".")
     assert out.returncode == 0, out.stdout[-4000:] + out.stderr[-2000:]
+
+
+def test_every_vocabulary_module_is_under_the_vocabulary_contract() -> None:
+    """A module added to fleet/'s top level is vocabulary, and the contract must name it."""
+    import tomllib
+
+    contracts = tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["importlinter"]["contracts"]
+    vocabulary = next(c for c in contracts if c["name"].startswith("The vocabulary"))
+    modules = {f"fleet.{p.stem}" for p in (REPO / "fleet").glob("*.py") if p.stem != "__init__"}
+    assert set(vocabulary["source_modules"]) == modules

@@ -148,8 +148,10 @@ def robot(id: int = typer.Option(..., "--id", help="This robot's id (a positive 
     from robot_agent.design import DirectoryDesignCache, check_safety, design_controller
     from robot_agent.node import run_robot
 
-    if id < 1:
-        raise FleetError(f"must be a positive integer, got {id}", field="--id")
+    from fleet.scenario import MAX_ROBOT_ID
+
+    if not 1 <= id <= MAX_ROBOT_ID:
+        raise FleetError(f"must be an integer from 1 to {MAX_ROBOT_ID}, got {id}", field="--id")
     c = common(connect, listen, namespace, config, set, zenoh_config, log_level)
     # An unsafe configuration is refused before anything touches the network.
     design = design_controller(c.cfg, DirectoryDesignCache(cache_dir) if cache_dir else None)

@@ -13,6 +13,8 @@ from typing import Any, Optional
 from fleet.config import FleetConfig, load_config, to_dict
 from fleet.default_map import default_starts
 from fleet.errors import FleetError
+from fleet.files import read_text
+from fleet.limits import check_grid_limits
 from fleet.grid import GridGraph
 from fleet.mapio import OCCUPIED, read_ros_map
 from fleet.runtime.transport import ZenohEndpoints, make_zenoh_config, read_json5_file
@@ -43,10 +45,7 @@ def common(connect: list[str], listen: list[str], namespace: str, config: Option
     source = "--set" if sets else "<defaults>"
     if config is not None:
         source = str(config)
-        try:
-            text = Path(config).read_text(encoding="utf-8")
-        except OSError as exc:
-            raise FleetError(f"cannot read: {exc.strerror or exc}", file=source) from None
+        text = read_text(config, "configuration")
     cfg = load_config(text, source, sets)
     if not namespace or any(c in namespace for c in "*$?#") or namespace.startswith("/") or namespace.endswith("/"):
         raise FleetError(f"not a usable key prefix: {namespace!r}", field="--namespace")
@@ -73,14 +72,17 @@ def scenario_path(name: str) -> Path:
     return Path(name)
 
 
-def load_scenario_checked(name: str, robots: Optional[int], map_override: Optional[Path], cfg: FleetConfig) -> Any:
-    """Load a scenario, grow it to ``robots``, and check it against its map's graph G_0."""
+def load_scenario_checked(name: str, robots: Optional[int], map_override: Optional[Path], cfg: FleetConfig,
+                          source: str = "<configuration>") -> Any:
+    """Load a scenario, grow it to ``robots``, and check it against its map's graph G_0 and
+    the size limits (:mod:`fleet.limits`); ``source`` names the configuration in errors."""
     scenario = load_scenario(scenario_path(name), map_override)
     if robots is not None:
         if robots < 1:
             raise FleetError(f"must be at least 1, got {robots}", field="--robots")
         scenario = with_extra_robots(scenario, robots, default_starts(max(robots * 2, 40)))
     occ = read_ros_map(scenario.map_yaml)
+    check_grid_limits(cfg, occ.data.shape[0], occ.data.shape[1], occ.resolution_m, source)
     grid = GridGraph.from_occupancy(occ, cfg.grid.inflation_radius_m, cfg.grid.unknown_is_obstacle)
     check_against_map(scenario, grid.vertices, occ.origin_xy_m, occ.resolution_m, occ.data == OCCUPIED)
     return scenario, occ, grid

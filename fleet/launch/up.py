@@ -173,9 +173,13 @@ def run_up(opts: UpOptions, err: IO[str] | None = None) -> dict[str, Any]:
     err = err or sys.stderr
     out = opts.out
     c = common([], [], opts.namespace or "fleet", opts.config, list(opts.sets), None, opts.log_level)
-    scenario, occ, _ = load_scenario_checked(opts.scenario, opts.robots, None, c.cfg)
+    scenario, occ, _ = load_scenario_checked(opts.scenario, opts.robots, None, c.cfg, c.source)
     summary_file = SummaryFile.reserve(out / "summary.json")  # before anything writes there
-    _check_safety(c.cfg, c.source, opts.design_cache_dir())
+    try:
+        _check_safety(c.cfg, c.source, opts.design_cache_dir())
+    except FleetError:
+        summary_file.discard()  # a refused run leaves no summary behind
+        raise
     namespace = opts.namespace or f"fleet_{uuid.uuid4().hex[:8]}"
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     config_path = out / "config.toml"
@@ -298,6 +302,10 @@ class SummaryFile:
             raise FleetError(f"cannot write the output folder: {exc.strerror or exc}", file=str(path.parent),
                              field="--out") from None
         return cls(path)
+
+    def discard(self) -> None:
+        """Remove the placeholder of a run that never started."""
+        self.path.unlink(missing_ok=True)
 
     def write(self, summary: dict[str, Any]) -> None:
         data = (json.dumps(summary, indent=2) + "\n").encode()

@@ -37,6 +37,7 @@ from mcap.opcode import Opcode
 from mcap.records import Channel, Chunk, DataEnd, Footer, Header, McapRecord, Message, Metadata, Schema, Statistics
 
 from fleet.errors import LogError
+from fleet.files import open_regular
 from fleet.logs.record import COUNTS_METADATA
 
 MAGIC = b"\x89MCAP0\r\n"
@@ -80,10 +81,8 @@ class _Stop(Exception):
 
 
 def _open(path: str | os.PathLike[str]) -> BinaryIO:
-    try:
-        return open(path, "rb")
-    except OSError as exc:
-        raise LogError(f"cannot open: {exc.strerror or exc}", file=str(path)) from exc
+    """The log, which must be a regular file (a FIFO would hang the reader)."""
+    return os.fdopen(open_regular(path, LogError), "rb")
 
 
 def _parse(opcode: int, body: bytes) -> McapRecord | None:

@@ -42,6 +42,7 @@ from typing import Literal
 import zenoh
 
 from fleet.errors import ConfigError, FleetError
+from fleet.files import read_text
 
 Mode = Literal["peer", "client", "router"]
 _MODES: tuple[str, ...] = ("peer", "client", "router")
@@ -142,11 +143,7 @@ def make_zenoh_config(
 
 def read_json5_file(path: str) -> str:
     """Read a deployment json5 file for :func:`make_zenoh_config` (the only file access here)."""
-    try:
-        with open(path, encoding="utf-8") as fh:
-            return fh.read()
-    except OSError as exc:
-        raise ConfigError(f"cannot read: {exc.strerror or exc}", file=str(path)) from exc
+    return read_text(path, "Zenoh configuration")
 
 
 #: Zenoh's thread pools for a fleet process (see the module docstring); RON, as Zenoh reads it.

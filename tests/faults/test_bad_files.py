@@ -163,3 +163,57 @@ def _config(tmp: Path, section: str, line: str) -> Path:
     path = tmp / f"cfg_{section}.toml"
     path.write_text(f"[{section}]\n{line}\n")
     return path
+
+
+def test_inputs_are_bounded_before_they_are_read(tmp_path: Path) -> None:
+    """Issue 12 item 5: a FIFO, a binary file, absurd sizes and ids each end in one line and
+    exit 2 at once (before: a hang, a UnicodeDecodeError traceback, a 22.7 PiB allocation, a
+    misleading error after 9 processes had started, or a world that crawls)."""
+    import os
+    import time
+
+    t = tmp_path
+    fifo = t / "fifo"
+    os.mkfifo(fifo)
+    (t / "binary.toml").write_bytes(bytes(range(256)) * 4)
+    big = t / "big.toml"
+    with open(big, "wb") as fh:
+        fh.truncate(5 * 1024 * 1024)  # sparse: 5 MB of zeros over the 4 MB limit
+    out = ["--duration", "1", "--no-progress"]
+    cases = [
+        Case("FIFO as the configuration", ["up", "--config", str(fifo), "--out", str(t / "o1"), *out],
+             "fifo", "", "not a regular file: it is a FIFO"),
+        Case("FIFO as the scenario", ["up", "--scenario", str(fifo), "--out", str(t / "o2"), *out],
+             "fifo", "", "a FIFO"),
+        Case("FIFO as the log", ["report", str(fifo), "--out", str(t / "rep")], "fifo", "", "a FIFO"),
+        Case("FIFO as the log (info)", ["info", str(fifo)], "fifo", "", "a FIFO"),
+        Case("binary configuration", ["design", "--config", str(t / "binary.toml")], "binary.toml", "",
+             "not a UTF-8 text configuration"),
+        Case("huge configuration", ["up", "--config", str(big), "--out", str(t / "o3"), *out], "big.toml", "",
+             "the limit is 4194304"),
+        Case("inflation 1e6 m", ["up", "--set", "grid.inflation_radius_m=1e6", "--out", str(t / "o4"), *out],
+             "--set", "grid.inflation_radius_m", "the limit is 200 cells"),
+        Case("range 1e9 m", ["up", "--set", "lidar.range_max_m=1e9", "--out", str(t / "o5"), *out],
+             "--set", "lidar.range_max_m", "the limit is 2000 cells"),
+        Case("robot id 2^40", ["up", "--scenario", str(scenario(t, "s_id", edit=("id = 1", f"id = {2**40}"))),
+                               "--out", str(t / "o6"), *out], "s_id.toml", "robots[0].id", "int32"),
+        Case("--id 2^40", ["robot", "--id", str(2**40), "--connect", "tcp/127.0.0.1:9"], "", "--id", "from 1 to"),
+    ]
+    started = time.monotonic()
+    with ThreadPoolExecutor(2) as pool:
+        results = list(pool.map(lambda c: (time.monotonic(), run(c.argv, t), time.monotonic()), cases))
+    failures = []
+    for c, (t0, r, t1) in zip(cases, results):
+        lines = r.stderr.strip().splitlines()
+        line = lines[-1] if lines else ""
+        problems = [p for p, bad in (
+            (f"exit code {r.returncode}", r.returncode != 2), (f"{len(lines)} stderr lines", len(lines) != 1),
+            ("a traceback", "Traceback" in r.stderr), (f"took {t1 - t0:.1f} s", t1 - t0 > 20),
+            *((f"no {what} {text!r}", text not in line) for what, text in (("file", c.file), ("field", c.field),
+                                                                          ("reason", c.reason)))) if bad]
+        if problems:
+            failures.append(f"{c.name}: {', '.join(problems)}\n  stderr: {r.stderr.strip()[:600]}")
+    assert not failures, "\n".join(failures)
+    assert time.monotonic() - started < 120
+    for i in range(1, 7):
+        assert not (t / f"o{i}" / "logs").exists(), i

@@ -143,7 +143,7 @@ def parse_scenario(text: str, source: str, base_dir: Path) -> Scenario:
         _check_keys(r, _ROBOT_KEYS, source, where)
         rid = r.get("id")
         if isinstance(rid, bool) or not isinstance(rid, int) or not 1 <= rid <= MAX_ROBOT_ID:
-            raise ConfigError(f"expected an integer from 1 to {MAX_ROBOT_ID} (messages carry it as int32), got {rid!r}",
+            raise ConfigError(f"expected a positive integer up to {MAX_ROBOT_ID} (messages carry it as int32), got {rid!r}",
                               file=source, field=f"{where}id")
         if rid in seen:
             raise ConfigError(f"robot id {rid} appears twice", file=source, field=f"{where}id")

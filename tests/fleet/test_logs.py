@@ -220,6 +220,6 @@ def test_not_an_mcap_file(tmp_path: Path, content: bytes, reason: str) -> None:
 
 
 def test_missing_file(tmp_path: Path) -> None:
-    with pytest.raises(LogError, match="cannot open") as info:
+    with pytest.raises(LogError, match="no such file") as info:
         list(iter_messages(tmp_path / "nope.mcap"))
     assert info.value.file == str(tmp_path / "nope.mcap")

@@ -29,8 +29,8 @@ from robot_agent.controller import Controller
 from robot_agent.design import Design
 from robot_agent.lidar import Rays, exclude_neighbours, nearest_ahead, scan_to_rays
 from robot_agent.local_planner import LocalPlanner
-from robot_agent.planner import path_to_world, plan, smooth_path
-from robot_agent.spacetime_follow import SpaceTimeFollower
+from robot_agent.planner import path_to_world, plan, smooth_path_from
+from robot_agent.spacetime_follow import SpaceTimeFollower, retime
 from robot_agent.traffic import Neighbour, TrafficRule, in_range, priority_key
 
 #: How many way-points ahead of its current one a robot may claim.
@@ -622,15 +622,19 @@ class RobotBrain:
             # way), the reactive plan (with the blocker as a cost) is the fallback until the
             # trip ends.
             timed = self.spacetime.plan(tick, self.priority, result, neighbours)
+        # The path starts exactly at the way-point held now, not at its cell's centre: on a
+        # smoothed, densified path that point is up to sqrt(2)/2 R off the centre, and a jump
+        # of w_curr there would add that to ||z - w_curr|| beyond the tube (the start term
+        # b + sqrt(2)/2 R holds only for a robot anywhere in its own cell; docs/controller.md,
+        # "Replans"). The first shortcut is taken from that point by the same rule.
         if timed is not None:
-            points, ticks = path_to_world(self.grid, timed.cells), timed.ticks
+            kept = timed.cells[1:]  # a timed path keeps every cell: each has its tick
         else:
-            points, ticks = path_to_world(self.grid, smooth_path(self.grid.vertices, result.cells)), None
+            here_gu = (np.asarray(here, dtype=float) - np.asarray(self.grid.origin_xy_m)) / self.grid.resolution_m
+            kept = smooth_path_from(self.grid.vertices, result.cells, here_gu)
+        points = np.concatenate([np.asarray(here, dtype=float).reshape(1, 2), path_to_world(self.grid, kept)])
         planner = LocalPlanner(points, self.design, self.cfg.grid.resolution_m)
-        if ticks is not None and len(planner.path) != len(ticks):
-            planner = LocalPlanner(path_to_world(self.grid, smooth_path(self.grid.vertices, result.cells)),
-                                   self.design, self.cfg.grid.resolution_m)
-            ticks = None
+        ticks = None if timed is None else retime(points, np.concatenate([[tick], timed.ticks[1:]]), planner.path)
         # The cells the densified path runs through: a map change there triggers a replan.
         rc = self.grid.world_to_cell(planner.path)
         seg = np.hypot(*np.diff(planner.path, axis=0).T)

@@ -172,3 +172,18 @@ class SpaceTimeFollower:
                                             self.params.diagonal_ticks, box))
         return self._dist[1], box is not None
 
+
+def retime(points: np.ndarray, ticks: np.ndarray, dense: np.ndarray) -> np.ndarray:
+    """The ticks of a densified path ``dense`` (:func:`robot_agent.local_planner.densify` of
+    ``points``): each original point keeps its tick, and a point inserted before original
+    point j takes j's tick (it is on the way to j, which may not be approached earlier)."""
+    pts = np.asarray(points, dtype=float).reshape(-1, 2)
+    out = np.empty(len(dense), dtype=np.int64)
+    j = 0
+    for i, p in enumerate(np.asarray(dense, dtype=float).reshape(-1, 2)):
+        while 0 < j < len(pts) - 1 and float(np.hypot(*(pts[j] - pts[j - 1]))) <= 1e-12:
+            j += 1  # a repeated point, which densify drops
+        out[i] = ticks[min(j, len(ticks) - 1)]
+        if j < len(pts) and float(np.hypot(*(pts[j] - p))) <= 1e-9:
+            j += 1
+    return out

@@ -251,3 +251,18 @@ def test_head_on_in_the_corridor_needs_no_deadlock_rule_with_spacetime_planning(
     assert trace.collisions == []
     assert sum(b.deadlock_firings for b in trace.brains.values()) == 0
     assert all(b.spacetime.failures == 0 for b in trace.brains.values())
+
+
+def test_retime_keeps_the_ticks_of_the_plan_and_gives_inserted_points_the_next_ones() -> None:
+    from robot_agent.local_planner import densify
+    from robot_agent.spacetime_follow import retime
+
+    pts = np.array([[0.01, 0.02], [0.075, 0.075], [0.125, 0.075], [0.125, 0.125]])
+    ticks = np.array([10, 13, 20, 22])
+    dense = densify(pts, 0.05)
+    got = retime(pts, ticks, dense)
+    assert len(got) == len(dense) and got[0] == 10 and got[-1] == 22
+    for p, t in zip(pts, ticks):
+        k = int(np.argmin(np.hypot(*(dense - p).T)))
+        assert got[k] == t
+    assert (np.diff(got) >= 0).all()

@@ -6,7 +6,7 @@
 the command then says where and why it stopped, and exits 2.
 
 The work is in :func:`replay_log` (no Zenoh: the ``put`` and the clock are passed in),
-:mod:`fleet.report` and :mod:`fleet.foxglove`; the commands only wire them to Zenoh, the
+:mod:`fleet.logs.report` and :mod:`fleet.logs.foxglove`; the commands only wire them to Zenoh, the
 terminal and the file system.
 """
 
@@ -25,25 +25,19 @@ from typing import Any, Optional
 
 import typer
 
+from fleet.config import DEFAULT_ENDPOINT
 from fleet.errors import FleetError, LogError
-from fleet.logs import LogMessage, iter_messages, read_metadata, recorded_counts
-from fleet.replay import Clock, MonotonicClock, ReplayStats, replay, rewrite_namespace
-
-DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
-
+from fleet.logs.reader import LogMessage, iter_messages, read_metadata, recorded_counts
+from fleet.logs.replay import (
+    Clock,
+    MonotonicClock,
+    ReplayStats,
+    replay,
+    rewrite_namespace,
+)
+from fleet.logs.run_info import log_namespace
 
 # ----------------------------------------------------------------------------- replay core
-
-
-def log_namespace(meta: dict[str, dict[str, str]], first_key: str | None = None) -> str | None:
-    """The namespace a log was recorded under: the ``fleet`` metadata record's
-    ``namespace``, else the first key chunk of ``first_key`` (``None`` if neither is known)."""
-    ns = meta.get("fleet", {}).get("namespace")
-    if ns:
-        return ns.strip("/")
-    if first_key:
-        return first_key.split("/", 1)[0]
-    return None
 
 
 @dataclass
@@ -182,7 +176,13 @@ class _RichProgress:
 
     def __init__(self, total: int | None) -> None:
         from rich.console import Console
-        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+        from rich.progress import (
+            BarColumn,
+            MofNCompleteColumn,
+            Progress,
+            TextColumn,
+            TimeElapsedColumn,
+        )
 
         self.progress = Progress(TextColumn("[bold]replay[/] pass {task.fields[pass_n]}"), BarColumn(),
                                  MofNCompleteColumn(), TextColumn("sim t = {task.fields[sim_t]:.1f} s"),
@@ -238,7 +238,11 @@ class _Publishers:
 
 def _zenoh_session_config(connect: Sequence[str], zenoh_config: Optional[Path]) -> Any:
     from fleet.config import FleetConfig
-    from fleet.transport import ZenohEndpoints, make_zenoh_config, read_json5_file
+    from fleet.runtime.transport import (
+        ZenohEndpoints,
+        make_zenoh_config,
+        read_json5_file,
+    )
 
     zc = FleetConfig().zenoh
     extra = read_json5_file(str(zenoh_config)) if zenoh_config else None
@@ -278,8 +282,8 @@ def register(app: typer.Typer, user_errors: Callable[[Callable[..., Any]], Calla
         progress: Optional[bool] = typer.Option(None, "--progress/--no-progress", help="Default: a bar on a terminal."),
     ) -> None:
         """Put a log's messages back on the network with their original timing."""
-        from fleet.transport import open_session
-        from fleet.node import install_stop_signals
+        from fleet.runtime.signals import install_stop_signals
+        from fleet.runtime.transport import open_session
 
         if math.isnan(speed):
             raise FleetError("must be a number", field="--speed")
@@ -315,11 +319,25 @@ def register(app: typer.Typer, user_errors: Callable[[Callable[..., Any]], Calla
             raise typer.Exit(2)
 
     _register_report(app, user_errors)
+
+    @app.command()
+    @user_errors
+    def info(file: Path = typer.Argument(..., help="The MCAP log."),
+             json_out: bool = typer.Option(False, "--json", help="Print JSON instead of text.")) -> None:
+        """Say what a log holds: duration, topics with types and counts, size, scenario, seed, config, damage."""
+        import dataclasses
+        import json
+
+        from fleet.logs.info import format_info, log_info
+
+        found = log_info(file)
+        typer.echo(json.dumps(dataclasses.asdict(found), indent=2) if json_out else format_info(found))
+
     _register_foxglove(app, user_errors)
 
 
 def _register_report(app: typer.Typer, user_errors: Callable[[Callable[..., Any]], Callable[..., Any]]) -> None:
-    if importlib.util.find_spec("fleet.report") is None:
+    if importlib.util.find_spec("fleet.logs.report") is None:
         return
 
     @app.command()
@@ -330,11 +348,16 @@ def _register_report(app: typer.Typer, user_errors: Callable[[Callable[..., Any]
         out: Path = typer.Option(Path("report"), "--out", help="Folder for the PNGs, metrics.json and index.html."),
         at: list[float] = typer.Option([], "--at", help="Also draw the map at this simulated second (repeatable)."),
         map: Optional[Path] = typer.Option(None, "--map", help="The prior map's ROS YAML (default: the scenario's)."),
+        config: Optional[Path] = typer.Option(None, "--config", help="The run's configuration TOML (default: the one "
+                                              "recorded in the log)."),
     ) -> None:
         """Draw a run's figures (map, distances, velocities, tracking) and write an HTML page."""
-        from fleet.report import write_report
+        from fleet.logs.report import write_report
+        from fleet.launch.options import common
+        from robot_agent.design import design_controller
 
-        result = write_report(path, out, at_s=tuple(at), map_yaml=map)
+        cfg = common([], [], "fleet", config, [], None, "warning").cfg if config is not None else None
+        result = write_report(path, out, at_s=tuple(at), map_yaml=map, design=design_controller, config=cfg)
         for line in result.notes:
             if result.error is not None and result.error.one_line() in line:
                 continue  # said once, below, as the error it is
@@ -346,7 +369,7 @@ def _register_report(app: typer.Typer, user_errors: Callable[[Callable[..., Any]
 
 
 def _register_foxglove(app: typer.Typer, user_errors: Callable[[Callable[..., Any]], Callable[..., Any]]) -> None:
-    if importlib.util.find_spec("fleet.foxglove") is None:
+    if importlib.util.find_spec("fleet.logs.foxglove") is None:
         return
 
     @app.command()
@@ -359,7 +382,7 @@ def _register_foxglove(app: typer.Typer, user_errors: Callable[[Callable[..., An
         map: Optional[Path] = typer.Option(None, "--map", help="The prior map's ROS YAML (default: the scenario's)."),
     ) -> None:
         """Convert a log to Foxglove's schemas (Grid, LaserScan, SceneUpdate, FrameTransforms)."""
-        from fleet.foxglove import export_foxglove
+        from fleet.logs.foxglove import export_foxglove
 
         if not foxglove:
             raise FleetError("only --foxglove export exists", field="--foxglove")
@@ -386,8 +409,8 @@ def _register_foxglove(app: typer.Typer, user_errors: Callable[[Callable[..., An
         duration: float = typer.Option(math.inf, "--duration", help="Stop after this many wall seconds."),
     ) -> None:
         """Serve a live fleet on Foxglove's WebSocket protocol (open ws://HOST:PORT in Foxglove)."""
-        from fleet.foxglove import run_view
-        from fleet.node import install_stop_signals
+        from fleet.logs.foxglove import run_view
+        from fleet.runtime.signals import install_stop_signals
 
         _check_namespace(namespace)
         stop = threading.Event()

@@ -3,9 +3,9 @@
 Run: ``PYTHONPATH=$PWD /work/venv/bin/python benchmarks/bench_traffic.py [--seeds 0] [--sizes 4,8,12]
 [--scenarios traffic_corridor,...] [--cbs-nodes 3000] [--cbs-seconds 30]``
 
-Inputs: the traffic scenarios (``fleet/data/scenarios/traffic_*.toml``), issue 15's two
-layouts (an 8 m single-lane corridor between rooms, a four-way crossing of single lanes with
-a ring road) and generated warehouse layouts of parallel single-lane aisles with 4, 8 and 12 robots and random tasks
+Inputs: the traffic scenarios (``fleet/data/scenarios/traffic_*.toml``, among them issue
+15's four-way crossing of single lanes with a ring road, ``traffic_single_lane``), issue 15's
+8 m single-lane corridor between two rooms (generated) and generated warehouse layouts of parallel single-lane aisles with 4, 8 and 12 robots and random tasks
 (seeded; ``benchmarks/traffic_reference.py``). Each instance runs twice in the in-process
 lockstep harness (``tests/robot_agent/inprocess.py``: the robots' own RobotBrain, the pymunk
 world, the scheduler; no Zenoh), once with ``traffic.planner = "reactive"`` and once with
@@ -35,7 +35,7 @@ sys.path.insert(0, str(ROOT))
 import numpy as np  # noqa: E402
 
 from benchmarks.traffic_reference import (  # noqa: E402
-    cbs, inflated_vertices, long_corridor, lower_bounds_s, single_lane_crossing, warehouse)
+    cbs, inflated_vertices, long_corridor, lower_bounds_s, warehouse)
 from fleet.config import load_config  # noqa: E402
 from fleet.mapio import read_ros_map  # noqa: E402
 from fleet.scenario import Scenario, load_scenario  # noqa: E402
@@ -43,7 +43,7 @@ from robot_agent.design import design_controller  # noqa: E402
 from robot_agent.spacetime import SpaceTimeParams, step_ticks  # noqa: E402
 from tests.robot_agent.inprocess import SCENARIOS, run  # noqa: E402
 
-TRAFFIC = ("traffic_corridor", "traffic_doorway", "traffic_crossing", "traffic_parked")
+TRAFFIC = ("traffic_corridor", "traffic_doorway", "traffic_crossing", "traffic_parked", "traffic_single_lane")
 
 
 def _bounds(sc: Scenario, cfg) -> tuple[dict[int, float], object]:
@@ -101,7 +101,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--scenarios", default=",".join(TRAFFIC))
     ap.add_argument("--planners", default="reactive,spacetime")
     ap.add_argument("--no-issue-layouts", dest="issue_layouts", action="store_false",
-                    help="leave out issue 15's 8 m corridor and single-lane four-way crossing")
+                    help="leave out issue 15's 8 m corridor")
     ap.add_argument("--cbs-nodes", type=int, default=3000)
     ap.add_argument("--cbs-seconds", type=float, default=30.0)
     ap.add_argument("--cbs-max-robots", type=int, default=4)
@@ -116,7 +116,7 @@ def main(argv: list[str] | None = None) -> int:
         for seed in seeds:
             instances.append((name, load_scenario(SCENARIOS / f"{name}.toml"), seed))
     if args.issue_layouts:
-        for make in (long_corridor, single_lane_crossing):
+        for make in (long_corridor,):
             for seed in seeds:
                 instances.append((make.__name__, make(tmp), seed))
     for n in [int(s) for s in args.sizes.split(",") if s]:

@@ -121,27 +121,6 @@ def _swap_scenario(name: str, yaml: Path, ends: list[tuple[float, float, float]]
     return Scenario(name=name, source=f"<generated {name}>", map_yaml=yaml, robots=robots, zones=zones, tasks=tasks)
 
 
-def single_lane_crossing(out_dir: Path) -> Scenario:
-    """Issue 15's four-way crossing: 1.4 m aisles (one lane once inflated) crossing between four
-    blocks, a 1.9 m ring road round them; four robots at the aisle ends, each bound for the
-    opposite end (13.2 m)."""
-    side, wall, ring, aisle = 15.0, 0.1, 1.9, 1.4
-    n = round((side + 2 * wall) / RES)
-    d = np.full((n, n), OCCUPIED, dtype=np.int8)
-    lo, hi = wall, wall + side
-    _carve(d, lo, lo, hi, lo + ring)
-    _carve(d, lo, hi - ring, hi, hi)
-    _carve(d, lo, lo, lo + ring, hi)
-    _carve(d, hi - ring, lo, hi, hi)
-    c = wall + side / 2
-    _carve(d, c - aisle / 2, lo, c + aisle / 2, hi)
-    _carve(d, lo, c - aisle / 2, hi, c + aisle / 2)
-    yaml = _write(d, "single_lane_crossing", out_dir)
-    e = lo + 1.0
-    ends = [(c, e, math.pi / 2), (c, hi - 1.0, -math.pi / 2), (e, c, 0.0), (hi - 1.0, c, math.pi)]
-    return _swap_scenario("single_lane_crossing", yaml, ends, [1, 0, 3, 2])
-
-
 def long_corridor(out_dir: Path) -> Scenario:
     """Issue 15's 8 m single-lane corridor (1.0 m) between two 4 x 5 m rooms; two robots swap sides."""
     d = np.full((round(5.2 / RES), round(16.2 / RES)), OCCUPIED, dtype=np.int8)

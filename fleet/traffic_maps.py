@@ -1,5 +1,5 @@
 """Small floor maps for the traffic scenarios (deadlocks): a single-lane corridor, a
-doorway, a crossing, a dead end. Deterministic; ``python -m fleet.traffic_maps`` writes them
+doorway, a crossing, a dead end, a crossing of single lanes with a ring road. Deterministic; ``python -m fleet.traffic_maps`` writes them
 to ``fleet/data/maps/`` and a test checks the committed files match.
 """
 
@@ -64,7 +64,24 @@ def dead_end_map() -> OccupancyMap:
     return OccupancyMap(d, RESOLUTION_M, (0.0, 0.0))
 
 
-MAPS = {"corridor": corridor_map, "doorway": doorway_map, "crossing": crossing_map, "dead_end": dead_end_map}
+def single_lane_crossing_map() -> OccupancyMap:
+    """Two 1.4 m aisles (one lane each once inflated) crossing between four blocks, with a
+    1.9 m ring road round the blocks: 15 x 15 m inside the walls (issue 15)."""
+    side, ring, aisle = 15.0, 1.9, 1.4
+    d = _blank(side + 2 * WALL_M, side + 2 * WALL_M)
+    lo, hi = WALL_M, WALL_M + side
+    _open(d, lo, lo, hi, lo + ring)
+    _open(d, lo, hi - ring, hi, hi)
+    _open(d, lo, lo, lo + ring, hi)
+    _open(d, hi - ring, lo, hi, hi)
+    c = WALL_M + side / 2
+    _open(d, c - aisle / 2, lo, c + aisle / 2, hi)
+    _open(d, lo, c - aisle / 2, hi, c + aisle / 2)
+    return OccupancyMap(d, RESOLUTION_M, (0.0, 0.0))
+
+
+MAPS = {"corridor": corridor_map, "doorway": doorway_map, "crossing": crossing_map, "dead_end": dead_end_map,
+        "single_lane_crossing": single_lane_crossing_map}
 
 
 def write_all(directory: Path) -> list[Path]:

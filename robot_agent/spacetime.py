@@ -328,7 +328,8 @@ def plan_spacetime(vertices: np.ndarray, start: tuple[int, int], goal: tuple[int
     return SpaceTimeResult(False, empty.cells, empty.ticks, "no conflict-free path", expansions)
 
 
-def _unwind(parent: dict, best: dict, state: tuple[int, int, int]) -> tuple[list, list]:
+def _unwind(parent: dict[tuple[int, int, int], tuple[int, int, int] | None], best: dict[tuple[int, int, int], int],
+            state: tuple[int, int, int]) -> tuple[list[tuple[int, int]], list[int]]:
     cells: list[tuple[int, int]] = []
     ticks: list[int] = []
     s: tuple[int, int, int] | None = state
@@ -340,7 +341,7 @@ def _unwind(parent: dict, best: dict, state: tuple[int, int, int]) -> tuple[list
 
 
 def _descend(v: np.ndarray, dist: np.ndarray, cell: tuple[int, int], a: int, card: int,
-             diag: int) -> tuple[list, list] | None:
+             diag: int) -> tuple[list[tuple[int, int]], list[int]] | None:
     """Follow the distance map's gradient from ``cell`` (entered at ``a``) to the goal, without
     waits (None: the map has no descent there, i.e. it was made for another graph)."""
     rows, cols = v.shape

@@ -64,7 +64,7 @@ class SpaceTimeFollower:
     _used: dict[int, tuple[object, int]] = field(default_factory=dict)
     _last_plan: int = -(10**9)
     _truncated: bool = False
-    _dist: tuple | None = None  # ((goal, box, map version), distance map)
+    _dist: tuple[object, np.ndarray] | None = None  # ((goal, box, map version), distance map)
 
     def __post_init__(self) -> None:
         dt = self.cfg.controller.sample_time_s

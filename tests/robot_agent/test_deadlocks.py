@@ -19,6 +19,7 @@ CASES = {
     "traffic_doorway.toml": 150.0,  # three robots through one doorway
     "traffic_crossing.toml": 200.0,  # four robots at a crossing
     "traffic_parked.toml": 120.0,  # a robot parked on another's goal
+    "traffic_single_lane.toml": 200.0,  # four robots at a crossing of single lanes (issue 15)
 }
 
 

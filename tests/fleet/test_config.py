@@ -68,6 +68,8 @@ def test_parameters_doc_lists_every_key_with_its_default() -> None:
                 assert shown == str(value).lower(), name
             elif isinstance(value, list):
                 assert [float(v) for v in re.findall(r"-?\d+(?:\.\d+)?", shown)] == [float(v) for v in value], name
+            elif isinstance(value, str):
+                assert shown == f'"{value}"', name
             else:
                 assert float(shown) == pytest.approx(float(value)), name
 
@@ -131,6 +133,9 @@ def test_integers_are_accepted_for_floats() -> None:
     ("[lidar]\nrange_max_m = 0.1\n", "lidar.range_max_m"),
     ("[grid]\nresolution_m = 0\n", "grid.resolution_m"),
     ("[traffic]\ndegraded_speed_factor = 0\n", "traffic.degraded_speed_factor"),
+    ("[traffic]\nplanner = \"cooperative\"\n", "traffic.planner"),
+    ("[traffic]\nspacetime_window_s = 0\n", "traffic.spacetime_window_s"),
+    ("[traffic]\nspacetime_slack_s = -1\n", "traffic.spacetime_slack_s"),
     ("[world]\nphysics_substeps = 0\n", "world.physics_substeps"),
     ("[zenoh]\nlease_ms = 50\n", "zenoh.lease_ms"),
 ])
@@ -205,6 +210,10 @@ def test_override_below_a_value_is_not_a_section() -> None:
     assert info.value.field == "robot.v_max_mps.x" and "not a section" in info.value.reason
 
 
+#: A valid value other than the default for each string key.
+STRING_ALTERNATIVES = {"traffic.planner": "reactive"}
+
+
 def test_every_field_can_be_overridden() -> None:
     """Each key, set to a valid non-default value via --set, lands in the config."""
     defaults = to_dict(FleetConfig())
@@ -218,6 +227,9 @@ def test_every_field_can_be_overridden() -> None:
             elif isinstance(value, float):
                 new = value * 1.1 if key not in ("eps_v", "eps_w") else value * 0.5
                 text = repr(new)
+            elif isinstance(value, str):
+                new = STRING_ALTERNATIVES[f"{section}.{key}"]
+                text = f'"{new}"'
             else:
                 new, text = [0.0, 30.0], "[0, 30]"
             cfg = load_config(None, "x", (f"{section}.{key}={text}",))

@@ -10,9 +10,6 @@
   at v_max; a neighbour without a known path holds its way-point through the window.
 * Parked neighbours (lower in the order, not going anywhere) are held forever: the plan goes
   round them where it can, and through them (the deadlock rule makes them move) where not.
-* A robot with no higher-ranked neighbour in range makes no timed plan: it drives the static
-  plan, smoothed (shorter than a grid path, and not paced to whole ticks), and publishes it
-  untimed; the robots below take it as driven on from its hold at v_max.
 * It replans when the set of higher-ranked robots or one of their paths changed, when one of
   them fell further behind its timing than the slack, when it fell behind its own timing by
   more than the slack (so that what it publishes stays true; only with neighbours in range), and when a plan that reached
@@ -129,12 +126,6 @@ class SpaceTimeFollower:
         self._last_plan = tick
         self._used = {rid: (h.source, h.lag) for rid, h in self.higher.items()}
         if result.start_rc is None or result.goal_rc is None:
-            return None
-        if not self.higher:
-            # Nobody to plan around: the static plan, smoothed, as fast as the controller
-            # drives it (a timed grid path would be longer and paced to whole ticks). The
-            # robots below take an untimed path as driven on from the hold at v_max.
-            self._truncated = False
             return None
         start = (int(result.start_rc[0]), int(result.start_rc[1]))
         goal = (int(result.goal_rc[0]), int(result.goal_rc[1]))

@@ -180,7 +180,7 @@ class TrafficConfig:
     #: "spacetime": each robot plans in space and time against the timed paths of the
     #: robots above it (robot_agent.spacetime), the rule below as the safety layer;
     #: "reactive": robots plan alone and meet through the rule and the deadlock rule only.
-    planner: str = "spacetime"
+    planner: str = "reactive"
     #: Space-time planning looks this far ahead; later reservations are ignored (replanned
     #: as the window slides).
     spacetime_window_s: float = 60.0

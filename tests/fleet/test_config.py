@@ -211,7 +211,7 @@ def test_override_below_a_value_is_not_a_section() -> None:
 
 
 #: A valid value other than the default for each string key.
-STRING_ALTERNATIVES = {"traffic.planner": "reactive"}
+STRING_ALTERNATIVES = {"traffic.planner": "spacetime"}
 
 
 def test_every_field_can_be_overridden() -> None:

@@ -22,9 +22,11 @@ def test_head_on_in_a_single_lane_corridor_finishes(tmp_path: Path) -> None:
 
 
 def test_crossing_of_single_lanes_finishes(tmp_path: Path) -> None:
-    """Issue 15's four-way crossing of single lanes through the real fleet (space-time planning,
-    the default): every robot arrives and none comes too close."""
-    s = fleet_up(tmp_path / "run", "--scenario", str(SCENARIOS / "traffic_single_lane.toml"), "--duration", "200")
+    """Issue 15's four-way crossing of single lanes through the real fleet with space-time
+    planning (the reactive rule leaves two robots short of their goals after 230 s): every
+    robot arrives and none comes too close."""
+    s = fleet_up(tmp_path / "run", "--scenario", str(SCENARIOS / "traffic_single_lane.toml"), "--duration", "200",
+                 "--set", "traffic.planner=spacetime")
     assert s["tasks"] == {"assigned": 4, "completed": 4}
     assert s["collisions"] == {"robot_robot": 0, "robot_obstacle": 0, "walker_into_stopped_robot": 0}
     assert s["min_inter_robot_distance_m"] > 2 * 0.21

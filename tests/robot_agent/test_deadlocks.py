@@ -21,13 +21,16 @@ CASES = {
     "traffic_parked.toml": 120.0,  # a robot parked on another's goal
     "traffic_single_lane.toml": 200.0,  # four robots at a crossing of single lanes (issue 15)
 }
+#: Cases the reactive rule does not finish in time: run with space-time planning (issue 15).
+PLANNER = {"traffic_single_lane.toml": "spacetime"}
 
 
 @pytest.mark.timeout(240)
 @pytest.mark.parametrize("scenario", sorted(CASES))
 @pytest.mark.parametrize("seed", [0, 3])
 def test_deadlock_case_finishes(scenario: str, seed: int) -> None:
-    cfg = load_config(None)
+    planner = PLANNER.get(scenario)
+    cfg = load_config(f'[traffic]\nplanner = "{planner}"\n' if planner else None)
     trace = run(scenario, CASES[scenario], cfg=cfg, seed=seed)
     unfinished = {r: sorted(t) for r, t in trace.arrived.items() if not t}
     assert not unfinished, f"robots {sorted(unfinished)} never reached their goal in {trace.ticks / 10:.0f} s"

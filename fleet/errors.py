@@ -40,3 +40,7 @@ class DesignError(FleetError):
 
 class LogError(FleetError):
     """An MCAP log is unreadable, truncated or not a fleet log."""
+
+
+class MissingExtraError(FleetError):
+    """A command needs an optional part of the install (a pyproject extra) that is absent."""

@@ -350,14 +350,24 @@ def _register_report(app: typer.Typer, user_errors: Callable[[Callable[..., Any]
         map: Optional[Path] = typer.Option(None, "--map", help="The prior map's ROS YAML (default: the scenario's)."),
         config: Optional[Path] = typer.Option(None, "--config", help="The run's configuration TOML (default: the one "
                                               "recorded in the log)."),
+        fmt: str = typer.Option("png", "--format", help="Figure format: png, pdf or svg (a PDF also gets a PNG "
+                                "preview for the page)."),
+        dpi: float = typer.Option(150.0, "--dpi", help="Dots per inch of PNG figures (and of the raster parts of "
+                                  "PDF and SVG)."),
     ) -> None:
         """Draw a run's figures (map, distances, velocities, tracking) and write an HTML page."""
-        from fleet.logs.report import write_report
+        from fleet.extras import require_extra
+
+        # before anything slow: a robot machine has no matplotlib (the [report] extra)
+        require_extra("matplotlib", "report", "fleet report")
+        from fleet.logs.report import check_figure_options, write_report
         from fleet.launch.options import common
         from robot_agent.design import design_controller
 
+        check_figure_options(fmt, dpi)
         cfg = common([], [], "fleet", config, [], None, "warning").cfg if config is not None else None
-        result = write_report(path, out, at_s=tuple(at), map_yaml=map, design=design_controller, config=cfg)
+        result = write_report(path, out, at_s=tuple(at), map_yaml=map, design=design_controller, config=cfg,
+                              fmt=fmt, dpi=dpi)
         for line in result.notes:
             if result.error is not None and result.error.one_line() in line:
                 continue  # said once, below, as the error it is
@@ -382,6 +392,9 @@ def _register_foxglove(app: typer.Typer, user_errors: Callable[[Callable[..., An
         map: Optional[Path] = typer.Option(None, "--map", help="The prior map's ROS YAML (default: the scenario's)."),
     ) -> None:
         """Convert a log to Foxglove's schemas (Grid, LaserScan, SceneUpdate, FrameTransforms)."""
+        from fleet.extras import require_extra
+
+        require_extra("foxglove", "foxglove", "fleet export --foxglove")
         from fleet.logs.foxglove import export_foxglove
 
         if not foxglove:
@@ -409,6 +422,9 @@ def _register_foxglove(app: typer.Typer, user_errors: Callable[[Callable[..., An
         duration: float = typer.Option(math.inf, "--duration", help="Stop after this many wall seconds."),
     ) -> None:
         """Serve a live fleet on Foxglove's WebSocket protocol (open ws://HOST:PORT in Foxglove)."""
+        from fleet.extras import require_extra
+
+        require_extra("foxglove", "foxglove", "fleet view")
         from fleet.logs.foxglove import run_view
         from fleet.runtime.signals import install_stop_signals
 

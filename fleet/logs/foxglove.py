@@ -29,7 +29,6 @@ stamps with the wall clock.
 
 from __future__ import annotations
 
-import importlib
 import math
 import threading
 import time
@@ -42,6 +41,7 @@ import numpy as np
 
 from fleet.config import FleetConfig
 from fleet.errors import DecodeError, FleetError, LogError
+from fleet.extras import require_extra
 from fleet.messages import (
     MapDelta,
     Message,
@@ -76,15 +76,12 @@ _PALETTE = [(0.12, 0.47, 0.71), (1.0, 0.5, 0.05), (0.17, 0.63, 0.17), (0.84, 0.1
             (0.55, 0.34, 0.29), (0.89, 0.47, 0.76), (0.5, 0.5, 0.5), (0.74, 0.74, 0.13), (0.09, 0.75, 0.81)]
 
 
-def sdk_version() -> str:
-    """The installed foxglove-sdk version (``FleetError`` naming the package when absent)."""
-    try:
-        from importlib.metadata import version
+def sdk_version(what: str = "the Foxglove export and live view") -> str:
+    """The installed foxglove-sdk version (:class:`~fleet.errors.MissingExtraError` naming the
+    ``[foxglove]`` extra when absent)."""
+    from importlib.metadata import version
 
-        importlib.import_module("foxglove")
-    except ImportError as exc:
-        raise FleetError("the foxglove-sdk package is not installed (pip install foxglove-sdk)",
-                         field="foxglove") from exc
+    require_extra("foxglove", "foxglove", what)
     return version("foxglove-sdk")
 
 

@@ -6,11 +6,12 @@ Three layers, so that the numbers can be tested without looking at pictures:
   message on to :func:`fleet.logs.summary.summarize`, so ``metrics.json`` is the run summary);
 * the ``*_data`` functions are pure: decoded run in, plain arrays out (times in simulated
   seconds, positions in metres, velocities in m/s and rad/s);
-* the ``draw_*`` functions turn one figure's data into a PNG with matplotlib's Agg canvas
-  (no screen, no pyplot state).
+* the ``draw_*`` functions turn one figure's data into a PNG, PDF or SVG file (the path's
+  suffix says which) with matplotlib's canvases (no screen, no pyplot state). matplotlib is
+  the ``[report]`` extra: it is imported only when a figure is drawn.
 
 :func:`write_report` is the file wrapper: it reads the log, finds the prior map, writes the
-PNGs, ``metrics.json`` and ``index.html`` into a folder. A Monte Carlo folder (a
+figures, ``metrics.json`` and ``index.html`` into a folder. A Monte Carlo folder (a
 ``summary.json`` with a ``trials`` list beside one subfolder per trial) also gets the
 distributions across trials (:func:`trials_data`).
 """
@@ -30,6 +31,7 @@ import numpy as np
 
 from fleet.config import FleetConfig
 from fleet.errors import DecodeError, FleetError, LogError, MapError
+from fleet.extras import require_extra
 from fleet.logs.reader import LogMessage, until_damage
 from fleet.logs.run_info import (
     find_prior_map,
@@ -412,46 +414,136 @@ def pair_distance_data(run: RunData, safety_m: float) -> PairDistanceData:
 
 
 @dataclass
+class Binned:
+    """Samples summarised per time bin: bin centres ``t_s`` (s) and, per bin, the mean, the
+    smallest and the largest sample (NaN where a bin holds none)."""
+
+    t_s: np.ndarray
+    mean: np.ndarray
+    lo: np.ndarray
+    hi: np.ndarray
+
+
+def nice_bin_s(duration_s: float, step_s: float, bins: int = 80) -> float:
+    """A round bin width (1, 2 or 5 x 10^k s) giving about ``bins`` bins over ``duration_s``
+    (s), never narrower than one sample period ``step_s`` (s)."""
+    raw = max(duration_s / max(bins, 1), step_s, 1e-9)
+    k = math.floor(math.log10(raw))
+    for m in (1.0, 2.0, 5.0, 10.0):
+        width = m * 10.0**k
+        if width >= raw * (1 - 1e-9):
+            return float(width)
+    return float(raw)  # not reached: 10 x 10^k >= raw
+
+
+def bin_series(t_s: np.ndarray, y: np.ndarray, bin_s: float, t0_s: float = 0.0) -> Binned:
+    """Mean, min and max of ``y`` in consecutive bins of ``bin_s`` seconds from ``t0_s``
+    (pure; NaN samples are ignored, empty bins are NaN)."""
+    t = np.asarray(t_s, np.float64)
+    v = np.asarray(y, np.float64)
+    ok = np.isfinite(t) & np.isfinite(v)
+    t, v = t[ok], v[ok]
+    if t.size == 0 or not bin_s > 0:
+        empty = np.zeros(0)
+        return Binned(empty, empty, empty, empty)
+    idx = np.floor((t - t0_s) / bin_s + 1e-9).astype(np.int64)
+    idx -= min(int(idx.min()), 0)
+    n = int(idx.max()) + 1
+    count = np.bincount(idx, minlength=n).astype(np.float64)
+    total = np.bincount(idx, weights=v, minlength=n)
+    lo = np.full(n, np.inf)
+    hi = np.full(n, -np.inf)
+    np.minimum.at(lo, idx, v)
+    np.maximum.at(hi, idx, v)
+    empty = count == 0
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean = np.where(empty, np.nan, total / np.where(empty, 1.0, count))
+    lo[empty] = np.nan
+    hi[empty] = np.nan
+    centres = t0_s + (np.arange(n) + 0.5) * bin_s
+    return Binned(centres, mean, lo, hi)
+
+
+@dataclass
 class VelocityData:
-    """Fig. 3 for one robot: commanded (t, v, w) against actual (t, v, w) and the bounds."""
+    """Fig. 3 for one robot: commanded (t, v, w) against actual (t, v, w) and the bounds.
+
+    ``v_max``/``w_max`` bound the commands (the input set U); the disturbance d_v, d_w of (4)
+    scales what the robot does by up to 1 + eps, so the actual velocities may reach
+    :attr:`v_actual_max` and :attr:`w_actual_max`. ``w_cmd_bins``/``w_act_bins``: omega per
+    ``bin_s`` seconds (10 Hz samples over minutes are unreadable as dots).
+    """
 
     robot_id: int
     cmd: np.ndarray  # (n, 3): t s, v m/s, w rad/s
     actual: np.ndarray  # (m, 3)
     v_max: float
     w_max: float
+    eps_v: float = 0.0
+    eps_w: float = 0.0
+    bin_s: float = 1.0
+    w_cmd_bins: Binned | None = None
+    w_act_bins: Binned | None = None
+
+    @property
+    def v_actual_max(self) -> float:
+        """(1 + eps_v) v_max (m/s): the largest actual speed the disturbance allows."""
+        return (1.0 + self.eps_v) * self.v_max
+
+    @property
+    def w_actual_max(self) -> float:
+        """(1 + eps_w) w_max (rad/s)."""
+        return (1.0 + self.eps_w) * self.w_max
 
 
-def velocity_data(run: RunData, cfg: FleetConfig) -> list[VelocityData]:
-    """Commands against actual velocities per robot."""
+def velocity_data(run: RunData, cfg: FleetConfig, bins: int = 80) -> list[VelocityData]:
+    """Commands against actual velocities per robot, omega also binned (about ``bins`` bins)."""
+    bin_s = nice_bin_s(run.end_s, cfg.controller.sample_time_s, bins)
     out = []
     for rid in run.robot_ids:
         cmd = run.cmds.get(rid, np.zeros((0, 4)))[:, [0, 2, 3]]
         act = run.states.get(rid, np.zeros((0, 7)))[:, [0, 5, 6]]
-        out.append(VelocityData(rid, cmd, act, cfg.robot.v_max_mps, cfg.robot.w_max_radps))
+        out.append(VelocityData(rid, cmd, act, cfg.robot.v_max_mps, cfg.robot.w_max_radps,
+                                cfg.disturbance.eps_v, cfg.disturbance.eps_w, bin_s,
+                                bin_series(cmd[:, 0], cmd[:, 2], bin_s), bin_series(act[:, 0], act[:, 2], bin_s)))
     return out
 
 
 @dataclass
 class TrackingData:
-    """The distance (m) to the current way-point (each status's ``waypoint``) over time, of the
-    virtual point z = p + b (cos theta, sin theta) that the controllable sets bound (see
-    the notes on the virtual point) and of the centre p; and the set radii (m)."""
+    """The distance (m) to the current way-point w_curr (each status's ``waypoint``) over time,
+    of the virtual point z = p + b (cos theta, sin theta), which the controllable sets and
+    the tube bound (||z - w_curr|| <= tube), and of the centre p, which the body is drawn
+    around (||p - w_curr|| <= tube + b); the set radii (m) and the tube (m, ``None`` without
+    a design). ``z_bins``/``p_bins``: the same per ``bin_s`` seconds."""
 
     errors: dict[int, np.ndarray]  # rid -> (n, 3): t s, ||z - w_curr|| m, ||p - w_curr|| m
-    radii: dict[str, float]
+    radii: dict[str, float]  # "r_0", "r_jn" (any others are drawn too)
     b_m: float
+    tube_m: float | None = None
+    bin_s: float = 1.0
+    z_bins: dict[int, Binned] = field(default_factory=dict)
+    p_bins: dict[int, Binned] = field(default_factory=dict)
 
 
-def tracking_data(run: RunData, radii: Mapping[str, float], b_m: float) -> TrackingData:
-    """||z - w_curr|| and ||p - w_curr|| per status message (``b_m``: the virtual point offset)."""
+def tracking_data(run: RunData, radii: Mapping[str, float], b_m: float, bin_s: float | None = None,
+                  bins: int = 80) -> TrackingData:
+    """||z - w_curr|| and ||p - w_curr|| per status message (``b_m``: the virtual point
+    offset, m). ``radii["tube"]``, when given, is the tube; the others are set radii."""
     errors = {}
     for rid, a in run.statuses.items():
         zx = a[:, 2] + b_m * np.cos(a[:, 4])
         zy = a[:, 3] + b_m * np.sin(a[:, 4])
         errors[rid] = np.stack([a[:, 0], np.hypot(zx - a[:, 5], zy - a[:, 6]), np.hypot(a[:, 2] - a[:, 5],
                                                                                           a[:, 3] - a[:, 6])], 1)
-    return TrackingData(errors, dict(radii), b_m)
+    if bin_s is None:
+        end = max((float(e[-1, 0]) for e in errors.values() if len(e)), default=0.0)
+        bin_s = nice_bin_s(end, 1e-3, bins)
+    rest = {k: float(v) for k, v in radii.items() if k != "tube"}
+    tube = float(radii["tube"]) if "tube" in radii else None
+    return TrackingData(errors, rest, b_m, tube, bin_s,
+                        {r: bin_series(e[:, 0], e[:, 1], bin_s) for r, e in errors.items()},
+                        {r: bin_series(e[:, 0], e[:, 2], bin_s) for r, e in errors.items()})
 
 
 #: Computes the controller design of a configuration (``robot_agent.design.design_controller``,
@@ -460,8 +552,9 @@ DesignFn = Callable[[FleetConfig], Any]
 
 
 def design_radii(cfg: FleetConfig, design: DesignFn | None) -> tuple[dict[str, float], str | None]:
-    """The set radii of the run's controller design: r_0 (terminal), r_jn (largest set) and
-    the safety tube; empty with a note when the design cannot be computed."""
+    """The set radii of the run's controller design (m): ``r_0`` (the smallest terminal set),
+    ``r_jn`` (the largest set) and ``tube`` (the safety tube that bounds ||z - w_curr||);
+    empty with a note when the design cannot be computed."""
     if design is None:
         return {}, "no set radii: no controller design was given"
     try:
@@ -469,7 +562,7 @@ def design_radii(cfg: FleetConfig, design: DesignFn | None) -> tuple[dict[str, f
     except FleetError as exc:
         return {}, f"no set radii: the design failed ({exc})"
     r0 = min(s.terminal_radius for s in d.sets)
-    return {"r_0 (terminal set)": r0, "r_jn (largest set)": d.max_radius, "safety tube": d.safety.tube_m}, None
+    return {"r_0": r0, "r_jn": d.max_radius, "tube": d.safety.tube_m}, None
 
 
 @dataclass
@@ -507,14 +600,47 @@ def trials_data(summaries: Sequence[tuple[str, Mapping[str, Any]]], safety_m: fl
 
 # ----------------------------------------------------------------------------- drawing
 
+#: The figure formats ``fleet report`` writes (``--format``); matplotlib draws each without a screen.
+FORMATS = ("png", "pdf", "svg")
+#: Dots per inch of a PNG figure (and of the raster parts of a PDF or SVG), ``--dpi``.
+DEFAULT_DPI = 150.0
+#: A PDF figure gets a PNG preview beside it for the HTML page, at most this dense.
+PREVIEW_DPI = 80.0
+#: The extra that brings matplotlib (pyproject.toml).
+REPORT_EXTRA = "report"
 
-def _figure(w_in: float, h_in: float) -> Any:
+
+def require_matplotlib(what: str = "fleet report") -> None:
+    """Raise :class:`~fleet.errors.MissingExtraError` (one line) when matplotlib is not installed."""
+    require_extra("matplotlib", REPORT_EXTRA, what)
+
+
+def _figure(w_in: float, h_in: float, dpi: float = DEFAULT_DPI) -> Any:
+    require_matplotlib()
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    fig = Figure(figsize=(w_in, h_in), dpi=110)
+    # constrained layout makes room for the legends drawn outside the axes
+    fig = Figure(figsize=(w_in, h_in), dpi=dpi, layout="constrained")
     FigureCanvasAgg(fig)
     return fig
+
+
+def preview_path(path: Path) -> Path | None:
+    """The PNG preview written beside a PDF figure (browsers do not show a PDF in ``<img>``);
+    ``None`` for PNG and SVG, which the page shows as they are."""
+    return path.with_suffix(".png") if path.suffix.lower() == ".pdf" else None
+
+
+def _save(fig: Any, path: Path, dpi: float) -> None:
+    """Write ``fig`` in the format of ``path``'s suffix (and a PDF's preview); no creation
+    date in PDF and SVG, so the same log gives the same files."""
+    suffix = path.suffix.lower()
+    meta: dict[str, Any] = {"pdf": {"CreationDate": None}, "svg": {"Date": None}}.get(suffix.lstrip("."), {})
+    fig.savefig(path, dpi=dpi, metadata=meta or None)
+    prev = preview_path(path)
+    if prev is not None:
+        fig.savefig(prev, dpi=min(dpi, PREVIEW_DPI))
 
 
 def _color(rid: int, ids: Sequence[int]) -> Any:
@@ -524,19 +650,59 @@ def _color(rid: int, ids: Sequence[int]) -> Any:
     return cmap(list(ids).index(rid) % 10 if rid in ids else rid % 10)
 
 
+def _legend_right(ax: Any, ncol: int = 1) -> None:
+    """The axes' legend outside them, on the right: dense plots have no empty corner."""
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(loc="upper left", bbox_to_anchor=(1.02, 1.0), borderaxespad=0.0, fontsize=8, ncol=ncol)
+
+
+def _legend_below(fig: Any, handles: Sequence[Any], ncol: int) -> None:
+    """One legend under the axes (maps fill their axes)."""
+    if handles:
+        fig.legend(handles=list(handles), loc="outside lower center", ncol=max(1, ncol), fontsize=8, frameon=False)
+
+
+def _cm(m: float) -> str:
+    return f"{m * 100:.2f} cm"
+
+
 def _draw_map_image(ax: Any, img: MapImage, vertices_alpha: float = 0.35) -> None:
     rgb = np.ones(img.state.shape + (3,))
-    rgb[img.state == -1] = (0.78, 0.78, 0.78)
-    rgb[img.state == 1] = (0.0, 0.0, 0.0)
-    green = np.array([0.55, 0.85, 0.55])
+    rgb[img.state == -1] = _RGB_UNKNOWN
+    rgb[img.state == 1] = _RGB_OCC
+    green = np.array(_RGB_VERTEX)
     rgb[img.vertices] = (1 - vertices_alpha) * rgb[img.vertices] + vertices_alpha * green
     ax.imshow(rgb, origin="lower", extent=img.extent, interpolation="nearest")
+
+
+_RGB_OCC = (0.0, 0.0, 0.0)
+_RGB_UNKNOWN = (0.78, 0.78, 0.78)
+_RGB_VERTEX = (0.55, 0.85, 0.55)
+_OBSTACLE_STYLE: dict[str, Any] = dict(fill=False, edgecolor="tab:red", linewidth=1.5, hatch="///")
+
+
+def _map_handles(img: MapImage | None, vertices_label: str = "vertices (free cells)",
+                 vertices_alpha: float = 0.35) -> list[Any]:
+    """Legend entries for the cell colours of :func:`_draw_map_image` that the map shows."""
+    from matplotlib.patches import Patch
+
+    if img is None:
+        return []
+    green = tuple((1 - vertices_alpha) * 1.0 + vertices_alpha * c for c in _RGB_VERTEX)
+    out = [Patch(facecolor=_RGB_OCC, label="evidence (occupied)")]
+    if img.vertices.any():
+        out.append(Patch(facecolor=green, edgecolor="0.6", label=vertices_label))
+    if ((img.state == 0) & ~img.vertices).any():
+        out.append(Patch(facecolor="white", edgecolor="0.6", label="free, not a vertex (inflation)"))
+    if (img.state == -1).any():
+        out.append(Patch(facecolor=_RGB_UNKNOWN, label="unknown"))
+    return out
 
 
 def _draw_obstacles(ax: Any, obstacles: Sequence[tuple[str, float, float, float, float]], **kw: Any) -> None:
     from matplotlib.patches import Circle, Rectangle
 
-    style = dict(fill=False, edgecolor="tab:red", linewidth=1.5, hatch="///")
+    style = dict(_OBSTACLE_STYLE)
     style.update(kw)
     for kind, x, y, sx, sy in obstacles:
         if kind == "box":
@@ -545,19 +711,42 @@ def _draw_obstacles(ax: Any, obstacles: Sequence[tuple[str, float, float, float,
             ax.add_patch(Circle((x, y), sx, **style))
 
 
-def draw_floor_map(data: FloorMapData, path: Path) -> None:
-    """Fig. 1: prior map (black), G_0 (light green), trajectories, zones (triangles), obstacles."""
-    x0, x1, y0, y1 = data.view
+def _map_figure(view: tuple[float, float, float, float], dpi: float, legend_rows: int) -> tuple[Any, Any]:
+    x0, x1, y0, y1 = view
     aspect = (y1 - y0) / max(x1 - x0, 1e-9)
-    fig = _figure(8.0, min(max(8.0 * aspect, 4.0), 12.0) + 0.6)
+    fig = _figure(8.0, min(max(7.2 * aspect, 4.0), 12.0) + 0.5 + 0.22 * legend_rows, dpi)
     ax = fig.add_subplot(1, 1, 1)
+    return fig, ax
+
+
+def draw_floor_map(data: FloorMapData, path: Path, dpi: float = DEFAULT_DPI) -> None:
+    """Fig. 1: prior map (black), G_0 (light green), trajectories, zones (triangles), obstacles;
+    the legend under the map."""
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch
+
+    ids = sorted(data.trajectories)
+    handles = _map_handles(data.map, "$G_0$ vertices (free cells)")
+    for rid in ids:
+        handles.append(Line2D([], [], color=_color(rid, ids), linewidth=1.6, label=f"robot {rid}"))
+    if ids:
+        handles += [Line2D([], [], color="0.3", marker="o", linestyle="none", label="start"),
+                    Line2D([], [], color="0.3", marker="s", linestyle="none", label="end")]
+    if data.zones:
+        handles.append(Line2D([], [], color="tab:orange", marker="^", markersize=9, markeredgecolor="black",
+                              linestyle="none", label="zone"))
+    if data.obstacles:
+        handles.append(Patch(**_OBSTACLE_STYLE, label="obstacle (ground truth)"))
+    if data.walkers:
+        handles.append(Line2D([], [], color="tab:purple", linestyle=":", label="walker"))
+    ncol = min(len(handles), 5)
+    fig, ax = _map_figure(data.view, dpi, -(-len(handles) // max(ncol, 1)))
     if data.map is not None:
         _draw_map_image(ax, data.map)
-    ids = sorted(data.trajectories)
     for rid in ids:
         xy = data.trajectories[rid]
         c = _color(rid, ids)
-        ax.plot(xy[:, 0], xy[:, 1], "-", color=c, linewidth=1.6, label=f"robot {rid}")
+        ax.plot(xy[:, 0], xy[:, 1], "-", color=c, linewidth=1.6)
         ax.plot(xy[0, 0], xy[0, 1], "o", color=c, markersize=6)
         ax.plot(xy[-1, 0], xy[-1, 1], "s", color=c, markersize=6)
     for trail in data.walkers:
@@ -566,120 +755,184 @@ def draw_floor_map(data: FloorMapData, path: Path) -> None:
     for name, (zx, zy) in data.zones.items():
         ax.plot(zx, zy, "^", color="tab:orange", markersize=11, markeredgecolor="black")
         ax.annotate(f"({name})", (zx, zy), textcoords="offset points", xytext=(6, 6), fontsize=10)
+    x0, x1, y0, y1 = data.view
     ax.set_xlim(x0, x1)
     ax.set_ylim(y0, y1)
     ax.set_aspect("equal")
-    ax.set_xlabel("x [m]")
-    ax.set_ylabel("y [m]")
-    ax.set_title("Floor map: prior map (black), G_0 (green), trajectories (o start, s end), zones (^), obstacles (red)",
-                 fontsize=9)
-    if ids:
-        ax.legend(loc="best", fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path)
+    ax.set_xlabel("$x$ [m]")
+    ax.set_ylabel("$y$ [m]")
+    ax.set_title("Floor map: prior map, $G_0$ and the trajectories", fontsize=10)
+    _legend_below(fig, handles, ncol)
+    _save(fig, path, dpi)
 
 
-def draw_map_at(data: MapAtData, path: Path) -> None:
+def draw_map_at(data: MapAtData, path: Path, dpi: float = DEFAULT_DPI) -> None:
     """M(k) at one time: evidence (black), unknown (grey), vertices (green); evidence that
     appeared since G_0 in red, cleared in blue; robots and ground-truth obstacles."""
-    x0, x1, y0, y1 = data.view
-    aspect = (y1 - y0) / max(x1 - x0, 1e-9)
-    fig = _figure(8.0, min(max(8.0 * aspect, 4.0), 12.0) + 0.6)
-    ax = fig.add_subplot(1, 1, 1)
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch
+
+    ids = sorted(data.robots)
+    handles = _map_handles(data.map)
+    handles += [Patch(facecolor=(0.85, 0.1, 0.1), label=f"new evidence since $G_0$ ({int(data.appeared.sum())} cells)"),
+                Patch(facecolor=(0.1, 0.3, 0.95), label=f"prior evidence cleared ({int(data.cleared.sum())} cells)")]
+    if data.obstacles:
+        handles.append(Patch(fill=False, edgecolor="tab:red", linestyle="--", linewidth=1.5,
+                             label="obstacle (ground truth)"))
+    handles += [Line2D([], [], color=_color(rid, ids), marker="o", markeredgecolor="black", linestyle="none",
+                       label=f"robot {rid}") for rid in ids]
+    ncol = min(len(handles), 4)
+    fig, ax = _map_figure(data.view, dpi, -(-len(handles) // max(ncol, 1)))
     _draw_map_image(ax, data.map)
     overlay = np.zeros(data.map.state.shape + (4,))
     overlay[data.appeared] = (0.85, 0.1, 0.1, 1.0)
     overlay[data.cleared] = (0.1, 0.3, 0.95, 1.0)
     ax.imshow(overlay, origin="lower", extent=data.map.extent, interpolation="nearest")
     _draw_obstacles(ax, data.obstacles, hatch=None, edgecolor="tab:red", linestyle="--")
-    ids = sorted(data.robots)
     for rid, (x, y) in data.robots.items():
-        ax.plot(x, y, "o", color=_color(rid, ids), markersize=7, markeredgecolor="black", label=f"robot {rid}")
+        ax.plot(x, y, "o", color=_color(rid, ids), markersize=7, markeredgecolor="black")
+    x0, x1, y0, y1 = data.view
     ax.set_xlim(x0, x1)
     ax.set_ylim(y0, y1)
     ax.set_aspect("equal")
-    ax.set_xlabel("x [m]")
-    ax.set_ylabel("y [m]")
-    ax.set_title(f"M(k) at t = {data.t_s:g} s: {int(data.appeared.sum())} cells of new evidence (red), "
-                 f"{int(data.cleared.sum())} prior cells cleared (blue)", fontsize=9)
-    if ids:
-        ax.legend(loc="best", fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path)
+    ax.set_xlabel("$x$ [m]")
+    ax.set_ylabel("$y$ [m]")
+    ax.set_title(f"The map $M(k)$ at $t$ = {data.t_s:g} s", fontsize=10)
+    _legend_below(fig, handles, ncol)
+    _save(fig, path, dpi)
 
 
-def draw_pair_distances(data: PairDistanceData, path: Path) -> None:
-    """Fig. 2: D^{ij}(t) for every pair with the safety distance."""
-    fig = _figure(8.0, 4.2)
+def draw_pair_distances(data: PairDistanceData, path: Path, dpi: float = DEFAULT_DPI) -> None:
+    """Fig. 2: D^{ij}(t) for every pair with the safety distance; the legend on the right."""
+    fig = _figure(8.6, 4.2, dpi)
     ax = fig.add_subplot(1, 1, 1)
     for (a, b), d in data.pairs.items():
-        ax.plot(data.t_s, d, "-", linewidth=1.3, label=f"D^{{{a},{b}}}")
+        ax.plot(data.t_s, d, "-", linewidth=1.3, label=f"$D^{{{a},{b}}}$")
     ax.axhline(data.safety_m, color="black", linestyle="--", linewidth=1.2,
-               label=f"safety distance {data.safety_m:.2f} m")
+               label=f"safety distance\n$2\\,r_{{\\mathrm{{foot}}}}$ = {data.safety_m:.2f} m")
     if data.minimum is not None:
         (a, b), t, d = data.minimum
-        ax.plot(t, d, "kx", markersize=9)
-        ax.annotate(f"min {d:.2f} m ({a},{b}) at {t:.1f} s", (t, d), textcoords="offset points", xytext=(6, -14),
-                    fontsize=8)
-    ax.set_xlabel("t [s]")
-    ax.set_ylabel("distance [m]")
+        ax.plot(t, d, "kx", markersize=9, label=f"min $D^{{{a},{b}}}$ = {d:.2f} m\nat $t$ = {t:.1f} s")
+    ax.set_xlabel("$t$ [s]")
+    ax.set_ylabel("$D^{i,j} = \\|p^i - p^j\\|$ [m]")
     ax.set_ylim(bottom=0)
     ax.set_title("Inter-robot distances", fontsize=10)
-    ax.legend(loc="best", fontsize=8)
+    _legend_right(ax, ncol=2 if len(data.pairs) > 14 else 1)
     ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path)
+    _save(fig, path, dpi)
 
 
-def draw_velocities(data: VelocityData, path: Path) -> None:
-    """Fig. 3: commanded v and w (dots) against actual velocities (dotted) and the bounds."""
-    fig = _figure(8.0, 5.6)
-    for i, (col, name, unit, bound) in enumerate(((1, "v", "m/s", data.v_max), (2, "\\omega", "rad/s", data.w_max))):
-        ax = fig.add_subplot(2, 1, i + 1)
-        ax.plot(data.cmd[:, 0], data.cmd[:, col], ".", color="tab:blue", markersize=3,
-                label=f"command ${name}^{{{data.robot_id}}}$")
-        ax.plot(data.actual[:, 0], data.actual[:, col], ":", color="tab:orange", linewidth=1.5,
-                label=f"actual $\\bar{{{name}}}^{{{data.robot_id}}}$")
-        for s in (1, -1):
-            ax.axhline(s * bound, color="black", linewidth=1.2)
-        ax.set_ylabel(f"${name}$ [{unit}]")
+def _binned_worthwhile(b: Binned | None, samples: int) -> bool:
+    """Binning helps when bins hold several samples each (else the plain line is as readable)."""
+    return b is not None and b.t_s.size > 0 and samples >= 2 * b.t_s.size
+
+
+def _draw_bound(ax: Any, bound: float, label: str, **style: Any) -> None:
+    ax.axhline(bound, label=label, **style)
+    ax.axhline(-bound, **style)
+
+
+def draw_velocities(data: VelocityData, path: Path, dpi: float = DEFAULT_DPI) -> None:
+    """Fig. 3: commanded against actual v (lines) and omega (binned mean with a min-max band
+    when the samples are dense), with the command bounds and the disturbed bounds."""
+    fig = _figure(9.0, 5.8, dpi)
+    i = data.robot_id
+    axes = [fig.add_subplot(2, 1, 1)]
+    axes.append(fig.add_subplot(2, 1, 2, sharex=axes[0]))
+    ax = axes[0]
+    ax.plot(data.cmd[:, 0], data.cmd[:, 1], "-", color="tab:blue", linewidth=1.2, drawstyle="steps-post",
+            label=f"command $v^{{{i}}}$")
+    ax.plot(data.actual[:, 0], data.actual[:, 1], "-", color="tab:orange", linewidth=0.8, alpha=0.9,
+            label=f"actual $\\bar{{v}}^{{{i}}}$")
+    _draw_bound(ax, data.v_max, f"$\\pm v_{{\\max}}$ = {data.v_max:.3g} m/s\n(command bound)", color="black",
+                linewidth=1.2)
+    _draw_bound(ax, data.v_actual_max, f"$\\pm(1+\\epsilon_v)\\,v_{{\\max}}$ = {data.v_actual_max:.3g} m/s\n"
+                f"(disturbed, $\\epsilon_v$ = {data.eps_v:g})", color="0.35", linestyle="--", linewidth=1.1)
+    ax.set_ylabel("$v$ [m/s]")
+
+    ax = axes[1]
+    n_w = max(len(data.cmd), len(data.actual))
+    if _binned_worthwhile(data.w_cmd_bins, n_w) and data.w_cmd_bins is not None and data.w_act_bins is not None:
+        per = f"{data.bin_s:g} s"
+        for b, color, name in ((data.w_cmd_bins, "tab:blue", f"command $\\omega^{{{i}}}$"),
+                               (data.w_act_bins, "tab:orange", f"actual $\\bar{{\\omega}}^{{{i}}}$")):
+            ax.fill_between(b.t_s, b.lo, b.hi, color=color, alpha=0.22, linewidth=0, label=f"{name}: min to max")
+            ax.plot(b.t_s, b.mean, "-", color=color, linewidth=1.3, label=f"{name}: mean")
+        ax.set_title(f"$\\omega$ per {per} bin", fontsize=9)
+    else:
+        ax.plot(data.cmd[:, 0], data.cmd[:, 2], "-", color="tab:blue", linewidth=1.2, drawstyle="steps-post",
+                label=f"command $\\omega^{{{i}}}$")
+        ax.plot(data.actual[:, 0], data.actual[:, 2], "-", color="tab:orange", linewidth=0.8,
+                label=f"actual $\\bar{{\\omega}}^{{{i}}}$")
+    _draw_bound(ax, data.w_max, f"$\\pm \\omega_{{\\max}}$ = {data.w_max:.3g} rad/s\n(command bound)", color="black",
+                linewidth=1.2)
+    _draw_bound(ax, data.w_actual_max, f"$\\pm(1+\\epsilon_\\omega)\\,\\omega_{{\\max}}$ = {data.w_actual_max:.3g} "
+                f"rad/s\n(disturbed, $\\epsilon_\\omega$ = {data.eps_w:g})", color="0.35", linestyle="--",
+                linewidth=1.1)
+    ax.set_ylabel("$\\omega$ [rad/s]")
+    ax.set_xlabel("$t$ [s]")
+    for ax, col, bound in ((axes[0], 1, data.v_actual_max), (axes[1], 2, data.w_actual_max)):
         seen = [np.abs(a[:, col]).max() for a in (data.cmd, data.actual) if len(a)]
-        lim = max([1.15 * bound] + [1.05 * v for v in seen])  # the disturbance may carry the actual beyond the bound
+        lim = max([1.12 * bound] + [1.05 * v for v in seen])
         ax.set_ylim(-lim, lim)
         ax.grid(alpha=0.3)
-        ax.legend(loc="upper right", fontsize=8)
-    ax.set_xlabel("t [s]")
-    fig.suptitle(f"Robot {data.robot_id}: commands, actual velocities and the bounds |v_max|, |w_max|", fontsize=10)
-    fig.tight_layout()
-    fig.savefig(path)
+        _legend_right(ax)
+    fig.suptitle(f"Robot {i}: commands and actual velocities", fontsize=10)
+    _save(fig, path, dpi)
 
 
-def draw_tracking(data: TrackingData, path: Path) -> None:
-    """Distance to the current way-point per robot, with the set radii."""
-    fig = _figure(8.0, 4.2)
-    ax = fig.add_subplot(1, 1, 1)
+def draw_tracking(data: TrackingData, path: Path, dpi: float = DEFAULT_DPI) -> None:
+    """The tracking error to the current way-point w_curr, per robot: ||z - w_curr|| against
+    the set radii and the tube (the bound the design proves for z), and ||p - w_curr||
+    against tube + b (the same bound for the centre). Dense samples are shown per bin: the
+    largest value (line, what the bound is about) over a min-max band."""
+    fig = _figure(9.0, 6.2, dpi)
     ids = sorted(data.errors)
-    for rid in ids:
-        e = data.errors[rid]
-        c = _color(rid, ids)
-        ax.plot(e[:, 0], e[:, 1], "-", linewidth=1.1, color=c, label=f"robot {rid}: virtual point z")
-        ax.plot(e[:, 0], e[:, 2], ":", linewidth=0.9, color=c, label=f"robot {rid}: centre p")
+    top = fig.add_subplot(2, 1, 1)
+    bottom = fig.add_subplot(2, 1, 2, sharex=top)
+    per = f"{data.bin_s:g} s"
+    for ax, col, bins, point in ((top, 1, data.z_bins, "z"), (bottom, 2, data.p_bins, "p")):
+        for rid in ids:
+            e = data.errors[rid]
+            c = _color(rid, ids)
+            worst = float(np.nanmax(e[:, col])) if len(e) else math.nan
+            b = bins.get(rid)
+            if _binned_worthwhile(b, len(e)) and b is not None:
+                ax.fill_between(b.t_s, b.lo * 100, b.hi * 100, color=c, alpha=0.18, linewidth=0)
+                ax.plot(b.t_s, b.hi * 100, "-", color=c, linewidth=1.2, label=f"robot {rid} (worst {_cm(worst)})")
+            else:
+                ax.plot(e[:, 0], e[:, col] * 100, "-", color=c, linewidth=1.1, label=f"robot {rid} (worst {_cm(worst)})")
+        ax.set_ylabel(f"$\\|{point} - w_{{\\mathrm{{curr}}}}\\|$ [cm]")
+        worst_all = max((float(np.nanmax(e[:, col])) for e in data.errors.values() if len(e)), default=0.0)
+        bound = (data.tube_m + (data.b_m if col == 2 else 0.0)) if data.tube_m is not None else 0.0
+        ax.set_ylim(0, 110 * max(worst_all, bound, 1e-3))  # room above the bound line
+        ax.grid(alpha=0.3)
     styles = ["--", "-.", ":"]
-    for i, (name, r) in enumerate(data.radii.items()):
-        ax.axhline(r, color="black", linestyle=styles[i % 3], linewidth=1.1, label=f"{name} {r * 100:.1f} cm")
-    ax.set_xlabel("t [s]")
-    ax.set_ylabel("distance to w_curr [m]")
-    ax.set_ylim(bottom=0)
-    ax.set_title(f"Tracking error to the current way-point (z = p + b (cos, sin), b = {data.b_m:g} m)", fontsize=10)
-    ax.legend(loc="best", fontsize=8)
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path)
+    names = {"r_0": "$r_0$ (terminal set)", "r_jn": "$r_{j_n}$ (largest set)"}
+    for k, (name, r) in enumerate(data.radii.items()):
+        top.axhline(r * 100, color="0.3", linestyle=styles[k % 3], linewidth=1.0,
+                    label=f"{names.get(name, name)} {_cm(r)}")
+    if data.tube_m is not None:
+        top.axhline(data.tube_m * 100, color="black", linewidth=1.5, label=f"tube {_cm(data.tube_m)}:\nbounds "
+                    f"$\\|z - w_{{\\mathrm{{curr}}}}\\|$")
+        tb = data.tube_m + data.b_m
+        bottom.axhline(tb * 100, color="black", linewidth=1.5, label=f"tube + $b$ {_cm(tb)}:\nbounds "
+                       f"$\\|p - w_{{\\mathrm{{curr}}}}\\|$")
+    sub = f"largest per {per} bin over its min-max band" if any(
+        _binned_worthwhile(data.z_bins.get(r), len(data.errors[r])) for r in ids) else "every status"
+    top.set_title(f"Virtual point $z = p + b\\,(\\cos\\theta, \\sin\\theta)$, $b$ = {data.b_m:g} m ({sub})",
+                  fontsize=9)
+    bottom.set_title("Centre $p$ (the body is a disk around $p$)", fontsize=9)
+    bottom.set_xlabel("$t$ [s]")
+    for ax in (top, bottom):
+        _legend_right(ax)
+    fig.suptitle("Tracking error to the current way-point $w_{\\mathrm{curr}}$", fontsize=10)
+    _save(fig, path, dpi)
 
 
-def draw_trials(data: TrialsData, path: Path) -> None:
+def draw_trials(data: TrialsData, path: Path, dpi: float = DEFAULT_DPI) -> None:
     """Histograms across trials: minimum inter-robot distance, tasks per hour, minimum clearance."""
-    fig = _figure(11.0, 3.8)
+    fig = _figure(11.0, 3.8, dpi)
     panels = ((data.min_distance_m, "min inter-robot distance [m]", data.safety_m),
               (data.tasks_per_hour, "tasks completed per hour", None),
               (data.min_clearance_m, "min obstacle clearance [m]", 0.0))
@@ -698,8 +951,7 @@ def draw_trials(data: TrialsData, path: Path) -> None:
         if v.size:
             ax.set_title(f"min {v.min():.3g}, median {np.median(v):.3g}, max {v.max():.3g}", fontsize=8)
     fig.suptitle(f"{len(data.names)} trials, {int(np.nansum(data.collisions))} collisions in all", fontsize=10)
-    fig.tight_layout()
-    fig.savefig(path)
+    _save(fig, path, dpi)
 
 
 # ----------------------------------------------------------------------------- the page
@@ -719,6 +971,15 @@ def _fmt(v: Any) -> str:
     if isinstance(v, float):
         return f"{v:.4g}"
     return "—" if v is None else str(v)
+
+
+def _figure_html(name: str) -> str:
+    """A figure on the page: PNG and SVG as images; a PDF as its PNG preview linking to it."""
+    n = html.escape(name)
+    if name.lower().endswith(".pdf"):
+        prev = html.escape(name[:-4] + ".png")
+        return f"<p><a href='{n}'><img src='{prev}' alt='{n}'></a><br><a href='{n}'>{n}</a></p>"
+    return f"<p><img src='{n}' alt='{n}'></p>"
 
 
 def index_html(title: str, sections: Sequence[tuple[str, Sequence[str]]], metrics: Mapping[str, Any] | None,
@@ -741,7 +1002,7 @@ def index_html(title: str, sections: Sequence[tuple[str, Sequence[str]]], metric
         if not images:
             continue
         parts.append(f"<h2>{html.escape(heading)}</h2>")
-        parts += [f"<p><img src='{html.escape(name)}' alt='{html.escape(name)}'></p>" for name in images]
+        parts += [_figure_html(name) for name in images]
     parts.append("</body></html>")
     return "\n".join(parts) + "\n"
 
@@ -751,7 +1012,7 @@ def index_html(title: str, sections: Sequence[tuple[str, Sequence[str]]], metric
 
 @dataclass
 class ReportResult:
-    """What :func:`write_report` wrote: PNG names (relative to the folder), notes for the
+    """What :func:`write_report` wrote: figure names (relative to the folder), notes for the
     user, the metrics, and the LogError that cut the log short (``None`` if it did not)."""
 
     figures: list[str] = field(default_factory=list)
@@ -765,10 +1026,19 @@ def safety_distance(cfg: FleetConfig) -> float:
     return 2.0 * cfg.robot.footprint_radius_m
 
 
+def check_figure_options(fmt: str, dpi: float) -> None:
+    """``--format`` is one of :data:`FORMATS`, ``--dpi`` a number from 10 to 1200."""
+    if fmt not in FORMATS:
+        raise FleetError(f"must be one of {', '.join(FORMATS)}, got {fmt!r}", field="--format")
+    if not (isinstance(dpi, (int, float)) and math.isfinite(dpi) and 10 <= dpi <= 1200):
+        raise FleetError(f"must be a number from 10 to 1200, got {dpi}", field="--dpi")
+
+
 def report_run(mcap: Path, out: Path, at_s: Sequence[float] = (), map_yaml: Path | None = None,
                design: DesignFn | None = None, title: str | None = None,
-               config: FleetConfig | None = None) -> ReportResult:
-    """Every figure of one run, ``metrics.json`` and ``index.html`` into ``out``."""
+               config: FleetConfig | None = None, fmt: str = "png", dpi: float = DEFAULT_DPI) -> ReportResult:
+    """Every figure of one run (``fmt``: png, pdf or svg, at ``dpi``), ``metrics.json`` and
+    ``index.html`` into ``out``."""
     from fleet.logs.reader import iter_messages, read_metadata
     from fleet.logs.summary import summarize
 
@@ -799,16 +1069,16 @@ def report_run(mcap: Path, out: Path, at_s: Sequence[float] = (), map_yaml: Path
 
     sections: list[tuple[str, list[str]]] = []
     floor = floor_map_data(run, occ, cfg, info.zones)
-    draw_floor_map(floor, out / "floor_map.png")
-    sections.append(("Floor map (Fig. 1)", ["floor_map.png"]))
+    draw_floor_map(floor, out / f"floor_map.{fmt}", dpi)
+    sections.append(("Floor map (Fig. 1)", [f"floor_map.{fmt}"]))
     if at_s:
         if occ is None:
             result.notes.append("no prior map, so no map at --at times")
         else:
             names = []
             for d in map_at_data(run, occ, cfg, at_s, floor.view):
-                name = f"map_at_{d.t_s:g}s.png"
-                draw_map_at(d, out / name)
+                name = f"map_at_{d.t_s:g}s.{fmt}"
+                draw_map_at(d, out / name, dpi)
                 names.append(name)
             sections.append(("The map at chosen times", names))
     if occ is not None:
@@ -817,21 +1087,21 @@ def report_run(mcap: Path, out: Path, at_s: Sequence[float] = (), map_yaml: Path
             result.notes.append(msg)
     pairs = pair_distance_data(run, safety_distance(cfg))
     if pairs.pairs:
-        draw_pair_distances(pairs, out / "distances.png")
-        sections.append(("Inter-robot distances (Fig. 2)", ["distances.png"]))
+        draw_pair_distances(pairs, out / f"distances.{fmt}", dpi)
+        sections.append(("Inter-robot distances (Fig. 2)", [f"distances.{fmt}"]))
     vel_names = []
     for v in velocity_data(run, cfg):
-        name = f"velocities_robot_{v.robot_id}.png"
-        draw_velocities(v, out / name)
+        name = f"velocities_robot_{v.robot_id}.{fmt}"
+        draw_velocities(v, out / name, dpi)
         vel_names.append(name)
     sections.append(("Commands and actual velocities (Fig. 3)", vel_names))
     radii, rnote = design_radii(cfg, design)
     if rnote:
         result.notes.append(rnote)
-    track = tracking_data(run, radii, cfg.controller.b_m)
+    track = tracking_data(run, radii, cfg.controller.b_m, nice_bin_s(run.end_s, cfg.controller.sample_time_s))
     if track.errors:
-        draw_tracking(track, out / "tracking.png")
-        sections.append(("Tracking error", ["tracking.png"]))
+        draw_tracking(track, out / f"tracking.{fmt}", dpi)
+        sections.append(("Tracking error to the current way-point", [f"tracking.{fmt}"]))
     if run.undecodable:
         result.notes.append(f"{run.undecodable} messages could not be decoded and were left out")
     result.figures = [n for _, names in sections for n in names]
@@ -888,7 +1158,8 @@ def trial_folders(folder: Path, top: Mapping[str, Any]) -> list[tuple[str, Path,
 
 
 def report_trials(folder: Path, out: Path, at_s: Sequence[float] = (), map_yaml: Path | None = None,
-                  design: DesignFn | None = None, config: FleetConfig | None = None) -> ReportResult:
+                  design: DesignFn | None = None, config: FleetConfig | None = None, fmt: str = "png",
+                  dpi: float = DEFAULT_DPI) -> ReportResult:
     """A Monte Carlo folder: the distributions across trials, and the full report of the
     trial that came closest (smallest minimum inter-robot distance) in ``out/worst_trial``."""
     top = _load_json(folder / "summary.json")
@@ -907,8 +1178,8 @@ def report_trials(folder: Path, out: Path, at_s: Sequence[float] = (), map_yaml:
 
         cfg = run_config(read_metadata(first_log).get("fleet", {}), config, str(first_log))
     data = trials_data([(n, s) for n, _, s in trials], safety_distance(cfg))
-    draw_trials(data, out / "trials.png")
-    result.figures.append("trials.png")
+    draw_trials(data, out / f"trials.{fmt}", dpi)
+    result.figures.append(f"trials.{fmt}")
     table = {n: {"min_inter_robot_distance_m": float(d), "min_obstacle_clearance_m": float(c),
                  "tasks_per_hour": float(t), "collisions": float(k)}
              for n, d, c, t, k in zip(data.names, data.min_distance_m, data.min_clearance_m, data.tasks_per_hour,
@@ -927,14 +1198,14 @@ def report_trials(folder: Path, out: Path, at_s: Sequence[float] = (), map_yaml:
     name, d, _ = trials[worst]
     if (d / "run.mcap").is_file():
         sub = report_run(d / "run.mcap", out / "worst_trial", at_s, map_yaml, design, title=f"Closest trial: {name}",
-                         config=config)
+                         config=config, fmt=fmt, dpi=dpi)
         result.notes += [f"worst trial {name}: {n}" for n in sub.notes]
         result.figures += [f"worst_trial/{f}" for f in sub.figures]
         links.append((f"the closest trial ({name}) in full", "worst_trial/index.html"))
         if sub.error is not None:
             result.error = sub.error
     shown = {k: v for k, v in metrics.items() if k != "per_trial"}
-    (out / "index.html").write_text(index_html(f"Monte Carlo report: {folder.name}", [("Across trials", ["trials.png"])],
+    (out / "index.html").write_text(index_html(f"Monte Carlo report: {folder.name}", [("Across trials", [f"trials.{fmt}"])],
                                                shown, result.notes, links))
     return result
 
@@ -952,18 +1223,23 @@ def is_trials_folder(path: Path) -> bool:
 
 
 def write_report(path: Path, out: Path, at_s: Sequence[float] = (), map_yaml: Path | None = None,
-                 design: DesignFn | None = None, config: FleetConfig | None = None) -> ReportResult:
+                 design: DesignFn | None = None, config: FleetConfig | None = None, fmt: str = "png",
+                 dpi: float = DEFAULT_DPI) -> ReportResult:
     """``fleet report``: a run's MCAP file, a run folder (``run.mcap`` inside), or a Monte
-    Carlo folder. Raises :class:`LogError` for a path that is none of these."""
+    Carlo folder; figures in ``fmt`` (png, pdf or svg) at ``dpi``. Raises :class:`LogError`
+    for a path that is none of these, :class:`~fleet.errors.MissingExtraError` without
+    matplotlib (before reading anything)."""
+    check_figure_options(fmt, dpi)
+    require_matplotlib()
     path = Path(path)
     for t in at_s:
         if not math.isfinite(t) or t < 0:
             raise LogError(f"must be a simulated time >= 0, got {t}", field="--at")
     if path.is_dir():
         if is_trials_folder(path):
-            return report_trials(path, out, at_s, map_yaml, design, config)
+            return report_trials(path, out, at_s, map_yaml, design, config, fmt, dpi)
         if (path / "run.mcap").is_file():
-            return report_run(path / "run.mcap", out, at_s, map_yaml, design, config=config)
+            return report_run(path / "run.mcap", out, at_s, map_yaml, design, config=config, fmt=fmt, dpi=dpi)
         raise LogError("neither a run folder (run.mcap) nor a Monte Carlo folder (summary.json with 'trials')",
                        file=str(path))
-    return report_run(path, out, at_s, map_yaml, design, config=config)
+    return report_run(path, out, at_s, map_yaml, design, config=config, fmt=fmt, dpi=dpi)

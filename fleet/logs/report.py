@@ -605,7 +605,7 @@ FORMATS = ("png", "pdf", "svg")
 #: Dots per inch of a PNG figure (and of the raster parts of a PDF or SVG), ``--dpi``.
 DEFAULT_DPI = 150.0
 #: A PDF figure gets a PNG preview beside it for the HTML page, at most this dense.
-PREVIEW_DPI = 80.0
+PREVIEW_DPI = 100.0
 #: The extra that brings matplotlib (pyproject.toml).
 REPORT_EXTRA = "report"
 
@@ -635,9 +635,13 @@ def preview_path(path: Path) -> Path | None:
 def _save(fig: Any, path: Path, dpi: float) -> None:
     """Write ``fig`` in the format of ``path``'s suffix (and a PDF's preview); no creation
     date in PDF and SVG, so the same log gives the same files."""
-    suffix = path.suffix.lower()
-    meta: dict[str, Any] = {"pdf": {"CreationDate": None}, "svg": {"Date": None}}.get(suffix.lstrip("."), {})
-    fig.savefig(path, dpi=dpi, metadata=meta or None)
+    from matplotlib import rc_context
+
+    suffix = path.suffix.lower().lstrip(".")
+    meta: dict[str, Any] = {"pdf": {"CreationDate": None}, "svg": {"Date": None}}.get(suffix, {})
+    # SVG element ids are random unless salted
+    with rc_context({"svg.hashsalt": "fleet-report"}):
+        fig.savefig(path, dpi=dpi, metadata=meta or None)
     prev = preview_path(path)
     if prev is not None:
         fig.savefig(prev, dpi=min(dpi, PREVIEW_DPI))

@@ -41,6 +41,17 @@ BIT_VERTEX: int = 4
 
 SNAPSHOT_FORMAT = "fleet.grid/1"
 
+#: A ray's free pass takes the cells whose square, shrunk by this much (cells) on every
+#: side, the ray crosses: the cells whose interior it crosses, less slivers thinner than
+#: this along an edge or at a corner. Not 0 because a ray's geometry is known only to the
+#: rounding of its end point (float32 on the wire: 2^-24 of the coordinate, 1e-5 cells at
+#: 16 m and 5 cm, 6e-4 cells at 800 m) and of the simulated caster (float32 crossings,
+#: decided 2^-11 cells past a corner): with 0, a ray that truly passes a wall's corner
+#: exactly, rounded, crossed the wall cell over 1e-5 cells and cleared it. 2^-8 cells (0.2
+#: mm at 5 cm) is far below any beam's width, and dyadic, so that lattice input is decided
+#: exactly (fleet/traversal.py).
+FREE_INSET_CELLS: float = 2.0 ** -8
+
 # 4-connectivity: with the planner's rule that a diagonal step needs both orthogonal
 # neighbours to be vertices, diagonal edges never join two 4-components.
 _FOUR = ndimage.generate_binary_structure(2, 1)
@@ -82,6 +93,32 @@ def count_near(evidence: np.ndarray, dr: np.ndarray, dc: np.ndarray) -> np.ndarr
         else:
             near[-r:] += hs[: rows + r]
     return near.astype(np.int16)
+
+
+def hit_cells_grid_units(ends: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """The hit cells of returns at ``ends`` (n, 2) (grid units, (x, y) = (col, row)): flat int64.
+
+    Every in-grid cell whose **closed** square contains the point: I(y) of (8) for a point
+    inside a cell, both cells for a point on a cell edge, all four for a lattice corner. It
+    depends on the point only, not on the ray's direction: a return exactly on a wall's face
+    marks the wall's cell whichever side the wall is seen from (``floor`` alone marks the
+    cell in front of a face seen from above or from the right, and the closed-cover free
+    pass then cleared the wall's own cell). The cost, at exact face hits only, is one cell
+    of evidence in front of the face. A cell may appear more than once.
+    """
+    ends = np.asarray(ends, dtype=np.float64).reshape(-1, 2)
+    rows, cols = int(shape[0]), int(shape[1])
+    col_hi = np.floor(ends[:, 0])
+    row_hi = np.floor(ends[:, 1])
+    # On a line (the point is a whole number) the cell below or to the left too.
+    col_lo = np.where(col_hi == ends[:, 0], col_hi - 1.0, col_hi)
+    row_lo = np.where(row_hi == ends[:, 1], row_hi - 1.0, row_hi)
+    out = []
+    for c in (col_lo, col_hi):
+        for r in (row_lo, row_hi):
+            ok = (c >= 0) & (c < cols) & (r >= 0) & (r < rows)
+            out.append(r[ok].astype(np.int64) * cols + c[ok].astype(np.int64))
+    return np.concatenate(out)
 
 
 def unique_cells(cells: np.ndarray) -> np.ndarray:
@@ -294,7 +331,6 @@ class GridGraph:
         if origins.shape[0] == 0:
             empty = np.zeros(0, dtype=np.int64)
             return empty, empty
-        rows, cols = self.shape
         origin = np.asarray(self.origin_xy_m)[None, :]
         u0 = (origins - origin) / self.resolution_m
         u1 = (ends - origin) / self.resolution_m
@@ -311,13 +347,12 @@ class GridGraph:
         # Only cells a free pass would change matter (evidence or unknown): in steady state
         # a few out of thousands, so the traversal filters them as it goes.
         clearable = self._clearable.reshape(-1)
-        free = traverse_marked_cells_grid_units(u0, u1_free, self.shape, clearable, self._work)
-
-        # The hit cell of each hit ray is I(y) of (8).
-        end_col = np.floor(u1[:, 0])
-        end_row = np.floor(u1[:, 1])
-        end_ok = hit & (end_col >= 0) & (end_col < cols) & (end_row >= 0) & (end_row < rows)
-        hit_cells = end_row[end_ok].astype(np.int64) * cols + end_col[end_ok].astype(np.int64)
+        # A ray frees only the cells whose interior it crosses (deeper than FREE_INSET_CELLS):
+        # a ray that grazes a cell's corner or runs along its edge has not seen into it (and
+        # the simulated caster reports no hit there). docs/grid.md, "Update rules".
+        free = traverse_marked_cells_grid_units(u0, u1_free, self.shape, clearable, self._work,
+                                                inset=FREE_INSET_CELLS)
+        hit_cells = hit_cells_grid_units(u1[hit], self.shape)
 
         # Free = Gamma minus every hit cell of the batch: that removes each ray's own hit
         # cell and makes a hit win over a free pass in the same merge, whichever robot saw it.

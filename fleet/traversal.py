@@ -1,28 +1,53 @@
-"""The exact cell traversal Gamma of (13), vectorised over many rays.
+"""The exact cell traversal Gamma of (13), vectorised over many rays, in two covers.
 
-Gamma(L) is taken as **every cell whose closed square the closed segment L touches**
-(a "supercover"). That is a superset of the paper's floor-map definition
+**Closed cover** (the default): every cell whose *closed* square the closed segment L
+touches (a "supercover"). That is a superset of the paper's floor-map definition
 ``{I(p) : p in L}``, and it is symmetric: the paper's half-open cells would make the
 result depend on the direction of travel whenever the segment runs along a grid line.
-Consequences, all of measure zero for real LiDAR data but exact for lattice-aligned input:
+At lattice-aligned input:
 
 * a segment through a lattice corner touches all four cells around the corner (the two
   it travels between and the two it only grazes at the corner point);
 * a segment lying on a grid line touches the cells on both sides of the line;
 * an end point on a grid line touches the cells on both sides of that line.
 
+This is the cover for questions of the kind "may anything of this segment lie in a bad
+cell" (the planner's line-of-sight test).
+
+**Interior cover** (``interior=True``): every cell whose *open* square the segment crosses
+over a positive length. Corners and edges that the segment only touches are left out: a
+segment through a lattice corner crosses just the cells it travels between, a segment on
+a grid line crosses no cell along that stretch, and a degenerate segment (a point) crosses
+none. Also symmetric (independent of the direction of travel), and a subset of the closed
+cover. This is the cover for "this segment was seen to be free" (a LiDAR ray's free pass,
+:meth:`fleet.grid.GridGraph.update`): a ray that merely grazes a wall's corner or runs
+along its face says nothing about the wall cell, and the simulated caster reports no hit
+there.
+
 Algorithm (no Python loop over rays or cells): each ray is swept along its major axis
-(the axis of the larger |delta|; one dense pass serves both kinds of ray). For each closed strip ``[c, c+1]`` of the major axis the
-segment meets, its minor coordinate spans ``[lo, hi]`` (linear, so the extremes are at the
-clipped strip ends), and the closed cells it touches in that strip are minor indices
-``ceil(lo) - 1 .. floor(hi)``. With ``|slope| <= 1`` that is at most three cells per strip,
-so the work is dense ``(strips, rays)`` arrays, one pass per candidate cell of a strip.
-The minor coordinate at a strip boundary is computed as ``b0 + ((c - a0) * db) / da``
-so that, for inputs with few significant bits (integers, dyadic fractions), lattice
-crossings are computed exactly and corners are detected exactly; the end points are used
-verbatim. Every floating-point operation on a boundary value is elementwise (no
-reduction, no reassociation), so the result does not depend on the layout of the arrays
-or on which rays share a batch.
+(the axis of the larger |delta|; one dense pass serves both kinds of ray). For each strip
+``[c, c+1]`` of the major axis the segment meets (closed: touches; interior: meets over a
+positive length), its minor coordinate spans ``[lo, hi]`` (linear, so the extremes are at
+the clipped strip ends), and the cells of the strip are minor indices ``ceil(lo) - 1 ..
+floor(hi)`` (closed) or ``floor(lo) .. ceil(hi) - 1`` (interior). With ``|slope| <= 1``
+that is at most three (closed) or two (interior) cells per strip, so the work is dense
+``(strips, rays)`` arrays, one pass per candidate cell of a strip.
+
+Precision. A segment that reaches beyond the box ``[-B, cols + B] x [-B, rows + B]`` (grid
+units, ``B = max(rows, cols)``) is first clipped to it, with exact rational arithmetic (a
+Python loop, but only over such segments: never a LiDAR ray inside its map), and the clip
+points rounded to the nearest float; so no far end point, however large, enters the
+floating-point formula below. Within the box, the minor coordinate at a strip boundary
+``c`` is ``b0 + ((c - a0) * db) / da``, end points are used verbatim. For inputs with few
+significant bits (integers, dyadic fractions such as multiples of 1/8 well below 2^40 grid
+units) every operation of that formula is exact, so lattice crossings and corners are
+decided exactly (tested against a rational oracle). For other inputs each crossing carries
+a rounding error of a few ulp of the box size (about 1e-12 grid units on a 1000-cell
+grid): only a segment passing within that distance of a lattice line or point may gain
+or lose the cell it grazes (tested: the result lies between the exact covers of squares
+shrunk and grown by 1e-9). Every floating-point operation on a boundary value is
+elementwise (no reduction, no reassociation), so the result does not depend on the layout
+of the arrays or on which rays share a batch.
 
 Coordinates: world ``(x, y)`` in metres, cell ``(row, col)`` with
 ``row = floor((y - origin_y) / R)``, ``col = floor((x - origin_x) / R)``, flat index
@@ -30,6 +55,8 @@ Coordinates: world ``(x, y)`` in metres, cell ``(row, col)`` with
 """
 
 from __future__ import annotations
+
+from fractions import Fraction
 
 import numpy as np
 
@@ -57,26 +84,29 @@ class Workspace:
         return buf[:size].reshape(shape)
 
 
-def traverse_grid_units(u0: np.ndarray, u1: np.ndarray, shape: tuple[int, int]
+def traverse_grid_units(u0: np.ndarray, u1: np.ndarray, shape: tuple[int, int], *, inset: float | None = None
                         ) -> tuple[np.ndarray, np.ndarray]:
     """:func:`traverse` for segments already in grid units (``(x, y)`` = (col, row) space).
 
     Returns (ray_index int64[m], flat_cell int64[m]), each (ray, cell) pair once, in an
-    unspecified order.
+    unspecified order. ``inset`` (grid units) selects the interior cover of the squares
+    shrunk by that much on every side (module docstring); ``None``, the closed cover.
     """
-    ray, flat = _traverse(u0, u1, shape, with_ray=True)
+    ray, flat = _traverse(u0, u1, shape, with_ray=True, inset=inset)
     assert ray is not None
     return ray, flat
 
 
-def traverse_cells_grid_units(u0: np.ndarray, u1: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+def traverse_cells_grid_units(u0: np.ndarray, u1: np.ndarray, shape: tuple[int, int], *,
+                              inset: float | None = None) -> np.ndarray:
     """The flat cells of :func:`traverse_grid_units` without the ray index (a cell touched
     by several rays appears once per ray); cheaper when only the union matters."""
-    return _traverse(u0, u1, shape, with_ray=False)[1]
+    return _traverse(u0, u1, shape, with_ray=False, inset=inset)[1]
 
 
 def traverse_marked_cells_grid_units(u0: np.ndarray, u1: np.ndarray, shape: tuple[int, int],
-                                     marked: np.ndarray, work: Workspace | None = None) -> np.ndarray:
+                                     marked: np.ndarray, work: Workspace | None = None, *,
+                                     inset: float | None = None) -> np.ndarray:
     """The cells of :func:`traverse_cells_grid_units` that are ``True`` in ``marked``.
 
     ``marked`` is a flat bool array of ``rows * cols`` cells. Returns flat int64 cells, a
@@ -85,20 +115,21 @@ def traverse_marked_cells_grid_units(u0: np.ndarray, u1: np.ndarray, shape: tupl
     When few touched cells are marked (a map merge needs only the cells a free pass would
     change) this is much cheaper: ``marked`` is looked up densely, strip by strip, and the
     full cell list is never built. ``work`` (optional) keeps the scratch arrays between calls.
+    ``inset`` selects the cover as for :func:`traverse_grid_units`.
     """
     marked = np.asarray(marked, dtype=bool).reshape(-1)
     if marked.size != int(shape[0]) * int(shape[1]):
         raise ValueError(f"marked has {marked.size} cells, the grid {shape[0]} x {shape[1]}")
     work = Workspace() if work is None else work
-    strips = _strips(u0, u1, shape, work)
+    strips = _strips(u0, u1, shape, work, inset)
     if strips is None:
         return np.zeros(0, dtype=np.int64)
     start, width, s_minor = strips
     hot = work.array("hot", start.shape, np.bool_)
     valid = work.array("valid", start.shape, np.bool_)
     out = [np.zeros(0, dtype=np.int64)]  # widest < 0: no ray touches a cell of the grid
-    # Three cells in one strip need a slope of exactly 1 or a lattice point: skip the third
-    # (or second) slab when no strip has one. fmax ignores the NaN of degenerate input.
+    # Three cells in one strip (closed cover only) need a slope of exactly 1 or a lattice
+    # point: skip the third (or second) slab when no strip has one. fmax ignores the NaN of degenerate input.
     widest = float(np.fmax.reduce(width, axis=None, initial=-1.0))
     for o in range(int(min(widest, 2.0)) + 1):
         if o:
@@ -110,9 +141,9 @@ def traverse_marked_cells_grid_units(u0: np.ndarray, u1: np.ndarray, shape: tupl
     return np.concatenate(out)
 
 
-def _traverse(u0: np.ndarray, u1: np.ndarray, shape: tuple[int, int], with_ray: bool
+def _traverse(u0: np.ndarray, u1: np.ndarray, shape: tuple[int, int], with_ray: bool, inset: float | None
               ) -> tuple[np.ndarray | None, np.ndarray]:
-    strips = _strips(u0, u1, shape, Workspace())
+    strips = _strips(u0, u1, shape, Workspace(), inset)
     if strips is None:
         empty = np.zeros(0, dtype=np.int64)
         return empty, empty
@@ -131,13 +162,48 @@ def _traverse(u0: np.ndarray, u1: np.ndarray, shape: tuple[int, int], with_ray: 
     return (np.concatenate(rays) if with_ray else None), flat
 
 
-def _strips(u0: np.ndarray, u1: np.ndarray, shape: tuple[int, int], work: Workspace
+def _clip_box(shape: tuple[int, int]) -> tuple[float, float, float, float]:
+    """The box (x_lo, x_hi, y_lo, y_hi) in grid units outside which segments are clipped."""
+    rows, cols = int(shape[0]), int(shape[1])
+    b = float(max(rows, cols, 1))
+    return -b, cols + b, -b, rows + b
+
+
+def _clip_exactly(p0: tuple[float, float], p1: tuple[float, float], box: tuple[float, float, float, float]
+                  ) -> tuple[tuple[float, float], tuple[float, float]] | None:
+    """The closed segment p0 -> p1 clipped to the closed ``box`` in exact rational arithmetic,
+    its end points rounded to the nearest float (the same orientation); ``None`` if it misses."""
+    q0 = (Fraction(p0[0]), Fraction(p0[1]))
+    q1 = (Fraction(p1[0]), Fraction(p1[1]))
+    bounds = ((Fraction(box[0]), Fraction(box[1])), (Fraction(box[2]), Fraction(box[3])))
+    t0, t1 = Fraction(0), Fraction(1)
+    for axis in range(2):
+        lo, hi = bounds[axis]
+        d = q1[axis] - q0[axis]
+        if d == 0:
+            if not lo <= q0[axis] <= hi:
+                return None
+            continue
+        ta, tb = (lo - q0[axis]) / d, (hi - q0[axis]) / d
+        if ta > tb:
+            ta, tb = tb, ta
+        t0, t1 = max(t0, ta), min(t1, tb)
+        if t0 > t1:
+            return None
+
+    def at(t: Fraction) -> tuple[float, float]:
+        return (float(q0[0] + t * (q1[0] - q0[0])), float(q0[1] + t * (q1[1] - q0[1])))
+
+    return at(t0), at(t1)
+
+
+def _strips(u0: np.ndarray, u1: np.ndarray, shape: tuple[int, int], work: Workspace, inset: float | None = None
             ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
-    """The cells each ray touches, strip by strip: ``None`` if no ray touches the grid, else
-    ``(start, width, s_minor)``.
+    """The cells of each ray's cover (closed, or interior with ``inset``), strip by strip: ``None`` if no
+    ray has a cell in the grid, else ``(start, width, s_minor)``.
 
     ``start`` (int64) and ``width`` (float) are ``(strips, rays)`` arrays in ``work``:
-    strip ``j`` of ray ``i`` touches the cells ``start[j, i] + o * s_minor[i]`` for
+    strip ``j`` of ray ``i`` holds the cells ``start[j, i] + o * s_minor[i]`` for
     ``o = 0 .. width[j, i]`` (at most 2; ``width < 0``: no cell, and ``start`` is then
     meaningless). Strips run along axis 0 so that each per-ray operand broadcasts along
     contiguous rows (with a short trailing axis of strips numpy's inner loops are slow).
@@ -152,6 +218,23 @@ def _strips(u0: np.ndarray, u1: np.ndarray, shape: tuple[int, int], work: Worksp
     n = u0.shape[0]
     if n == 0:
         return None
+    # Far end points. A segment with an end in the clip box is computed from that end (below);
+    # one with both ends outside it is clipped to it exactly first (rare: never a LiDAR ray
+    # inside its map, so a Python loop is fine).
+    box = _clip_box(shape)
+    lo_box = np.array([box[0], box[2]])
+    hi_box = np.array([box[1], box[3]])
+    out0 = ((u0 < lo_box) | (u0 > hi_box)).any(axis=1)
+    out1 = ((u1 < lo_box) | (u1 > hi_box)).any(axis=1)
+    both_out = np.flatnonzero(out0 & out1)
+    if both_out.size:
+        u0 = u0.copy()
+        u1 = u1.copy()
+        for i in both_out.tolist():
+            clipped = _clip_exactly((u0[i, 0], u0[i, 1]), (u1[i, 0], u1[i, 1]), box)
+            # A segment that misses the box becomes a point outside the grid (no cell).
+            u0[i], u1[i] = clipped if clipped is not None else ((box[0], box[2]), (box[0], box[2]))
+        out0[both_out] = False
     # Per ray, a = major axis, b = minor axis (|da| >= |db|, so |slope| <= 1).
     xmajor = np.abs(u1[:, 0] - u0[:, 0]) >= np.abs(u1[:, 1] - u0[:, 1])
     a0 = np.where(xmajor, u0[:, 0], u0[:, 1])
@@ -164,48 +247,91 @@ def _strips(u0: np.ndarray, u1: np.ndarray, shape: tuple[int, int], work: Worksp
     s_minor_f = np.where(xmajor, float(cols), 1.0)
     amin = np.minimum(a0, a1)
     amax = np.maximum(a0, a1)
-    # Closed strips [c, c+1] touching [amin, amax]: c = ceil(amin) - 1 .. floor(amax),
-    # clipped to the grid in float first so that huge coordinates cannot overflow a cast.
-    c_lo = np.clip(np.ceil(amin) - 1.0, 0.0, n_major)
-    c_hi = np.clip(np.floor(amax), -1.0, n_major - 1.0)
+    da = a1 - a0
+    db = b1 - b0
+    if inset is not None:
+        d = float(inset)
+        if not 0.0 <= d < 0.5:
+            raise ValueError(f"inset must be in [0, 0.5) cells, got {inset}")
+        # Shrunk open strips (c + d, c + 1 - d) meeting (amin, amax): c = floor(amin + d) ..
+        # ceil(amax - d) - 1; none for a degenerate segment (da == 0 implies db == 0).
+        c_lo = np.clip(np.floor(amin + d), 0.0, n_major)
+        c_hi = np.clip(np.ceil(amax - d) - 1.0, -1.0, n_major - 1.0)
+        c_hi = np.where(da == 0.0, c_lo - 1.0, c_hi)
+    else:
+        # Closed strips [c, c+1] touching [amin, amax]: c = ceil(amin) - 1 .. floor(amax),
+        # clipped to the grid in float first so that huge coordinates cannot overflow a cast.
+        c_lo = np.clip(np.ceil(amin) - 1.0, 0.0, n_major)
+        c_hi = np.clip(np.floor(amax), -1.0, n_major - 1.0)
     count = c_hi - c_lo + 1.0  # strips per ray (a whole number, float)
     k = int(count.max(initial=0.0))
     if k <= 0:
         return None
-    # Strip boundaries j = 0..k (shared by neighbouring strips), clipped to the segment.
+    # The minor coordinate is computed from the segment's end in the clip box (its origin
+    # unless only its end lies there), never from a far end: b_base + (xb - a_base) * db / da
+    # then has operands no larger than the box. A far end's (da, db) are scaled by the same
+    # power of two (exact) so that the product cannot overflow.
+    from_end = out0
+    a_base = np.where(from_end, a1, a0)
+    b_base = np.where(from_end, b1, b0)
+    huge = np.abs(da) > 2.0 ** 64
+    if huge.any():
+        _, e = np.frexp(np.where(huge, da, 1.0))
+        da = np.ldexp(da, -e)
+        db = np.ldexp(db, -e)
+    safe_da = np.where(da == 0.0, 1.0, da)  # da == 0 implies db == 0: b is constant
+
+    def minor_at(xb: np.ndarray) -> np.ndarray:
+        """In place: the major coordinates xb (clipped to the segment) -> minor coordinates."""
+        # The far end point verbatim ((a1 - a0) * db / da need not round back to db).
+        at_end = xb == a1
+        # b_base + ((xb - a_base) * db) / da in this order: see the module docstring for when it is exact.
+        xb -= a_base
+        xb *= db
+        xb /= safe_da
+        xb += b_base
+        np.copyto(xb, np.broadcast_to(b1, xb.shape), where=at_end)
+        return xb
+
     # All (strips, rays) arithmetic is in place in `work` (see Workspace for why).
     steps = np.arange(k + 1, dtype=np.float64)[:, None]
     major = np.add(steps, c_lo, out=work.array("major", (k + 1, n), np.float64))  # whole numbers
-    yb = np.maximum(major, amin, out=work.array("yb", (k + 1, n), np.float64))
-    np.minimum(yb, amax, out=yb)  # the boundary's major coordinate xb, then its minor one:
-    da = a1 - a0
-    safe_da = np.where(da == 0.0, 1.0, da)  # da == 0 implies db == 0: b is constant
-    db = b1 - b0
-    # b0 + ((xb - a0) * db) / da in this order: exact whenever the true value is representable.
-    yb -= a0
-    yb *= db
-    yb /= safe_da
-    yb += b0
-    # The far end point verbatim ((a1 - a0) * db / da need not round back to db). It can
-    # only sit at boundary 0 (a1 = amin) or at boundary `count` (a1 = amax); xb there is
-    # recomputed per ray (the same clip as above, so the same value).
-    last = np.minimum(count, float(k))
-    at_first = np.minimum(np.maximum(c_lo, amin), amax) == a1
-    yb[0, at_first] = b1[at_first]
-    at_last = np.minimum(np.maximum(c_lo + last, amin), amax) == a1
-    yb[last[at_last].astype(np.int64), np.flatnonzero(at_last)] = b1[at_last]
-    # Closed cells of minor index ceil(lo) - 1 .. floor(hi) touch the strip's piece.
-    r_lo = np.minimum(yb[:-1], yb[1:], out=work.array("r_lo", (k, n), np.float64))
-    r_hi = np.maximum(yb[:-1], yb[1:], out=work.array("r_hi", (k, n), np.float64))
-    np.ceil(r_lo, out=r_lo)
-    r_lo -= 1.0
+    if inset is not None:
+        # Each strip's piece runs over (c + d, c + 1 - d) clipped to the segment; the open
+        # cells of minor index floor(lo + d) .. ceil(hi - d) - 1, shrunk by d, meet it.
+        ya = np.add(major[:k], d, out=work.array("ya", (k, n), np.float64))
+        np.maximum(ya, amin, out=ya)
+        np.minimum(ya, amax, out=ya)
+        yb = np.add(major[1:], -d, out=work.array("yb", (k + 1, n), np.float64)[:k])
+        np.maximum(yb, amin, out=yb)
+        np.minimum(yb, amax, out=yb)
+        minor_at(ya)
+        minor_at(yb)
+        r_lo = np.minimum(ya, yb, out=work.array("r_lo", (k, n), np.float64))
+        r_hi = np.maximum(ya, yb, out=work.array("r_hi", (k, n), np.float64))
+        r_lo += d
+        np.floor(r_lo, out=r_lo)
+        r_hi -= d
+        np.ceil(r_hi, out=r_hi)
+        r_hi -= 1.0
+        tmp = ya  # spent: reuse its memory
+    else:
+        # Strip boundaries j = 0..k (shared by neighbouring strips), clipped to the segment.
+        yb = np.maximum(major, amin, out=work.array("yb", (k + 1, n), np.float64))
+        np.minimum(yb, amax, out=yb)  # the boundary's major coordinate xb, then its minor one
+        minor_at(yb)
+        # Closed cells of minor index ceil(lo) - 1 .. floor(hi) touch the strip's piece.
+        r_lo = np.minimum(yb[:-1], yb[1:], out=work.array("r_lo", (k, n), np.float64))
+        r_hi = np.maximum(yb[:-1], yb[1:], out=work.array("r_hi", (k, n), np.float64))
+        np.ceil(r_lo, out=r_lo)
+        r_lo -= 1.0
+        np.floor(r_hi, out=r_hi)
+        tmp = yb[:k]  # yb is spent: reuse its memory
     np.maximum(r_lo, 0.0, out=r_lo)
-    np.floor(r_hi, out=r_hi)
     np.minimum(r_hi, n_minor - 1.0, out=r_hi)
     # No cell in the strips beyond the segment (j >= count): r_hi <= (count - j) * big - 1,
     # which is >= n_minor - 1 for j < count and <= -1 (below r_lo >= 0) for j >= count.
     big = float(max(rows, cols, 1))
-    tmp = yb[:k]  # yb is spent: reuse its memory
     np.subtract(count * big - 1.0, steps[:k] * big, out=tmp)
     np.minimum(r_hi, tmp, out=r_hi)
     # Flat index of cell (major, r_lo): exact whole numbers in float, then cast.
@@ -222,19 +348,20 @@ def _strips(u0: np.ndarray, u1: np.ndarray, shape: tuple[int, int], work: Worksp
 
 
 def traverse(origins: np.ndarray, ends: np.ndarray, origin_xy: tuple[float, float] | np.ndarray,
-             resolution: float, shape: tuple[int, int], *, ordered: bool = False
+             resolution: float, shape: tuple[int, int], *, ordered: bool = False, inset: float | None = None
              ) -> tuple[np.ndarray, np.ndarray]:
     """Gamma (13) of every segment ``origins[i] -> ends[i]`` (world metres), clipped to the grid.
 
     ``origin_xy`` (m) is the lower-left corner of cell (0, 0), ``resolution`` (m) the cell
     side, ``shape`` = (rows, cols). Returns ``(ray_index int64[m], flat_cell int64[m])``:
     each touched in-grid (ray, cell) pair once. With ``ordered=True`` the pairs are sorted
-    by ray, then by flat cell; otherwise the order is unspecified.
+    by ray, then by flat cell; otherwise the order is unspecified. ``inset`` (cells, >= 0)
+    selects the interior cover of the squares shrunk by that much instead of the closed one.
     """
     origin = np.asarray(origin_xy, dtype=np.float64).reshape(1, 2)
     u0 = (np.asarray(origins, dtype=np.float64).reshape(-1, 2) - origin) / float(resolution)
     u1 = (np.asarray(ends, dtype=np.float64).reshape(-1, 2) - origin) / float(resolution)
-    ray, flat = traverse_grid_units(u0, u1, shape)
+    ray, flat = traverse_grid_units(u0, u1, shape, inset=inset)
     if ordered and ray.size:
         order = np.lexsort((flat, ray))
         ray, flat = ray[order], flat[order]

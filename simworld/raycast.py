@@ -4,7 +4,9 @@ Three kinds of target, each cast for all rays at once (no Python loop over rays)
 
 - the static solid raster (walls from the map) by exact grid traversal: a ray meets the
   cells it enters at its crossings of the vertical and horizontal cell boundaries, so the
-  first solid cell is found from the crossing parameters alone, without sorting them;
+  first solid cell is found from the crossing parameters alone, without sorting them (the
+  cell entered is decided ``CORNER_NUDGE_CELLS`` past the crossing, so that a ray through a
+  lattice corner enters the cell diagonally beyond it, whichever way it travels);
 - circles (other robots as disks of the footprint radius, disks, walkers) analytically;
 - axis-aligned boxes by the slab test.
 
@@ -38,6 +40,15 @@ UNKNOWN = -1
 _TINY = 1e-12
 #: Stands for "never" in crossing parameters (finite, so that products stay finite).
 _FAR = 1e30
+#: The cell a crossing enters is decided this far (cells) past the crossing along the other
+#: axis's direction of travel. A crossing exactly at a lattice corner (a ray from a lattice
+#: corner at 45 degrees) enters the cell diagonally beyond it, but floor of the other
+#: coordinate names the cell above or to the right, which a ray travelling down or left never
+#: enters: the ray then passed through a solid corner cell unseen. 2^-11 cells is above the
+#: float32 error of the crossings (about 1e-4 cells) and below the map's free-pass inset
+#: (fleet.grid.FREE_INSET_CELLS, 2^-8), so a ray that passes a solid corner this close and
+#: reports no hit frees no cell there.
+CORNER_NUDGE_CELLS = 2.0 ** -11
 
 
 @dataclass(frozen=True)
@@ -231,9 +242,10 @@ class GridCaster:
         other_per_m[:n] = sin / res
         other_per_m[n:] = cos / res
         # Offset by the padding so that every in-range index is >= 0 and truncation is floor.
+        # Nudged against the other axis's direction of travel (see CORNER_NUDGE_CELLS).
         other0 = np.empty(m, dtype=np.float32)
-        other0[:n] = gy + p
-        other0[n:] = gx + p
+        other0[:n] = (gy + p) - np.where(sin < 0.0, CORNER_NUDGE_CELLS, 0.0)
+        other0[n:] = (gx + p) - np.where(cos < 0.0, CORNER_NUDGE_CELLS, 0.0)
         # Start of the main axis in the copy of the raster where it runs along +k:
         # as is (x, +), mirrored (x, -), transposed (y, +), transposed and mirrored (y, -).
         cells = side * side

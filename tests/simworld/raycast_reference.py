@@ -12,7 +12,7 @@ import math
 
 import numpy as np
 
-from simworld.raycast import SolidRaster
+from simworld.raycast import CORNER_NUDGE_CELLS, SolidRaster
 
 _TINY = 1e-12
 _FAR = 1e30
@@ -64,7 +64,7 @@ class DenseGridCaster:
             t += first.astype(np.float32)[:, None]
             np.minimum(t, t_cap, out=t)
             t *= (d_other / res).astype(np.float32)[:, None]
-            t += np.float32(g_other)
+            t += (g_other - np.where(d_other < 0.0, CORNER_NUDGE_CELLS, 0.0)).astype(np.float32)[:, None]
             other = t.astype(np.int32)
             main = np.where(positive, 1, -1).astype(np.int32)[:, None] * self._k1[None, :]
             main += np.int32(c_main + p)

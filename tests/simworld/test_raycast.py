@@ -11,8 +11,8 @@ import pytest
 from fleet.config import FleetConfig, LidarConfig
 from fleet.scenario import ObstacleSpec
 from simworld.physics import World
-from simworld.raycast import (GridCaster, Lidar, SolidRaster, cast_boxes, cast_circles, merge_rectangles,
-                              rasterise_rectangles, ray_directions, solid_cells, world_raster)
+from simworld.raycast import (CORNER_NUDGE_CELLS, GridCaster, Lidar, SolidRaster, cast_boxes, cast_circles,
+                              merge_rectangles, rasterise_rectangles, ray_directions, solid_cells, world_raster)
 from tests.simworld.raycast_reference import DenseGridCaster
 from tests.simworld.sim_fixtures import FakeMap, open_map, read_paper_map, scenario
 
@@ -118,11 +118,15 @@ def _check_against_oracle(scene: Scene, x: float, y: float, cos: np.ndarray, sin
     brute = _brute_first_hit(scene, x, y, cos, sin, max_range, step)
     # Never later than something the sampling found (nothing skipped) ...
     assert np.all(t <= brute + 1e-9)
-    # ... and a reported hit is real: just past it lies an obstacle.
+    # ... and a reported hit is real: just past it lies an obstacle, or (a ray passing a
+    # solid corner closer than CORNER_NUDGE_CELLS) it does a nudge further on along each axis.
     fin = np.isfinite(t)
+    nudge = 1.01 * CORNER_NUDGE_CELLS * scene.raster.resolution_m
     for delta in (1e-7, 1e-6, 1e-5):
         past = np.stack([x + cos * (t + delta), y + sin * (t + delta)], axis=-1)
         ok = ~fin | scene.inside(past)
+        for sx, sy in ((1.0, 0.0), (0.0, 1.0), (1.0, 1.0)):
+            ok |= scene.inside(past + np.stack([sx * nudge * np.sign(cos), sy * nudge * np.sign(sin)], axis=-1))
         if ok.all():
             break
     assert ok.all(), f"rays {np.flatnonzero(~ok)} report a hit where there is none"
@@ -158,6 +162,31 @@ def test_grid_caster_axis_aligned_and_from_a_cell_corner() -> None:
     assert np.isinf(t[2]) and np.isinf(t[3])  # nothing outside the raster
     assert t[4] == pytest.approx(1.0 * math.sqrt(2.0))
     assert np.all(caster.cast(1.55, 0.3, cos, sin) == 0.0)  # inside a solid cell
+
+
+@pytest.mark.parametrize("quadrant", range(4))
+def test_grid_caster_sees_a_solid_corner_cell_entered_diagonally(quadrant: int) -> None:
+    """A ray from a lattice corner at 45 degrees enters a block exactly through its corner.
+
+    Issue 11: travelling down or left, floor of the crossing named the cell above or to the
+    right of the corner, so the ray passed through the block's corner cell unseen (and the
+    map's free pass cleared that wall cell). The hit must be at the corner, in every quadrant.
+    """
+    solid = np.zeros((40, 40), dtype=bool)
+    sx, sy = (1, 1) if quadrant == 0 else (-1, 1) if quadrant == 1 else (-1, -1) if quadrant == 2 else (1, -1)
+    # A 5 x 5 block whose nearest corner is 5 cells from (20, 20) diagonally, in that quadrant.
+    rows = slice(25, 30) if sy > 0 else slice(10, 15)
+    cols = slice(25, 30) if sx > 0 else slice(10, 15)
+    solid[rows, cols] = True
+    caster = GridCaster(SolidRaster(solid, 0.05, (-1.0, -1.0)), 3.5)
+    bearing = math.atan2(sy, sx)
+    for x, y in ((0.0, 0.0), (0.05, 0.05), (-0.05, 0.1)):  # lattice corners, block moved along
+        solid[:] = False
+        solid[rows.start + round(y / 0.05):rows.stop + round(y / 0.05), cols.start + round(x / 0.05):cols.stop
+              + round(x / 0.05)] = True
+        caster = GridCaster(SolidRaster(solid, 0.05, (-1.0, -1.0)), 3.5)
+        t = caster.cast(x, y, np.array([math.cos(bearing)]), np.array([math.sin(bearing)]))
+        assert t[0] == pytest.approx(5 * 0.05 * math.sqrt(2.0), abs=1e-6)
 
 
 @pytest.mark.parametrize("seed", range(3))

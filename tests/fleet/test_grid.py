@@ -8,7 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from fleet.errors import MapError
-from fleet.grid import BIT_VERTEX, GridGraph, unique_cells
+from fleet.grid import BIT_VERTEX, FREE_INSET_CELLS, GridGraph, unique_cells
 from fleet.mapio import FREE, OCCUPIED, UNKNOWN, OccupancyMap
 from fleet.traversal import traverse
 
@@ -84,13 +84,13 @@ def test_no_ray_opens_an_inflated_cell_and_state_follows_the_rules(seed, r_f, ui
 
         # Independent expectation of the evidence rules.
         rows, cols = g.shape
-        ray, flat = traverse(origins, ends, ORIGIN, RES, g.shape)
-        end_rc = np.floor((ends - np.array(ORIGIN)) / RES).astype(int)[:, ::-1]
-        hit_cells = {int(r * cols + c) for (r, c), h in zip(end_rc, hit)
-                     if h and 0 <= r < rows and 0 <= c < cols}
-        free_cells = {int(f) for i, f in zip(ray.tolist(), flat.tolist())
-                      if not (hit[i] and 0 <= end_rc[i][0] < rows and 0 <= end_rc[i][1] < cols
-                              and f == end_rc[i][0] * cols + end_rc[i][1])} - hit_cells
+        # Free: the cells whose interior (less the inset) a ray crosses; hit: every cell whose
+        # closed square holds a return; a hit wins over a free pass.
+        _, flat = traverse(origins, ends, ORIGIN, RES, g.shape, inset=FREE_INSET_CELLS)
+        u = (ends - np.array(ORIGIN)) / RES
+        hit_cells = {r * cols + c for (x, y), h in zip(u.tolist(), hit) if h
+                     for r in range(rows) for c in range(cols) if c <= x <= c + 1 and r <= y <= r + 1}
+        free_cells = set(flat.tolist()) - hit_cells
         occ_exp, known_exp = occ0.reshape(-1).copy(), known0.reshape(-1).copy()
         for f in free_cells:
             occ_exp[f], known_exp[f] = False, True
@@ -190,7 +190,7 @@ def test_unknown_opens_only_when_seen(uio: bool) -> None:
     g.update(np.stack([np.full_like(ys, 4.0), ys], 1), np.stack([np.full_like(ys, 9.0), ys], 1),
              np.zeros(len(ys), bool))
     seen = np.zeros_like(g.known)
-    seen[10:30, 16:37] = True
+    seen[10:30, 16:36] = True  # x from 4.0 to 9.0: cols 16..35 (col 36 only touched at x = 9.0)
     np.testing.assert_array_equal(g.known[:, 20:], seen[:, 20:])
     assert not g.vertices[~g.known].any()
     np.testing.assert_array_equal(g.vertices, brute_vertices(g.occ, g.known, RES, 0.5, uio))
@@ -360,3 +360,26 @@ def test_unique_cells_is_np_unique(values, dtype, repeat) -> None:
     got = unique_cells(a)
     assert got.dtype == a.dtype
     np.testing.assert_array_equal(got, np.unique(a))
+
+
+def test_hit_on_a_face_marks_the_wall_from_either_side_and_grazing_rays_keep_it() -> None:
+    """Issue 11: a return exactly on a wall's face marks the wall's cell whichever side it is
+    seen from (``floor`` marked the cell in front of a face seen from above, and the closed
+    free pass then cleared the wall cell); a ray along the face or through its corner frees
+    no wall cell."""
+    data = _open_map()
+    data[20, 10:30] = OCCUPIED  # a one-cell wall, y in [5.0, 5.25]
+    m = OccupancyMap(data, RES, (0.0, 0.0))
+    for origin, end in (((5.125, 2.0), (5.125, 5.0)), ((5.125, 8.0), (5.125, 5.25))):  # below, above
+        g = GridGraph.from_occupancy(m, 0.5)
+        g.update(np.array([origin]), np.array([end]), np.array([True]))
+        assert g.occ[20, 20], (origin, end)
+        face_row = 19 if end[1] == 5.0 else 21
+        assert g.occ[face_row, 20]  # the cell in front of the face, closed with it: evidence too
+        np.testing.assert_array_equal(g.vertices, brute_vertices(g.occ, g.known, RES, 0.5, True))
+    g = GridGraph.from_occupancy(m, 0.5)
+    # Along the wall's lower face, along its upper face, and through its end corner (7.5, 5.25).
+    g.update(np.array([[1.0, 5.0], [9.0, 5.25], [8.5, 4.25]]), np.array([[9.0, 5.0], [1.0, 5.25], [6.5, 6.25]]),
+             np.zeros(3, bool))
+    assert g.occ[20, 10:30].all()
+    assert g.known[19, 4:36].all() and not g.occ[19].any()  # the cells beside the rays are seen

@@ -7,19 +7,25 @@ from fractions import Fraction
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
+from fleet.grid import FREE_INSET_CELLS
 from fleet.traversal import Workspace, traverse, traverse_cells_grid_units, traverse_marked_cells_grid_units
 
 
 def _segment_touches_square(p0: tuple[Fraction, Fraction], p1: tuple[Fraction, Fraction],
-                            lo: tuple[Fraction, Fraction], hi: tuple[Fraction, Fraction]) -> bool:
-    """Exact Liang-Barsky: does the closed segment meet the closed box [lo, hi]?"""
+                            lo: tuple[Fraction, Fraction], hi: tuple[Fraction, Fraction], open_: bool = False) -> bool:
+    """Exact Liang-Barsky: does the closed segment meet the closed box [lo, hi]? With
+    ``open_``: does it cross the open box (lo, hi) over a positive length?"""
     t0, t1 = Fraction(0), Fraction(1)
+    if open_ and p0 == p1:
+        return False  # a point has no length
     for axis in range(2):
         d = p1[axis] - p0[axis]
         if d == 0:
+            if open_ and not lo[axis] < p0[axis] < hi[axis]:
+                return False
             if p0[axis] < lo[axis] or p0[axis] > hi[axis]:
                 return False
             continue
@@ -29,15 +35,17 @@ def _segment_touches_square(p0: tuple[Fraction, Fraction], p1: tuple[Fraction, F
             ta, tb = tb, ta
         t0 = max(t0, ta)
         t1 = min(t1, tb)
-        if t0 > t1:
+        if t0 > t1 or (open_ and t0 == t1):
             return False
     return True
 
 
-def _oracle(origins, ends, origin_xy, res, shape, grow: Fraction = Fraction(0)) -> set[tuple[int, int]]:
+def _oracle(origins, ends, origin_xy, res, shape, grow: Fraction = Fraction(0), open_: bool = False
+            ) -> set[tuple[int, int]]:
     """Exact brute force over every cell in the (grown) bounding box of each segment.
 
-    ``grow`` (grid units) enlarges (> 0) or shrinks (< 0) every cell square.
+    ``grow`` (grid units) enlarges (> 0) or shrinks (< 0) every cell square; ``open_`` asks
+    for the open squares crossed over a positive length (the interior cover).
     """
     rows, cols = shape
     ox, oy = (Fraction(v) for v in origin_xy)
@@ -65,23 +73,25 @@ def _oracle(origins, ends, origin_xy, res, shape, grow: Fraction = Fraction(0)) 
         for row, col in zip(rr.ravel()[near].tolist(), cc.ravel()[near].tolist()):
             lo = (ox + col * r - grow * r, oy + row * r - grow * r)
             hi = (ox + (col + 1) * r + grow * r, oy + (row + 1) * r + grow * r)
-            if _segment_touches_square(p0, p1, lo, hi):
+            if _segment_touches_square(p0, p1, lo, hi, open_):
                 out.add((i, row * cols + col))
     return out
 
 
-def _sampled(origins, ends, origin_xy, res, shape, n=400) -> set[tuple[int, int]]:
-    """Cells of densely sampled points: always a subset of the supercover."""
+def _sampled_within(origins, ends, origin_xy, res, shape, outer: set[tuple[int, int]], n=400) -> None:
+    """Assert that the cells of densely sampled points lie in ``outer``, the exact cover of
+    squares grown by a margin: a sample ``a + t (b - a)`` is rounded (at t = 1 it need not
+    be b), so it may leave the segment by an ulp and land in a cell the segment only comes
+    near, but never by the margin."""
     rows, cols = shape
-    out: set[tuple[int, int]] = set()
     t = np.linspace(0.0, 1.0, n)
     for i, (a, b) in enumerate(zip(origins, ends)):
         pts = np.asarray(a)[None, :] + t[:, None] * (np.asarray(b) - np.asarray(a))[None, :]
         col = np.floor((pts[:, 0] - origin_xy[0]) / res).astype(int)
         row = np.floor((pts[:, 1] - origin_xy[1]) / res).astype(int)
         ok = (row >= 0) & (row < rows) & (col >= 0) & (col < cols)
-        out |= {(i, int(rr) * cols + int(cc)) for rr, cc in zip(row[ok], col[ok])}
-    return out
+        cells = {(i, int(rr) * cols + int(cc)) for rr, cc in zip(row[ok], col[ok])}
+        assert cells <= outer, f"segment {i}: samples in {sorted(cells - outer)} beyond the outer bracket"
 
 
 def _as_set(ray, flat) -> set[tuple[int, int]]:
@@ -105,7 +115,12 @@ def test_matches_exact_oracle_on_lattice_inputs(segs, res) -> None:
     shape = (int(12 / res), int(12 / res))
     got = _as_set(*traverse(origins, ends, origin_xy, res, shape))
     assert got == _oracle(origins, ends, origin_xy, res, shape)
-    assert _sampled(origins, ends, origin_xy, res, shape) <= got
+    _sampled_within(origins, ends, origin_xy, res, shape, _oracle(origins, ends, origin_xy, res, shape,
+                                                                  grow=Fraction(1, 10**9)))
+    # The interior cover, of open squares and of squares shrunk by the grid's free-pass inset.
+    for inset in (0.0, FREE_INSET_CELLS):
+        got = _as_set(*traverse(origins, ends, origin_xy, res, shape, inset=inset))
+        assert got == _oracle(origins, ends, origin_xy, res, shape, grow=-Fraction(inset), open_=True)
 
 
 _wcoord = st.floats(min_value=-1.0, max_value=4.0, allow_nan=False, allow_infinity=False)
@@ -113,6 +128,7 @@ _wcoord = st.floats(min_value=-1.0, max_value=4.0, allow_nan=False, allow_infini
 
 @settings(max_examples=100, deadline=None)
 @given(segs=st.lists(st.tuples(st.tuples(_wcoord, _wcoord), st.tuples(_wcoord, _wcoord)), min_size=1, max_size=4))
+@example(segs=[((0.0, 2.0), (0.0, 0.4))])  # issue 11: the sample at t = 1 was not the end point
 def test_world_coordinates_against_oracle(segs) -> None:
     """Metric cells (5 cm) and arbitrary floats: the oracle runs on the same grid-unit values."""
     origins = np.array([s[0] for s in segs], dtype=float)
@@ -121,7 +137,6 @@ def test_world_coordinates_against_oracle(segs) -> None:
     res = 0.05
     shape = (60, 70)
     got = _as_set(*traverse(origins, ends, origin_xy, res, shape))
-    assert _sampled(origins, ends, origin_xy, res, shape) <= got
     # The exact oracle in grid units (the conversion (p - origin) / R is the code's own).
     u0 = (origins - np.array(origin_xy)) / res
     u1 = (ends - np.array(origin_xy)) / res
@@ -132,6 +147,12 @@ def test_world_coordinates_against_oracle(segs) -> None:
     inner = _oracle(u0, u1, (0.0, 0.0), 1.0, shape, grow=-eps)
     outer = _oracle(u0, u1, (0.0, 0.0), 1.0, shape, grow=eps)
     assert inner <= got <= outer
+    _sampled_within(origins, ends, origin_xy, res, shape, outer)
+    for inset in (0.0, FREE_INSET_CELLS):
+        got = _as_set(*traverse(origins, ends, origin_xy, res, shape, inset=inset))
+        d = Fraction(inset)
+        assert (_oracle(u0, u1, (0.0, 0.0), 1.0, shape, grow=-d - eps, open_=True) <= got
+                <= _oracle(u0, u1, (0.0, 0.0), 1.0, shape, grow=-d + eps, open_=True))
 
 
 def test_corner_crossing_includes_all_four_cells() -> None:
@@ -200,3 +221,86 @@ def test_marked_cells_edge_cases() -> None:
         traverse_marked_cells_grid_units(none, none, shape, np.ones(19, dtype=bool))
     with pytest.raises(ValueError):
         traverse_marked_cells_grid_units(np.array([[0.0, np.inf]]), np.array([[1.0, 1.0]]), shape, marked)
+
+
+@pytest.mark.parametrize("inset", [0.0, FREE_INSET_CELLS])
+def test_interior_cover_leaves_out_corners_edges_and_points(inset: float) -> None:
+    """The interior cover (a ray's free pass): through a corner only the cells travelled
+    between, along a grid line none, a point none, and the same in both directions."""
+    shape = (4, 4)
+    cases = [(([0.5, 0.5], [2.5, 2.5]), {(0, 0), (1, 1), (2, 2)}),
+             (([2.0, 0.5], [2.0, 1.5]), set()),  # on the line x = 2
+             (([0.0, 1.0], [3.0, 1.0]), set()),  # on the line y = 1
+             (([0.5, 1.0], [3.5, 1.5]), {(1, 0), (1, 1), (1, 2), (1, 3)}),  # starts on a line
+             (([1.5, 1.5], [1.5, 1.5]), set())]  # a point
+    for (a, b), want in cases:
+        for p0, p1 in ((a, b), (b, a)):
+            _, flat = traverse(np.array([p0]), np.array([p1]), (0.0, 0.0), 1.0, shape, inset=inset)
+            assert {(f // 4, f % 4) for f in flat.tolist()} == want, (p0, p1)
+    # A sliver thinner than the inset is left out, a thicker one is not: a segment at depth
+    # s inside column 1, along its edge x = 1.
+    for depth, want in ((FREE_INSET_CELLS / 2, inset == 0.0), (2 * FREE_INSET_CELLS, True)):
+        _, flat = traverse(np.array([[1.0 + depth, 0.5]]), np.array([[1.0 + depth, 2.5]]), (0.0, 0.0), 1.0,
+                           shape, inset=inset)
+        cells = {(f // 4, f % 4) for f in flat.tolist()}
+        assert cells == ({(0, 1), (1, 1), (2, 1)} if want else set()), depth
+    tip = [[0.5, 0.5], [1.5, 2.5]]
+    with pytest.raises(ValueError, match="inset"):
+        traverse(np.array([tip[0]]), np.array([tip[1]]), (0.0, 0.0), 1.0, shape, inset=0.5)
+
+
+def _far_oracle(u0: np.ndarray, u1: np.ndarray, shape: tuple[int, int], grow: Fraction) -> set[tuple[int, int]]:
+    """Exact closed cover over every cell of a small grid (no float prefilter: far ends)."""
+    rows, cols = shape
+    out = set()
+    for i, (a, b) in enumerate(zip(u0, u1)):
+        p0 = (Fraction(float(a[0])), Fraction(float(a[1])))
+        p1 = (Fraction(float(b[0])), Fraction(float(b[1])))
+        for r in range(rows):
+            for c in range(cols):
+                if _segment_touches_square(p0, p1, (c - grow, r - grow), (c + 1 + grow, r + 1 + grow)):
+                    out.add((i, r * cols + c))
+    return out
+
+
+@settings(max_examples=60, deadline=None)
+@given(near=st.tuples(st.floats(-2.0, 10.0), st.floats(-2.0, 10.0)),
+       through=st.tuples(st.floats(0.0, 8.0), st.floats(0.0, 8.0)),
+       exponent=st.floats(14.0, 307.5), both_far=st.booleans(), reverse=st.booleans())
+def test_far_end_points_keep_the_cells(near, through, exponent, both_far, reverse) -> None:
+    """Issue 11: with one end (or both) up to 1e307 grid units away, the cells are still
+    those of the exact segment (within the 1e-9 bracket); crossings computed from an
+    unclipped far end were wrong past about 1e14 and overflowed past 1e154."""
+    shape = (8, 8)
+    near_p = np.array(near)
+    d = np.array(through) - near_p
+    if not np.any(d):
+        d = np.array([1.0, 0.3])
+    far = near_p + d / np.max(np.abs(d)) * 10.0 ** exponent
+    if not np.all(np.isfinite(far)):
+        return
+    start = near_p - d / np.max(np.abs(d)) * 10.0 ** exponent if both_far else near_p
+    u0, u1 = (far[None, :], start[None, :]) if reverse else (start[None, :], far[None, :])
+    ray, flat = traverse(u0, u1, (0.0, 0.0), 1.0, shape)
+    got = _as_set(ray, flat)
+    eps = Fraction(1, 10**9)
+    assert _far_oracle(u0, u1, shape, -eps) <= got <= _far_oracle(u0, u1, shape, eps)
+    for inset in (0.0, FREE_INSET_CELLS):
+        _, flat = traverse(u0, u1, (0.0, 0.0), 1.0, shape, inset=inset)
+        assert {(0, f) for f in flat.tolist()} <= got
+
+
+def test_far_end_points_regressions() -> None:
+    """Pinned cases: a diagonal between ends 1e155 away (overflowed: no cells at all), a
+    segment from 2.8e15 into the grid (cancellation: wrong cells), others from and to 1e15
+    and 1e300."""
+    shape = (8, 8)
+    cases = [((1e155, 1e155), (-1e155, -1e155)), ((-1e15, -1e15 + 0.5), (1e15, 1e15 + 0.5)),
+             ((1e15 + 0.3, 3.7), (2.5, 1.25)), ((3.25, 2.5), (1e300, -3e299)), ((-3e14, 2.2), (4e14, 3.1)),
+             ((386847858091364.75, 2831478082246548.5), (4.160685855478787, 0.15865612470770318))]
+    eps = Fraction(1, 10**9)
+    for a, b in cases:
+        u0, u1 = np.array([a]), np.array([b])
+        got = _as_set(*traverse(u0, u1, (0.0, 0.0), 1.0, shape))
+        assert _far_oracle(u0, u1, shape, -eps) <= got <= _far_oracle(u0, u1, shape, eps), (a, b)
+        assert got, (a, b)

@@ -14,40 +14,50 @@ At lattice-aligned input:
 This is the cover for questions of the kind "may anything of this segment lie in a bad
 cell" (the planner's line-of-sight test).
 
-**Interior cover** (``interior=True``): every cell whose *open* square the segment crosses
-over a positive length. Corners and edges that the segment only touches are left out: a
+**Interior cover** (``inset=d``, ``0 <= d < 1/2`` cells): every cell whose open square,
+shrunk by ``d`` on every side, the segment crosses (with ``d = 0``: whose interior it crosses
+over a positive length). Corners and edges that the segment only touches are left out: a
 segment through a lattice corner crosses just the cells it travels between, a segment on
 a grid line crosses no cell along that stretch, and a degenerate segment (a point) crosses
-none. Also symmetric (independent of the direction of travel), and a subset of the closed
-cover. This is the cover for "this segment was seen to be free" (a LiDAR ray's free pass,
+none; with ``d > 0`` also slivers thinner than ``d`` along an edge or at a corner. Also
+symmetric (independent of the direction of travel), and a subset of the closed cover.
+This is the cover for "this segment was seen to be free" (a LiDAR ray's free pass,
 :meth:`fleet.grid.GridGraph.update`): a ray that merely grazes a wall's corner or runs
 along its face says nothing about the wall cell, and the simulated caster reports no hit
 there.
 
 Algorithm (no Python loop over rays or cells): each ray is swept along its major axis
 (the axis of the larger |delta|; one dense pass serves both kinds of ray). For each strip
-``[c, c+1]`` of the major axis the segment meets (closed: touches; interior: meets over a
-positive length), its minor coordinate spans ``[lo, hi]`` (linear, so the extremes are at
-the clipped strip ends), and the cells of the strip are minor indices ``ceil(lo) - 1 ..
-floor(hi)`` (closed) or ``floor(lo) .. ceil(hi) - 1`` (interior). With ``|slope| <= 1``
-that is at most three (closed) or two (interior) cells per strip, so the work is dense
-``(strips, rays)`` arrays, one pass per candidate cell of a strip.
+``[c, c+1]`` of the major axis the segment meets (closed: touches; interior: meets
+``(c + d, c + 1 - d)``), its minor coordinate spans ``[lo, hi]`` (linear, so the extremes
+are at the ends of the strip's piece, clipped to the segment: ``c`` and ``c + 1``, or
+``c + d`` and ``c + 1 - d``), and the cells of the strip are minor indices ``ceil(lo) - 1
+.. floor(hi)`` (closed) or ``floor(lo + d) .. ceil(hi - d) - 1`` (interior). With
+``|slope| <= 1`` that is at most three (closed) or two (interior) cells per strip, so the
+work is dense ``(strips, rays)`` arrays, one pass per candidate cell of a strip.
 
-Precision. A segment that reaches beyond the box ``[-B, cols + B] x [-B, rows + B]`` (grid
-units, ``B = max(rows, cols)``) is first clipped to it, with exact rational arithmetic (a
-Python loop, but only over such segments: never a LiDAR ray inside its map), and the clip
-points rounded to the nearest float; so no far end point, however large, enters the
-floating-point formula below. Within the box, the minor coordinate at a strip boundary
-``c`` is ``b0 + ((c - a0) * db) / da``, end points are used verbatim. For inputs with few
-significant bits (integers, dyadic fractions such as multiples of 1/8 well below 2^40 grid
-units) every operation of that formula is exact, so lattice crossings and corners are
-decided exactly (tested against a rational oracle). For other inputs each crossing carries
-a rounding error of a few ulp of the box size (about 1e-12 grid units on a 1000-cell
-grid): only a segment passing within that distance of a lattice line or point may gain
-or lose the cell it grazes (tested: the result lies between the exact covers of squares
-shrunk and grown by 1e-9). Every floating-point operation on a boundary value is
-elementwise (no reduction, no reassociation), so the result does not depend on the layout
-of the arrays or on which rays share a batch.
+Precision. Far end points first: a segment with one end in the box ``[-B, cols + B] x [-B,
+rows + B]`` (grid units, ``B = max(rows, cols)``) is computed from that end, so its other
+end, however far, enters only through the direction ``(da, db)``, scaled by a power of two
+(exact) when huge so that no product overflows; a segment with both ends outside the box is
+first clipped to it in exact rational arithmetic (a Python loop, but only over such
+segments: never a LiDAR ray inside its map) and its clip points rounded to the nearest
+float. Then the minor coordinate at a piece's end ``x`` is ``b + ((x - a) * db) / da`` from
+that base end ``(a, b)``, and end points are used verbatim. This is **not** exact whenever
+the true value is representable (the product and the quotient each round): it is exact
+when ``(x - a) * db`` is exact and the true quotient representable, e.g. for end points on
+a ``2^-k`` lattice below ``2^m`` grid units with ``m + k <= 25`` (and ``d`` a multiple of
+``2^-k``): then every crossing that lies on a lattice line or point is computed exactly,
+and every other one is at least ``2^-2k / 2^(m+1)`` away from a line, so lattice input is
+decided exactly (tested against a rational oracle on a 1/8 lattice). For other inputs
+each crossing carries a rounding error of a few ulp of the box size (about 1e-12 grid units
+on a 1000-cell grid), and a segment clipped to the box moves by the rounding of its clip
+points (an ulp of ``B``): only a segment passing within that distance of a lattice line or
+point (or of a shrunk square) may gain or lose the cell it grazes (tested: the result lies
+between the exact covers of squares shrunk and grown by 1e-9, with end points up to 1e307
+grid units away). Every floating-point operation on a boundary value is elementwise (no
+reduction, no reassociation), so the result does not depend on the layout of the arrays or
+on which rays share a batch.
 
 Coordinates: world ``(x, y)`` in metres, cell ``(row, col)`` with
 ``row = floor((y - origin_y) / R)``, ``col = floor((x - origin_x) / R)``, flat index

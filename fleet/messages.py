@@ -639,6 +639,16 @@ class SchedulerTick(Message):
     tasks: np.ndarray = _arr("<i8", (-1, 2), default=lambda: np.zeros((0, 2), np.int64))
 
 
+@dataclass(frozen=True, kw_only=True)
+class ReplayClock(Message):
+    """A replay's simulated time (``stamp``, s), at a fixed wall rate while it plays (``fleet
+    replay --clock HZ``, as ``ros2 bag play --clock``): tools that follow simulated time read
+    it instead of the recorded clocks, which pause between ticks."""
+
+    KEY: ClassVar[str] = "replay/clock"
+    rate: float = _num(0.0, 1e6)
+
+
 # --------------------------------------------------------------------------- bookkeeping
 
 
@@ -656,7 +666,7 @@ class ProcessStats(Message):
 ALL_MESSAGES: tuple[type[Message], ...] = (
     Clock, Reports, RobotState, Scan, Collision, Obstacles, Command, RayBatch, RobotStatus, Report, Path, MapDelta,
     MapSnapshot,
-    Task, SchedulerTick, ProcessStats,
+    Task, SchedulerTick, ReplayClock, ProcessStats,
 )
 
 

@@ -12,135 +12,23 @@ terminal and the file system.
 
 from __future__ import annotations
 
-import fnmatch
 import importlib.util
 import math
 import sys
 import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
-from dataclasses import dataclass, field
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, Optional
 
 import typer
 
 from fleet.config import DEFAULT_ENDPOINT
-from fleet.errors import FleetError, LogError
-from fleet.logs.reader import LogMessage, iter_messages, read_metadata, recorded_counts
-from fleet.logs.replay import (
-    Clock,
-    MonotonicClock,
-    ReplayStats,
-    replay,
-    rewrite_namespace,
-)
+from fleet.errors import FleetError
+from fleet.logs.reader import LogMessage, read_metadata
+from fleet.logs.replay import TIMINGS, MonotonicClock, ReplayStats, expected_total, replay_log
 from fleet.logs.run_info import log_namespace
-
-# ----------------------------------------------------------------------------- replay core
-
-
-@dataclass
-class ReplayOutcome:
-    """What :func:`replay_log` did: one :class:`ReplayStats` per pass, the error that ended
-    reading (``None`` when the file was read to its end) and how many messages went out."""
-
-    passes: list[ReplayStats] = field(default_factory=list)
-    error: LogError | None = None
-    stopped: bool = False
-
-    @property
-    def messages(self) -> int:
-        return sum(p.messages for p in self.passes)
-
-
-class _Guarded:
-    """Yields a log's messages and keeps, instead of raising, the LogError that ends them."""
-
-    def __init__(self, messages: Iterator[LogMessage]) -> None:
-        self._messages = messages
-        self.error: LogError | None = None
-
-    def __iter__(self) -> Iterator[LogMessage]:
-        try:
-            yield from self._messages
-        except LogError as exc:
-            self.error = exc
-
-
-def replay_log(
-    path: str | Path,
-    put: Callable[[str, bytes], None],
-    clock: Clock,
-    *,
-    speed: float = 1.0,
-    start_s: float | None = None,
-    end_s: float | None = None,
-    topics: Sequence[str] | None = None,
-    namespace: str | None = None,
-    loop: bool = False,
-    max_passes: int | None = None,
-    stop: Callable[[], bool] | None = None,
-    on_pass: Callable[[int], None] | None = None,
-    progress: Callable[[int, LogMessage], None] | None = None,
-) -> ReplayOutcome:
-    """Replay the log at ``path`` through ``put(key, payload)`` with its original timing.
-
-    ``start_s``/``end_s`` select by simulated stamp (s), ``topics`` are glob patterns on the
-    recorded keys (``*`` also matches ``/``), ``namespace`` rewrites the recorded namespace
-    (from the metadata, else the first key chunk) to another. With ``loop`` the selection is
-    replayed again until ``stop()`` is true (or ``max_passes`` passes). Reading stops at
-    the first damage of the file: everything before it has been put, and the
-    :class:`LogError` is returned in ``error`` (never raised), ending any loop.
-    ``on_pass(n)`` is called before pass n (1-based). A file that cannot be opened at all
-    (missing, not MCAP) raises :class:`LogError`.
-    """
-    meta = read_metadata(path)
-    mapper: Callable[[str], str] | None = None
-    if namespace is not None:
-        old = log_namespace(meta)
-        mapper = rewrite_namespace(namespace, old)
-    topic_list = list(topics) if topics else None
-    outcome = ReplayOutcome()
-    n = 0
-    while True:
-        n += 1
-        if on_pass is not None:
-            on_pass(n)
-        guarded = _Guarded(iter_messages(path, topics=topic_list, start_s=start_s, end_s=end_s))
-        stats = replay(guarded, put, clock, speed=speed, namespace_map=mapper, progress=progress, stop=stop)
-        outcome.passes.append(stats)
-        if guarded.error is not None:
-            outcome.error = guarded.error
-            break
-        if stats.stopped:
-            outcome.stopped = True
-            break
-        if not loop or (max_passes is not None and n >= max_passes) or stats.messages == 0:
-            break
-        if stop is not None and stop():
-            outcome.stopped = True
-            break
-    return outcome
-
-
-def expected_total(path: str | Path, topics: Sequence[str] | None, start_s: float | None,
-                   end_s: float | None) -> int | None:
-    """Messages a replay pass will put, when the log says so cheaply (its ``fleet.counts``
-    record, written by a recorder that finished); ``None`` when unknown (killed recorder,
-    or a time window that the counts cannot answer)."""
-    if start_s is not None or end_s is not None:
-        return None
-    try:
-        counts = recorded_counts(path)
-    except LogError:
-        return None
-    if counts is None:
-        return None
-    if not topics:
-        return sum(counts.values())
-    return sum(v for k, v in counts.items() if any(fnmatch.fnmatchcase(k, p) for p in topics))
-
 
 # ----------------------------------------------------------------------------- progress output
 
@@ -238,16 +126,88 @@ class _Publishers:
 
 def _zenoh_session_config(connect: Sequence[str], zenoh_config: Optional[Path]) -> Any:
     from fleet.config import FleetConfig
-    from fleet.runtime.transport import (
-        ZenohEndpoints,
-        make_zenoh_config,
-        read_json5_file,
-    )
+    from fleet.runtime.transport import ZenohEndpoints, make_zenoh_config, read_json5_file
 
     zc = FleetConfig().zenoh
     extra = read_json5_file(str(zenoh_config)) if zenoh_config else None
     return make_zenoh_config(ZenohEndpoints(connect=tuple(connect), mode="client"), zc.lease_ms,
                              zc.keep_alive_per_lease, extra, extra_source=str(zenoh_config) if zenoh_config else None)
+
+
+@contextmanager
+def _replay_session(connect: Sequence[str], zenoh_config: Optional[Path]) -> Iterator[tuple[Any, str]]:
+    """The session a replay puts on, and a line saying where it is.
+
+    With ``--connect``: a client of that router. Without: the replay is itself the router on
+    the default endpoint, so nothing else needs to run (a session in router mode is a real
+    router); if a router already listens there, it joins that one instead.
+    """
+    from fleet.config import FleetConfig
+    from fleet.runtime.transport import ZenohEndpoints, make_zenoh_config, open_session, read_json5_file
+
+    zc = FleetConfig().zenoh
+    extra = read_json5_file(str(zenoh_config)) if zenoh_config else None
+    source = str(zenoh_config) if zenoh_config else None
+
+    def config(endpoints: ZenohEndpoints) -> Any:
+        return make_zenoh_config(endpoints, zc.lease_ms, zc.keep_alive_per_lease, extra, extra_source=source)
+
+    if connect:
+        with open_session(config(ZenohEndpoints(connect=tuple(connect), mode="client"))) as session:
+            yield session, f"connected to {', '.join(connect)}"
+        return
+    if not _port_in_use(DEFAULT_ENDPOINT):
+        try:
+            opened = open_session(config(ZenohEndpoints(listen=(DEFAULT_ENDPOINT,), mode="router")), one_pool=False)
+            session = opened.__enter__()
+        except Exception:  # lost the race for the port: join whoever took it
+            opened = None
+        if opened is not None:
+            try:
+                yield session, f"routing on {DEFAULT_ENDPOINT} (connect tools there)"
+            finally:
+                opened.__exit__(None, None, None)
+            return
+    with open_session(config(ZenohEndpoints(connect=(DEFAULT_ENDPOINT,), mode="client"))) as session:
+        yield session, f"joined the router on {DEFAULT_ENDPOINT}"
+
+
+def _port_in_use(endpoint: str) -> bool:
+    import socket
+
+    host, port = endpoint.split("/", 1)[1].rsplit(":", 1)
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        sock.settimeout(0.2)
+        return sock.connect_ex((host, int(port))) == 0
+
+
+class _ClockPublisher:
+    """``replay/clock`` at ``hz`` wall Hz while a replay plays (:class:`fleet.messages.ReplayClock`):
+    the newest simulated time the replay reached, from a thread of its own."""
+
+    def __init__(self, put: Callable[[str, bytes], None], namespace: str, hz: float, rate: float) -> None:
+        from fleet.messages import ReplayClock, key_of
+
+        self._put, self._key, self._period_s = put, f"{namespace}/{key_of(ReplayClock)}", 1.0 / hz
+        self._make = lambda stamp, seq: ReplayClock(stamp=stamp, seq=seq, rate=max(0.0, rate)).encode()
+        self._sim_s: float | None = None
+        self._done = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="replay-clock", daemon=True)
+        self._thread.start()
+
+    def on_time(self, sim_s: float) -> None:
+        self._sim_s = sim_s
+
+    def _run(self) -> None:
+        seq = 0
+        while not self._done.wait(self._period_s):
+            if self._sim_s is not None:
+                self._put(self._key, self._make(self._sim_s, seq))
+                seq += 1
+
+    def close(self) -> None:
+        self._done.set()
+        self._thread.join(2.0)
 
 
 def _check_namespace(namespace: str | None) -> None:
@@ -267,7 +227,12 @@ def register(app: typer.Typer, user_errors: Callable[[Callable[..., Any]], Calla
     @user_errors
     def replay(
         file: Path = typer.Argument(..., help="The MCAP log to replay."),
-        speed: float = typer.Option(1.0, "--speed", help="1 = as recorded, 2 = twice as fast, 0 = as fast as possible."),
+        rate: float = typer.Option(1.0, "--rate", "--speed", help="1 = as timed, 2 = twice as fast, 0 = as fast as "
+                                   "possible (as ros2 bag play --rate; --speed is the old name)."),
+        timing: str = typer.Option("sim", "--timing", help="sim: on the messages' simulated stamps (default); "
+                                   "recorded: at the pace the recorder received them."),
+        clock: float = typer.Option(0.0, "--clock", help="Also publish the simulated time on replay/clock at this "
+                                    "many Hz (as ros2 bag play --clock); 0 = off."),
         start: Optional[float] = typer.Option(None, "--start", help="First simulated second to replay."),
         end: Optional[float] = typer.Option(None, "--end", help="Last simulated second to replay."),
         topics: list[str] = typer.Option([], "--topics", help="Glob pattern of keys to replay, e.g. "
@@ -275,38 +240,47 @@ def register(app: typer.Typer, user_errors: Callable[[Callable[..., Any]], Calla
         loop: bool = typer.Option(False, "--loop", help="Replay the selection again and again until interrupted."),
         namespace: Optional[str] = typer.Option(None, "--namespace", help="Replay into this namespace instead "
                                                 "of the recorded one."),
-        connect: list[str] = typer.Option([DEFAULT_ENDPOINT], "--connect", help="Zenoh endpoint (repeatable)."),
+        connect: list[str] = typer.Option([], "--connect", help="Zenoh endpoint of a running router (repeatable). "
+                                          f"Default: be the router on {DEFAULT_ENDPOINT}, or join the one there."),
         zenoh_config: Optional[Path] = typer.Option(None, "--zenoh-config", help="Extra Zenoh json5 (TLS, auth)."),
         settle: float = typer.Option(0.5, "--settle", help="Seconds to wait after connecting, so that remote "
                                      "subscribers are known before the first put."),
         progress: Optional[bool] = typer.Option(None, "--progress/--no-progress", help="Default: a bar on a terminal."),
     ) -> None:
-        """Put a log's messages back on the network with their original timing."""
+        """Put a log's messages back on the network, on simulated time (as ros2 bag play)."""
         from fleet.runtime.signals import install_stop_signals
-        from fleet.runtime.transport import open_session
 
-        if math.isnan(speed):
-            raise FleetError("must be a number", field="--speed")
+        if math.isnan(rate):
+            raise FleetError("must be a number", field="--rate")
+        if timing not in TIMINGS:
+            raise FleetError(f"must be one of {', '.join(TIMINGS)}, got {timing!r}", field="--timing")
+        if not (math.isfinite(clock) and clock >= 0):
+            raise FleetError(f"must be a rate in Hz >= 0, got {clock}", field="--clock")
         if start is not None and end is not None and end < start:
             raise FleetError(f"--end {end} is before --start {start}", field="--end")
         _check_namespace(namespace)
-        read_metadata(file)  # a file that is not a log at all fails here, before we connect
+        meta = read_metadata(file)  # a file that is not a log at all fails here, before we connect
         stop = threading.Event()
         install_stop_signals(stop)
         total = expected_total(file, topics or None, start, end)
         bar = progress if progress is not None else sys.stderr.isatty()
         shown: Any = _RichProgress(total) if bar else _PlainProgress(typer.echo, total)
-        with open_session(_zenoh_session_config(connect, zenoh_config)) as session:
+        with _replay_session(connect, zenoh_config) as (session, where):
+            typer.echo(f"replay: {where}")
             put = _Publishers(session)
+            ticker = _ClockPublisher(put, namespace or log_namespace(meta) or "fleet", clock, rate) if clock else None
             try:
                 if settle > 0:
                     stop.wait(settle)
-                outcome = replay_log(file, put, MonotonicClock(), speed=speed, start_s=start, end_s=end,
+                outcome = replay_log(file, put, MonotonicClock(), speed=rate, start_s=start, end_s=end,
                                      topics=topics or None, namespace=namespace, loop=loop, stop=stop.is_set,
-                                     on_pass=shown.start_pass, progress=shown)
+                                     on_pass=shown.start_pass, progress=shown, timing=timing,
+                                     on_time=ticker.on_time if ticker else None)
                 # Let the last samples leave before the session closes.
                 time.sleep(0.2)
             finally:
+                if ticker is not None:
+                    ticker.close()
                 shown.close()
                 put.close()
         last = outcome.passes[-1] if outcome.passes else ReplayStats()
@@ -314,7 +288,7 @@ def register(app: typer.Typer, user_errors: Callable[[Callable[..., Any]], Calla
                    f"{last.wall_s:.2f} s wall for {last.log_span_s:.2f} s recorded, max lag {last.max_lag_s:.3f} s"
                    + (" (interrupted)" if outcome.stopped else ""))
         if outcome.error is not None:
-            typer.echo(f"fleet: error: replay stopped after {outcome.messages} messages: {outcome.error.one_line()}",
+            typer.echo(f"fleet: error: replay put {outcome.messages} messages, but: {outcome.error.one_line()}",
                        err=True)
             raise typer.Exit(2)
 

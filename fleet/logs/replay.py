@@ -1,23 +1,34 @@
-"""Replay core: republish recorded messages with their original relative timing.
+"""Replay core: republish recorded messages in their recorded order, on simulated time.
 
-Pure: the messages, the ``put`` function and the clock are passed in. The schedule is
-absolute: message i is due at ``t0 + (log_time_i - log_time_0) / speed`` on the given
-clock, where ``t0`` is the clock's time when the first message went out, so a slow
-``put`` or a sleep that overshoots never accumulates drift; a message that is already late
-goes out at once (``ReplayStats.max_lag_s`` says by how much). Timing follows
-``log_time`` (when the recorder received each message), not the simulated stamp: a replay
-reproduces what the network carried, in the order it carried it.
+Pure: the messages, the ``put`` function and the clock are passed in. Two timings:
+
+* ``"sim"`` (the default, as ``ros2 bag play`` plays a bag on its stamps): message i is due
+  at ``t0 + (s_i - s_0) / rate``, where ``s_i`` is the largest simulated stamp seen up to
+  message i (stamps of one tick arrive a little out of order; a message without an
+  envelope stamp goes out at once). A lockstep run, recorded at 20x real time, plays back
+  at the speed it was simulated at;
+* ``"recorded"``: ``log_time`` (when the recorder received each message), reproducing what
+  the network carried at the pace it carried it.
+
+The schedule is absolute (``t0`` is the clock's time when the first message went out), so a
+slow ``put`` or a sleep that overshoots never accumulates drift; a message that is already
+late goes out at once (``ReplayStats.max_lag_s`` says by how much). ``on_time(s)`` is
+called with the simulated time whenever it advances (the ``--clock`` publisher).
 """
 
 from __future__ import annotations
 
+import fnmatch
 import math
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator, Sequence
+from pathlib import Path
 from dataclasses import dataclass, field
 from typing import Protocol
 
-from fleet.logs.reader import LogMessage
+from fleet.errors import LogError
+from fleet.logs.reader import LogMessage, iter_messages, read_metadata, recorded_counts
+from fleet.logs.run_info import log_namespace
 
 
 class Clock(Protocol):
@@ -80,6 +91,23 @@ def rewrite_namespace(new: str, old: str | None = None) -> Callable[[str], str]:
     return first_chunk
 
 
+TIMINGS = ("sim", "recorded")
+
+
+def _times_ns(messages: Iterable[LogMessage], timing: str) -> Iterator[tuple[LogMessage, int]]:
+    """Each message with the time (ns) its schedule follows."""
+    if timing == "recorded":
+        for message in messages:
+            yield message, message.log_time_ns
+        return
+    latest: int | None = None
+    for message in messages:
+        # The reader gives publish_time = log_time for a payload without an envelope stamp.
+        if message.publish_time_ns != message.log_time_ns:
+            latest = message.publish_time_ns if latest is None else max(latest, message.publish_time_ns)
+        yield message, (latest if latest is not None else 0)
+
+
 def replay(
     messages: Iterable[LogMessage],
     put: Callable[[str, bytes], None],
@@ -89,32 +117,40 @@ def replay(
     progress: Callable[[int, LogMessage], None] | None = None,
     stop: Callable[[], bool] | None = None,
     max_sleep_s: float = 0.1,
+    timing: str = "sim",
+    on_time: Callable[[float], None] | None = None,
 ) -> ReplayStats:
     """Put every message (``put(key, payload)``) at its original relative time, scaled.
 
-    ``speed``: 1 = real time, 2 = twice as fast; ``speed <= 0`` or ``inf`` = as fast as
-    possible (no sleeping). ``namespace_map`` rewrites each key (see
-    :func:`rewrite_namespace`). ``progress(n, message)`` is called after the n-th put
-    (1-based). ``stop()`` is polled before each message and at least every
-    ``max_sleep_s`` while waiting; returning true ends the replay (``stopped``).
+    ``speed`` (``--rate``): 1 = as timed, 2 = twice as fast; ``speed <= 0`` or ``inf`` = as
+    fast as possible (no sleeping). ``timing``: ``"sim"`` or ``"recorded"`` (see the module).
+    ``namespace_map`` rewrites each key (see :func:`rewrite_namespace`).
+    ``progress(n, message)`` is called after the n-th put (1-based). ``stop()`` is polled
+    before each message and at least every ``max_sleep_s`` while waiting; returning true
+    ends the replay (``stopped``). ``on_time(s)`` gets the simulated time (s) as it advances.
     """
     if math.isnan(speed):
         raise ValueError("speed must be a number, got nan")
+    if timing not in TIMINGS:
+        raise ValueError(f"timing must be one of {TIMINGS}, got {timing!r}")
     paced = 0 < speed < math.inf
     stats = ReplayStats()
     first_log_ns: int | None = None
+    first_due_ns = 0
     last_log_ns = 0
+    last_sim_ns: int | None = None
     t0 = 0.0
     last_put_s = 0.0
-    for message in messages:
+    for message, due_ns in _times_ns(messages, timing):
         if stop is not None and stop():
             stats.stopped = True
             break
         if first_log_ns is None:
             first_log_ns = message.log_time_ns
+            first_due_ns = due_ns
             t0 = clock.now_s()
         if paced:
-            due = t0 + (message.log_time_ns - first_log_ns) / 1e9 / speed
+            due = t0 + (due_ns - first_due_ns) / 1e9 / speed
             while True:
                 wait = due - clock.now_s()
                 if wait <= 0:
@@ -133,6 +169,10 @@ def replay(
             last_put_s = now
         else:
             last_put_s = clock.now_s()
+        if on_time is not None and message.publish_time_ns != message.log_time_ns and (
+                last_sim_ns is None or message.publish_time_ns > last_sim_ns):
+            last_sim_ns = message.publish_time_ns
+            on_time(last_sim_ns / 1e9)
         key = namespace_map(message.key) if namespace_map is not None else message.key
         put(key, message.payload)
         stats.messages += 1
@@ -144,3 +184,112 @@ def replay(
         stats.log_span_s = (last_log_ns - first_log_ns) / 1e9
         stats.wall_s = last_put_s - t0
     return stats
+
+
+# ----------------------------------------------------------------------------- a whole log
+
+
+@dataclass
+class ReplayOutcome:
+    """What :func:`replay_log` did: one :class:`ReplayStats` per pass, the error that ended
+    reading (``None`` when the file was read to its end) and how many messages went out."""
+
+    passes: list[ReplayStats] = field(default_factory=list)
+    error: LogError | None = None
+    stopped: bool = False
+
+    @property
+    def messages(self) -> int:
+        return sum(p.messages for p in self.passes)
+
+
+class _Guarded:
+    """Yields a log's messages and keeps, instead of raising, the LogError that ends them."""
+
+    def __init__(self, messages: Iterator[LogMessage]) -> None:
+        self._messages = messages
+        self.error: LogError | None = None
+
+    def __iter__(self) -> Iterator[LogMessage]:
+        try:
+            yield from self._messages
+        except LogError as exc:
+            self.error = exc
+
+
+def replay_log(
+    path: str | Path,
+    put: Callable[[str, bytes], None],
+    clock: Clock,
+    *,
+    speed: float = 1.0,
+    start_s: float | None = None,
+    end_s: float | None = None,
+    topics: Sequence[str] | None = None,
+    namespace: str | None = None,
+    loop: bool = False,
+    max_passes: int | None = None,
+    stop: Callable[[], bool] | None = None,
+    on_pass: Callable[[int], None] | None = None,
+    progress: Callable[[int, LogMessage], None] | None = None,
+    timing: str = "sim",
+    on_time: Callable[[float], None] | None = None,
+) -> ReplayOutcome:
+    """Replay the log at ``path`` through ``put(key, payload)`` with its original timing.
+
+    ``start_s``/``end_s`` select by simulated stamp (s), ``topics`` are glob patterns on the
+    recorded keys (``*`` also matches ``/``), ``namespace`` rewrites the recorded namespace
+    (from the metadata, else the first key chunk) to another. With ``loop`` the selection is
+    replayed again until ``stop()`` is true (or ``max_passes`` passes). ``timing`` and
+    ``on_time`` are :func:`replay`'s. Damaged chunks are skipped; the reader's
+    :class:`LogError` (damage, a cut-short end) is returned in ``error`` once every intact
+    message has been put (never raised), and ends any loop.
+    ``on_pass(n)`` is called before pass n (1-based). A file that cannot be opened at all
+    (missing, not MCAP) raises :class:`LogError`.
+    """
+    meta = read_metadata(path)
+    mapper: Callable[[str], str] | None = None
+    if namespace is not None:
+        old = log_namespace(meta)
+        mapper = rewrite_namespace(namespace, old)
+    topic_list = list(topics) if topics else None
+    outcome = ReplayOutcome()
+    n = 0
+    while True:
+        n += 1
+        if on_pass is not None:
+            on_pass(n)
+        guarded = _Guarded(iter_messages(path, topics=topic_list, start_s=start_s, end_s=end_s))
+        stats = replay(guarded, put, clock, speed=speed, namespace_map=mapper, progress=progress, stop=stop,
+                       timing=timing, on_time=on_time)
+        outcome.passes.append(stats)
+        if guarded.error is not None:
+            outcome.error = guarded.error
+            break
+        if stats.stopped:
+            outcome.stopped = True
+            break
+        if not loop or (max_passes is not None and n >= max_passes) or stats.messages == 0:
+            break
+        if stop is not None and stop():
+            outcome.stopped = True
+            break
+    return outcome
+
+
+def expected_total(path: str | Path, topics: Sequence[str] | None, start_s: float | None,
+                   end_s: float | None) -> int | None:
+    """Messages a replay pass will put, when the log says so cheaply (its ``fleet.counts``
+    record, written by a recorder that finished); ``None`` when unknown (killed recorder,
+    or a time window that the counts cannot answer)."""
+    if start_s is not None or end_s is not None:
+        return None
+    try:
+        counts = recorded_counts(path)
+    except LogError:
+        return None
+    if counts is None:
+        return None
+    if not topics:
+        return sum(counts.values())
+    return sum(v for k, v in counts.items() if any(fnmatch.fnmatchcase(k, p) for p in topics))

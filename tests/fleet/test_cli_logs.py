@@ -14,7 +14,7 @@ import msgpack
 import pytest
 from mcap.reader import make_reader
 
-from fleet.cli.logs import expected_total, replay_log
+from fleet.logs.replay import expected_total, replay_log
 from fleet.logs.reader import iter_messages, read_metadata
 from fleet.logs.run_info import log_namespace
 from fleet.runtime.loopback import (
@@ -57,7 +57,8 @@ def test_replay_puts_every_message_at_its_recorded_time(run) -> None:
     truth = raw_messages(run.mcap)
     clock = FakeClock()
     got: list[tuple[str, bytes, float]] = []
-    outcome = replay_log(run.mcap, lambda k, p: got.append((k, p, clock.now_s())), clock, speed=2.0)
+    outcome = replay_log(run.mcap, lambda k, p: got.append((k, p, clock.now_s())), clock, speed=2.0,
+                         timing="recorded")
     assert outcome.error is None and len(outcome.passes) == 1
     assert [(k, p) for k, p, _ in got] == [(k, p) for k, _, _, p in truth]
     t0, l0 = got[0][2], truth[0][1]
@@ -174,12 +175,63 @@ def test_cli_replays_over_zenoh_into_another_namespace(run, tmp_path: Path) -> N
                     assert f"replay: {len(expect)} messages" in res.stdout
                 else:
                     err = res.stderr.strip().splitlines()
-                    assert len(err) == 1 and "replay stopped after" in err[0] and "truncated" in err[0]
-                    n = int(err[0].split("replay stopped after ")[1].split()[0])
+                    assert len(err) == 1 and "replay put" in err[0] and "truncated" in err[0]
+                    n = int(err[0].split("replay put ")[1].split()[0])
                     wait_until(lambda: len(got) >= n, 5.0)
                     assert 0 < n < len(expect) and got == expect[:n]
             finally:
                 s.undeclare()
+
+
+@pytest.mark.process
+def test_cli_replay_needs_no_router(run) -> None:
+    """Issue 16 item 4 (and 14 item 6): with no --connect the replay is the router on the
+    default endpoint, or joins the router already there; no Zenoh error reaches the user."""
+    from fleet.config import DEFAULT_ENDPOINT
+    from fleet.runtime.loopback import session_config
+    from fleet.runtime.transport import open_session
+
+    host, port = DEFAULT_ENDPOINT.split("/", 1)[1].rsplit(":", 1)
+    import socket
+
+    with socket.socket() as probe:
+        if probe.connect_ex((host, int(port))) == 0:
+            pytest.skip(f"something already listens on {DEFAULT_ENDPOINT}")
+    res = _cli("replay", str(run.mcap), "--rate", "0", "--no-progress", "--settle", "0")
+    assert res.returncode == 0, res.stderr
+    assert f"routing on {DEFAULT_ENDPOINT}" in res.stdout and "messages" in res.stdout
+    # A router already there (here: a listening router session of ours): the replay joins it.
+    got: list[str] = []
+    with open_session(session_config("router", listen=(DEFAULT_ENDPOINT,)), one_pool=False) as router:
+        s = router.declare_subscriber("fleet/world/clock", lambda sample: got.append(str(sample.key_expr)))
+        try:
+            res = _cli("replay", str(run.mcap), "--rate", "0", "--no-progress", "--topics", "*/world/clock")
+        finally:
+            wait_until(lambda: len(got) >= run.ticks, 5.0)
+            s.undeclare()
+    assert res.returncode == 0, res.stderr
+    assert f"joined the router on {DEFAULT_ENDPOINT}" in res.stdout
+    assert len(got) == run.ticks and "Traceback" not in res.stderr
+
+
+@pytest.mark.process
+def test_cli_replay_publishes_a_clock(run) -> None:
+    from fleet.messages import ReplayClock
+
+    with loopback_router() as (_router, endpoint), loopback_session(endpoint) as sub:
+        ns = unique_namespace("clock")
+        stamps: list[float] = []
+        s = sub.declare_subscriber(f"{ns}/replay/clock",
+                                   lambda sample: stamps.append(ReplayClock.decode(sample.payload.to_bytes()).stamp))
+        try:
+            res = _cli("replay", str(run.mcap), "--rate", "1", "--clock", "20", "--namespace", ns, "--connect",
+                       endpoint, "--no-progress")
+            assert res.returncode == 0, res.stderr
+        finally:
+            s.undeclare()
+    # 5 s of simulated time at 20 Hz: about 100 clocks, rising to the end of the run.
+    assert 60 <= len(stamps) <= 110, len(stamps)
+    assert stamps == sorted(stamps) and stamps[-1] == pytest.approx((run.ticks - 1) * 0.1, abs=0.15)
 
 
 @pytest.mark.process

@@ -297,7 +297,7 @@ def test_view_serves_a_replay_over_websocket(run) -> None:
     pytest.importorskip("websockets", reason="the websockets package is needed for a client")
     from websockets.asyncio.client import connect
 
-    from fleet.cli.logs import replay_log
+    from fleet.logs.replay import replay_log
     from fleet.logs.replay import MonotonicClock
     from fleet.runtime.loopback import free_tcp_port, loopback_router, loopback_session, session_config, unique_namespace
 

@@ -43,6 +43,7 @@ def _run(msgs: list[LogMessage], clock: FakeClock, put_cost_s: float = 0.0, **kw
         puts.append((clock.now_s(), key, payload))
         clock.t += put_cost_s
 
+    kw.setdefault("timing", "recorded")  # these tests check the log_time schedule
     stats = replay(msgs, put, clock, **kw)  # type: ignore[arg-type]
     return puts, stats
 
@@ -169,3 +170,38 @@ def test_monotonic_clock_sleeps() -> None:
     clock.sleep_s(0.01)
     clock.sleep_s(-1.0)
     assert clock.now_s() - t >= 0.01
+
+
+def _sim_msgs(stamps_s: list[float | None], log_step_s: float = 0.01) -> list[LogMessage]:
+    """Messages recorded every ``log_step_s`` of wall time with these simulated stamps
+    (``None``: no envelope, so the reader gives publish_time = log_time)."""
+    out = []
+    for i, s in enumerate(stamps_s):
+        log_ns = 1_700_000_000_000_000_000 + round(i * log_step_s * 1e9)
+        out.append(LogMessage("fleet/world/clock", log_ns, log_ns if s is None else round(s * 1e9), bytes([i])))
+    return out
+
+
+@pytest.mark.parametrize("rate", [1.0, 4.0])
+def test_sim_timing_follows_the_stamps_not_the_recorders_clock(rate: float) -> None:
+    # A lockstep run recorded at 20x: 0.1 s of simulated time per 5 ms of wall time. On
+    # simulated time it plays at the simulated pace (x rate), not at the recorder's.
+    stamps = [0.0, 0.1, 0.1, 0.2, 0.3, 0.3, 1.0]
+    clock = FakeClock()
+    puts, stats = _run(_sim_msgs(stamps, 0.005), clock, speed=rate, timing="sim")
+    assert [p[0] - 1000.0 for p in puts] == pytest.approx([s / rate for s in stamps], abs=1e-9)
+    assert stats.wall_s == pytest.approx(1.0 / rate)
+
+
+def test_sim_timing_never_goes_back_and_sends_unstamped_messages_at_once() -> None:
+    stamps = [0.0, 0.5, 0.3, None, 0.6]  # a late stamp of the previous tick, a message without a stamp
+    clock = FakeClock()
+    times: list[float] = []
+    puts, _ = _run(_sim_msgs(stamps), clock, speed=1.0, timing="sim", on_time=times.append)
+    assert [p[0] - 1000.0 for p in puts] == pytest.approx([0.0, 0.5, 0.5, 0.5, 0.6], abs=1e-9)
+    assert times == pytest.approx([0.0, 0.5, 0.6])  # the clock publisher only moves forward
+
+
+def test_unknown_timing_is_rejected() -> None:
+    with pytest.raises(ValueError, match="timing"):
+        replay([], lambda k, p: None, FakeClock(), timing="wall")

@@ -6,9 +6,14 @@ Run: ``/work/venv/bin/python benchmarks/bench_world.py [--map ../shared/maps/pap
   disk and a walker nearby; baseline: the same rays cast one at a time with pymunk's
   ``segment_query_first`` on the world's own space (walls as merged rectangles), and the
   fraction of rays on which the two agree within 1 mm (noise off);
-* grid cast: ``GridCaster.cast`` (staged) against the dense cast it replaced
-  (``tests/simworld/raycast_reference.py``), at the paper's starts and at 60 free poses, and
-  ``World.scan`` with either caster; the outputs must be equal bit for bit;
+* kernels: numba's first call in this process (loaded from the on-disk cache, or compiled
+  when there is none);
+* grid cast: ``GridCaster.cast`` (the numba kernel) beside the numpy staged cast it replaced
+  and the dense cast before that (``tests/simworld/raycast_reference.py``), at the paper's
+  starts and at 60 free poses, and ``World.scan`` with the kernel and with the numpy staged
+  cast; the outputs must be equal bit for bit;
+* circles: ``cast_circles`` (numba) beside the numpy cast it replaced, 360 rays, for 3 and
+  30 circles; equal bit for bit;
 * step: one ``World.step`` (T_s in 5 sub-steps) with 3 and with 30 robots driving arcs,
   and the world's real-time factor when every robot also scans at the LiDAR rate.
 """
@@ -30,9 +35,10 @@ from fleet.config import FleetConfig, LidarConfig
 from fleet.mapio import read_ros_map
 from fleet.scenario import ObstacleSpec, RobotSpec, Scenario
 from simworld.physics import World
+from simworld.raycast import cast_circles, warm_up
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from tests.simworld.raycast_reference import DenseGridCaster  # noqa: E402
+from tests.simworld.raycast_reference import DenseGridCaster, StagedGridCaster, cast_circles_numpy  # noqa: E402
 
 DEFAULT_MAP = Path(__file__).resolve().parents[1].parent / "shared" / "maps" / "paper-factory" / "map.yaml"
 
@@ -84,6 +90,9 @@ def main(argv: list[str] | None = None) -> int:
     if not args.map.exists():
         print(f"no map at {args.map}", file=sys.stderr)
         return 2
+    t0 = time.perf_counter()
+    warm_up()
+    print(f"numba kernels ready (cache or compile): {(time.perf_counter() - t0) * 1e3:.0f} ms")
     occupancy = read_ros_map(args.map)
     cfg = FleetConfig()
     quiet = replace(cfg, lidar=LidarConfig(noise_std_m=0.0))
@@ -128,8 +137,9 @@ def main(argv: list[str] | None = None) -> int:
     print(f"scan, per-ray segment_query_first : {_stats(base)}")
     print(f"ratio baseline / vectorised       : {m_base / m_ours:.1f}x ; rays agreeing within 1 mm: {agree:.1%}")
 
-    # ---- grid cast: staged against dense, same rays, same run
+    # ---- grid cast: numba kernel beside the numpy staged and dense casts, same rays, same run
     grid = lidar._grid
+    staged = StagedGridCaster(world.raster, lidar.range_max_m)
     dense = DenseGridCaster(world.raster, lidar.range_max_m)
     free = _free_starts(world.raster.solid, world.raster.resolution_m, world.raster.origin_xy_m, 60, 0.3, 0.3,
                         np.random.default_rng(4))
@@ -137,33 +147,49 @@ def main(argv: list[str] | None = None) -> int:
     cases += [(x, y, *np.array(np.broadcast_arrays(*(f(th + np.arange(lidar.n_rays) * lidar.angle_increment_rad)
                                                       for f in (np.cos, np.sin))))) for x, y, th in free]
     for x, y, c, s in cases:
-        if not np.array_equal(grid.cast(x, y, c, s), dense.cast(x, y, c, s)):
-            raise SystemExit(f"staged and dense casts differ at ({x}, {y})")
+        want = dense.cast(x, y, c, s)
+        if not (np.array_equal(grid.cast(x, y, c, s), want) and np.array_equal(staged.cast(x, y, c, s), want)):
+            raise SystemExit(f"the kernel, staged and dense casts differ at ({x}, {y})")
     reps = max(10, args.repeat // 20)
     for label, subset in (("paper start", cases[:1]), ("60 free poses", cases[1:])):
         m_fast = statistics.median(min(_timed(lambda: grid.cast(x, y, c, s), reps)) for x, y, c, s in subset)
+        m_staged = statistics.median(min(_timed(lambda: staged.cast(x, y, c, s), reps)) for x, y, c, s in subset)
         m_dense = statistics.median(min(_timed(lambda: dense.cast(x, y, c, s), reps)) for x, y, c, s in subset)
-        print(f"GridCaster.cast, {label:13s}   : staged {m_fast * 1e6:7.1f} us, dense {m_dense * 1e6:7.1f} us, "
-              f"{m_dense / m_fast:.2f}x")
+        print(f"GridCaster.cast, {label:13s}   : numba {m_fast * 1e6:7.1f} us, numpy staged {m_staged * 1e6:7.1f} us "
+              f"({m_staged / m_fast:.1f}x), dense {m_dense * 1e6:7.1f} us ({m_dense / m_fast:.1f}x)")
+    # ---- circles: numba beside numpy, 3 and 30 circles around the paper start
+    circle_rng = np.random.default_rng(5)
+    c, s = np.cos(bearings), np.sin(bearings)
+    for n_circles in (3, 30):
+        centers = np.column_stack([truth.x + circle_rng.uniform(-3, 3, n_circles),
+                                   truth.y + circle_rng.uniform(-3, 3, n_circles)])
+        radii = circle_rng.uniform(0.1, 0.3, n_circles)
+        if not np.array_equal(cast_circles(truth.x, truth.y, c, s, centers, radii),
+                              cast_circles_numpy(truth.x, truth.y, c, s, centers, radii)):
+            raise SystemExit("the numba and numpy circle casts differ")
+        m_fast = min(_timed(lambda: cast_circles(truth.x, truth.y, c, s, centers, radii), args.repeat))
+        m_np = min(_timed(lambda: cast_circles_numpy(truth.x, truth.y, c, s, centers, radii), args.repeat))
+        print(f"cast_circles, {n_circles:2d} circles          : numba {m_fast * 1e6:7.1f} us, numpy {m_np * 1e6:7.1f} us "
+              f"({m_np / m_fast:.1f}x)")
     # Interleaved, so that load from other work on the machine falls on both alike.
     fast_times: list[float] = []
-    dense_times: list[float] = []
+    staged_times: list[float] = []
     try:
         for _ in range(args.repeat):
-            for caster, out in ((grid, fast_times), (dense, dense_times)):
+            for caster, out in ((grid, fast_times), (staged, staged_times)):
                 lidar._grid = caster  # type: ignore[assignment]
                 t0 = time.perf_counter()
                 world.scan(2)
                 out.append(time.perf_counter() - t0)
-        dense_scan = world.scan(2)
+        staged_scan = world.scan(2)
     finally:
         lidar._grid = grid
     fast_scan = world.scan(2)
-    if not np.array_equal(fast_scan, dense_scan):
-        raise SystemExit("World.scan differs between the staged and the dense cast")
-    print(f"World.scan, staged cast           : {_stats(fast_times)}")
-    print(f"World.scan, dense cast (baseline) : {_stats(dense_times)}; "
-          f"{statistics.median(dense_times) / statistics.median(fast_times):.2f}x")
+    if not np.array_equal(fast_scan, staged_scan):
+        raise SystemExit("World.scan differs between the numba and the numpy staged cast")
+    print(f"World.scan, numba grid cast       : {_stats(fast_times)}")
+    print(f"World.scan, numpy staged (baseline): {_stats(staged_times)}; "
+          f"{statistics.median(staged_times) / statistics.median(fast_times):.2f}x (circles numba in both)")
 
     # ---- step
     starts = _free_starts(world.raster.solid, world.raster.resolution_m, world.raster.origin_xy_m, 30, 0.6, 1.0,

@@ -26,6 +26,7 @@ died: the server gets it as its parent-death signal) is passed on to every child
 from __future__ import annotations
 
 import ctypes
+import importlib
 import json
 import os
 import select
@@ -40,6 +41,9 @@ from typing import IO, Any
 #: What every fleet process imports; loaded once in the server.
 PRELOAD = ("fleet.cli", "fleet.cli_deploy", "fleet.record", "fleet.scheduler_node", "fleet.transport",
            "map_server.node", "robot_agent.node", "robot_agent.design", "simworld.node")
+#: Called once in the server after the imports (``module:function``), so that no child pays
+#: for it: the world's numba kernels, loaded from their on-disk cache (compiled on a first run).
+WARM_UP = ("simworld.raycast:warm_up",)
 #: How often the server looks for ended children when nothing else happens (s).
 REAP_PERIOD_S = 0.05
 
@@ -112,6 +116,9 @@ def serve(requests: int, events: IO[str]) -> int:
     (the children's fds 0 and 1 replace both: serve them on the process's stdin and stdout)."""
     for module in PRELOAD:
         __import__(module)
+    for target in WARM_UP:
+        module, _, function = target.partition(":")
+        getattr(importlib.import_module(module), function)()
     children: set[int] = set()
     stopping = [False]
 

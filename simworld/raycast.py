@@ -25,6 +25,7 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
+import numba
 import numpy as np
 
 from fleet.errors import MapError
@@ -38,6 +39,8 @@ UNKNOWN = -1
 _TINY = 1e-12
 #: Stands for "never" in crossing parameters (finite, so that products stay finite).
 _FAR = 1e30
+#: The largest raster side (cells, with the caster's padding) the grid cast takes.
+_MAX_SIDE = 2**14
 
 
 @dataclass(frozen=True)
@@ -136,60 +139,160 @@ def ray_directions(theta: float, n_rays: int) -> tuple[np.ndarray, np.ndarray]:
     return np.cos(bearings), np.sin(bearings)
 
 
+@numba.njit(cache=True, nogil=True)
+def _grid_cast_kernel(solid: np.ndarray, gx: float, gy: float, res: float, pad: int, n_k: int, max_range: float,
+                      cos: np.ndarray, sin: np.ndarray, out: np.ndarray) -> None:  # pragma: no cover - compiled
+    """Per ray, walk the crossings of both families in order of their parameter; stop at the first solid cell.
+
+    The cell a crossing enters is computed with the float32 operations of the dense cast
+    (``tests/simworld/raycast_reference.py``), on the same float32 operands, and its
+    parameter with the same float64 formula, so the first hit is the dense cast's bit for
+    bit: the first hit in order of the parameter is the smaller of the two families' first
+    hits. ``gx``, ``gy`` are the origin in cells (inside the raster, in a free cell);
+    ``pad`` is the padding the dense cast adds around the raster (its float32 operands
+    carry it).
+    """
+    rows, cols = solid.shape
+    t_cap = np.float32(max_range + 2.0 * res)
+    cx0 = math.floor(gx)
+    cy0 = math.floor(gy)
+    g_other_x = np.float32(gy + pad)  # the x family's other axis is y
+    g_other_y = np.float32(gx + pad)
+    for j in range(cos.shape[0]):
+        c = cos[j]
+        s = sin[j]
+        # The x family: crossings of vertical lines; main axis x, other axis y.
+        moving_x = abs(c) > _TINY
+        pos_x = c > 0
+        if moving_x:
+            first_x = ((cx0 + 1 - gx) if pos_x else (gx - cx0)) * res / abs(c)
+            step_x = res / abs(c)
+        else:
+            first_x = _FAR
+            step_x = _FAR
+        f32_x = np.float32(first_x)
+        s32_x = np.float32(step_x)
+        o32_x = np.float32(s / res)
+        sgn_x = 1 if pos_x else -1
+        # The y family: crossings of horizontal lines; main axis y, other axis x.
+        moving_y = abs(s) > _TINY
+        pos_y = s > 0
+        if moving_y:
+            first_y = ((cy0 + 1 - gy) if pos_y else (gy - cy0)) * res / abs(s)
+            step_y = res / abs(s)
+        else:
+            first_y = _FAR
+            step_y = _FAR
+        f32_y = np.float32(first_y)
+        s32_y = np.float32(step_y)
+        o32_y = np.float32(c / res)
+        sgn_y = 1 if pos_y else -1
+
+        best = np.inf
+        kx = 0
+        ky = 0
+        tx = first_x
+        ty = first_y
+        while kx < n_k or ky < n_k:
+            if kx < n_k and (tx <= ty or ky >= n_k):
+                if tx > max_range:
+                    break
+                t32 = np.float32(kx) * s32_x + f32_x
+                t32 = min(t32, t_cap)
+                other = np.int32(t32 * o32_x + g_other_x) - pad
+                main = cx0 + sgn_x * (kx + 1)
+                if 0 <= other < rows and 0 <= main < cols and solid[other, main]:
+                    best = tx
+                    break
+                kx += 1
+                tx = first_x + step_x * kx
+            else:
+                if ty > max_range:
+                    break
+                t32 = np.float32(ky) * s32_y + f32_y
+                t32 = min(t32, t_cap)
+                other = np.int32(t32 * o32_y + g_other_y) - pad
+                main = cy0 + sgn_y * (ky + 1)
+                if 0 <= other < cols and 0 <= main < rows and solid[main, other]:
+                    best = ty
+                    break
+                ky += 1
+                ty = first_y + step_y * ky
+        out[j] = best
+
+
+@numba.njit(cache=True, nogil=True)
+def _circles_kernel(x: float, y: float, cos: np.ndarray, sin: np.ndarray, centers: np.ndarray, radii: np.ndarray,
+                    out: np.ndarray) -> None:  # pragma: no cover - compiled
+    """Per ray, the nearest root over the circles: the float64 operations of the numpy cast, in its order."""
+    m = centers.shape[0]
+    for j in range(cos.shape[0]):
+        c = cos[j]
+        s = sin[j]
+        best = np.inf
+        for i in range(m):
+            dx = centers[i, 0] - x
+            dy = centers[i, 1] - y
+            r = radii[i]
+            c2 = dx * dx + dy * dy - r * r
+            if c2 < 0.0:
+                best = 0.0
+                break
+            b = c * dx
+            b += s * dy
+            disc = b * b
+            disc -= c2
+            # Outside a circle (c2 >= 0) its near root is >= 0 exactly when b >= 0.
+            if b >= 0.0 and disc >= 0.0:
+                t = b - math.sqrt(disc)
+                best = min(best, t)
+        out[j] = best
+
+
+def warm_up() -> None:
+    """Compile the kernels, or load them from numba's on-disk cache (``__pycache__`` beside this file).
+
+    Called once by the fork server before it forks the fleet's processes, so that no child
+    compiles; the argument types are exactly those of :meth:`GridCaster.cast` and
+    :func:`cast_circles` (a call with other types would compile another specialisation).
+    """
+    cos = np.ones(1)
+    sin = np.zeros(1)
+    out = np.empty(1)
+    _grid_cast_kernel(np.zeros((2, 2), dtype=bool), 0.5, 0.5, 1.0, 4, 2, 1.0, cos, sin, out)
+    _circles_kernel(0.0, 0.0, cos, sin, np.zeros((1, 2)), np.ones(1), out)
+
+
 class GridCaster:
     """Exact first-hit distances (m) of rays against a :class:`SolidRaster`.
 
     Each ray meets the cells it enters at its crossings k = 0, 1, ... of the vertical lines
-    (the "x family") and of the horizontal ones (the "y family"). Both families of all rays
-    are cast together, as 2 n "half-rays", in a (steps, half-rays) array. The cell a crossing
-    enters is computed in float32 exactly as a plain dense cast over all steps would (the same
-    operations on the same values, element by element), so the result is bit-for-bit that of
-    the dense cast; the work is cut in two ways:
-
-    - the raster is stored four times (as is, mirrored, transposed, transposed and mirrored),
-      so that for every half-ray the cell index is ``other * S + base + k``: one formula for
-      both families and both signs, with no per-element sign or axis products;
-    - the near crossings (k < ``split``) are cast for all half-rays first; the far ones only
-      for half-rays with no hit yet whose earliest far crossing lies within range and before
-      the best hit so far of either family (the rest cannot change the result).
+    (the "x family") and of the horizontal ones (the "y family"). A compiled kernel walks
+    each ray's crossings of both families in order (Amanatides and Woo's traversal) and
+    stops at the first solid cell; the cell a crossing enters is computed in float32
+    exactly as the plain dense cast over all steps computes it (the same operations on the
+    same values), so the result is bit-for-bit that of the dense cast, which the tests keep
+    as the oracle (``tests/simworld/raycast_reference.py``, with the numpy staged cast this
+    kernel replaced).
     """
 
-    def __init__(self, raster: SolidRaster, max_range_m: float, split: int = 30) -> None:
+    def __init__(self, raster: SolidRaster, max_range_m: float) -> None:
         self._raster = raster
         self._rows, self._cols = raster.shape
         self._res = float(raster.resolution_m)
         self.max_range_m = float(max_range_m)
         # A ray of length L crosses at most L / R + 1 boundaries of each family.
         self._n_k = int(math.ceil(self.max_range_m / self._res)) + 2
-        bounds = [0] + ([split] if 0 < split < self._n_k else []) + [self._n_k]
-        self._stages = list(zip(bounds[:-1], bounds[1:]))
-        # Pad with free cells so that every cell an in-range crossing from inside the raster
-        # names lies in the padded square; crossings beyond range are clipped into the array
-        # (their cells do not matter: a hit there is beyond range anyway).
+        # The dense cast pads the raster by this many free cells; its float32 operands
+        # (the origin's other-axis coordinate) carry the padding, so the kernel does too.
         self._pad = self._n_k + 2
-        side = max(self._rows, self._cols) + 2 * self._pad
-        if 4 * side * side >= 2**31 - 16 * side * side:
-            raise MapError(f"the map is {self._rows} x {self._cols} cells; the simulated LiDAR indexes cells with "
-                           "int32 and takes at most about 10 000 a side: use a coarser resolution", field="map")
-        square = np.zeros((side, side), dtype=bool)
-        square[self._pad:self._pad + self._rows, self._pad:self._pad + self._cols] = raster.solid
-        self._side = side
-        self._solid4 = np.concatenate([square.ravel(), square[:, ::-1].ravel(), square.T.ravel(),
-                                       square.T[:, ::-1].ravel()])
-        # Beyond this parameter (m) a crossing is out of range whatever float32 rounding does.
-        self._t_cap = np.float32(self.max_range_m + 2.0 * self._res)
-        self._k_width = -1
-        self._k_f32 = np.zeros((self._n_k, 0), dtype=np.float32)
-        self._k_i32 = np.zeros((self._n_k, 0), dtype=np.int32)
-
-    def _steps(self, width: int) -> tuple[np.ndarray, np.ndarray]:
-        """k as contiguous (n_k, width) float32 and int32 arrays (cheaper operands than broadcasts)."""
-        if width != self._k_width:
-            k = np.arange(self._n_k, dtype=np.float32)[:, None]
-            self._k_f32 = np.ascontiguousarray(np.broadcast_to(k, (self._n_k, width)))
-            self._k_i32 = self._k_f32.astype(np.int32)
-            self._k_width = width
-        return self._k_f32, self._k_i32
+        # Cell coordinates (with the padding) are float32 in the dense cast; up to 2**14 a
+        # side they are exact to 2**-10 of a cell, past that a ray may name the wrong cell.
+        if max(self._rows, self._cols) + 2 * self._pad > _MAX_SIDE:
+            raise MapError(f"the map is {self._rows} x {self._cols} cells; the simulated LiDAR computes cell "
+                           f"coordinates in float32 and takes at most {_MAX_SIDE} a side (with {self._pad} cells of "
+                           "padding): use a coarser resolution", field="map")
+        self._solid = np.ascontiguousarray(raster.solid, dtype=bool)
 
     def cast(self, x: float, y: float, cos: np.ndarray, sin: np.ndarray) -> np.ndarray:
         """Distance (m) along each unit ray from (x, y) to the first solid cell; inf beyond max range.
@@ -203,82 +306,13 @@ class GridCaster:
         gy = (y - self._raster.origin_xy_m[1]) / res
         if not (0.0 <= gx < self._cols and 0.0 <= gy < self._rows):
             return self._cast_outside(x, y, cos, sin)
-        cx0 = math.floor(gx)
-        cy0 = math.floor(gy)
-        if self._raster.solid[cy0, cx0]:
+        if self._solid[math.floor(gy), math.floor(gx)]:
             return np.zeros(n)
-        m = 2 * n
-        p, side = self._pad, self._side
-        # Half-ray j < n is ray j's x family (main axis x, other axis y); j >= n its y family.
-        d_main = np.concatenate([cos, sin])
-        a_main = np.abs(d_main)
-        moving = a_main > _TINY
-        positive = d_main > 0
-        safe = np.where(moving, a_main, 1.0)
-        # Parameter (m) of the first boundary crossed on the main axis, then one cell per step.
-        first = np.empty(m)
-        first[:n] = np.where(positive[:n], cx0 + 1 - gx, gx - cx0)
-        first[n:] = np.where(positive[n:], cy0 + 1 - gy, gy - cy0)
-        first *= res
-        first /= safe
-        first = np.where(moving, first, _FAR)
-        step = np.where(moving, res / safe, _FAR)
-        # The float32 operands of the dense cast. Capping step and first at t_cap changes only
-        # crossings already beyond t_cap (which the dense cast clamps; they are out of range).
-        step32 = np.minimum(step.astype(np.float32), self._t_cap)
-        first32 = np.minimum(first.astype(np.float32), self._t_cap)
-        other_per_m = np.empty(m, dtype=np.float32)
-        other_per_m[:n] = sin / res
-        other_per_m[n:] = cos / res
-        # Offset by the padding so that every in-range index is >= 0 and truncation is floor.
-        other0 = np.empty(m, dtype=np.float32)
-        other0[:n] = gy + p
-        other0[n:] = gx + p
-        # Start of the main axis in the copy of the raster where it runs along +k:
-        # as is (x, +), mirrored (x, -), transposed (y, +), transposed and mirrored (y, -).
-        cells = side * side
-        base = np.empty(m, dtype=np.int32)
-        base[:n] = np.where(positive[:n], cx0 + p + 1, cells + side - cx0 - p)
-        base[n:] = np.where(positive[n:], 2 * cells + cy0 + p + 1, 3 * cells + side - cy0 - p)
-
-        k_f32, k_i32 = self._steps(m)
-        hit_t = np.full(m, np.inf)
-        best = np.full(n, np.inf)
-        open_ = np.ones(m, dtype=bool)
-        for k0, k1 in self._stages:
-            if k0 == 0:
-                rows: np.ndarray | slice = slice(None)
-                width = m
-            else:
-                # A later crossing comes no earlier than first + step * k0 (t_hit is monotone
-                # in k), so it can only matter where that is within range and below the best
-                # hit of either family so far (which also drops the half-rays that have hit).
-                bound = first + step * k0
-                open_ &= bound <= self.max_range_m
-                open_[:n] &= bound[:n] < best
-                open_[n:] &= bound[n:] < best
-                rows = np.flatnonzero(open_)
-                width = rows.size
-                if width == 0:
-                    break
-            t = k_f32[k0:k1, :width] * step32[rows]
-            t += first32[rows]
-            t *= other_per_m[rows]
-            t += other0[rows]
-            index = t.astype(np.int32)
-            index *= np.int32(side)
-            index += base[rows]
-            index += k_i32[k0:k1, :width]
-            hit = self._solid4.take(index, mode="clip")
-            cols = np.flatnonzero(hit.any(axis=0))
-            if cols.size == 0:
-                continue
-            k_hit = hit[:, cols].argmax(axis=0) + k0
-            j = cols if k0 == 0 else np.asarray(rows)[cols]
-            hit_t[j] = first[j] + step[j] * k_hit
-            best = np.minimum(hit_t[:n], hit_t[n:])
-        best[best > self.max_range_m] = np.inf
-        return best
+        out = np.empty(n)
+        _grid_cast_kernel(self._solid, float(gx), float(gy), res, self._pad, self._n_k, self.max_range_m,
+                          np.ascontiguousarray(cos, dtype=np.float64), np.ascontiguousarray(sin, dtype=np.float64),
+                          out)
+        return out
 
     def _cast_outside(self, x: float, y: float, cos: np.ndarray, sin: np.ndarray) -> np.ndarray:
         """The slow path for an origin outside the raster: dense exact crossings with bounds checks."""
@@ -311,29 +345,14 @@ def cast_circles(x: float, y: float, cos: np.ndarray, sin: np.ndarray, centers: 
                  radii: np.ndarray) -> np.ndarray:
     """Distance (m) along each unit ray from (x, y) to the nearest circle; inf if none; 0 if inside one."""
     n = cos.shape[0]
-    centers = np.asarray(centers, dtype=np.float64).reshape(-1, 2)
+    centers = np.ascontiguousarray(centers, dtype=np.float64).reshape(-1, 2)
     if centers.shape[0] == 0:
         return np.full(n, np.inf)
-    # (circles, rays) arrays: per-circle values broadcast along contiguous rows of rays, and
-    # the work done in place (the arrays are small; the cost is in the number of passes).
-    dx = (centers[:, 0] - x)[:, None]
-    dy = (centers[:, 1] - y)[:, None]
-    c2 = dx * dx + dy * dy - np.asarray(radii, dtype=np.float64)[:, None] ** 2
-    b = cos * dx
-    b += sin * dy
-    disc = b * b
-    disc -= c2
-    inside = c2 < 0.0
-    # Outside a circle (c2 >= 0) its near root is >= 0 exactly when b >= 0.
-    valid = b >= 0.0
-    valid |= inside
-    valid &= disc >= 0.0
-    np.maximum(disc, 0.0, out=disc)
-    np.sqrt(disc, out=disc)
-    t = np.subtract(b, disc, out=b)
-    t[inside[:, 0]] = 0.0
-    t[~valid] = np.inf
-    return t.min(axis=0)
+    out = np.empty(n)
+    _circles_kernel(float(x), float(y), np.ascontiguousarray(cos, dtype=np.float64),
+                    np.ascontiguousarray(sin, dtype=np.float64), centers,
+                    np.ascontiguousarray(radii, dtype=np.float64).reshape(-1), out)
+    return out
 
 
 def cast_boxes(x: float, y: float, cos: np.ndarray, sin: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:

@@ -13,7 +13,7 @@ from fleet.scenario import ObstacleSpec
 from simworld.physics import World
 from simworld.raycast import (GridCaster, Lidar, SolidRaster, cast_boxes, cast_circles, merge_rectangles,
                               rasterise_rectangles, ray_directions, solid_cells, world_raster)
-from tests.simworld.raycast_reference import DenseGridCaster
+from tests.simworld.raycast_reference import DenseGridCaster, StagedGridCaster, cast_circles_numpy
 from tests.simworld.sim_fixtures import FakeMap, open_map, read_paper_map, scenario
 
 # ------------------------------------------------------------------------------ rectangles
@@ -203,18 +203,20 @@ def _hard_poses(raster: SolidRaster, rng: np.random.Generator, count: int) -> li
 @pytest.mark.parametrize("split", [0, 1, 9, 30, 1000])
 @pytest.mark.parametrize("seed", range(4))
 def test_grid_caster_is_bit_for_bit_the_dense_cast(seed: int, split: int) -> None:
-    """The staged cast against the plain dense one: equal arrays (inf included), whatever the split."""
+    """The compiled cast and the numpy staged one against the plain dense one: equal arrays (inf included)."""
     scene = Scene(400 + seed)
     rng = scene.rng
     rasters = [scene.raster, world_raster(FakeMap(np.where(scene.raster.solid, 100, 0).astype(np.int8), 0.05,
                                                   scene.raster.origin_xy_m), False)]
     for raster in rasters:
         for max_range, n_rays in ((3.5, 360), (1.3, 37)):
-            fast, dense = GridCaster(raster, max_range, split=split), DenseGridCaster(raster, max_range)
+            fast, dense = GridCaster(raster, max_range), DenseGridCaster(raster, max_range)
+            staged = StagedGridCaster(raster, max_range, split=split)
             for x, y, theta in _hard_poses(raster, rng, 40):
                 cos, sin = ray_directions(theta, n_rays)
                 got, want = fast.cast(x, y, cos, sin), dense.cast(x, y, cos, sin)
                 assert np.array_equal(got, want), (x, y, theta, np.flatnonzero(got != want))
+                assert np.array_equal(staged.cast(x, y, cos, sin), want), (x, y, theta)
 
 
 def test_grid_caster_is_bit_for_bit_the_dense_cast_on_the_paper_map() -> None:
@@ -222,11 +224,33 @@ def test_grid_caster_is_bit_for_bit_the_dense_cast_on_the_paper_map() -> None:
     if m is None:
         pytest.skip("../shared/maps/paper-factory is absent")
     raster = world_raster(m, False)
-    fast, dense = GridCaster(raster, 3.5), DenseGridCaster(raster, 3.5)
+    fast, dense, staged = GridCaster(raster, 3.5), DenseGridCaster(raster, 3.5), StagedGridCaster(raster, 3.5)
     rng = np.random.default_rng(7)
     for x, y, theta in _hard_poses(raster, rng, 150):
         cos, sin = ray_directions(theta, 360)
-        assert np.array_equal(fast.cast(x, y, cos, sin), dense.cast(x, y, cos, sin)), (x, y, theta)
+        want = dense.cast(x, y, cos, sin)
+        assert np.array_equal(fast.cast(x, y, cos, sin), want), (x, y, theta)
+        assert np.array_equal(staged.cast(x, y, cos, sin), want), (x, y, theta)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_cast_circles_is_bit_for_bit_the_numpy_cast(seed: int) -> None:
+    """The compiled circle cast against the numpy one it replaced: equal arrays (0 and inf included)."""
+    rng = np.random.default_rng(500 + seed)
+    for n_circles in (1, 3, 40):
+        centers = rng.uniform(-3.0, 3.0, (n_circles, 2))
+        radii = rng.uniform(0.01, 0.5, n_circles)
+        for _ in range(20):
+            x, y = rng.uniform(-3.0, 3.0, 2)
+            if rng.random() < 0.2:
+                # Exactly tangent and grazing rays, and an origin on a circle's rim.
+                k = int(rng.integers(n_circles))
+                x, y = centers[k, 0] + radii[k], centers[k, 1]
+            cos, sin = ray_directions(float(rng.choice([0.0, math.pi / 2, rng.uniform(-math.pi, math.pi)])), 360)
+            got = cast_circles(float(x), float(y), cos, sin, centers, radii)
+            want = cast_circles_numpy(float(x), float(y), cos, sin, centers, radii)
+            assert np.array_equal(got, want), (x, y, np.flatnonzero(got != want))
+    assert np.array_equal(cast_circles(0.0, 0.0, cos, sin, np.zeros((0, 2)), np.zeros(0)), np.full(360, np.inf))
 
 
 @pytest.mark.parametrize("seed", range(6))
@@ -363,6 +387,6 @@ def test_world_scan_agrees_with_pymunk_queries_on_the_paper_map() -> None:
 def test_a_map_too_large_for_the_casters_indices_is_a_clear_map_error() -> None:
     from fleet.errors import MapError
 
-    with pytest.raises(MapError, match="10500 x 4 cells.*coarser resolution"):
-        GridCaster(SolidRaster(np.zeros((10500, 4), dtype=bool), 0.05, (0.0, 0.0)), 3.5)
-    GridCaster(SolidRaster(np.zeros((2000, 4), dtype=bool), 0.05, (0.0, 0.0)), 3.5)  # this one fits
+    with pytest.raises(MapError, match="16500 x 4 cells.*coarser resolution"):
+        GridCaster(SolidRaster(np.zeros((16500, 4), dtype=bool), 0.05, (0.0, 0.0)), 3.5)
+    GridCaster(SolidRaster(np.zeros((16000, 4), dtype=bool), 0.05, (0.0, 0.0)), 3.5)  # this one fits

@@ -198,6 +198,9 @@ class WorldConfig:
     physics_substeps: int = 5
     #: How long lockstep waits for a robot or the map server before it counts as late.
     lockstep_wait_s: float = 5.0
+    #: Walkers see robots and get round them (slow down, side-step, resume their route);
+    #: false keeps the blind walker, who walks into standing robots (for stress tests).
+    walkers_avoid_robots: bool = True
 
     def validate(self, where: str) -> None:
         _positive(where, "world.cmd_timeout_s", self.cmd_timeout_s)

@@ -33,7 +33,7 @@ import pymunk
 
 from fleet.config import FleetConfig
 from fleet.scenario import ObstacleSpec, Scenario
-from simworld.actors import Polyline, walker_local_time
+from simworld.actors import Avoidance, Polyline, Steer, WallClearance, choose_steer, walker_local_time
 from simworld.disturbance import DisturbanceSampler
 from simworld.raycast import Lidar, SolidRaster, merge_rectangles, world_raster
 
@@ -138,18 +138,40 @@ class _Obstacle:
     clock0: float = 0.0
     t_anchor: float | None = None
     sign: float = 1.0
+    # A walker who sees robots walks its route at a pace (its clock runs at this rate) and
+    # stands off it by an offset (m) that changes at a side-step velocity (m/s) from t_offset.
+    rate: float = 1.0
+    offset0: tuple[float, float] = (0.0, 0.0)
+    side_v: tuple[float, float] = (0.0, 0.0)
+    t_offset: float = 0.0
+    side: float = 0.0
+    waited_s: float = 0.0
 
     def local_time(self, t: float) -> float:
         """The walker's route clock (s) at world time ``t``."""
         if self.t_anchor is None:
             return walker_local_time(self.spec, t)
-        local = self.clock0 + self.sign * (t - self.t_anchor)
+        local = self.clock0 + self.sign * self.rate * (t - self.t_anchor)
         assert self.path is not None
         period = 2.0 * self.path.length_m / self.spec.speed if self.spec.speed > 0 else 0.0
         return math.fmod(local, period) + (period if local < 0 else 0.0) if period > 0 else 0.0
 
+    def offset(self, t: float) -> tuple[float, float]:
+        """Where the walker stands off its route point (m) at world time ``t``."""
+        dt = t - self.t_offset
+        return self.offset0[0] + self.side_v[0] * dt, self.offset0[1] + self.side_v[1] * dt
+
     def turn_round(self, t: float) -> None:
         self.clock0, self.t_anchor, self.sign = self.local_time(t), t, -self.sign
+
+    def steer(self, t: float, pace: float, side_v: tuple[float, float]) -> None:
+        """From world time ``t`` on: the clock runs at ``pace``, the offset changes at ``side_v`` (m/s)."""
+        self.clock0, self.t_anchor, self.rate = self.local_time(t), t, pace
+        ox, oy = self.offset(t)
+        # Back on the route means exactly on it (the blind walker's path from there on).
+        if math.hypot(ox, oy) < 1e-9:
+            ox = oy = 0.0
+        self.offset0, self.side_v, self.t_offset = (ox, oy), side_v, t
 
 
 @dataclass
@@ -192,13 +214,16 @@ class World:
     shape against another; pymunk multiplies the two), ``contact_grace_s`` (a contact that
     ends and begins again within this time is the same contact; default two sub-steps),
     ``stopped_eps`` (a commanded |v| (m/s) and |w| (rad/s) below this is "stopped"),
-    ``too_close_value`` (the scan value of a hit nearer than range_min).
+    ``too_close_value`` (the scan value of a hit nearer than range_min), ``avoidance`` (how
+    walkers get round robots when ``cfg.world.walkers_avoid_robots``; default
+    :class:`simworld.actors.Avoidance`).
     """
 
     def __init__(self, scenario: Scenario, occupancy: Any, cfg: FleetConfig, rng: np.random.Generator, *,
                  disturbance_mode: str = "uniform", robot_mass_kg: float = 1.8, friction: float = 0.5,
                  stopped_eps: float = 1e-3, too_close_value: float = -math.inf, traction_mu: float = 1.0,
-                 wheel_track_m: float = 0.287, contact_grace_s: float | None = None) -> None:
+                 wheel_track_m: float = 0.287, contact_grace_s: float | None = None,
+                 avoidance: Avoidance | None = None) -> None:
         self._cfg = cfg
         self._scenario = scenario
         self.tick = 0
@@ -256,6 +281,13 @@ class World:
         self._obstacles: list[_Obstacle] = []
         for i, spec in enumerate(scenario.obstacles):
             self._obstacles.append(self._make_obstacle(i, spec))
+        # Walkers who see robots (the blind ones, for stress tests, walk into them).
+        self._avoid: Avoidance | None = None
+        self._walls: WallClearance | None = None
+        if cfg.world.walkers_avoid_robots and any(ob.path is not None for ob in self._obstacles):
+            self._avoid = avoidance or Avoidance()
+            self._walls = WallClearance.from_solid(self.raster.solid, self.raster.resolution_m,
+                                                   self.raster.origin_xy_m)
 
         self._contacts: dict[tuple[int, str], int] = {}
         # A robot sliding along a wall made of several rectangles loses touch for a single
@@ -376,17 +408,75 @@ class World:
                     self._space.remove(ob.shape, ob.body)
                 ob.present = present
             if ob.path is not None:
-                local = ob.local_time(t)
-                x, y, vx, vy = ob.path.ping_pong(ob.spec.speed, local)
-                vx, vy = ob.sign * vx, ob.sign * vy
+                x, y, vx, vy = self._walker_at(ob, t)
                 ob.x, ob.y, ob.vx, ob.vy = x, y, vx, vy
                 if dt is not None:
                     # The chord velocity lands exactly on the route at the end of the
                     # sub-step, also across a turn.
-                    x1, y1, _, _ = ob.path.ping_pong(ob.spec.speed, ob.local_time(t + dt))
+                    x1, y1, _, _ = self._walker_at(ob, t + dt)
+                    if self._avoid is not None and present and self._closes_in(x, y, x1, y1, ob.spec.radius, dt):
+                        # The last word: a walker who sees robots does not step into one.
+                        ob.steer(t, 0.0, (0.0, 0.0))
+                        x1, y1, _, _ = self._walker_at(ob, t + dt)
                     vx, vy = (x1 - x) / dt, (y1 - y) / dt
                 ob.body.position = (x, y)
                 ob.body.velocity = (vx, vy)
+
+    def _walker_at(self, ob: _Obstacle, t: float) -> tuple[float, float, float, float]:
+        """A walker's position (m) and velocity (m/s) at world time ``t``: its route point, paced and offset."""
+        assert ob.path is not None
+        x, y, vx, vy = ob.path.ping_pong(ob.spec.speed, ob.local_time(t))
+        if ob.rate == 1.0 and ob.offset0 == (0.0, 0.0) and ob.side_v == (0.0, 0.0):
+            return x, y, ob.sign * vx, ob.sign * vy
+        ox, oy = ob.offset(t)
+        k = ob.sign * ob.rate
+        return x + ox, y + oy, k * vx + ob.side_v[0], k * vy + ob.side_v[1]
+
+    def _closes_in(self, x: float, y: float, x1: float, y1: float, radius: float, dt: float) -> bool:
+        """Whether a walker moving from (x, y) to (x1, y1) over dt (s) comes nearer a near robot."""
+        assert self._avoid is not None
+        gap = radius + self._radius + self._avoid.hard_gap_m
+        for r in self._robots.values():
+            p, v = r.body.position, r.body.velocity
+            qx1, qy1 = p.x + v.x * dt, p.y + v.y * dt
+            d1 = math.hypot(x1 - qx1, y1 - qy1)
+            if d1 < gap and d1 < math.hypot(x - p.x, y - p.y):
+                return True
+        return False
+
+    def _steer_walkers(self, t: float) -> None:
+        """Each present walker's pace and side-step for the period from ``t`` (s); see :func:`choose_steer`."""
+        assert self._avoid is not None
+        params = self._avoid
+        ids = self.robot_ids()
+        xy = np.array([tuple(self._robots[i].body.position) for i in ids], dtype=np.float64).reshape(-1, 2)
+        vel = np.array([tuple(self._robots[i].body.velocity) for i in ids], dtype=np.float64).reshape(-1, 2)
+        for ob in self._obstacles:
+            if ob.path is None or not ob.present or ob.spec.speed <= 0.0:
+                continue
+            x, y, _, _ = self._walker_at(ob, t)
+            _, _, rvx, rvy = ob.path.ping_pong(ob.spec.speed, ob.local_time(t))
+            # Only robots that could come within reach over the horizon matter.
+            reach = (ob.spec.speed + self._v_max) * params.horizon_s + ob.spec.radius + self._radius + params.margin_m
+            near = np.hypot(xy[:, 0] - x, xy[:, 1] - y) <= reach if len(ids) else np.zeros(0, dtype=bool)
+            offset = ob.offset(t)
+            if not near.any() and offset == (0.0, 0.0) and ob.rate == 1.0 and ob.side_v == (0.0, 0.0):
+                ob.waited_s = 0.0
+                continue
+            choice: Steer = choose_steer((x, y), offset, (ob.sign * rvx, ob.sign * rvy), ob.spec.speed,
+                                         ob.spec.radius, xy[near], vel[near], self._radius, self._period_s, params,
+                                         self._walls, ob.side)
+            ob.waited_s = ob.waited_s + self._period_s if choice.waits else 0.0
+            if choice.side_vx or choice.side_vy:
+                ux, uy = ob.sign * rvx, ob.sign * rvy
+                ob.side = 1.0 if ux * choice.side_vy - uy * choice.side_vx > 0 else -1.0
+            elif offset == (0.0, 0.0):
+                ob.side = 0.0
+            ob.steer(t, choice.pace, (choice.side_vx, choice.side_vy))
+            if ob.waited_s >= params.patience_s:
+                # Nobody waits for ever: walk back the way it came.
+                ob.turn_round(t)
+                ob.waited_s = 0.0
 
     def obstacles(self) -> list[ObstacleTruth]:
         """Every scenario obstacle now (present or not), in scenario order."""
@@ -491,6 +581,8 @@ class World:
                 r.body.angular_velocity = r.effective[1]
         self._pending = []
         t0 = self.tick * self._period_s
+        if self._avoid is not None:
+            self._steer_walkers(t0)
         for j in range(self._substeps):
             t = t0 + j * dt
             self._update_actors(t, dt)

@@ -10,6 +10,7 @@ import pytest
 
 from fleet.config import DisturbanceConfig, FleetConfig, LidarConfig
 from fleet.scenario import ObstacleSpec
+from simworld.actors import Avoidance
 from simworld.physics import COLLISION_KINDS, World
 from tests.simworld.sim_fixtures import FakeMap, open_map, scenario
 
@@ -175,9 +176,14 @@ def test_head_on_robots_one_robot_robot_collision() -> None:
     assert world.robot_collisions(1) == 1 and world.robot_collisions(2) == 1
 
 
+def _blind(cfg: FleetConfig) -> FleetConfig:
+    """The blind walker of the stress tests (``world.walkers_avoid_robots = false``)."""
+    return replace(cfg, world=replace(cfg.world, walkers_avoid_robots=False))
+
+
 def _walker_world(robot_cmd: tuple[float, float]) -> tuple[World, list]:
     walker = ObstacleSpec(kind="walker", radius=0.2, speed=0.8, route=((1.0, 3.0), (5.0, 3.0)))
-    world = World(scenario([(1, (3.0, 3.0, math.pi / 2))], obstacles=[walker]), open_map(), _cfg(),
+    world = World(scenario([(1, (3.0, 3.0, math.pi / 2))], obstacles=[walker]), open_map(), _blind(_cfg()),
                   np.random.default_rng(0))
     collisions = []
     for _ in range(30):
@@ -268,3 +274,76 @@ def test_reset_and_remove_robot() -> None:
     assert world.robot_ids() == [1]
     assert set(world.step({}).disturbances) == {1}
     assert set(world.collision_counts()) == set(COLLISION_KINDS)
+
+
+# -------------------------------------------------------------- walkers who see robots
+
+
+def _crossing(robot_xy: tuple[float, float], avoid: bool, seconds: float = 16.0, occupancy: FakeMap | None = None,
+              route: tuple[tuple[float, float], ...] = ((1.0, 3.0), (6.0, 3.0))) -> tuple[World, list, list]:
+    """A walker (0.25 m, 0.5 m/s, the paper's) whose route crosses a standing robot; its track and contacts."""
+    walker = ObstacleSpec(kind="walker", radius=0.25, speed=0.5, route=route)
+    cfg = _cfg() if avoid else _blind(_cfg())
+    world = World(scenario([(1, (*robot_xy, 0.3))], obstacles=[walker]), occupancy or open_map(rows=120, cols=160),
+                  cfg, np.random.default_rng(0))
+    track, collisions = [], []
+    for _ in range(round(seconds / T_S)):
+        collisions += world.step({}).collisions
+        ob = world.obstacles()[0]
+        track.append((world.t_s, ob.x, ob.y))
+    return world, track, collisions
+
+
+@pytest.mark.parametrize("robot_xy", [(3.5, 3.0), (3.5, 3.3), (3.5, 2.75)])
+def test_walker_who_sees_robots_gets_round_a_standing_robot(robot_xy: tuple[float, float]) -> None:
+    world, track, collisions = _crossing(robot_xy, avoid=True)
+    assert collisions == [] and world.collision_counts() == {k: 0 for k in COLLISION_KINDS}
+    gap = min(math.hypot(x - robot_xy[0], y - robot_xy[1]) for _, x, y in track) - 0.25 - R
+    assert gap > 0.1  # passes with room to spare (the margin is 0.2 m), not grazing
+    # It gets past the robot, and is back on its route well before the route's end (6, 3);
+    # the detour costs seconds, not the walk (at 0.5 m/s the 5 m leg takes 10 s alone).
+    t_end = next(t for t, x, _ in track if x >= 5.99)
+    assert t_end < 10.0 + 4.0
+    past = [y for t, x, y in track if t <= t_end and x > robot_xy[0] + 2.0]
+    assert past and all(y == 3.0 for y in past)
+    robot = world.truth(1)
+    assert (robot.x, robot.y) == pytest.approx(robot_xy, abs=1e-9)  # never pushed
+
+
+@pytest.mark.parametrize("robot_xy", [(3.5, 3.0), (3.5, 3.3), (3.5, 2.75)])
+def test_blind_walker_walks_into_the_standing_robot(robot_xy: tuple[float, float]) -> None:
+    _, track, collisions = _crossing(robot_xy, avoid=False)
+    assert collisions and {c.kind for c in collisions} == {"walker_into_stopped_robot"}
+    assert collisions[0].t_s < 6.0 and max(x for _, x, _ in track) < robot_xy[0]  # bumps, turns round
+
+
+def _corridor_map() -> FakeMap:
+    """A 1 m corridor along y in [2.5, 3.5] m through solid walls: no room to pass a robot in it."""
+    data = np.full((120, 160), 100, dtype=np.int8)
+    data[50:70, :] = 0
+    return FakeMap(data, 0.05, (0.0, 0.0))
+
+
+def test_walker_who_cannot_pass_waits_then_turns_round_without_touching() -> None:
+    world, track, collisions = _crossing((3.5, 3.0), avoid=True, seconds=20.0, occupancy=_corridor_map())
+    assert collisions == []
+    # It never steps into the wall, waits short of the robot, then walks back.
+    assert all(2.5 + 0.25 - 0.03 <= y <= 3.5 - 0.25 + 0.03 for _, _, y in track)
+    x_max = max(x for _, x, _ in track)
+    assert x_max < 3.5 - 0.25 - R
+    t_stop = next(t for t, x, _ in track if x == x_max)
+    waited = [t for t, x, _ in track if x == x_max]
+    assert waited[-1] - t_stop >= Avoidance().patience_s - 1.0  # waits its patience ...
+    assert any(x < x_max - 1.0 for t, x, _ in track if t > t_stop)  # ... then walks back
+    _, _, blind = _crossing((3.5, 3.0), avoid=False, seconds=30.0, occupancy=_corridor_map())
+    assert blind and {c.kind for c in blind} == {"walker_into_stopped_robot"}
+
+
+def test_walker_who_sees_robots_is_deterministic_and_blind_walker_unchanged_without_robots() -> None:
+    _, a, _ = _crossing((3.5, 3.1), avoid=True)
+    _, b, _ = _crossing((3.5, 3.1), avoid=True)
+    assert a == b
+    # Far from every robot, the walker who sees robots walks exactly the blind walker's path.
+    _, far, _ = _crossing((7.5, 5.5), avoid=True)
+    _, far_blind, _ = _crossing((7.5, 5.5), avoid=False)
+    assert far == far_blind

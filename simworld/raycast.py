@@ -27,6 +27,7 @@ from typing import Any
 
 import numba
 import numpy as np
+from scipy.ndimage import distance_transform_cdt
 
 from fleet.errors import MapError
 
@@ -140,8 +141,9 @@ def ray_directions(theta: float, n_rays: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 @numba.njit(cache=True, nogil=True)
-def _grid_cast_kernel(solid: np.ndarray, gx: float, gy: float, res: float, pad: int, n_k: int, max_range: float,
-                      cos: np.ndarray, sin: np.ndarray, out: np.ndarray) -> None:  # pragma: no cover - compiled
+def _grid_cast_kernel(solid: np.ndarray, free_cells: np.ndarray, gx: float, gy: float, res: float, pad: int,
+                      n_k: int, max_range: float, cos: np.ndarray, sin: np.ndarray,
+                      out: np.ndarray) -> None:  # pragma: no cover - compiled
     """Per ray, walk the crossings of both families in order of their parameter; stop at the first solid cell.
 
     The cell a crossing enters is computed with the float32 operations of the dense cast
@@ -151,6 +153,14 @@ def _grid_cast_kernel(solid: np.ndarray, gx: float, gy: float, res: float, pad: 
     hits. ``gx``, ``gy`` are the origin in cells (inside the raster, in a free cell);
     ``pad`` is the padding the dense cast adds around the raster (its float32 operands
     carry it).
+
+    Open space is skipped: ``free_cells`` holds each cell's chessboard distance d to the
+    nearest solid cell (cells nearer than d are free). From a crossing that names a cell
+    with d >= 5, every crossing within (d - 4) R further along the ray names a free cell
+    (the ray moves at most d - 4 cells on either axis; the crossing's cell and the next
+    one's are each within a cell of where the ray is, and the float32 rounding of either
+    moves it by at most one more), so both families jump past them. Only free crossings
+    are skipped: the first hit, and so the result, is unchanged.
     """
     rows, cols = solid.shape
     t_cap = np.float32(max_range + 2.0 * res)
@@ -201,11 +211,14 @@ def _grid_cast_kernel(solid: np.ndarray, gx: float, gy: float, res: float, pad: 
                 t32 = min(t32, t_cap)
                 other = np.int32(t32 * o32_x + g_other_x) - pad
                 main = cx0 + sgn_x * (kx + 1)
-                if 0 <= other < rows and 0 <= main < cols and solid[other, main]:
+                inside = 0 <= other < rows and 0 <= main < cols
+                if inside and solid[other, main]:
                     best = tx
                     break
+                t_now = tx
                 kx += 1
                 tx = first_x + step_x * kx
+                d = free_cells[other, main] if inside else 0
             else:
                 if ty > max_range:
                     break
@@ -213,11 +226,28 @@ def _grid_cast_kernel(solid: np.ndarray, gx: float, gy: float, res: float, pad: 
                 t32 = min(t32, t_cap)
                 other = np.int32(t32 * o32_y + g_other_y) - pad
                 main = cy0 + sgn_y * (ky + 1)
-                if 0 <= other < cols and 0 <= main < rows and solid[main, other]:
+                inside = 0 <= other < cols and 0 <= main < rows
+                if inside and solid[main, other]:
                     best = ty
                     break
+                t_now = ty
                 ky += 1
                 ty = first_y + step_y * ky
+                d = free_cells[main, other] if inside else 0
+            if d >= 5:
+                # Jump both families to their last crossing before t_now + (d - 4) R (one
+                # short, against rounding): everything skipped is nearer, hence free.
+                t_skip = t_now + (d - 4) * res
+                if moving_x:
+                    jump = math.ceil((t_skip - first_x) / step_x) - 1
+                    if jump > kx:
+                        kx = jump
+                        tx = first_x + step_x * kx
+                if moving_y:
+                    jump = math.ceil((t_skip - first_y) / step_y) - 1
+                    if jump > ky:
+                        ky = jump
+                        ty = first_y + step_y * ky
         out[j] = best
 
 
@@ -259,7 +289,8 @@ def warm_up() -> None:
     cos = np.ones(1)
     sin = np.zeros(1)
     out = np.empty(1)
-    _grid_cast_kernel(np.zeros((2, 2), dtype=bool), 0.5, 0.5, 1.0, 4, 2, 1.0, cos, sin, out)
+    _grid_cast_kernel(np.zeros((2, 2), dtype=bool), np.zeros((2, 2), dtype=np.int32), 0.5, 0.5, 1.0, 4, 2, 1.0, cos,
+                      sin, out)
     _circles_kernel(0.0, 0.0, cos, sin, np.zeros((1, 2)), np.ones(1), out)
 
 
@@ -293,6 +324,11 @@ class GridCaster:
                            f"coordinates in float32 and takes at most {_MAX_SIDE} a side (with {self._pad} cells of "
                            "padding): use a coarser resolution", field="map")
         self._solid = np.ascontiguousarray(raster.solid, dtype=bool)
+        if self._solid.any():
+            free = distance_transform_cdt(~self._solid, metric="chessboard")
+        else:
+            free = np.full(self._solid.shape, self._rows + self._cols)
+        self._free_cells = np.ascontiguousarray(free, dtype=np.int32)
 
     def cast(self, x: float, y: float, cos: np.ndarray, sin: np.ndarray) -> np.ndarray:
         """Distance (m) along each unit ray from (x, y) to the first solid cell; inf beyond max range.
@@ -309,7 +345,8 @@ class GridCaster:
         if self._solid[math.floor(gy), math.floor(gx)]:
             return np.zeros(n)
         out = np.empty(n)
-        _grid_cast_kernel(self._solid, float(gx), float(gy), res, self._pad, self._n_k, self.max_range_m,
+        _grid_cast_kernel(self._solid, self._free_cells, float(gx), float(gy), res, self._pad, self._n_k,
+                          self.max_range_m,
                           np.ascontiguousarray(cos, dtype=np.float64), np.ascontiguousarray(sin, dtype=np.float64),
                           out)
         return out

@@ -219,6 +219,30 @@ def test_grid_caster_is_bit_for_bit_the_dense_cast(seed: int, split: int) -> Non
                 assert np.array_equal(staged.cast(x, y, cos, sin), want), (x, y, theta)
 
 
+@pytest.mark.parametrize("seed", range(4))
+def test_grid_caster_skipping_open_space_is_bit_for_bit_the_dense_cast(seed: int) -> None:
+    """Open halls with thin walls and specks, where the kernel jumps over free cells most."""
+    rng = np.random.default_rng(600 + seed)
+    solid = rng.random((160, 180)) < 0.0015
+    for _ in range(8):
+        r, c = rng.integers(0, 160), rng.integers(0, 180)
+        if rng.random() < 0.5:
+            solid[r, c:c + int(rng.integers(5, 80))] = True
+        else:
+            solid[r:r + int(rng.integers(5, 80)), c] = True
+    raster = SolidRaster(solid, 0.05, (float(rng.uniform(-2, 2)), float(rng.uniform(-2, 2))))
+    hits = misses = 0
+    for max_range, n_rays in ((3.5, 360), (6.0, 181)):
+        fast, dense = GridCaster(raster, max_range), DenseGridCaster(raster, max_range)
+        for x, y, theta in _hard_poses(raster, rng, 60):
+            cos, sin = ray_directions(theta, n_rays)
+            got, want = fast.cast(x, y, cos, sin), dense.cast(x, y, cos, sin)
+            assert np.array_equal(got, want), (x, y, theta, np.flatnonzero(got != want))
+            hits += int(np.isfinite(want).sum())
+            misses += int(np.isinf(want).sum())
+    assert hits > 1000 and misses > 1000  # long hits across open space and open rays alike
+
+
 def test_grid_caster_is_bit_for_bit_the_dense_cast_on_the_paper_map() -> None:
     m = read_paper_map()
     if m is None:

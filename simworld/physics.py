@@ -146,6 +146,8 @@ class _Obstacle:
     t_offset: float = 0.0
     side: float = 0.0
     waited_s: float = 0.0
+    # The robots it could touch within the period (the sub-steps check only these).
+    close: tuple[int, ...] = ()
 
     def local_time(self, t: float) -> float:
         """The walker's route clock (s) at world time ``t``."""
@@ -414,7 +416,7 @@ class World:
                     # The chord velocity lands exactly on the route at the end of the
                     # sub-step, also across a turn.
                     x1, y1, _, _ = self._walker_at(ob, t + dt)
-                    if self._avoid is not None and present and self._closes_in(x, y, x1, y1, ob.spec.radius, dt):
+                    if ob.close and present and self._closes_in(ob.close, x, y, x1, y1, ob.spec.radius, dt):
                         # The last word: a walker who sees robots does not step into one.
                         ob.steer(t, 0.0, (0.0, 0.0))
                         x1, y1, _, _ = self._walker_at(ob, t + dt)
@@ -432,11 +434,15 @@ class World:
         k = ob.sign * ob.rate
         return x + ox, y + oy, k * vx + ob.side_v[0], k * vy + ob.side_v[1]
 
-    def _closes_in(self, x: float, y: float, x1: float, y1: float, radius: float, dt: float) -> bool:
-        """Whether a walker moving from (x, y) to (x1, y1) over dt (s) comes nearer a near robot."""
+    def _closes_in(self, ids: tuple[int, ...], x: float, y: float, x1: float, y1: float, radius: float,
+                   dt: float) -> bool:
+        """Whether a walker moving from (x, y) to (x1, y1) over dt (s) comes too near one of the robots ``ids``."""
         assert self._avoid is not None
         gap = radius + self._radius + self._avoid.hard_gap_m
-        for r in self._robots.values():
+        for rid in ids:
+            r = self._robots.get(rid)
+            if r is None:
+                continue
             p, v = r.body.position, r.body.velocity
             qx1, qy1 = p.x + v.x * dt, p.y + v.y * dt
             d1 = math.hypot(x1 - qx1, y1 - qy1)
@@ -460,6 +466,12 @@ class World:
             reach = (ob.spec.speed + self._v_max) * params.horizon_s + ob.spec.radius + self._radius + params.margin_m
             near = np.hypot(xy[:, 0] - x, xy[:, 1] - y) <= reach if len(ids) else np.zeros(0, dtype=bool)
             offset = ob.offset(t)
+            # Within a period nobody moves farther than its top speed allows (a side-step is
+            # at most side_speed_ratio of the route speed across it).
+            within = (ob.spec.speed * (1.0 + params.side_speed_ratio) + 2.0 * self._v_max) * self._period_s
+            touch = ob.spec.radius + self._radius + params.hard_gap_m + within
+            dist = np.hypot(xy[:, 0] - x, xy[:, 1] - y) if len(ids) else np.zeros(0)
+            ob.close = tuple(rid for rid, d in zip(ids, dist.tolist()) if d <= touch)
             if not near.any() and offset == (0.0, 0.0) and ob.rate == 1.0 and ob.side_v == (0.0, 0.0):
                 ob.waited_s = 0.0
                 continue

@@ -15,7 +15,8 @@ Run: ``/work/venv/bin/python benchmarks/bench_world.py [--map ../shared/maps/pap
 * circles: ``cast_circles`` (numba) beside the numpy cast it replaced, 360 rays, for 3 and
   30 circles; equal bit for bit;
 * step: one ``World.step`` (T_s in 5 sub-steps) with 3 and with 30 robots driving arcs,
-  and the world's real-time factor when every robot also scans at the LiDAR rate.
+  and the world's real-time factor when every robot also scans at the LiDAR rate; and with
+  the walker among the 3 paper robots, walkers who see robots beside blind ones.
 """
 
 from __future__ import annotations
@@ -208,6 +209,19 @@ def main(argv: list[str] | None = None) -> int:
         print(f"step, {n:2d} robots                   : {_stats(steps)}; "
               f"all {n} scans {statistics.median(scans) * 1e3:.2f} ms; world alone runs "
               f"{cfg.controller.sample_time_s / per_tick:.0f}x real time; collisions {w.collision_counts()}")
+    # ---- walkers who see robots beside blind ones: the paper's starts, the walker among them
+    walker_steps: dict[bool, list[float]] = {True: [], False: []}
+    worlds = {avoid: World(paper, occupancy, replace(cfg, world=replace(cfg.world, walkers_avoid_robots=avoid)),
+                           np.random.default_rng(3)) for avoid in (True, False)}
+    cmds = {1: (0.1, 0.3), 2: (0.0, 0.0), 3: (0.1, -0.3)}
+    for _ in range(args.repeat):
+        for avoid, w in worlds.items():
+            t0 = time.perf_counter()
+            w.step(cmds)
+            walker_steps[avoid].append(time.perf_counter() - t0)
+    print(f"step, 3 robots, walker sees robots: {_stats(walker_steps[True])}; blind walker (baseline) "
+          f"{_stats(walker_steps[False])}; walker contacts {worlds[True].collision_counts()['walker_into_stopped_robot']}"
+          f" / {worlds[False].collision_counts()['walker_into_stopped_robot']}")
     return 0
 
 

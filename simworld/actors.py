@@ -197,6 +197,19 @@ class Steer:
         return self.pace == 0.0 and self.side_vx == 0.0 and self.side_vy == 0.0
 
 
+def _route_conflicts(px: float, py: float, vx: float, vy: float, robots_xy: np.ndarray, robots_v: np.ndarray,
+                     clear: float, horizon_s: float) -> bool:
+    """Whether walking on at (vx, vy) (m/s) comes within ``clear`` (m) of a robot within the horizon (s)."""
+    for (qx, qy), (wx, wy) in zip(robots_xy.tolist(), robots_v.tolist()):
+        r0x, r0y = px - qx, py - qy
+        rvx, rvy = vx - wx, vy - wy
+        rv2 = rvx * rvx + rvy * rvy
+        tau = min(max(-(r0x * rvx + r0y * rvy) / rv2, 0.0), horizon_s) if rv2 > 1e-12 else 0.0
+        if math.hypot(r0x + rvx * tau, r0y + rvy * tau) < clear:
+            return True
+    return False
+
+
 def choose_steer(pos: tuple[float, float], offset: tuple[float, float], route_v: tuple[float, float],
                  speed_mps: float, walker_radius_m: float, robots_xy: np.ndarray, robots_v: np.ndarray,
                  robot_radius_m: float, period_s: float, params: Avoidance, walls: WallClearance | None,
@@ -215,6 +228,13 @@ def choose_steer(pos: tuple[float, float], offset: tuple[float, float], route_v:
     ux, uy = route_v
     e_norm = math.hypot(ex, ey)
     u_norm = math.hypot(ux, uy)
+    robots_xy = np.asarray(robots_xy, dtype=np.float64).reshape(-1, 2)
+    robots_v = np.asarray(robots_v, dtype=np.float64).reshape(-1, 2)
+    clear = walker_radius_m + robot_radius_m + params.margin_m
+    if e_norm == 0.0 and not _route_conflicts(px, py, ux, uy, robots_xy, robots_v, clear, params.horizon_s):
+        # On the route with nobody in the way: walking on at full pace costs nothing, the
+        # least any candidate can cost, and comes first.
+        return Steer(pace=1.0, side_vx=0.0, side_vy=0.0)
     side = params.side_speed_ratio * speed_mps
     laterals: list[tuple[float, float, float]] = [(0.0, 0.0, 0.0)]
     if u_norm > 0.0 and side > 0.0:
@@ -237,9 +257,6 @@ def choose_steer(pos: tuple[float, float], offset: tuple[float, float], route_v:
     cost += np.where((sgn != 0.0) & (prev_side != 0.0) & (sgn != prev_side), _W_SWITCH, 0.0)
     # Straying farther than allowed is out, unless it brings the walker back.
     cost += np.where((end_off > params.max_offset_m) & (end_off > e_norm), np.inf, 0.0)
-    robots_xy = np.asarray(robots_xy, dtype=np.float64).reshape(-1, 2)
-    robots_v = np.asarray(robots_v, dtype=np.float64).reshape(-1, 2)
-    clear = walker_radius_m + robot_radius_m + params.margin_m
     if robots_xy.shape[0]:
         h = params.horizon_s
         # Closest approach of each candidate to each robot over [0, horizon], both at constant velocity.

@@ -484,7 +484,8 @@ class World:
                 ob.side = 1.0 if ux * choice.side_vy - uy * choice.side_vx > 0 else -1.0
             elif offset == (0.0, 0.0):
                 ob.side = 0.0
-            ob.steer(t, choice.pace, (choice.side_vx, choice.side_vy))
+            if (choice.pace, choice.side_vx, choice.side_vy) != (ob.rate, *ob.side_v) or offset != (0.0, 0.0):
+                ob.steer(t, choice.pace, (choice.side_vx, choice.side_vy))
             if ob.waited_s >= params.patience_s:
                 # Nobody waits for ever: walk back the way it came.
                 ob.turn_round(t)

@@ -5,11 +5,13 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from fleet.scenario import ObstacleSpec
-from simworld.actors import Polyline, obstacle_present, walker_local_time, walker_position
+from simworld.actors import (Avoidance, Polyline, Steer, WallClearance, choose_steer, obstacle_present,
+                             walker_local_time, walker_position)
 
 
 def _brute_walk(route: list[tuple[float, float]], speed: float, t: float, n: int = 20000) -> tuple[float, float]:
@@ -90,3 +92,42 @@ def test_presence_and_local_time() -> None:
     assert all(obstacle_present(always, t) for t in (0.0, 1e6))
     walker = ObstacleSpec(kind="walker", radius=0.2, speed=1.0, route=((0.0, 0.0), (1.0, 0.0)), appear_s=3.0)
     assert walker_local_time(walker, 3.5) == 0.5
+
+
+# ------------------------------------------------------------------ walkers who see robots
+
+
+def _steer(robot_xy: list[tuple[float, float]], robot_v: list[tuple[float, float]] | None = None,
+           offset: tuple[float, float] = (0.0, 0.0), walls: WallClearance | None = None) -> Steer:
+    """A walker at the origin walking +x at 0.5 m/s (0.25 m), robots of 0.21 m."""
+    xy = np.array(robot_xy, dtype=float).reshape(-1, 2)
+    v = np.zeros_like(xy) if robot_v is None else np.array(robot_v, dtype=float).reshape(-1, 2)
+    return choose_steer((offset[0], offset[1]), offset, (0.5, 0.0), 0.5, 0.25, xy, v, 0.21, 0.1, Avoidance(), walls, 0.0)
+
+
+def test_walker_walks_on_when_no_robot_is_in_the_way() -> None:
+    assert _steer([]) == Steer(1.0, 0.0, 0.0)
+    assert _steer([(0.0, 1.0), (-1.0, 0.0)]) == Steer(1.0, 0.0, 0.0)  # beside and behind, standing
+    assert _steer([(5.0, 0.0)]) == Steer(1.0, 0.0, 0.0)  # ahead, beyond the horizon (1.5 m at 0.5 m/s)
+
+
+def test_walker_side_steps_a_standing_robot_ahead_and_comes_back_after() -> None:
+    ahead = _steer([(1.2, 0.0)])
+    assert ahead.pace > 0.0 and ahead.side_vy != 0.0 and ahead.side_vx == 0.0  # side-steps rather than stops
+    assert ahead == _steer([(1.2, 0.0)])  # no randomness
+    # Slightly to the left of the route, it goes round on the right.
+    assert _steer([(1.2, 0.1)]).side_vy < 0.0
+    # Off the route with the robot behind: back towards the route.
+    back = _steer([(-1.0, 0.0)], offset=(0.0, 0.7))
+    assert back.pace == 1.0 and back.side_vy < 0.0
+
+
+def test_walker_does_not_side_step_into_a_wall() -> None:
+    # Walls 0.3 m either side of the route: no room to step aside, so it slows or waits.
+    solid = np.zeros((40, 80), dtype=bool)
+    solid[:14, :] = True
+    solid[26:, :] = True
+    walls = WallClearance.from_solid(solid, 0.05, (-1.0, -1.0))
+    assert walls.at(np.array([[0.0, 0.0]]))[0] == pytest.approx(0.3 - 0.05 * (0.5 ** 0.5 - 0.5), abs=0.03)
+    choice = _steer([(1.0, 0.0)], walls=walls)
+    assert choice.side_vx == 0.0 and choice.side_vy == 0.0 and choice.pace < 1.0

@@ -245,16 +245,16 @@ def choose_steer(pos: tuple[float, float], offset: tuple[float, float], route_v:
     if e_norm > 0.0 and side > 0.0:
         back = min(side, e_norm / period_s) / e_norm
         laterals.append((-ex * back, -ey * back, 0.0))
-    cands = [(pace, lx, ly, sgn) for pace in PACES for lx, ly, sgn in laterals]
+    cands = [(p, lx, ly, sg) for p in PACES for lx, ly, sg in laterals]
     arr = np.array(cands, dtype=np.float64)
-    pace, lvx, lvy, sgn = arr[:, 0], arr[:, 1], arr[:, 2], arr[:, 3]
-    vx = pace * ux + lvx
-    vy = pace * uy + lvy
+    paces, lvx, lvy, sides = arr[:, 0], arr[:, 1], arr[:, 2], arr[:, 3]
+    vx = paces * ux + lvx
+    vy = paces * uy + lvy
     end_ex = ex + lvx * period_s
     end_ey = ey + lvy * period_s
     end_off = np.hypot(end_ex, end_ey)
-    cost = _W_SLOW * (1.0 - pace) + _W_OFFSET * end_off + _W_SIDE * np.hypot(lvx, lvy) / max(speed_mps, 1e-9)
-    cost += np.where((sgn != 0.0) & (prev_side != 0.0) & (sgn != prev_side), _W_SWITCH, 0.0)
+    cost = _W_SLOW * (1.0 - paces) + _W_OFFSET * end_off + _W_SIDE * np.hypot(lvx, lvy) / max(speed_mps, 1e-9)
+    cost += np.where((sides != 0.0) & (prev_side != 0.0) & (sides != prev_side), _W_SWITCH, 0.0)
     # Straying farther than allowed is out, unless it brings the walker back.
     cost += np.where((end_off > params.max_offset_m) & (end_off > e_norm), np.inf, 0.0)
     if robots_xy.shape[0]:
@@ -287,4 +287,4 @@ def choose_steer(pos: tuple[float, float], offset: tuple[float, float], route_v:
     if not np.isfinite(cost).any():
         return Steer(pace=0.0, side_vx=0.0, side_vy=0.0)
     k = int(np.argmin(cost))
-    return Steer(pace=float(pace[k]), side_vx=float(lvx[k]), side_vy=float(lvy[k]))
+    return Steer(pace=float(paces[k]), side_vx=float(lvx[k]), side_vy=float(lvy[k]))

@@ -325,7 +325,7 @@ def _corridor_map() -> FakeMap:
 
 
 def test_walker_who_cannot_pass_waits_then_turns_round_without_touching() -> None:
-    world, track, collisions = _crossing((3.5, 3.0), avoid=True, seconds=20.0, occupancy=_corridor_map())
+    _, track, collisions = _crossing((3.5, 3.0), avoid=True, seconds=20.0, occupancy=_corridor_map())
     assert collisions == []
     # It never steps into the wall, waits short of the robot, then walks back.
     assert all(2.5 + 0.25 - 0.03 <= y <= 3.5 - 0.25 + 0.03 for _, _, y in track)

@@ -14,14 +14,14 @@ import math
 import threading
 import time
 from dataclasses import dataclass, field
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 import zenoh
 
 from fleet.config import FleetConfig
 from fleet.messages import (Clock, Collision, Command, MapDelta, Obstacles, Reports, RobotState, Scan, SchedulerTick)
-from fleet.node import Node
+from fleet.runtime.node import Node
 from simworld.physics import World
 
 

@@ -161,7 +161,7 @@ class WallClearance:
     origin_xy_m: tuple[float, float]
 
     @staticmethod
-    def from_solid(solid: np.ndarray, resolution_m: float, origin_xy_m: tuple[float, float]) -> "WallClearance":
+    def from_solid(solid: np.ndarray, resolution_m: float, origin_xy_m: tuple[float, float]) -> WallClearance:
         from scipy.ndimage import distance_transform_edt
 
         solid = np.asarray(solid, dtype=bool)

@@ -281,8 +281,8 @@ class World:
             self._add_robot(spec.id, *spec.pose)
 
         self._obstacles: list[_Obstacle] = []
-        for i, spec in enumerate(scenario.obstacles):
-            self._obstacles.append(self._make_obstacle(i, spec))
+        for i, ob_spec in enumerate(scenario.obstacles):
+            self._obstacles.append(self._make_obstacle(i, ob_spec))
         # Walkers who see robots (the blind ones, for stress tests, walk into them).
         self._avoid: Avoidance | None = None
         self._walls: WallClearance | None = None

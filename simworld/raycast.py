@@ -412,7 +412,8 @@ def cast_boxes(x: float, y: float, cos: np.ndarray, sin: np.ndarray, lo: np.ndar
     t_near = np.maximum(np.minimum(tx1, tx2), np.minimum(ty1, ty2))
     t_far = np.minimum(np.maximum(tx1, tx2), np.maximum(ty1, ty2))
     t_near = np.maximum(t_near, 0.0)
-    return np.where(t_far >= t_near, t_near, np.inf).min(axis=1)
+    nearest: np.ndarray = np.where(t_far >= t_near, t_near, np.inf).min(axis=1)
+    return nearest
 
 
 class Lidar:

@@ -119,9 +119,14 @@ def _run_child(argv: list[str], log: str, env: dict[str, str], name: str, entry:
 def serve(requests: int, events: IO[str], entry: str, preload: Sequence[str]) -> int:
     """The server's loop: read requests from fd ``requests``, write replies and events to ``events``
     (the children's fds 0 and 1 replace both: serve them on the process's stdin and stdout).
-    Each child runs ``entry`` (``MODULE:FUNCTION``); ``preload`` are imported once, here."""
+    Each child runs ``entry`` (``MODULE:FUNCTION``); ``preload`` are imported once, here, and
+    an entry ``MODULE:FUNCTION`` among them is also called once (a warm-up, such as loading
+    compiled kernels, that no child then repeats)."""
     for module in preload:
-        importlib.import_module(module)
+        if ":" in module:
+            _entry(module)()
+        else:
+            importlib.import_module(module)
     _entry(entry)  # a bad entry point fails here, in the server, not in every child
     children: set[int] = set()
     stopping = [False]

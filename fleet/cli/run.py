@@ -34,6 +34,9 @@ def register(app: Any, user_errors: Callable[[Callable[..., Any]], Callable[...,
                                                       "stopped and counted failed (default 120 + 10 x duration)."),
         log_level: str = typer.Option("warning", "--log-level", help="Log level of the trials' processes."),
         progress: Optional[bool] = typer.Option(None, "--progress/--no-progress", help="Default: a bar on a terminal."),
+        cluster: Optional[str] = typer.Option(None, "--cluster", help="Run the trials on this Dask scheduler "
+                                              "(tcp://HOST:8786), one whole fleet per worker task; --jobs is then "
+                                              "the cluster's business (docs/montecarlo.md)."),
     ) -> None:
         """Run the paper's Monte Carlo: independent whole-fleet trials, one seed each; writes OUT/summary.json."""
         from fleet.launch.montecarlo import MonteCarloOptions, PlainReporter, Reporter, RichReporter, parse_seeds, run_montecarlo
@@ -62,7 +65,12 @@ def register(app: Any, user_errors: Callable[[Callable[..., Any]], Callable[...,
         # no KeyboardInterrupt handler of its own.
         previous = {sig: signal.signal(sig, on_term) for sig in (signal.SIGTERM, signal.SIGINT)}
         try:
-            result = run_montecarlo(opts, reporter)
+            if cluster is not None:
+                from fleet.launch.cluster import run_montecarlo_on_cluster
+
+                result = run_montecarlo_on_cluster(opts, cluster, reporter)
+            else:
+                result = run_montecarlo(opts, reporter)
         except KeyboardInterrupt:
             typer.echo(f"fleet montecarlo: interrupted; the finished trials are in {out / 'summary.json'}", err=True)
             raise typer.Exit(130) from None

@@ -353,18 +353,34 @@ def _register_foxglove(app: typer.Typer, user_errors: Callable[[Callable[..., An
     @user_errors
     def export(
         src: Path = typer.Argument(..., help="The fleet MCAP log."),
-        dst: Path = typer.Argument(..., help="The MCAP file to write."),
+        dst: Path = typer.Argument(..., help="The MCAP file to write (with --ros2: the bag directory to create)."),
         foxglove: bool = typer.Option(True, "--foxglove/--no-foxglove", help="Write Foxglove's protobuf schemas "
-                                      "(the only format so far)."),
+                                      "(the default)."),
+        ros2: bool = typer.Option(False, "--ros2", help="Write a rosbag2 bag directory instead (metadata.yaml and "
+                                  "an MCAP file, CDR, REP-105 frames); needs the [ros2] extra."),
         map: Optional[Path] = typer.Option(None, "--map", help="The prior map's ROS YAML (default: the scenario's)."),
     ) -> None:
-        """Convert a log to Foxglove's schemas (Grid, LaserScan, SceneUpdate, FrameTransforms)."""
+        """Convert a log to Foxglove's schemas (Grid, LaserScan, SceneUpdate, FrameTransforms), or with
+        --ros2 to a rosbag2 bag (OccupancyGrid, TFMessage, LaserScan, Odometry, Path, MarkerArray, Clock)."""
+        if src.resolve() == dst.resolve():
+            raise FleetError("refusing to overwrite the input", file=str(dst))
+        if ros2:
+            if importlib.util.find_spec("rosbags") is None:
+                raise FleetError("needs rosbags: pip install 'rgbrhc-fleet[ros2]'", field="--ros2")
+            from fleet.logs.ros2bag import export_ros2_bag
+
+            bag = export_ros2_bag(src, dst, map_yaml=map)
+            for line in bag.notes:
+                typer.echo(f"export: {line}", err=True)
+            typer.echo(f"export: wrote {bag.messages} messages on {len(bag.counts)} topics to the bag {dst}")
+            if bag.error is not None:
+                typer.echo(f"fleet: error: exported the readable part only: {bag.error.one_line()}", err=True)
+                raise typer.Exit(2)
+            return
         from fleet.logs.foxglove import export_foxglove
 
         if not foxglove:
-            raise FleetError("only --foxglove export exists", field="--foxglove")
-        if src.resolve() == dst.resolve():
-            raise FleetError("refusing to overwrite the input", file=str(dst))
+            raise FleetError("choose --foxglove or --ros2", field="--foxglove")
         result = export_foxglove(src, dst, map_yaml=map)
         for line in result.notes:
             typer.echo(f"export: {line}", err=True)

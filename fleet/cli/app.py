@@ -180,6 +180,38 @@ def world(scenario: str = ScenarioOpt, robots: Optional[int] = RobotsOpt, map: O
         run_world(session, c.namespace, c.cfg, w, duration, not realtime, stop, log, wait_for=waits)
 
 
+@app.command("tb3-emulator")
+@user_errors
+def tb3_emulator(scenario: str = ScenarioOpt, robots: Optional[int] = RobotsOpt, map: Optional[Path] = MapOpt,
+                 seed: int = typer.Option(0, "--seed", help="Seed of the disturbances and the LiDAR noise."),
+                 duration: float = typer.Option(float("inf"), "--duration", help="Simulated seconds to run."),
+                 ros2_domain: int = typer.Option(0, "--ros2-domain", help="ROS domain id."),
+                 ros2_cmd: str = typer.Option("twist", "--ros2-cmd", help="cmd_vel type: twist or twist-stamped."),
+                 connect: list[str] = ConnectOpt, listen: list[str] = ListenOpt,
+                 config: Optional[Path] = ConfigOpt, set: list[str] = SetOpt, zenoh_config: Optional[Path] = ZenohOpt,
+                 log_level: str = LogOpt) -> None:
+    """TurtleBot3s on rmw_zenoh keys (odom, scan, cmd_vel in /robot_N), driven by the simworld physics."""
+    import numpy as np
+
+    from fleet.runtime.transport import open_session
+    from simworld.physics import World
+    from simworld.tb3_emulator import run_tb3_emulator
+
+    if _find_spec("rosbags") is None or _find_spec("xxhash") is None:
+        raise FleetError("needs the [ros2] extra: pip install 'rgbrhc-fleet[ros2]'", field="tb3-emulator")
+    if ros2_cmd not in ("twist", "twist-stamped"):
+        raise FleetError(f"must be twist or twist-stamped, got {ros2_cmd!r}", field="--ros2-cmd")
+    c = common(connect, listen, "fleet", config, set, zenoh_config, log_level)
+    sc, occ, _ = load_scenario_checked(scenario, robots, map, c.cfg)
+    log, stop, zconf = _session_and_stop(c, "tb3_emulator")
+    w = World(sc, occ, c.cfg, np.random.default_rng(seed))
+    with open_session(zconf) as session:
+        result = run_tb3_emulator(session, w, c.cfg, stop, log, domain_id=ros2_domain,
+                                  cmd_stamped=ros2_cmd == "twist-stamped", duration_s=duration)
+    final = {str(r): [round(v, 4) for v in p] for r, p in result.final.items()}
+    typer.echo(json.dumps({"ticks": result.ticks, "collisions": result.collisions, "final": final}))
+
+
 @app.command("map-server")
 @user_errors
 def map_server(scenario: str = ScenarioOpt, map: Optional[Path] = MapOpt,
@@ -213,8 +245,21 @@ def robot(id: int = typer.Option(..., "--id", help="This robot's id (a positive 
           cache_dir: Optional[Path] = typer.Option(None, "--cache-dir", help="Where the offline design is cached."),
           connect: list[str] = ConnectOpt, listen: list[str] = ListenOpt, namespace: str = NamespaceOpt,
           config: Optional[Path] = ConfigOpt, set: list[str] = SetOpt, zenoh_config: Optional[Path] = ZenohOpt,
-          log_level: str = LogOpt) -> None:
+          log_level: str = LogOpt,
+          ros2: Optional[str] = typer.Option(None, "--ros2", help="Drive a ROS 2 robot over rmw_zenoh instead of the "
+                                             "simulated one: its ROS namespace (e.g. /robot_1, or / for none)."),
+          ros2_domain: Optional[int] = typer.Option(None, "--ros2-domain", help="ROS domain id (default: "
+                                                    "ROS_DOMAIN_ID, else 0)."),
+          ros2_connect: Optional[str] = typer.Option(None, "--ros2-connect", help="The robot's rmw_zenoh router "
+                                                     "(default: the fleet's session)."),
+          ros2_cmd: str = typer.Option("twist", "--ros2-cmd", help="cmd_vel type: twist or twist-stamped."),
+          ros2_distro: str = typer.Option("jazzy", "--ros2-distro", help="jazzy (RIHS01 hashes, also Kilted) or "
+                                          "humble."),
+          ros2_odom_origin: str = typer.Option("0,0,0", "--ros2-odom-origin", help="x,y,yaw (m, m, rad) of the "
+                                               "robot's odom frame in the fleet map (where it booted).")) -> None:
     """One robot: LiDAR handling, map replica, planner, local planner and controller."""
+    import os
+
     from fleet.runtime.transport import open_session
     from robot_agent.design import DirectoryDesignCache, check_safety, design_controller
     from robot_agent.node import run_robot
@@ -222,12 +267,87 @@ def robot(id: int = typer.Option(..., "--id", help="This robot's id (a positive 
     if id < 1:
         raise FleetError(f"must be a positive integer, got {id}", field="--id")
     c = common(connect, listen, namespace, config, set, zenoh_config, log_level)
+    link = None
+    if ros2 is not None:
+        link = _ros2_link(id, ros2, ros2_domain if ros2_domain is not None else _env_domain(os.environ),
+                          ros2_cmd, ros2_distro, ros2_odom_origin)
     # An unsafe configuration is refused before anything touches the network.
     design = design_controller(c.cfg, DirectoryDesignCache(cache_dir) if cache_dir else None)
     check_safety(design, c.cfg, c.source)
     log, stop, zconf = _session_and_stop(c, f"robot{id}")
     with open_session(zconf) as session:
-        run_robot(session, c.namespace, c.cfg, id, design, stop, log)
+        if link is None:
+            run_robot(session, c.namespace, c.cfg, id, design, stop, log)
+            return
+        _run_robot_ros2(session, c, id, design, stop, log, link, ros2_connect)
+
+
+def _env_domain(env: Any) -> int:
+    text = env.get("ROS_DOMAIN_ID", "0") or "0"
+    if not text.isdigit():
+        raise FleetError(f"must be a number, got {text!r}", field="ROS_DOMAIN_ID")
+    return int(text)
+
+
+def _ros2_link(rid: int, ns: str, domain: int, cmd: str, distro: str, origin: str) -> Any:
+    from robot_agent.ros2_io import Ros2Link
+
+    if _find_spec("rosbags") is None or _find_spec("xxhash") is None:
+        raise FleetError("needs the [ros2] extra: pip install 'rgbrhc-fleet[ros2]'", field="--ros2")
+    if cmd not in ("twist", "twist-stamped"):
+        raise FleetError(f"must be twist or twist-stamped, got {cmd!r}", field="--ros2-cmd")
+    try:
+        xyz = tuple(float(v) for v in origin.split(","))
+    except ValueError:
+        xyz = ()
+    if len(xyz) != 3:
+        raise FleetError(f"must be x,y,yaw, got {origin!r}", field="--ros2-odom-origin")
+    from fleet.ros2.rmw import normalise_namespace
+
+    return Ros2Link(robot_id=rid, namespace=normalise_namespace(ns), domain_id=domain, distro=distro,
+                    cmd_stamped=cmd == "twist-stamped", odom_origin=xyz)  # type: ignore[arg-type]
+
+
+def _find_spec(name: str) -> Any:
+    import importlib.util
+
+    return importlib.util.find_spec(name)
+
+
+def _run_robot_ros2(session: Any, c: Common, rid: int, design: Any, stop: threading.Event, log: Any, link: Any,
+                    ros2_connect: Optional[str]) -> None:
+    """The robot process and its ROS 2 link side by side; either one ending stops both."""
+    import contextlib
+
+    from fleet.runtime.transport import ZenohEndpoints, make_zenoh_config, open_session
+    from robot_agent.node import run_robot
+    from robot_agent.ros2_io import run_ros2_io
+
+    with contextlib.ExitStack() as stack:
+        ros_session = session
+        if ros2_connect:
+            ros_conf = make_zenoh_config(ZenohEndpoints(connect=(ros2_connect,), listen=(), mode="client"),
+                                         c.cfg.zenoh.lease_ms, c.cfg.zenoh.keep_alive_per_lease)
+            ros_session = stack.enter_context(open_session(ros_conf))
+        failed: list[BaseException] = []
+
+        def io() -> None:
+            try:
+                run_ros2_io(session, ros_session, c.namespace, c.cfg, link, stop, log)
+            except BaseException as exc:  # reported below, in the main thread
+                failed.append(exc)
+            finally:
+                stop.set()
+
+        t = threading.Thread(target=io, name=f"ros2io{rid}", daemon=True)
+        t.start()
+        try:
+            run_robot(session, c.namespace, c.cfg, rid, design, stop, log)
+        finally:
+            stop.set()
+            t.join(5.0)
+        if failed:
+            raise failed[0]
 
 
 @app.command()

@@ -474,7 +474,7 @@ def version() -> None:
 
 
 #: Modules that add their own commands with ``register(app, user_errors)``.
-COMMAND_MODULES = ("fleet.cli.logs", "fleet.cli.deploy", "fleet.launch.montecarlo")
+COMMAND_MODULES = ("fleet.cli.logs", "fleet.cli.deploy", "fleet.launch.montecarlo", "fleet.cli.ros2")
 
 
 def _register_commands() -> None:

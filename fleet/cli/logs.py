@@ -357,7 +357,7 @@ def _register_foxglove(app: typer.Typer, user_errors: Callable[[Callable[..., An
         foxglove: bool = typer.Option(True, "--foxglove/--no-foxglove", help="Write Foxglove's protobuf schemas "
                                       "(the default)."),
         ros2: bool = typer.Option(False, "--ros2", help="Write a rosbag2 bag directory instead (metadata.yaml and "
-                                  "an MCAP file, CDR, REP-105 frames); needs the [ros2] extra."),
+                                  "an MCAP file, CDR, REP-105 frames); needs the \\[ros2] extra."),
         map: Optional[Path] = typer.Option(None, "--map", help="The prior map's ROS YAML (default: the scenario's)."),
     ) -> None:
         """Convert a log to Foxglove's schemas (Grid, LaserScan, SceneUpdate, FrameTransforms), or with

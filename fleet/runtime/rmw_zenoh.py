@@ -6,8 +6,8 @@ publishes CDR payloads with rmw_zenoh's attachment (sequence number, source time
 GID); and hands subscribers the decoded message and the attachment. The strings and bytes
 come from :mod:`fleet.ros2.rmw`, the CDR from :mod:`fleet.ros2.types`.
 
-Transient-local durability (rmw_zenoh's advanced publisher cache) is not implemented: the
-topics used here (scan, odom, cmd_vel) are volatile.
+A transient-local publisher is, as in rmw_zenoh, a zenoh-ext advanced publisher with a cache
+of ``depth`` samples and publisher detection; subscriptions here are volatile only.
 """
 
 from __future__ import annotations
@@ -24,6 +24,13 @@ import zenoh
 from fleet.errors import DecodeError
 from fleet.ros2 import rmw
 from fleet.ros2 import types as T
+
+
+def enable_timestamping(conf: zenoh.Config) -> zenoh.Config:
+    """Turn on timestamping in a session config, as rmw_zenoh's default session config does:
+    zenoh-ext's publication cache (transient local) needs it."""
+    conf.insert_json5("timestamping/enabled", "true")
+    return conf
 
 
 def type_hash_for(ros_type: str, distro: str) -> str:
@@ -44,7 +51,16 @@ class RosPublisher:
         self._seq = 0
         self._lock = threading.Lock()
         self._clock = node.clock
-        self._pub = node.session.declare_publisher(self.key)
+        if qos.durability == rmw.Durability.TRANSIENT_LOCAL:
+            # As rmw_zenoh does: an advanced publisher with a cache of ``depth`` samples,
+            # detectable through liveliness, so late transient-local subscribers get history.
+            # The cache needs the session's timestamping on (see :func:`enable_timestamping`).
+            import zenoh.ext
+
+            self._pub = zenoh.ext.declare_advanced_publisher(
+                node.session, self.key, cache=zenoh.ext.CacheConfig(max(1, qos.depth)), publisher_detection=True)
+        else:
+            self._pub = node.session.declare_publisher(self.key)
         self._live = node.session.liveliness().declare_token(self.token)
 
     def put(self, msg: Any) -> None:

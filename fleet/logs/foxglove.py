@@ -13,9 +13,10 @@ entities exist). Topics:
 | topic | schema | from |
 |---|---|---|
 | ``/map`` | ``foxglove.Grid`` (RGBA cells) | prior map's G_0, then ``map/delta`` (at most one grid per ``map_period_s`` of simulated time, and the last) |
-| ``/tf`` | ``foxglove.FrameTransforms`` | ``world/robot/N/state``: ``world`` -> ``robot_N`` |
-| ``/robot_N/scan`` | ``foxglove.LaserScan`` | ``world/robot/N/scan`` (pose in ``world``) |
-| ``/scene/robots`` | ``foxglove.SceneUpdate`` | body, footprint disk, heading arrow and label per state |
+| ``/tf`` | ``foxglove.FrameTransforms`` | ``world/robot/N/state``: ``robot_N/odom`` -> ``robot_N/base_link`` |
+| ``/tf_static`` | ``foxglove.FrameTransforms`` | once per robot: ``map`` -> ``robot_N/odom`` and ``robot_N/base_link`` -> ``robot_N/base_scan`` (identities) |
+| ``/robot_N/scan`` | ``foxglove.LaserScan`` | ``world/robot/N/scan`` in ``robot_N/base_scan`` |
+| ``/scene/robots`` | ``foxglove.SceneUpdate`` | body (the footprint disk), heading arrow and label per state, in ``robot_N/base_link`` |
 | ``/scene/paths`` | ``foxglove.SceneUpdate`` | ``robot/N/path`` as a line strip |
 | ``/scene/waypoints`` | ``foxglove.SceneUpdate`` | ``robot/N/status``: way-point and goal |
 | ``/scene/zones`` | ``foxglove.SceneUpdate`` | the scenario's zones as triangles (once) |
@@ -48,14 +49,22 @@ from fleet.messages import (MapDelta, Message, Obstacles, Path as PathMsg, Robot
 #: Topic names (see the module docstring).
 TOPIC_MAP = "/map"
 TOPIC_TF = "/tf"
+TOPIC_TF_STATIC = "/tf_static"
 TOPIC_ROBOTS = "/scene/robots"
 TOPIC_PATHS = "/scene/paths"
 TOPIC_WAYPOINTS = "/scene/waypoints"
 TOPIC_ZONES = "/scene/zones"
 TOPIC_OBSTACLES = "/scene/obstacles"
-WORLD = "world"
-#: A TurtleBot3 Waffle's body, m (x along the heading, y across).
-BODY_SIZE_M = (0.281, 0.306, 0.14)
+#: The common fixed frame (REP-105 ``map``); each robot's tree hangs below it (:func:`robot_frames`).
+WORLD = "map"
+#: Height of the drawn body (m); its radius is the configured footprint radius.
+BODY_HEIGHT_M = 0.14
+
+
+def robot_frames(robot_id: int) -> tuple[str, str, str]:
+    """REP-105 frame ids of one robot: (odom, base_link, laser), as in the rosbag2 export."""
+    p = f"robot_{robot_id}"
+    return f"{p}/odom", f"{p}/base_link", f"{p}/base_scan"
 
 # Grid colours (RGBA): evidence, unknown, free, vertex of M(k).
 _RGBA_OCC = (20, 20, 20, 255)
@@ -198,6 +207,7 @@ class Converter:
     _grid_dirty: bool = False
     _started: bool = False
     _obstacle_ids: set[str] = field(default_factory=set)
+    _static_done: set[int] = field(default_factory=set)
 
     def suffix(self, key: str) -> str | None:
         if key in self._suffix:
@@ -237,6 +247,9 @@ class Converter:
             self.undecodable += 1
             return out
         if isinstance(msg, RobotState):
+            if msg.robot_id not in self._static_done:
+                self._static_done.add(msg.robot_id)
+                out.append((TOPIC_TF_STATIC, self._tf_static(msg.robot_id, t_ns), t_ns))
             out += [(TOPIC_TF, self._tf(msg, t_ns), t_ns), (TOPIC_ROBOTS, self._robot(msg, t_ns), t_ns)]
         elif isinstance(msg, Scan):
             out.append((f"/robot_{msg.robot_id}/scan", self._scan(msg, t_ns), t_ns))
@@ -261,35 +274,47 @@ class Converter:
     def _tf(self, s: RobotState, t_ns: int) -> Any:
         from foxglove.messages import FrameTransform, FrameTransforms, Vector3
 
+        odom, base, _ = robot_frames(s.robot_id)
         return FrameTransforms(transforms=[FrameTransform(
-            timestamp=_ts(t_ns), parent_frame_id=WORLD, child_frame_id=f"robot_{s.robot_id}",
+            timestamp=_ts(t_ns), parent_frame_id=odom, child_frame_id=base,
             translation=Vector3(x=s.x, y=s.y, z=0.0), rotation=_quat(s.theta))])
 
+    def _tf_static(self, rid: int, t_ns: int) -> Any:
+        """``map -> robot_N/odom`` and ``base_link -> base_scan``, both the identity (ground-truth
+        poses: no odometry drift; the LiDAR at the robot's centre)."""
+        from foxglove.messages import FrameTransform, FrameTransforms, Vector3
+
+        odom, base, laser = robot_frames(rid)
+        return FrameTransforms(transforms=[
+            FrameTransform(timestamp=_ts(t_ns), parent_frame_id=parent, child_frame_id=child,
+                           translation=Vector3(x=0.0, y=0.0, z=0.0), rotation=_quat(0.0))
+            for parent, child in ((WORLD, odom), (base, laser))])
+
     def _robot(self, s: RobotState, t_ns: int) -> Any:
-        from foxglove.messages import (ArrowPrimitive, CubePrimitive, CylinderPrimitive, KeyValuePair, SceneEntity,
+        from foxglove.messages import (ArrowPrimitive, CylinderPrimitive, KeyValuePair, SceneEntity,
                                        SceneUpdate, TextPrimitive, Vector3)
 
+        # Drawn in the robot's base_link: the body is the configured footprint disk, raised.
         r = self.cfg.robot.footprint_radius_m
-        lx, ly, lz = BODY_SIZE_M
-        body = CubePrimitive(pose=_pose(s.x, s.y, s.theta, lz / 2), size=Vector3(x=lx, y=ly, z=lz),
-                             color=_color(s.robot_id, 0.9))
-        footprint = CylinderPrimitive(pose=_pose(s.x, s.y, 0.0, 0.005), size=Vector3(x=2 * r, y=2 * r, z=0.01),
-                                      bottom_scale=1.0, top_scale=1.0, color=_color(s.robot_id, 0.25))
-        arrow = ArrowPrimitive(pose=_pose(s.x, s.y, s.theta, lz + 0.02), shaft_length=0.25, shaft_diameter=0.03,
+        lz = BODY_HEIGHT_M
+        body = CylinderPrimitive(pose=_pose(0.0, 0.0, 0.0, lz / 2), size=Vector3(x=2 * r, y=2 * r, z=lz),
+                                 bottom_scale=1.0, top_scale=1.0, color=_color(s.robot_id, 0.9))
+        arrow = ArrowPrimitive(pose=_pose(0.0, 0.0, 0.0, lz + 0.02), shaft_length=0.25, shaft_diameter=0.03,
                                head_length=0.08, head_diameter=0.07, color=_rgba(0.1, 0.1, 0.1))
-        label = TextPrimitive(pose=_pose(s.x, s.y, 0.0, lz + 0.25), billboard=True, font_size=14.0,
+        label = TextPrimitive(pose=_pose(0.0, 0.0, 0.0, lz + 0.25), billboard=True, font_size=14.0,
                               scale_invariant=True, color=_rgba(0, 0, 0), text=f"robot {s.robot_id}")
         meta = [KeyValuePair(key="v", value=f"{s.v:.3f}"), KeyValuePair(key="w", value=f"{s.w:.3f}"),
                 KeyValuePair(key="tick", value=str(s.tick)), KeyValuePair(key="watchdog", value=str(s.watchdog))]
-        return SceneUpdate(entities=[SceneEntity(timestamp=_ts(t_ns), frame_id=WORLD, id=f"robot_{s.robot_id}",
-                                                 cubes=[body], cylinders=[footprint], arrows=[arrow], texts=[label],
-                                                 metadata=meta)])
+        return SceneUpdate(entities=[SceneEntity(timestamp=_ts(t_ns), frame_id=robot_frames(s.robot_id)[1],
+                                                 id=f"robot_{s.robot_id}", cylinders=[body], arrows=[arrow],
+                                                 texts=[label], metadata=meta)])
 
     def _scan(self, s: Scan, t_ns: int) -> Any:
         from foxglove.messages import LaserScan
 
         n = len(s.ranges)
-        return LaserScan(timestamp=_ts(t_ns), frame_id=WORLD, pose=_pose(s.x, s.y, s.theta, 0.1),
+        # In the laser frame; the transforms put it at the robot's pose of the same time.
+        return LaserScan(timestamp=_ts(t_ns), frame_id=robot_frames(s.robot_id)[2], pose=_pose(0.0, 0.0, 0.0, 0.1),
                          start_angle=s.angle_min, end_angle=s.angle_min + s.angle_increment * max(n - 1, 0),
                          ranges=[float(v) for v in s.ranges], intensities=[])
 

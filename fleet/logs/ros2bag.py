@@ -38,6 +38,7 @@ import numpy as np
 
 from fleet.config import FleetConfig
 from fleet.errors import DecodeError, FleetError, LogError
+from fleet.logs.foxglove import robot_frames
 from fleet.messages import (
     Clock,
     MapDelta,
@@ -62,12 +63,6 @@ TOPIC_HOLDS = "/fleet/holds"
 
 _PALETTE = [(0.12, 0.47, 0.71), (1.0, 0.5, 0.05), (0.17, 0.63, 0.17), (0.84, 0.15, 0.16), (0.58, 0.4, 0.74),
             (0.55, 0.34, 0.29), (0.89, 0.47, 0.76), (0.5, 0.5, 0.5), (0.74, 0.74, 0.13), (0.09, 0.75, 0.81)]
-
-
-def robot_frames(robot_id: int) -> tuple[str, str, str]:
-    """REP-105 frame ids of one robot: (odom, base_link, laser)."""
-    p = f"robot_{robot_id}"
-    return f"{p}/odom", f"{p}/base_link", f"{p}/base_scan"
 
 
 def topic_types(robot_ids: list[int]) -> dict[str, str]:

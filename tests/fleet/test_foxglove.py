@@ -142,8 +142,8 @@ def exported(run, tmp_path_factory: pytest.TempPathFactory):
 
 def _truth_counts(run) -> dict[str, int]:
     """Messages per exported topic, from the synthetic run's known content."""
-    c = {"/tf": 0, "/scene/robots": 0, "/scene/waypoints": 0, "/scene/paths": 0, "/scene/obstacles": 0,
-         "/scene/zones": 1}
+    c = {"/tf": 0, "/tf_static": len(syn.MOTION), "/scene/robots": 0, "/scene/waypoints": 0, "/scene/paths": 0,
+         "/scene/obstacles": 0, "/scene/zones": 1}
     for key, n in run.counts.items():
         if key.endswith("/state"):
             c["/tf"] += n
@@ -205,8 +205,8 @@ def test_node_mcap_reader_sees_foxglove_schemas_and_counts(run, exported, node_m
     got = json.loads(p.stdout)
     assert got["footer"] and got["done"] and "fleet" in got["metadata"]
     channels = got["channels"]
-    kinds = {"/map": "foxglove.Grid", "/tf": "foxglove.FrameTransforms", "/robot_1/scan": "foxglove.LaserScan",
-             "/robot_2/scan": "foxglove.LaserScan"}
+    kinds = {"/map": "foxglove.Grid", "/tf": "foxglove.FrameTransforms", "/tf_static": "foxglove.FrameTransforms",
+             "/robot_1/scan": "foxglove.LaserScan", "/robot_2/scan": "foxglove.LaserScan"}
     for topic, c in channels.items():
         want = kinds.get(topic, "foxglove.SceneUpdate")
         assert c["schema"]["name"] == want and c["schema"]["encoding"] == "protobuf", topic
@@ -246,13 +246,23 @@ def test_exported_messages_decode_to_the_run(run, exported) -> None:
     tfs = [(pb.decode("foxglove.FrameTransforms", m.data), m.log_time) for s, c, m in msgs if c.topic == "/tf"]
     for tf, t_ns in tfs:
         (f,) = tf["transforms"]
-        rid = int(f["child_frame_id"].split("_")[1])
+        rid = int(f["child_frame_id"].split("/")[0].split("_")[1])
         x, y, th = syn.pose(rid, (t_ns - first_ns) / 1e9)
-        assert f["parent_frame_id"] == "world"
+        assert (f["parent_frame_id"], f["child_frame_id"]) == (f"robot_{rid}/odom", f"robot_{rid}/base_link")
         assert f["translation"]["x"] == pytest.approx(x, abs=1e-6) and f["translation"]["y"] == pytest.approx(y, abs=1e-6)
         assert 2 * math.atan2(f["rotation"].get("z", 0.0), f["rotation"]["w"]) == pytest.approx(th, abs=1e-9)
         ts = f["timestamp"]
         assert ts.get("seconds", 0) * 10**9 + ts.get("nanos", 0) == t_ns  # google.protobuf.Timestamp
+    # REP-105: map -> robot_N/odom -> robot_N/base_link -> robot_N/base_scan, the statics once per robot
+    statics = [(f["parent_frame_id"], f["child_frame_id"]) for s, c, m in msgs if c.topic == "/tf_static"
+               for f in pb.decode("foxglove.FrameTransforms", m.data)["transforms"]]
+    assert sorted(statics) == sorted([("map", f"robot_{r}/odom") for r in syn.MOTION] +
+                                     [(f"robot_{r}/base_link", f"robot_{r}/base_scan") for r in syn.MOTION])
+    # the body is the configured footprint disk, in the robot's base_link
+    body = pb.decode("foxglove.SceneUpdate", next(m.data for s, c, m in msgs if c.topic == "/scene/robots"))
+    (ent,) = body["entities"]
+    assert ent["frame_id"].endswith("/base_link") and not ent.get("cubes")
+    assert ent["cylinders"][0]["size"]["x"] == pytest.approx(2 * run.config.robot.footprint_radius_m)
     # the last grid is M(k) after every merge, rebuilt here from the rays
     grids = [m for s, c, m in msgs if c.topic == "/map"]
     g = pb.decode("foxglove.Grid", grids[-1].data)
@@ -266,6 +276,7 @@ def test_exported_messages_decode_to_the_run(run, exported) -> None:
     assert np.array_equal((rgba[..., 0] == 180) & (rgba[..., 1] == 225), oracle.vertices & ~oracle.occ)
     # scans: angles and ranges as recorded
     scans = [pb.decode("foxglove.LaserScan", m.data) for s, c, m in msgs if c.topic == "/robot_1/scan"]
+    assert all(sc["frame_id"] == "robot_1/base_scan" for sc in scans)
     x, y, th = syn.pose(1, 0.0)
     want = syn.scan_ranges(x, y, th, 0.0)
     assert np.allclose(scans[0]["ranges"], want.astype(np.float64))
@@ -369,7 +380,7 @@ def test_view_serves_a_replay_over_websocket(run) -> None:
     starts = {rid: syn.pose(rid, 0.0) for rid in syn.MOTION}
     for _, payload in data:
         (f,) = pb.decode("foxglove.FrameTransforms", payload)["transforms"]
-        rid = int(f["child_frame_id"].split("_")[1])
+        rid = int(f["child_frame_id"].split("/")[0].split("_")[1])
         x0, y0, th = starts[rid]
         # on the robot's line, within the 5 s of its motion
         assert f["translation"]["y"] == pytest.approx(y0, abs=1e-6)

@@ -16,7 +16,7 @@ from typing import Any
 
 import typer
 
-from fleet.cli.logs import DEFAULT_ENDPOINT
+from fleet.config import DEFAULT_ENDPOINT
 from fleet.errors import FleetError
 
 
@@ -49,7 +49,8 @@ def register(app: typer.Typer, user_errors: Callable[[Callable[..., Any]], Calla
         from fleet.cli.logs import _check_namespace, _zenoh_session_config
         from fleet.config import FleetConfig
         from fleet.logs.ros2bridge import run_ros2_bridge
-        from fleet.runtime.node import install_stop_signals, setup_logging
+        from fleet.runtime.node import setup_logging
+        from fleet.runtime.signals import install_stop_signals
         from fleet.runtime.rmw_zenoh import enable_timestamping
         from fleet.runtime.transport import (
             ZenohEndpoints,

@@ -16,10 +16,10 @@ import pytest
 pytest.importorskip("rosbags")
 mcap_ros2 = pytest.importorskip("mcap_ros2.decoder")
 
-from fleet.errors import FleetError
-from fleet.logs.ros2bag import export_ros2_bag, robot_frames
-from fleet.ros2 import types as T
-from tests.fleet.synthetic_log import DT, MOTION, N_RAYS, T0_NS, build_run, pose
+from fleet.errors import FleetError  # noqa: E402
+from fleet.logs.ros2bag import export_ros2_bag, robot_frames  # noqa: E402
+from fleet.ros2 import types as T  # noqa: E402
+from tests.fleet.synthetic_log import DT, MOTION, N_RAYS, T0_NS, build_run, pose  # noqa: E402
 
 
 @pytest.fixture(scope="module")

@@ -18,9 +18,13 @@ import tomllib
 import types
 import typing
 from dataclasses import dataclass, field
-from typing import Any, Mapping, Sequence
+from typing import Any
+from collections.abc import Mapping, Sequence
 
 from fleet.errors import ConfigError
+
+#: Where a process connects, and the hub router listens, when told nothing: this machine.
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 
 
 @dataclass(frozen=True)
@@ -198,6 +202,9 @@ class WorldConfig:
     physics_substeps: int = 5
     #: How long lockstep waits for a robot or the map server before it counts as late.
     lockstep_wait_s: float = 5.0
+    #: Walkers see robots and get round them (slow down, side-step, resume their route);
+    #: false keeps the blind walker, who walks into standing robots (for stress tests).
+    walkers_avoid_robots: bool = True
 
     def validate(self, where: str) -> None:
         _positive(where, "world.cmd_timeout_s", self.cmd_timeout_s)

@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
-from fleet.cli_deploy import identities
+from fleet.access.policy import identities
 
 UNITS = Path(__file__).resolve().parents[2] / "deploy" / "systemd"
 SERVICES = ["fleet-router.service", "fleet-world.service", "fleet-map-server.service", "fleet-scheduler.service",

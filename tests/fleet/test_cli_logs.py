@@ -1,4 +1,4 @@
-"""Tests of ``fleet replay`` (fleet.cli_logs): the replay core on a fake clock against the
+"""Tests of ``fleet replay`` (fleet.cli.logs): the replay core on a fake clock against the
 recorded timing, damaged files, and the real command over Zenoh on loopback."""
 
 from __future__ import annotations
@@ -14,9 +14,15 @@ import msgpack
 import pytest
 from mcap.reader import make_reader
 
-from fleet.cli_logs import expected_total, log_namespace, replay_log
-from fleet.logs import iter_messages, read_metadata
-from fleet.testing import loopback_router, loopback_session, unique_namespace, wait_until
+from fleet.logs.replay import expected_total, replay_log
+from fleet.logs.reader import iter_messages, read_metadata
+from fleet.logs.run_info import log_namespace
+from fleet.runtime.loopback import (
+    loopback_router,
+    loopback_session,
+    unique_namespace,
+    wait_until,
+)
 from tests.fleet.synthetic_log import build_run
 
 REPO = Path(__file__).resolve().parents[2]
@@ -36,7 +42,7 @@ class FakeClock:
 
 
 def raw_messages(path: Path) -> list[tuple[str, int, int, bytes]]:
-    """Every message of a complete file, read by the mcap package (not by fleet.logs)."""
+    """Every message of a complete file, read by the mcap package (not by fleet.logs.reader)."""
     with open(path, "rb") as fh:
         return [(c.topic, m.log_time, m.publish_time, m.data) for _, c, m in make_reader(fh).iter_messages(
             log_time_order=False)]
@@ -51,7 +57,8 @@ def test_replay_puts_every_message_at_its_recorded_time(run) -> None:
     truth = raw_messages(run.mcap)
     clock = FakeClock()
     got: list[tuple[str, bytes, float]] = []
-    outcome = replay_log(run.mcap, lambda k, p: got.append((k, p, clock.now_s())), clock, speed=2.0)
+    outcome = replay_log(run.mcap, lambda k, p: got.append((k, p, clock.now_s())), clock, speed=2.0,
+                         timing="recorded")
     assert outcome.error is None and len(outcome.passes) == 1
     assert [(k, p) for k, p, _ in got] == [(k, p) for k, _, _, p in truth]
     t0, l0 = got[0][2], truth[0][1]
@@ -168,12 +175,63 @@ def test_cli_replays_over_zenoh_into_another_namespace(run, tmp_path: Path) -> N
                     assert f"replay: {len(expect)} messages" in res.stdout
                 else:
                     err = res.stderr.strip().splitlines()
-                    assert len(err) == 1 and "replay stopped after" in err[0] and "truncated" in err[0]
-                    n = int(err[0].split("replay stopped after ")[1].split()[0])
+                    assert len(err) == 1 and "replay put" in err[0] and "truncated" in err[0]
+                    n = int(err[0].split("replay put ")[1].split()[0])
                     wait_until(lambda: len(got) >= n, 5.0)
                     assert 0 < n < len(expect) and got == expect[:n]
             finally:
                 s.undeclare()
+
+
+@pytest.mark.process
+def test_cli_replay_needs_no_router(run) -> None:
+    """Issue 16 item 4 (and 14 item 6): with no --connect the replay is the router on the
+    default endpoint, or joins the router already there; no Zenoh error reaches the user."""
+    from fleet.config import DEFAULT_ENDPOINT
+    from fleet.runtime.loopback import session_config
+    from fleet.runtime.transport import open_session
+
+    host, port = DEFAULT_ENDPOINT.split("/", 1)[1].rsplit(":", 1)
+    import socket
+
+    with socket.socket() as probe:
+        if probe.connect_ex((host, int(port))) == 0:
+            pytest.skip(f"something already listens on {DEFAULT_ENDPOINT}")
+    res = _cli("replay", str(run.mcap), "--rate", "0", "--no-progress", "--settle", "0")
+    assert res.returncode == 0, res.stderr
+    assert f"routing on {DEFAULT_ENDPOINT}" in res.stdout and "messages" in res.stdout
+    # A router already there (here: a listening router session of ours): the replay joins it.
+    got: list[str] = []
+    with open_session(session_config("router", listen=(DEFAULT_ENDPOINT,)), one_pool=False) as router:
+        s = router.declare_subscriber("fleet/world/clock", lambda sample: got.append(str(sample.key_expr)))
+        try:
+            res = _cli("replay", str(run.mcap), "--rate", "0", "--no-progress", "--topics", "*/world/clock")
+        finally:
+            wait_until(lambda: len(got) >= run.ticks, 5.0)
+            s.undeclare()
+    assert res.returncode == 0, res.stderr
+    assert f"joined the router on {DEFAULT_ENDPOINT}" in res.stdout
+    assert len(got) == run.ticks and "Traceback" not in res.stderr
+
+
+@pytest.mark.process
+def test_cli_replay_publishes_a_clock(run) -> None:
+    from fleet.messages import ReplayClock
+
+    with loopback_router() as (_router, endpoint), loopback_session(endpoint) as sub:
+        ns = unique_namespace("clock")
+        stamps: list[float] = []
+        s = sub.declare_subscriber(f"{ns}/replay/clock",
+                                   lambda sample: stamps.append(ReplayClock.decode(sample.payload.to_bytes()).stamp))
+        try:
+            res = _cli("replay", str(run.mcap), "--rate", "1", "--clock", "20", "--namespace", ns, "--connect",
+                       endpoint, "--no-progress")
+            assert res.returncode == 0, res.stderr
+        finally:
+            s.undeclare()
+    # 5 s of simulated time at 20 Hz: about 100 clocks, rising to the end of the run.
+    assert 60 <= len(stamps) <= 110, len(stamps)
+    assert stamps == sorted(stamps) and stamps[-1] == pytest.approx((run.ticks - 1) * 0.1, abs=0.15)
 
 
 @pytest.mark.process
@@ -226,7 +284,7 @@ def test_replayed_rays_rebuild_the_recorded_map(tmp_path: Path) -> None:
     lockstep server waiting for clocks that never come, and a realtime server merges batch
     by batch in arrival order, which is not the recorded merge."""
     from fleet.messages import MapDelta, MapSnapshot
-    from fleet.testing import free_tcp_port
+    from fleet.runtime.loopback import free_tcp_port
 
     out = tmp_path / "run"
     res = _cli("up", "--duration", "10", "--out", str(out), "--no-progress", timeout=300)
@@ -285,8 +343,8 @@ def test_replayed_rays_rebuild_the_recorded_map(tmp_path: Path) -> None:
 
 def _grid_after(meta: dict[str, str], deltas: list) -> str:
     """Content hash of the scenario's G_0 with every recorded delta applied (fleet.grid)."""
-    from fleet.cli import load_scenario_checked
     from fleet.config import load_config
+    from fleet.launch.options import load_scenario_checked
 
     cfg = load_config(meta["config"], "<log>")
     _, _, grid = load_scenario_checked(meta.get("scenario_name") or "default", None, None, cfg)

@@ -293,15 +293,19 @@ def _strips(u0: np.ndarray, u1: np.ndarray, shape: tuple[int, int], work: Worksp
 
     def minor_at(xb: np.ndarray) -> np.ndarray:
         """In place: the major coordinates xb (clipped to the segment) -> minor coordinates."""
-        # The far end point verbatim ((a1 - a0) * db / da need not round back to db).
-        at_end = xb == a1
         # b_base + ((xb - a_base) * db) / da in this order: see the module docstring for when it is exact.
         xb -= a_base
         xb *= db
         xb /= safe_da
         xb += b_base
-        np.copyto(xb, np.broadcast_to(b1, xb.shape), where=at_end)
         return xb
+
+    # The end point u1 is used verbatim where a piece ends at it ((a1 - a0) * db / da need not
+    # round back to db). Of the pieces of a ray's strips (j < count), only the first can start
+    # at amin and only the last can end at amax; the row is recomputed per ray (the same clip,
+    # so the same value).
+    last = np.minimum(count, float(k)) - 1.0
+    cols_n = np.arange(n)
 
     # All (strips, rays) arithmetic is in place in `work` (see Workspace for why).
     steps = np.arange(k + 1, dtype=np.float64)[:, None]
@@ -315,8 +319,13 @@ def _strips(u0: np.ndarray, u1: np.ndarray, shape: tuple[int, int], work: Worksp
         yb = np.add(major[1:], -d, out=work.array("yb", (k + 1, n), np.float64)[:k])
         np.maximum(yb, amin, out=yb)
         np.minimum(yb, amax, out=yb)
+        first_at_end = ya[0] == a1
+        last_row = np.maximum(last, 0.0).astype(np.int64)
+        last_at_end = yb[last_row, cols_n] == a1
         minor_at(ya)
         minor_at(yb)
+        ya[0, first_at_end] = b1[first_at_end]
+        yb[last_row[last_at_end], cols_n[last_at_end]] = b1[last_at_end]
         r_lo = np.minimum(ya, yb, out=work.array("r_lo", (k, n), np.float64))
         r_hi = np.maximum(ya, yb, out=work.array("r_hi", (k, n), np.float64))
         r_lo += d
@@ -329,7 +338,13 @@ def _strips(u0: np.ndarray, u1: np.ndarray, shape: tuple[int, int], work: Worksp
         # Strip boundaries j = 0..k (shared by neighbouring strips), clipped to the segment.
         yb = np.maximum(major, amin, out=work.array("yb", (k + 1, n), np.float64))
         np.minimum(yb, amax, out=yb)  # the boundary's major coordinate xb, then its minor one
+        # Boundary 0 starts the first piece, boundary `count` ends the last.
+        first_at_end = yb[0] == a1
+        last_row = (last + 1.0).astype(np.int64)
+        last_at_end = yb[last_row, cols_n] == a1
         minor_at(yb)
+        yb[0, first_at_end] = b1[first_at_end]
+        yb[last_row[last_at_end], cols_n[last_at_end]] = b1[last_at_end]
         # Closed cells of minor index ceil(lo) - 1 .. floor(hi) touch the strip's piece.
         r_lo = np.minimum(yb[:-1], yb[1:], out=work.array("r_lo", (k, n), np.float64))
         r_hi = np.maximum(yb[:-1], yb[1:], out=work.array("r_hi", (k, n), np.float64))

@@ -43,4 +43,8 @@ def test_every_vocabulary_module_is_under_the_vocabulary_contract() -> None:
     contracts = tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["importlinter"]["contracts"]
     vocabulary = next(c for c in contracts if c["name"].startswith("The vocabulary"))
     modules = {f"fleet.{p.stem}" for p in (REPO / "fleet").glob("*.py") if p.stem != "__init__"}
-    assert set(vocabulary["source_modules"]) == modules
+    named = set(vocabulary["source_modules"])
+    assert modules <= named, sorted(modules - named)
+    for name in named:  # and nothing named is gone (a vocabulary subpackage such as fleet.ros2 may be named too)
+        path = REPO / name.replace(".", "/")
+        assert path.with_suffix(".py").is_file() or (path / "__init__.py").is_file(), name

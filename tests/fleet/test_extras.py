@@ -46,7 +46,11 @@ sys.meta_path.insert(0, _HideExtras())
 '''
 
 
-def _hiding_env(tmp_path: Path, hide: str = "matplotlib,foxglove") -> tuple[dict[str, str], Path]:
+#: What only the extras bring: [report], [foxglove], [ros2], [cluster] (and the tests' own decoder).
+EXTRAS_ONLY = "matplotlib,foxglove,rosbags,xxhash,dask,distributed,mcap_ros2"
+
+
+def _hiding_env(tmp_path: Path, hide: str = EXTRAS_ONLY) -> tuple[dict[str, str], Path]:
     site = tmp_path / "hide_site"
     site.mkdir(exist_ok=True)
     (site / "sitecustomize.py").write_text(_SITECUSTOMIZE)
@@ -107,14 +111,26 @@ def test_the_extras_are_declared() -> None:
     assert any(d.startswith("matplotlib") for d in extras["report"])
     assert any(d.startswith("foxglove-sdk") for d in extras["foxglove"])
     assert "ros2" in extras
-    assert extras["all"] == [f"{DISTRIBUTION}[report,foxglove,ros2]"] or set(extras["all"]) >= {
-        *extras["report"], *extras["foxglove"], *extras["ros2"]}
-    assert f"{DISTRIBUTION}[all]" in extras["test"]
+
+    def expand(name: str) -> set[str]:
+        """The requirements of an extra, self-references (rgbrhc-fleet[a,b]) expanded."""
+        out: set[str] = set()
+        for req in extras[name]:
+            if req.startswith(f"{DISTRIBUTION}["):
+                for sub in req[len(DISTRIBUTION) + 1:-1].split(","):
+                    out |= expand(sub.strip())
+            else:
+                out.add(req)
+        return out
+
+    every = set().union(*(expand(n) for n in extras if n not in ("all", "test")))
+    assert expand("all") == every  # [all] is every extra
+    assert expand("test") >= every  # and the tests bring them all
 
 
 def test_no_module_of_the_processes_imports_an_extra(tmp_path: Path) -> None:
-    """Every module of the four packages imports without matplotlib and foxglove-sdk, and
-    none even tries (the imports of the figures and of Foxglove are inside the functions)."""
+    """Every module of the four packages imports without any extra's package, and none even
+    tries (the imports of the figures, Foxglove, rosbags and Dask are inside the functions)."""
     env, log = _hiding_env(tmp_path)
     code = (
         "import importlib, pkgutil\n"
@@ -164,8 +180,8 @@ def test_the_help_needs_no_extra(tmp_path: Path) -> None:
 @pytest.mark.process
 @pytest.mark.timeout(240)
 def test_fleet_up_runs_without_the_extras(tmp_path: Path) -> None:
-    """The README's first command: ``fleet up`` on a machine without matplotlib and foxglove-sdk
-    (every process it starts has them hidden, and none tries to import them)."""
+    """The README's first command: ``fleet up`` on a machine without the extras (every process
+    it starts has their packages hidden, and none tries to import them)."""
     env, log = _hiding_env(tmp_path)
     out = tmp_path / "run"
     p = _fleet(env, "up", "--duration", "3", "--out", str(out), "--no-progress", timeout_s=200)

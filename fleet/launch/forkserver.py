@@ -200,11 +200,14 @@ def serve(requests: int, events: IO[str], entry: str, preload: Sequence[str]) ->
 class ForkServer:
     """``fleet up``'s end of the server: starts it, asks it for children, tracks their exits."""
 
-    def __init__(self, env: dict[str, str], log_path: Path, entry: str, preload: Sequence[str] = ()) -> None:
+    def __init__(self, env: dict[str, str], log_path: Path, entry: str, preload: Sequence[str] = (),
+                 prefix: Sequence[str] = ()) -> None:
         """Start the server; each child runs ``entry`` (``MODULE:FUNCTION``, e.g. the CLI's
-        main), and the server imports ``preload`` once for all of them."""
+        main), and the server imports ``preload`` once for all of them. ``prefix`` runs the
+        server under a command that execs it (``ip netns exec NS``: the server and every
+        child it forks then live in network namespace NS)."""
         self._log = open(log_path, "wb")
-        self.proc = subprocess.Popen([sys.executable, "-m", "fleet.launch.forkserver", entry, *preload],
+        self.proc = subprocess.Popen([*prefix, sys.executable, "-m", "fleet.launch.forkserver", entry, *preload],
                                      stdin=subprocess.PIPE,
                                      stdout=subprocess.PIPE, stderr=self._log, env=env, process_group=0,
                                      preexec_fn=set_parent_death_signal)

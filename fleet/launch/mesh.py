@@ -36,13 +36,31 @@ from typing import Any
 from fleet.errors import FleetError
 from fleet.launch.forkserver import ForkServer
 from fleet.launch.netns import link_counters
-from fleet.launch.up import CLI_ENTRY, PRELOAD, ROUTER_JSON5, Child, Fleet, _check_safety, _wait_port, _Watcher
+from fleet.launch.up import CLI_ENTRY, PRELOAD, Child, Fleet, _check_safety, _wait_port, _Watcher
 
-#: Router settings of the mesh: the hub's (see :data:`fleet.launch.up.ROUTER_JSON5`) plus a
-#: read-only admin space, so that the runner can read each router's subscription table.
-#: Benchmark only: a deployment's router file (``fleet deploy``) leaves the admin space off.
-MESH_ROUTER_JSON5 = ("{ adminspace: { enabled: true, permissions: { read: true, write: false } }, "
-                     + ROUTER_JSON5.strip()[1:-1].strip() + " }")
+#: Zenoh 1.x puts a message of 3 kB or more (``transport/shared_memory/transport_optimization``)
+#: into shared memory when both ends of a link are on one machine, and sends only its handle.
+#: Network namespaces share ``/dev/shm``, so a ray batch or a scan would not cross the veth
+#: link at all and the counters would miss it. Machines apart share no memory: the mesh turns
+#: it off in every process (``shm=False``, the default) to stand in for them.
+SHM_OFF = "shared_memory: { enabled: false }"
+
+
+def router_json5(shm: bool) -> str:
+    """The mesh routers' settings: the hub's (:data:`fleet.launch.up.ROUTER_JSON5`: a stalled
+    link is closed after 0.1 s), a read-only admin space so that the runner can read each
+    router's subscription table (benchmark only: ``fleet deploy``'s router file leaves it
+    off), and shared memory off unless ``shm``."""
+    return ("{ adminspace: { enabled: true, permissions: { read: true, write: false } }, transport: { "
+            "link: { tx: { queue: { congestion_control: { block: { wait_before_close: 100000 } } } } }"
+            + ("" if shm else ", " + SHM_OFF) + " } }")
+
+
+def client_json5(shm: bool) -> str:
+    """Every other mesh process's extra Zenoh settings."""
+    return "{ }" if shm else "{ transport: { " + SHM_OFF + " } }"
+
+
 PORT = 7447
 TICK_HZ = os.sysconf("SC_CLK_TCK")
 
@@ -79,6 +97,8 @@ class MeshOptions:
     start_timeout_s: float = 90.0
     design_cache: Path | None = None
     sets: tuple[str, ...] = ()
+    #: Zenoh's shared memory between processes on one machine (see :data:`SHM_OFF`).
+    shm: bool = False
 
 
 class MeshFleet(Fleet):
@@ -171,13 +191,16 @@ def run_mesh(opts: MeshOptions) -> dict[str, Any]:
     namespace = f"mesh_{uuid.uuid4().hex[:8]}"
     config_path = out / "config.toml"
     config_path.write_text(c.config_text)
-    router_json5 = out / "router.json5"
-    router_json5.write_text(MESH_ROUTER_JSON5 + "\n")
+    router_path = out / "router.json5"
+    router_path.write_text(router_json5(opts.shm) + "\n")
+    client_path = out / "client.json5"
+    client_path.write_text(client_json5(opts.shm) + "\n")
     hub = opts.routers[0]
     k = len(opts.routers)
 
     def base(i: int) -> list[str]:
-        return ["--connect", opts.routers[i].endpoint, "--namespace", namespace, "--config", str(config_path)]
+        return ["--connect", opts.routers[i].endpoint, "--namespace", namespace, "--config", str(config_path),
+                "--zenoh-config", str(client_path)]
 
     scen = ["--scenario", opts.scenario] + (["--robots", str(opts.robots)] if opts.robots else [])
     placement = {r.id: j % k for j, r in enumerate(scenario.robots)}
@@ -189,7 +212,7 @@ def run_mesh(opts: MeshOptions) -> dict[str, Any]:
         for i, r in enumerate(opts.routers):
             connect = ["--connect", hub.endpoint] if i > 0 else []
             fleet.start_in(r.netns, f"router{i}", ["router", "--listen", r.endpoint, *connect, "--config",
-                                                   str(config_path), "--zenoh-config", str(router_json5)])
+                                                   str(config_path), "--zenoh-config", str(router_path)])
         _wait_port(hub.endpoint, fleet)
         zconf = make_zenoh_config(ZenohEndpoints(connect=(hub.endpoint,), mode="client"), c.cfg.zenoh.lease_ms,
                                   c.cfg.zenoh.keep_alive_per_lease)
@@ -265,10 +288,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--design-cache", type=Path)
     ap.add_argument("--set", action="append", default=[])
+    ap.add_argument("--shm", action="store_true", help="keep Zenoh's shared memory (off: stands in for machines apart)")
     a = ap.parse_args(argv)
     try:
         run_mesh(MeshOptions(a.scenario, a.robots, a.duration, a.out, tuple(RouterSpec.parse(r) for r in a.router),
-                             seed=a.seed, design_cache=a.design_cache, sets=tuple(a.set)))
+                             seed=a.seed, design_cache=a.design_cache, sets=tuple(a.set), shm=a.shm))
     except FleetError as exc:
         print(f"fleet mesh: {exc.one_line()}", file=sys.stderr)
         return 2

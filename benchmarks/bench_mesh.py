@@ -1,0 +1,218 @@
+"""One fleet split across Zenoh routers in network namespaces, beside the same fleet on one router.
+
+Run (root, ``ip netns``): ``/work/venv/bin/python benchmarks/bench_mesh.py [--robots 3,10,20]
+[--duration 20] [--routers 2]``
+
+A star of ``--routers`` namespaces is made (:mod:`fleet.launch.netns`): namespace 0 holds
+router A, the world, the map server, the scheduler and the recorder; each other namespace
+holds one router, linked to A over its own veth. For each fleet size N, two lockstep runs of
+the default scenario grown to N robots (:mod:`fleet.launch.mesh`), one after the other:
+
+* **one router** (the baseline): every process behind router A in namespace 0;
+* **mesh**: the robots round robin over the routers (robot j behind router ``j % K``).
+
+Printed per run, with the load average before it: the world's wall time and real-time
+factor; the map server's ray batches (``robot/*/rays`` in the log) and merges (``map/delta``)
+per wall second, its CPU (``/proc``, user + system, over the world's run) per batch, per
+merge, per robot and per simulated second; and, for the mesh, what crossed each router
+link: messages/s and payload bytes/s per key class, from the recorded log (every message,
+its size, its publisher's router, known from its key) and the routers' own subscription
+tables (admin space: which router has subscribers for which key expression; Zenoh
+forwards a publication over a link once if anything behind it subscribes), beside the
+link's own byte and packet counters (payload plus Zenoh, TCP and IP framing, liveliness,
+queries and keep-alives). Nothing here is a timed test.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import json
+import os
+import re
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from fleet.launch.mesh import RouterSpec, mesh_command  # noqa: E402
+from fleet.launch.netns import skip_reason, star  # noqa: E402
+
+#: The process that publishes under each top-level key (under the namespace).
+PUBLISHERS = {"world": "world", "map": "map_server", "scheduler": "scheduler"}
+
+
+def key_class(key: str) -> str:
+    """``ns/robot/3/rays`` -> ``robot/N/rays``, ``ns/stats/robot3`` -> ``stats/robotN``."""
+    return "/".join("N" if p.isdigit() else re.sub(r"^robot\d+$", "robotN", p) for p in key.split("/")[1:])
+
+
+def publisher_router(key: str, placement: dict[str, int]) -> int:
+    """Which router the publisher of ``key`` sits behind (the services: router 0)."""
+    parts = key.split("/")[1:]
+    if parts[0] == "robot":
+        return placement[parts[1]]
+    if parts[0] == "stats" and parts[1].startswith("robot"):
+        return placement.get(parts[1][len("robot"):].strip("/_"), 0)
+    return 0
+
+
+def subscriber_routers(result: dict[str, Any]) -> list[tuple[int, list[str]]]:
+    """(router index, key expressions it has local subscribers for), from the admin space."""
+    import zenoh
+
+    index = {}
+    for zid, table in result["routing"].items():
+        for i, ep in enumerate(result["endpoints"]):
+            if ep in table["locators"]:
+                index[zid] = i
+    return [(index[zid], [ke for ke, v in t["subscribers"].items() if v["clients"] > 0])
+            for zid, t in result["routing"].items() if zid in index and zenoh is not None]
+
+
+def crossings(result: dict[str, Any], mcap: Path) -> dict[str, dict[str, list[float]]]:
+    """Per link (router i > 0) and key class: [messages up, bytes up, messages down, bytes down]."""
+    import zenoh
+
+    from fleet.logs.reader import iter_messages
+
+    subs = [(i, [zenoh.KeyExpr(ke) for ke in kes]) for i, kes in subscriber_routers(result)]
+    placement = result["placement"]
+    cache: dict[str, tuple[int, set[int]]] = {}
+    out: dict[str, dict[str, list[float]]] = collections.defaultdict(lambda: collections.defaultdict(lambda: [0.0] * 4))
+    for m in iter_messages(str(mcap)):
+        if m.key not in cache:
+            k = zenoh.KeyExpr(m.key)
+            cache[m.key] = (publisher_router(m.key, placement), {i for i, kes in subs if any(k.intersects(e) for e in kes)})
+        src, dst = cache[m.key]
+        cls, size = key_class(m.key), len(m.payload)
+        for i in range(1, result["routers"]):
+            row = out[f"router{i}"][cls]
+            if src == i and dst - {i}:
+                row[0] += 1
+                row[1] += size
+            if i in dst and src != i:
+                row[2] += 1
+                row[3] += size
+    return out
+
+
+def map_server_load(result: dict[str, Any], mcap: Path) -> dict[str, float]:
+    from fleet.logs.reader import iter_messages
+
+    batches = merges = 0
+    for m in iter_messages(str(mcap), topics=["*/robot/*/rays", "*/map/delta"]):
+        if m.key.endswith("/rays"):
+            batches += 1
+        else:
+            merges += 1
+    wall, cpu, n = result["world_wall_s"], result["cpu_s"].get("map_server", 0.0), result["robots"]
+    sim = result["summary"]["sim_time_s"]
+    return {"batches": batches, "merges": merges, "batches_per_s": batches / wall, "merges_per_s": merges / wall,
+            "cpu_s": cpu, "cpu_per_batch_ms": 1e3 * cpu / max(batches, 1), "cpu_per_merge_ms": 1e3 * cpu / max(merges, 1),
+            "cpu_per_sim_s_ms": 1e3 * cpu / max(sim, 1e-9), "cpu_per_robot_sim_s_ms": 1e3 * cpu / max(sim, 1e-9) / n,
+            "core_share": cpu / wall}
+
+
+def run_one(routers: list[RouterSpec], n: int, duration_s: float, out: Path, cache: Path) -> dict[str, Any]:
+    cmd = mesh_command(routers, ["--scenario", "default", "--robots", str(n), "--duration", str(duration_s),
+                                 "--out", str(out), "--design-cache", str(cache)])
+    load = os.getloadavg()[0]
+    t0 = time.monotonic()
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=900, env=dict(os.environ, PYTHONPATH=str(REPO)),
+                       start_new_session=True)
+    if r.returncode != 0:
+        raise SystemExit(f"run failed ({r.returncode}): {r.stderr[-2000:]}")
+    result = json.loads((out / "mesh.json").read_text())
+    result["endpoints"] = [rt.endpoint for rt in routers]
+    result["load_before"] = load
+    result["total_wall_s"] = time.monotonic() - t0
+    return result
+
+
+def _fmt_rate(x: float) -> str:
+    return f"{x / 1e3:.1f} k" if x >= 1e3 else f"{x:.0f}"
+
+
+def report(label: str, result: dict[str, Any], mcap: Path) -> dict[str, Any]:
+    s = result["summary"]
+    ms = map_server_load(result, mcap)
+    wall = result["world_wall_s"]
+    print(f"\n## {label}: {result['robots']} robots, {result['routers']} router(s), load before {result['load_before']:.1f}, "
+          f"world {wall:.1f} s wall for {s['sim_time_s']:.1f} s sim (x{s['sim_time_s'] / wall:.1f}), "
+          f"collisions {sum(s['collisions'].values())}, published {s['messages_published']} logged {s['messages_logged']}")
+    print(f"map server: {ms['batches']} batches ({ms['batches_per_s']:.0f}/s wall), {ms['merges']} merges "
+          f"({ms['merges_per_s']:.0f}/s), CPU {ms['cpu_s']:.2f} s = {ms['cpu_per_batch_ms']:.2f} ms/batch, "
+          f"{ms['cpu_per_merge_ms']:.2f} ms/merge, {ms['cpu_per_sim_s_ms']:.0f} ms per sim s "
+          f"({ms['cpu_per_robot_sim_s_ms']:.1f} per robot), {100 * ms['core_share']:.0f} % of a core while it ran")
+    cpu = result["cpu_s"]
+    robots = [v for k, v in cpu.items() if k.startswith("robot")]
+    print("CPU s: " + ", ".join(f"{k} {v:.2f}" for k, v in cpu.items() if not k.startswith("robot"))
+          + f", robots {sum(robots):.2f} ({sum(robots) / max(len(robots), 1):.2f} each)")
+    out: dict[str, Any] = {"map_server": ms}
+    if result["routers"] > 1:
+        cross = crossings(result, mcap)
+        for link, rows in sorted(cross.items()):
+            c = result["links"][link]
+            print(f"{link} <-> router0 link counters: up (to A) {_fmt_rate(c['rx_bytes'] / wall)}B/s "
+                  f"{c['rx_packets'] / wall:.0f} pkt/s, down {_fmt_rate(c['tx_bytes'] / wall)}B/s "
+                  f"{c['tx_packets'] / wall:.0f} pkt/s")
+            print("| key class | up msg/s | up B/s | down msg/s | down B/s |")
+            print("|---|---:|---:|---:|---:|")
+            tot = [0.0] * 4
+            for cls, row in sorted(rows.items(), key=lambda kv: -(kv[1][1] + kv[1][3])):
+                if row[0] or row[2]:
+                    print(f"| {cls} | {row[0] / wall:.0f} | {_fmt_rate(row[1] / wall)} | {row[2] / wall:.0f} | "
+                          f"{_fmt_rate(row[3] / wall)} |")
+                tot = [a + b for a, b in zip(tot, row)]
+            print(f"| all payload | {tot[0] / wall:.0f} | {_fmt_rate(tot[1] / wall)} | {tot[2] / wall:.0f} | "
+                  f"{_fmt_rate(tot[3] / wall)} |")
+            print(f"payload per simulated s: up {_fmt_rate(tot[1] / s['sim_time_s'])}B, down "
+                  f"{_fmt_rate(tot[3] / s['sim_time_s'])}B; link bytes / payload bytes: up "
+                  f"{c['rx_bytes'] / max(tot[1], 1):.2f}, down {c['tx_bytes'] / max(tot[3], 1):.2f}")
+        out["crossings"] = {k: dict(v) for k, v in cross.items()}
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--robots", default="3,10,20", help="fleet sizes, comma separated")
+    ap.add_argument("--duration", type=float, default=20.0, help="simulated s per run")
+    ap.add_argument("--routers", type=int, default=2, help="routers of the mesh (2 or 3)")
+    ap.add_argument("--no-baseline", action="store_true", help="only the mesh runs")
+    ap.add_argument("--json", type=Path, help="also write every figure here")
+    args = ap.parse_args()
+    reason = skip_reason()
+    if reason:
+        raise SystemExit(f"bench_mesh: {reason}")
+    print(f"# bench_mesh: {os.cpu_count()} cores, load {' '.join(f'{x:.1f}' for x in os.getloadavg())}, "
+          f"{args.duration:.0f} s simulated per run, lockstep, default scenario grown to N robots")
+    figures: dict[str, Any] = {}
+    with tempfile.TemporaryDirectory() as tmp_s, star(args.routers) as net:
+        tmp = Path(tmp_s)
+        cache = tmp / "design_cache"
+        mesh = [RouterSpec(net.names[0], net.addrs[0])] + [RouterSpec(net.names[i], net.addrs[i], net.links[i])
+                                                           for i in range(1, args.routers)]
+        for n in (int(x) for x in args.robots.split(",")):
+            runs = ([] if args.no_baseline else [("one router", mesh[:1])]) + [(f"mesh of {args.routers}", mesh)]
+            for label, routers in runs:
+                out = tmp / f"{n}_{len(routers)}"
+                result = run_one(routers, n, args.duration, out, cache)
+                figures[f"{n}/{label}"] = {"load_before": result["load_before"], "world_wall_s": result["world_wall_s"],
+                                           "summary": {k: result["summary"][k] for k in
+                                                       ("sim_time_s", "collisions", "messages_published",
+                                                        "messages_logged")},
+                                           "cpu_s": result["cpu_s"], "links": result["links"],
+                                           **report(label, result, out / "run.mcap")}
+    print(f"\n# done, load {' '.join(f'{x:.1f}' for x in os.getloadavg())}")
+    if args.json:
+        args.json.write_text(json.dumps(figures, indent=1) + "\n")
+
+
+if __name__ == "__main__":
+    main()

@@ -119,6 +119,37 @@ def map_server_load(result: dict[str, Any], mcap: Path) -> dict[str, float]:
             "core_share": cpu / wall}
 
 
+def merge_replay(mcap: Path) -> dict[str, float]:
+    """The map server's merge alone, replayed in this process on the run's own ray batches:
+    thread CPU per merge (one lockstep tick, every robot's batch, robot-id order) and per
+    batch. Excludes what the process figure includes: decoding, Zenoh, publishing, idling."""
+    from fleet.launch.options import common, load_scenario_checked
+    from fleet.logs.reader import iter_messages
+    from fleet.messages import RayBatch
+    from map_server.node import MapMerger
+
+    c = common([], [], "fleet", None, [], None, "warning")
+    _, _, grid = load_scenario_checked("default", None, None, c.cfg)
+    merger = MapMerger(grid, c.cfg.grid.free_margin_m)
+    by_tick: dict[int, list[RayBatch]] = collections.defaultdict(list)
+    for m in iter_messages(str(mcap), topics=["*/robot/*/rays"]):
+        b = RayBatch.decode(m.payload)
+        by_tick[b.tick].append(b)
+    times, cells = [], 0
+    for tick in sorted(by_tick):
+        for b in by_tick[tick]:
+            merger.add(b)
+        t0 = time.thread_time()
+        changed, _, _ = merger.merge_tick(tick)
+        times.append(time.thread_time() - t0)
+        cells += len(changed)
+    batches = sum(len(v) for v in by_tick.values())
+    times.sort()
+    return {"merges": len(times), "batches": batches, "cpu_s": sum(times),
+            "per_merge_ms": 1e3 * sum(times) / max(len(times), 1), "median_merge_ms": 1e3 * times[len(times) // 2],
+            "per_batch_ms": 1e3 * sum(times) / max(batches, 1), "delta_cells_per_merge": cells / max(len(times), 1)}
+
+
 def run_one(routers: list[RouterSpec], n: int, duration_s: float, out: Path, cache: Path) -> dict[str, Any]:
     cmd = mesh_command(routers, ["--scenario", "default", "--robots", str(n), "--duration", str(duration_s),
                                  "--out", str(out), "--design-cache", str(cache)])
@@ -150,11 +181,15 @@ def report(label: str, result: dict[str, Any], mcap: Path) -> dict[str, Any]:
           f"({ms['merges_per_s']:.0f}/s), CPU {ms['cpu_s']:.2f} s = {ms['cpu_per_batch_ms']:.2f} ms/batch, "
           f"{ms['cpu_per_merge_ms']:.2f} ms/merge, {ms['cpu_per_sim_s_ms']:.0f} ms per sim s "
           f"({ms['cpu_per_robot_sim_s_ms']:.1f} per robot), {100 * ms['core_share']:.0f} % of a core while it ran")
+    mr = merge_replay(mcap)
+    print(f"merge alone (replayed here on this run's {mr['batches']} batches): {mr['per_merge_ms']:.2f} ms/merge "
+          f"(median {mr['median_merge_ms']:.2f}), {mr['per_batch_ms']:.3f} ms/batch, "
+          f"{mr['delta_cells_per_merge']:.0f} delta cells/merge")
     cpu = result["cpu_s"]
     robots = [v for k, v in cpu.items() if k.startswith("robot")]
     print("CPU s: " + ", ".join(f"{k} {v:.2f}" for k, v in cpu.items() if not k.startswith("robot"))
           + f", robots {sum(robots):.2f} ({sum(robots) / max(len(robots), 1):.2f} each)")
-    out: dict[str, Any] = {"map_server": ms}
+    out: dict[str, Any] = {"map_server": ms, "merge_replay": mr}
     if result["routers"] > 1:
         cross = crossings(result, mcap)
         for link, rows in sorted(cross.items()):

@@ -37,12 +37,16 @@ import time
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from fleet.launch.mesh import RouterSpec, mesh_command  # noqa: E402
 from fleet.launch.netns import skip_reason, star  # noqa: E402
 
+#: Tile side (cells) of the sharding design in docs/scaling.md (8 m at 0.05 m).
+TILE_CELLS = 160
 #: The process that publishes under each top-level key (under the namespace).
 PUBLISHERS = {"world": "world", "map": "map_server", "scheduler": "scheduler"}
 
@@ -135,6 +139,25 @@ def merge_replay(mcap: Path) -> dict[str, float]:
     for m in iter_messages(str(mcap), topics=["*/robot/*/rays"]):
         b = RayBatch.decode(m.payload)
         by_tick[b.tick].append(b)
+    # Design support (docs/scaling.md): how many 8 m tiles (160 cells) each batch would be
+    # sent to, by the bounding box of its origin and ray ends grown by the halo (R_F + 1 cell).
+    tile_m, halo_m = TILE_CELLS * grid.resolution_m, c.cfg.grid.inflation_radius_m + grid.resolution_m
+    ox, oy = grid.origin_xy_m
+    tiles: list[int] = []
+    copies, rays = 0.0, 0
+    for bs in by_tick.values():
+        for b in bs:
+            pts = np.vstack([np.asarray(b.ends, float).reshape(-1, 2), np.asarray(b.origin, float).reshape(1, 2)])
+            lo = np.floor((pts.min(axis=0) - halo_m - (ox, oy)) / tile_m)
+            hi = np.floor((pts.max(axis=0) + halo_m - (ox, oy)) / tile_m)
+            tiles.append(int(np.prod(hi - lo + 1)))
+            # Per ray: the tiles its own segment (grown by the halo) reaches.
+            ends = np.asarray(b.ends, float).reshape(-1, 2)
+            o = np.asarray(b.origin, float).reshape(1, 2)
+            rlo = np.floor((np.minimum(ends, o) - halo_m - (ox, oy)) / tile_m)
+            rhi = np.floor((np.maximum(ends, o) + halo_m - (ox, oy)) / tile_m)
+            copies += float(np.prod(rhi - rlo + 1, axis=1).sum())
+            rays += len(ends)
     times, cells = [], 0
     for tick in sorted(by_tick):
         for b in by_tick[tick]:
@@ -147,7 +170,9 @@ def merge_replay(mcap: Path) -> dict[str, float]:
     times.sort()
     return {"merges": len(times), "batches": batches, "cpu_s": sum(times),
             "per_merge_ms": 1e3 * sum(times) / max(len(times), 1), "median_merge_ms": 1e3 * times[len(times) // 2],
-            "per_batch_ms": 1e3 * sum(times) / max(batches, 1), "delta_cells_per_merge": cells / max(len(times), 1)}
+            "per_batch_ms": 1e3 * sum(times) / max(batches, 1), "delta_cells_per_merge": cells / max(len(times), 1),
+            "tiles_per_batch": sum(tiles) / max(len(tiles), 1), "tiles_max": max(tiles, default=0),
+            "ray_copies_per_ray": copies / max(rays, 1)}
 
 
 def run_one(routers: list[RouterSpec], n: int, duration_s: float, out: Path, cache: Path) -> dict[str, Any]:
@@ -184,7 +209,9 @@ def report(label: str, result: dict[str, Any], mcap: Path) -> dict[str, Any]:
     mr = merge_replay(mcap)
     print(f"merge alone (replayed here on this run's {mr['batches']} batches): {mr['per_merge_ms']:.2f} ms/merge "
           f"(median {mr['median_merge_ms']:.2f}), {mr['per_batch_ms']:.3f} ms/batch, "
-          f"{mr['delta_cells_per_merge']:.0f} delta cells/merge")
+          f"{mr['delta_cells_per_merge']:.0f} delta cells/merge; {TILE_CELLS}-cell tiles per batch "
+          f"{mr['tiles_per_batch']:.2f} (max {mr['tiles_max']}), copies per ray split by tile "
+          f"{mr['ray_copies_per_ray']:.2f}")
     cpu = result["cpu_s"]
     robots = [v for k, v in cpu.items() if k.startswith("robot")]
     print("CPU s: " + ", ".join(f"{k} {v:.2f}" for k, v in cpu.items() if not k.startswith("robot"))

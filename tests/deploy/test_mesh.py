@@ -4,7 +4,8 @@ Namespace 0 (the hub machine) holds router A, the world, the map server, the sch
 recorder and robots 1 and 3; namespace 1 holds router B (``--connect`` to A) and robot 2.
 Robot 2 reaches everything over the veth link between the routers only. The run must end
 with no collision and every published message logged, robot 2's traffic must really have
-crossed the link (its counters), and the routers' admin space must show router B holding
+crossed the link (its counters: more bytes towards A than robot 2's ray batches, which
+shared memory would have carried past the link), and the routers' admin space must show router B holding
 robot 2's subscriptions.
 
 Needs root and ``ip netns`` (Debian package ``iproute2``); skipped with the reason otherwise.
@@ -21,6 +22,7 @@ from pathlib import Path
 import pytest
 
 from fleet.launch.mesh import RouterSpec, mesh_command
+from fleet.logs.reader import iter_messages
 from fleet.launch.netns import skip_reason, star
 
 pytestmark = [pytest.mark.timeout(240)]
@@ -63,9 +65,14 @@ def test_fleet_across_two_routers(tmp_path: Path, design_cache: Path) -> None:
     assert sum(summary["collisions"].values()) == 0, summary["collisions"]
     assert summary["messages_logged"] == summary["messages_published"] > 0, summary
     assert summary["sim_time_s"] >= 7.9, summary["sim_time_s"]
-    # Robot 2 sent its rays, commands and statuses and got its scans over the link.
+    # Robot 2 sent its rays, commands and statuses and got its scans over the link: its ray
+    # batches alone (3.4 kB each) are fewer bytes than the link carried towards router A.
+    # With Zenoh's shared memory on they would pass through /dev/shm instead (namespaces
+    # share it) and the link would carry less than that.
     link = result["links"]["router1"]
-    assert link["rx_bytes"] > 10_000 and link["tx_bytes"] > 10_000, link
+    rays2 = sum(len(m.payload) for m in iter_messages(str(out / "run.mcap"), topics=["*/robot/2/rays"]))
+    assert rays2 > 10_000 and link["rx_bytes"] > rays2, (rays2, link)
+    assert link["tx_bytes"] > 10_000, link
     # Router B (listening on namespace 1's address) holds robot 2's subscriptions, router A robot 1's.
     by_addr = {next(iter(t["locators"]), ""): t["subscribers"] for t in result["routing"].values()}
     ns = result["namespace"]

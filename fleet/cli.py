@@ -130,7 +130,8 @@ def load_scenario_checked(name: str, robots: Optional[int], map_override: Option
         scenario = with_extra_robots(scenario, robots, default_starts(max(robots * 2, 40)))
     occ = read_ros_map(scenario.map_yaml)
     grid = GridGraph.from_occupancy(occ, cfg.grid.inflation_radius_m, cfg.grid.unknown_is_obstacle)
-    check_against_map(scenario, grid.vertices, occ.origin_xy_m, occ.resolution_m, occ.data == OCCUPIED)
+    check_against_map(scenario, grid.vertices, occ.origin_xy_m, occ.resolution_m, occ.data == OCCUPIED,
+                      occ.yaw_rad)
     return scenario, occ, grid
 
 

@@ -125,19 +125,21 @@ class GridState:
     """
 
     def __init__(self, occ: np.ndarray, known: np.ndarray, vertices: np.ndarray, origin_xy_m: tuple[float, float],
-                 resolution_m: float) -> None:
+                 resolution_m: float, yaw_rad: float = 0.0) -> None:
         self.shape = occ.shape
         self.occ = occ.reshape(-1).astype(bool)
         self.known = known.reshape(-1).astype(bool)
         self.vertex = vertices.reshape(-1).astype(bool)
         self.origin_xy_m = (float(origin_xy_m[0]), float(origin_xy_m[1]))
         self.resolution_m = float(resolution_m)
+        #: A rotated map's yaw (rad): the Grid's pose carries it, as map_server's OccupancyGrid does.
+        self.yaw_rad = float(yaw_rad)
         self.version = 0
 
     @classmethod
     def from_graph(cls, g: Any) -> "GridState":
         """From a :class:`fleet.grid.GridGraph`."""
-        s = cls(g.occ, g.known, g.vertices, g.origin_xy_m, g.resolution_m)
+        s = cls(g.occ, g.known, g.vertices, g.origin_xy_m, g.resolution_m, float(getattr(g, "yaw_rad", 0.0)))
         s.version = int(g.version)
         return s
 
@@ -169,7 +171,7 @@ class GridState:
         rows, cols = self.shape
         u8 = PackedElementFieldNumericType.Uint8
         fields = [PackedElementField(name=n, offset=i, type=u8) for i, n in enumerate(("red", "green", "blue", "alpha"))]
-        return Grid(timestamp=_ts(stamp_ns), frame_id=WORLD, pose=_pose(*self.origin_xy_m), column_count=cols,
+        return Grid(timestamp=_ts(stamp_ns), frame_id=WORLD, pose=_pose(*self.origin_xy_m, self.yaw_rad), column_count=cols,
                     cell_size=Vector2(x=self.resolution_m, y=self.resolution_m), row_stride=cols * 4, cell_stride=4,
                     fields=fields, data=self.rgba().tobytes())
 

@@ -15,9 +15,12 @@ bit-identical state. Inflation (14) is derived from evidence, so no ray can make
 vertex while it lies within ``R_F`` of standing evidence (the paper's (18) can; see
 ``/work/shared/paper/NOTES.md``).
 
-Cell convention (8): ``row = floor((y - origin_y) / R)``, ``col = floor((x - origin_x) / R)``,
-centre = origin + (index + 0.5) R, flat index ``row * cols + col``. Distances and
-coordinates are in metres.
+Cell convention (8): ``(col, row) = floor(R(-yaw) (p - origin) / R)``, centre =
+origin + R(yaw) (index + 0.5) R, flat index ``row * cols + col``; with yaw = 0 (every map
+but a rotated one) that is ``row = floor((y - origin_y) / R)``, ``col = floor((x - origin_x) / R)``.
+Points (rays, poses, paths) are in the world frame, and only :meth:`GridGraph.world_to_cell`,
+:meth:`GridGraph.cell_to_world` and the ray merge turn them into cells (``docs/grid.md``).
+Distances and coordinates are in metres.
 """
 
 from __future__ import annotations
@@ -31,7 +34,7 @@ import numpy as np
 from scipy import ndimage
 
 from fleet.errors import MapError
-from fleet.mapio import FREE, OCCUPIED, UNKNOWN, OccupancyMap
+from fleet.mapio import FREE, OCCUPIED, UNKNOWN, OccupancyMap, grid_units_to_world, world_to_grid_units
 from fleet.traversal import Workspace, traverse_marked_cells_grid_units
 
 #: Bits of the per-cell values in :meth:`GridGraph.delta`.
@@ -40,6 +43,10 @@ BIT_KNOWN: int = 2
 BIT_VERTEX: int = 4
 
 SNAPSHOT_FORMAT = "fleet.grid/1"
+
+#: The inflation disk's radius in cells, at most: 200 cells is 126 k offsets, and
+#: count_near's work grows with the disk's rows times the grid's cells.
+MAX_INFLATION_CELLS: int = 200
 
 # 4-connectivity: with the planner's rule that a diagonal step needs both orthogonal
 # neighbours to be vertices, diagonal edges never join two 4-components.
@@ -123,7 +130,7 @@ class GridGraph:
 
     def __init__(self, occ: np.ndarray, known: np.ndarray, resolution_m: float,
                  origin_xy_m: tuple[float, float], inflation_radius_m: float,
-                 unknown_is_obstacle: bool = True, version: int = 0) -> None:
+                 unknown_is_obstacle: bool = True, version: int = 0, yaw_rad: float = 0.0) -> None:
         occ = np.asarray(occ, dtype=bool)
         known = np.asarray(known, dtype=bool)
         if occ.ndim != 2 or occ.shape != known.shape or occ.size == 0:
@@ -133,9 +140,17 @@ class GridGraph:
             raise MapError(f"must be > 0, got {resolution_m}", field="resolution_m")
         if not (inflation_radius_m >= 0 and math.isfinite(inflation_radius_m)):
             raise MapError(f"must be >= 0, got {inflation_radius_m}", field="inflation_radius_m")
+        if inflation_radius_m / resolution_m > MAX_INFLATION_CELLS:
+            raise MapError(f"{inflation_radius_m} m is {inflation_radius_m / resolution_m:.0f} cells of "
+                           f"{resolution_m} m, over the limit of {MAX_INFLATION_CELLS} cells (use a coarser map "
+                           "or a smaller inflation)", field="grid.inflation_radius_m")
+        if not math.isfinite(yaw_rad):
+            raise MapError(f"must be finite, got {yaw_rad}", field="yaw_rad")
         self.shape: tuple[int, int] = (int(occ.shape[0]), int(occ.shape[1]))
         self.resolution_m = float(resolution_m)
         self.origin_xy_m = (float(origin_xy_m[0]), float(origin_xy_m[1]))
+        #: The grid's axes in the world (rad, counter-clockwise about origin_xy_m).
+        self.yaw_rad = float(yaw_rad)
         self.inflation_radius_m = float(inflation_radius_m)
         self.unknown_is_obstacle = bool(unknown_is_obstacle)
         self.version = int(version)
@@ -167,7 +182,7 @@ class GridGraph:
         data = np.asarray(m.data)
         return cls(occ=data == OCCUPIED, known=data != UNKNOWN, resolution_m=m.resolution_m,
                    origin_xy_m=m.origin_xy_m, inflation_radius_m=inflation_radius_m,
-                   unknown_is_obstacle=unknown_is_obstacle)
+                   unknown_is_obstacle=unknown_is_obstacle, yaw_rad=m.yaw_rad)
 
     def _evidence_of(self, occ: np.ndarray, known: np.ndarray) -> np.ndarray:
         if self.unknown_is_obstacle:
@@ -183,16 +198,13 @@ class GridGraph:
     def world_to_cell(self, xy: np.ndarray) -> np.ndarray:
         """World points (n, 2) (x, y) in metres -> cells (n, 2) int64 (row, col), by (8); unclipped."""
         xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
-        col = np.floor((xy[:, 0] - self.origin_xy_m[0]) / self.resolution_m)
-        row = np.floor((xy[:, 1] - self.origin_xy_m[1]) / self.resolution_m)
-        return np.stack([row, col], axis=1).astype(np.int64)
+        uv = np.floor(world_to_grid_units(xy, self.origin_xy_m, self.resolution_m, self.yaw_rad))
+        return uv[:, ::-1].astype(np.int64)
 
     def cell_to_world(self, rc: np.ndarray) -> np.ndarray:
         """Cells (n, 2) (row, col) -> their centres (n, 2) (x, y) in metres."""
         rc = np.asarray(rc, dtype=np.float64).reshape(-1, 2)
-        x = self.origin_xy_m[0] + (rc[:, 1] + 0.5) * self.resolution_m
-        y = self.origin_xy_m[1] + (rc[:, 0] + 0.5) * self.resolution_m
-        return np.stack([x, y], axis=1)
+        return grid_units_to_world(rc[:, ::-1] + 0.5, self.origin_xy_m, self.resolution_m, self.yaw_rad)
 
     def in_bounds(self, rc: np.ndarray) -> np.ndarray:
         """bool (n,): the cells lie in the grid."""
@@ -295,9 +307,8 @@ class GridGraph:
             empty = np.zeros(0, dtype=np.int64)
             return empty, empty
         rows, cols = self.shape
-        origin = np.asarray(self.origin_xy_m)[None, :]
-        u0 = (origins - origin) / self.resolution_m
-        u1 = (ends - origin) / self.resolution_m
+        u0 = world_to_grid_units(origins, self.origin_xy_m, self.resolution_m, self.yaw_rad)
+        u1 = world_to_grid_units(ends, self.origin_xy_m, self.resolution_m, self.yaw_rad)
         if free_margin_m > 0.0 and hit.any():
             # The free part of a hit ray stops free_margin_m short of the return, so that
             # range noise cannot clear the evidence just in front of (or in) a surface.
@@ -439,6 +450,7 @@ class GridGraph:
             "shape": [self.shape[0], self.shape[1]],
             "resolution_m": self.resolution_m,
             "origin_xy_m": [self.origin_xy_m[0], self.origin_xy_m[1]],
+            "yaw_rad": self.yaw_rad,
             "inflation_radius_m": self.inflation_radius_m,
             "unknown_is_obstacle": self.unknown_is_obstacle,
             "version": self.version,
@@ -468,7 +480,8 @@ class GridGraph:
             ox, oy = (float(v) for v in snap["origin_xy_m"])
             return cls(occ=arrays["occ"], known=arrays["known"], resolution_m=float(snap["resolution_m"]),
                        origin_xy_m=(ox, oy), inflation_radius_m=float(snap["inflation_radius_m"]),
-                       unknown_is_obstacle=bool(snap["unknown_is_obstacle"]), version=int(snap["version"]))
+                       unknown_is_obstacle=bool(snap["unknown_is_obstacle"]), version=int(snap["version"]),
+                       yaw_rad=float(snap.get("yaw_rad", 0.0)))
         except KeyError as exc:
             raise MapError("missing key", field=str(exc.args[0])) from None
         except (TypeError, ValueError) as exc:
@@ -479,6 +492,8 @@ class GridGraph:
         h = hashlib.blake2b(digest_size=16)
         header = (f"{self.shape[0]}x{self.shape[1]}|{self.resolution_m!r}|{self.origin_xy_m[0]!r},"
                   f"{self.origin_xy_m[1]!r}|{self.inflation_radius_m!r}|{int(self.unknown_is_obstacle)}")
+        if self.yaw_rad != 0.0:  # appended, so that an unrotated grid hashes as it always has
+            header += f"|{self.yaw_rad!r}"
         h.update(header.encode())
         h.update(np.packbits(self.occ, axis=None).tobytes())
         h.update(np.packbits(self.known, axis=None).tobytes())
@@ -490,4 +505,5 @@ class GridGraph:
         data = np.full(self.shape, UNKNOWN, dtype=np.int8)
         data[self.known] = FREE
         data[self.occ] = OCCUPIED
-        return OccupancyMap(data=data, resolution_m=self.resolution_m, origin_xy_m=self.origin_xy_m)
+        return OccupancyMap(data=data, resolution_m=self.resolution_m, origin_xy_m=self.origin_xy_m,
+                            yaw_rad=self.yaw_rad)

@@ -1,27 +1,45 @@
-"""ROS ``map_server`` occupancy maps: a YAML header plus a PGM image.
+"""ROS ``map_server`` occupancy maps: a YAML header plus an image (PGM, PNG, BMP, ...).
 
-The pure functions here take text or bytes and return arrays; only :func:`read_ros_map`
-and :func:`write_ros_map` touch files. Every bad input raises :class:`MapError` naming the
-file, the field and the reason.
+The pure functions here take text or bytes and return arrays; only :func:`read_ros_map`,
+:func:`read_map_file` and :func:`write_ros_map` touch files. Every bad input raises
+:class:`MapError` naming the file, the field and the reason in the user's terms.
 
-Conventions (see ``docs/architecture.md``): :class:`OccupancyMap.data` is ``int8`` with
-shape ``(rows, cols)``; row 0 is the **bottom** row (``y = origin_y``) and column 0 is
-``x = origin_x``. PGM rows run top-down, so the reader flips them. Values are
-``FREE = 0``, ``OCCUPIED = 100``, ``UNKNOWN = -1``.
+What a map means is what nav2_map_server's ``map_io`` makes of it (read from
+ros-navigation/navigation2, ``nav2_map_server/src/map_io.cpp`` at a3a97043; see
+``docs/scenario.md``, "Map files"):
 
-Only the trinary interpretation of ``map_server`` is supported (``mode: trinary``, the
-default): with ``p = (255 - v) / 255`` (or ``v / 255`` when ``negate`` is 1), a pixel is
-occupied when ``p > occupied_thresh``, free when ``p < free_thresh`` and unknown otherwise.
-Images with ``maxval < 255`` are first rescaled to 0..255 (``round(v * 255 / maxval)``),
-as an 8-bit image loader would present them.
+* the YAML is any valid YAML (PyYAML ``safe_load``); ``image``, ``resolution``, ``origin``,
+  ``negate``, ``occupied_thresh`` and ``free_thresh`` are required, ``mode`` defaults to
+  ``trinary``, other keys are ignored;
+* the image is read with Pillow and made 8-bit grey: colour by the Rec. 601 luma,
+  16-bit samples by ``(v + 128) // 257``, alpha kept apart;
+* ``trinary`` / ``scale``: ``p = v / 255`` if ``negate`` else ``1 - v / 255`` (float32, as
+  map_io's Eigen code), occupied (100) when ``p >= occupied_thresh``, then free (0) when
+  ``p <= free_thresh``, else unknown (-1); ``scale`` gives the cells in between
+  ``round(100 (p - free) / (occ - free))``; a pixel with alpha < 255 is unknown;
+* ``raw``: the grey value itself, values above 100 unknown; ``negate`` and alpha unused.
+
+:func:`nav2_values` returns exactly those int8 values. The fleet's grid is trinary, so
+:func:`decode_map` then reads a value ``v`` as map_saver writes it: ``v == -1`` unknown,
+``v >= rint(100 occupied_thresh)`` occupied, ``v <= rint(100 free_thresh)`` free, else
+unknown. A trinary map is unchanged by this.
+
+Conventions (see ``docs/grid.md``): :class:`OccupancyMap.data` is ``int8`` with shape
+``(rows, cols)``; row 0 is the **bottom** row of the image (image rows run top-down, so
+the reader flips them). Cell (i, j) has its centre at
+``origin + R(yaw) ((j + 1/2) res, (i + 1/2) res)`` in the world frame.
 """
 
 from __future__ import annotations
 
+import io
 import math
-import re
+import os
+import stat
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -36,19 +54,33 @@ PGM_OCCUPIED: int = 0
 PGM_FREE: int = 254
 PGM_UNKNOWN: int = 205
 
+#: Limits checked before a byte of the data is decoded (issue 12, item 5).
+MAX_YAML_BYTES: int = 1 << 20
+MAX_IMAGE_BYTES: int = 256 << 20
+#: Cells in a map: 8.4 M, e.g. 145 m x 145 m at 5 cm. Each process keeps several arrays
+#: of this size (evidence, inflation counts, vertices, distance transforms).
+MAX_MAP_CELLS: int = 1 << 23
+#: The finest map resolution (m) accepted.
+MIN_RESOLUTION_M: float = 1e-3
+
+MODES = ("trinary", "scale", "raw")
+_IMAGE_FORMATS = ("PNG", "PPM", "BMP", "TIFF", "GIF", "JPEG", "WEBP")
+
 
 @dataclass(frozen=True)
 class OccupancyMap:
-    """A trinary occupancy grid.
+    """A trinary occupancy grid placed in the world.
 
-    ``data``: int8 (rows, cols), row 0 at ``y = origin_xy_m[1]`` (bottom).
+    ``data``: int8 (rows, cols), row 0 the bottom row of the image.
     ``resolution_m``: cell side in metres. ``origin_xy_m``: world position (m) of the
-    lower-left corner of cell (0, 0).
+    lower-left corner of cell (0, 0). ``yaw_rad``: rotation of the grid's axes in the world
+    (counter-clockwise, rad), about that corner.
     """
 
     data: np.ndarray
     resolution_m: float
     origin_xy_m: tuple[float, float]
+    yaw_rad: float = 0.0
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -63,6 +95,42 @@ class OccupancyMap:
             "unknown": int(np.count_nonzero(self.data == UNKNOWN)),
         }
 
+    def world_to_grid_units(self, xy: np.ndarray) -> np.ndarray:
+        """World points (..., 2) (m) -> (col, row) in cell units, unfloored (see :func:`world_to_grid_units`)."""
+        return world_to_grid_units(xy, self.origin_xy_m, self.resolution_m, self.yaw_rad)
+
+    def grid_units_to_world(self, uv: np.ndarray) -> np.ndarray:
+        """(col, row) cell units (..., 2) -> world points (m); cell centres are at index + 1/2."""
+        return grid_units_to_world(uv, self.origin_xy_m, self.resolution_m, self.yaw_rad)
+
+
+def world_to_grid_units(xy: np.ndarray, origin_xy_m: tuple[float, float], resolution_m: float,
+                        yaw_rad: float = 0.0) -> np.ndarray:
+    """World points (..., 2) (m) -> grid units (..., 2) (col, row), ``R(-yaw) (p - origin) / res``.
+
+    ``floor`` of the result is the cell (8). With yaw 0 this is ``(p - origin) / res``,
+    bit for bit, so an unrotated map behaves as before rotations were supported.
+    """
+    xy = np.asarray(xy, dtype=np.float64)
+    dx = xy[..., 0] - origin_xy_m[0]
+    dy = xy[..., 1] - origin_xy_m[1]
+    if yaw_rad != 0.0:
+        c, s = math.cos(yaw_rad), math.sin(yaw_rad)
+        dx, dy = c * dx + s * dy, c * dy - s * dx
+    return np.stack([dx / resolution_m, dy / resolution_m], axis=-1)
+
+
+def grid_units_to_world(uv: np.ndarray, origin_xy_m: tuple[float, float], resolution_m: float,
+                        yaw_rad: float = 0.0) -> np.ndarray:
+    """Grid units (..., 2) (col, row) -> world points (m), ``origin + R(yaw) (res uv)``."""
+    uv = np.asarray(uv, dtype=np.float64)
+    u = uv[..., 0] * resolution_m
+    v = uv[..., 1] * resolution_m
+    if yaw_rad != 0.0:
+        c, s = math.cos(yaw_rad), math.sin(yaw_rad)
+        u, v = c * u - s * v, s * u + c * v
+    return np.stack([origin_xy_m[0] + u, origin_xy_m[1] + v], axis=-1)
+
 
 @dataclass(frozen=True)
 class MapYaml:
@@ -75,112 +143,135 @@ class MapYaml:
     occupied_thresh: float
     free_thresh: float
     source: str = "<map yaml>"
+    yaw_rad: float = 0.0
+    mode: str = "trinary"
 
 
 _REQUIRED_KEYS = ("image", "resolution", "origin", "negate", "occupied_thresh", "free_thresh")
 
 
-def _strip_comment(line: str) -> str:
-    # A '#' starts a comment unless it sits inside quotes.
-    out = []
-    quote = ""
-    for ch in line:
-        if quote:
-            if ch == quote:
-                quote = ""
-        elif ch in "'\"":
-            quote = ch
-        elif ch == "#":
-            break
-        out.append(ch)
-    return "".join(out)
-
-
-def _unquote(value: str) -> str:
-    if len(value) >= 2 and value[0] == value[-1] and value[0] in "'\"":
-        return value[1:-1]
-    return value
-
-
-def _number(value: str, source: str, key: str) -> float:
+def _number(value: Any, source: str, key: str) -> float:
+    # yaml-cpp scalars are untyped, so map_server also takes a quoted number.
+    if isinstance(value, bool) or not isinstance(value, (int, float, str)):
+        raise MapError(f"expected a number, got {value!r}", file=source, field=key)
     try:
-        number = float(_unquote(value.strip()))
+        number = float(value)
     except ValueError:
-        raise MapError(f"expected a number, got {value.strip()!r}", file=source, field=key) from None
+        raise MapError(f"expected a number, got {value!r}", file=source, field=key) from None
     if not math.isfinite(number):
-        raise MapError(f"must be finite, got {value.strip()!r}", file=source, field=key)
+        raise MapError(f"must be finite, got {value!r}", file=source, field=key)
     return number
 
 
-def parse_map_yaml(text: str, source: str = "<map yaml>") -> MapYaml:
-    """Parse the flat ``key: value`` YAML of a ``map_server`` map.
+def _yaml_text(data: bytes | str, source: str) -> str:
+    if isinstance(data, str):
+        return data
+    if b"\x00" in data:
+        raise MapError("not a map YAML: the file is binary (it holds NUL bytes)", file=source)
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise MapError(f"not a map YAML: not UTF-8 text (byte {exc.start})", file=source) from None
 
-    Only the flat subset that map files use is understood (scalars and one ``[a, b, c]``
-    list for ``origin``); that avoids a YAML dependency. ``source`` names the file in errors.
+
+class _DuplicateKey(Exception):
+    def __init__(self, key: str, line: int) -> None:
+        super().__init__(key)
+        self.key, self.line = key, line
+
+
+def _safe_loader() -> Any:
+    """PyYAML's SafeLoader (what ``safe_load`` uses) that refuses a key given twice.
+
+    PyYAML keeps the last of two equal keys and yaml-cpp the first: refusing the file is the
+    one reading that cannot differ from map_server's.
     """
-    raw: dict[str, str] = {}
-    for lineno, line in enumerate(text.splitlines(), start=1):
-        body = _strip_comment(line).strip()
-        if not body or body == "---":
-            continue
-        key, sep, value = body.partition(":")
-        if not sep or not key.strip():
-            raise MapError(f"line {lineno}: expected 'key: value', got {body!r}", file=source)
-        key = key.strip()
-        if key in raw:
-            raise MapError(f"line {lineno}: duplicate key", file=source, field=key)
-        raw[key] = value.strip()
+    import yaml
+
+    class Loader(yaml.SafeLoader):
+        pass
+
+    def mapping(loader: Any, node: Any, deep: bool = False) -> Any:
+        seen: set[Any] = set()
+        for key_node, _ in node.value:
+            key = loader.construct_object(key_node, deep=True)
+            try:
+                if key in seen:
+                    raise _DuplicateKey(str(key), key_node.start_mark.line + 1)
+                seen.add(key)
+            except TypeError:  # an unhashable key: the constructor's own error follows
+                pass
+        return yaml.SafeLoader.construct_mapping(loader, node, deep=deep)
+
+    Loader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, mapping)
+    return Loader
+
+
+def parse_map_yaml(data: bytes | str, source: str = "<map yaml>") -> MapYaml:
+    """Parse a ``map_server`` YAML file (text or its bytes) as map_server's ``loadMapYaml`` does.
+
+    Any YAML is accepted (block or flow style); keys map_server does not read are ignored.
+    ``source`` names the file in errors.
+    """
+    import yaml  # PyYAML; imported here so that the module loads without it until needed
+
+    text = _yaml_text(data, source)
+    try:
+        raw = yaml.load(text, Loader=_safe_loader())  # noqa: S506 - a SafeLoader (safe_load's own)
+    except _DuplicateKey as exc:
+        raise MapError(f"line {exc.line}: the key appears twice", file=source, field=exc.key) from None
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f"line {mark.line + 1}: " if mark is not None else ""
+        problem = getattr(exc, "problem", None) or str(exc).splitlines()[0]
+        raise MapError(f"not valid YAML: {where}{problem}", file=source) from None
+    if not isinstance(raw, dict):
+        raise MapError(f"expected a mapping of keys (image: ..., resolution: ...), got {type(raw).__name__}",
+                       file=source)
     for key in _REQUIRED_KEYS:
-        if key not in raw:
+        if key not in raw or raw[key] is None:
             raise MapError("missing key", file=source, field=key)
 
-    image = _unquote(raw["image"])
+    image = raw["image"]
+    if isinstance(image, bool) or not isinstance(image, (str, int, float)):
+        raise MapError(f"expected a file name, got {image!r}", file=source, field="image")
+    image = str(image)
     if not image:
         raise MapError("must name the image file", file=source, field="image")
 
     resolution = _number(raw["resolution"], source, "resolution")
     if resolution <= 0:
         raise MapError(f"must be > 0, got {resolution}", file=source, field="resolution")
+    if resolution < MIN_RESOLUTION_M:
+        raise MapError(f"{resolution} m is finer than the limit of {MIN_RESOLUTION_M} m", file=source,
+                       field="resolution")
 
-    origin_text = raw["origin"]
-    match = re.fullmatch(r"\[(.*)\]", origin_text)
-    if not match:
-        raise MapError(f"expected [x, y, yaw], got {origin_text!r}", file=source, field="origin")
-    items = [s for s in match.group(1).split(",")]
-    if len(items) != 3:
-        raise MapError(f"expected 3 values [x, y, yaw], got {len(items)}", file=source, field="origin")
-    ox, oy, yaw = (_number(s, source, "origin") for s in items)
-    if yaw != 0.0:
-        raise MapError(f"a rotated map (yaw = {yaw}) is unsupported; yaw must be 0", file=source, field="origin")
+    origin = raw["origin"]
+    if not isinstance(origin, (list, tuple)):
+        raise MapError(f"expected [x, y, yaw], got {origin!r}", file=source, field="origin")
+    if len(origin) != 3:
+        raise MapError(f"expected 3 values [x, y, yaw], got {len(origin)}", file=source, field="origin")
+    ox, oy, yaw = (_number(v, source, "origin") for v in origin)
 
-    negate_text = _unquote(raw["negate"]).strip().lower()
-    if negate_text in ("0", "false"):
-        negate = False
-    elif negate_text in ("1", "true"):
-        negate = True
+    negate = raw["negate"]
+    if isinstance(negate, bool):
+        negate_flag = negate
+    elif isinstance(negate, int):
+        negate_flag = negate != 0  # map_server reads an int and tests it for non-zero
+    elif isinstance(negate, str) and negate.strip().lstrip("+-").isdigit():
+        negate_flag = int(negate) != 0
     else:
-        raise MapError(f"expected 0 or 1, got {raw['negate']!r}", file=source, field="negate")
+        raise MapError(f"expected 0 or 1 (or true / false), got {negate!r}", file=source, field="negate")
 
     occ = _number(raw["occupied_thresh"], source, "occupied_thresh")
     free = _number(raw["free_thresh"], source, "free_thresh")
-    if not (0.0 <= free <= 1.0):
-        raise MapError(f"must lie in [0, 1], got {free}", file=source, field="free_thresh")
-    if not (0.0 <= occ <= 1.0):
-        raise MapError(f"must lie in [0, 1], got {occ}", file=source, field="occupied_thresh")
-    if not free < occ:
-        raise MapError(
-            f"thresholds out of order: free_thresh = {free} must be below occupied_thresh = {occ}",
-            file=source,
-            field="free_thresh",
-        )
 
-    if "mode" in raw:
-        mode = _unquote(raw["mode"]).strip()
-        if mode != "trinary":
-            raise MapError(f"only mode 'trinary' is supported, got {mode!r}", file=source, field="mode")
+    mode = raw.get("mode", "trinary")
+    if not isinstance(mode, str) or mode.lower() not in MODES:
+        raise MapError(f"expected one of {', '.join(MODES)}, got {mode!r}", file=source, field="mode")
 
-    return MapYaml(image=image, resolution_m=resolution, origin_xy_m=(ox, oy), negate=negate,
-                   occupied_thresh=occ, free_thresh=free, source=source)
+    return MapYaml(image=image, resolution_m=resolution, origin_xy_m=(ox, oy), negate=negate_flag,
+                   occupied_thresh=occ, free_thresh=free, source=source, yaw_rad=yaw, mode=mode.lower())
 
 
 _WS = b" \t\r\n\v\f"
@@ -204,7 +295,7 @@ def _pgm_tokens(data: bytes, count: int, source: str) -> tuple[list[bytes], int]
             continue
         if i >= n:
             names = ("magic", "width", "height", "maxval")
-            raise MapError("truncated header", file=source, field=names[len(tokens)])
+            raise MapError("truncated PGM header", file=source, field=names[len(tokens)])
         start = i
         while i < n and data[i] not in _WS and data[i] != ord("#"):
             i += 1
@@ -214,18 +305,10 @@ def _pgm_tokens(data: bytes, count: int, source: str) -> tuple[list[bytes], int]
     return tokens, i
 
 
-def parse_pgm(data: bytes, source: str = "<pgm>") -> np.ndarray:
-    """Decode a PGM image (P5 binary or P2 ASCII, ``maxval <= 255``).
-
-    Returns uint8 (height, width) in **file order** (row 0 = top), rescaled to 0..255.
-    """
-    if len(data) < 2:
-        raise MapError("empty or truncated file", file=source, field="magic")
-    magic = data[:2]
-    if magic not in (b"P5", b"P2"):
-        raise MapError(f"bad magic {magic!r}: expected P5 (binary) or P2 (ASCII) PGM", file=source, field="magic")
+def _check_pgm(data: bytes, source: str) -> None:
+    """Header checks of a P2 / P5 PGM, for errors in PGM terms before Pillow decodes it."""
     if len(data) > 2 and data[2] not in _WS and data[2] != ord("#"):
-        raise MapError(f"bad magic {data[:3]!r}", file=source, field="magic")
+        raise MapError(f"bad PGM magic {data[:3]!r}", file=source, field="magic")
     tokens, offset = _pgm_tokens(data, 4, source)
     values: list[int] = []
     for name, tok in zip(("width", "height", "maxval"), tokens[1:]):
@@ -236,51 +319,150 @@ def parse_pgm(data: bytes, source: str = "<pgm>") -> np.ndarray:
     width, height, maxval = values
     if width <= 0 or height <= 0:
         raise MapError(f"wrong dims {width} x {height}: both must be positive", file=source, field="width")
-    if not (1 <= maxval <= 255):
-        raise MapError(f"must be 1..255 (16-bit PGM is unsupported), got {maxval}", file=source, field="maxval")
-    size = width * height
-    if magic == b"P5":
-        raster = data[offset:]
-        if len(raster) < size:
-            raise MapError(
-                f"truncated: {len(raster)} raster bytes for {width} x {height} = {size} pixels",
-                file=source, field="data",
-            )
-        if len(raster) > size and raster[size:].strip(_WS):
-            raise MapError(
-                f"wrong dims: {len(raster) - size} bytes beyond {width} x {height} pixels",
-                file=source, field="data",
-            )
-        img = np.frombuffer(raster, dtype=np.uint8, count=size).reshape(height, width)
-    else:
-        body = re.sub(rb"#[^\r\n]*", b" ", data[offset:])
-        try:
-            img = np.array(body.split(), dtype=np.int64)
-        except ValueError:
-            raise MapError("non-integer pixel value", file=source, field="data") from None
-        if img.size < size:
-            raise MapError(f"truncated: {img.size} pixel values for {width} x {height} = {size}",
+    if not (1 <= maxval <= 65535):
+        raise MapError(f"must be 1..65535, got {maxval}", file=source, field="maxval")
+    _check_cells(width, height, source)
+    if data[:2] == b"P5":
+        need = width * height * (1 if maxval < 256 else 2)
+        have = len(data) - offset
+        if have < need:
+            raise MapError(f"truncated: {have} raster bytes for {width} x {height} pixels ({need} bytes)",
                            file=source, field="data")
-        if img.size > size:
-            raise MapError(f"wrong dims: {img.size - size} values beyond {width} x {height} pixels",
-                           file=source, field="data")
-        img = img.reshape(height, width)
-    if img.max(initial=0) > maxval:
-        raise MapError(f"pixel value {int(img.max())} exceeds maxval {maxval}", file=source, field="data")
-    if maxval != 255:
-        img = np.rint(img.astype(np.float64) * (255.0 / maxval))
-    return np.ascontiguousarray(img, dtype=np.uint8)
 
 
-def decode_map(meta: MapYaml, pgm: np.ndarray) -> OccupancyMap:
-    """Apply the trinary thresholds of ``meta`` to the image ``pgm`` (file order)."""
-    v = pgm.astype(np.float64)
-    p = v / 255.0 if meta.negate else (255.0 - v) / 255.0
-    data = np.full(pgm.shape, UNKNOWN, dtype=np.int8)
-    data[p > meta.occupied_thresh] = OCCUPIED
-    data[p < meta.free_thresh] = FREE
+def _check_cells(width: int, height: int, source: str) -> None:
+    if width * height > MAX_MAP_CELLS:
+        raise MapError(f"{width} x {height} = {width * height} cells exceeds the limit of {MAX_MAP_CELLS} cells",
+                       file=source, field="size")
+
+
+def _sniff(data: bytes) -> str:
+    """What the first bytes say the file is, in words for an error message."""
+    for magic, name in ((b"\x89PNG", "PNG"), (b"BM", "BMP"), (b"P5", "PGM"), (b"P2", "PGM"), (b"GIF8", "GIF"),
+                        (b"\xff\xd8", "JPEG"), (b"II*\x00", "TIFF"), (b"MM\x00*", "TIFF")):
+        if data.startswith(magic):
+            return f"a {name} file"
+    head = data[:64]
+    if head and all(32 <= b < 127 or b in b"\t\r\n" for b in head):
+        return "a text file"
+    return f"an unknown format (it starts with {data[:8]!r})"
+
+
+def decode_image(data: bytes, source: str = "<image>") -> tuple[np.ndarray, np.ndarray | None]:
+    """Decode a map image as map_server's GraphicsMagick reader presents it.
+
+    Returns ``(grey, alpha)``: uint8 (height, width) in **file order** (row 0 = top), and the
+    alpha channel (uint8, same shape) or ``None`` when the image has none. The pixel count
+    is checked against :data:`MAX_MAP_CELLS` from the header, before decoding.
+    """
+    from PIL import Image, UnidentifiedImageError
+
+    if not data:
+        raise MapError("the image file is empty", file=source, field="image")
+    if data[:2] in (b"P5", b"P2"):
+        _check_pgm(data, source)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # Pillow's DecompressionBombWarning: our own cap is below
+            img = Image.open(io.BytesIO(data))
+    except (UnidentifiedImageError, OSError, ValueError, SyntaxError) as exc:
+        raise MapError(f"not an image that can be read (PNG, PGM, BMP, ...): {_sniff(data)} ({exc})",
+                       file=source, field="image") from None
+    if img.format not in _IMAGE_FORMATS:
+        raise MapError(f"unsupported image format {img.format}", file=source, field="image")
+    width, height = img.size
+    _check_cells(width, height, source)
+    try:
+        img.load()
+        grey, alpha = _grey_alpha(img)
+    except (OSError, ValueError, SyntaxError) as exc:
+        reason = str(exc)
+        word = "truncated" if ("truncat" in reason or "not enough" in reason) else "corrupt"
+        raise MapError(f"{word} {img.format} image data: {reason}", file=source, field="data") from None
+    return grey, alpha
+
+
+def _grey_alpha(img: Any) -> tuple[np.ndarray, np.ndarray | None]:
+    """(grey uint8, alpha uint8 or None) of a loaded Pillow image."""
+    mode = img.mode
+    if mode == "P" or mode == "PA":
+        img = img.convert("RGBA" if ("transparency" in img.info or mode == "PA") else "RGB")
+        mode = img.mode
+    elif "transparency" in img.info and mode in ("L", "RGB"):
+        img = img.convert("LA" if mode == "L" else "RGBA")
+        mode = img.mode
+    if mode in ("I", "I;16", "I;16B", "I;16L", "I;16N"):
+        # 16-bit samples to 8 bits as GraphicsMagick's ScaleQuantumToChar does.
+        wide = np.asarray(img, dtype=np.int64)
+        return np.ascontiguousarray(np.clip((wide + 128) // 257, 0, 255), dtype=np.uint8), None
+    alpha = None
+    if mode in ("LA", "La", "RGBA", "RGBa"):
+        alpha = np.ascontiguousarray(np.asarray(img.getchannel("A"), dtype=np.uint8))
+    if mode in ("RGB", "RGBA", "RGBa", "RGBX", "CMYK", "YCbCr", "LAB", "HSV"):
+        rgb = np.asarray(img.convert("RGB"), dtype=np.float64)
+        # Rec. 601 luma, the weights of GraphicsMagick's grayscale conversion.
+        grey = np.floor(0.299 * rgb[..., 0] + 0.587 * rgb[..., 1] + 0.114 * rgb[..., 2] + 0.5)
+        return np.ascontiguousarray(np.clip(grey, 0, 255), dtype=np.uint8), alpha
+    if mode in ("LA", "La"):
+        return np.ascontiguousarray(np.asarray(img.getchannel("L"), dtype=np.uint8)), alpha
+    if mode == "F":
+        return np.ascontiguousarray(np.clip(np.rint(np.asarray(img)), 0, 255), dtype=np.uint8), None
+    return np.ascontiguousarray(np.asarray(img.convert("L"), dtype=np.uint8)), alpha
+
+
+def parse_pgm(data: bytes, source: str = "<pgm>") -> np.ndarray:
+    """Decode a PGM (or any supported) image to uint8 grey in file order (kept for callers of old)."""
+    return decode_image(data, source)[0]
+
+
+def nav2_values(meta: MapYaml, grey: np.ndarray, alpha: np.ndarray | None = None) -> np.ndarray:
+    """The int8 cell values nav2_map_server publishes for this image, in **file order**.
+
+    ``grey`` and ``alpha`` as :func:`decode_image` returns them. The arithmetic is float32,
+    as map_io's Eigen code does it (so a pixel on a threshold lands where it does there).
+    """
+    g = np.asarray(grey, dtype=np.uint8)
+    if meta.mode == "raw":
+        v = g.astype(np.int16)
+        return np.where(v > OCCUPIED, UNKNOWN, v).astype(np.int8)
+    f32 = np.float32
+    p = g.astype(f32) / f32(255.0)
+    if not meta.negate:
+        p = f32(1.0) - p
+    occ_t, free_t = f32(meta.occupied_thresh), f32(meta.free_thresh)
+    out = np.full(g.shape, UNKNOWN, dtype=np.int8)
+    out[p >= occ_t] = OCCUPIED
+    out[p <= free_t] = FREE
+    if meta.mode == "scale":
+        between = (p > free_t) & (p < occ_t)
+        if between.any():
+            scaled = (p - free_t) / f32(meta.occupied_thresh - meta.free_thresh) * f32(100.0)
+            # std::round: half away from zero; the values here are positive.
+            out[between] = np.floor(scaled[between].astype(np.float64) + 0.5).astype(np.int8)
+    if alpha is not None:
+        out[np.asarray(alpha) < 255] = UNKNOWN
+    return out
+
+
+def trinary_of(values: np.ndarray, meta: MapYaml) -> np.ndarray:
+    """map_server's values -> the fleet's trinary cells, as ``map_saver`` writes them (see the module doc)."""
+    v = np.asarray(values, dtype=np.int8)
+    if meta.mode == "trinary":
+        return v.copy()
+    occ_int = min(max(int(np.rint(meta.occupied_thresh * 100.0)), 1), OCCUPIED)
+    free_int = min(max(int(np.rint(meta.free_thresh * 100.0)), 0), OCCUPIED - 1)
+    out = np.full(v.shape, UNKNOWN, dtype=np.int8)
+    known = v >= 0
+    out[known & (v >= occ_int)] = OCCUPIED
+    out[known & (v <= free_int)] = FREE
+    return out
+
+
+def decode_map(meta: MapYaml, grey: np.ndarray, alpha: np.ndarray | None = None) -> OccupancyMap:
+    """The fleet's trinary map of an image (file order) under ``meta`` (row 0 becomes the bottom)."""
+    data = trinary_of(nav2_values(meta, grey, alpha), meta)
     return OccupancyMap(data=np.ascontiguousarray(data[::-1]), resolution_m=meta.resolution_m,
-                        origin_xy_m=meta.origin_xy_m)
+                        origin_xy_m=meta.origin_xy_m, yaw_rad=meta.yaw_rad)
 
 
 def encode_map(m: OccupancyMap, image: str = "map.pgm") -> tuple[str, bytes]:
@@ -303,7 +485,7 @@ def encode_map(m: OccupancyMap, image: str = "map.pgm") -> tuple[str, bytes]:
     yaml_text = (
         f"image: {image}\n"
         f"resolution: {float(m.resolution_m)!r}\n"
-        f"origin: [{float(ox)!r}, {float(oy)!r}, 0.0]\n"
+        f"origin: [{float(ox)!r}, {float(oy)!r}, {float(m.yaw_rad)!r}]\n"
         "negate: 0\n"
         "occupied_thresh: 0.65\n"
         "free_thresh: 0.196\n"
@@ -312,23 +494,68 @@ def encode_map(m: OccupancyMap, image: str = "map.pgm") -> tuple[str, bytes]:
     return yaml_text, pgm
 
 
+def read_map_file(path: Path, limit_bytes: int, what: str, *, file: str | None = None,
+                  field: str | None = None) -> bytes:
+    """The bytes of a regular file of at most ``limit_bytes``; anything else is refused at once.
+
+    A FIFO, a device (``/dev/zero``) or a directory is refused from its ``fstat``, before a
+    byte is read (the file is opened non-blocking, so a FIFO with no writer cannot hang the
+    open). Errors name ``file`` (default: the path) and ``field``.
+    """
+    where = file or str(path)
+    try:
+        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_CLOEXEC", 0))
+    except FileNotFoundError:
+        raise MapError(f"the {what} {str(path)!r} does not exist (No such file)", file=where, field=field) from None
+    except OSError as exc:
+        raise MapError(f"cannot open the {what} {str(path)!r}: {exc.strerror or exc}", file=where,
+                       field=field) from None
+    try:
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
+            kind = ("a directory" if stat.S_ISDIR(st.st_mode) else "a FIFO" if stat.S_ISFIFO(st.st_mode)
+                    else "a device" if stat.S_ISCHR(st.st_mode) or stat.S_ISBLK(st.st_mode) else "not a regular file")
+            raise MapError(f"the {what} {str(path)!r} is {kind}, not a regular file", file=where, field=field)
+        if st.st_size > limit_bytes:
+            raise MapError(f"the {what} {str(path)!r} is {st.st_size} bytes, over the limit of {limit_bytes}",
+                           file=where, field=field)
+        with os.fdopen(fd, "rb", closefd=True) as fh:
+            fd = -1
+            data = fh.read(limit_bytes + 1)
+    except OSError as exc:
+        raise MapError(f"cannot read the {what} {str(path)!r}: {exc.strerror or exc}", file=where,
+                       field=field) from None
+    finally:
+        if fd >= 0:
+            os.close(fd)
+    if len(data) > limit_bytes:  # grew while we read it
+        raise MapError(f"the {what} {str(path)!r} is over the limit of {limit_bytes} bytes", file=where, field=field)
+    return data
+
+
+def read_map_yaml(yaml_path: Path) -> MapYaml:
+    """Read and parse a map YAML (a regular file of at most :data:`MAX_YAML_BYTES`)."""
+    yaml_path = Path(yaml_path)
+    return parse_map_yaml(read_map_file(yaml_path, MAX_YAML_BYTES, "map YAML"), str(yaml_path))
+
+
+def image_path_of(meta: MapYaml, yaml_path: Path) -> Path:
+    """The image path; relative to the YAML's folder, ``~/`` expanded, as map_server does."""
+    image = meta.image
+    if image.startswith("~/"):
+        image = os.path.expanduser(image)
+    image_path = Path(image)
+    return image_path if image_path.is_absolute() else Path(yaml_path).parent / image_path
+
+
 def read_ros_map(yaml_path: Path) -> OccupancyMap:
     """Read a ``map_server`` map; the image path is relative to the YAML file."""
     yaml_path = Path(yaml_path)
-    try:
-        text = yaml_path.read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as exc:
-        raise MapError(f"cannot read map YAML: {exc}", file=str(yaml_path)) from exc
-    meta = parse_map_yaml(text, str(yaml_path))
-    image_path = Path(meta.image)
-    if not image_path.is_absolute():
-        image_path = yaml_path.parent / image_path
-    try:
-        raw = image_path.read_bytes()
-    except OSError as exc:
-        raise MapError(f"cannot read the map image {str(image_path)!r}: {exc.strerror or exc}",
-                       file=str(yaml_path), field="image") from exc
-    return decode_map(meta, parse_pgm(raw, str(image_path)))
+    meta = read_map_yaml(yaml_path)
+    image_path = image_path_of(meta, yaml_path)
+    raw = read_map_file(image_path, MAX_IMAGE_BYTES, "map image", file=str(yaml_path), field="image")
+    grey, alpha = decode_image(raw, str(image_path))
+    return decode_map(meta, grey, alpha)
 
 
 def write_ros_map(m: OccupancyMap, yaml_path: Path) -> None:

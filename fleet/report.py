@@ -302,18 +302,43 @@ def _walker_trails(run: RunData) -> list[np.ndarray]:
 @dataclass
 class MapImage:
     """A grid for drawing: ``state`` int8 (rows, cols) of 0 free, 1 evidence, -1 unknown;
-    ``vertices`` bool; world placement ``origin_xy_m`` (m) and ``resolution_m`` (m)."""
+    ``vertices`` bool; world placement ``origin_xy_m`` (m), ``resolution_m`` (m) and
+    ``yaw_rad``, the grid's rotation about its origin (a rotated map, docs/grid.md)."""
 
     state: np.ndarray
     vertices: np.ndarray
     origin_xy_m: tuple[float, float]
     resolution_m: float
+    yaw_rad: float = 0.0
 
     @property
     def extent(self) -> tuple[float, float, float, float]:
+        """The image's extent in its own (unrotated) axes, for ``imshow`` with :meth:`transform`."""
         rows, cols = self.state.shape
         ox, oy = self.origin_xy_m
         return (ox, ox + cols * self.resolution_m, oy, oy + rows * self.resolution_m)
+
+    def to_world(self, uv: np.ndarray) -> np.ndarray:
+        """Points (n, 2) in cell units (col, row) -> world (m)."""
+        from fleet.mapio import grid_units_to_world
+
+        return grid_units_to_world(np.asarray(uv, dtype=np.float64).reshape(-1, 2), self.origin_xy_m,
+                                   self.resolution_m, self.yaw_rad)
+
+    @property
+    def bounds(self) -> tuple[float, float, float, float]:
+        """x0, x1, y0, y1 (m): the world bounding box of the (possibly rotated) map."""
+        rows, cols = self.state.shape
+        c = self.to_world(np.array([[0, 0], [cols, 0], [0, rows], [cols, rows]]))
+        return (float(c[:, 0].min()), float(c[:, 0].max()), float(c[:, 1].min()), float(c[:, 1].max()))
+
+    def transform(self, ax: Any) -> Any:
+        """The data transform that places the image in the world: a rotation about the origin."""
+        if self.yaw_rad == 0.0:
+            return ax.transData
+        from matplotlib.transforms import Affine2D
+
+        return Affine2D().rotate_around(self.origin_xy_m[0], self.origin_xy_m[1], self.yaw_rad) + ax.transData
 
 
 @dataclass
@@ -343,13 +368,12 @@ def _view(points: Sequence[np.ndarray], fallback: tuple[float, float, float, flo
 
 
 def _known_box(img: MapImage) -> np.ndarray:
-    """Corners (2, 2) (m) of the bounding box of the map's known cells."""
+    """Corners (4, 2) (m, world) of the bounding box (in the map's axes) of the map's known cells."""
     rows, cols = np.nonzero(img.state >= 0)
     if rows.size == 0:
         return np.zeros((0, 2))
-    ox, oy = img.origin_xy_m
-    r = img.resolution_m
-    return np.array([[ox + cols.min() * r, oy + rows.min() * r], [ox + (cols.max() + 1) * r, oy + (rows.max() + 1) * r]])
+    c0, c1, r0, r1 = cols.min(), cols.max() + 1, rows.min(), rows.max() + 1
+    return img.to_world(np.array([[c0, r0], [c1, r0], [c0, r1], [c1, r1]]))
 
 
 def floor_map_data(run: RunData, occ: Any | None, cfg: FleetConfig, zones: Mapping[str, tuple[float, float]]
@@ -360,7 +384,7 @@ def floor_map_data(run: RunData, occ: Any | None, cfg: FleetConfig, zones: Mappi
         g0 = initial_graph(occ, cfg)
         data = np.asarray(occ.data)
         state = np.where(data < 0, -1, np.where(data >= 50, 1, 0)).astype(np.int8)
-        img = MapImage(state, g0.vertices.copy(), occ.origin_xy_m, occ.resolution_m)
+        img = MapImage(state, g0.vertices.copy(), occ.origin_xy_m, occ.resolution_m, float(getattr(occ, "yaw_rad", 0.0)))
     traj = {rid: a[:, 2:4].copy() for rid, a in run.states.items()}
     obstacles = _present_obstacles(run)
     walkers = _walker_trails(run)
@@ -368,7 +392,7 @@ def floor_map_data(run: RunData, occ: Any | None, cfg: FleetConfig, zones: Mappi
     pts = [*traj.values(), zone_pts, *walkers, np.array([(o[1], o[2]) for o in obstacles]).reshape(-1, 2)]
     if img is not None:
         pts.append(_known_box(img))
-    return FloorMapData(img, traj, dict(zones), obstacles, walkers, _view(pts, img.extent if img else None))
+    return FloorMapData(img, traj, dict(zones), obstacles, walkers, _view(pts, img.bounds if img else None))
 
 
 def replay_map(occ: Any, cfg: FleetConfig, deltas: Sequence[Delta], times_s: Sequence[float]
@@ -394,7 +418,7 @@ def replay_map(occ: Any, cfg: FleetConfig, deltas: Sequence[Delta], times_s: Seq
             vert[cells] = (values & BIT_VERTEX) != 0
             i += 1
         state = np.where(~known, -1, np.where(occ_bits, 1, 0)).astype(np.int8).reshape(shape)
-        out[t] = MapImage(state, vert.reshape(shape).copy(), g0.origin_xy_m, g0.resolution_m)
+        out[t] = MapImage(state, vert.reshape(shape).copy(), g0.origin_xy_m, g0.resolution_m, g0.yaw_rad)
     return out
 
 
@@ -455,7 +479,7 @@ def map_at_data(run: RunData, occ: Any, cfg: FleetConfig, times_s: Sequence[floa
             if k >= 0:
                 robots[rid] = (float(a[k, 2]), float(a[k, 3]))
         out.append(MapAtData(t, img, (img.state == 1) & ~prior, (img.state == 0) & prior, robots,
-                             _present_obstacles(run, t), view or img.extent))
+                             _present_obstacles(run, t), view or img.bounds))
     return out
 
 
@@ -610,7 +634,7 @@ def _draw_map_image(ax: Any, img: MapImage, vertices_alpha: float = 0.35) -> Non
     rgb[img.state == 1] = (0.0, 0.0, 0.0)
     green = np.array([0.55, 0.85, 0.55])
     rgb[img.vertices] = (1 - vertices_alpha) * rgb[img.vertices] + vertices_alpha * green
-    ax.imshow(rgb, origin="lower", extent=img.extent, interpolation="nearest")
+    ax.imshow(rgb, origin="lower", extent=img.extent, interpolation="nearest", transform=img.transform(ax))
 
 
 def _draw_obstacles(ax: Any, obstacles: Sequence[tuple[str, float, float, float, float]], **kw: Any) -> None:
@@ -670,7 +694,8 @@ def draw_map_at(data: MapAtData, path: Path) -> None:
     overlay = np.zeros(data.map.state.shape + (4,))
     overlay[data.appeared] = (0.85, 0.1, 0.1, 1.0)
     overlay[data.cleared] = (0.1, 0.3, 0.95, 1.0)
-    ax.imshow(overlay, origin="lower", extent=data.map.extent, interpolation="nearest")
+    ax.imshow(overlay, origin="lower", extent=data.map.extent, interpolation="nearest",
+              transform=data.map.transform(ax))
     _draw_obstacles(ax, data.obstacles, hatch=None, edgecolor="tab:red", linestyle="--")
     ids = sorted(data.robots)
     for rid, (x, y) in data.robots.items():

@@ -265,17 +265,20 @@ def with_extra_robots(scenario: Scenario, total: int, starts: Sequence[tuple[flo
 
 
 def check_against_map(scenario: Scenario, vertices: np.ndarray, origin_xy_m: tuple[float, float], resolution_m: float,
-                      occupied: np.ndarray) -> None:
+                      occupied: np.ndarray, yaw_rad: float = 0.0) -> None:
     """Refuse poses outside the map or inside a wall, and zones that are not vertices of G_0.
 
     ``vertices`` is M(0) (rows, cols) and ``occupied`` the map's obstacle cells, both with
-    row 0 at y = origin_y.
+    row 0 the bottom row of the image; the grid lies in the world as (8) places it, rotated
+    by ``yaw_rad`` about ``origin_xy_m``. The scenario's points are world coordinates.
     """
+    from fleet.mapio import world_to_grid_units
+
     rows, cols = vertices.shape
 
     def cell(x: float, y: float) -> tuple[int, int] | None:
-        c = int(math.floor((x - origin_xy_m[0]) / resolution_m))
-        r = int(math.floor((y - origin_xy_m[1]) / resolution_m))
+        u, v = world_to_grid_units(np.array([x, y]), origin_xy_m, resolution_m, yaw_rad)
+        c, r = int(math.floor(u)), int(math.floor(v))
         return (r, c) if 0 <= r < rows and 0 <= c < cols else None
 
     for i, robot in enumerate(scenario.robots):

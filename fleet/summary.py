@@ -386,6 +386,7 @@ class _Clearance:
         self.solid = solid
         self.res = float(self.occ.resolution_m)
         self.ox, self.oy = float(self.occ.origin_xy_m[0]), float(self.occ.origin_xy_m[1])
+        self.yaw = float(getattr(self.occ, "yaw_rad", 0.0))
         self.any = bool(solid.any())
         if self.any:
             self.edt, self.nearest = ndimage.distance_transform_edt(~solid, return_indices=True)
@@ -394,6 +395,11 @@ class _Clearance:
         """The distance (m), or any value >= ``below`` when the true one is not smaller."""
         if not self.any:
             return math.inf
+        if self.yaw != 0.0:
+            # A rotated map: measure in its own axes (distances do not change).
+            c, s = math.cos(self.yaw), math.sin(self.yaw)
+            dx, dy = x - self.ox, y - self.oy
+            x, y = self.ox + c * dx + s * dy, self.oy + c * dy - s * dx
         rows, cols = self.solid.shape
         r = math.floor((y - self.oy) / self.res)
         c = math.floor((x - self.ox) / self.res)

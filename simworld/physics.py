@@ -231,10 +231,16 @@ class World:
         self.rectangles = merge_rectangles(self.raster.solid)
         res = self.raster.resolution_m
         x0, y0 = self.raster.origin_xy_m
+        # A rotated map's rectangles are turned about the raster's corner, as its cells are.
+        cy, sy = math.cos(self.raster.yaw_rad), math.sin(self.raster.yaw_rad)
         walls = []
         for r0, c0, r1, c1 in self.rectangles.tolist():
-            xa, xb, ya, yb = x0 + c0 * res, x0 + c1 * res, y0 + r0 * res, y0 + r1 * res
-            poly = pymunk.Poly(space.static_body, [(xa, ya), (xb, ya), (xb, yb), (xa, yb)])
+            corners = [(c0 * res, r0 * res), (c1 * res, r0 * res), (c1 * res, r1 * res), (c0 * res, r1 * res)]
+            if self.raster.yaw_rad == 0.0:
+                verts = [(x0 + u, y0 + v) for u, v in corners]
+            else:
+                verts = [(x0 + cy * u - sy * v, y0 + sy * u + cy * v) for u, v in corners]
+            poly = pymunk.Poly(space.static_body, verts)
             poly.collision_type = _CT_WALL
             poly.friction = self._friction
             poly.elasticity = 0.0

@@ -42,11 +42,27 @@ _FAR = 1e30
 
 @dataclass(frozen=True)
 class SolidRaster:
-    """Solid cells (bool, rows x cols, row 0 at the bottom) with their grid geometry (m)."""
+    """Solid cells (bool, rows x cols, row 0 at the bottom) with their grid geometry (m).
+
+    The raster's axes are turned by ``yaw_rad`` (counter-clockwise) about ``origin_xy_m``, the
+    world position of cell (0, 0)'s lower-left corner, as a rotated map's cells are.
+    """
 
     solid: np.ndarray
     resolution_m: float
     origin_xy_m: tuple[float, float]
+    yaw_rad: float = 0.0
+
+    def aligned(self, x: Any, y: Any) -> tuple[Any, Any]:
+        """World points -> the frame turned by -yaw about the origin, where the cells are axis-aligned.
+
+        The identity (the same floats) when yaw is 0.
+        """
+        if self.yaw_rad == 0.0:
+            return x, y
+        c, s = math.cos(self.yaw_rad), math.sin(self.yaw_rad)
+        dx, dy = x - self.origin_xy_m[0], y - self.origin_xy_m[1]
+        return self.origin_xy_m[0] + c * dx + s * dy, self.origin_xy_m[1] + c * dy - s * dx
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -56,8 +72,9 @@ class SolidRaster:
         """Whether the points ``xy`` (..., 2) lie in solid cells; outside the raster counts as not."""
         xy = np.asarray(xy, dtype=np.float64)
         finite = np.isfinite(xy[..., 0]) & np.isfinite(xy[..., 1])
-        gx = np.where(finite, (xy[..., 0] - self.origin_xy_m[0]) / self.resolution_m, -1.0)
-        gy = np.where(finite, (xy[..., 1] - self.origin_xy_m[1]) / self.resolution_m, -1.0)
+        ax, ay = self.aligned(xy[..., 0], xy[..., 1])
+        gx = np.where(finite, (ax - self.origin_xy_m[0]) / self.resolution_m, -1.0)
+        gy = np.where(finite, (ay - self.origin_xy_m[1]) / self.resolution_m, -1.0)
         rows, cols = self.shape
         # Compare before converting, so that far points cannot overflow the integer cast.
         inside = (gx >= 0) & (gx < cols) & (gy >= 0) & (gy < rows)
@@ -90,7 +107,13 @@ def world_raster(occupancy: Any, unknown_is_open: bool) -> SolidRaster:
     solid = np.pad(solid_cells(occupancy, unknown_is_open), 1, mode="constant", constant_values=True)
     res = float(occupancy.resolution_m)
     ox, oy = occupancy.origin_xy_m
-    return SolidRaster(solid=solid, resolution_m=res, origin_xy_m=(float(ox) - res, float(oy) - res))
+    yaw = float(getattr(occupancy, "yaw_rad", 0.0))
+    if yaw == 0.0:
+        return SolidRaster(solid=solid, resolution_m=res, origin_xy_m=(float(ox) - res, float(oy) - res))
+    # The frame's corner, one cell down and left of the map's along the map's own axes.
+    c, s = math.cos(yaw), math.sin(yaw)
+    corner = (float(ox) - res * (c - s), float(oy) - res * (s + c))
+    return SolidRaster(solid=solid, resolution_m=res, origin_xy_m=corner, yaw_rad=yaw)
 
 
 def merge_rectangles(solid: np.ndarray) -> np.ndarray:
@@ -196,7 +219,14 @@ class GridCaster:
 
         A ray that starts in a solid cell hits at 0. Points outside the raster count as free
         (the world raster carries a solid frame, so a ray from inside never gets there).
+        (x, y) and the directions are in the world frame; a rotated raster turns them into
+        its own (distances do not change).
         """
+        yaw = self._raster.yaw_rad
+        if yaw != 0.0:
+            x, y = self._raster.aligned(x, y)
+            c, s = math.cos(yaw), math.sin(yaw)
+            cos, sin = cos * c + sin * s, sin * c - cos * s
         res = self._res
         n = cos.shape[0]
         gx = (x - self._raster.origin_xy_m[0]) / res

@@ -7,6 +7,7 @@ never a process started (``fleet up`` checks before it starts anything).
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 from concurrent.futures import ThreadPoolExecutor
@@ -86,6 +87,18 @@ def test_bad_files_get_one_line_and_exit_code_2(tmp_path: Path, make_rig) -> Non
     (t / "junk.yaml").write_text("image: junk.pgm\n" + YAML_TAIL)
     (t / "badres.yaml").write_text("image: " + str(MAPS / "factory.pgm") + "\n" + YAML_TAIL.replace("0.05", "-1"))
     (t / "unknown.toml").write_text("[grid]\ninflation_radius = 0.4\n")
+    # Issue 14 item 4 and issue 12 item 5: map files a user brings.
+    os.mkfifo(t / "fifo.pgm")
+    (t / "devzero.yaml").write_text("image: /dev/zero\n" + YAML_TAIL)
+    (t / "fifo.yaml").write_text("image: fifo.pgm\n" + YAML_TAIL)
+    (t / "text.pgm").write_text("this is not an image\n")
+    (t / "text.yaml").write_text("image: text.pgm\n" + YAML_TAIL)
+    (t / "binary.yaml").write_bytes((MAPS / "factory.pgm").read_bytes()[:2000])
+    (t / "latin1.yaml").write_bytes("image: caf\xe9.pgm\n".encode("latin-1") + YAML_TAIL.encode())
+    (t / "fine.yaml").write_text("image: " + str(MAPS / "factory.pgm") + "\n" + YAML_TAIL.replace("0.05", "0.0001"))
+    (t / "huge.pgm").write_bytes(b"P5\n40000 40000\n255\n" + b"\x00" * 64)
+    (t / "huge.yaml").write_text("image: huge.pgm\n" + YAML_TAIL)
+    (t / "mode.yaml").write_text("image: " + str(MAPS / "factory.pgm") + "\n" + YAML_TAIL + "mode: fancy\n")
     out = ["--duration", "1", "--no-progress"]
     wall = f"pose = [{WALL_XY[0]}, {WALL_XY[1]}, 0.0]"
     cut = truncated_mcap(t)
@@ -98,6 +111,18 @@ def test_bad_files_get_one_line_and_exit_code_2(tmp_path: Path, make_rig) -> Non
                                "--out", str(t / "o2"), *out], "junk.pgm", "data", "truncated"),
         Case("bad map yaml", ["map-server", "--scenario", str(scenario(t, "s_badres", map_yaml=t / "badres.yaml")),
                               "--connect", rig.endpoint], "badres.yaml", "resolution", ""),
+        *(Case(f"map: {name}", ["up", "--scenario", str(scenario(t, f"s_{stem}", map_yaml=t / f"{stem}.yaml")),
+                                "--out", str(t / f"o_{stem}"), *out], file, field, reason)
+          for name, stem, file, field, reason in (
+              ("image is /dev/zero", "devzero", "devzero.yaml", "image", "a device, not a regular file"),
+              ("image is a FIFO", "fifo", "fifo.yaml", "image", "a FIFO, not a regular file"),
+              ("image is text", "text", "text.pgm", "image", "not an image that can be read"),
+              ("binary yaml", "binary", "binary.yaml", "", "binary"),
+              ("latin-1 yaml", "latin1", "latin1.yaml", "", "not UTF-8"),
+              ("resolution too fine", "fine", "fine.yaml", "resolution", "limit of 0.001 m"),
+              ("grid too large", "huge", "huge.pgm", "size", "exceeds the limit of 8388608 cells"),
+              ("unknown mode", "mode", "mode.yaml", "mode", "trinary, scale, raw"),
+          )),
         Case("unknown scenario key", ["up", "--scenario", str(scenario(t, "s_key", edit=('name = "default"',
                                       'name = "default"\ncolour = "red"'))), "--out", str(t / "o3"), *out],
              "s_key.toml", "colour", "unknown key"),
@@ -148,6 +173,7 @@ def test_bad_files_get_one_line_and_exit_code_2(tmp_path: Path, make_rig) -> Non
     # Nothing was started for a refused ``fleet up``: no run folder with logs.
     for i in range(1, 9):
         assert not (t / f"o{i}" / "logs").exists(), i
+    assert not list(t.glob("o_*/logs"))
 
 
 def test_truncated_mcap_report_gets_one_line(tmp_path: Path) -> None:

@@ -152,3 +152,16 @@ def test_figures_place_a_rotated_map_in_the_world() -> None:
     assert (corners[:, 0] > bx0).all() and (corners[:, 0] < bx1).all()
     assert (corners[:, 1] > by0).all() and (corners[:, 1] < by1).all()
     plt.close(fig)
+
+
+def test_foxglove_grid_pose_carries_the_yaw(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The exported Grid is placed like map_server's OccupancyGrid: its pose holds the origin and the yaw."""
+    import fleet.foxglove as fox
+
+    seen: list[tuple[float, ...]] = []
+    real = fox._pose
+    monkeypatch.setattr(fox, "_pose", lambda *a: seen.append(a) or real(*a))  # the SDK's messages are opaque
+    yaw = -2.2
+    g = GridGraph.from_occupancy(OccupancyMap(_floor(), RES, ORIGIN, yaw), 0.3, True)
+    fox.GridState.from_graph(g).message(0)
+    assert seen == [(ORIGIN[0], ORIGIN[1], yaw)]

@@ -56,7 +56,7 @@ def _scenario(yaw: float) -> Scenario:
 @pytest.mark.parametrize("yaw", [0.7, -2.2, math.pi / 2])
 def test_rotated_map_gives_the_same_run_geometry(yaw: float) -> None:
     from robot_agent.planner import plan
-    from fleet.summary import _Clearance
+    from fleet.logs.summary import _Clearance
     from simworld.physics import World
 
     cfg = load_config(None, overrides=["disturbance.eps_v=0", "disturbance.eps_w=0", "lidar.noise_std_m=0"])
@@ -132,7 +132,7 @@ def test_figures_place_a_rotated_map_in_the_world() -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from fleet.report import MapImage
+    from fleet.logs.report import MapImage
 
     yaw = 1.0
     data = _floor()
@@ -156,7 +156,7 @@ def test_figures_place_a_rotated_map_in_the_world() -> None:
 
 def test_foxglove_grid_pose_carries_the_yaw(monkeypatch: pytest.MonkeyPatch) -> None:
     """The exported Grid is placed like map_server's OccupancyGrid: its pose holds the origin and the yaw."""
-    import fleet.foxglove as fox
+    import fleet.logs.foxglove as fox
 
     seen: list[tuple[float, ...]] = []
     real = fox._pose

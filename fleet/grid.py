@@ -200,7 +200,7 @@ class GridGraph:
     def world_to_cell(self, xy: np.ndarray) -> np.ndarray:
         """World points (n, 2) (x, y) in metres -> cells (n, 2) int64 (row, col), by (8); unclipped."""
         xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
-        uv = np.floor(world_to_grid_units(xy, self.origin_xy_m, self.resolution_m, self.yaw_rad))
+        uv: np.ndarray = np.floor(world_to_grid_units(xy, self.origin_xy_m, self.resolution_m, self.yaw_rad))
         return uv[:, ::-1].astype(np.int64)
 
     def cell_to_world(self, rc: np.ndarray) -> np.ndarray:

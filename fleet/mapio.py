@@ -188,7 +188,7 @@ def _safe_loader() -> Any:
     """
     import yaml
 
-    class Loader(yaml.SafeLoader):
+    class Loader(yaml.SafeLoader):  # type: ignore[misc]  # PyYAML ships no stubs here
         pass
 
     def mapping(loader: Any, node: Any, deep: bool = False) -> Any:

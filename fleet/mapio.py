@@ -366,8 +366,13 @@ def decode_image(data: bytes, source: str = "<image>") -> tuple[np.ndarray, np.n
             warnings.simplefilter("ignore")  # Pillow's DecompressionBombWarning: our own cap is below
             img = Image.open(io.BytesIO(data))
     except (UnidentifiedImageError, OSError, ValueError, SyntaxError) as exc:
-        raise MapError(f"not an image that can be read (PNG, PGM, BMP, ...): {_sniff(data)} ({exc})",
-                       file=source, field="image") from None
+        what = _sniff(data)
+        if what.startswith("a ") and what.endswith(" file") and what != "a text file":
+            # The magic number says PNG (or BMP...): say so, not "not an image".
+            raise MapError(f"{what[2:-5]} file that cannot be read, truncated or damaged ({exc})", file=source,
+                           field="data") from None
+        raise MapError(f"not an image that can be read (PNG, PGM, BMP, ...): {what}", file=source,
+                       field="image") from None
     if img.format not in _IMAGE_FORMATS:
         raise MapError(f"unsupported image format {img.format}", file=source, field="image")
     width, height = img.size

@@ -165,3 +165,33 @@ def test_foxglove_grid_pose_carries_the_yaw(monkeypatch: pytest.MonkeyPatch) -> 
     g = GridGraph.from_occupancy(OccupancyMap(_floor(), RES, ORIGIN, yaw), 0.3, True)
     fox.GridState.from_graph(g).message(0)
     assert seen == [(ORIGIN[0], ORIGIN[1], yaw)]
+
+
+def test_scenario_on_a_rotated_nav2_map_is_checked_in_the_world_frame(tmp_path: Path) -> None:
+    """Nav2's depot turned by 0.6 rad: a scenario written in the world frame passes the check before
+    the run; the same numbers read as if the map were unrotated fall outside it or into walls."""
+    from fleet.config import load_config
+    from fleet.errors import ConfigError
+    from fleet.launch.options import load_scenario_checked
+
+    depot = Path(__file__).resolve().parent / "data" / "maps" / "nav2" / "depot.png"
+    (tmp_path / "rot.yaml").write_text(f"image: {depot}\nresolution: 0.05\norigin:\n  - 0.0\n  - 0.0\n  - 0.6\n"
+                                       "negate: 0\noccupied_thresh: 0.65\nfree_thresh: 0.25\n")
+    starts, zones = [(13.075, 8.075), (13.025, 9.275), (11.925, 8.425)], {"A": (29.425, 1.125), "B": (1.025, 0.925)}
+
+    def write(name: str, yaw: float) -> str:
+        c, s = math.cos(yaw), math.sin(yaw)
+        t = lambda p: (c * p[0] - s * p[1], s * p[0] + c * p[1])  # noqa: E731
+        lines = [f'name = "{name}"', "[map]", 'yaml = "rot.yaml"']
+        for i, p in enumerate(starts, 1):
+            lines += ["[[robots]]", f"id = {i}", f"pose = [{t(p)[0]!r}, {t(p)[1]!r}, {yaw!r}]"]
+        lines += ["[zones]", *(f"{k} = [{t(p)[0]!r}, {t(p)[1]!r}]" for k, p in zones.items())]
+        (tmp_path / f"{name}.toml").write_text("\n".join(lines) + "\n")
+        return str(tmp_path / f"{name}.toml")
+
+    cfg = load_config(None)
+    sc, occ, grid = load_scenario_checked(write("world", 0.6), None, None, cfg)
+    assert occ.yaw_rad == 0.6 and grid.yaw_rad == 0.6 and len(sc.robots) == 3
+    with pytest.raises(ConfigError) as info:
+        load_scenario_checked(write("image_frame", 0.0), None, None, cfg)
+    assert "outside the map" in info.value.reason or "wall" in info.value.reason or "graph" in info.value.reason

@@ -238,7 +238,8 @@ def test_binary_or_non_utf8_yaml_gets_one_line() -> None:
     (b"P5\n100000 100000\n255\n\x00", "size", f"limit of {MAX_MAP_CELLS} cells"),
     (b"P2\n2 1\n255\n1\n", "data", "truncated"),
     (b"image: map.pgm\n", "image", "a text file"),
-    (b"\x89PNG\r\n\x1a\n\x00\x00\x00\x0dIHDR", "image", "a PNG file"),
+    (b"\x89PNG\r\n\x1a\n\x00\x00\x00\x0dIHDR", "data", "PNG file that cannot be read, truncated or damaged"),
+    (b"BM\x00\x00", "data", "BMP file that cannot be read"),
 ])
 def test_image_errors_name_file_and_field(data: bytes, field: str, words: str) -> None:
     with pytest.raises(MapError) as info:

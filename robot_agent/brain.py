@@ -121,7 +121,7 @@ class RobotBrain:
     _opened: list = field(default_factory=list)  # flat cells that became vertices since the plan
 
     def __post_init__(self) -> None:
-        self.controller = Controller(self.design, self.cfg)
+        self.controller = Controller(self.design, self.cfg, grid_yaw_rad=self.grid.yaw_rad)
         self.rule = TrafficRule.from_radii(self.design.safety.tube_m, self.design.b, self.cfg.robot.footprint_radius_m,
                                            margin_m=2.0 * self.cfg.grid.resolution_m)
         self.rho = self.design.safety.tube_m + self.design.b + self.cfg.robot.footprint_radius_m

@@ -87,7 +87,8 @@ class ControllerStats:
 class Controller:
     """The online RGB-RHC for one robot (holds the warm-started OSQP problem, nothing global)."""
 
-    def __init__(self, design: Design, cfg: FleetConfig | None = None, method: Method = "closed_form") -> None:
+    def __init__(self, design: Design, cfg: FleetConfig | None = None, method: Method = "closed_form",
+                 grid_yaw_rad: float = 0.0) -> None:
         if method not in ("closed_form", "osqp"):
             raise ValueError(f"method must be 'closed_form' or 'osqp', got {method!r}")
         self.design = design
@@ -99,6 +100,9 @@ class Controller:
         self.stats = ControllerStats()
         # The direction table of Theta: (theta_rad, sets) to map theta_g modulo pi.
         self._dirs = [(math.radians(s.theta_deg), s) for s in design.sets]
+        #: Theta's directions are the grid's: on a rotated map (docs/grid.md) a segment's angle is
+        #: matched to them relative to the grid's axes, so that an axis step keeps the axis sets.
+        self.grid_yaw_rad = float(grid_yaw_rad)
         self._radii: dict[tuple[float, float], _Radii] = {}
         self._osqp = None
         if method == "osqp":
@@ -178,9 +182,10 @@ class Controller:
     def _direction(self, w_prev: Float, w_curr: Float, theta: float) -> tuple[float, float]:
         dx, dy = float(w_curr[0] - w_prev[0]), float(w_curr[1] - w_prev[1])
         ang = math.atan2(dy, dx) if dx * dx + dy * dy > 1e-24 else theta
+        rel = ang - self.grid_yaw_rad
         best, best_d = self._dirs[0], math.inf
         for item in self._dirs:
-            d = abs((ang - item[0] + math.pi / 2) % math.pi - math.pi / 2)
+            d = abs((rel - item[0] + math.pi / 2) % math.pi - math.pi / 2)
             if d < best_d - 1e-12:
                 best, best_d = item, d
         return best[1].theta_deg, ang

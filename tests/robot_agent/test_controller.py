@@ -160,3 +160,24 @@ def test_bad_arguments(cfg, des):
         ctl.step(0, 0, 0, np.zeros(2), np.zeros(2), speed_factor=0.0)
     with pytest.raises(ValueError):
         Controller(des, cfg, method="cvxpy")  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("yaw", [0.6, -2.2, 1.0])
+def test_rotated_grid_gives_the_same_commands(cfg, des, yaw):
+    """On a map turned by yaw (docs/grid.md) every pose and way-point is turned too; the segment's
+    direction is matched to Theta relative to the grid, so (v, w) and the set index do not change.
+    Matching the world angle instead picks the diagonal sets for an axis step (0.6 rad is 34 degrees)."""
+    rng = np.random.default_rng(11)
+    c, s = math.cos(yaw), math.sin(yaw)
+    rot = lambda p: np.array([c * p[0] - s * p[1], s * p[0] + c * p[1]])  # noqa: E731
+    plain, turned, naive = Controller(des, cfg), Controller(des, cfg, grid_yaw_rad=yaw), Controller(des, cfg)
+    differs = 0
+    for _ in range(400):
+        x, y, th, wp, wc = _random_case(rng, des)
+        a = plain.step(x, y, th, wp, wc)
+        px, py = rot((x, y))
+        b = turned.step(px, py, th + yaw, rot(wp), rot(wc))
+        assert math.isclose(a.v, b.v, abs_tol=1e-9) and math.isclose(a.w, b.w, abs_tol=1e-9)
+        assert a.set_index == b.set_index and a.feasible == b.feasible
+        differs += naive.step(px, py, th + yaw, rot(wp), rot(wc)).set_index != a.set_index
+    assert differs > 0  # the test can tell the two matchings apart

@@ -46,10 +46,6 @@ BIT_VERTEX: int = 4
 
 SNAPSHOT_FORMAT = "fleet.grid/1"
 
-#: The inflation disk's radius in cells, at most: 200 cells is 126 k offsets, and
-#: count_near's work grows with the disk's rows times the grid's cells.
-MAX_INFLATION_CELLS: int = 200
-
 # 4-connectivity: with the planner's rule that a diagonal step needs both orthogonal
 # neighbours to be vertices, diagonal edges never join two 4-components.
 _FOUR = ndimage.generate_binary_structure(2, 1)
@@ -142,10 +138,6 @@ class GridGraph:
             raise MapError(f"must be > 0, got {resolution_m}", field="resolution_m")
         if not (inflation_radius_m >= 0 and math.isfinite(inflation_radius_m)):
             raise MapError(f"must be >= 0, got {inflation_radius_m}", field="inflation_radius_m")
-        if inflation_radius_m / resolution_m > MAX_INFLATION_CELLS:
-            raise MapError(f"{inflation_radius_m} m is {inflation_radius_m / resolution_m:.0f} cells of "
-                           f"{resolution_m} m, over the limit of {MAX_INFLATION_CELLS} cells (use a coarser map "
-                           "or a smaller inflation)", field="grid.inflation_radius_m")
         if not math.isfinite(yaw_rad):
             raise MapError(f"must be finite, got {yaw_rad}", field="yaw_rad")
         self.shape: tuple[int, int] = (int(occ.shape[0]), int(occ.shape[1]))

@@ -35,7 +35,6 @@ from __future__ import annotations
 import io
 import math
 import os
-import stat
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
@@ -44,6 +43,8 @@ from typing import Any
 import numpy as np
 
 from fleet.errors import MapError
+from fleet.files import MAX_IMAGE_FILE_BYTES, MAX_TEXT_FILE_BYTES, read_bytes
+from fleet.limits import MAX_GRID_CELLS, MAX_GRID_SIDE_CELLS
 
 FREE: int = 0
 OCCUPIED: int = 100
@@ -54,12 +55,12 @@ PGM_OCCUPIED: int = 0
 PGM_FREE: int = 254
 PGM_UNKNOWN: int = 205
 
-#: Limits checked before a byte of the data is decoded (issue 12, item 5).
-MAX_YAML_BYTES: int = 1 << 20
-MAX_IMAGE_BYTES: int = 256 << 20
-#: Cells in a map: 8.4 M, e.g. 145 m x 145 m at 5 cm. Each process keeps several arrays
-#: of this size (evidence, inflation counts, vertices, distance transforms).
-MAX_MAP_CELLS: int = 1 << 23
+#: Limits checked before a byte of the data is decoded (issue 12, item 5): the file sizes of
+#: fleet.files, the grid's cells of fleet.limits (from the image header, before decoding).
+MAX_YAML_BYTES: int = MAX_TEXT_FILE_BYTES
+MAX_IMAGE_BYTES: int = MAX_IMAGE_FILE_BYTES
+MAX_MAP_SIDE_CELLS: int = MAX_GRID_SIDE_CELLS
+MAX_MAP_CELLS: int = MAX_GRID_CELLS
 #: The finest map resolution (m) accepted.
 MIN_RESOLUTION_M: float = 1e-3
 
@@ -331,9 +332,9 @@ def _check_pgm(data: bytes, source: str) -> None:
 
 
 def _check_cells(width: int, height: int, source: str) -> None:
-    if width * height > MAX_MAP_CELLS:
-        raise MapError(f"{width} x {height} = {width * height} cells exceeds the limit of {MAX_MAP_CELLS} cells",
-                       file=source, field="size")
+    if width > MAX_MAP_SIDE_CELLS or height > MAX_MAP_SIDE_CELLS or width * height > MAX_MAP_CELLS:
+        raise MapError(f"{width} x {height} pixels exceeds the limit of {MAX_MAP_SIDE_CELLS} cells a side and "
+                       f"{MAX_MAP_CELLS} in all", file=source, field="size")
 
 
 def _sniff(data: bytes) -> str:
@@ -501,41 +502,18 @@ def encode_map(m: OccupancyMap, image: str = "map.pgm") -> tuple[str, bytes]:
 
 def read_map_file(path: Path, limit_bytes: int, what: str, *, file: str | None = None,
                   field: str | None = None) -> bytes:
-    """The bytes of a regular file of at most ``limit_bytes``; anything else is refused at once.
+    """The bytes of a regular file of at most ``limit_bytes`` (:func:`fleet.files.read_bytes`).
 
     A FIFO, a device (``/dev/zero``) or a directory is refused from its ``fstat``, before a
-    byte is read (the file is opened non-blocking, so a FIFO with no writer cannot hang the
-    open). Errors name ``file`` (default: the path) and ``field``.
+    byte is read. Errors name ``file`` and ``field`` (the YAML and its ``image`` key for an
+    image) and the path, or the path alone.
     """
-    where = file or str(path)
     try:
-        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_CLOEXEC", 0))
-    except FileNotFoundError:
-        raise MapError(f"the {what} {str(path)!r} does not exist (No such file)", file=where, field=field) from None
-    except OSError as exc:
-        raise MapError(f"cannot open the {what} {str(path)!r}: {exc.strerror or exc}", file=where,
-                       field=field) from None
-    try:
-        st = os.fstat(fd)
-        if not stat.S_ISREG(st.st_mode):
-            kind = ("a directory" if stat.S_ISDIR(st.st_mode) else "a FIFO" if stat.S_ISFIFO(st.st_mode)
-                    else "a device" if stat.S_ISCHR(st.st_mode) or stat.S_ISBLK(st.st_mode) else "not a regular file")
-            raise MapError(f"the {what} {str(path)!r} is {kind}, not a regular file", file=where, field=field)
-        if st.st_size > limit_bytes:
-            raise MapError(f"the {what} {str(path)!r} is {st.st_size} bytes, over the limit of {limit_bytes}",
-                           file=where, field=field)
-        with os.fdopen(fd, "rb", closefd=True) as fh:
-            fd = -1
-            data = fh.read(limit_bytes + 1)
-    except OSError as exc:
-        raise MapError(f"cannot read the {what} {str(path)!r}: {exc.strerror or exc}", file=where,
-                       field=field) from None
-    finally:
-        if fd >= 0:
-            os.close(fd)
-    if len(data) > limit_bytes:  # grew while we read it
-        raise MapError(f"the {what} {str(path)!r} is over the limit of {limit_bytes} bytes", file=where, field=field)
-    return data
+        return read_bytes(path, limit_bytes, what, MapError)
+    except MapError as exc:
+        if file is None:
+            raise
+        raise MapError(f"the {what} {str(path)!r}: {exc.reason}", file=file, field=field) from None
 
 
 def read_map_yaml(yaml_path: Path) -> MapYaml:

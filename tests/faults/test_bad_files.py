@@ -96,7 +96,7 @@ def test_bad_files_get_one_line_and_exit_code_2(tmp_path: Path, make_rig) -> Non
     (t / "binary.yaml").write_bytes((MAPS / "factory.pgm").read_bytes()[:2000])
     (t / "latin1.yaml").write_bytes("image: caf\xe9.pgm\n".encode("latin-1") + YAML_TAIL.encode())
     (t / "fine.yaml").write_text("image: " + str(MAPS / "factory.pgm") + "\n" + YAML_TAIL.replace("0.05", "0.0001"))
-    (t / "huge.pgm").write_bytes(b"P5\n40000 40000\n255\n" + b"\x00" * 64)
+    (t / "huge.pgm").write_bytes(b"P5\n40000 400\n255\n" + b"\x00" * 64)
     (t / "huge.yaml").write_text("image: huge.pgm\n" + YAML_TAIL)
     (t / "mode.yaml").write_text("image: " + str(MAPS / "factory.pgm") + "\n" + YAML_TAIL + "mode: fancy\n")
     out = ["--duration", "1", "--no-progress"]
@@ -114,13 +114,13 @@ def test_bad_files_get_one_line_and_exit_code_2(tmp_path: Path, make_rig) -> Non
         *(Case(f"map: {name}", ["up", "--scenario", str(scenario(t, f"s_{stem}", map_yaml=t / f"{stem}.yaml")),
                                 "--out", str(t / f"o_{stem}"), *out], file, field, reason)
           for name, stem, file, field, reason in (
-              ("image is /dev/zero", "devzero", "devzero.yaml", "image", "a device, not a regular file"),
-              ("image is a FIFO", "fifo", "fifo.yaml", "image", "a FIFO, not a regular file"),
+              ("image is /dev/zero", "devzero", "devzero.yaml", "image", "not a regular file: it is a character device"),
+              ("image is a FIFO", "fifo", "fifo.yaml", "image", "not a regular file: it is a FIFO"),
               ("image is text", "text", "text.pgm", "image", "not an image that can be read"),
               ("binary yaml", "binary", "binary.yaml", "", "binary"),
               ("latin-1 yaml", "latin1", "latin1.yaml", "", "not UTF-8"),
               ("resolution too fine", "fine", "fine.yaml", "resolution", "limit of 0.001 m"),
-              ("grid too large", "huge", "huge.pgm", "size", "exceeds the limit of 8388608 cells"),
+              ("grid too large", "huge", "huge.pgm", "size", "exceeds the limit of 20000 cells a side"),
               ("unknown mode", "mode", "mode.yaml", "mode", "trinary, scale, raw"),
           )),
         Case("unknown scenario key", ["up", "--scenario", str(scenario(t, "s_key", edit=('name = "default"',

@@ -14,7 +14,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from fleet.errors import MapError
-from fleet.mapio import (FREE, MAX_MAP_CELLS, MIN_RESOLUTION_M, OCCUPIED, UNKNOWN, MapYaml, OccupancyMap, decode_image,
+from fleet.mapio import (FREE, MAX_MAP_CELLS, MAX_MAP_SIDE_CELLS, MIN_RESOLUTION_M, OCCUPIED, UNKNOWN, MapYaml, OccupancyMap, decode_image,
                          decode_map, encode_map, nav2_values, parse_map_yaml, parse_pgm, read_ros_map, write_ros_map)
 
 SHARED = Path(__file__).resolve().parents[2].parent / "shared"
@@ -235,7 +235,7 @@ def test_binary_or_non_utf8_yaml_gets_one_line() -> None:
     (b"P5\n2", "height", "truncated"),
     (b"P5\nab 2\n255\n\x00", "width", "integer"),
     (b"P5\n1 1\n70000\n\x00\x00", "maxval", "1..65535"),
-    (b"P5\n100000 100000\n255\n\x00", "size", f"limit of {MAX_MAP_CELLS} cells"),
+    (b"P5\n100000 100000\n255\n\x00", "size", f"limit of {MAX_MAP_SIDE_CELLS} cells a side and {MAX_MAP_CELLS}"),
     (b"P2\n2 1\n255\n1\n", "data", "truncated"),
     (b"image: map.pgm\n", "image", "a text file"),
     (b"\x89PNG\r\n\x1a\n\x00\x00\x00\x0dIHDR", "data", "PNG file that cannot be read, truncated or damaged"),
@@ -260,12 +260,11 @@ def test_a_png_is_read_as_a_png_whatever_its_name(tmp_path: Path) -> None:
 def test_huge_png_is_refused_from_its_header(tmp_path: Path) -> None:
     from PIL import Image
 
-    side = int(math.isqrt(MAX_MAP_CELLS)) + 1
-    Image.new("L", (side, side), 254).save(tmp_path / "big.png")
-    assert (tmp_path / "big.png").stat().st_size < 200_000
+    Image.new("L", (MAX_MAP_SIDE_CELLS + 1, 2), 254).save(tmp_path / "big.png")
+    assert (tmp_path / "big.png").stat().st_size < 10_000
     with pytest.raises(MapError) as info:
         decode_image((tmp_path / "big.png").read_bytes(), "big.png")
-    assert info.value.field == "size" and str(MAX_MAP_CELLS) in info.value.reason
+    assert info.value.field == "size" and f"{MAX_MAP_SIDE_CELLS} cells a side" in info.value.reason
 
 
 def test_file_errors(tmp_path: Path) -> None:
@@ -338,7 +337,8 @@ def test_map_files_must_be_regular_and_small(tmp_path: Path, monkeypatch: pytest
     fifo = tmp_path / "fifo.pgm"
     os.mkfifo(fifo)
     (tmp_path / "folder.pgm").mkdir()
-    for image, words in (("/dev/zero", "a device"), (str(fifo), "a FIFO"), (str(tmp_path / "folder.pgm"), "a directory")):
+    for image, words in (("/dev/zero", "a character device"), (str(fifo), "a FIFO"),
+                         (str(tmp_path / "folder.pgm"), "a directory")):
         done: list[BaseException] = []
 
         def load(image: str = image) -> None:
@@ -359,11 +359,11 @@ def test_map_files_must_be_regular_and_small(tmp_path: Path, monkeypatch: pytest
     (tmp_path / "map.pgm").write_bytes((NAV2 / "testmap.pgm").read_bytes())  # 113 bytes
     with pytest.raises(MapError) as info:
         read_ros_map(_yaml_with_image(tmp_path, "map.pgm"))
-    assert "over the limit of 50" in info.value.reason
+    assert "the limit is 50" in info.value.reason
     monkeypatch.setattr(mapio, "MAX_YAML_BYTES", 10)
     with pytest.raises(MapError) as info:
         read_ros_map(_yaml_with_image(tmp_path, "map.pgm"))
-    assert info.value.file == str(tmp_path / "m.yaml") and "over the limit of 10" in info.value.reason
+    assert info.value.file == str(tmp_path / "m.yaml") and "the limit is 10" in info.value.reason
     with pytest.raises(MapError) as info:
         read_ros_map(Path("/dev/zero"))
     assert "not a regular file" in info.value.reason

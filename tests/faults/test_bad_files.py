@@ -106,7 +106,7 @@ def test_bad_files_get_one_line_and_exit_code_2(tmp_path: Path, make_rig) -> Non
     rig.router()  # replay needs somewhere to connect to before it reads past the damage
     cases = [
         Case("missing pgm", ["up", "--scenario", str(scenario(t, "s_missing", map_yaml=t / "missing.yaml")),
-                             "--out", str(t / "o1"), *out], "missing.yaml", "image", "No such file"),
+                             "--out", str(t / "o1"), *out], "missing.yaml", "image", "no such file"),
         Case("malformed pgm", ["up", "--scenario", str(scenario(t, "s_junk", map_yaml=t / "junk.yaml")),
                                "--out", str(t / "o2"), *out], "junk.pgm", "data", "truncated"),
         Case("bad map yaml", ["map-server", "--scenario", str(scenario(t, "s_badres", map_yaml=t / "badres.yaml")),

@@ -24,6 +24,7 @@ from scipy import ndimage
 
 from fleet.config import FleetConfig
 from fleet.grid import GridGraph, unique_cells
+from fleet.mapio import world_to_grid_units
 from fleet.messages import RobotState, RobotStatus, Scan, Task
 from robot_agent.controller import Controller
 from robot_agent.design import Design
@@ -595,7 +596,8 @@ class RobotBrain:
         # of w_curr there would add that to ||z - w_curr|| beyond the tube (the start term
         # b + sqrt(2)/2 R holds only for a robot anywhere in its own cell; docs/controller.md,
         # "Replans"). The first shortcut is taken from that point by the same rule.
-        here_gu = (np.asarray(here, dtype=float) - np.asarray(self.grid.origin_xy_m)) / self.grid.resolution_m
+        here_gu = world_to_grid_units(np.asarray(here, dtype=float), self.grid.origin_xy_m, self.grid.resolution_m,
+                                      self.grid.yaw_rad)
         kept = smooth_path_from(self.grid.vertices, result.cells, here_gu)
         points = np.concatenate([np.asarray(here, dtype=float).reshape(1, 2), path_to_world(self.grid, kept)])
         planner = LocalPlanner(points, self.design, self.cfg.grid.resolution_m)

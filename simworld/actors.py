@@ -154,14 +154,19 @@ _W_SWITCH = 0.05
 
 @dataclass(frozen=True)
 class WallClearance:
-    """Distance (m) from a point to the nearest solid cell (a cell's centre, less half a diagonal)."""
+    """Distance (m) from a point to the nearest solid cell (a cell's centre, less half a diagonal).
+
+    ``yaw_rad`` turns the raster about ``origin_xy_m``, as a rotated map's cells are.
+    """
 
     distance_m: np.ndarray
     resolution_m: float
     origin_xy_m: tuple[float, float]
+    yaw_rad: float = 0.0
 
     @staticmethod
-    def from_solid(solid: np.ndarray, resolution_m: float, origin_xy_m: tuple[float, float]) -> WallClearance:
+    def from_solid(solid: np.ndarray, resolution_m: float, origin_xy_m: tuple[float, float],
+                   yaw_rad: float = 0.0) -> WallClearance:
         from scipy.ndimage import distance_transform_edt
 
         solid = np.asarray(solid, dtype=bool)
@@ -170,13 +175,17 @@ class WallClearance:
         else:
             d = np.full(solid.shape, np.inf)
         return WallClearance(distance_m=np.maximum(d, 0.0), resolution_m=float(resolution_m),
-                             origin_xy_m=(float(origin_xy_m[0]), float(origin_xy_m[1])))
+                             origin_xy_m=(float(origin_xy_m[0]), float(origin_xy_m[1])), yaw_rad=float(yaw_rad))
 
     def at(self, xy: np.ndarray) -> np.ndarray:
         """Clearance (m) at points (..., 2); 0 outside the raster."""
         xy = np.asarray(xy, dtype=np.float64)
-        gx = (xy[..., 0] - self.origin_xy_m[0]) / self.resolution_m
-        gy = (xy[..., 1] - self.origin_xy_m[1]) / self.resolution_m
+        dx, dy = xy[..., 0] - self.origin_xy_m[0], xy[..., 1] - self.origin_xy_m[1]
+        if self.yaw_rad != 0.0:
+            c, s = math.cos(self.yaw_rad), math.sin(self.yaw_rad)
+            dx, dy = c * dx + s * dy, c * dy - s * dx
+        gx = dx / self.resolution_m
+        gy = dy / self.resolution_m
         rows, cols = self.distance_m.shape
         inside = (gx >= 0) & (gx < cols) & (gy >= 0) & (gy < rows)
         col = np.where(inside, gx, 0.0).astype(np.int64)

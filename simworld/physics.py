@@ -295,7 +295,7 @@ class World:
         if cfg.world.walkers_avoid_robots and any(ob.path is not None for ob in self._obstacles):
             self._avoid = avoidance or Avoidance()
             self._walls = WallClearance.from_solid(self.raster.solid, self.raster.resolution_m,
-                                                   self.raster.origin_xy_m)
+                                                   self.raster.origin_xy_m, self.raster.yaw_rad)
 
         self._contacts: dict[tuple[int, str], int] = {}
         # A robot sliding along a wall made of several rectangles loses touch for a single

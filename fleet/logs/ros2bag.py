@@ -192,7 +192,8 @@ class BagConverter:
         self._grid_dirty = False
         g = self.grid
         return (TOPIC_MAP, T.OCCUPANCY_GRID,
-                T.occupancy_grid(t_ns * 1e-9, MAP_FRAME, g.resolution_m, g.origin_xy_m, occupancy_data(g)), t_ns)
+                T.occupancy_grid(t_ns * 1e-9, MAP_FRAME, g.resolution_m, g.origin_xy_m, occupancy_data(g),
+                                  float(getattr(g, "yaw_rad", 0.0))), t_ns)
 
     def _hold_markers(self, rid: int, holds: tuple[tuple[float, ...], ...], t: float) -> Any:
         # One slot per hold ever shown for this robot; slots beyond the current holds are deleted.

@@ -159,14 +159,15 @@ def path_msg(t_s: float, frame_id: str, points: np.ndarray) -> Any:
 
 
 def occupancy_grid(t_s: float, frame_id: str, resolution_m: float, origin_xy: tuple[float, float],
-                   data: np.ndarray) -> Any:
+                   data: np.ndarray, yaw_rad: float = 0.0) -> Any:
     """nav_msgs/OccupancyGrid of ``data`` (rows, cols) int8 (-1 unknown, 0..100), row 0 at
-    the origin's y (ROS row-major from the bottom-left)."""
+    the origin's y (ROS row-major from the bottom-left); ``yaw_rad`` the grid's rotation
+    about its origin, in the origin pose as map_server publishes a rotated map."""
     d = np.asarray(data, dtype=np.int8)
     rows, cols = d.shape
     meta = cls("nav_msgs/msg/MapMetaData")(map_load_time=time_msg(t_s), resolution=float(resolution_m),
                                            width=int(cols), height=int(rows),
-                                           origin=pose2d(origin_xy[0], origin_xy[1], 0.0))
+                                           origin=pose2d(origin_xy[0], origin_xy[1], yaw_rad))
     return cls(OCCUPANCY_GRID)(header=header(t_s, frame_id), info=meta, data=d.reshape(-1).copy())
 
 

@@ -195,3 +195,18 @@ def test_scenario_on_a_rotated_nav2_map_is_checked_in_the_world_frame(tmp_path: 
     with pytest.raises(ConfigError) as info:
         load_scenario_checked(write("image_frame", 0.0), None, None, cfg)
     assert "outside the map" in info.value.reason or "wall" in info.value.reason or "graph" in info.value.reason
+
+
+def test_ros2_occupancy_grid_carries_the_yaw() -> None:
+    """The ROS 2 bag's /map of a rotated map has the yaw in its origin pose, as map_server's."""
+    pytest.importorskip("rosbags")
+    from fleet.logs.foxglove import GridState
+    from fleet.logs.ros2bag import occupancy_data
+    from fleet.ros2 import types as T
+
+    yaw = 0.6
+    g = GridState.from_graph(GridGraph.from_occupancy(OccupancyMap(_floor(), RES, ORIGIN, yaw), 0.3, True))
+    msg = T.occupancy_grid(0.0, "map", g.resolution_m, g.origin_xy_m, occupancy_data(g), g.yaw_rad)
+    o = msg.info.origin
+    assert (o.position.x, o.position.y) == ORIGIN
+    assert math.isclose(2.0 * math.atan2(o.orientation.z, o.orientation.w), yaw, abs_tol=1e-12)

@@ -4,7 +4,9 @@ Three kinds of target, each cast for all rays at once (no Python loop over rays)
 
 - the static solid raster (walls from the map) by exact grid traversal: a ray meets the
   cells it enters at its crossings of the vertical and horizontal cell boundaries, so the
-  first solid cell is found from the crossing parameters alone, without sorting them;
+  first solid cell is found from the crossing parameters alone, without sorting them (the
+  cell entered is decided ``CORNER_NUDGE_CELLS`` past the crossing, so that a ray through a
+  lattice corner enters the cell diagonally beyond it, whichever way it travels);
 - circles (other robots as disks of the footprint radius, disks, walkers) analytically;
 - axis-aligned boxes by the slab test.
 
@@ -42,6 +44,15 @@ _TINY = 1e-12
 _FAR = 1e30
 #: The largest raster side (cells, with the caster's padding) the grid cast takes.
 _MAX_SIDE = 2**14
+#: The cell a crossing enters is decided this far (cells) past the crossing along the other
+#: axis's direction of travel. A crossing exactly at a lattice corner (a ray from a lattice
+#: corner at 45 degrees) enters the cell diagonally beyond it, but floor of the other
+#: coordinate names the cell above or to the right, which a ray travelling down or left never
+#: enters: the ray then passed through a solid corner cell unseen. 2^-11 cells is above the
+#: float32 error of the crossings (about 1e-4 cells) and below the map's free-pass inset
+#: (fleet.grid.FREE_INSET_CELLS, 2^-8), so a ray that passes a solid corner this close and
+#: reports no hit frees no cell there.
+CORNER_NUDGE_CELLS = 2.0 ** -11
 
 
 @dataclass(frozen=True)
@@ -189,11 +200,12 @@ def _grid_cast_kernel(solid: np.ndarray, free_cells: np.ndarray, gx: float, gy: 
     t_cap = np.float32(max_range + 2.0 * res)
     cx0 = math.floor(gx)
     cy0 = math.floor(gy)
-    g_other_x = np.float32(gy + pad)  # the x family's other axis is y
-    g_other_y = np.float32(gx + pad)
     for j in range(cos.shape[0]):
         c = cos[j]
         s = sin[j]
+        # The other axis's start, nudged against its direction of travel (CORNER_NUDGE_CELLS).
+        g_other_x = np.float32((gy + pad) - (CORNER_NUDGE_CELLS if s < 0.0 else 0.0))  # the x family's is y
+        g_other_y = np.float32((gx + pad) - (CORNER_NUDGE_CELLS if c < 0.0 else 0.0))
         # The x family: crossings of vertical lines; main axis x, other axis y.
         moving_x = abs(c) > _TINY
         pos_x = c > 0

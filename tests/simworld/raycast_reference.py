@@ -17,7 +17,7 @@ import math
 
 import numpy as np
 
-from simworld.raycast import GridCaster, SolidRaster
+from simworld.raycast import CORNER_NUDGE_CELLS, GridCaster, SolidRaster
 
 _TINY = 1e-12
 _FAR = 1e30
@@ -69,7 +69,7 @@ class DenseGridCaster:
             t += first.astype(np.float32)[:, None]
             np.minimum(t, t_cap, out=t)
             t *= (d_other / res).astype(np.float32)[:, None]
-            t += np.float32(g_other)
+            t += (g_other - np.where(d_other < 0.0, CORNER_NUDGE_CELLS, 0.0)).astype(np.float32)[:, None]
             other = t.astype(np.int32)
             main = np.where(positive, 1, -1).astype(np.int32)[:, None] * self._k1[None, :]
             main += np.int32(c_main + p)
@@ -183,9 +183,10 @@ class StagedGridCaster(GridCaster):
         other_per_m[:n] = sin / res
         other_per_m[n:] = cos / res
         # Offset by the padding so that every in-range index is >= 0 and truncation is floor.
+        # Nudged against the other axis's direction of travel (see CORNER_NUDGE_CELLS).
         other0 = np.empty(m, dtype=np.float32)
-        other0[:n] = gy + p
-        other0[n:] = gx + p
+        other0[:n] = (gy + p) - np.where(sin < 0.0, CORNER_NUDGE_CELLS, 0.0)
+        other0[n:] = (gx + p) - np.where(cos < 0.0, CORNER_NUDGE_CELLS, 0.0)
         # Start of the main axis in the copy of the raster where it runs along +k:
         # as is (x, +), mirrored (x, -), transposed (y, +), transposed and mirrored (y, -).
         cells = side * side

@@ -87,18 +87,6 @@ def test_bad_files_get_one_line_and_exit_code_2(tmp_path: Path, make_rig) -> Non
     (t / "junk.yaml").write_text("image: junk.pgm\n" + YAML_TAIL)
     (t / "badres.yaml").write_text("image: " + str(MAPS / "factory.pgm") + "\n" + YAML_TAIL.replace("0.05", "-1"))
     (t / "unknown.toml").write_text("[grid]\ninflation_radius = 0.4\n")
-    # Issue 14 item 4 and issue 12 item 5: map files a user brings.
-    os.mkfifo(t / "fifo.pgm")
-    (t / "devzero.yaml").write_text("image: /dev/zero\n" + YAML_TAIL)
-    (t / "fifo.yaml").write_text("image: fifo.pgm\n" + YAML_TAIL)
-    (t / "text.pgm").write_text("this is not an image\n")
-    (t / "text.yaml").write_text("image: text.pgm\n" + YAML_TAIL)
-    (t / "binary.yaml").write_bytes((MAPS / "factory.pgm").read_bytes()[:2000])
-    (t / "latin1.yaml").write_bytes("image: caf\xe9.pgm\n".encode("latin-1") + YAML_TAIL.encode())
-    (t / "fine.yaml").write_text("image: " + str(MAPS / "factory.pgm") + "\n" + YAML_TAIL.replace("0.05", "0.0001"))
-    (t / "huge.pgm").write_bytes(b"P5\n40000 400\n255\n" + b"\x00" * 64)
-    (t / "huge.yaml").write_text("image: huge.pgm\n" + YAML_TAIL)
-    (t / "mode.yaml").write_text("image: " + str(MAPS / "factory.pgm") + "\n" + YAML_TAIL + "mode: fancy\n")
     out = ["--duration", "1", "--no-progress"]
     wall = f"pose = [{WALL_XY[0]}, {WALL_XY[1]}, 0.0]"
     cut = truncated_mcap(t)
@@ -111,18 +99,6 @@ def test_bad_files_get_one_line_and_exit_code_2(tmp_path: Path, make_rig) -> Non
                                "--out", str(t / "o2"), *out], "junk.pgm", "data", "truncated"),
         Case("bad map yaml", ["map-server", "--scenario", str(scenario(t, "s_badres", map_yaml=t / "badres.yaml")),
                               "--connect", rig.endpoint], "badres.yaml", "resolution", ""),
-        *(Case(f"map: {name}", ["up", "--scenario", str(scenario(t, f"s_{stem}", map_yaml=t / f"{stem}.yaml")),
-                                "--out", str(t / f"o_{stem}"), *out], file, field, reason)
-          for name, stem, file, field, reason in (
-              ("image is /dev/zero", "devzero", "devzero.yaml", "image", "not a regular file: it is a character device"),
-              ("image is a FIFO", "fifo", "fifo.yaml", "image", "not a regular file: it is a FIFO"),
-              ("image is text", "text", "text.pgm", "image", "not an image that can be read"),
-              ("binary yaml", "binary", "binary.yaml", "", "binary"),
-              ("latin-1 yaml", "latin1", "latin1.yaml", "", "not UTF-8"),
-              ("resolution too fine", "fine", "fine.yaml", "resolution", "limit of 0.001 m"),
-              ("grid too large", "huge", "huge.pgm", "size", "exceeds the limit of 20000 cells a side"),
-              ("unknown mode", "mode", "mode.yaml", "mode", "trinary, scale, raw"),
-          )),
         Case("unknown scenario key", ["up", "--scenario", str(scenario(t, "s_key", edit=('name = "default"',
                                       'name = "default"\ncolour = "red"'))), "--out", str(t / "o3"), *out],
              "s_key.toml", "colour", "unknown key"),
@@ -173,7 +149,6 @@ def test_bad_files_get_one_line_and_exit_code_2(tmp_path: Path, make_rig) -> Non
     # Nothing was started for a refused ``fleet up``: no run folder with logs.
     for i in range(1, 9):
         assert not (t / f"o{i}" / "logs").exists(), i
-    assert not list(t.glob("o_*/logs"))
 
 
 def test_truncated_mcap_report_gets_one_line(tmp_path: Path) -> None:
@@ -243,3 +218,52 @@ def test_inputs_are_bounded_before_they_are_read(tmp_path: Path) -> None:
     assert time.monotonic() - started < 120
     for i in range(1, 7):
         assert not (t / f"o{i}" / "logs").exists(), i
+
+
+def test_map_files_get_one_line_and_exit_code_2(tmp_path: Path) -> None:
+    """Issue 14 item 4 and issue 12 item 5: map files a user brings, through ``fleet up``. Before:
+    ``/dev/zero`` filled the memory until the OOM killer came, a FIFO hung, resolution 0.0001
+    ran 90 s with no output."""
+    t = tmp_path
+    os.mkfifo(t / "fifo.pgm")
+    (t / "devzero.yaml").write_text("image: /dev/zero\n" + YAML_TAIL)
+    (t / "fifo.yaml").write_text("image: fifo.pgm\n" + YAML_TAIL)
+    (t / "text.pgm").write_text("this is not an image\n")
+    (t / "text.yaml").write_text("image: text.pgm\n" + YAML_TAIL)
+    (t / "binary.yaml").write_bytes((MAPS / "factory.pgm").read_bytes()[:2000])
+    (t / "latin1.yaml").write_bytes("image: caf\xe9.pgm\n".encode("latin-1") + YAML_TAIL.encode())
+    (t / "fine.yaml").write_text("image: " + str(MAPS / "factory.pgm") + "\n" + YAML_TAIL.replace("0.05", "0.0001"))
+    (t / "huge.pgm").write_bytes(b"P5\n40000 400\n255\n" + b"\x00" * 64)
+    (t / "huge.yaml").write_text("image: huge.pgm\n" + YAML_TAIL)
+    (t / "mode.yaml").write_text("image: " + str(MAPS / "factory.pgm") + "\n" + YAML_TAIL + "mode: fancy\n")
+    out = ["--duration", "1", "--no-progress"]
+    cases = [
+        Case(f"map: {name}", ["up", "--scenario", str(scenario(t, f"s_{stem}", map_yaml=t / f"{stem}.yaml")),
+                              "--out", str(t / f"o_{stem}"), *out], file, field, reason)
+        for name, stem, file, field, reason in (
+            ("image is /dev/zero", "devzero", "devzero.yaml", "image", "not a regular file: it is a character device"),
+            ("image is a FIFO", "fifo", "fifo.yaml", "image", "not a regular file: it is a FIFO"),
+            ("image is text", "text", "text.pgm", "image", "not an image that can be read"),
+            ("binary yaml", "binary", "binary.yaml", "", "binary"),
+            ("latin-1 yaml", "latin1", "latin1.yaml", "", "not UTF-8"),
+            ("resolution too fine", "fine", "fine.yaml", "resolution", "limit of 0.001 m"),
+            ("grid too large", "huge", "huge.pgm", "size", "exceeds the limit of 20000 cells a side"),
+            ("unknown mode", "mode", "mode.yaml", "mode", "trinary, scale, raw"),
+        )
+    ]
+    with ThreadPoolExecutor(2) as pool:
+        results = list(pool.map(lambda c: run(c.argv, t), cases))
+    failures = []
+    for c, r in zip(cases, results):
+        lines = r.stderr.strip().splitlines()
+        line = lines[-1] if lines else ""
+        problems = [p for p, bad in ((f"exit code {r.returncode}", r.returncode != 2),
+                                     (f"{len(lines)} stderr lines", len(lines) != 1),
+                                     ("a traceback", "Traceback" in r.stderr),
+                                     *((f"no {what} {text!r}", text not in line)
+                                       for what, text in (("file", c.file), ("field", c.field), ("reason", c.reason))))
+                    if bad]
+        if problems:
+            failures.append(f"{c.name}: {', '.join(problems)}\n  stderr: {r.stderr.strip()[:600]}")
+    assert not failures, "\n".join(failures)
+    assert not list(t.glob("o_*/logs"))  # nothing was started

@@ -324,14 +324,24 @@ def _register_report(app: typer.Typer, user_errors: Callable[[Callable[..., Any]
         map: Optional[Path] = typer.Option(None, "--map", help="The prior map's ROS YAML (default: the scenario's)."),
         config: Optional[Path] = typer.Option(None, "--config", help="The run's configuration TOML (default: the one "
                                               "recorded in the log)."),
+        fmt: str = typer.Option("png", "--format", help="Figure format: png, pdf or svg (a PDF also gets a PNG "
+                                "preview for the page)."),
+        dpi: float = typer.Option(150.0, "--dpi", help="Dots per inch of PNG figures (and of the raster parts of "
+                                  "PDF and SVG)."),
     ) -> None:
         """Draw a run's figures (map, distances, velocities, tracking) and write an HTML page."""
-        from fleet.logs.report import write_report
+        from fleet.extras import require_extra
+
+        # before anything slow: a robot machine has no matplotlib (the [report] extra)
+        require_extra("matplotlib", "report", "fleet report")
+        from fleet.logs.report import check_figure_options, write_report
         from fleet.launch.options import common
         from robot_agent.design import design_controller
 
+        check_figure_options(fmt, dpi)
         cfg = common([], [], "fleet", config, [], None, "warning").cfg if config is not None else None
-        result = write_report(path, out, at_s=tuple(at), map_yaml=map, design=design_controller, config=cfg)
+        result = write_report(path, out, at_s=tuple(at), map_yaml=map, design=design_controller, config=cfg,
+                              fmt=fmt, dpi=dpi)
         for line in result.notes:
             if result.error is not None and result.error.one_line() in line:
                 continue  # said once, below, as the error it is
@@ -359,11 +369,12 @@ def _register_foxglove(app: typer.Typer, user_errors: Callable[[Callable[..., An
     ) -> None:
         """Convert a log to Foxglove's schemas (Grid, LaserScan, SceneUpdate, FrameTransforms), or with
         --ros2 to a rosbag2 bag (OccupancyGrid, TFMessage, LaserScan, Odometry, Path, MarkerArray, Clock)."""
+        from fleet.extras import require_extra
+
         if src.resolve() == dst.resolve():
             raise FleetError("refusing to overwrite the input", file=str(dst))
         if ros2:
-            if importlib.util.find_spec("rosbags") is None:
-                raise FleetError("needs rosbags: pip install 'rgbrhc-fleet[ros2]'", field="--ros2")
+            require_extra("rosbags", "ros2", "fleet export --ros2")
             from fleet.logs.ros2bag import export_ros2_bag
 
             bag = export_ros2_bag(src, dst, map_yaml=map)
@@ -374,10 +385,11 @@ def _register_foxglove(app: typer.Typer, user_errors: Callable[[Callable[..., An
                 typer.echo(f"fleet: error: exported the readable part only: {bag.error.one_line()}", err=True)
                 raise typer.Exit(2)
             return
-        from fleet.logs.foxglove import export_foxglove
-
         if not foxglove:
             raise FleetError("choose --foxglove or --ros2", field="--foxglove")
+        require_extra("foxglove", "foxglove", "fleet export --foxglove")
+        from fleet.logs.foxglove import export_foxglove
+
         result = export_foxglove(src, dst, map_yaml=map)
         for line in result.notes:
             typer.echo(f"export: {line}", err=True)
@@ -399,6 +411,9 @@ def _register_foxglove(app: typer.Typer, user_errors: Callable[[Callable[..., An
         duration: float = typer.Option(math.inf, "--duration", help="Stop after this many wall seconds."),
     ) -> None:
         """Serve a live fleet on Foxglove's WebSocket protocol (open ws://HOST:PORT in Foxglove)."""
+        from fleet.extras import require_extra
+
+        require_extra("foxglove", "foxglove", "fleet view")
         from fleet.logs.foxglove import run_view
         from fleet.runtime.signals import install_stop_signals
 

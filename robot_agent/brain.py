@@ -24,6 +24,7 @@ from scipy import ndimage
 
 from fleet.config import FleetConfig
 from fleet.grid import GridGraph, unique_cells
+from fleet.mapio import world_to_grid_units
 from fleet.messages import RobotState, RobotStatus, Scan, Task
 from robot_agent.controller import Controller
 from robot_agent.design import Design
@@ -127,7 +128,7 @@ class RobotBrain:
     _opened: list = field(default_factory=list)  # flat cells that became vertices since the plan
 
     def __post_init__(self) -> None:
-        self.controller = Controller(self.design, self.cfg)
+        self.controller = Controller(self.design, self.cfg, grid_yaw_rad=self.grid.yaw_rad)
         self.rule = TrafficRule.from_radii(self.design.safety.tube_m, self.design.b, self.cfg.robot.footprint_radius_m,
                                            margin_m=2.0 * self.cfg.grid.resolution_m)
         self.rho = self.design.safety.tube_m + self.design.b + self.cfg.robot.footprint_radius_m
@@ -630,7 +631,8 @@ class RobotBrain:
         if timed is not None:
             kept = timed.cells[1:]  # a timed path keeps every cell: each has its tick
         else:
-            here_gu = (np.asarray(here, dtype=float) - np.asarray(self.grid.origin_xy_m)) / self.grid.resolution_m
+            here_gu = world_to_grid_units(np.asarray(here, dtype=float), self.grid.origin_xy_m,
+                                          self.grid.resolution_m, self.grid.yaw_rad)
             kept = smooth_path_from(self.grid.vertices, result.cells, here_gu)
         points = np.concatenate([np.asarray(here, dtype=float).reshape(1, 2), path_to_world(self.grid, kept)])
         planner = LocalPlanner(points, self.design, self.cfg.grid.resolution_m)

@@ -26,7 +26,7 @@ The model (all times in integer ticks):
   shortest path (an exact heuristic, so the completion is optimal for the windowed
   problem). Together with ``max_expansions`` this bounds the work per plan.
 
-Pure: numpy and tcod only, no transport, no clock.
+Pure: numpy, tcod and the grid frame of ``fleet.mapio``; no transport, no clock.
 """
 
 from __future__ import annotations
@@ -38,6 +38,8 @@ from typing import Protocol
 
 import numpy as np
 import tcod.path
+
+from fleet.mapio import world_to_grid_units
 
 #: A tick later than any plan: "forever".
 INF = 2**62
@@ -146,9 +148,10 @@ class DiskReservations:
 def reservations_from_paths(paths: list[TimedPath], static_points: list[tuple[float, float]], *,
                             origin_xy_m: tuple[float, float], resolution_m: float, separation_m: float,
                             now: int, slack_ticks: int, window_ticks: int,
-                            lags: list[int] | None = None) -> DiskReservations:
+                            lags: list[int] | None = None, yaw_rad: float = 0.0) -> DiskReservations:
     """The reservations of higher-priority robots' timed paths and of static points (held forever).
 
+    ``origin_xy_m``, ``resolution_m``, ``yaw_rad``: the grid's frame (``fleet.mapio``).
     ``lags`` (ticks, one per path, >= 0): how late each robot is against its own timing now;
     its ticks are shifted by it (a robot that is late stays late). Intervals that ended before
     ``now`` or begin after ``now + window_ticks`` are dropped.
@@ -173,9 +176,8 @@ def reservations_from_paths(paths: list[TimedPath], static_points: list[tuple[fl
         los.append(np.full(len(static_points), now, dtype=np.int64))
         his.append(np.full(len(static_points), INF, dtype=np.int64))
     if pts:
-        xy = np.concatenate(pts)
-        rc = np.stack([(xy[:, 1] - origin_xy_m[1]) / resolution_m - 0.5,
-                       (xy[:, 0] - origin_xy_m[0]) / resolution_m - 0.5], axis=1)
+        gu = world_to_grid_units(np.concatenate(pts), origin_xy_m, resolution_m, yaw_rad)  # (col, row)
+        rc = gu[:, ::-1] - 0.5  # cell (r, c)'s centre at (r, c)
         lo_all, hi_all = np.concatenate(los), np.concatenate(his)
     else:
         rc, lo_all, hi_all = np.zeros((0, 2)), np.zeros(0, np.int64), np.zeros(0, np.int64)

@@ -137,7 +137,8 @@ class SpaceTimeFollower:
                 res = reservations_from_paths([h.path for h in higher], static, origin_xy_m=self.grid.origin_xy_m,
                                               resolution_m=self.grid.resolution_m, separation_m=self.separation_m,
                                               now=tick, slack_ticks=self.slack, window_ticks=self.params.window_ticks,
-                                              lags=[h.lag for h in higher])
+                                              lags=[h.lag for h in higher],
+                                              yaw_rad=getattr(self.grid, "yaw_rad", 0.0))
                 got = plan_spacetime(self.grid.vertices, start, goal, tick, res, self.params, dist)
                 self.expansions += got.expansions
                 if got.ok:

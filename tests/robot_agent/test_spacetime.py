@@ -266,3 +266,12 @@ def test_retime_keeps_the_ticks_of_the_plan_and_gives_inserted_points_the_next_o
         k = int(np.argmin(np.hypot(*(dense - p).T)))
         assert got[k] == t
     assert (np.diff(got) >= 0).all()
+
+
+def test_reservations_follow_a_rotated_grid() -> None:
+    """A map with a yaw (fleet.mapio): the way-point's cell is found in the grid's own frame."""
+    tp = TimedPath(np.array([[-2.5, 1.5]]), np.array([0]))
+    res = reservations_from_paths([tp], [], origin_xy_m=(0.0, 0.0), resolution_m=1.0, separation_m=0.5, now=0,
+                                  slack_ticks=0, window_ticks=10, yaw_rad=math.pi / 2)
+    hit = [(r, c) for r in range(-3, 4) for c in range(-3, 4) if res.intervals(r, c)]
+    assert hit == [(2, 1)]

@@ -26,18 +26,77 @@ from fleet.errors import ConfigError
 #: Where a process connects, and the hub router listens, when told nothing: this machine.
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 
+#: A value that follows from the rest of the configuration (``"auto"`` in TOML). Held as NaN
+#: until :class:`FleetConfig` resolves it, so the field keeps its float type.
+AUTO = math.nan
+#: The keys that accept ``"auto"``.
+AUTO_KEYS = ("grid.inflation_radius_m", "tasks.arrival_tolerance_m")
+
+
+@dataclass(frozen=True)
+class RobotModel:
+    """A robot preset: the input bounds U and the covering disk of one commercial robot."""
+
+    v_max_mps: float
+    w_max_radps: float
+    footprint_radius_m: float
+
+
+#: ``robot.model`` presets (sources in docs/parameters.md: the ROBOTIS e-manual's specifications).
+ROBOT_MODELS: dict[str, RobotModel] = {
+    # 0.281 x 0.306 m, half-diagonal 0.208 m: today's defaults (the paper's robot).
+    "turtlebot3_waffle": RobotModel(0.26, 1.82, 0.21),
+    # 0.138 x 0.178 m; 0.105 m is the radius ROBOTIS' own Nav2 parameters give the Burger.
+    "turtlebot3_burger": RobotModel(0.22, 2.84, 0.105),
+}
+DEFAULT_MODEL = "turtlebot3_waffle"
+
+
+def is_auto(value: float) -> bool:
+    """Whether ``value`` is the unresolved :data:`AUTO`."""
+    return isinstance(value, float) and math.isnan(value)
+
+
+def arrival_bound_m(resolution_m: float) -> float:
+    """The design's arrival bound (m): the robot counts itself arrived once its centre is within
+    C = sqrt(2) R of the path's last way-point (the centre of the zone's cell, Section III), and
+    the zone lies within sqrt(2)/2 R of that centre: 1.5 sqrt(2) R in all."""
+    return 1.5 * math.sqrt(2.0) * resolution_m
+
+
+def smallest_safe_inflation_m(tube_m: float, b_m: float, footprint_m: float, resolution_m: float) -> float:
+    """The smallest R_F with ``tube + b + footprint + sqrt(2)/2 R <= R_F``, rounded up to the
+    next centimetre (the rounding absorbs floating-point noise of a whole number of cm)."""
+    need = tube_m + b_m + footprint_m + math.sqrt(2.0) / 2.0 * resolution_m
+    return math.ceil(round(need * 100.0, 9)) / 100.0
+
 
 @dataclass(frozen=True)
 class RobotConfig:
-    """The robot's body and its input bounds U of (5)."""
+    """The robot's body and its input bounds U of (5).
 
-    v_max_mps: float = 0.26
-    w_max_radps: float = 1.82
+    ``model`` names a preset (:data:`ROBOT_MODELS`) that gives every value not set by hand.
+    """
+
+    model: str = DEFAULT_MODEL
+    v_max_mps: float = AUTO
+    w_max_radps: float = AUTO
     #: Radius of the disk that covers the body (a TurtleBot3 Waffle is 0.281 x 0.306 m,
     #: half-diagonal 0.208 m).
-    footprint_radius_m: float = 0.21
+    footprint_radius_m: float = AUTO
+
+    def __post_init__(self) -> None:
+        preset = ROBOT_MODELS.get(self.model)
+        if preset is None:
+            return  # validate() names the key
+        for name in ("v_max_mps", "w_max_radps", "footprint_radius_m"):
+            if is_auto(getattr(self, name)):
+                object.__setattr__(self, name, getattr(preset, name))
 
     def validate(self, where: str) -> None:
+        if self.model not in ROBOT_MODELS:
+            raise ConfigError(unknown_key_reason(self.model, ROBOT_MODELS).replace("unknown key", "unknown model"),
+                              file=where, field="robot.model")
         _positive(where, "robot.v_max_mps", self.v_max_mps)
         _positive(where, "robot.w_max_radps", self.w_max_radps)
         _positive(where, "robot.footprint_radius_m", self.footprint_radius_m)
@@ -90,8 +149,9 @@ class GridConfig:
     resolution_m: float = 0.05
     #: Inflation radius R_F of (14): no vertex within this distance of obstacle evidence.
     #: The paper's 0.25 m is smaller than a Waffle's footprint plus its tracking tube; see
-    #: the safety inequality in docs/parameters.md.
-    inflation_radius_m: float = 0.40
+    #: the safety inequality in docs/parameters.md. ``"auto"``: the smallest value that
+    #: satisfies it, rounded up to the next centimetre.
+    inflation_radius_m: float = AUTO
     #: Added to the footprint radius for the neighbour exclusion (15): LiDAR hits within
     #: footprint + margin of a neighbour's centre are the neighbour, not an obstacle.
     neighbour_margin_m: float = 0.08
@@ -222,6 +282,18 @@ class MapServerConfig:
 
 
 @dataclass(frozen=True)
+class TasksConfig:
+    """What counts as a completed task."""
+
+    #: A task is completed only when the robot's centre is within this distance of the zone's
+    #: own position. ``"auto"``: the design's arrival bound, 1.5 sqrt(2) R (``fleet design``).
+    arrival_tolerance_m: float = AUTO
+
+    def validate(self, where: str) -> None:
+        _positive(where, "tasks.arrival_tolerance_m", self.arrival_tolerance_m)
+
+
+@dataclass(frozen=True)
 class ZenohConfig:
     """Zenoh session settings shared by every process."""
 
@@ -255,12 +327,34 @@ class FleetConfig:
     traffic: TrafficConfig = field(default_factory=TrafficConfig)
     world: WorldConfig = field(default_factory=WorldConfig)
     map_server: MapServerConfig = field(default_factory=MapServerConfig)
+    tasks: TasksConfig = field(default_factory=TasksConfig)
     zenoh: ZenohConfig = field(default_factory=ZenohConfig)
+    #: The keys given as ``"auto"`` (or not given) and resolved here: a process that computes
+    #: the design may raise an auto inflation the start term alone does not cover
+    #: (:func:`robot_agent.design.settle_inflation`).
+    auto: frozenset[str] = field(default=frozenset(), init=False, compare=False, repr=False)
+
+    def __post_init__(self) -> None:
+        resolved = set()
+        if is_auto(self.grid.inflation_radius_m) and self.robot.model in ROBOT_MODELS:
+            # The design's tube is max(largest set, b + sqrt(2)/2 R); the start term is the
+            # larger at every preset. A design that finds otherwise raises the value.
+            b, res = self.controller.b_m, self.grid.resolution_m
+            tube_start = b + math.sqrt(2.0) / 2.0 * res
+            value = smallest_safe_inflation_m(tube_start, b, self.robot.footprint_radius_m, res)
+            object.__setattr__(self, "grid", dataclasses.replace(self.grid, inflation_radius_m=value))
+            resolved.add("grid.inflation_radius_m")
+        if is_auto(self.tasks.arrival_tolerance_m):
+            value = arrival_bound_m(self.grid.resolution_m)
+            object.__setattr__(self, "tasks", dataclasses.replace(self.tasks, arrival_tolerance_m=value))
+            resolved.add("tasks.arrival_tolerance_m")
+        object.__setattr__(self, "auto", frozenset(resolved))
 
     def validate(self, where: str) -> None:
         """Check each section, then the cross-section conditions that the design needs."""
         for f in dataclasses.fields(self):
-            getattr(self, f.name).validate(where)
+            if f.init:
+                getattr(self, f.name).validate(where)
         r_d = math.hypot(self.disturbance.eps_v * self.robot.v_max_mps,
                          self.controller.b_m * self.disturbance.eps_w * self.robot.w_max_radps)
         r_q = min(self.robot.v_max_mps, self.controller.b_m * self.robot.w_max_radps)
@@ -275,16 +369,22 @@ class FleetConfig:
             raise ConfigError("must exceed grid.resolution_m", file=where, field="lidar.range_max_m")
 
 
-def load_config(text: str | None, source: str = "<defaults>", overrides: Sequence[str] = ()) -> FleetConfig:
+def load_config(text: str | None, source: str = "<defaults>", overrides: Sequence[str] = (),
+                base: Mapping[str, Any] | None = None, base_source: str = "<scenario [config]>") -> FleetConfig:
     """Parse TOML ``text`` (``None`` for the defaults), apply ``overrides`` and validate.
 
     ``source`` names the file in errors. Each override is ``section.key=value`` with a
-    TOML value (``controller.b_m=0.08``, ``controller.thetas_deg=[0,90]``).
+    TOML value (``controller.b_m=0.08``, ``controller.thetas_deg=[0,90]``). ``base`` (a
+    scenario's ``[config]`` table, named ``base_source`` in errors) lies under the file:
+    scenario ``[config]`` < configuration file < ``--set``.
     """
     raw: dict[str, Any] = {}
+    if base:
+        from_dict(FleetConfig, base, base_source)  # its own unknown keys name the scenario
+        raw = _deep_copy(base)
     if text is not None:
         try:
-            raw = tomllib.loads(text)
+            raw = _deep_merge(raw, tomllib.loads(text))
         except tomllib.TOMLDecodeError as exc:
             raise ConfigError(f"not valid TOML: {exc}", file=source) from exc
     raw = apply_overrides(raw, overrides)
@@ -320,7 +420,7 @@ def apply_overrides(raw: Mapping[str, Any], overrides: Sequence[str], source: st
 def to_dict(obj: Any) -> Any:
     """A plain, TOML- and msgpack-friendly dict of a config dataclass."""
     if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
-        return {f.name: to_dict(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+        return {f.name: to_dict(getattr(obj, f.name)) for f in dataclasses.fields(obj) if f.init}
     if isinstance(obj, tuple):
         return [to_dict(v) for v in obj]
     return obj
@@ -331,13 +431,16 @@ def from_dict(cls: type, raw: Mapping[str, Any], source: str, prefix: str = "") 
     if not isinstance(raw, Mapping):
         raise ConfigError(f"expected a table, got {type(raw).__name__}", file=source, field=prefix.rstrip(".") or None)
     hints = typing.get_type_hints(cls)
-    fields = {f.name: f for f in dataclasses.fields(cls)}
+    fields = {f.name: f for f in dataclasses.fields(cls) if f.init}
     for key in raw:
         if key not in fields:
             raise ConfigError(unknown_key_reason(key, fields), file=source, field=f"{prefix}{key}")
     kwargs: dict[str, Any] = {}
     for name in fields:
         if name not in raw:
+            continue
+        if f"{prefix}{name}" in AUTO_KEYS and raw[name] == "auto":
+            kwargs[name] = AUTO
             continue
         kwargs[name] = coerce(hints[name], raw[name], source, f"{prefix}{name}")
     return cls(**kwargs)
@@ -402,6 +505,16 @@ def coerce(hint: Any, value: Any, source: str, name: str) -> Any:
 def _positive(where: str, name: str, value: float) -> None:
     if not value > 0:
         raise ConfigError(f"must be > 0, got {value}", file=where, field=name)
+
+
+def _deep_merge(under: Mapping[str, Any], over: Mapping[str, Any]) -> dict[str, Any]:
+    out = _deep_copy(under)
+    for k, v in over.items():
+        if isinstance(v, Mapping) and isinstance(out.get(k), Mapping):
+            out[k] = _deep_merge(out[k], v)
+        else:
+            out[k] = _deep_copy(v) if isinstance(v, Mapping) else v
+    return out
 
 
 def _deep_copy(raw: Mapping[str, Any]) -> dict[str, Any]:

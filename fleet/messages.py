@@ -530,7 +530,7 @@ class RobotStatus(Message):
 
     ``holds`` are disks (x, y, radius) in metres that the robot occupies or has reserved
     (traffic rule): the first is the current way-point, the second (if any) the claimed next
-    one; ``phase`` is idle | moving | arrived | yielding | waiting | blocked.
+    one; ``phase`` is idle | moving | arrived | unreachable | yielding | waiting | blocked | trapped.
     """
 
     KEY: ClassVar[str] = "robot/{id}/status"
@@ -553,6 +553,9 @@ class RobotStatus(Message):
     blocked_by: int = _num(-1, 2**31, default=-1)  # the robot that has kept this one from advancing past the deadlock timeout
     yielding_to: int = _num(-1, 2**31, default=-1)  # the robot this one makes way for (deadlock resolution)
     path_tick: int = _num(-1, 2**62, default=-1)  # the tick of the robot/N/path this robot follows (-1: none yet)
+    # |p - goal| (m) by the robot's own reckoning when its task ended (phase arrived or
+    # unreachable), -1 otherwise. The summary measures the same from the world's RobotState.
+    arrival_distance_m: float = _num(-1.0, 1e9, default=-1.0)
 
 
 @dataclass(frozen=True, kw_only=True)

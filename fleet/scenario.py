@@ -81,6 +81,8 @@ class Scenario:
     unknown_is_open: bool = False
     #: The text it was parsed from, recorded in the MCAP metadata.
     text: str = field(default="", repr=False, compare=False)
+    #: The ``[config]`` table: configuration overrides under the configuration file and ``--set``.
+    config: Mapping[str, Any] = field(default_factory=dict, compare=False)
 
     def robot_ids(self) -> list[int]:
         return [r.id for r in self.robots]
@@ -92,7 +94,7 @@ class Scenario:
         return None
 
 
-_TOP_KEYS = ("name", "map", "robots", "zones", "obstacles", "tasks")
+_TOP_KEYS = ("name", "map", "robots", "zones", "obstacles", "tasks", "config")
 _MAP_KEYS = ("yaml", "unknown_is_open")
 _ROBOT_KEYS = ("id", "pose")
 _OBSTACLE_KEYS = ("kind", "center", "size", "radius", "speed", "route", "appear_s", "vanish_s")
@@ -131,6 +133,10 @@ def parse_scenario(text: str, source: str, base_dir: Path) -> Scenario:
     unknown_is_open = map_raw.get("unknown_is_open", False)
     if not isinstance(unknown_is_open, bool):
         raise ConfigError(f"expected true or false, got {unknown_is_open!r}", file=source, field="map.unknown_is_open")
+
+    config_raw = raw.get("config", {})
+    if not isinstance(config_raw, Mapping):
+        raise ConfigError("expected a table of configuration sections", file=source, field="config")
 
     robots_raw = raw.get("robots", [])
     if not isinstance(robots_raw, list) or not robots_raw:
@@ -198,6 +204,7 @@ def parse_scenario(text: str, source: str, base_dir: Path) -> Scenario:
         tasks=tuple(tasks),
         unknown_is_open=unknown_is_open,
         text=text,
+        config=dict(config_raw),
     )
 
 

@@ -35,7 +35,10 @@ from robot_agent.traffic import Neighbour, TrafficRule, in_range, priority_key
 #: How many way-points ahead of its current one a robot may claim.
 CLAIM_LOOKAHEAD = 8
 #: Phases in which a robot is not going anywhere: others plan around it and outrank it.
-PARKED_PHASES = ("idle", "arrived", "waiting", "blocked", "trapped")
+PARKED_PHASES = ("idle", "arrived", "unreachable", "waiting", "blocked", "trapped")
+#: The phases that end a task: at its zone, or as near as the graph allows but farther than
+#: ``tasks.arrival_tolerance_m`` (the report carries the distance).
+DONE_PHASES = ("arrived", "unreachable")
 #: Extra path cost (m) of passing a neighbour that has blocked this robot: a cost, not a wall.
 BLOCKER_COST_M = 30.0
 
@@ -59,6 +62,8 @@ class Decision:
     holds: np.ndarray  # (k, 3): x, y, radius
     blocked_by: int = -1
     yielding_to: int = -1
+    #: |p - goal| (m) when the task ended (phase arrived or unreachable); -1 otherwise.
+    arrival_distance_m: float = -1.0
 
 
 def _any_in(values: np.ndarray, sorted_cells: np.ndarray) -> bool:
@@ -105,6 +110,8 @@ class RobotBrain:
     home: tuple[float, float] | None = None  # the way-point held when not moving
     phase: str = "idle"
     done_task: int = -1
+    done_phase: str = "arrived"  # how done_task ended: arrived | unreachable
+    done_distance_m: float = -1.0  # |p - goal| (m) then
     need_plan: bool = False
     ahead_m: float = math.inf
     behind_m: float = math.inf
@@ -225,7 +232,7 @@ class RobotBrain:
             w_prev, w_curr = target.w_prev, target.w_curr
             self.home = (float(w_curr[0]), float(w_curr[1]))
             if target.done:
-                self._arrive(tick)
+                self._arrive(tick, x, y)
         else:
             w_prev = w_curr = np.asarray(self.home, dtype=float)
 
@@ -271,9 +278,10 @@ class RobotBrain:
         return Decision(v=v, w=w, reason=reason, phase=self.phase, waypoint=(float(w_curr[0]), float(w_curr[1])),
                         claim=claim_xy, set_index=step.set_index, priority=self.priority, rays=rays, path=new_path,
                         goal=(float(task.goal[0]), float(task.goal[1])) if task is not None else None,
-                        task_id=self.done_task if self.phase == "arrived" else (task.task_id if task else -1),
+                        task_id=self.done_task if self.phase in DONE_PHASES else (task.task_id if task else -1),
                         holds=np.asarray(holds, dtype=np.float32), blocked_by=blocked_by,
-                        yielding_to=self.yielding_to)
+                        yielding_to=self.yielding_to,
+                        arrival_distance_m=self.done_distance_m if self.phase in DONE_PHASES else -1.0)
 
     def _intruder(self, rays: Rays, neighbour_xy: np.ndarray) -> bool:
         """Whether a return within footprint + stop distance lies away from known obstacles and neighbours."""
@@ -335,7 +343,7 @@ class RobotBrain:
                 self._start_yield(tick, x, y, max(higher, key=lambda n: priority_key(n.priority, n.robot_id)),
                                   paths, neighbours, trapped=False)
                 return
-            if other is None or other.phase in ("arrived", "idle") or other.yielding_to == self.robot_id:
+            if other is None or other.phase in (*DONE_PHASES, "idle") or other.yielding_to == self.robot_id:
                 clear = True  # gone, done, or it makes way for this robot instead
             elif (tick - self.yield_since) % 10 == 0 and other.blocked_by != self.robot_id and \
                     self._path_clear_of(other, paths.get(other.robot_id), (x, y)):
@@ -398,7 +406,7 @@ class RobotBrain:
         if self.task is not None and self.done_task != self.task.task_id:
             self.phase, self.need_plan = "moving", True
         else:
-            self.phase = "arrived" if self.task is not None else "idle"
+            self.phase = self.done_phase if self.task is not None else "idle"
 
     def _remaining(self, other: Neighbour, path: np.ndarray | None) -> np.ndarray:
         pts = [np.asarray(other.hold, dtype=float)]
@@ -493,13 +501,17 @@ class RobotBrain:
             return None
         return np.asarray(self.task.goal, dtype=float)
 
-    def _arrive(self, tick: int) -> None:
+    def _arrive(self, tick: int, x: float, y: float) -> None:
         if self.yielding_to >= 0:
             self.phase = "waiting"
             self.route = None
             return
-        self.phase = "arrived"
         assert self.task is not None
+        # At the end of the path: the task is done only if that is at its zone. A path that
+        # ends elsewhere (the zone's cell is no vertex the robot can reach) says how far.
+        d = math.hypot(x - float(self.task.goal[0]), y - float(self.task.goal[1]))
+        self.phase = self.done_phase = "arrived" if d <= self.cfg.tasks.arrival_tolerance_m else "unreachable"
+        self.done_distance_m = d
         self.done_task = self.task.task_id
         self.route = None
         self.avoid.clear()

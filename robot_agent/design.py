@@ -36,7 +36,7 @@ import numpy as np
 import scipy.sparse as sp
 from numpy.typing import ArrayLike, NDArray
 
-from fleet.config import FleetConfig
+from fleet.config import FleetConfig, smallest_safe_inflation_m
 from fleet.errors import ConfigError, DesignError
 
 Float = NDArray[np.float64]
@@ -390,6 +390,13 @@ class Safety:
     #: The paper's C of (10): sqrt(2) R.
     goal_tolerance_m: float
 
+    @property
+    def arrival_bound_m(self) -> float:
+        """Bound on ||p - zone|| when the robot counts itself arrived: C from the path's last
+        way-point (its cell's centre) plus half a cell diagonal to the zone itself; the
+        default of ``tasks.arrival_tolerance_m``."""
+        return self.goal_tolerance_m + self.cell_half_diagonal_m
+
 
 @dataclass(frozen=True)
 class Design:
@@ -701,6 +708,21 @@ def _tup(m: Float) -> tuple[tuple[float, float], tuple[float, float]]:
     return ((float(m[0, 0]), float(m[0, 1])), (float(m[1, 0]), float(m[1, 1])))
 
 
+def settle_inflation(design: Design, cfg: FleetConfig) -> FleetConfig:
+    """``cfg`` with an ``"auto"`` inflation raised to what the design's tube needs, when the
+    start term alone (what :class:`fleet.config.FleetConfig` can know) falls short. A value
+    given by hand is left for :func:`check_safety` to judge."""
+    if "grid.inflation_radius_m" not in cfg.auto:
+        return cfg
+    s = design.safety
+    need = smallest_safe_inflation_m(s.tube_m, s.b_m, cfg.robot.footprint_radius_m, design.resolution_m)
+    if need <= cfg.grid.inflation_radius_m:
+        return cfg
+    out = dataclasses.replace(cfg, grid=dataclasses.replace(cfg.grid, inflation_radius_m=need))
+    object.__setattr__(out, "auto", cfg.auto)
+    return out
+
+
 def check_safety(design: Design, cfg: FleetConfig, source: str = "<config>") -> None:
     """Raise ConfigError naming ``grid.inflation_radius_m`` when the safety inequality fails."""
     s = design.safety
@@ -743,6 +765,7 @@ def design_to_dict(design: Design) -> dict[str, Any]:
             "inflation_radius_m": s.inflation_radius_m,
             "margin_m": s.margin_m,
             "ok": s.ok,
+            "arrival_bound_m": s.arrival_bound_m,
         },
     }
 
@@ -774,6 +797,8 @@ def design_table(design: Design) -> str:
         f"{'ok' if s.ok else 'VIOLATED'} (margin {s.margin_m:+.4f} m)",
         f"  tube = max(sets {s.tube_sets_m:.4f}, start {s.tube_start_m:.4f}) m; "
         f"settled |p - goal| <= {s.ultimate_bound_m:.4f} m (C = sqrt(2) R = {s.goal_tolerance_m:.4f} m)",
+        f"  arrival bound |p - zone| <= C + sqrt(2)/2 R = {s.arrival_bound_m:.4f} m "
+        "(the default of tasks.arrival_tolerance_m)",
     ]
     return "\n".join(lines)
 

@@ -29,7 +29,7 @@ from fleet.messages import Clock, Command, MapDelta, MapSnapshot, Path as PathMs
     RobotStatus, Scan, Task
 from fleet.runtime.node import Node
 
-from robot_agent.brain import Decision, RobotBrain
+from robot_agent.brain import DONE_PHASES, Decision, RobotBrain
 from robot_agent.design import Design
 
 #: Statuses kept per neighbour (ticks), enough for lockstep's k-1 and a little slack.
@@ -227,7 +227,7 @@ def run_robot(session: zenoh.Session, namespace: str, cfg: FleetConfig, robot_id
             node.put(f"robot/{robot_id}/status", status)
             # The scheduler acts on a robot's task id and arrival only: it hears of each change
             # at once, and of the rest (pose, that the robot is alive) once a period.
-            seen = (d.task_id, d.phase == "arrived")
+            seen = (d.task_id, d.phase in DONE_PHASES)
             report = report_due(last_report, k, seen, report_every)
             if report:
                 last_report = (k, seen)
@@ -382,4 +382,4 @@ def _status(robot_id: int, k: int, stamp: float, seq: int, state: RobotState, d:
                        v=d.v, w=d.w, phase=d.phase, task_id=d.task_id, goal=goal,
                        waypoint=np.asarray(d.waypoint, dtype=np.float64), set_index=d.set_index, map_version=version,
                        holds=d.holds, priority=d.priority, rejected=rejected, blocked_by=d.blocked_by,
-                       yielding_to=d.yielding_to, path_tick=path_tick)
+                       yielding_to=d.yielding_to, path_tick=path_tick, arrival_distance_m=d.arrival_distance_m)

@@ -97,7 +97,7 @@ def world(scenario: str = ScenarioOpt, robots: Optional[int] = RobotsOpt, map: O
     from simworld.node import run_world
     from simworld.physics import World
 
-    c = common(connect, listen, namespace, config, set, zenoh_config, log_level)
+    c = common(connect, listen, namespace, config, set, zenoh_config, log_level, scenario=scenario)
     sc, occ, _ = load_scenario_checked(scenario, robots, map, c.cfg)
     log, stop, zconf = _session_and_stop(c, "world")
     w = World(sc, occ, c.cfg, np.random.default_rng(seed))
@@ -120,7 +120,7 @@ def map_server(scenario: str = ScenarioOpt, map: Optional[Path] = MapOpt,
     from fleet.grid import decode_grid
     from map_server.node import SNAPSHOT_FILE, run_map_server
 
-    c = common(connect, listen, namespace, config, set, zenoh_config, log_level)
+    c = common(connect, listen, namespace, config, set, zenoh_config, log_level, scenario=scenario)
     log, stop, zconf = _session_and_stop(c, "map_server")
     grid = None
     if state_dir is not None and (state_dir / SNAPSHOT_FILE).exists():
@@ -145,23 +145,29 @@ def robot(id: int = typer.Option(..., "--id", help="This robot's id (a positive 
     """One robot: LiDAR handling, map replica, planner, local planner and controller."""
     from fleet.launch.options import common
     from fleet.runtime.transport import open_session
-    from robot_agent.design import DirectoryDesignCache, check_safety, design_controller
+    from robot_agent.design import DirectoryDesignCache, check_safety, design_controller, settle_inflation
     from robot_agent.node import run_robot
 
     if id < 1:
         raise FleetError(f"must be a positive integer, got {id}", field="--id")
     c = common(connect, listen, namespace, config, set, zenoh_config, log_level)
     # An unsafe configuration is refused before anything touches the network.
-    design = design_controller(c.cfg, DirectoryDesignCache(cache_dir) if cache_dir else None)
-    check_safety(design, c.cfg, c.source)
+    cache = DirectoryDesignCache(cache_dir) if cache_dir else None
+    design = design_controller(c.cfg, cache)
+    cfg = settle_inflation(design, c.cfg)
+    if cfg != c.cfg:
+        design = design_controller(cfg, cache)
+    check_safety(design, cfg, c.source)
     log, stop, zconf = _session_and_stop(c, f"robot{id}")
     with open_session(zconf) as session:
-        run_robot(session, c.namespace, c.cfg, id, design, stop, log)
+        run_robot(session, c.namespace, cfg, id, design, stop, log)
 
 
 @app.command()
 @user_errors
-def scheduler(scenario: str = ScenarioOpt, robots: Optional[int] = RobotsOpt,
+def scheduler(scenario: str = ScenarioOpt, robots: Optional[int] = RobotsOpt, map: Optional[Path] = MapOpt,
+              state_dir: Optional[Path] = typer.Option(None, "--state-dir", help="Where the next task id is kept; a "
+                                                       "restart continues from it (and from the robots' reports)."),
               connect: list[str] = ConnectOpt, listen: list[str] = ListenOpt, namespace: str = NamespaceOpt,
               config: Optional[Path] = ConfigOpt, set: list[str] = SetOpt, zenoh_config: Optional[Path] = ZenohOpt,
               log_level: str = LogOpt) -> None:
@@ -170,11 +176,11 @@ def scheduler(scenario: str = ScenarioOpt, robots: Optional[int] = RobotsOpt,
     from fleet.scheduler.node import run_scheduler
     from fleet.runtime.transport import open_session
 
-    c = common(connect, listen, namespace, config, set, zenoh_config, log_level)
-    sc, _, _ = load_scenario_checked(scenario, robots, None, c.cfg)
+    c = common(connect, listen, namespace, config, set, zenoh_config, log_level, scenario=scenario)
+    sc, _, _ = load_scenario_checked(scenario, robots, map, c.cfg)
     log, stop, zconf = _session_and_stop(c, "scheduler")
     with open_session(zconf) as session:
-        run_scheduler(session, c.namespace, sc, c.cfg, stop, log)
+        run_scheduler(session, c.namespace, sc, c.cfg, stop, log, state_dir=state_dir)
 
 
 @app.command()
@@ -192,7 +198,7 @@ def record(out: Path = typer.Option(Path("run.mcap"), "--out", help="The MCAP fi
     from fleet.scenario import load_scenario
     from fleet.runtime.transport import open_session
 
-    c = common(connect, listen, namespace, config, set, zenoh_config, log_level)
+    c = common(connect, listen, namespace, config, set, zenoh_config, log_level, scenario=scenario)
     sc = load_scenario(scenario_path(scenario))
     log, stop, zconf = _session_and_stop(c, "recorder")
     meta = fleet_metadata(c.config_text, sc.text, seed, {"namespace": c.namespace, "scenario_name": sc.name,
@@ -237,18 +243,22 @@ def router(listen: list[str] = typer.Option([DEFAULT_ENDPOINT], "--listen", help
 @app.command()
 @user_errors
 def design(json_out: bool = typer.Option(False, "--json", help="Print JSON instead of a table."),
+           scenario: Optional[str] = typer.Option(None, "--scenario", help="Take the [config] table of this scenario."),
            config: Optional[Path] = ConfigOpt, set: list[str] = SetOpt) -> None:
     """Print the offline controller design: r_d, r_q, K, the sets and the safety inequality."""
     from fleet.launch.options import common
-    from robot_agent.design import check_safety, design_controller, design_table, design_to_dict
+    from robot_agent.design import check_safety, design_controller, design_table, design_to_dict, settle_inflation
 
-    c = common([], [], "fleet", config, set, None, "warning")
+    c = common([], [], "fleet", config, set, None, "warning", scenario=scenario)
     d = design_controller(c.cfg)
+    cfg = settle_inflation(d, c.cfg)
+    if cfg != c.cfg:
+        d = design_controller(cfg)
     if json_out:
         typer.echo(json.dumps(design_to_dict(d), indent=2))
     else:
         typer.echo(design_table(d))
-    check_safety(d, c.cfg, c.source)
+    check_safety(d, cfg, c.source)
 
 
 @app.command()
@@ -273,7 +283,10 @@ def up(scenario: str = ScenarioOpt, robots: Optional[int] = RobotsOpt,
                                realtime=realtime, namespace=namespace, config=config, sets=tuple(set),
                                log_level=log_level, progress=sys.stderr.isatty() if progress is None else progress,
                                design_cache=design_cache, preload=preload))
-    typer.echo(json.dumps(summary, indent=2))
+    # The same figures as OUT/summary.json; its per-task log and the figures' sources stay in the file.
+    shown = {k: v for k, v in summary.items() if k not in ("task_log", "sources")}
+    shown["task_log"] = f"{len(summary.get('task_log') or [])} tasks in {out / 'summary.json'}"
+    typer.echo(json.dumps(shown, indent=2))
     if summary.get("failed"):
         raise typer.Exit(1)
     if summary.get("interrupted"):

@@ -213,6 +213,11 @@ def trial_row(seed: int, *, summary: Mapping[str, Any] | None, exit_code: int | 
     row["min_obstacle_clearance_m"] = _num(s.get("min_obstacle_clearance_m"))
     row["tasks_assigned"] = _num(tasks.get("assigned"))
     row["tasks_completed"] = completed
+    row["tasks_failed"] = _num(tasks.get("failed"))
+    row["tasks_in_progress"] = _num(tasks.get("in_progress"))
+    arrival = tasks.get("arrival_distance_m") if isinstance(tasks.get("arrival_distance_m"), Mapping) else {}
+    row["task_arrival_distance_max_m"] = _num(arrival.get("max"))
+    row["task_arrival_distance_p95_m"] = _num(arrival.get("p95"))
     row["tasks_per_hour"] = completed / sim * 3600.0 if completed is not None and sim else None
     row["cmd_bound_violations"] = _num(s.get("cmd_bound_violations"))
     row["max_final_goal_distance_m"] = max(goals.final.values()) if goals is not None and goals.final else None
@@ -261,6 +266,12 @@ def totals(rows: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
         out[key] = min(vals) if vals else None
     out["tasks_assigned"] = total("tasks_assigned")
     out["tasks_completed"] = total("tasks_completed")
+    out["tasks_failed"] = total("tasks_failed")
+    out["tasks_in_progress"] = total("tasks_in_progress")
+    # The worst trial's figure: every completion of every trial lies within the max.
+    for key in ("task_arrival_distance_max_m", "task_arrival_distance_p95_m"):
+        vals = _values(rows, key)
+        out[key] = max(vals) if vals else None
     out["tasks_per_hour"] = {"mean": sum(tph) / len(tph) if tph else None, "min": min(tph) if tph else None,
                              "max": max(tph) if tph else None}
     out["cmd_bound_violations"] = total("cmd_bound_violations")
@@ -390,7 +401,8 @@ def _describe(row: Mapping[str, Any]) -> str:
     dmin = row.get("min_inter_robot_distance_m")
     text = (f"{row.get('collisions')} collisions ({row.get('collisions_robot_caused')} robot-caused), "
             f"min distance {dmin:.3f} m, " if dmin is not None else f"{row.get('collisions')} collisions, ")
-    text += f"{row.get('tasks_completed')} tasks done, {row['wall_time_s']:.0f} s wall"
+    text += (f"{row.get('tasks_completed')} tasks done, {row.get('tasks_failed')} failed, "
+             f"{row['wall_time_s']:.0f} s wall")
     if row.get("error") is not None:
         text += f"; FAILED: {row['error']}"
     return text

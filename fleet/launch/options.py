@@ -37,8 +37,16 @@ class Common:
 
 
 def common(connect: list[str], listen: list[str], namespace: str, config: Optional[Path], sets: list[str],
-           zenoh_config: Optional[Path], log_level: str) -> Common:
-    """Load the configuration and validate the shared options."""
+           zenoh_config: Optional[Path], log_level: str, scenario: Optional[str] = None) -> Common:
+    """Load the configuration and validate the shared options.
+
+    ``scenario`` (a name or file): its ``[config]`` table lies under the file and ``--set``.
+    """
+    base: dict[str, Any] = {}
+    base_source = "<scenario [config]>"
+    if scenario is not None:
+        sc = load_scenario(scenario_path(scenario))
+        base, base_source = dict(sc.config), f"{sc.source} [config]"
     text = None
     source = "--set" if sets else "<defaults>"
     if config is not None:
@@ -47,12 +55,27 @@ def common(connect: list[str], listen: list[str], namespace: str, config: Option
             text = Path(config).read_text(encoding="utf-8")
         except OSError as exc:
             raise FleetError(f"cannot read: {exc.strerror or exc}", file=source) from None
-    cfg = load_config(text, source, sets)
+    cfg = load_config(text, source, sets, base=base, base_source=base_source)
     if not namespace or any(c in namespace for c in "*$?#") or namespace.startswith("/") or namespace.endswith("/"):
         raise FleetError(f"not a usable key prefix: {namespace!r}", field="--namespace")
     return Common(connect=tuple(connect), listen=tuple(listen), namespace=namespace, cfg=cfg,
                   config_text=config_toml(cfg), zenoh_json5=read_json5_file(str(zenoh_config)) if zenoh_config else None,
                   log_level=log_level, source=source)
+
+
+def settled(c: Common, cache: Any = None) -> Common:
+    """The options with the configuration settled on the controller design: an ``"auto"``
+    inflation raised if the design's tube needs it, and the safety inequality checked
+    (refused with the key named). The design takes seconds; ``cache`` keeps it."""
+    from dataclasses import replace
+
+    from robot_agent.design import check_safety, design_controller, settle_inflation
+
+    cfg = settle_inflation(design_controller(c.cfg, cache), c.cfg)
+    if cfg.grid.inflation_radius_m != c.cfg.grid.inflation_radius_m:
+        c = replace(c, cfg=cfg, config_text=config_toml(cfg))
+    check_safety(design_controller(c.cfg, cache), c.cfg, c.source)
+    return c
 
 
 def config_toml(cfg: FleetConfig) -> str:

@@ -53,6 +53,8 @@ class UpOptions:
     seed: int
     duration_s: float
     out: Path
+    #: A ROS map YAML used instead of the scenario's (``fleet up --map``).
+    map: Path | None = None
     realtime: bool = False
     namespace: str | None = None
     config: Path | None = None
@@ -171,17 +173,21 @@ def run_up(opts: UpOptions, err: IO[str] | None = None) -> dict[str, Any]:
 
     err = err or sys.stderr
     out = opts.out
-    c = common([], [], opts.namespace or "fleet", opts.config, list(opts.sets), None, opts.log_level)
-    scenario, occ, _ = load_scenario_checked(opts.scenario, opts.robots, None, c.cfg)
-    _check_safety(c.cfg, c.source, opts.design_cache_dir())
+    c = common([], [], opts.namespace or "fleet", opts.config, list(opts.sets), None, opts.log_level,
+               scenario=opts.scenario)
+    c = _check_safety(c, opts.design_cache_dir())
+    scenario, occ, _ = load_scenario_checked(opts.scenario, opts.robots, opts.map, c.cfg)
     out.mkdir(parents=True, exist_ok=True)
     namespace = opts.namespace or f"fleet_{uuid.uuid4().hex[:8]}"
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    # A fresh run's task ids start at 1: the state kept is for a scheduler restarted within a run.
+    (out / "scheduler_state" / "scheduler_state.json").unlink(missing_ok=True)
     config_path = out / "config.toml"
     config_path.write_text(c.config_text)  # the resolved configuration, shared by every child
     base = ["--connect", endpoint, "--namespace", namespace, "--config", str(config_path)]
     print(f"fleet up: router on {endpoint}, namespace {namespace}, output in {out}", file=err, flush=True)
     scen = ["--scenario", opts.scenario] + (["--robots", str(opts.robots)] if opts.robots else [])
+    map_args = ["--map", str(Path(opts.map).resolve())] if opts.map is not None else []
     mcap_path = out / "run.mcap"
     fleet = Fleet(out, opts.log_level, preload=opts.preload, info={"endpoint": endpoint, "namespace": namespace})
     t_wall0 = time.monotonic()
@@ -206,9 +212,10 @@ def run_up(opts: UpOptions, err: IO[str] | None = None) -> dict[str, Any]:
             try:
                 fleet.start("recorder", ["record", "--out", str(mcap_path), "--seed", str(opts.seed), *scen, *base])
                 watcher.wait_alive(["recorder"], opts.start_timeout_s, fleet)
-                fleet.start("map_server", ["map-server", "--scenario", opts.scenario,
+                fleet.start("map_server", ["map-server", "--scenario", opts.scenario, *map_args,
                                            "--state-dir", str(out / "map_state"), *base])
-                fleet.start("scheduler", ["scheduler", *scen, *base])
+                fleet.start("scheduler", ["scheduler", *scen, *map_args, "--state-dir", str(out / "scheduler_state"),
+                                          *base])
                 for r in scenario.robots:
                     extra = [a for s in opts.robot_sets.get(r.id, ()) for a in ("--set", s)]
                     fleet.start(f"robot{r.id}", ["robot", "--id", str(r.id), "--cache-dir", str(opts.design_cache_dir()),
@@ -216,7 +223,7 @@ def run_up(opts: UpOptions, err: IO[str] | None = None) -> dict[str, Any]:
                 names = ["map_server", "scheduler", *(f"robot/{r.id}" for r in scenario.robots)]
                 watcher.wait_alive(names, opts.start_timeout_s, fleet)
                 mode = ["--realtime"] if opts.realtime else ["--lockstep"]
-                world = fleet.start("world", ["world", *scen, "--seed", str(opts.seed), "--duration",
+                world = fleet.start("world", ["world", *scen, *map_args, "--seed", str(opts.seed), "--duration",
                                               str(opts.duration_s), *mode, *base])
                 try:
                     _follow(world, watcher, opts, fleet, err)
@@ -258,16 +265,18 @@ def run_up(opts: UpOptions, err: IO[str] | None = None) -> dict[str, Any]:
     return summary
 
 
-def _check_safety(cfg: Any, source: str, cache_dir: Path) -> None:
-    """Refuse a configuration that breaks the safety inequality before anything starts.
+def _check_safety(c: Any, cache_dir: Path) -> Any:
+    """Refuse a configuration that breaks the safety inequality before anything starts, and
+    settle an ``"auto"`` inflation on the design; returns the options with that configuration.
 
     Every robot checks it too, but then each robot process would exit with it in turn and
     the user would get ``fleet up``'s view of a child that died. The design is cached where
     the robots look for it, so this costs them nothing.
     """
-    from robot_agent.design import DirectoryDesignCache, check_safety, design_controller
+    from fleet.launch.options import settled
+    from robot_agent.design import DirectoryDesignCache
 
-    check_safety(design_controller(cfg, DirectoryDesignCache(cache_dir)), cfg, source)
+    return settled(c, DirectoryDesignCache(cache_dir))
 
 
 def _wait_port(endpoint: str, fleet: Fleet, timeout_s: float = 20.0) -> None:

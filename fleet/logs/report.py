@@ -505,6 +505,37 @@ def trials_data(summaries: Sequence[tuple[str, Mapping[str, Any]]], safety_m: fl
     return TrialsData(names, np.array(dmin), np.array(cmin), np.array(tph), np.array(col), safety_m)
 
 
+@dataclass
+class TaskTimelineData:
+    """Per robot, each task from its assignment to its outcome (s), from the summary's
+    ``task_log`` (so the figure and ``summary.json`` give the same numbers)."""
+
+    robot_ids: list[int]
+    #: (robot, task id, zone, assigned s, ended s or None, outcome, arrival distance m or None)
+    bars: list[tuple[int, int, str, float, float | None, str, float | None]]
+    end_s: float
+    counts: dict[str, int]
+    tolerance_m: float | None
+
+
+def task_timeline_data(metrics: Mapping[str, Any]) -> TaskTimelineData:
+    """The task timeline of a run summary (:func:`fleet.logs.summary.summarize`)."""
+    log = metrics.get("task_log") or []
+    bars = [(int(t["robot"]), int(t["task_id"]), str(t["zone"]), float(t["assigned_s"]),
+             None if t.get("arrived_s") is None else float(t["arrived_s"]), str(t["outcome"]),
+             None if t.get("arrival_distance_m") is None else float(t["arrival_distance_m"])) for t in log]
+    tasks = metrics.get("tasks") if isinstance(metrics.get("tasks"), Mapping) else {}
+    counts = {k: int(tasks[k]) for k in ("assigned", "completed", "failed", "in_progress") if isinstance(tasks.get(k), int)}
+    sim = metrics.get("sim_time_s")
+    end = float(sim) if isinstance(sim, (int, float)) else max([b[4] or b[3] for b in bars], default=0.0)
+    return TaskTimelineData(sorted({b[0] for b in bars}), bars, end, counts, tasks.get("arrival_tolerance_m"))
+
+
+#: Bar colour of each task outcome.
+OUTCOME_COLORS = {"completed": "tab:green", "missed": "tab:red", "unreachable": "tab:orange",
+                  "abandoned": "tab:gray", "in_progress": "tab:blue"}
+
+
 # ----------------------------------------------------------------------------- drawing
 
 
@@ -702,6 +733,34 @@ def draw_trials(data: TrialsData, path: Path) -> None:
     fig.savefig(path)
 
 
+def draw_task_timeline(data: TaskTimelineData, path: Path) -> None:
+    """Each robot's tasks as bars from assignment to outcome, coloured by outcome."""
+    fig = _figure(8.0, 1.2 + 0.45 * max(1, len(data.robot_ids)))
+    ax = fig.add_subplot(1, 1, 1)
+    row = {rid: i for i, rid in enumerate(data.robot_ids)}
+    seen: set[str] = set()
+    for rid, tid, zone, start, end, outcome, dist in data.bars:
+        stop = end if end is not None else data.end_s
+        label = outcome if outcome not in seen else None
+        seen.add(outcome)
+        ax.barh(row[rid], max(stop - start, 1e-3), left=start, height=0.6, color=OUTCOME_COLORS.get(outcome, "black"),
+                edgecolor="white", label=label)
+        ax.text(start + 0.5 * (stop - start), row[rid], zone, ha="center", va="center", fontsize=6, clip_on=True)
+    ax.set_yticks(range(len(data.robot_ids)))
+    ax.set_yticklabels([f"robot {r}" for r in data.robot_ids])
+    ax.set_xlim(0.0, max(data.end_s, 1e-3))
+    ax.set_xlabel("t [s]")
+    ax.grid(axis="x", alpha=0.3)
+    if seen:
+        ax.legend(loc="upper right", fontsize=7, ncol=len(seen))
+    c = data.counts
+    tol = f", tolerance {data.tolerance_m:.3f} m" if isinstance(data.tolerance_m, (int, float)) else ""
+    fig.suptitle(f"Tasks: {c.get('assigned', 0)} assigned, {c.get('completed', 0)} completed at their zone, "
+                 f"{c.get('failed', 0)} failed, {c.get('in_progress', 0)} in progress{tol}", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path)
+
+
 # ----------------------------------------------------------------------------- the page
 
 
@@ -735,7 +794,9 @@ def index_html(title: str, sections: Sequence[tuple[str, Sequence[str]]], metric
         parts.append("<p>" + " · ".join(f"<a href='{html.escape(h)}'>{html.escape(t)}</a>" for t, h in links) + "</p>")
     if metrics:
         parts.append("<h2>Metrics</h2><table><tr><th>metric</th><th>value</th></tr>")
-        parts += [f"<tr><td>{html.escape(k)}</td><td>{html.escape(_fmt(v))}</td></tr>" for k, v in _flatten(metrics)]
+        # The task log and the figures' sources are long lists: summary.json / metrics.json hold them.
+        shown = {k: v for k, v in metrics.items() if k not in ("task_log", "sources")}
+        parts += [f"<tr><td>{html.escape(k)}</td><td>{html.escape(_fmt(v))}</td></tr>" for k, v in _flatten(shown)]
         parts.append("</table>")
     for heading, images in sections:
         if not images:
@@ -825,6 +886,10 @@ def report_run(mcap: Path, out: Path, at_s: Sequence[float] = (), map_yaml: Path
         draw_velocities(v, out / name)
         vel_names.append(name)
     sections.append(("Commands and actual velocities (Fig. 3)", vel_names))
+    timeline = task_timeline_data(metrics)
+    if timeline.bars:
+        draw_task_timeline(timeline, out / "tasks.png")
+        sections.append(("Task timeline", ["tasks.png"]))
     radii, rnote = design_radii(cfg, design)
     if rnote:
         result.notes.append(rnote)

@@ -14,8 +14,18 @@ Conventions (also in ``docs/scheduler.md``, "The run summary"):
   and the ground-truth extra obstacles present at that tick (``world/obstacles``: axis-aligned
   boxes, disks, walkers);
 * ``messages_logged`` counts every message except the ``stats/*`` ones; ``messages_published``
-  sums, over the last ProcessStats of each process (its final one when there is one), the
-  published counts of every key except ``stats/*``. The two agree when nothing was lost.
+  sums, over the last ProcessStats of each process instance (its final one when there is
+  one), the published counts of every key except ``stats/*``. The two agree when nothing was
+  lost. A process is the key its stats arrive on (``stats/world``), never the ``process``
+  field inside the message; a restarted process (its sequence numbers or counts start over,
+  or stats follow its final ones) adds its counts to the earlier instance's;
+* tasks (``docs/scheduler.md``, "Task outcomes"): a task is a ``scheduler/task/N`` message of
+  the scheduler to robot N. It is ``completed`` when robot N reported it ``arrived`` on its own
+  key and the world's RobotState of that tick puts the robot's centre within
+  ``tasks.arrival_tolerance_m`` of the zone's position; ``missed`` when it reported arrived but
+  was farther; ``unreachable`` when it reported so; ``abandoned`` when it got a later task
+  first; else ``in_progress``. failed = missed + unreachable. Reports of tasks the scheduler
+  did not issue to that robot count for nothing (``tasks.unissued_reports``).
 """
 
 from __future__ import annotations
@@ -61,10 +71,29 @@ _NEEDED: tuple[type[Message], ...] = (Clock, RobotState, Collision, Obstacles, T
 #: The fields the summary reads of each type it decodes with ``decode_fields``.
 _STATE_FIELDS = ("tick", "robot_id", "x", "y")
 _COMMAND_FIELDS = ("v", "w")
-_STATUS_FIELDS = ("phase", "task_id", "robot_id")
+_STATUS_FIELDS = ("phase", "task_id", "robot_id", "tick", "arrival_distance_m")
 _CLOCK_FIELDS = ("tick", "dt_s", "lockstep")
 _COLLISION_FIELDS = ("kind", "robot_id")
-_TASK_FIELDS = ("task_id", "robot_id")
+_TASK_FIELDS = ("task_id", "robot_id", "tick", "zone", "goal")
+#: The phases of a status that end a task.
+_DONE_PHASES = ("arrived", "unreachable")
+
+#: Which figure comes from where (written into the summary as ``sources``).
+SOURCES: dict[str, list[str]] = {
+    "ground_truth": [
+        "collisions", "min_inter_robot_distance_m", "min_obstacle_clearance_m", "per_robot.distance_m",
+        "per_robot.collisions", "sim_time_s", "tasks.arrival_distance_m", "task_log.arrival_distance_m",
+        "tasks.completed (an arrival the world's RobotState confirms within tasks.arrival_tolerance_m)",
+        "tasks.failed (missed: an arrival the world's RobotState refutes)",
+    ],
+    "robot_reports": [
+        "tasks.failed (unreachable: the robot's report)", "task_log.reported_distance_m",
+        "task_log.arrived_s (the tick of the robot's report)", "cmd_bound_violations (the robots' commands)",
+    ],
+    "scheduler": ["tasks.assigned", "tasks.in_progress", "tasks.abandoned", "task_log.assigned_s"],
+    "process_stats": ["messages_published", "published_by_process"],
+    "recorder": ["messages_logged", "wall_time_s"],
+}
 
 
 def summarize(messages: Iterable[LogMessageLike], meta: Mapping[str, Any], occupancy: OccupancyLike | None = None,
@@ -94,10 +123,9 @@ def summarize(messages: Iterable[LogMessageLike], meta: Mapping[str, Any], occup
     robot_collisions: dict[int, int] = {}
     states: dict[int, dict[int, tuple[float, float]]] = {}  # tick -> robot -> (x, y)
     obstacles: dict[int, Obstacles] = {}
-    assigned: dict[int, int] = {}  # task id -> robot
-    arrived: dict[int, int] = {}  # task id -> robot
+    ledger = _TaskLedger()
     violations = 0
-    last_stats: dict[str, ProcessStats] = {}
+    stats = _StatsByKey()
     # A log cut short (recorder killed): summarize what was read, and say so.
     damage: list[LogError] = []
     for m in until_damage(messages, damage):
@@ -113,7 +141,7 @@ def summarize(messages: Iterable[LogMessageLike], meta: Mapping[str, Any], occup
         kind = route.get(m.key)
         if kind is None:
             kind = route[m.key] = _route(m.key, info["namespace"])
-        counted, cls = kind
+        counted, cls, key_id = kind
         if counted:
             logged += 1
         if cls is None:
@@ -129,9 +157,9 @@ def summarize(messages: Iterable[LogMessageLike], meta: Mapping[str, Any], occup
                 if abs(v) > v_max + BOUND_TOL or abs(w) > w_max + BOUND_TOL:
                     violations += 1
             elif cls is RobotStatus:
-                phase, task_id, rid = RobotStatus.decode_fields(m.payload, _STATUS_FIELDS)
-                if phase == "arrived" and task_id >= 0:
-                    arrived.setdefault(task_id, rid)
+                phase, task_id, rid, tick, reported = RobotStatus.decode_fields(m.payload, _STATUS_FIELDS)
+                if phase in _DONE_PHASES and task_id >= 0:
+                    ledger.report(key_id, rid, task_id, phase, tick, reported)
             elif cls is Clock:
                 clock = Clock.decode_fields(m.payload, _CLOCK_FIELDS)
                 if last_clock is None or clock[0] >= last_clock[0]:
@@ -141,20 +169,18 @@ def summarize(messages: Iterable[LogMessageLike], meta: Mapping[str, Any], occup
                 collisions[kind_name] = collisions.get(kind_name, 0) + 1
                 robot_collisions[rid] = robot_collisions.get(rid, 0) + 1
             elif cls is Task:
-                task_id, rid = Task.decode_fields(m.payload, _TASK_FIELDS)
-                assigned.setdefault(task_id, rid)
+                task_id, rid, tick, zone, goal = Task.decode_fields(m.payload, _TASK_FIELDS)
+                ledger.issue(key_id, rid, task_id, tick, zone, (float(goal[0]), float(goal[1])))
             elif cls is Obstacles:  # rare, and the clearance wants its arrays
                 obs = Obstacles.decode(m.payload)
                 obstacles[obs.tick] = obs
             elif cls is ProcessStats:  # rare
-                stats = ProcessStats.decode(m.payload)
-                prev = last_stats.get(stats.process)
-                if prev is None or not prev.final or stats.final:
-                    last_stats[stats.process] = stats
+                stats.add(_key_name(m.key, info["namespace"]), ProcessStats.decode(m.payload))
         except DecodeError:
             undecodable += 1
 
-    published = sum(v for s in last_stats.values() for k, v in s.published.items() if not _is_stats(k))
+    by_process = stats.published()
+    published = sum(by_process.values())
     sim_time = (last_clock[0] + 1) * last_clock[1] if last_clock is not None else 0.0
     wall_time = (t_max - t_min) / 1e9 if t_min is not None and t_max is not None else 0.0
     robot_ids = sorted({rid for per_tick in states.values() for rid in per_tick})
@@ -192,14 +218,17 @@ def summarize(messages: Iterable[LogMessageLike], meta: Mapping[str, Any], occup
                 c = dist - footprint
                 min_clear = c if min_clear is None else min(min_clear, c)
 
+    dt = last_clock[1] if last_clock is not None else cfg.controller.sample_time_s
+    task_log = ledger.log(states, info["zones"], cfg.tasks.arrival_tolerance_m, dt)
     per_robot = {
         str(rid): {
             "distance_m": travelled.get(rid, 0.0),
-            "tasks_assigned": sum(1 for r in assigned.values() if r == rid),
-            "tasks_completed": sum(1 for r in arrived.values() if r == rid),
+            "tasks_assigned": sum(1 for t in task_log if t["robot"] == rid),
+            "tasks_completed": sum(1 for t in task_log if t["robot"] == rid and t["outcome"] == "completed"),
+            "tasks_failed": sum(1 for t in task_log if t["robot"] == rid and t["outcome"] in FAILED_OUTCOMES),
             "collisions": robot_collisions.get(rid, 0),
         }
-        for rid in sorted(set(robot_ids) | set(assigned.values()) | set(arrived.values()))
+        for rid in sorted(set(robot_ids) | {t["robot"] for t in task_log})
     }
     robots = len(robot_ids) if robot_ids else info["robots"]
     return {
@@ -213,12 +242,15 @@ def summarize(messages: Iterable[LogMessageLike], meta: Mapping[str, Any], occup
         "collisions": collisions,
         "min_inter_robot_distance_m": min_pair,
         "min_obstacle_clearance_m": min_clear,
-        "tasks": {"assigned": len(assigned), "completed": len(arrived)},
+        "tasks": _task_totals(task_log, cfg.tasks.arrival_tolerance_m, ledger),
         "cmd_bound_violations": violations,
         "messages_logged": logged,
         "messages_published": published,
+        "published_by_process": by_process,
         "per_robot": per_robot,
         "undecodable": undecodable,
+        "task_log": task_log,
+        "sources": SOURCES,
         **({"log_error": damage[0].one_line()} if damage else {}),
     }
 
@@ -230,14 +262,178 @@ def _is_stats(suffix: str) -> bool:
     return suffix.startswith("stats/")
 
 
-def _route(key: str, namespace: str | None) -> tuple[bool, type[Message] | None]:
-    """Whether a message on ``key`` counts as logged (all but ``stats/*``), and the type the
-    summary decodes it as (None: only counted)."""
+def _route(key: str, namespace: str | None) -> tuple[bool, type[Message] | None, int | None]:
+    """Whether a message on ``key`` counts as logged (all but ``stats/*``), the type the
+    summary decodes it as (None: only counted), and the robot id the key names (the ``{id}``
+    of ``robot/{id}/status`` or ``scheduler/task/{id}``; None for other keys)."""
     suffix = _suffix(key, namespace)
     if suffix is None:
-        return True, None
+        return True, None, None
     cls = message_type_for_key(suffix)
-    return not _is_stats(suffix), cls if cls in _NEEDED else None
+    key_id = None
+    parts = suffix.split("/")
+    if cls is not None and "{id}" in cls.KEY.split("/"):
+        try:
+            key_id = int(parts[cls.KEY.split("/").index("{id}")])
+        except ValueError:
+            key_id = None
+    return not _is_stats(suffix), cls if cls in _NEEDED else None, key_id
+
+
+def _key_name(key: str, namespace: str | None) -> str:
+    """The process a ``stats/<name>`` key belongs to: ``<name>``."""
+    suffix = _suffix(key, namespace) or key
+    return suffix[len("stats/"):] if _is_stats(suffix) else suffix
+
+
+# --------------------------------------------------------------------------- tasks
+
+#: Outcomes that count as failed.
+FAILED_OUTCOMES = ("missed", "unreachable")
+#: A robot state this many ticks before a report still counts as its position (a lost state).
+_STATE_LOOKBACK_TICKS = 10
+
+
+@dataclass
+class _Issued:
+    robot: int
+    zone: str
+    goal: tuple[float, float]
+    tick: int
+    outcome: tuple[str, int, float] | None = None  # phase, tick, the robot's own distance
+
+
+class _TaskLedger:
+    """Every task the scheduler issued, and the first outcome its robot reported for it."""
+
+    def __init__(self) -> None:
+        self.tasks: dict[int, _Issued] = {}
+        self.id_conflicts = 0  # an id issued again for another robot or zone
+        self.unissued_reports = 0  # done-reports of a task not issued to the reporting robot
+        self._unissued_seen: set[tuple[int, int]] = set()
+
+    def issue(self, key_id: int | None, rid: int, task_id: int, tick: int, zone: str,
+              goal: tuple[float, float]) -> None:
+        if key_id is None or key_id != rid:
+            return  # a task on another robot's key is no task for it
+        known = self.tasks.get(task_id)
+        if known is None:
+            self.tasks[task_id] = _Issued(rid, zone, goal, tick)
+        elif (known.robot, known.zone) != (rid, zone):
+            self.id_conflicts += 1
+
+    def report(self, key_id: int | None, rid: int, task_id: int, phase: str, tick: int, reported: float) -> None:
+        issued = self.tasks.get(task_id)
+        if issued is None or key_id != rid or issued.robot != rid:
+            if (rid, task_id) not in self._unissued_seen:
+                self._unissued_seen.add((rid, task_id))
+                self.unissued_reports += 1
+            return
+        if issued.outcome is None:
+            issued.outcome = (phase, tick, float(reported))
+
+    def log(self, states: Mapping[int, Mapping[int, tuple[float, float]]], zones: Mapping[str, tuple[float, float]],
+            tolerance_m: float, dt: float) -> list[dict[str, Any]]:
+        """One row per task, in id order; distances from the world's states."""
+        rows = []
+        later: dict[int, int] = {}  # robot -> the tick of its latest task issued so far (walking back)
+        ids = sorted(self.tasks)
+        superseded_at: dict[int, int | None] = {}
+        for task_id in reversed(ids):
+            t = self.tasks[task_id]
+            superseded_at[task_id] = later.get(t.robot)
+            later[t.robot] = t.tick
+        for task_id in ids:
+            t = self.tasks[task_id]
+            zx, zy = zones.get(t.zone, t.goal)
+            row: dict[str, Any] = {"task_id": task_id, "robot": t.robot, "zone": t.zone,
+                                   "assigned_s": t.tick * dt, "arrived_s": None, "arrival_distance_m": None,
+                                   "reported_distance_m": None, "outcome": "in_progress"}
+            nxt = superseded_at[task_id]
+            if t.outcome is not None:
+                phase, tick, reported = t.outcome
+                xy = _state_near(states, t.robot, tick)
+                dist = math.hypot(xy[0] - zx, xy[1] - zy) if xy is not None else None
+                row.update(arrived_s=tick * dt, arrival_distance_m=dist,
+                           reported_distance_m=reported if reported >= 0 else None)
+                if phase == "unreachable":
+                    row["outcome"] = "unreachable"
+                elif dist is not None and dist <= tolerance_m + BOUND_TOL:
+                    row["outcome"] = "completed"
+                else:
+                    row["outcome"] = "missed"
+            elif nxt is not None:
+                row["outcome"] = "abandoned"
+            rows.append(row)
+        return rows
+
+
+def _state_near(states: Mapping[int, Mapping[int, tuple[float, float]]], rid: int,
+                tick: int) -> tuple[float, float] | None:
+    """The world's position of robot ``rid`` at ``tick`` (or the latest shortly before)."""
+    for k in range(tick, tick - _STATE_LOOKBACK_TICKS - 1, -1):
+        per = states.get(k)
+        if per is not None and rid in per:
+            return per[rid]
+    return None
+
+
+def _percentile(values: list[float], q: float) -> float | None:
+    """The ``q``-th percentile (0..100) by linear interpolation, or None."""
+    if not values:
+        return None
+    return float(np.percentile(np.asarray(values, dtype=np.float64), q))
+
+
+def _task_totals(task_log: list[dict[str, Any]], tolerance_m: float, ledger: _TaskLedger) -> dict[str, Any]:
+    outcomes = [t["outcome"] for t in task_log]
+    arrived = [t["arrival_distance_m"] for t in task_log
+               if t["outcome"] in ("completed", "missed") and t["arrival_distance_m"] is not None]
+    return {
+        "assigned": len(task_log),
+        "completed": outcomes.count("completed"),
+        "failed": sum(outcomes.count(o) for o in FAILED_OUTCOMES),
+        "in_progress": outcomes.count("in_progress"),
+        "missed": outcomes.count("missed"),
+        "unreachable": outcomes.count("unreachable"),
+        "abandoned": outcomes.count("abandoned"),
+        "arrival_tolerance_m": tolerance_m,
+        "arrival_distance_m": {"max": max(arrived) if arrived else None, "p95": _percentile(arrived, 95.0)},
+        "unissued_reports": ledger.unissued_reports,
+        "id_conflicts": ledger.id_conflicts,
+    }
+
+
+# --------------------------------------------------------------------------- process stats
+
+
+class _StatsByKey:
+    """The ProcessStats of each process (by the key they arrive on), instance after instance."""
+
+    def __init__(self) -> None:
+        self.done: dict[str, dict[str, int]] = {}  # process -> counts of its ended instances
+        self.current: dict[str, ProcessStats] = {}
+
+    def add(self, name: str, stats: ProcessStats) -> None:
+        prev = self.current.get(name)
+        if prev is not None and (prev.final or stats.seq < prev.seq
+                                 or any(stats.published.get(k, 0) < v for k, v in prev.published.items())):
+            # A new instance (a restart): what the earlier one published stays counted.
+            acc = self.done.setdefault(name, {})
+            for k, v in prev.published.items():
+                acc[k] = acc.get(k, 0) + v
+        self.current[name] = stats
+
+    def published(self) -> dict[str, int]:
+        """Process -> messages published, ``stats/*`` keys excepted, over every instance."""
+        out: dict[str, int] = {}
+        for name in sorted(set(self.done) | set(self.current)):
+            counts = dict(self.done.get(name, {}))
+            if name in self.current:
+                for k, v in self.current[name].published.items():
+                    counts[k] = counts.get(k, 0) + v
+            out[name] = sum(v for k, v in counts.items() if not _is_stats(k))
+        return out
 
 
 def _suffix(key: str, namespace: str | None) -> str | None:
@@ -270,6 +466,7 @@ def _meta(meta: Mapping[str, Any]) -> dict[str, Any]:
     scenario_name = rec.get("scenario_name")
     unknown_is_open = False
     robots = None
+    zones: dict[str, tuple[float, float]] = {}
     text = rec.get("scenario")
     if isinstance(text, str):
         try:
@@ -282,6 +479,7 @@ def _meta(meta: Mapping[str, Any]) -> dict[str, Any]:
                 unknown_is_open = raw["map"].get("unknown_is_open", False) is True
             if isinstance(raw.get("robots"), list):
                 robots = len(raw["robots"])
+            zones = _zones(raw.get("zones"))
         elif text and "\n" not in text and "=" not in text:
             scenario_name = scenario_name or text  # a bare name
     if isinstance(rec.get("robots"), (int, str)):
@@ -293,9 +491,22 @@ def _meta(meta: Mapping[str, Any]) -> dict[str, Any]:
         "robots": robots,
         "mode": rec.get("mode") or None,
         "namespace": rec.get("namespace") or None,
+        "zones": zones,
         "unknown_is_open": unknown_is_open if "unknown_is_open" not in rec else str(rec["unknown_is_open"]).lower() in
         ("1", "true", "yes"),
     }
+
+
+def _zones(raw: Any) -> dict[str, tuple[float, float]]:
+    """The scenario's zones (name -> x, y in m); malformed entries are left out (the tasks'
+    own goals stand in for them)."""
+    out: dict[str, tuple[float, float]] = {}
+    if isinstance(raw, Mapping):
+        for name, xy in raw.items():
+            if (isinstance(xy, (list, tuple)) and len(xy) == 2
+                    and all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in xy)):
+                out[str(name)] = (float(xy[0]), float(xy[1]))
+    return out
 
 
 def _int(value: Any, default: Any) -> Any:

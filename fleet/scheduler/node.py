@@ -16,21 +16,35 @@ t are known to everyone by clock(t+2): the run is deterministic. At the other ti
 the rule reads has changed: the scheduler does nothing and the world does not wait for it.
 Realtime: each report is applied as it arrives and the rule runs at once, followed by a
 SchedulerTick.
+
+Restarts (docs/reliability.md): task ids continue. The next id is persisted in
+``STATE_DIR/scheduler_state.json`` (``--state-dir``) before any new task is published, and
+every report's task id moves it on as well; until every live robot has reported (at most
+``HOLD_S`` wall seconds) no new task is issued, so an id an earlier instance handed out is
+seen before it could be handed out again. A robot still on an earlier instance's task keeps
+it (the rule adopts it).
+
+A report ``unreachable`` (the robot's path can only end farther than
+``tasks.arrival_tolerance_m`` from the zone) ends the task without counting it as done; the
+robot gets its next task and the zone is not given to it again.
 """
 
 from __future__ import annotations
 
+import json
 import logging
 import math
+import os
 import threading
 import time
 from collections.abc import Callable
+from pathlib import Path
 
 import numpy as np
 import zenoh
 
 from fleet.config import FleetConfig
-from fleet.messages import Report, Reports, RobotStatus, SchedulerTick, Task
+from fleet.messages import Report, Reports, SchedulerTick, Task
 from fleet.runtime.node import Node
 from fleet.scenario import Scenario
 from fleet.scheduler.rule import Assignment, Scheduler, summarize_records
@@ -39,142 +53,264 @@ from fleet.scheduler.rule import Assignment, Scheduler, summarize_records
 STATS_PERIOD_S = 5.0
 #: A robot that still reports another task this long (simulated) after an assignment gets it again.
 RESEND_AFTER_S = 1.0
+#: At the start, new tasks wait at most this long (wall s) for a report of every live robot
+#: (robots report at least once per simulated second).
+HOLD_S = 2.0
+#: The persisted state under ``--state-dir``.
+STATE_FILE = "scheduler_state.json"
+
+#: Inputs, wired in one place: key pattern under the namespace -> handler method name.
+#: ``!alive/`` keys are liveliness tokens.
+ROUTES: tuple[tuple[str, str], ...] = (
+    ("robot/*/report", "on_report"),
+    ("world/reports", "on_reports"),
+    ("!alive/robot/*", "on_alive"),
+)
 
 
-def scheduler_for(scenario: Scenario) -> Scheduler:
+def scheduler_for(scenario: Scenario, first_task_id: int = 1) -> Scheduler:
     """The rule for ``scenario``: its zones, robots and task lists."""
-    return Scheduler(scenario.zones, scenario.robot_ids(), {t.robot: t.zones for t in scenario.tasks})
+    return Scheduler(scenario.zones, scenario.robot_ids(), {t.robot: t.zones for t in scenario.tasks},
+                     first_task_id=first_task_id)
+
+
+def read_state(state_dir: Path | None) -> int | None:
+    """The next task id persisted under ``state_dir`` (None: none, or unreadable)."""
+    if state_dir is None:
+        return None
+    try:
+        raw = json.loads((Path(state_dir) / STATE_FILE).read_text(encoding="utf-8"))
+        value = raw["next_task_id"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    return value if isinstance(value, int) and not isinstance(value, bool) and value >= 1 else None
+
+
+def write_state(state_dir: Path, next_task_id: int) -> None:
+    """Persist the next task id (write and rename: a reader never sees half a file)."""
+    state_dir.mkdir(parents=True, exist_ok=True)
+    tmp = state_dir / (STATE_FILE + ".tmp")
+    tmp.write_text(json.dumps({"next_task_id": next_task_id}) + "\n", encoding="utf-8")
+    os.replace(tmp, state_dir / STATE_FILE)
+
+
+def _match(pattern: str, key: str) -> bool:
+    """Whether ``key`` matches ``pattern``, where ``*`` is exactly one chunk."""
+    p, k = pattern.split("/"), key.split("/")
+    return len(p) == len(k) and all(a == "*" or a == b for a, b in zip(p, k))
+
+
+class SchedulerNode:
+    """The scheduler process's state between messages, and one ``on_<message>`` per input."""
+
+    def __init__(self, session: zenoh.Session, namespace: str, scenario: Scenario, cfg: FleetConfig,
+                 stop_event: threading.Event, log: logging.Logger, *,
+                 wall_clock: Callable[[], float] = time.monotonic, state_dir: Path | None = None) -> None:
+        self.node = Node(session, namespace, "scheduler", log, stop_event)
+        self.cfg = cfg
+        self.log = log
+        self.stop_event = stop_event
+        self.wall_clock = wall_clock
+        self.state_dir = Path(state_dir) if state_dir is not None else None
+        persisted = read_state(self.state_dir)
+        self.rule = scheduler_for(scenario, first_task_id=persisted or 1)
+        if persisted is not None:
+            log.info("continuing task ids at %d (%s)", persisted, self.state_dir / STATE_FILE)  # type: ignore[operator]
+        self.dt = cfg.controller.sample_time_s
+        self.resend_ticks = max(1, math.ceil(RESEND_AFTER_S / self.dt))
+        #: Reports received, not yet applied (lockstep).
+        self.pending: list[Report] = []
+        #: The world's calls (lockstep), queued for the main loop.
+        self.calls: list[Reports] = []
+        #: Robots whose liveliness token is present / was deleted.
+        self.alive: set[int] = set()
+        self.gone: set[int] = set()
+        #: Robots heard from since this instance started (new tasks wait for all live ones).
+        self.reported: set[int] = set()
+        self.hold_until = wall_clock() + HOLD_S
+        self.holding = True
+        #: The latest tick decided, the publisher's sequence number, the simulated time.
+        self.tick = -1
+        self.seq = 0
+        self.stamp = 0.0
+        #: The next id persisted (so it is written only when it moves).
+        self.persisted = persisted or 0
+        self.last_stats = wall_clock()
+        self._handlers = [(pattern, getattr(self, name)) for pattern, name in ROUTES]
+
+    # ------------------------------------------------------------------ wiring
+
+    def start(self) -> None:
+        for pattern, _ in ROUTES:
+            if pattern.startswith("!alive/"):
+                self.node.subscribe_liveliness(pattern[len("!alive/"):])
+            else:
+                self.node.subscribe(pattern)
+        self.node.declare_alive("scheduler")
+
+    def dispatch(self, key: str, payload: bytes) -> None:
+        """Hand one inbox item to its handler."""
+        for pattern, handler in self._handlers:
+            if _match(pattern, key):
+                handler(key, payload)
+                return
+
+    # ------------------------------------------------------------------ inputs
+
+    def on_alive(self, key: str, payload: bytes) -> None:
+        """A robot's liveliness token appeared (``b"1"``) or went away."""
+        try:
+            rid = int(key.rsplit("/", 1)[1])
+        except ValueError:
+            return
+        if payload == b"1":
+            self.gone.discard(rid)
+            self.alive.add(rid)
+            return
+        self.alive.discard(rid)
+        self.gone.add(rid)
+        returned = self.rule.forget(rid, max(self.tick, 0))
+        self.log.warning("robot %d went away%s", rid,
+                         f"; task {returned.task_id} ({returned.zone}) returned" if returned else "")
+
+    def on_reports(self, key: str, payload: bytes) -> None:
+        """The world's call for a lockstep tick: decided in the main loop."""
+        call = self.node.decode(Reports, key, payload)
+        if call is not None:
+            self.calls.append(call)
+
+    def on_report(self, key: str, payload: bytes) -> None:
+        """A robot's report: applied now (realtime) or at its tick's call (lockstep)."""
+        st = self.node.decode(Report, key, payload)
+        if st is None:
+            return
+        if key != f"robot/{st.robot_id}/report":
+            self.node.rejections.reject(key, f"report of robot {st.robot_id} on {key}")
+            return
+        self.reported.add(st.robot_id)
+        if st.task_id >= self.rule.next_task_id:
+            # An id an earlier instance issued: never hand it out again, whenever the report is applied.
+            self.rule.continue_after(st.task_id)
+        if st.phase == "unreachable" and st.task_id >= 0:
+            self.log.warning("robot %d: task %d unreachable, %.2f m short of its zone", st.robot_id, st.task_id,
+                             st.arrival_distance_m)
+        if not st.lockstep:
+            self.rule.observe(st)
+            if st.robot_id not in self.gone:
+                self.run_rule(st.tick)
+                self.publish_tick(st.tick)
+        else:
+            self.pending.append(st)
+
+    # ------------------------------------------------------------------ outputs
+
+    def next_seq(self) -> int:
+        self.seq += 1
+        return self.seq
+
+    def publish(self, assignments: list[Assignment]) -> None:
+        if self.state_dir is not None and self.rule.next_task_id > self.persisted:
+            # Before the tasks leave: a scheduler started after a crash continues from here.
+            write_state(self.state_dir, self.rule.next_task_id)
+            self.persisted = self.rule.next_task_id
+        for a in assignments:
+            task = Task(stamp=a.tick * self.dt, seq=self.next_seq(), robot_id=a.robot_id, task_id=a.task_id,
+                        tick=a.tick, zone=a.zone, goal=np.array(a.goal, np.float64))
+            # A robot cannot do without its task: block rather than drop.
+            self.node.put(f"scheduler/task/{a.robot_id}", task, drop=False)
+            self.log.info("tick %d: task %d -> robot %d: zone %s (%.2f, %.2f)", a.tick, a.task_id, a.robot_id,
+                          a.zone, a.goal[0], a.goal[1])
+
+    def publish_tick(self, tick: int) -> None:
+        latest = self.rule.latest_task_ids()
+        tasks = np.array(sorted(latest.items()), np.int64).reshape(-1, 2)
+        self.node.put("scheduler/tick", SchedulerTick(stamp=max(0.0, tick * self.dt), seq=self.next_seq(), tick=tick,
+                                                      tasks=tasks), drop=False)
+
+    # ------------------------------------------------------------------ the rule
+
+    def may_issue(self) -> bool:
+        """New tasks wait until every live robot has reported once (or ``HOLD_S`` passed)."""
+        if self.holding:
+            waiting = self.alive - self.gone - self.reported
+            if not waiting or self.wall_clock() >= self.hold_until:
+                if waiting:
+                    self.log.warning("issuing tasks without a report of robots %s", sorted(waiting))
+                self.holding = False
+        return not self.holding
+
+    def run_rule(self, tick: int) -> None:
+        if self.may_issue():
+            self.publish(self.rule.step(tick))
+        self.publish(self.rule.unacknowledged(tick, self.resend_ticks))
+        self.tick = max(self.tick, tick)
+        self.stamp = max(self.stamp, tick * self.dt)
+
+    def apply_pending(self, up_to_tick: float) -> None:
+        ready = sorted((s for s in self.pending if s.tick <= up_to_tick), key=lambda s: (s.tick, s.robot_id))
+        self.pending[:] = [s for s in self.pending if s.tick > up_to_tick]
+        for s in ready:
+            self.rule.observe(s)
+
+    def have_reports(self, tick: int, robots: set[int]) -> bool:
+        got = {s.robot_id for s in self.pending if s.tick >= tick}
+        # A report of a later tick implies this one was sent (one link, in order).
+        return robots - self.gone <= got
+
+    def decide(self, call: Reports) -> None:
+        """Lockstep: wait for the reports the world's call lists, apply them, run the rule once."""
+        done = call.tick
+        if done <= self.tick:
+            return  # decided already
+        robots = set(call.robots)
+        deadline = self.wall_clock() + self.cfg.world.lockstep_wait_s
+        while not self.stop_event.is_set() and not self.have_reports(done, robots):
+            if self.wall_clock() > deadline:
+                missing = sorted(robots - self.gone - {s.robot_id for s in self.pending if s.tick >= done})
+                self.log.warning("tick %d: going on without the report of robots %s (late)", done, missing)
+                break
+            item = self.node.get(0.02)
+            if item is not None:
+                self.dispatch(*item)
+        self.apply_pending(done)
+        self.run_rule(done)
+        self.publish_tick(done)
+
+    def run(self, on_ready: Callable[[], None] | None = None) -> Scheduler:
+        """Run until the stop event is set; returns the rule (with its task records)."""
+        try:
+            self.start()
+            if on_ready is not None:
+                on_ready()
+            while not self.stop_event.is_set():
+                item = self.node.get(0.05)
+                while item is not None:
+                    self.dispatch(*item)
+                    item = self.node.get(0.0)
+                while self.calls and not self.stop_event.is_set():
+                    self.decide(self.calls.pop(0))
+                if self.wall_clock() - self.last_stats >= STATS_PERIOD_S:
+                    self.node.publish_stats(self.stamp)
+                    self.last_stats = self.wall_clock()
+            s = summarize_records(self.rule.records())
+            self.log.info("done: %d tasks assigned, %d arrived, %d unreachable, %d returned, %d open", s.assigned,
+                          s.arrived, s.unreachable, s.returned, s.open)
+            return self.rule
+        finally:
+            try:
+                self.node.publish_stats(self.stamp, final=True)
+            except Exception as exc:  # the session may be gone already; the final count is best effort
+                self.log.warning("could not publish the final stats: %s", exc)
+            self.node.close()
 
 
 def run_scheduler(session: zenoh.Session, namespace: str, scenario: Scenario, cfg: FleetConfig,
                   stop_event: threading.Event, log: logging.Logger, *,
                   wall_clock: Callable[[], float] = time.monotonic,
-                  on_ready: Callable[[], None] | None = None) -> Scheduler:
+                  on_ready: Callable[[], None] | None = None, state_dir: Path | None = None) -> Scheduler:
     """Run the scheduler until ``stop_event`` is set; returns the rule (with its task records).
 
     ``on_ready`` is called once every subscription and the liveliness token are declared.
     """
-    node = Node(session, namespace, "scheduler", log, stop_event)
-    rule = scheduler_for(scenario)
-    dt = cfg.controller.sample_time_s
-    resend_ticks = max(1, math.ceil(RESEND_AFTER_S / dt))
-    pending: list[RobotStatus] = []  # reports received, not yet applied (lockstep)
-    gone: set[int] = set()  # robots whose liveliness token is deleted
-    state = {"tick": -1, "seq": 0, "stamp": 0.0}
-    last_stats = wall_clock()
-
-    def next_seq() -> int:
-        state["seq"] += 1
-        return state["seq"]
-
-    def publish(assignments: list[Assignment]) -> None:
-        for a in assignments:
-            task = Task(stamp=a.tick * dt, seq=next_seq(), robot_id=a.robot_id, task_id=a.task_id, tick=a.tick,
-                        zone=a.zone, goal=np.array(a.goal, np.float64))
-            # A robot cannot do without its task: block rather than drop.
-            node.put(f"scheduler/task/{a.robot_id}", task, drop=False)
-            log.info("tick %d: task %d -> robot %d: zone %s (%.2f, %.2f)", a.tick, a.task_id, a.robot_id, a.zone,
-                     a.goal[0], a.goal[1])
-
-    def publish_tick(tick: int) -> None:
-        latest = rule.latest_task_ids()
-        tasks = np.array(sorted(latest.items()), np.int64).reshape(-1, 2)
-        node.put("scheduler/tick", SchedulerTick(stamp=max(0.0, tick * dt), seq=next_seq(), tick=tick, tasks=tasks),
-                 drop=False)
-
-    def run_rule(tick: int) -> None:
-        publish(rule.step(tick))
-        publish(rule.unacknowledged(tick, resend_ticks))
-        state["tick"] = max(state["tick"], tick)
-        state["stamp"] = max(state["stamp"], tick * dt)
-
-    def apply_pending(up_to_tick: float) -> None:
-        ready = sorted((s for s in pending if s.tick <= up_to_tick), key=lambda s: (s.tick, s.robot_id))
-        pending[:] = [s for s in pending if s.tick > up_to_tick]
-        for s in ready:
-            rule.observe(s)
-
-    def handle(key: str, payload: bytes, calls: list[Reports]) -> None:
-        """Take one inbox item; the world's calls are queued for the main loop."""
-        if key.startswith("!alive/robot/"):
-            try:
-                rid = int(key.rsplit("/", 1)[1])
-            except ValueError:
-                return
-            if payload == b"1":
-                gone.discard(rid)
-            else:
-                gone.add(rid)
-                returned = rule.forget(rid, max(state["tick"], 0))
-                log.warning("robot %d went away%s", rid,
-                            f"; task {returned.task_id} ({returned.zone}) returned" if returned else "")
-            return
-        if key == "world/reports":
-            call = node.decode(Reports, key, payload)
-            if call is not None:
-                calls.append(call)
-            return
-        if key.startswith("robot/") and key.endswith("/report"):
-            st = node.decode(Report, key, payload)
-            if st is None:
-                return
-            if key != f"robot/{st.robot_id}/report":
-                node.rejections.reject(key, f"report of robot {st.robot_id} on {key}")
-                return
-            if not st.lockstep:
-                rule.observe(st)
-                if st.robot_id not in gone:
-                    run_rule(st.tick)
-                    publish_tick(st.tick)
-            else:
-                # Applied in tick order when the world's call for its tick comes.
-                pending.append(st)
-
-    def have_reports(tick: int, robots: set[int]) -> bool:
-        got = {s.robot_id for s in pending if s.tick >= tick}
-        # A report of a later tick implies this one was sent (one link, in order).
-        return robots - gone <= got
-
-    try:
-        node.subscribe("robot/*/report")
-        node.subscribe("world/reports")
-        node.subscribe_liveliness("robot/*")
-        node.declare_alive("scheduler")
-        if on_ready is not None:
-            on_ready()
-        calls: list[Reports] = []
-        while not stop_event.is_set():
-            item = node.get(0.05)
-            while item is not None:
-                handle(item[0], item[1], calls)
-                item = node.get(0.0)
-            while calls and not stop_event.is_set():
-                call = calls.pop(0)
-                done = call.tick
-                if done <= state["tick"]:
-                    continue  # decided already
-                robots = set(call.robots)
-                deadline = wall_clock() + cfg.world.lockstep_wait_s
-                while not stop_event.is_set() and not have_reports(done, robots):
-                    if wall_clock() > deadline:
-                        missing = sorted(robots - gone - {s.robot_id for s in pending if s.tick >= done})
-                        log.warning("tick %d: going on without the report of robots %s (late)", done, missing)
-                        break
-                    item = node.get(0.02)
-                    if item is not None:
-                        handle(item[0], item[1], calls)
-                apply_pending(done)
-                run_rule(done)
-                publish_tick(done)
-            if wall_clock() - last_stats >= STATS_PERIOD_S:
-                node.publish_stats(state["stamp"])
-                last_stats = wall_clock()
-        s = summarize_records(rule.records())
-        log.info("done: %d tasks assigned, %d arrived, %d returned, %d open", s.assigned, s.arrived, s.returned, s.open)
-        return rule
-    finally:
-        try:
-            node.publish_stats(state["stamp"], final=True)
-        except Exception as exc:  # the session may be gone already; the final count is best effort
-            log.warning("could not publish the final stats: %s", exc)
-        node.close()
+    return SchedulerNode(session, namespace, scenario, cfg, stop_event, log, wall_clock=wall_clock,
+                         state_dir=state_dir).run(on_ready)

@@ -43,7 +43,9 @@ class Assignment:
 @dataclass
 class TaskRecord:
     """One task's life: assigned at ``assigned_tick``; ``arrived_tick`` when the robot reported
-    ``arrived`` with this task id; ``returned_tick`` when the robot went away before arriving."""
+    ``arrived`` with this task id; ``unreachable_tick`` when it reported that its path can only
+    end ``distance_m`` from the zone; ``returned_tick`` when the robot went away before arriving.
+    ``adopted``: a task an earlier scheduler issued, taken over from the robot's report."""
 
     task_id: int
     robot_id: int
@@ -52,11 +54,14 @@ class TaskRecord:
     assigned_tick: int
     arrived_tick: int | None = None
     returned_tick: int | None = None
+    unreachable_tick: int | None = None
+    distance_m: float | None = None
+    adopted: bool = False
 
     @property
     def open(self) -> bool:
-        """Neither arrived nor returned."""
-        return self.arrived_tick is None and self.returned_tick is None
+        """Neither arrived, unreachable nor returned."""
+        return self.arrived_tick is None and self.returned_tick is None and self.unreachable_tick is None
 
 
 @dataclass
@@ -75,6 +80,8 @@ class _Robot:
     resent_tick: int = -1
     alive: bool = True
     statuses: int = 0
+    #: Zones this robot reported unreachable: the balancing rule sends it elsewhere.
+    unreachable: set[str] = field(default_factory=set)
 
 
 @dataclass
@@ -83,6 +90,7 @@ class SchedulerCounters:
 
     stale_statuses: int = 0  # older than the robot's last status
     unknown_task_arrivals: int = 0  # "arrived" for a task id that is not the robot's current one
+    adopted_tasks: int = 0  # tasks of an earlier scheduler taken over from the robots' reports
 
 
 class Scheduler:
@@ -101,6 +109,7 @@ class Scheduler:
         task_lists: Mapping[int, tuple[str, ...]] | None = None,
         *,
         at_zone_radius_m: float = DEFAULT_AT_ZONE_RADIUS_M,
+        first_task_id: int = FIRST_TASK_ID,
     ) -> None:
         self.zones: dict[str, tuple[float, float]] = {str(k): (float(v[0]), float(v[1])) for k, v in zones.items()}
         self._lists: dict[int, tuple[str, ...]] = {int(k): tuple(v) for k, v in (task_lists or {}).items()}
@@ -112,8 +121,9 @@ class Scheduler:
         self._robots: dict[int, _Robot] = {}
         for rid in robot_ids:
             self._add(int(rid))
-        self._next_id = FIRST_TASK_ID
+        self._next_id = max(FIRST_TASK_ID, int(first_task_id))
         self._records: list[TaskRecord] = []
+        self._by_id: dict[int, TaskRecord] = {}
         #: Zone visits assigned so far per zone (returned tasks are taken back off).
         self._visits: dict[str, int] = {z: 0 for z in self.zones}
         #: Zones of returned rule tasks, oldest first, handed out before the rule runs.
@@ -127,8 +137,21 @@ class Scheduler:
         self._robots[rid] = robot
         return robot
 
+    @property
+    def next_task_id(self) -> int:
+        """The id the next new task gets (ids are never handed out twice)."""
+        return self._next_id
+
+    def continue_after(self, task_id: int) -> None:
+        """Never issue ``task_id`` or a smaller id (a restart: ids continue, persisted or reported)."""
+        self._next_id = max(self._next_id, int(task_id) + 1)
+
     def observe(self, status: RobotStatus) -> None:
-        """Take one robot status into account (pose, phase, task id); older ones are ignored."""
+        """Take one robot status into account (pose, phase, task id); older ones are ignored.
+
+        A task id this rule never issued (an earlier scheduler's, before a restart) moves the
+        next id past it; a robot still on such a task keeps it (adopted, when its goal is a
+        zone), one that finished it stands at that zone."""
         robot = self._robots.get(status.robot_id)
         if robot is None:
             robot = self._add(status.robot_id)
@@ -141,15 +164,51 @@ class Scheduler:
         robot.last_tick = status.tick
         robot.xy = (float(status.x), float(status.y))
         robot.statuses += 1
+        if status.task_id >= 0 and status.task_id not in self._by_id:
+            self._foreign(robot, status)
         cur = robot.current
         if cur is not None and status.task_id == cur.task_id:
             robot.acked_tick = status.tick
             if status.phase == "arrived":
                 cur.arrived_tick = status.tick
+                cur.distance_m = float(status.arrival_distance_m)
                 robot.at_zone = cur.zone
+                robot.current = None
+            elif status.phase == "unreachable":
+                # Kept apart: not handed out again to this robot, not counted as done.
+                cur.unreachable_tick = status.tick
+                cur.distance_m = float(status.arrival_distance_m)
+                robot.unreachable.add(cur.zone)
+                robot.at_zone = None
                 robot.current = None
         elif status.phase == "arrived" and status.task_id >= 0 and not self._arrived_before(status.task_id):
             self.counters.unknown_task_arrivals += 1
+
+    def _foreign(self, robot: _Robot, status: RobotStatus) -> None:
+        """A task id beyond any this rule issued: an earlier scheduler's."""
+        self.continue_after(status.task_id)
+        zone = self._zone_of_goal(float(status.goal[0]), float(status.goal[1]))
+        if zone is None or robot.current is not None:
+            return
+        if status.phase in ("arrived", "unreachable"):
+            robot.at_zone = zone if status.phase == "arrived" else None
+            return
+        if robot.queue is not None:
+            if zone not in robot.queue:
+                return
+            robot.queue.remove(zone)
+        record = TaskRecord(status.task_id, robot.robot_id, zone, self.zones[zone], status.tick, adopted=True)
+        self._records.append(record)
+        self._by_id[record.task_id] = record
+        robot.current = record
+        self._visits[zone] += 1
+        self.counters.adopted_tasks += 1
+
+    def _zone_of_goal(self, x: float, y: float) -> str | None:
+        for name, (zx, zy) in self.zones.items():
+            if abs(zx - x) <= 1e-6 and abs(zy - y) <= 1e-6:
+                return name
+        return None
 
     def forget(self, robot_id: int, tick: int) -> TaskRecord | None:
         """Robot ``robot_id`` went away at ``tick``: its open task goes back into the pool.
@@ -192,6 +251,7 @@ class Scheduler:
             record = TaskRecord(self._next_id, rid, zone, self.zones[zone], tick)
             self._next_id += 1
             self._records.append(record)
+            self._by_id[record.task_id] = record
             robot.current = record
             self._visits[zone] += 1
             out.append(Assignment(rid, record.task_id, zone, record.goal, tick))
@@ -202,9 +262,9 @@ class Scheduler:
             return robot.queue.pop(0) if robot.queue else None
         here = self._zone_at(robot)
         for i, zone in enumerate(self._pool):
-            if zone != here:
+            if zone != here and zone not in robot.unreachable:
                 return self._pool.pop(i)
-        candidates = [z for z in self.zones if z != here]
+        candidates = [z for z in self.zones if z != here and z not in robot.unreachable]
         if not candidates:
             return None
         heading = self.heading_counts()
@@ -231,8 +291,8 @@ class Scheduler:
         return best[1] if best else None
 
     def _arrived_before(self, task_id: int) -> bool:
-        i = task_id - FIRST_TASK_ID
-        return 0 <= i < len(self._records) and self._records[i].arrived_tick is not None
+        r = self._by_id.get(task_id)
+        return r is not None and r.arrived_tick is not None
 
     # ------------------------------------------------------------------ views
 
@@ -247,7 +307,7 @@ class Scheduler:
     def latest_task_ids(self) -> dict[int, int]:
         """Live robot id -> the id of the latest task issued to it (robots never served are absent)."""
         latest: dict[int, int] = {}
-        for r in self._records:
+        for r in sorted(self._records, key=lambda r: r.task_id):
             robot = self._robots[r.robot_id]
             if robot.alive and r.returned_tick is None:
                 latest[r.robot_id] = r.task_id
@@ -276,7 +336,7 @@ class Scheduler:
 
     def records(self) -> tuple[TaskRecord, ...]:
         """Every task issued so far, in task-id order (copies are not made: do not mutate)."""
-        return tuple(self._records)
+        return tuple(sorted(self._records, key=lambda r: r.task_id))
 
     def live_robots(self) -> list[int]:
         return sorted(rid for rid, r in self._robots.items() if r.alive)
@@ -288,12 +348,13 @@ class Scheduler:
 
 @dataclass(frozen=True)
 class TaskSummary:
-    """Counts of the records: issued, arrived, returned, open; mean ticks to arrival."""
+    """Counts of the records: issued, arrived, returned, unreachable, open; mean ticks to arrival."""
 
     assigned: int
     arrived: int
     returned: int
     open: int
+    unreachable: int = 0
     mean_ticks_to_arrival: float | None = None
     per_zone: dict[str, int] = field(default_factory=dict)
 
@@ -311,6 +372,7 @@ def summarize_records(records: Iterable[TaskRecord]) -> TaskSummary:
         arrived=len(done),
         returned=sum(1 for r in recs if r.returned_tick is not None),
         open=sum(1 for r in recs if r.open),
+        unreachable=sum(1 for r in recs if r.unreachable_tick is not None),
         mean_ticks_to_arrival=mean,
         per_zone=per_zone,
     )

@@ -187,13 +187,16 @@ def _summary(rng: np.random.Generator) -> dict[str, Any]:
 
 def test_trial_row_flattens_and_names_failures() -> None:
     s = {"sim_time_s": 300.0, "collisions": {"robot_robot": 1, "robot_obstacle": 2, "walker_into_stopped_robot": 4},
-         "tasks": {"assigned": 12, "completed": 10}, "min_inter_robot_distance_m": 0.6, "cmd_bound_violations": 0,
-         "lost_processes": []}
+         "tasks": {"assigned": 12, "completed": 10, "failed": 1, "in_progress": 1,
+                   "arrival_distance_m": {"max": 0.09, "p95": 0.08}},
+         "min_inter_robot_distance_m": 0.6, "cmd_bound_violations": 0, "lost_processes": []}
     row = trial_row(7, summary=s, exit_code=0, wall_time_s=61.23456,
                     goals=GoalDistances(final={1: 0.2, 2: 3.5}, arrival={1: 0.04}))
     assert row["seed"] == 7 and row["dir"] == "trial_7" and row["error"] is None
     assert row["collisions_robot_caused"] == 3 and row["collisions"] == 7
     assert row["tasks_per_hour"] == pytest.approx(10 / 300 * 3600)
+    assert (row["tasks_failed"], row["tasks_in_progress"]) == (1, 1)
+    assert (row["task_arrival_distance_max_m"], row["task_arrival_distance_p95_m"]) == (0.09, 0.08)
     assert row["max_final_goal_distance_m"] == 3.5 and row["max_arrival_goal_distance_m"] == 0.04
     assert row["wall_time_s"] == pytest.approx(61.235)
     assert all(not isinstance(v, dict) for v in row.values())  # flat
@@ -476,6 +479,8 @@ def test_two_real_trials(tmp_path: Path) -> None:
         assert r["collisions"] == sum(own["collisions"].values())
         assert r["min_inter_robot_distance_m"] == own["min_inter_robot_distance_m"]
         assert r["tasks_completed"] == own["tasks"]["completed"]
+        assert r["tasks_failed"] == own["tasks"]["failed"] and r["tasks_in_progress"] == own["tasks"]["in_progress"]
+        assert r["task_arrival_distance_max_m"] == own["tasks"]["arrival_distance_m"]["max"]
         assert r["error"] is None and r["exit_code"] == 0
         assert r["max_final_goal_distance_m"] is not None and r["max_final_goal_distance_m"] >= 0
     t = data["totals"]
@@ -484,6 +489,8 @@ def test_two_real_trials(tmp_path: Path) -> None:
     assert t["min_inter_robot_distance_m"] == min(r["min_inter_robot_distance_m"] for r in rows)
     assert t["min_obstacle_clearance_m"] == min(r["min_obstacle_clearance_m"] for r in rows)
     assert t["tasks_completed"] == sum(r["tasks_completed"] for r in rows)
+    assert t["tasks_failed"] == sum(r["tasks_failed"] for r in rows)
+    assert t["task_arrival_distance_max_m"] == max(r["task_arrival_distance_max_m"] for r in rows)
     tph = [r["tasks_per_hour"] for r in rows]
     assert t["tasks_per_hour"]["mean"] == pytest.approx(sum(tph) / 2)
     assert t["total_wall_time_s"] == pytest.approx(sum(r["wall_time_s"] for r in rows), abs=1e-3)

@@ -157,7 +157,7 @@ def test_write_report_files(run, tmp_path: Path) -> None:
     res = write_report(run.dir, out, at_s=(1.0, 3.0))
     assert res.error is None
     expected = {"floor_map.png", "map_at_1s.png", "map_at_3s.png", "distances.png", "velocities_robot_1.png",
-                "velocities_robot_2.png", "tracking.png"}
+                "velocities_robot_2.png", "tracking.png", "tasks.png"}
     assert set(res.figures) == expected
     for name in expected:
         w, h = _png_size(out / name)
@@ -168,6 +168,17 @@ def test_write_report_files(run, tmp_path: Path) -> None:
     for name in expected:
         assert f"src='{name}'" in page
     assert "min_inter_robot_distance_m" in page and "recorded hashes match" in page
+
+
+def test_task_timeline_shows_the_summary_numbers(run) -> None:
+    from fleet.logs.report import task_timeline_data
+
+    truth = summarize(iter_messages(run.mcap), read_metadata(run.mcap), read_ros_map(run.map_yaml))
+    data = task_timeline_data(truth)
+    assert len(data.bars) == truth["tasks"]["assigned"] == len(truth["task_log"]) > 0
+    assert data.counts["completed"] == truth["tasks"]["completed"]
+    assert data.counts["failed"] == truth["tasks"]["failed"]
+    assert sorted({b[5] for b in data.bars}) == sorted({t["outcome"] for t in truth["task_log"]})
 
 
 def test_truncated_log_reports_what_it_can(run, tmp_path: Path) -> None:

@@ -195,6 +195,67 @@ def test_stale_and_foreign_arrivals_do_not_complete_the_current_task() -> None:
     assert rec[b.task_id].open
 
 
+def test_an_unreachable_task_is_kept_apart_and_the_robot_gets_its_next() -> None:
+    import dataclasses
+
+    sched = Scheduler(ZONES, [1])
+    sched.observe(status(1, 0, (0, 0)))
+    (a,) = sched.step(0)
+    st = dataclasses.replace(status(1, 5, (0.5, 0.5), "unreachable", a.task_id), arrival_distance_m=0.8)
+    sched.observe(st)
+    (b,) = sched.step(5)
+    assert b.task_id == a.task_id + 1 and b.zone != a.zone
+    rec = {r.task_id: r for r in sched.records()}
+    assert rec[a.task_id].unreachable_tick == 5 and rec[a.task_id].arrived_tick is None
+    assert rec[a.task_id].distance_m == 0.8 and not rec[a.task_id].open
+    s = summarize_records(sched.records())
+    assert (s.arrived, s.unreachable, s.open) == (0, 1, 1)
+    # that zone is not handed to this robot again
+    for tick in range(6, 40, 2):
+        cur = sched.current_task(1)
+        sched.observe(status(1, tick, cur.goal, "arrived", cur.task_id))
+        for x in sched.step(tick):
+            assert x.zone != a.zone
+
+
+def test_a_restarted_rule_continues_task_ids_and_adopts_the_robots_tasks() -> None:
+    """Issue 11 item 4: the first rule issued tasks 1..3; the new one hears the robots' reports."""
+    import dataclasses
+
+    first = Scheduler(ZONES, [1, 2, 3])
+    for rid in (1, 2, 3):
+        first.observe(status(rid, 0, (float(rid), 0.0)))
+    old = {a.robot_id: a for a in first.step(0)}
+    # robot 1 arrived at its zone, robots 2 and 3 are on their way
+    new = Scheduler(ZONES, [1, 2, 3])
+    new.observe(status(1, 50, old[1].goal, "arrived", old[1].task_id))
+    for rid in (2, 3):
+        st = status(rid, 50, (0.0, 0.0), "moving", old[rid].task_id)
+        new.observe(dataclasses.replace(st, goal=np.array(old[rid].goal)))
+    issued = new.step(50)
+    assert [a.robot_id for a in issued] == [1]  # 2 and 3 keep the tasks they have
+    assert issued[0].task_id > max(a.task_id for a in old.values())
+    assert issued[0].zone != old[1].zone  # robot 1 stands at its zone
+    assert new.current_task(2).task_id == old[2].task_id and new.current_task(2).adopted
+    assert new.counters.adopted_tasks == 2
+    # the robots' old arrivals never complete a new task
+    new.observe(status(1, 51, old[1].goal, "arrived", old[1].task_id))
+    assert new.current_task(1).task_id == issued[0].task_id
+    # an adopted task completes when its robot arrives
+    new.observe(status(2, 60, old[2].goal, "arrived", old[2].task_id))
+    assert {r.task_id: r for r in new.records()}[old[2].task_id].arrived_tick == 60
+
+
+def test_a_rule_started_from_a_persisted_id_never_reuses_one() -> None:
+    sched = Scheduler(ZONES, [1], first_task_id=17)
+    sched.observe(status(1, 0, (0, 0)))
+    (a,) = sched.step(0)
+    assert a.task_id == 17 and sched.next_task_id == 18
+    sched.continue_after(40)
+    sched.observe(status(1, 1, a.goal, "arrived", a.task_id))
+    assert sched.step(1)[0].task_id == 41
+
+
 def test_forget_returns_the_task_to_the_pool() -> None:
     sched = Scheduler(ZONES, [1, 2, 3])
     for rid in (1, 2, 3):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import math
 from dataclasses import dataclass
@@ -90,7 +91,8 @@ def status(rid: int, tick: int, x: float, y: float, phase: str, task_id: int) ->
 def build_run(rng: np.random.Generator, n_robots: int, n_ticks: int):
     s = Stream()
     pos = {rid: np.array([rng.uniform(-0.8, 0.8), rng.uniform(-0.3, 0.9)]) for rid in range(1, n_robots + 1)}
-    truth = {"states": [], "obstacles": {}, "violations": 0, "collisions": {}, "tasks": set(), "arrived": set()}
+    truth = {"states": [], "obstacles": {}, "violations": 0, "collisions": {}, "tasks": set(), "arrived": set(),
+             "issued": {}, "reports": []}
     task_id = 0
     for k in range(n_ticks):
         # ground-truth obstacles: a box always there, a disk that vanishes halfway
@@ -123,9 +125,13 @@ def build_run(rng: np.random.Generator, n_robots: int, n_ticks: int):
             s.put(f"robot/{rid}/status", status(rid, k, float(pos[rid][0]), float(pos[rid][1]), phase, tid))
             if phase == "arrived" and tid >= 0:
                 truth["arrived"].add(tid)
+                truth["reports"].append((rid, tid, k, float(pos[rid][0]), float(pos[rid][1])))
         if k % 4 == 0:
             rid = int(rng.integers(1, n_robots + 1))
-            task = Task(stamp=k * 0.1, seq=k, robot_id=rid, task_id=task_id, tick=k, zone="A", goal=np.zeros(2))
+            # The zone is where the robot will be a few ticks on, give or take: some arrivals are true.
+            goal = pos[rid] + rng.normal(0, 0.08, 2)
+            task = Task(stamp=k * 0.1, seq=k, robot_id=rid, task_id=task_id, tick=k, zone=f"Z{task_id}", goal=goal)
+            truth["issued"][task_id] = (rid, (float(goal[0]), float(goal[1])))
             s.put(f"scheduler/task/{rid}", task)
             s.put(f"scheduler/task/{rid}", task)  # a resend: the same task id
             truth["tasks"].add(task_id)
@@ -165,7 +171,15 @@ def brute_force(truth, footprint: float, grid: Grid | None, unknown: bool) -> di
     for rid in {r for _, r, _, _ in truth["states"]}:
         pts = [(x, y) for k, r, x, y in sorted(truth["states"]) if r == rid]
         dist[rid] = sum(math.dist(a, b) for a, b in zip(pts, pts[1:]))
-    return {"pair": pair, "clear": clear, "dist": dist}
+    # Completed: the first arrival report of the robot the task was issued to, at most 1.5 sqrt(2) R
+    # from the zone (the default tolerance) by the ground truth of that tick.
+    first: dict[int, tuple] = {}
+    for rid, tid, k, x, y in truth["reports"]:
+        if tid in truth["issued"] and truth["issued"][tid][0] == rid and tid not in first:
+            first[tid] = (x, y)
+    completed = sum(1 for tid, (x, y) in first.items()
+                    if math.dist((x, y), truth["issued"][tid][1]) <= 1.5 * math.sqrt(2) * 0.05 + 1e-9)
+    return {"pair": pair, "clear": clear, "dist": dist, "completed": completed, "reported": len(first)}
 
 
 def test_summary_matches_brute_force() -> None:
@@ -193,7 +207,11 @@ def test_summary_matches_brute_force() -> None:
         assert got["collisions"][kind] == truth["collisions"].get(kind, 0)
     assert got["min_inter_robot_distance_m"] == pytest.approx(want["pair"], abs=1e-6)
     assert got["min_obstacle_clearance_m"] == pytest.approx(want["clear"], abs=1e-6)
-    assert got["tasks"] == {"assigned": len(truth["tasks"]), "completed": len(truth["arrived"])}
+    assert got["tasks"]["assigned"] == len(truth["tasks"])
+    assert got["tasks"]["completed"] == want["completed"] and 0 < want["completed"] < want["reported"]
+    assert got["tasks"]["missed"] == want["reported"] - want["completed"]
+    assert got["tasks"]["failed"] == got["tasks"]["missed"] and got["tasks"]["unreachable"] == 0
+    assert len(got["task_log"]) == len(truth["tasks"])
     assert got["cmd_bound_violations"] == truth["violations"]
     assert got["messages_logged"] == logged_wo_stats
     assert got["messages_published"] == 1000 + 40 + 5
@@ -233,7 +251,9 @@ def test_config_from_metadata_sets_bounds_and_footprint() -> None:
 def test_empty_stream() -> None:
     got = summarize([], {})
     assert got["sim_time_s"] == 0.0 and got["rtf"] is None and got["messages_logged"] == 0
-    assert got["tasks"] == {"assigned": 0, "completed": 0}
+    t = got["tasks"]
+    assert (t["assigned"], t["completed"], t["failed"], t["in_progress"]) == (0, 0, 0, 0)
+    assert t["arrival_distance_m"] == {"max": None, "p95": None} and got["task_log"] == []
 
 
 def test_summary_through_a_real_mcap_file(tmp_path) -> None:
@@ -321,3 +341,105 @@ def test_min_pair_distance_equals_the_per_tick_computation(n_robots: int) -> Non
     want = _min_pair_per_tick(states)
     assert _min_pair_distance(states) == want
     assert (want is None) == (n_robots == 1)
+
+
+# ----------------------------------------------------------------- figures no robot can forge (issue 12 item 3)
+
+_ZONES_META = {"fleet": {"scenario": 'name = "z"\n[map]\nyaml = "x.yaml"\n[zones]\nA = [1.0, 0.0]\nB = [3.0, 0.0]\n',
+                         "config": ""}}
+
+
+def _trip_stream(arrive_at: dict[int, tuple[float, float]], extra=None) -> Stream:
+    """Robot 1 gets task 1 (zone A) at tick 0; robot 2 task 2 (zone B). Each robot's ground truth
+    at tick 10 is ``arrive_at[rid]``; both report their task done at tick 10 (``extra`` adds more)."""
+    s = Stream()
+    for rid, (tid, zone, goal) in {1: (1, "A", (1.0, 0.0)), 2: (2, "B", (3.0, 0.0))}.items():
+        s.put(f"scheduler/task/{rid}", Task(stamp=0.0, seq=rid, robot_id=rid, task_id=tid, tick=0, zone=zone,
+                                            goal=np.array(goal)))
+    for k in range(12):
+        s.put("world/clock", Clock(stamp=k * 0.1, seq=k, tick=k, dt_s=0.1, lockstep=True, map_version=0, robots=(1, 2)))
+        for rid in (1, 2):
+            x, y = arrive_at[rid] if k >= 10 else (0.0, 2.0 * rid)
+            s.put(f"world/robot/{rid}/state", RobotState(stamp=k * 0.1, seq=k, robot_id=rid, tick=k, x=x, y=y,
+                                                         theta=0.0, v=0.0, w=0.0, collisions=0))
+        if k == 10:
+            s.put("robot/1/status", status(1, k, *arrive_at[1], "arrived", 1))
+            s.put("robot/2/status", status(2, k, *arrive_at[2], "arrived", 2))
+        if extra is not None:
+            extra(s, k)
+    return s
+
+
+def test_a_completion_needs_the_robot_at_its_zone_by_the_ground_truth() -> None:
+    # Robot 1 is 5 cm from zone A (within 1.5 sqrt(2) R = 0.106 m); robot 2 reports arrival 0.7 m off zone B.
+    got = summarize(_trip_stream({1: (1.05, 0.0), 2: (3.0, 0.7)}).out, _ZONES_META)
+    t = got["tasks"]
+    assert (t["assigned"], t["completed"], t["missed"], t["failed"], t["in_progress"]) == (2, 1, 1, 1, 0)
+    assert t["arrival_distance_m"]["max"] == pytest.approx(0.7)
+    log = {r["task_id"]: r for r in got["task_log"]}
+    assert log[1]["outcome"] == "completed" and log[1]["arrival_distance_m"] == pytest.approx(0.05)
+    assert log[1]["robot"] == 1 and log[1]["zone"] == "A" and log[1]["assigned_s"] == 0.0
+    assert log[1]["arrived_s"] == pytest.approx(1.0)
+    assert log[2]["outcome"] == "missed"
+    assert got["per_robot"]["2"]["tasks_failed"] == 1 and got["per_robot"]["1"]["tasks_completed"] == 1
+    assert "tasks.arrival_distance_m" in got["sources"]["ground_truth"]
+
+
+def test_an_unreachable_report_is_a_failure_with_its_distance() -> None:
+    def unreachable(s: Stream, k: int) -> None:
+        if k == 11:
+            st = status(2, k, 3.0, 0.7, "unreachable", 2)
+            s.put("robot/2/status", dataclasses.replace(st, arrival_distance_m=0.7))
+
+    s = _trip_stream({1: (1.0, 0.0), 2: (3.0, 0.7)})
+    # robot 2's "arrived" is replaced by an unreachable report
+    s.out = [m for m in s.out if not (m.key.endswith("robot/2/status"))]
+    unreachable(s, 11)
+    got = summarize(s.out, _ZONES_META)
+    log = {r["task_id"]: r for r in got["task_log"]}
+    assert log[2]["outcome"] == "unreachable" and log[2]["reported_distance_m"] == pytest.approx(0.7)
+    assert got["tasks"]["unreachable"] == 1 and got["tasks"]["failed"] == 1 and got["tasks"]["completed"] == 1
+
+
+def test_a_hundred_forged_arrivals_count_no_extra_completion() -> None:
+    def forge(s: Stream, k: int) -> None:
+        if k == 11:
+            for tid in range(1, 101):  # robot 1, task ids 1..100, at its (true) zone position
+                s.put("robot/1/status", status(1, k, 1.0, 0.0, "arrived", tid))
+            # and robot 1 claims robot 2's task on robot 2's key
+            s.put("robot/2/status", status(1, k, 3.0, 0.0, "arrived", 2))
+
+    base = summarize(_trip_stream({1: (1.0, 0.0), 2: (3.0, 0.0)}).out, _ZONES_META)
+    got = summarize(_trip_stream({1: (1.0, 0.0), 2: (3.0, 0.0)}, forge).out, _ZONES_META)
+    assert base["tasks"]["completed"] == 2
+    assert got["tasks"]["completed"] == base["tasks"]["completed"] and got["tasks"]["assigned"] == 2
+    assert got["tasks"]["unissued_reports"] == 99  # task 1 is robot 1's own: already counted once
+    assert got["per_robot"]["1"]["tasks_completed"] == 1
+
+
+def test_a_robots_own_report_without_the_task_counts_nothing() -> None:
+    # No Task message at all: an "arrived" is no completion.
+    s = Stream()
+    s.put("world/robot/1/state", RobotState(stamp=0.0, seq=0, robot_id=1, tick=0, x=1.0, y=0.0, theta=0.0, v=0.0, w=0.0, collisions=0))
+    s.put("robot/1/status", status(1, 0, 1.0, 0.0, "arrived", 7))
+    got = summarize(s.out, _ZONES_META)
+    assert got["tasks"]["completed"] == 0 and got["tasks"]["assigned"] == 0
+
+
+def test_process_counts_are_taken_by_key_and_restarts_add() -> None:
+    s = Stream()
+    s.put("world/clock", Clock(stamp=0.0, seq=0, tick=0, dt_s=0.1, lockstep=True, map_version=0, robots=(1,)))
+    s.put("stats/world", ProcessStats(stamp=1.0, seq=1, process="world", final=True, published={"world/clock": 1}))
+    # robot 1 publishes stats in the world's name on its own key: robot 1's, not the world's
+    s.put("stats/robot1", ProcessStats(stamp=1.0, seq=1, process="world", final=False,
+                                       published={"world/clock": 500}))
+    # the scheduler restarted: its first instance's final count, then the new instance from seq 1
+    s.put("stats/scheduler", ProcessStats(stamp=1.0, seq=3, process="scheduler", published={"scheduler/tick": 30}))
+    s.put("stats/scheduler", ProcessStats(stamp=2.0, seq=1, process="scheduler", published={"scheduler/tick": 4}))
+    s.put("stats/scheduler", ProcessStats(stamp=3.0, seq=2, process="scheduler", final=True,
+                                          published={"scheduler/tick": 9}))
+    got = summarize(s.out, {})
+    assert got["published_by_process"]["world"] == 1
+    assert got["published_by_process"]["robot1"] == 500
+    assert got["published_by_process"]["scheduler"] == 30 + 9
+    assert got["messages_published"] == 1 + 500 + 39

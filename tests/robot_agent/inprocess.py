@@ -36,11 +36,12 @@ class Trace:
     min_distance_m: float = math.inf
     collisions: list = field(default_factory=list)
     arrived: dict[int, set[int]] = field(default_factory=dict)  # robot -> task ids arrived
+    unreachable: dict[int, set[int]] = field(default_factory=dict)  # robot -> task ids reported unreachable
     ticks: int = 0
 
 
 def run(scenario: Scenario | str, seconds: float, cfg: FleetConfig | None = None, seed: int = 0,
-        stop_when_done: bool = True, probe=None) -> Trace:
+        stop_when_done: bool = True, probe=None, sched_out: list | None = None) -> Trace:
     """Run ``scenario`` (a Scenario or a file name in fleet/data/scenarios) for ``seconds`` of simulated time."""
     if isinstance(scenario, str):
         scenario = load_scenario(SCENARIOS / scenario)
@@ -52,9 +53,12 @@ def run(scenario: Scenario | str, seconds: float, cfg: FleetConfig | None = None
     brains = {r.id: RobotBrain(r.id, cfg, design, grid) for r in scenario.robots}
     lists = {t.robot: t.zones for t in scenario.tasks}
     sched = Scheduler(scenario.zones, scenario.robot_ids(), lists)
+    if sched_out is not None:
+        sched_out.append(sched)
     dt = cfg.controller.sample_time_s
     scan_every = max(1, round(1.0 / (cfg.lidar.rate_hz * dt)))
-    trace = Trace(positions={r: [] for r in brains}, phases={r: [] for r in brains}, arrived={r: set() for r in brains})
+    trace = Trace(positions={r: [] for r in brains}, phases={r: [] for r in brains}, arrived={r: set() for r in brains},
+                  unreachable={r: set() for r in brains})
     statuses: dict[int, RobotStatus] = {}
     paths: dict[int, np.ndarray] = {}
     seq = 0
@@ -91,11 +95,14 @@ def run(scenario: Scenario | str, seconds: float, cfg: FleetConfig | None = None
                 stamp=world.t_s, seq=seq, robot_id=rid, tick=k, x=t.x, y=t.y, theta=t.theta, v=d.v, w=d.w,
                 phase=d.phase, task_id=d.task_id, goal=np.asarray(d.goal or (t.x, t.y)),
                 waypoint=np.asarray(d.waypoint), set_index=d.set_index, map_version=grid.version, holds=d.holds,
-                priority=d.priority, blocked_by=d.blocked_by, yielding_to=d.yielding_to, rejected=0)
+                priority=d.priority, blocked_by=d.blocked_by, yielding_to=d.yielding_to, rejected=0,
+                arrival_distance_m=d.arrival_distance_m)
             trace.positions[rid].append((t.x, t.y))
             trace.phases[rid].append(d.phase)
             if d.phase == "arrived":
                 trace.arrived[rid].add(d.task_id)
+            if d.phase == "unreachable":
+                trace.unreachable[rid].add(d.task_id)
         if batches:
             origins = np.concatenate([np.broadcast_to(b.origin, b.ends.shape) for b in batches])
             changed = grid.update(origins, np.concatenate([b.ends for b in batches]).astype(float),
@@ -116,7 +123,8 @@ def run(scenario: Scenario | str, seconds: float, cfg: FleetConfig | None = None
         trace.collisions.extend(res.collisions)
         trace.ticks = k + 1
         if stop_when_done and lists and all(
-                len(trace.arrived[r]) >= len(lists.get(r, ())) and brains[r].phase in ("arrived", "idle")
+                len(trace.arrived[r] | trace.unreachable[r]) >= len(lists.get(r, ()))
+                and brains[r].phase in ("arrived", "unreachable", "idle")
                 for r in brains):
             break
     return trace

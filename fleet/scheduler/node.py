@@ -127,8 +127,12 @@ class SchedulerNode:
         self.gone: set[int] = set()
         #: Robots heard from since this instance started (new tasks wait for all live ones).
         self.reported: set[int] = set()
-        self.hold_until = wall_clock() + HOLD_S
+        #: Counted from the first report: a scheduler started long before its robots does not
+        #: give up on them before they run.
+        self.hold_until: float | None = None
         self.holding = True
+        #: A report named a task: robots were served before this instance (a restart).
+        self.restarted = False
         #: The latest tick decided, the publisher's sequence number, the simulated time.
         self.tick = -1
         self.seq = 0
@@ -188,6 +192,9 @@ class SchedulerNode:
             self.node.rejections.reject(key, f"report of robot {st.robot_id} on {key}")
             return
         self.reported.add(st.robot_id)
+        if self.hold_until is None:
+            self.hold_until = self.wall_clock() + HOLD_S
+        self.restarted = self.restarted or st.task_id >= 0
         if st.task_id >= self.rule.next_task_id:
             # An id an earlier instance issued: never hand it out again, whenever the report is applied.
             self.rule.continue_after(st.task_id)
@@ -233,8 +240,8 @@ class SchedulerNode:
         """New tasks wait until every live robot has reported once (or ``HOLD_S`` passed)."""
         if self.holding:
             waiting = self.alive - self.gone - self.reported
-            if not waiting or self.wall_clock() >= self.hold_until:
-                if waiting:
+            if not waiting or (self.hold_until is not None and self.wall_clock() >= self.hold_until):
+                if waiting and self.restarted:
                     self.log.warning("issuing tasks without a report of robots %s", sorted(waiting))
                 self.holding = False
         return not self.holding

@@ -12,7 +12,7 @@ import tomllib
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 
 import numpy as np
 
@@ -273,11 +273,12 @@ def with_extra_robots(scenario: Scenario, total: int, starts: Sequence[tuple[flo
 
 
 def check_against_map(scenario: Scenario, vertices: np.ndarray, origin_xy_m: tuple[float, float], resolution_m: float,
-                      occupied: np.ndarray) -> None:
+                      occupied: np.ndarray, *, vertex_check: bool = True) -> None:
     """Refuse poses outside the map or inside a wall, and zones that are not vertices of G_0.
 
     ``vertices`` is M(0) (rows, cols) and ``occupied`` the map's obstacle cells, both with
-    row 0 at y = origin_y.
+    row 0 at y = origin_y. ``vertex_check=False`` leaves the vertex test to
+    :func:`check_reachable`, which says how far off and which inflation would do.
     """
     rows, cols = vertices.shape
 
@@ -293,14 +294,14 @@ def check_against_map(scenario: Scenario, vertices: np.ndarray, origin_xy_m: tup
             raise ConfigError(f"({robot.pose[0]}, {robot.pose[1]}) is outside the map", file=scenario.source, field=where)
         if occupied[rc]:
             raise ConfigError(f"({robot.pose[0]}, {robot.pose[1]}) is inside a wall", file=scenario.source, field=where)
-        if not vertices[rc]:
+        if vertex_check and not vertices[rc]:
             raise ConfigError(f"({robot.pose[0]}, {robot.pose[1]}) is too close to an obstacle (not a vertex of G_0)",
                               file=scenario.source, field=where)
     for name, (x, y) in scenario.zones.items():
         rc = cell(x, y)
         if rc is None:
             raise ConfigError(f"({x}, {y}) is outside the map", file=scenario.source, field=f"zones.{name}")
-        if not vertices[rc]:
+        if vertex_check and not vertices[rc]:
             raise ConfigError(f"({x}, {y}) is not on the graph (an obstacle or unknown space within the inflation "
                               "radius)", file=scenario.source, field=f"zones.{name}")
 
@@ -335,3 +336,80 @@ def _numbers(value: Any, n: int, source: str, name: str) -> list[float]:
     if not isinstance(value, list) or len(value) != n:
         raise ConfigError(f"expected a list of {n} numbers, got {value!r}", file=source, field=name)
     return [_number(v, source, f"{name}[{i}]") for i, v in enumerate(value)]
+
+
+def check_reachable(scenario: Scenario, vertices_at: Callable[[float], np.ndarray], inflation_m: float,
+                    origin_xy_m: tuple[float, float], resolution_m: float, smallest_safe_m: float) -> None:
+    """Refuse a scenario whose starts and zones do not all lie in one connected component of
+    G_0 (the planner's 4-adjacency, :func:`fleet.grid.label_components`).
+
+    ``vertices_at(r)`` is M(0) for inflation radius r (m); ``inflation_m`` the configured one.
+    The main component holds the most starts and zones (ties: the larger component). The
+    error names the first start or zone outside it, its distance to the nearest vertex of the
+    main component, and the largest inflation that connects it (to 1 mm), beside
+    ``smallest_safe_m``, the smallest one the safety inequality allows for this robot.
+    Call it after :func:`check_against_map` (every start and zone is a vertex).
+    """
+    from scipy import ndimage
+
+    from fleet.grid import label_components
+
+    vertices = vertices_at(inflation_m)
+    labels = label_components(vertices)
+    rows, cols = vertices.shape
+
+    def cell(x: float, y: float) -> tuple[int, int]:
+        c = int(math.floor((x - origin_xy_m[0]) / resolution_m))
+        r = int(math.floor((y - origin_xy_m[1]) / resolution_m))
+        return (min(max(r, 0), rows - 1), min(max(c, 0), cols - 1))
+
+    items: list[tuple[str, float, float]] = [(f"robots[{i}].pose", r.pose[0], r.pose[1])
+                                             for i, r in enumerate(scenario.robots)]
+    items += [(f"zones.{name}", x, y) for name, (x, y) in scenario.zones.items()]
+    item_labels = [int(labels[cell(x, y)]) for _, x, y in items]
+    counts: dict[int, int] = {}
+    for lab in item_labels:
+        if lab:  # 0: not a vertex at all
+            counts[lab] = counts.get(lab, 0) + 1
+    sizes = np.bincount(labels.reshape(-1))
+    if len(sizes) < 2:
+        raise ConfigError(f"G_0 has no vertex at grid.inflation_radius_m = {inflation_m:.3f} m (the smallest safe "
+                          f"value for this robot is {smallest_safe_m:.2f} m)", file=scenario.source, field="map.yaml")
+    if not counts:
+        counts = {int(np.argmax(sizes[1:])) + 1: 0}
+    main = max(counts, key=lambda lab: (counts[lab], int(sizes[lab]), -lab))
+    outside = [(it, lab) for it, lab in zip(items, item_labels) if lab != main]
+    if not outside:
+        return
+    (where, x, y), _ = outside[0]
+    main_mask = labels == main
+    # Distance (m) from the point to the nearest main-component cell centre.
+    _, (nr, nc) = ndimage.distance_transform_edt(~main_mask, return_indices=True)
+    r0, c0 = cell(x, y)
+    mx = origin_xy_m[0] + (nc[r0, c0] + 0.5) * resolution_m
+    my = origin_xy_m[1] + (nr[r0, c0] + 0.5) * resolution_m
+    gap = math.hypot(x - mx, y - my)
+    anchor = next((cell(ix, iy) for (_, ix, iy), lab in zip(items, item_labels) if lab == main), None)
+    if anchor is None:  # no start or zone in it: any of its cells (it only grows as R_F shrinks)
+        flat = int(np.flatnonzero(main_mask)[0])
+        anchor = (flat // cols, flat % cols)
+
+    def connected(r_f: float) -> bool:
+        lab = label_components(vertices_at(r_f))
+        return bool(lab[r0, c0] != 0 and lab[r0, c0] == lab[anchor])
+
+    lo, hi = 0.0, float(inflation_m)  # connected(lo) is tested first; hi is not connected
+    if not connected(1e-9):
+        link = "no inflation connects it (walled off)"
+    else:
+        lo = 1e-9
+        while hi - lo > 5e-4:
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if connected(mid) else (lo, mid)
+        link = f"it connects for grid.inflation_radius_m <= {math.floor(lo * 1000) / 1000:.3f} m"
+    what = "is not on the graph" if labels[r0, c0] == 0 else "cannot be reached from the other starts and zones"
+    raise ConfigError(
+        f"({x}, {y}) {what} for this robot: "
+        f"{gap:.2f} m from the nearest vertex of the main component of G_0 at grid.inflation_radius_m = "
+        f"{inflation_m:.3f} m; {link}, and the smallest safe value for this robot is {smallest_safe_m:.2f} m",
+        file=scenario.source, field=where)

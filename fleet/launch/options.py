@@ -10,13 +10,13 @@ from importlib import resources
 from pathlib import Path
 from typing import Any, Optional
 
-from fleet.config import FleetConfig, load_config, to_dict
+from fleet.config import FleetConfig, load_config, smallest_safe_inflation_m, to_dict
 from fleet.default_map import default_starts
 from fleet.errors import FleetError
 from fleet.grid import GridGraph
 from fleet.mapio import OCCUPIED, read_ros_map
 from fleet.runtime.transport import ZenohEndpoints, make_zenoh_config, read_json5_file
-from fleet.scenario import check_against_map, load_scenario, with_extra_robots
+from fleet.scenario import check_against_map, check_reachable, load_scenario, with_extra_robots
 
 BUILTIN_SCENARIOS = ("default", "paper")
 
@@ -105,8 +105,26 @@ def load_scenario_checked(name: str, robots: Optional[int], map_override: Option
         scenario = with_extra_robots(scenario, robots, default_starts(max(robots * 2, 40)))
     occ = read_ros_map(scenario.map_yaml)
     grid = GridGraph.from_occupancy(occ, cfg.grid.inflation_radius_m, cfg.grid.unknown_is_obstacle)
-    check_against_map(scenario, grid.vertices, occ.origin_xy_m, occ.resolution_m, occ.data == OCCUPIED)
+    check_against_map(scenario, grid.vertices, occ.origin_xy_m, occ.resolution_m, occ.data == OCCUPIED,
+                      vertex_check=False)
+
+    def vertices_at(r_f: float) -> Any:
+        if r_f == cfg.grid.inflation_radius_m:
+            return grid.vertices
+        return GridGraph.from_occupancy(occ, r_f, cfg.grid.unknown_is_obstacle).vertices
+
+    check_reachable(scenario, vertices_at, cfg.grid.inflation_radius_m, occ.origin_xy_m, occ.resolution_m,
+                    smallest_safe_inflation_for(cfg))
     return scenario, occ, grid
+
+
+def smallest_safe_inflation_for(cfg: FleetConfig) -> float:
+    """The smallest safe R_F (m) for the configured robot by the start term of the tube (what
+    ``"auto"`` gives before the design; the design can only raise it)."""
+    import math
+
+    b, res = cfg.controller.b_m, cfg.grid.resolution_m
+    return smallest_safe_inflation_m(b + math.sqrt(2.0) / 2.0 * res, b, cfg.robot.footprint_radius_m, res)
 
 
 def zenoh_config(c: Common, mode: str = "client") -> Any:

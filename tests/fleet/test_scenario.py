@@ -265,3 +265,84 @@ def test_check_against_map_refuses_zones_off_the_graph(zone: tuple[float, float]
 
 def test_check_against_map_accepts_a_good_scenario() -> None:
     check_against_map(scen((0.55, -0.3), (0.9, 0.4)), *small_map())
+
+
+# ----------------------------------------------------------------- check_reachable (issue 14 item 2)
+
+from fleet.scenario import check_reachable  # noqa: E402
+
+TB3 = Path(__file__).resolve().parents[1] / "data" / "scenarios" / "turtlebot3_world.toml"
+
+
+def _door_vertices(r_f: float) -> np.ndarray:
+    """The small map's wall (column 10) with a door in rows 4-5 (0.2 m): vertices are the cells
+    whose centre is farther than ``r_f`` from every wall cell's centre (a stand-in for G_0)."""
+    from scipy import ndimage
+
+    vertices, origin, res, occupied = small_map()
+    occupied = occupied.copy()
+    occupied[4:6, 10] = False
+    occupied[0, :] = occupied[-1, :] = True
+    return ndimage.distance_transform_edt(~occupied) * res > r_f
+
+
+def test_check_reachable_names_the_cut_off_start_with_the_inflation_that_connects_it() -> None:
+    _, origin, res, _ = small_map()
+    sc = scen((0.55, 0.0), (-0.5, 0.0))  # robot 2 and the zone on either side of the door
+    check_reachable(sc, _door_vertices, 0.05, origin, res, 0.03)  # through the door at R_F = 0.05
+    with pytest.raises(ConfigError) as info:
+        check_reachable(sc, _door_vertices, 0.15, origin, res, 0.12)
+    e = info.value
+    assert e.field == "robots[1].pose" and "cannot be reached" in e.reason
+    # the door's cells lie 0.1 m from the walls above and below them (cell centres): the
+    # largest inflation that keeps them vertices is just below 0.1 m
+    m = re.search(r"connects for grid\.inflation_radius_m <= ([0-9.]+) m", e.reason)
+    assert m is not None and 0.098 <= float(m.group(1)) < 0.1
+    assert "smallest safe value for this robot is 0.12 m" in e.reason
+    gap = float(re.search(r"([0-9.]+) m from the nearest vertex of the main component", e.reason).group(1))
+    # the main side's nearest vertex at R_F = 0.15: the cell centred at (-0.15, 0.05), two from the wall
+    assert gap == pytest.approx(math.hypot(0.55 + 0.15, 0.05), abs=0.006)
+
+
+def test_check_reachable_says_when_no_inflation_connects() -> None:
+    _, origin, res, occupied = small_map()
+    sc = scen((0.55, 0.0), (-0.5, 0.0))
+
+    def walled(r_f: float) -> np.ndarray:
+        from scipy import ndimage
+
+        return ndimage.distance_transform_edt(~occupied) * res > r_f
+
+    with pytest.raises(ConfigError) as info:
+        check_reachable(sc, walled, 0.05, origin, res, 0.03)
+    assert "no inflation connects it" in info.value.reason
+
+
+def test_turtlebot3_world_fits_the_burger_and_refuses_the_waffle() -> None:
+    from fleet.launch.options import common, load_scenario_checked
+
+    c = common([], [], "fleet", None, [], None, "info", scenario=str(TB3))
+    assert c.cfg.robot.model == "turtlebot3_burger" and c.cfg.grid.inflation_radius_m == 0.28
+    load_scenario_checked(str(TB3), None, None, c.cfg)
+    waffle = common([], [], "fleet", None, ['robot.model="turtlebot3_waffle"'], None, "info", scenario=str(TB3))
+    with pytest.raises(ConfigError) as info:
+        load_scenario_checked(str(TB3), None, None, waffle.cfg)
+    assert info.value.field == "zones.G" and "not on the graph" in info.value.reason
+    assert "smallest safe value for this robot is 0.39 m" in info.value.reason
+
+
+def test_turtlebot3_world_split_at_the_old_inflation_names_the_start(tmp_path: Path) -> None:
+    from fleet.launch.options import common, load_scenario_checked
+
+    text = TB3.read_text().replace('G = [0.0, 0.55]\n', '').replace("../maps", str(TB3.parents[1] / "maps"))
+    path = tmp_path / "tb3.toml"
+    path.write_text(text)
+    sets = ['robot.model="turtlebot3_waffle"', "grid.inflation_radius_m=0.40"]
+    c = common([], [], "fleet", None, sets, None, "info", scenario=str(path))
+    with pytest.raises(ConfigError) as info:
+        load_scenario_checked(str(path), None, None, c.cfg)
+    e = info.value
+    assert e.field == "robots[2].pose" and "cannot be reached" in e.reason
+    assert "connects for grid.inflation_radius_m <= 0.399 m" in e.reason
+    assert "smallest safe value for this robot is 0.39 m" in e.reason
+    assert len(e.one_line().splitlines()) == 1

@@ -283,10 +283,7 @@ def up(scenario: str = ScenarioOpt, robots: Optional[int] = RobotsOpt,
                                realtime=realtime, namespace=namespace, config=config, sets=tuple(set),
                                log_level=log_level, progress=sys.stderr.isatty() if progress is None else progress,
                                design_cache=design_cache, preload=preload))
-    # The same figures as OUT/summary.json; its per-task log and the figures' sources stay in the file.
-    shown = {k: v for k, v in summary.items() if k not in ("task_log", "sources")}
-    shown["task_log"] = f"{len(summary.get('task_log') or [])} tasks in {out / 'summary.json'}"
-    typer.echo(json.dumps(shown, indent=2))
+    typer.echo(json.dumps(summary, indent=2))
     if summary.get("failed"):
         raise typer.Exit(1)
     if summary.get("interrupted"):

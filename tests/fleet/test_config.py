@@ -63,13 +63,16 @@ def test_parameters_doc_lists_every_key_with_its_default() -> None:
             name = f"{section}.{key}"
             assert name in rows, f"{name} is not documented in docs/parameters.md"
             unit, default = rows[name]
-            shown = default.strip("`")
-            if isinstance(value, bool):
+            shown = re.match(r"`([^`]*)`", default).group(1) if default.startswith("`") else default
+            if isinstance(value, str):
+                assert shown.strip('"') == value, name
+            elif isinstance(value, bool):
                 assert shown == str(value).lower(), name
             elif isinstance(value, list):
                 assert [float(v) for v in re.findall(r"-?\d+(?:\.\d+)?", shown)] == [float(v) for v in value], name
             else:
-                assert float(shown) == pytest.approx(float(value)), name
+                # a computed default is shown to 4 digits
+                assert float(shown) == pytest.approx(float(value), abs=5e-5), name
 
 
 # ----------------------------------------------------------------- unknown keys and types
@@ -218,6 +221,9 @@ def test_every_field_can_be_overridden() -> None:
             elif isinstance(value, float):
                 new = value * 1.1 if key not in ("eps_v", "eps_w") else value * 0.5
                 text = repr(new)
+            elif isinstance(value, str):  # robot.model
+                new = "turtlebot3_burger"
+                text = f'"{new}"'
             else:
                 new, text = [0.0, 30.0], "[0, 30]"
             cfg = load_config(None, "x", (f"{section}.{key}={text}",))
@@ -229,3 +235,94 @@ def test_config_is_frozen() -> None:
     cfg = FleetConfig()
     with pytest.raises(dataclasses.FrozenInstanceError):
         cfg.robot.v_max_mps = 1.0  # type: ignore[misc]
+
+
+# ----------------------------------------------------------------- robot presets, auto values, scenario [config]
+
+
+def test_the_waffle_preset_is_todays_default_and_the_burger_has_its_own_limits() -> None:
+    waffle = load_config(None)
+    assert waffle.robot.model == "turtlebot3_waffle"
+    assert (waffle.robot.v_max_mps, waffle.robot.w_max_radps, waffle.robot.footprint_radius_m) == (0.26, 1.82, 0.21)
+    burger = load_config(None, "x", ('robot.model="turtlebot3_burger"',))
+    assert (burger.robot.v_max_mps, burger.robot.w_max_radps, burger.robot.footprint_radius_m) == (0.22, 2.84, 0.105)
+    # a value given by hand wins over the preset's
+    slow = load_config('[robot]\nmodel = "turtlebot3_burger"\nv_max_mps = 0.1\n')
+    assert slow.robot.v_max_mps == 0.1 and slow.robot.w_max_radps == 2.84
+    e = error('[robot]\nmodel = "burger"\n')
+    assert e.field == "robot.model" and "did you mean 'turtlebot3_burger'" in e.reason
+
+
+def _smallest_safe(cfg: FleetConfig) -> float:
+    """tube + b + footprint + sqrt(2)/2 R with the tube's start term b + sqrt(2)/2 R, rounded up to the cm."""
+    b, r = cfg.controller.b_m, cfg.grid.resolution_m
+    need = (b + math.sqrt(2) / 2 * r) + b + cfg.robot.footprint_radius_m + math.sqrt(2) / 2 * r
+    return math.ceil(need * 100 - 1e-9) / 100
+
+
+@pytest.mark.parametrize("sets", [(), ('robot.model="turtlebot3_burger"',), ("controller.b_m=0.08",),
+                                  ("grid.resolution_m=0.1", "robot.footprint_radius_m=0.3")])
+def test_auto_inflation_is_the_smallest_safe_value_rounded_up_to_the_centimetre(sets: tuple[str, ...]) -> None:
+    from robot_agent.design import MemoryDesignCache, check_safety, design_controller, settle_inflation
+
+    cfg = load_config(None, "x", sets)
+    assert "grid.inflation_radius_m" in cfg.auto
+    assert cfg.grid.inflation_radius_m == pytest.approx(_smallest_safe(cfg))
+    design = design_controller(cfg, _DESIGNS)
+    settled = settle_inflation(design, cfg)
+    check_safety(design, settled)  # auto is safe
+    s = design.safety
+    need = s.tube_m + s.b_m + settled.robot.footprint_radius_m + s.cell_half_diagonal_m
+    assert need <= settled.grid.inflation_radius_m < need + 0.01 + 1e-12
+    # one centimetre less breaks the inequality (it is the smallest)
+    smaller = load_config(None, "x", (*sets, f"grid.inflation_radius_m={settled.grid.inflation_radius_m - 0.01:.2f}"))
+    with pytest.raises(ConfigError) as info:
+        check_safety(design_controller(smaller, _DESIGNS), smaller)
+    assert info.value.field == "grid.inflation_radius_m"
+
+
+_DESIGNS = __import__("robot_agent.design", fromlist=["MemoryDesignCache"]).MemoryDesignCache()
+
+
+def test_auto_inflation_follows_a_design_whose_sets_exceed_the_start_term() -> None:
+    from robot_agent.design import Design, Safety, settle_inflation
+
+    cfg = load_config(None)
+    fake = Safety(tube_m=0.2, tube_sets_m=0.2, tube_start_m=0.085, b_m=0.05, footprint_m=0.21,
+                  cell_half_diagonal_m=math.sqrt(2) / 2 * 0.05, inflation_radius_m=0.39, margin_m=-0.1, ok=False,
+                  ultimate_bound_m=0.06, goal_tolerance_m=0.07)
+    design = Design(r_d=0, r_e=0, r_w=0, r_q=0, b=0.05, T_s=0.1, v_max=0.26, w_max=1.82, eps_v=0.1, eps_w=0.25,
+                    resolution_m=0.05, sets=(), safety=fake, key="k")
+    assert settle_inflation(design, cfg).grid.inflation_radius_m == pytest.approx(0.50)  # 0.4954 up to the cm
+    hand = load_config(None, "x", ("grid.inflation_radius_m=0.39",))
+    assert settle_inflation(design, hand) is hand  # a hand value is only checked
+
+
+def test_the_arrival_tolerance_defaults_to_the_design_arrival_bound() -> None:
+    from robot_agent.design import design_controller
+
+    for sets in ((), ("grid.resolution_m=0.1",)):
+        cfg = load_config(None, "x", sets)
+        assert cfg.tasks.arrival_tolerance_m == pytest.approx(1.5 * math.sqrt(2) * cfg.grid.resolution_m)
+    assert load_config(None).tasks.arrival_tolerance_m == design_controller(load_config(None), _DESIGNS).safety.arrival_bound_m
+    assert load_config('[tasks]\narrival_tolerance_m = 0.2\n').tasks.arrival_tolerance_m == 0.2
+    assert error('[tasks]\narrival_tolerance_m = 0\n').field == "tasks.arrival_tolerance_m"
+    assert load_config('[tasks]\narrival_tolerance_m = "auto"\n') == load_config(None)
+
+
+def test_a_scenario_config_table_lies_under_the_file_and_set() -> None:
+    base = {"robot": {"model": "turtlebot3_burger"}, "lidar": {"rate_hz": 10.0}}
+    cfg = load_config("[lidar]\nrate_hz = 7.0\n", "f.toml", ("lidar.n_rays=180",), base=base)
+    assert cfg.robot.model == "turtlebot3_burger" and cfg.lidar.rate_hz == 7.0 and cfg.lidar.n_rays == 180
+    assert cfg.grid.inflation_radius_m == 0.28  # auto follows the scenario's robot
+    with pytest.raises(ConfigError) as info:
+        load_config(None, "f.toml", (), base={"robot": {"vmax": 1}}, base_source="s.toml [config]")
+    assert info.value.file == "s.toml [config]" and info.value.field == "robot.vmax"
+
+
+def test_a_resolved_config_written_out_reads_back_the_same() -> None:
+    from fleet.launch.options import config_toml
+
+    cfg = load_config(None, "x", ('robot.model="turtlebot3_burger"',))
+    again = load_config(config_toml(cfg), "config.toml")
+    assert again == cfg and again.auto == frozenset()  # explicit values now: hand values

@@ -60,6 +60,17 @@ def missing_paths(statuses: list[RobotStatus], paths: dict[int, dict[int, np.nda
             if s.path_tick >= 0 and s.path_tick not in paths.get(s.robot_id, {})]
 
 
+def _log_task_change(log: logging.Logger, tick: int, d: Decision) -> None:
+    """One INFO line when the robot's task or its outcome changes."""
+    if d.task_id < 0:
+        log.info("tick %d: no task", tick)
+    elif d.phase in DONE_PHASES:
+        log.info("tick %d: task %d %s, %.3f m from its goal", tick, d.task_id, d.phase, d.arrival_distance_m)
+    else:
+        goal = d.goal or (math.nan, math.nan)
+        log.info("tick %d: task %d, going to (%.2f, %.2f)", tick, d.task_id, goal[0], goal[1])
+
+
 def report_due(last: tuple[int, tuple[int, bool]] | None, tick: int, seen: tuple[int, bool], every_ticks: int) -> bool:
     """Whether the robot reports to the scheduler at ``tick``: at its first tick, when ``seen``
     (task id, arrived) differs from the ``last`` report's ``(tick, seen)``, and at every tick
@@ -216,6 +227,7 @@ def run_robot(session: zenoh.Session, namespace: str, cfg: FleetConfig, robot_id
                     replica.grid.update(np.broadcast_to(d.rays.origin, d.rays.ends.shape),
                                         d.rays.ends.astype(np.float64), d.rays.hit, free_margin_m=cfg.grid.free_margin_m)
             if d.path is not None:
+                log.info("tick %d: planned %d way-points to (%.2f, %.2f)", k, len(d.path), *(d.goal or (state.x, state.y)))
                 # Before the status, which names it (path_tick): lockstep neighbours wait for it.
                 my_path_tick = k
                 seq += 1
@@ -230,6 +242,8 @@ def run_robot(session: zenoh.Session, namespace: str, cfg: FleetConfig, robot_id
             seen = (d.task_id, d.phase in DONE_PHASES)
             report = report_due(last_report, k, seen, report_every)
             if report:
+                if last_report is None or last_report[1] != seen:
+                    _log_task_change(log, k, d)
                 last_report = (k, seen)
                 seq += 1
                 # Before the command, which tells the world (and so the scheduler) it exists.

@@ -25,8 +25,20 @@ if TYPE_CHECKING:
     from fleet.launch.options import Common
 from fleet.config import DEFAULT_ENDPOINT
 
-app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
+app = typer.Typer(add_completion=True, no_args_is_help=True, pretty_exceptions_enable=False,
                   help="A fleet of unicycle robots on one LiDAR-updated grid graph (RGB-RHC).")
+
+
+def _print_version(value: bool) -> None:
+    if value:
+        typer.echo(__version__)
+        raise typer.Exit()
+
+
+@app.callback()
+def _root(version: bool = typer.Option(False, "--version", callback=_print_version, is_eager=True,
+                                       help="Print the version and exit.")) -> None:
+    """A fleet of unicycle robots on one LiDAR-updated grid graph (RGB-RHC)."""
 
 
 
@@ -59,6 +71,15 @@ ConfigOpt = typer.Option(None, "--config", help="Fleet configuration TOML file (
 SetOpt = typer.Option([], "--set", help="Override one value: section.key=value (repeatable).")
 ZenohOpt = typer.Option(None, "--zenoh-config", help="Extra Zenoh json5 (TLS, auth, access control), see deploy/.")
 LogOpt = typer.Option("info", "--log-level", help="debug, info, warning or error.")
+
+
+def check_duration(value: float, *, allow_inf: bool = False) -> None:
+    """Refuse a duration that is not a positive number of seconds (NaN, 0, negative; inf unless allowed)."""
+    import math
+
+    if not (value > 0 and (math.isfinite(value) or (allow_inf and value == math.inf))):
+        what = "a positive number of seconds" + (" (or inf: until stopped)" if allow_inf else "")
+        raise FleetError(f"must be {what}, got {value}", field="--duration")
 ScenarioOpt = typer.Option("default", "--scenario", help="Scenario TOML file, or a built-in: default, paper.")
 RobotsOpt = typer.Option(None, "--robots", help="Run this many robots, adding some on free cells of the default layout.")
 MapOpt = typer.Option(None, "--map", help="Use this ROS map YAML instead of the scenario's.")
@@ -93,12 +114,14 @@ def world(scenario: str = ScenarioOpt, robots: Optional[int] = RobotsOpt, map: O
     from fleet.launch.options import common, load_scenario_checked
     import numpy as np
 
+    check_duration(duration, allow_inf=True)
+
     from fleet.runtime.transport import open_session
     from simworld.node import run_world
     from simworld.physics import World
 
     c = common(connect, listen, namespace, config, set, zenoh_config, log_level, scenario=scenario)
-    sc, occ, _ = load_scenario_checked(scenario, robots, map, c.cfg)
+    sc, occ, _ = load_scenario_checked(scenario, robots, map, c.cfg, seed=seed)
     log, stop, zconf = _session_and_stop(c, "world")
     w = World(sc, occ, c.cfg, np.random.default_rng(seed))
     waits = tuple(wait_for) or ("map_server", "scheduler", *(f"robot/{r}" for r in sc.robot_ids()))
@@ -266,9 +289,12 @@ def design(json_out: bool = typer.Option(False, "--json", help="Print JSON inste
 def up(scenario: str = ScenarioOpt, robots: Optional[int] = RobotsOpt,
        seed: int = typer.Option(0, "--seed"), duration: float = typer.Option(60.0, "--duration", help="Simulated seconds."),
        out: Path = typer.Option(Path("out"), "--out", help="Where run.mcap and summary.json go."),
+       map: Optional[Path] = MapOpt,
        realtime: bool = typer.Option(False, "--realtime/--lockstep"),
        namespace: Optional[str] = typer.Option(None, "--namespace", help="Default: a fresh one per run."),
-       config: Optional[Path] = ConfigOpt, set: list[str] = SetOpt, log_level: str = typer.Option("warning", "--log-level"),
+       config: Optional[Path] = ConfigOpt, set: list[str] = SetOpt,
+       log_level: str = typer.Option("info", "--log-level", help="Log level of the processes' logs in OUT/logs: "
+                                     "debug, info, warning or error."),
        progress: Optional[bool] = typer.Option(None, "--progress/--no-progress", help="Default: a bar on a terminal."),
        design_cache: Optional[Path] = typer.Option(None, "--design-cache",
                                                    help="Folder caching the controller design (default OUT/design_cache)."),
@@ -278,8 +304,9 @@ def up(scenario: str = ScenarioOpt, robots: Optional[int] = RobotsOpt,
     """Run the whole fleet locally for a scenario and write OUT/run.mcap and OUT/summary.json."""
     from fleet.launch.up import UpOptions, run_up
 
+    check_duration(duration)
     # run_up refuses a bad scenario or an unsafe configuration before it starts anything.
-    summary = run_up(UpOptions(scenario=scenario, robots=robots, seed=seed, duration_s=duration, out=out,
+    summary = run_up(UpOptions(scenario=scenario, robots=robots, seed=seed, duration_s=duration, out=out, map=map,
                                realtime=realtime, namespace=namespace, config=config, sets=tuple(set),
                                log_level=log_level, progress=sys.stderr.isatty() if progress is None else progress,
                                design_cache=design_cache, preload=preload))

@@ -19,6 +19,32 @@ from fleet.runtime.transport import ZenohEndpoints, make_zenoh_config, read_json
 from fleet.scenario import check_against_map, check_reachable, load_scenario, with_extra_robots
 
 BUILTIN_SCENARIOS = ("default", "paper")
+#: The built-in factory map, whose start layout (:func:`fleet.default_map.default_starts`) is hand-made.
+FACTORY_MAP = Path(str(resources.files("fleet") / "data" / "maps" / "factory.yaml"))
+
+
+def free_starts(grid: GridGraph, scenario: Any, seed: int, limit: int = 20000) -> list[tuple[float, float, float]]:
+    """Candidate start poses (x m, y m, theta rad) on vertices of the main component of G_0 (the
+    component of the scenario's first robot, else the largest), in an order drawn from
+    ``seed``; :func:`with_extra_robots` keeps those at least 1 m from every robot."""
+    import numpy as np
+
+    from fleet.grid import label_components
+
+    labels = label_components(grid.vertices)
+    rc = grid.world_to_cell(np.array([scenario.robots[0].pose[:2]]))[0]
+    main = int(labels[rc[0], rc[1]]) if grid.in_bounds(rc.reshape(1, 2))[0] else 0
+    if main == 0:
+        sizes = np.bincount(labels.reshape(-1))
+        if len(sizes) < 2:
+            return []
+        main = int(np.argmax(sizes[1:])) + 1
+    cells = np.argwhere(labels == main)
+    rng = np.random.default_rng(seed)
+    order = rng.permutation(len(cells))[:limit]
+    xy = grid.cell_to_world(cells[order])
+    theta = rng.uniform(-np.pi, np.pi, len(order))
+    return [(float(x), float(y), float(t)) for (x, y), t in zip(xy, theta)]
 
 
 @dataclass(frozen=True)
@@ -56,11 +82,21 @@ def common(connect: list[str], listen: list[str], namespace: str, config: Option
         except OSError as exc:
             raise FleetError(f"cannot read: {exc.strerror or exc}", file=source) from None
     cfg = load_config(text, source, sets, base=base, base_source=base_source)
+    check_log_level(log_level)
     if not namespace or any(c in namespace for c in "*$?#") or namespace.startswith("/") or namespace.endswith("/"):
         raise FleetError(f"not a usable key prefix: {namespace!r}", field="--namespace")
     return Common(connect=tuple(connect), listen=tuple(listen), namespace=namespace, cfg=cfg,
                   config_text=config_toml(cfg), zenoh_json5=read_json5_file(str(zenoh_config)) if zenoh_config else None,
                   log_level=log_level, source=source)
+
+
+LOG_LEVELS = ("debug", "info", "warning", "error")
+
+
+def check_log_level(level: str) -> None:
+    """Refuse a log level the processes do not know (never a silent fallback to INFO)."""
+    if level.lower() not in LOG_LEVELS:
+        raise FleetError(f"must be one of {', '.join(LOG_LEVELS)}, got {level!r}", field="--log-level")
 
 
 def settled(c: Common, cache: Any = None) -> Common:
@@ -96,15 +132,29 @@ def scenario_path(name: str) -> Path:
     return Path(name)
 
 
-def load_scenario_checked(name: str, robots: Optional[int], map_override: Optional[Path], cfg: FleetConfig) -> Any:
-    """Load a scenario, grow it to ``robots``, and check it against its map's graph G_0."""
+def load_scenario_checked(name: str, robots: Optional[int], map_override: Optional[Path], cfg: FleetConfig,
+                          seed: int = 0) -> Any:
+    """Load a scenario, grow it to ``robots``, and check it against its map's graph G_0.
+
+    Extra robots stand on vertices of the main component of G_0 (the one the scenario's first
+    robot starts in), at least 1 m from every other robot, drawn in an order fixed by ``seed``
+    (the built-in factory map keeps its hand-made start layout, :func:`default_starts`). Only
+    the extra robots' poses depend on the seed, never their ids.
+    """
     scenario = load_scenario(scenario_path(name), map_override)
+    occ = read_ros_map(scenario.map_yaml)
+    grid = GridGraph.from_occupancy(occ, cfg.grid.inflation_radius_m, cfg.grid.unknown_is_obstacle)
     if robots is not None:
         if robots < 1:
             raise FleetError(f"must be at least 1, got {robots}", field="--robots")
-        scenario = with_extra_robots(scenario, robots, default_starts(max(robots * 2, 40)))
-    occ = read_ros_map(scenario.map_yaml)
-    grid = GridGraph.from_occupancy(occ, cfg.grid.inflation_radius_m, cfg.grid.unknown_is_obstacle)
+        if robots > len(scenario.robots):
+            if Path(scenario.map_yaml).resolve() == FACTORY_MAP.resolve():
+                starts = default_starts(max(robots * 2, 40))
+            else:
+                starts = free_starts(grid, scenario, seed)
+            scenario = with_extra_robots(scenario, robots, starts)
+        else:
+            scenario = with_extra_robots(scenario, robots, [])
     check_against_map(scenario, grid.vertices, occ.origin_xy_m, occ.resolution_m, occ.data == OCCUPIED,
                       vertex_check=False)
 

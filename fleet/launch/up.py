@@ -59,7 +59,7 @@ class UpOptions:
     namespace: str | None = None
     config: Path | None = None
     sets: tuple[str, ...] = ()
-    log_level: str = "warning"
+    log_level: str = "info"
     progress: bool = False
     start_timeout_s: float = 60.0
     #: Extra ``--set`` for one robot only: {robot id: ("section.key=value", ...)}
@@ -176,7 +176,7 @@ def run_up(opts: UpOptions, err: IO[str] | None = None) -> dict[str, Any]:
     c = common([], [], opts.namespace or "fleet", opts.config, list(opts.sets), None, opts.log_level,
                scenario=opts.scenario)
     c = _check_safety(c, opts.design_cache_dir())
-    scenario, occ, _ = load_scenario_checked(opts.scenario, opts.robots, opts.map, c.cfg)
+    scenario, occ, _ = load_scenario_checked(opts.scenario, opts.robots, opts.map, c.cfg, seed=opts.seed)
     out.mkdir(parents=True, exist_ok=True)
     namespace = opts.namespace or f"fleet_{uuid.uuid4().hex[:8]}"
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"

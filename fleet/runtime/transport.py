@@ -153,6 +153,22 @@ def read_json5_file(path: str) -> str:
 ZENOH_RUNTIME = "(app: (worker_threads: 2), rx: (handover: app), tx: (handover: app), acc: (handover: app))"
 
 
+def zenoh_open_error(text: str) -> str:
+    """The reason a session could not open, in the user's terms: no router at the endpoints
+    says which and how to start one; Zenoh's source location (``at /.../orchestrator.rs:447``)
+    never reaches the user."""
+    import re
+
+    text = re.sub(r"\s+at \S+\.rs:\d+\.?", "", text).strip()
+    if "Unable to connect" in text:
+        endpoints = re.findall(r"(?:tcp|udp|tls|quic|unixsock-stream|ws)/[^)\]\s,]+", text)
+        where = ", ".join(endpoints) or "the --connect endpoint"
+        first = endpoints[0] if endpoints else "ENDPOINT"
+        return (f"no Zenoh router answers at {where}: start one with `fleet router --listen {first}` "
+                "(or run the whole fleet with `fleet up`), or give --connect")
+    return f"cannot open a Zenoh session: {text}"
+
+
 @contextmanager
 def open_session(config: zenoh.Config, *, one_pool: bool = True) -> Iterator[zenoh.Session]:
     """Open a Zenoh session and always close it, which undeclares every subscriber,
@@ -169,7 +185,7 @@ def open_session(config: zenoh.Config, *, one_pool: bool = True) -> Iterator[zen
     try:
         session = zenoh.open(config)
     except Exception as exc:
-        raise FleetError(f"cannot open Zenoh session: {exc}", field="zenoh") from exc
+        raise FleetError(zenoh_open_error(str(exc)), field="zenoh") from None
     finally:
         if set_here:
             os.environ.pop("ZENOH_RUNTIME", None)

@@ -272,7 +272,9 @@ def test_client_without_router_fails_with_fleet_error() -> None:
     with pytest.raises(FleetError) as info:
         with open_session(session_config("client", connect=(router_endpoint(),))):
             pass
-    assert "cannot open Zenoh session" in info.value.reason
+    # one line in the user's terms: which endpoint, how to start a router, no Zenoh source path
+    assert "no Zenoh router answers at tcp/" in info.value.reason and "fleet router --listen" in info.value.reason
+    assert ".rs:" not in info.value.reason and "\n" not in info.value.one_line()
 
 
 @pytest.mark.timeout(30)

@@ -83,6 +83,11 @@ def test_three_burgers_on_the_turtlebot3_world(tmp_path: Path) -> None:
     assert s["tasks"]["completed"] == completed
     assert s["tasks"]["assigned"] == len(issued)
     assert s["tasks"]["arrival_distance_m"]["max"] <= tol
+    # The process logs hold INFO lines at fleet up's default level: start, tasks, plans.
+    robot_log = (out / "logs" / "robot1.log").read_text()
+    assert "robot 1 up" in robot_log and "task" in robot_log and "planned" in robot_log
+    assert "-> robot 1" in (out / "logs" / "scheduler.log").read_text()
+    assert "starting: 3 robots" in (out / "logs" / "world.log").read_text()
 
 
 def test_the_default_robot_is_refused_before_the_run(tmp_path: Path) -> None:

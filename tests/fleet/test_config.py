@@ -263,7 +263,7 @@ def _smallest_safe(cfg: FleetConfig) -> float:
 @pytest.mark.parametrize("sets", [(), ('robot.model="turtlebot3_burger"',), ("controller.b_m=0.08",),
                                   ("grid.resolution_m=0.1", "robot.footprint_radius_m=0.3")])
 def test_auto_inflation_is_the_smallest_safe_value_rounded_up_to_the_centimetre(sets: tuple[str, ...]) -> None:
-    from robot_agent.design import MemoryDesignCache, check_safety, design_controller, settle_inflation
+    from robot_agent.design import check_safety, design_controller, settle_inflation
 
     cfg = load_config(None, "x", sets)
     assert "grid.inflation_radius_m" in cfg.auto

@@ -75,9 +75,12 @@ def test_restarted_scheduler_continues_task_ids(make_rig: Callable[..., FleetRig
     scenario = load_scenario(scenario_path(rig.scenario))
     summary = summarize(iter_messages(str(mcap)), read_metadata(str(mcap)), occupancy=read_ros_map(scenario.map_yaml))
     end_s = summary["sim_time_s"]
+    killed_sim_s = max(t["assigned_s"] for t in summary["task_log"] if t["task_id"] <= old_max)
     by_robot: dict[int, list[dict]] = {}
     for t in summary["task_log"]:
         by_robot.setdefault(t["robot"], []).append(t)
+    # While no scheduler runs, a robot that finishes waits; the new one serves it at its first decision.
+    back_s = min(t["assigned_s"] for t in summary["task_log"] if t["task_id"] > old_max)
     for rid in ids:
         # Every robot keeps getting tasks: after the restart it either gets a new one or is
         # still on the one it had (adopted), and each task it finishes is followed by another.
@@ -85,7 +88,8 @@ def test_restarted_scheduler_continues_task_ids(make_rig: Callable[..., FleetRig
         assert any(t["task_id"] > old_max for t in mine) or mine[-1]["outcome"] == "in_progress", \
             f"robot {rid} was left without work after the restart: {mine}"
         for a, b in zip(mine, mine[1:]):
-            assert b["assigned_s"] - a["arrived_s"] < 3.0 if a["arrived_s"] is not None else True, (a, b)
+            if a["arrived_s"] is not None:
+                assert b["assigned_s"] - max(a["arrived_s"], back_s) < 3.0, (a, b)
         if mine[-1]["arrived_s"] is not None:
             assert end_s - mine[-1]["arrived_s"] < 3.0, f"robot {rid} idled from {mine[-1]['arrived_s']} s"
 
@@ -102,3 +106,8 @@ def test_restarted_scheduler_continues_task_ids(make_rig: Callable[..., FleetRig
     assert summary["messages_logged"] >= summary["messages_published"] > 0
     new_log = (rig.root / "logs" / "scheduler.1.log").read_text()
     assert "Traceback" not in new_log
+    new_ids = sorted(t["task_id"] for t in summary["task_log"] if t["task_id"] > old_max)
+    print(f"measured: {'realtime' if realtime else 'lockstep'}: killed after task {old_max}; the new scheduler "
+          f"issued {new_ids[:1]}..{new_ids[-1:]} ({len(new_ids)} tasks), {tasks['completed']} completed "
+          f"({sum(1 for t in completed if t['task_id'] <= old_max)} of them issued before the kill), "
+          f"{tasks['in_progress']} in progress, 0 id conflicts; last task of the first scheduler at {killed_sim_s:.1f} s, first of the new one at {back_s:.1f} s")

@@ -34,3 +34,17 @@ def test_import_contracts_are_kept() -> None:
 def test_ruff_is_clean() -> None:
     out = _run("ruff", "check", ".")
     assert out.returncode == 0, out.stdout[-4000:] + out.stderr[-2000:]
+
+
+def test_every_vocabulary_module_is_under_the_vocabulary_contract() -> None:
+    """A module added to fleet/'s top level is vocabulary, and the contract must name it."""
+    import tomllib
+
+    contracts = tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["importlinter"]["contracts"]
+    vocabulary = next(c for c in contracts if c["name"].startswith("The vocabulary"))
+    modules = {f"fleet.{p.stem}" for p in (REPO / "fleet").glob("*.py") if p.stem != "__init__"}
+    named = set(vocabulary["source_modules"])
+    assert modules <= named, sorted(modules - named)
+    for name in named:  # and nothing named is gone (a vocabulary subpackage such as fleet.ros2 may be named too)
+        path = REPO / name.replace(".", "/")
+        assert path.with_suffix(".py").is_file() or (path / "__init__.py").is_file(), name

@@ -13,6 +13,8 @@ from typing import Any, Optional
 from fleet.config import FleetConfig, load_config, smallest_safe_inflation_m, to_dict
 from fleet.default_map import default_starts
 from fleet.errors import FleetError
+from fleet.files import read_text
+from fleet.limits import check_grid_limits
 from fleet.grid import GridGraph
 from fleet.mapio import OCCUPIED, read_ros_map
 from fleet.runtime.transport import ZenohEndpoints, make_zenoh_config, read_json5_file
@@ -77,10 +79,7 @@ def common(connect: list[str], listen: list[str], namespace: str, config: Option
     source = "--set" if sets else "<defaults>"
     if config is not None:
         source = str(config)
-        try:
-            text = Path(config).read_text(encoding="utf-8")
-        except OSError as exc:
-            raise FleetError(f"cannot read: {exc.strerror or exc}", file=source) from None
+        text = read_text(config, "configuration")
     cfg = load_config(text, source, sets, base=base, base_source=base_source)
     check_log_level(log_level)
     if not namespace or any(c in namespace for c in "*$?#") or namespace.startswith("/") or namespace.endswith("/"):
@@ -133,8 +132,9 @@ def scenario_path(name: str) -> Path:
 
 
 def load_scenario_checked(name: str, robots: Optional[int], map_override: Optional[Path], cfg: FleetConfig,
-                          seed: int = 0) -> Any:
-    """Load a scenario, grow it to ``robots``, and check it against its map's graph G_0.
+                          source: str = "<configuration>", *, seed: int = 0) -> Any:
+    """Load a scenario, grow it to ``robots``, and check it against its map's graph G_0 and
+    the size limits (:mod:`fleet.limits`); ``source`` names the configuration in errors.
 
     Extra robots stand on vertices of the main component of G_0 (the one the scenario's first
     robot starts in), at least 1 m from every other robot, drawn in an order fixed by ``seed``
@@ -143,6 +143,7 @@ def load_scenario_checked(name: str, robots: Optional[int], map_override: Option
     """
     scenario = load_scenario(scenario_path(name), map_override)
     occ = read_ros_map(scenario.map_yaml)
+    check_grid_limits(cfg, occ.data.shape[0], occ.data.shape[1], occ.resolution_m, source)
     grid = GridGraph.from_occupancy(occ, cfg.grid.inflation_radius_m, cfg.grid.unknown_is_obstacle)
     if robots is not None:
         if robots < 1:

@@ -490,7 +490,8 @@ def test_two_real_trials(tmp_path: Path) -> None:
     assert t["min_obstacle_clearance_m"] == min(r["min_obstacle_clearance_m"] for r in rows)
     assert t["tasks_completed"] == sum(r["tasks_completed"] for r in rows)
     assert t["tasks_failed"] == sum(r["tasks_failed"] for r in rows)
-    assert t["task_arrival_distance_max_m"] == max(r["task_arrival_distance_max_m"] for r in rows)
+    arrivals = [r["task_arrival_distance_max_m"] for r in rows if r["task_arrival_distance_max_m"] is not None]
+    assert t["task_arrival_distance_max_m"] == (max(arrivals) if arrivals else None)  # short trials: maybe none
     tph = [r["tasks_per_hour"] for r in rows]
     assert t["tasks_per_hour"]["mean"] == pytest.approx(sum(tph) / 2)
     assert t["total_wall_time_s"] == pytest.approx(sum(r["wall_time_s"] for r in rows), abs=1e-3)

@@ -735,7 +735,7 @@ def draw_trials(data: TrialsData, path: Path) -> None:
 
 def draw_task_timeline(data: TaskTimelineData, path: Path) -> None:
     """Each robot's tasks as bars from assignment to outcome, coloured by outcome."""
-    fig = _figure(8.0, 1.2 + 0.45 * max(1, len(data.robot_ids)))
+    fig = _figure(8.0, 1.6 + 0.45 * max(1, len(data.robot_ids)))
     ax = fig.add_subplot(1, 1, 1)
     row = {rid: i for i, rid in enumerate(data.robot_ids)}
     seen: set[str] = set()
@@ -752,7 +752,8 @@ def draw_task_timeline(data: TaskTimelineData, path: Path) -> None:
     ax.set_xlabel("t [s]")
     ax.grid(axis="x", alpha=0.3)
     if seen:
-        ax.legend(loc="upper right", fontsize=7, ncol=len(seen))
+        # Below the axes: inside, it would hide the bars of the top robot.
+        ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.35), fontsize=7, ncol=len(seen), frameon=False)
     c = data.counts
     tol = f", tolerance {data.tolerance_m:.3f} m" if isinstance(data.tolerance_m, (int, float)) else ""
     fig.suptitle(f"Tasks: {c.get('assigned', 0)} assigned, {c.get('completed', 0)} completed at their zone, "

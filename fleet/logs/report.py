@@ -989,9 +989,9 @@ def draw_trials(data: TrialsData, path: Path, dpi: float = DEFAULT_DPI) -> None:
     _save(fig, path, dpi)
 
 
-def draw_task_timeline(data: TaskTimelineData, path: Path) -> None:
+def draw_task_timeline(data: TaskTimelineData, path: Path, dpi: float = DEFAULT_DPI) -> None:
     """Each robot's tasks as bars from assignment to outcome, coloured by outcome."""
-    fig = _figure(8.0, 1.6 + 0.45 * max(1, len(data.robot_ids)))
+    fig = _figure(8.0, 1.4 + 0.45 * max(1, len(data.robot_ids)))
     ax = fig.add_subplot(1, 1, 1)
     row = {rid: i for i, rid in enumerate(data.robot_ids)}
     seen: set[str] = set()
@@ -1008,14 +1008,12 @@ def draw_task_timeline(data: TaskTimelineData, path: Path) -> None:
     ax.set_xlabel("t [s]")
     ax.grid(axis="x", alpha=0.3)
     if seen:
-        # Below the axes: inside, it would hide the bars of the top robot.
-        ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.35), fontsize=7, ncol=len(seen), frameon=False)
+        _legend_right(ax)  # inside, it would hide the bars of the top robot
     c = data.counts
     tol = f", tolerance {data.tolerance_m:.3f} m" if isinstance(data.tolerance_m, (int, float)) else ""
     fig.suptitle(f"Tasks: {c.get('assigned', 0)} assigned, {c.get('completed', 0)} completed at their zone, "
                  f"{c.get('failed', 0)} failed, {c.get('in_progress', 0)} in progress{tol}", fontsize=9)
-    fig.tight_layout()
-    fig.savefig(path)
+    _save(fig, path, dpi)
 
 
 # ----------------------------------------------------------------------------- the page
@@ -1163,8 +1161,8 @@ def report_run(mcap: Path, out: Path, at_s: Sequence[float] = (), map_yaml: Path
     sections.append(("Commands and actual velocities (Fig. 3)", vel_names))
     timeline = task_timeline_data(metrics)
     if timeline.bars:
-        draw_task_timeline(timeline, out / "tasks.png")
-        sections.append(("Task timeline", ["tasks.png"]))
+        draw_task_timeline(timeline, out / f"tasks.{fmt}", dpi)
+        sections.append(("Task timeline", [f"tasks.{fmt}"]))
     radii, rnote = design_radii(cfg, design)
     if rnote:
         result.notes.append(rnote)

@@ -29,7 +29,7 @@ from fleet.messages import Clock, Command, MapDelta, MapSnapshot, Path as PathMs
     RobotStatus, Scan, Task
 from fleet.runtime.node import Node
 
-from robot_agent.brain import Decision, RobotBrain
+from robot_agent.brain import DONE_PHASES, Decision, RobotBrain
 from robot_agent.design import Design
 
 #: Statuses kept per neighbour (ticks), enough for lockstep's k-1 and a little slack.
@@ -58,6 +58,17 @@ def missing_paths(statuses: list[RobotStatus], paths: dict[int, dict[int, np.nda
     """(robot, tick) of each path these statuses name that has not arrived: lockstep waits for them."""
     return [(s.robot_id, s.path_tick) for s in statuses
             if s.path_tick >= 0 and s.path_tick not in paths.get(s.robot_id, {})]
+
+
+def _log_task_change(log: logging.Logger, tick: int, d: Decision) -> None:
+    """One INFO line when the robot's task or its outcome changes."""
+    if d.task_id < 0:
+        log.info("tick %d: no task", tick)
+    elif d.phase in DONE_PHASES:
+        log.info("tick %d: task %d %s, %.3f m from its goal", tick, d.task_id, d.phase, d.arrival_distance_m)
+    else:
+        goal = d.goal or (math.nan, math.nan)
+        log.info("tick %d: task %d, going to (%.2f, %.2f)", tick, d.task_id, goal[0], goal[1])
 
 
 def report_due(last: tuple[int, tuple[int, bool]] | None, tick: int, seen: tuple[int, bool], every_ticks: int) -> bool:
@@ -216,6 +227,7 @@ def run_robot(session: zenoh.Session, namespace: str, cfg: FleetConfig, robot_id
                     replica.grid.update(np.broadcast_to(d.rays.origin, d.rays.ends.shape),
                                         d.rays.ends.astype(np.float64), d.rays.hit, free_margin_m=cfg.grid.free_margin_m)
             if d.path is not None:
+                log.info("tick %d: planned %d way-points to (%.2f, %.2f)", k, len(d.path), *(d.goal or (state.x, state.y)))
                 # Before the status, which names it (path_tick): lockstep neighbours wait for it.
                 my_path_tick = k
                 seq += 1
@@ -227,9 +239,11 @@ def run_robot(session: zenoh.Session, namespace: str, cfg: FleetConfig, robot_id
             node.put(f"robot/{robot_id}/status", status)
             # The scheduler acts on a robot's task id and arrival only: it hears of each change
             # at once, and of the rest (pose, that the robot is alive) once a period.
-            seen = (d.task_id, d.phase == "arrived")
+            seen = (d.task_id, d.phase in DONE_PHASES)
             report = report_due(last_report, k, seen, report_every)
             if report:
+                if last_report is None or last_report[1] != seen:
+                    _log_task_change(log, k, d)
                 last_report = (k, seen)
                 seq += 1
                 # Before the command, which tells the world (and so the scheduler) it exists.
@@ -382,4 +396,4 @@ def _status(robot_id: int, k: int, stamp: float, seq: int, state: RobotState, d:
                        v=d.v, w=d.w, phase=d.phase, task_id=d.task_id, goal=goal,
                        waypoint=np.asarray(d.waypoint, dtype=np.float64), set_index=d.set_index, map_version=version,
                        holds=d.holds, priority=d.priority, rejected=rejected, blocked_by=d.blocked_by,
-                       yielding_to=d.yielding_to, path_tick=path_tick)
+                       yielding_to=d.yielding_to, path_tick=path_tick, arrival_distance_m=d.arrival_distance_m)

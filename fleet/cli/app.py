@@ -25,8 +25,20 @@ if TYPE_CHECKING:
     from fleet.launch.options import Common
 from fleet.config import DEFAULT_ENDPOINT
 
-app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
+app = typer.Typer(add_completion=True, no_args_is_help=True, pretty_exceptions_enable=False,
                   help="A fleet of unicycle robots on one LiDAR-updated grid graph (RGB-RHC).")
+
+
+def _print_version(value: bool) -> None:
+    if value:
+        typer.echo(__version__)
+        raise typer.Exit()
+
+
+@app.callback()
+def _root(version: bool = typer.Option(False, "--version", callback=_print_version, is_eager=True,
+                                       help="Print the version and exit.")) -> None:
+    """A fleet of unicycle robots on one LiDAR-updated grid graph (RGB-RHC)."""
 
 
 
@@ -59,6 +71,15 @@ ConfigOpt = typer.Option(None, "--config", help="Fleet configuration TOML file (
 SetOpt = typer.Option([], "--set", help="Override one value: section.key=value (repeatable).")
 ZenohOpt = typer.Option(None, "--zenoh-config", help="Extra Zenoh json5 (TLS, auth, access control), see deploy/.")
 LogOpt = typer.Option("info", "--log-level", help="debug, info, warning or error.")
+
+
+def check_duration(value: float, *, allow_inf: bool = False) -> None:
+    """Refuse a duration that is not a positive number of seconds (NaN, 0, negative; inf unless allowed)."""
+    import math
+
+    if not (value > 0 and (math.isfinite(value) or (allow_inf and value == math.inf))):
+        what = "a positive number of seconds" + (" (or inf: until stopped)" if allow_inf else "")
+        raise FleetError(f"must be {what}, got {value}", field="--duration")
 ScenarioOpt = typer.Option("default", "--scenario", help="Scenario TOML file, or a built-in: default, paper.")
 RobotsOpt = typer.Option(None, "--robots", help="Run this many robots, adding some on free cells of the default layout.")
 MapOpt = typer.Option(None, "--map", help="Use this ROS map YAML instead of the scenario's.")
@@ -93,12 +114,14 @@ def world(scenario: str = ScenarioOpt, robots: Optional[int] = RobotsOpt, map: O
     from fleet.launch.options import common, load_scenario_checked
     import numpy as np
 
+    check_duration(duration, allow_inf=True)
+
     from fleet.runtime.transport import open_session
     from simworld.node import run_world
     from simworld.physics import World
 
-    c = common(connect, listen, namespace, config, set, zenoh_config, log_level)
-    sc, occ, _ = load_scenario_checked(scenario, robots, map, c.cfg)
+    c = common(connect, listen, namespace, config, set, zenoh_config, log_level, scenario=scenario)
+    sc, occ, _ = load_scenario_checked(scenario, robots, map, c.cfg, seed=seed)
     log, stop, zconf = _session_and_stop(c, "world")
     w = World(sc, occ, c.cfg, np.random.default_rng(seed))
     waits = tuple(wait_for) or ("map_server", "scheduler", *(f"robot/{r}" for r in sc.robot_ids()))
@@ -153,7 +176,7 @@ def map_server(scenario: str = ScenarioOpt, map: Optional[Path] = MapOpt,
     from fleet.grid import decode_grid
     from map_server.node import SNAPSHOT_FILE, run_map_server
 
-    c = common(connect, listen, namespace, config, set, zenoh_config, log_level)
+    c = common(connect, listen, namespace, config, set, zenoh_config, log_level, scenario=scenario)
     log, stop, zconf = _session_and_stop(c, "map_server")
     grid = None
     if state_dir is not None and (state_dir / SNAPSHOT_FILE).exists():
@@ -191,7 +214,7 @@ def robot(id: int = typer.Option(..., "--id", help="This robot's id (a positive 
 
     from fleet.launch.options import common
     from fleet.runtime.transport import open_session
-    from robot_agent.design import DirectoryDesignCache, check_safety, design_controller
+    from robot_agent.design import DirectoryDesignCache, check_safety, design_controller, settle_inflation
     from robot_agent.node import run_robot
 
     from fleet.scenario import MAX_ROBOT_ID
@@ -204,8 +227,16 @@ def robot(id: int = typer.Option(..., "--id", help="This robot's id (a positive 
         link = _ros2_link(id, ros2, ros2_domain if ros2_domain is not None else _env_domain(os.environ),
                           ros2_cmd, ros2_distro, ros2_odom_origin)
     # An unsafe configuration is refused before anything touches the network.
-    design = design_controller(c.cfg, DirectoryDesignCache(cache_dir) if cache_dir else None)
-    check_safety(design, c.cfg, c.source)
+    cache = DirectoryDesignCache(cache_dir) if cache_dir else None
+    design = design_controller(c.cfg, cache)
+    cfg = settle_inflation(design, c.cfg)
+    if cfg != c.cfg:
+        design = design_controller(cfg, cache)
+    check_safety(design, cfg, c.source)
+    if cfg != c.cfg:
+        import dataclasses
+
+        c = dataclasses.replace(c, cfg=cfg)
     log, stop, zconf = _session_and_stop(c, f"robot{id}")
     with open_session(zconf) as session:
         if link is None:
@@ -284,7 +315,9 @@ def _run_robot_ros2(session: Any, c: Common, rid: int, design: Any, stop: thread
 
 @app.command()
 @user_errors
-def scheduler(scenario: str = ScenarioOpt, robots: Optional[int] = RobotsOpt,
+def scheduler(scenario: str = ScenarioOpt, robots: Optional[int] = RobotsOpt, map: Optional[Path] = MapOpt,
+              state_dir: Optional[Path] = typer.Option(None, "--state-dir", help="Where the next task id is kept; a "
+                                                       "restart continues from it (and from the robots' reports)."),
               connect: list[str] = ConnectOpt, listen: list[str] = ListenOpt, namespace: str = NamespaceOpt,
               config: Optional[Path] = ConfigOpt, set: list[str] = SetOpt, zenoh_config: Optional[Path] = ZenohOpt,
               log_level: str = LogOpt) -> None:
@@ -293,11 +326,11 @@ def scheduler(scenario: str = ScenarioOpt, robots: Optional[int] = RobotsOpt,
     from fleet.scheduler.node import run_scheduler
     from fleet.runtime.transport import open_session
 
-    c = common(connect, listen, namespace, config, set, zenoh_config, log_level)
-    sc, _, _ = load_scenario_checked(scenario, robots, None, c.cfg)
+    c = common(connect, listen, namespace, config, set, zenoh_config, log_level, scenario=scenario)
+    sc, _, _ = load_scenario_checked(scenario, robots, map, c.cfg)
     log, stop, zconf = _session_and_stop(c, "scheduler")
     with open_session(zconf) as session:
-        run_scheduler(session, c.namespace, sc, c.cfg, stop, log)
+        run_scheduler(session, c.namespace, sc, c.cfg, stop, log, state_dir=state_dir)
 
 
 @app.command()
@@ -315,7 +348,7 @@ def record(out: Path = typer.Option(Path("run.mcap"), "--out", help="The MCAP fi
     from fleet.scenario import load_scenario
     from fleet.runtime.transport import open_session
 
-    c = common(connect, listen, namespace, config, set, zenoh_config, log_level)
+    c = common(connect, listen, namespace, config, set, zenoh_config, log_level, scenario=scenario)
     sc = load_scenario(scenario_path(scenario))
     log, stop, zconf = _session_and_stop(c, "recorder")
     meta = fleet_metadata(c.config_text, sc.text, seed, {"namespace": c.namespace, "scenario_name": sc.name,
@@ -360,18 +393,22 @@ def router(listen: list[str] = typer.Option([DEFAULT_ENDPOINT], "--listen", help
 @app.command()
 @user_errors
 def design(json_out: bool = typer.Option(False, "--json", help="Print JSON instead of a table."),
+           scenario: Optional[str] = typer.Option(None, "--scenario", help="Take the [config] table of this scenario."),
            config: Optional[Path] = ConfigOpt, set: list[str] = SetOpt) -> None:
     """Print the offline controller design: r_d, r_q, K, the sets and the safety inequality."""
     from fleet.launch.options import common
-    from robot_agent.design import check_safety, design_controller, design_table, design_to_dict
+    from robot_agent.design import check_safety, design_controller, design_table, design_to_dict, settle_inflation
 
-    c = common([], [], "fleet", config, set, None, "warning")
+    c = common([], [], "fleet", config, set, None, "warning", scenario=scenario)
     d = design_controller(c.cfg)
+    cfg = settle_inflation(d, c.cfg)
+    if cfg != c.cfg:
+        d = design_controller(cfg)
     if json_out:
         typer.echo(json.dumps(design_to_dict(d), indent=2))
     else:
         typer.echo(design_table(d))
-    check_safety(d, c.cfg, c.source)
+    check_safety(d, cfg, c.source)
 
 
 @app.command()
@@ -379,9 +416,12 @@ def design(json_out: bool = typer.Option(False, "--json", help="Print JSON inste
 def up(scenario: str = ScenarioOpt, robots: Optional[int] = RobotsOpt,
        seed: int = typer.Option(0, "--seed"), duration: float = typer.Option(60.0, "--duration", help="Simulated seconds."),
        out: Path = typer.Option(Path("out"), "--out", help="Where run.mcap and summary.json go."),
+       map: Optional[Path] = MapOpt,
        realtime: bool = typer.Option(False, "--realtime/--lockstep"),
        namespace: Optional[str] = typer.Option(None, "--namespace", help="Default: a fresh one per run."),
-       config: Optional[Path] = ConfigOpt, set: list[str] = SetOpt, log_level: str = typer.Option("warning", "--log-level"),
+       config: Optional[Path] = ConfigOpt, set: list[str] = SetOpt,
+       log_level: str = typer.Option("info", "--log-level", help="Log level of the processes' logs in OUT/logs: "
+                                     "debug, info, warning or error."),
        progress: Optional[bool] = typer.Option(None, "--progress/--no-progress", help="Default: a bar on a terminal."),
        design_cache: Optional[Path] = typer.Option(None, "--design-cache",
                                                    help="Folder caching the controller design (default OUT/design_cache)."),
@@ -391,8 +431,9 @@ def up(scenario: str = ScenarioOpt, robots: Optional[int] = RobotsOpt,
     """Run the whole fleet locally for a scenario and write OUT/run.mcap and OUT/summary.json."""
     from fleet.launch.up import UpOptions, run_up
 
+    check_duration(duration)
     # run_up refuses a bad scenario or an unsafe configuration before it starts anything.
-    summary = run_up(UpOptions(scenario=scenario, robots=robots, seed=seed, duration_s=duration, out=out,
+    summary = run_up(UpOptions(scenario=scenario, robots=robots, seed=seed, duration_s=duration, out=out, map=map,
                                realtime=realtime, namespace=namespace, config=config, sets=tuple(set),
                                log_level=log_level, progress=sys.stderr.isatty() if progress is None else progress,
                                design_cache=design_cache, preload=preload))

@@ -27,7 +27,7 @@ def test_crossing_of_single_lanes_finishes(tmp_path: Path) -> None:
     robot arrives and none comes too close."""
     s = fleet_up(tmp_path / "run", "--scenario", str(SCENARIOS / "traffic_single_lane.toml"), "--duration", "200",
                  "--set", "traffic.planner=spacetime")
-    assert s["tasks"] == {"assigned": 4, "completed": 4}
+    assert (s["tasks"]["assigned"], s["tasks"]["completed"]) == (4, 4), s["tasks"]
     assert s["collisions"] == {"robot_robot": 0, "robot_obstacle": 0, "walker_into_stopped_robot": 0}
     assert s["min_inter_robot_distance_m"] > 2 * 0.21
     assert s["lost_processes"] == []

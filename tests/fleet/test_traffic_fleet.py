@@ -15,7 +15,7 @@ SCENARIOS = Path(__file__).resolve().parents[2] / "fleet" / "data" / "scenarios"
 
 def test_head_on_in_a_single_lane_corridor_finishes(tmp_path: Path) -> None:
     s = fleet_up(tmp_path / "run", "--scenario", str(SCENARIOS / "traffic_corridor.toml"), "--duration", "150")
-    assert s["tasks"] == {"assigned": 2, "completed": 2}
+    assert (s["tasks"]["assigned"], s["tasks"]["completed"]) == (2, 2), s["tasks"]
     assert s["collisions"] == {"robot_robot": 0, "robot_obstacle": 0, "walker_into_stopped_robot": 0}
     assert s["min_inter_robot_distance_m"] > 2 * 0.21
     assert s["lost_processes"] == []

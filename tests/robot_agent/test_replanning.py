@@ -62,7 +62,7 @@ def test_a_change_far_ahead_waits_and_one_near_replans_at_once() -> None:
 def test_a_far_change_replans_at_the_periodic_replan_unless_it_healed() -> None:
     brain, grid = _brain(box=False)
     brain.step(0, _state(0), None, [])
-    brain.on_map_change(_block(grid, 8.0, 3.0))
+    brain.on_map_change(_block(grid, 8.02, 3.01))
     for k in range(1, brain.replan_ticks + 1):
         brain.step(k, _state(k), None, [])
     assert brain.plans == 2  # the path was still broken at the periodic replan
@@ -70,9 +70,10 @@ def test_a_far_change_replans_at_the_periodic_replan_unless_it_healed() -> None:
 
     brain2, grid2 = _brain(box=False)
     brain2.step(0, _state(0), None, [])
-    brain2.on_map_change(_block(grid2, 8.0, 3.0))
-    # A ray through the same spot clears it again: noise that flickered back.
-    healed = grid2.update(np.array([[7.0, 3.0]]), np.array([[9.0, 3.0]]), np.array([False]))
+    brain2.on_map_change(_block(grid2, 8.02, 3.01))
+    # A ray through the same spot clears it again: noise that flickered back. Off the grid's
+    # lines: a ray along one (y = 3.0) only grazes cells and frees none (docs/grid.md).
+    healed = grid2.update(np.array([[7.0, 3.01]]), np.array([[9.0, 3.01]]), np.array([False]))
     brain2.on_map_change(healed)
     for k in range(1, brain2.replan_ticks + 1):
         brain2.step(k, _state(k), None, [])

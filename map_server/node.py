@@ -22,6 +22,7 @@ from fleet.config import FleetConfig
 from fleet.grid import GridGraph, encode_grid
 from fleet.messages import Clock, MapDelta, MapSnapshot, RayBatch
 from fleet.runtime.node import Node
+from fleet.runtime.routes import Routes, on_liveliness, on_message
 
 SNAPSHOT_FILE = "map_snapshot.msgpack"
 #: A delta carries the content hash when its version is a multiple of this.
@@ -65,44 +66,88 @@ class MapMerger:
         return self.merge([batches[r] for r in sorted(batches)])
 
 
-def run_map_server(session: zenoh.Session, namespace: str, cfg: FleetConfig, grid: GridGraph,
-                   state_dir: Path | None, stop: threading.Event, log: logging.Logger,
-                   wall_clock: Callable[[], float] = time.monotonic) -> GridGraph:
-    """Serve ``grid`` until ``stop`` is set; returns the final grid."""
-    node = Node(session, namespace, "map_server", log, stop)
-    merger = MapMerger(grid, cfg.grid.free_margin_m)
-    seq = 0
-    last_stamp = 0.0
-    lock = threading.Lock()  # the queryable runs on a Zenoh thread and reads the grid
+class MapServerProcess:
+    """The map server as a process: one ``on_<message>`` method per message it takes, the
+    wiring to keys in :attr:`routes`, the merge itself in :class:`MapMerger`."""
 
-    def on_query(query: zenoh.Query) -> None:
-        with lock:
-            snap = MapSnapshot(stamp=last_stamp, seq=seq, version=grid.version, tick=merger.tick,
-                               hash=grid.content_hash(), blob=encode_grid(grid))
+    def __init__(self, session: zenoh.Session, namespace: str, cfg: FleetConfig, grid: GridGraph,
+                 state_dir: Path | None, stop: threading.Event, log: logging.Logger,
+                 wall_clock: Callable[[], float] = time.monotonic) -> None:
+        self.session, self.namespace, self.cfg, self.grid = session, namespace, cfg, grid
+        self.state_dir, self.stop, self.log, self.wall_clock = state_dir, stop, log, wall_clock
+        self.node = Node(session, namespace, "map_server", log, stop)
+        self.merger = MapMerger(grid, cfg.grid.free_margin_m)
+        self.seq = 0
+        self.last_stamp_s = 0.0  # the newest clock's stamp (simulated s)
+        self.lock = threading.Lock()  # the queryable runs on a Zenoh thread and reads the grid
+        self.lockstep = True
+        self.synced = False  # whether the versions have been checked against the fleet's (first clock)
+        self.expect: dict[int, tuple[set[int], float]] = {}  # tick -> (robots, wall time the clock came)
+        self.gone: set[int] = set()  # robots whose token went away (not: not yet seen)
+        self.now_s = wall_clock()  # wall time of the current pass of the loop
+        self.routes = Routes(self.node, {
+            "robot/*/rays": on_message(RayBatch, self.on_rays),
+            "world/clock": on_message(Clock, self.on_clock),
+            "alive/robot/*": on_liveliness(self.on_robot_liveliness),
+        })
+
+    # ------------------------------------------------------------------ messages and queries
+    def on_snapshot_query(self, query: zenoh.Query) -> None:
+        with self.lock:
+            snap = MapSnapshot(stamp=self.last_stamp_s, seq=self.seq, version=self.grid.version, tick=self.merger.tick,
+                               hash=self.grid.content_hash(), blob=encode_grid(self.grid))
         query.reply(query.key_expr, snap.encode())
 
-    def publish(cells: np.ndarray, values: np.ndarray, rays: int, tick: int, stamp: float,
+    def on_robot_liveliness(self, token: str, alive: bool) -> None:
+        rid = _int_or_none(token.rsplit("/", 1)[-1])
+        if rid is not None:
+            (self.gone.discard if alive else self.gone.add)(rid)
+            if not alive:
+                self.log.info("robot %d is gone: its batches are not waited for", rid)
+
+    def on_clock(self, key: str, clock: Clock) -> None:
+        self.lockstep = clock.lockstep
+        self.last_stamp_s = max(self.last_stamp_s, clock.stamp)
+        if not self.synced:
+            self.continue_versions(clock)
+        if self.lockstep and clock.scan and clock.tick >= self.merger.tick:
+            self.expect[clock.tick] = (set(clock.robots), self.now_s)
+
+    def on_rays(self, key: str, batch: RayBatch) -> None:
+        if key != f"robot/{batch.robot_id}/rays":
+            self.node.rejections.reject(key, f"robot {batch.robot_id} published under another robot's key")
+            return
+        if self.lockstep:
+            if batch.tick >= self.merger.tick:
+                self.merger.add(batch)
+        else:
+            with self.lock:
+                cells, values, rays = self.merger.merge([batch])
+            self.publish(cells, values, rays, batch.tick, batch.stamp)
+
+    # ------------------------------------------------------------------ the rest
+    def publish(self, cells: np.ndarray, values: np.ndarray, rays: int, tick: int, stamp: float,
                 full_hash: bool = False) -> None:
-        nonlocal seq
-        seq += 1
+        self.seq += 1
+        grid = self.grid
         # The content hash costs a pass over the whole grid: send it every HASH_EVERY versions
         # (replicas check their own against it then), and an empty string in between.
         digest = grid.content_hash() if full_hash or grid.version % HASH_EVERY == 0 else ""
-        delta = MapDelta(stamp=stamp, seq=seq, version=grid.version, tick=tick, cells=cells.astype(np.int32),
+        delta = MapDelta(stamp=stamp, seq=self.seq, version=grid.version, tick=tick, cells=cells.astype(np.int32),
                          values=values.astype(np.uint8), hash=digest, rays=rays)
         # A replica cannot do without a delta: block rather than drop.
-        node.put("map/delta", delta, drop=False)
+        self.node.put("map/delta", delta, drop=False)
 
-    def persist() -> None:
-        if state_dir is None:
+    def persist(self) -> None:
+        if self.state_dir is None:
             return
-        state_dir.mkdir(parents=True, exist_ok=True)
-        tmp = state_dir / (SNAPSHOT_FILE + ".tmp")
-        with lock:
-            tmp.write_bytes(encode_grid(grid))
-        tmp.replace(state_dir / SNAPSHOT_FILE)  # atomic: a crash never leaves half a snapshot
+        self.state_dir.mkdir(parents=True, exist_ok=True)
+        tmp = self.state_dir / (SNAPSHOT_FILE + ".tmp")
+        with self.lock:
+            tmp.write_bytes(encode_grid(self.grid))
+        tmp.replace(self.state_dir / SNAPSHOT_FILE)  # atomic: a crash never leaves half a snapshot
 
-    def continue_versions(clock: Clock | None) -> None:
+    def continue_versions(self, clock: Clock | None) -> None:
         """Make this server's versions follow every version the fleet has seen.
 
         A server restarted from its last snapshot (or from the prior map) is behind the
@@ -111,91 +156,69 @@ def run_map_server(session: zenoh.Session, namespace: str, cfg: FleetConfig, gri
         monotonic, a replica still on the old numbering finds a gap (or a hash that differs)
         and reloads the snapshot, and lockstep robots waiting for the clock's version go on.
         """
-        nonlocal synced
-        synced = True
+        self.synced = True
+        grid = self.grid
         if clock is not None and clock.map_version >= grid.version and clock.map_version > 0:
             before = grid.version
-            with lock:
+            with self.lock:
                 grid.version = clock.map_version + 1
-            publish(np.zeros(0, np.int32), np.zeros(0, np.uint8), 0, clock.tick, clock.stamp, full_hash=True)
-            log.warning("the fleet has seen map version %d, this server started at %d: continuing at %d",
-                        clock.map_version, before, grid.version)
+            self.publish(np.zeros(0, np.int32), np.zeros(0, np.uint8), 0, clock.tick, clock.stamp, full_hash=True)
+            self.log.warning("the fleet has seen map version %d, this server started at %d: continuing at %d",
+                             clock.map_version, before, grid.version)
 
-    synced = False  # whether the versions have been checked against the fleet's (first clock)
-    queryable = session.declare_queryable(f"{namespace}/map/snapshot", on_query)
-    try:
-        node.subscribe("robot/*/rays")
-        node.subscribe("world/clock")
-        node.declare_alive("map_server")
-        log.info("serving the map: version %d, hash %s", grid.version, grid.content_hash()[:12])
-        node.subscribe_liveliness("robot/*")
-        lockstep = True
-        expect: dict[int, tuple[set[int], float]] = {}  # tick -> (robots, wall time the clock came)
-        gone: set[int] = set()  # robots whose token went away (not: not yet seen)
-        last_persist = wall_clock()
-        last_stats = wall_clock()
-        started = wall_clock()
-        while not stop.is_set():
-            item = node.get(0.05)
-            now = wall_clock()
-            if not synced and now - started > cfg.world.lockstep_wait_s + 1.0:
-                continue_versions(None)  # no world runs: nobody has seen other versions
-            if now - last_persist >= cfg.map_server.snapshot_interval_s:
-                persist()
-                last_persist = now
-            if now - last_stats >= 5.0:
-                node.publish_stats(last_stamp)
-                last_stats = now
-            if item is not None:
-                key, payload = item
-                if key.startswith("!alive/robot/"):
-                    rid = _int_or_none(key.rsplit("/", 1)[-1])
-                    if rid is not None:
-                        (gone.discard if payload == b"1" else gone.add)(rid)
-                        if payload != b"1":
-                            log.info("robot %d is gone: its batches are not waited for", rid)
-                elif key == "world/clock":
-                    msg = node.decode(Clock, key, payload)
-                    if msg is not None:
-                        lockstep = msg.lockstep
-                        last_stamp = max(last_stamp, msg.stamp)
-                        if not synced:
-                            continue_versions(msg)
-                        if lockstep and msg.scan and msg.tick >= merger.tick:
-                            expect[msg.tick] = (set(msg.robots), now)
-                elif key.endswith("/rays"):
-                    batch = node.decode(RayBatch, key, payload)
-                    if batch is None:
-                        continue
-                    if key != f"robot/{batch.robot_id}/rays":
-                        node.rejections.reject(key, f"robot {batch.robot_id} published under another robot's key")
-                        continue
-                    if lockstep:
-                        if batch.tick >= merger.tick:
-                            merger.add(batch)
-                    else:
-                        with lock:
-                            cells, values, rays = merger.merge([batch])
-                        publish(cells, values, rays, batch.tick, batch.stamp)
-            # Lockstep: merge tick k once every live robot the clock lists has sent its batch
-            # (or it is late beyond the lockstep wait), in tick order.
-            for tick in sorted(expect):
-                robots, since = expect[tick]
-                if not (merger.ready(tick, robots - gone) or now - since > cfg.world.lockstep_wait_s):
-                    break
-                if now - since > cfg.world.lockstep_wait_s:
-                    log.warning("tick %d: merging without %s (late)", tick, sorted(robots - set(merger.pending.get(tick, {}))))
-                with lock:
-                    cells, values, rays = merger.merge_tick(tick)
-                del expect[tick]
-                publish(cells, values, rays, tick, last_stamp)
-        persist()
-        node.publish_stats(last_stamp, final=True)
-        log.info("stopped at version %d, hash %s", grid.version, grid.content_hash()[:12])
-        return grid
-    finally:
-        queryable.undeclare()
-        node.close()
+    def merge_ready_ticks(self) -> None:
+        """Lockstep: merge tick k once every live robot the clock lists has sent its batch
+        (or it is late beyond the lockstep wait), in tick order."""
+        wait_s = self.cfg.world.lockstep_wait_s
+        for tick in sorted(self.expect):
+            robots, since = self.expect[tick]
+            late = self.now_s - since > wait_s
+            if not (self.merger.ready(tick, robots - self.gone) or late):
+                break
+            if late:
+                self.log.warning("tick %d: merging without %s (late)", tick,
+                                 sorted(robots - set(self.merger.pending.get(tick, {}))))
+            with self.lock:
+                cells, values, rays = self.merger.merge_tick(tick)
+            del self.expect[tick]
+            self.publish(cells, values, rays, tick, self.last_stamp_s)
+
+    def run(self) -> GridGraph:
+        """Serve until ``stop`` is set; returns the final grid."""
+        queryable = self.session.declare_queryable(f"{self.namespace}/map/snapshot", self.on_snapshot_query)
+        try:
+            self.routes.subscribe()
+            self.node.declare_alive("map_server")
+            self.log.info("serving the map: version %d, hash %s", self.grid.version, self.grid.content_hash()[:12])
+            last_persist = last_stats = started = self.wall_clock()
+            while not self.stop.is_set():
+                item = self.node.get(0.05)
+                self.now_s = now = self.wall_clock()
+                if not self.synced and now - started > self.cfg.world.lockstep_wait_s + 1.0:
+                    self.continue_versions(None)  # no world runs: nobody has seen other versions
+                if now - last_persist >= self.cfg.map_server.snapshot_interval_s:
+                    self.persist()
+                    last_persist = now
+                if now - last_stats >= 5.0:
+                    self.node.publish_stats(self.last_stamp_s)
+                    last_stats = now
+                if item is not None:
+                    self.routes.dispatch(*item)
+                self.merge_ready_ticks()
+            self.persist()
+            self.node.publish_stats(self.last_stamp_s, final=True)
+            self.log.info("stopped at version %d, hash %s", self.grid.version, self.grid.content_hash()[:12])
+            return self.grid
+        finally:
+            queryable.undeclare()
+            self.node.close()
+
+
+def run_map_server(session: zenoh.Session, namespace: str, cfg: FleetConfig, grid: GridGraph,
+                   state_dir: Path | None, stop: threading.Event, log: logging.Logger,
+                   wall_clock: Callable[[], float] = time.monotonic) -> GridGraph:
+    """Serve ``grid`` until ``stop`` is set; returns the final grid."""
+    return MapServerProcess(session, namespace, cfg, grid, state_dir, stop, log, wall_clock).run()
 
 
 def _int_or_none(text: str) -> int | None:

@@ -28,6 +28,7 @@ from fleet.grid import GridGraph, decode_grid
 from fleet.messages import Clock, Command, MapDelta, MapSnapshot, Path as PathMsg, RayBatch, Report, RobotState, \
     RobotStatus, Scan, Task
 from fleet.runtime.node import Node
+from fleet.runtime.routes import Routes, on_liveliness, on_message
 
 from robot_agent.brain import Decision, RobotBrain
 from robot_agent.design import Design
@@ -106,261 +107,309 @@ def fetch_snapshot(session: zenoh.Session, namespace: str, timeout_s: float) -> 
     return None
 
 
+class RobotProcess:
+    """One robot as a process: one ``on_<message>`` method per message it takes, the wiring to
+    keys in :attr:`routes`, and the tick in :meth:`lockstep_tick` / :meth:`process`."""
+
+    #: This robot's copy of M(k) and its brain: made from the first snapshot (:meth:`load_map`).
+    replica: Replica
+    brain: RobotBrain
+
+    def __init__(self, session: zenoh.Session, namespace: str, cfg: FleetConfig, robot_id: int, design: Design,
+                 stop: threading.Event, log: logging.Logger, *, start_timeout_s: float = 60.0,
+                 wall_clock: Callable[[], float] = time.monotonic) -> None:
+        self.session, self.namespace, self.cfg, self.robot_id, self.design = session, namespace, cfg, robot_id, design
+        self.stop, self.log, self.start_timeout_s, self.wall_clock = stop, log, start_timeout_s, wall_clock
+        self.node = Node(session, namespace, f"robot{robot_id}", log, stop)
+        self.token = f"robot/{robot_id}"
+        self.replica_lock = threading.Lock()  # the replica queryable runs on a Zenoh thread
+        self.states: dict[int, RobotState] = {}  # tick -> this robot's state
+        self.scans: dict[int, Scan] = {}  # tick -> this robot's scan
+        self.statuses: dict[int, dict[int, RobotStatus]] = {}  # robot -> {tick: status}
+        self.paths: dict[int, dict[int, np.ndarray]] = {}  # robot -> {tick planned: way-points}
+        self.my_path_tick = -1
+        self.latest_task = -1  # the highest task id received
+        self.pending_tasks: list[Task] = []  # lockstep: received, not yet named by a clock
+        self.resynced_for = -1  # the tick at which a missing map version last forced a snapshot
+        self.clock: Clock | None = None
+        self.clock_since_s = 0.0  # wall time the newest clock came
+        self.done_tick = -1
+        self.seq = 0
+        self.report_every = max(1, math.ceil(REPORT_PERIOD_S / cfg.controller.sample_time_s - 1e-9))
+        self.last_report: tuple[int, tuple[int, bool]] | None = None  # (tick, what the scheduler saw)
+        self.server_alive = True
+        self.now_s = wall_clock()  # wall time of the current pass of the loop
+        self.routes = Routes(self.node, {
+            f"world/robot/{robot_id}/state": on_message(RobotState, self.on_state),
+            f"world/robot/{robot_id}/scan": on_message(Scan, self.on_scan),
+            "world/clock": on_message(Clock, self.on_clock),
+            "map/delta": on_message(MapDelta, self.on_map_delta),
+            "robot/*/status": on_message(RobotStatus, self.on_status, remote_only=True),
+            "robot/*/path": on_message(PathMsg, self.on_path, remote_only=True),
+            f"scheduler/task/{robot_id}": on_message(Task, self.on_task),
+            "alive/map_server": on_liveliness(self.on_map_server_liveliness),
+            "alive/robot/*": on_liveliness(self.on_robot_liveliness),
+        })
+
+    # ------------------------------------------------------------------ messages and queries
+    def on_state(self, key: str, state: RobotState) -> None:
+        if state.robot_id == self.robot_id and state.tick > self.done_tick:
+            self.states[state.tick] = state
+
+    def on_scan(self, key: str, scan: Scan) -> None:
+        if scan.robot_id == self.robot_id and scan.tick > self.done_tick:
+            self.scans[scan.tick] = scan
+
+    def on_clock(self, key: str, clock: Clock) -> None:
+        if self.clock is None or clock.tick > self.clock.tick:
+            self.clock, self.clock_since_s = clock, self.now_s
+
+    def on_map_delta(self, key: str, delta: MapDelta) -> None:
+        try:
+            with self.replica_lock:
+                changed = self.replica.apply(delta)
+        except LookupError as exc:
+            self.resync(str(exc))
+        else:
+            if changed is not None:
+                self.brain.on_map_change(changed)
+
+    def on_status(self, key: str, status: RobotStatus) -> None:
+        if key != f"robot/{status.robot_id}/status":
+            self.node.rejections.reject(key, f"status of robot {status.robot_id} under another key")
+            return
+        hist = self.statuses.setdefault(status.robot_id, {})
+        hist[status.tick] = status
+        for t in [t for t in hist if t < status.tick - STATUS_HISTORY]:
+            del hist[t]
+
+    def on_path(self, key: str, path: PathMsg) -> None:
+        if key == f"robot/{path.robot_id}/path" and path.robot_id != self.robot_id:
+            hist = self.paths.setdefault(path.robot_id, {})
+            hist[path.tick] = path.points.astype(np.float64)
+            for t in sorted(hist)[:-PATH_HISTORY]:
+                del hist[t]
+
+    def on_task(self, key: str, task: Task) -> None:
+        if task.robot_id != self.robot_id:
+            return
+        self.latest_task = max(self.latest_task, task.task_id)
+        if self.clock is not None and not self.clock.lockstep:
+            self.brain.set_task(task)
+        else:
+            # Lockstep: a task takes effect at the tick whose clock names it, whenever it
+            # happened to arrive.
+            self.pending_tasks.append(task)
+
+    def on_robot_liveliness(self, token: str, alive: bool) -> None:
+        if not alive:
+            # A robot that is gone is no neighbour: its body is an obstacle to the LiDAR now.
+            gone_id = token.rsplit("/", 1)[-1]
+            if gone_id.isdigit():
+                self.statuses.pop(int(gone_id), None)
+                self.paths.pop(int(gone_id), None)
+
+    def on_map_server_liveliness(self, token: str, alive: bool) -> None:
+        if alive and not self.server_alive:
+            self.resync("the map server is back")
+        elif not alive and self.server_alive:
+            self.log.warning("the map server is gone: running on own rays at %.0f%% speed",
+                             100 * self.cfg.traffic.degraded_speed_factor)
+        self.server_alive = alive
+
+    def on_replica_query(self, query: zenoh.Query) -> None:
+        # For operators and tests: which map this robot drives on.
+        with self.replica_lock:
+            answer = {"version": self.replica.version, "hash": self.replica.grid.content_hash()}
+        query.reply(query.key_expr, msgpack.packb(answer))
+
+    # ------------------------------------------------------------------ the map
+    def load_map(self, snapshot: MapSnapshot) -> None:
+        """Start from the map server's ``snapshot``: the replica and the brain that plans on it."""
+        self.replica = Replica(decode_grid(snapshot.blob), snapshot.version)
+        self.brain = RobotBrain(self.robot_id, self.cfg, self.design, self.replica.grid)
+
+    def resync(self, reason: str) -> None:
+        """Reload the replica from a fresh snapshot (keep it when none comes)."""
+        snapshot = fetch_snapshot(self.session, self.namespace, 2.0)
+        if snapshot is None:
+            self.log.warning("%s; no snapshot available, keeping the replica", reason)
+            return
+        with self.replica_lock:
+            self.replica = Replica(decode_grid(snapshot.blob), snapshot.version)
+        self.brain.grid = self.replica.grid
+        self.brain.need_plan = True
+        self.log.info("%s; replica reloaded at version %d", reason, snapshot.version)
+
+    # ------------------------------------------------------------------ the loop
+    def run(self) -> None:
+        """Run until ``stop`` is set."""
+        node, robot_id = self.node, self.robot_id
+        try:
+            if node.token_exists(self.token):
+                raise FleetError(f"robot {robot_id} is already running in namespace {self.namespace!r}; refusing to "
+                                 "start a second one", field="--id")
+            self.routes.subscribe()
+            snapshot = None
+            deadline = self.wall_clock() + self.start_timeout_s
+            while snapshot is None and not self.stop.is_set():
+                snapshot = fetch_snapshot(self.session, self.namespace, 1.0)
+                if snapshot is None and self.wall_clock() > deadline:
+                    raise FleetError(f"no map server answered on {self.namespace}/map/snapshot within "
+                                     f"{self.start_timeout_s:.0f} s")
+            if snapshot is None:
+                return
+            self.load_map(snapshot)
+            node.declare_queryable(f"robot/{robot_id}/replica", self.on_replica_query)
+            node.declare_alive(self.token)
+            self.log.info("robot %d up: map version %d, r_jn %.3f m, tube %.3f m", robot_id, snapshot.version,
+                          self.design.max_radius, self.design.safety.tube_m)
+            last_stats = self.wall_clock()
+            while not self.stop.is_set():
+                item = node.get(0.02)
+                self.now_s = now = self.wall_clock()
+                if now - last_stats >= 5.0:
+                    node.publish_stats(self.newest_stamp_s())
+                    last_stats = now
+                while item is not None:
+                    self.routes.dispatch(*item)
+                    item = node.get(0.0)
+                if self.clock is None:
+                    continue
+                if self.clock.lockstep:
+                    self.lockstep_tick(self.clock)
+                elif self.states:
+                    k = max(self.states)
+                    if k > self.done_tick:
+                        self.process(k, self.states[k])
+            node.publish_stats(self.newest_stamp_s(), final=True)
+        finally:
+            node.close()
+
+    def newest_stamp_s(self) -> float:
+        return max([s.stamp for s in self.states.values()], default=0.0)
+
+    def lockstep_tick(self, clock: Clock) -> None:
+        """Process the clock's tick once everything it depends on has arrived (or is late)."""
+        k, robot_id, now = clock.tick, self.robot_id, self.now_s
+        if k <= self.done_tick or k not in self.states:
+            return
+        state = self.states[k]
+        statuses, replica = self.statuses, self.replica
+        waiting = []
+        if state.scan and k not in self.scans:
+            waiting.append("scan")
+        if self.server_alive and replica.version < clock.map_version:
+            waiting.append(f"map version {clock.map_version}")
+        if k > 0:
+            waiting += [f"status of robot {r}" for r in clock.robots
+                        if r != robot_id and k - 1 not in statuses.get(r, {})]
+            named = [statuses[r][k - 1] for r in clock.robots if r != robot_id and k - 1 in statuses.get(r, {})]
+            waiting += [f"path {t} of robot {r}" for r, t in missing_paths(named, self.paths)]
+        want_task = next((int(t) for r, t in clock.tasks if int(r) == robot_id), -1)
+        if want_task > self.latest_task:
+            waiting.append(f"task {want_task}")
+        if self.server_alive and replica.version < clock.map_version and now - self.clock_since_s > 0.5 and \
+                self.resynced_for != k:
+            # The deltas that would bring the replica there are not coming (a missed
+            # resync after the server came back): no merge can happen until this robot
+            # acts, so fetch the snapshot now instead of waiting out the lockstep wait.
+            self.resynced_for = k
+            self.resync(f"replica at version {replica.version}, the clock says {clock.map_version}")
+            return
+        if waiting and now - self.clock_since_s < self.cfg.world.lockstep_wait_s:
+            return
+        if waiting:
+            self.log.warning("tick %d: going on without %s", k, ", ".join(waiting))
+        for task in sorted((t for t in self.pending_tasks if t.task_id <= want_task), key=lambda t: t.task_id):
+            self.brain.set_task(task)
+        self.pending_tasks[:] = [t for t in self.pending_tasks if t.task_id > want_task]
+        self.process(k, state)
+
+    def next_seq(self) -> int:
+        self.seq += 1
+        return self.seq
+
+    def neighbours(self, k: int, state: RobotState) -> list[RobotStatus]:
+        """The neighbours' statuses tick ``k`` uses: of tick k-1 in lockstep, else the newest."""
+        if self.clock is not None and self.clock.lockstep:
+            return [self.statuses[r][k - 1] for r in sorted(self.statuses)
+                    if r != self.robot_id and k - 1 in self.statuses[r]]
+        # Realtime: the newest status of each neighbour, unless it is stale.
+        others = []
+        for r, hist in self.statuses.items():
+            if r == self.robot_id or not hist:
+                continue
+            newest = hist[max(hist)]
+            if state.stamp - newest.stamp > self.cfg.traffic.neighbour_timeout_s:
+                newest = _silent(newest)
+            others.append(newest)
+        return others
+
+    def process(self, k: int, state: RobotState) -> None:
+        """Run the brain on tick ``k`` and publish rays, path, status, report and command."""
+        node, robot_id, cfg, brain = self.node, self.robot_id, self.cfg, self.brain
+        scan = self.scans.get(k) if state.scan else None
+        others = self.neighbours(k, state)
+        lockstep = self.clock is not None and self.clock.lockstep
+        speed = 1.0 if self.server_alive else cfg.traffic.degraded_speed_factor
+        stamp = state.stamp
+        if state.scan:
+            # Rays first: the map server (and so every robot) waits for them, and they need
+            # nothing but the scan and the neighbours' positions. On a LiDAR tick the map
+            # server waits for every robot's batch: an empty one if the scan was lost.
+            seq = self.next_seq()
+            if scan is not None:
+                sensed = brain.sense(scan, others, state.x, state.y)
+                batch = RayBatch(stamp=stamp, seq=seq, robot_id=robot_id, tick=k, origin=sensed.origin,
+                                 ends=sensed.ends, hit=sensed.hit.astype(np.uint8))
+            else:
+                batch = RayBatch(stamp=stamp, seq=seq, robot_id=robot_id, tick=k)
+            node.put(f"robot/{robot_id}/rays", batch, drop=False)
+        used = neighbour_paths(others, self.paths, lockstep=lockstep)
+        decision = brain.step(k, state, scan, others, used, speed_factor=speed)
+        if decision.rays is not None and not self.server_alive:
+            # The map server is away: keep the replica going on this robot's own rays.
+            rays = decision.rays
+            with self.replica_lock:
+                self.replica.grid.update(np.broadcast_to(rays.origin, rays.ends.shape), rays.ends.astype(np.float64),
+                                         rays.hit, free_margin_m=cfg.grid.free_margin_m)
+        if decision.path is not None:
+            # Before the status, which names it (path_tick): lockstep neighbours wait for it.
+            self.my_path_tick = k
+            node.put(f"robot/{robot_id}/path", PathMsg(
+                stamp=stamp, seq=self.next_seq(), robot_id=robot_id, tick=k,
+                goal=np.asarray(decision.goal or (state.x, state.y), np.float64),
+                points=decision.path.astype(np.float32)), drop=False)
+        status = _status(robot_id, k, stamp, self.next_seq(), state, decision, self.replica.version,
+                         node.rejections.total, self.my_path_tick)
+        node.put(f"robot/{robot_id}/status", status)
+        # The scheduler acts on a robot's task id and arrival only: it hears of each change
+        # at once, and of the rest (pose, that the robot is alive) once a period.
+        seen = (decision.task_id, decision.phase == "arrived")
+        report = report_due(self.last_report, k, seen, self.report_every)
+        if report:
+            self.last_report = (k, seen)
+            # Before the command, which tells the world (and so the scheduler) it exists.
+            node.put(f"robot/{robot_id}/report", Report(**{**_fields(status), "seq": self.next_seq()},
+                                                        lockstep=self.clock is None or self.clock.lockstep),
+                     drop=False)
+        node.put(f"robot/{robot_id}/cmd", Command(stamp=stamp, seq=self.next_seq(), robot_id=robot_id, tick=k,
+                                                  v=decision.v, w=decision.w, reason=decision.reason[:128],
+                                                  report=report))
+        self.done_tick = k
+        for table in (self.states, self.scans):
+            for t in [t for t in table if t <= k]:
+                del table[t]
+
+
 def run_robot(session: zenoh.Session, namespace: str, cfg: FleetConfig, robot_id: int, design: Design,
               stop: threading.Event, log: logging.Logger, *, start_timeout_s: float = 60.0,
               wall_clock: Callable[[], float] = time.monotonic) -> None:
     """Run robot ``robot_id`` with the offline ``design`` of ``cfg`` (which passed
     :func:`~robot_agent.design.check_safety`) until ``stop`` is set."""
-    node = Node(session, namespace, f"robot{robot_id}", log, stop)
-    me = f"robot/{robot_id}"
-    try:
-        if node.token_exists(me):
-            raise FleetError(f"robot {robot_id} is already running in namespace {namespace!r}; refusing to start a "
-                             "second one", field="--id")
-        node.subscribe(f"world/robot/{robot_id}/state")
-        node.subscribe(f"world/robot/{robot_id}/scan")
-        node.subscribe("world/clock")
-        node.subscribe("map/delta")
-        node.subscribe("robot/*/status", remote_only=True)
-        node.subscribe("robot/*/path", remote_only=True)
-        node.subscribe(f"scheduler/task/{robot_id}")
-        node.subscribe_liveliness("map_server")
-        node.subscribe_liveliness("robot/*")
-
-        snap = None
-        deadline = wall_clock() + start_timeout_s
-        while snap is None and not stop.is_set():
-            snap = fetch_snapshot(session, namespace, 1.0)
-            if snap is None and wall_clock() > deadline:
-                raise FleetError(f"no map server answered on {namespace}/map/snapshot within {start_timeout_s:.0f} s")
-        if snap is None:
-            return
-        replica = Replica(decode_grid(snap.blob), snap.version)
-        replica_lock = threading.Lock()  # the queryable below runs on a Zenoh thread
-        brain = RobotBrain(robot_id, cfg, design, replica.grid)
-
-        def on_replica_query(query: zenoh.Query) -> None:
-            # For operators and tests: which map this robot drives on.
-            with replica_lock:
-                answer = {"version": replica.version, "hash": replica.grid.content_hash()}
-            query.reply(query.key_expr, msgpack.packb(answer))
-
-        node.declare_queryable(f"robot/{robot_id}/replica", on_replica_query)
-        node.declare_alive(me)
-        log.info("robot %d up: map version %d, r_jn %.3f m, tube %.3f m", robot_id, snap.version, design.max_radius,
-                 design.safety.tube_m)
-
-        states: dict[int, RobotState] = {}
-        scans: dict[int, Scan] = {}
-        statuses: dict[int, dict[int, RobotStatus]] = {}
-        paths: dict[int, dict[int, np.ndarray]] = {}  # robot -> {tick planned: way-points}
-        my_path_tick = -1
-        latest_task = -1
-        pending_tasks: list[Task] = []
-        resynced_for = -1  # the tick at which a missing map version last forced a snapshot
-        clock: Clock | None = None
-        clock_since = 0.0
-        done_tick = -1
-        seq = 0
-        report_every = max(1, math.ceil(REPORT_PERIOD_S / cfg.controller.sample_time_s - 1e-9))
-        last_report: tuple[int, tuple[int, bool]] | None = None  # (tick, what the scheduler saw)
-        server_alive = True
-        last_stats = wall_clock()
-
-        def resync(reason: str) -> None:
-            nonlocal replica
-            snap2 = fetch_snapshot(session, namespace, 2.0)
-            if snap2 is None:
-                log.warning("%s; no snapshot available, keeping the replica", reason)
-                return
-            with replica_lock:
-                replica = Replica(decode_grid(snap2.blob), snap2.version)
-            brain.grid = replica.grid
-            brain.need_plan = True
-            log.info("%s; replica reloaded at version %d", reason, snap2.version)
-
-        def process(k: int, state: RobotState) -> None:
-            nonlocal seq, done_tick, my_path_tick, last_report
-            scan = scans.get(k) if state.scan else None
-            if clock is not None and clock.lockstep:
-                others = [statuses[r][k - 1] for r in sorted(statuses) if r != robot_id and k - 1 in statuses[r]]
-            else:
-                # Realtime: the newest status of each neighbour, unless it is stale.
-                others = []
-                for r, hist in statuses.items():
-                    if r == robot_id or not hist:
-                        continue
-                    s = hist[max(hist)]
-                    if state.stamp - s.stamp > cfg.traffic.neighbour_timeout_s:
-                        s = _silent(s)
-                    others.append(s)
-            speed = 1.0 if server_alive else cfg.traffic.degraded_speed_factor
-            stamp = state.stamp
-            if state.scan:
-                # Rays first: the map server (and so every robot) waits for them, and they need
-                # nothing but the scan and the neighbours' positions. On a LiDAR tick the map
-                # server waits for every robot's batch: an empty one if the scan was lost.
-                seq += 1
-                if scan is not None:
-                    r = brain.sense(scan, others, state.x, state.y)
-                    batch = RayBatch(stamp=stamp, seq=seq, robot_id=robot_id, tick=k, origin=r.origin, ends=r.ends,
-                                     hit=r.hit.astype(np.uint8))
-                else:
-                    batch = RayBatch(stamp=stamp, seq=seq, robot_id=robot_id, tick=k)
-                node.put(f"robot/{robot_id}/rays", batch, drop=False)
-            used = neighbour_paths(others, paths, lockstep=clock is not None and clock.lockstep)
-            d = brain.step(k, state, scan, others, used, speed_factor=speed)
-            if d.rays is not None and not server_alive:
-                # The map server is away: keep the replica going on this robot's own rays.
-                with replica_lock:
-                    replica.grid.update(np.broadcast_to(d.rays.origin, d.rays.ends.shape),
-                                        d.rays.ends.astype(np.float64), d.rays.hit, free_margin_m=cfg.grid.free_margin_m)
-            if d.path is not None:
-                # Before the status, which names it (path_tick): lockstep neighbours wait for it.
-                my_path_tick = k
-                seq += 1
-                node.put(f"robot/{robot_id}/path", PathMsg(stamp=stamp, seq=seq, robot_id=robot_id, tick=k,
-                                                           goal=np.asarray(d.goal or (state.x, state.y), np.float64),
-                                                           points=d.path.astype(np.float32)), drop=False)
-            seq += 1
-            status = _status(robot_id, k, stamp, seq, state, d, replica.version, node.rejections.total, my_path_tick)
-            node.put(f"robot/{robot_id}/status", status)
-            # The scheduler acts on a robot's task id and arrival only: it hears of each change
-            # at once, and of the rest (pose, that the robot is alive) once a period.
-            seen = (d.task_id, d.phase == "arrived")
-            report = report_due(last_report, k, seen, report_every)
-            if report:
-                last_report = (k, seen)
-                seq += 1
-                # Before the command, which tells the world (and so the scheduler) it exists.
-                node.put(f"robot/{robot_id}/report", Report(**{**_fields(status), "seq": seq},
-                                                            lockstep=clock is None or clock.lockstep), drop=False)
-            seq += 1
-            node.put(f"robot/{robot_id}/cmd", Command(stamp=stamp, seq=seq, robot_id=robot_id, tick=k, v=d.v, w=d.w,
-                                                      reason=d.reason[:128], report=report))
-            done_tick = k
-            for table in (states, scans):
-                for t in [t for t in table if t <= k]:
-                    del table[t]
-
-        while not stop.is_set():
-            item = node.get(0.02)
-            now = wall_clock()
-            if now - last_stats >= 5.0:
-                node.publish_stats(max([s.stamp for s in states.values()], default=0.0))
-                last_stats = now
-            while item is not None:
-                key, payload = item
-                if key == f"world/robot/{robot_id}/state":
-                    st = node.decode(RobotState, key, payload)
-                    if st is not None and st.robot_id == robot_id and st.tick > done_tick:
-                        states[st.tick] = st
-                elif key == f"world/robot/{robot_id}/scan":
-                    sc = node.decode(Scan, key, payload)
-                    if sc is not None and sc.robot_id == robot_id and sc.tick > done_tick:
-                        scans[sc.tick] = sc
-                elif key == "world/clock":
-                    c = node.decode(Clock, key, payload)
-                    if c is not None and (clock is None or c.tick > clock.tick):
-                        clock, clock_since = c, now
-                elif key == "map/delta":
-                    delta = node.decode(MapDelta, key, payload)
-                    if delta is not None:
-                        try:
-                            with replica_lock:
-                                changed = replica.apply(delta)
-                        except LookupError as exc:
-                            resync(str(exc))
-                        else:
-                            if changed is not None:
-                                brain.on_map_change(changed)
-                elif key.endswith("/status"):
-                    s = node.decode(RobotStatus, key, payload)
-                    if s is not None:
-                        if key != f"robot/{s.robot_id}/status":
-                            node.rejections.reject(key, f"status of robot {s.robot_id} under another key")
-                        else:
-                            hist = statuses.setdefault(s.robot_id, {})
-                            hist[s.tick] = s
-                            for t in [t for t in hist if t < s.tick - STATUS_HISTORY]:
-                                del hist[t]
-                elif key.endswith("/path"):
-                    pm = node.decode(PathMsg, key, payload)
-                    if pm is not None and key == f"robot/{pm.robot_id}/path" and pm.robot_id != robot_id:
-                        hist_p = paths.setdefault(pm.robot_id, {})
-                        hist_p[pm.tick] = pm.points.astype(np.float64)
-                        for t in sorted(hist_p)[:-PATH_HISTORY]:
-                            del hist_p[t]
-                elif key == f"scheduler/task/{robot_id}":
-                    task = node.decode(Task, key, payload)
-                    if task is not None and task.robot_id == robot_id:
-                        latest_task = max(latest_task, task.task_id)
-                        if clock is not None and not clock.lockstep:
-                            brain.set_task(task)
-                        else:
-                            # Lockstep: a task takes effect at the tick whose clock names it,
-                            # whenever it happened to arrive.
-                            pending_tasks.append(task)
-                elif key.startswith("!alive/robot/"):
-                    if payload == b"0":
-                        # A robot that is gone is no neighbour: its body is an obstacle to the LiDAR now.
-                        gone_id = key.rsplit("/", 1)[-1]
-                        if gone_id.isdigit():
-                            statuses.pop(int(gone_id), None)
-                            paths.pop(int(gone_id), None)
-                elif key == "!alive/map_server":
-                    alive = payload == b"1"
-                    if alive and not server_alive:
-                        resync("the map server is back")
-                    elif not alive and server_alive:
-                        log.warning("the map server is gone: running on own rays at %.0f%% speed",
-                                    100 * cfg.traffic.degraded_speed_factor)
-                    server_alive = alive
-                item = node.get(0.0)
-
-            if clock is None:
-                continue
-            if clock.lockstep:
-                k = clock.tick
-                if k <= done_tick or k not in states:
-                    continue
-                st = states[k]
-                waiting = []
-                if st.scan and k not in scans:
-                    waiting.append("scan")
-                if server_alive and replica.version < clock.map_version:
-                    waiting.append(f"map version {clock.map_version}")
-                if k > 0:
-                    waiting += [f"status of robot {r}" for r in clock.robots
-                                if r != robot_id and k - 1 not in statuses.get(r, {})]
-                    named = [statuses[r][k - 1] for r in clock.robots if r != robot_id and k - 1 in statuses.get(r, {})]
-                    waiting += [f"path {t} of robot {r}" for r, t in missing_paths(named, paths)]
-                want_task = next((int(t) for r, t in clock.tasks if int(r) == robot_id), -1)
-                if want_task > latest_task:
-                    waiting.append(f"task {want_task}")
-                if server_alive and replica.version < clock.map_version and now - clock_since > 0.5 and \
-                        resynced_for != k:
-                    # The deltas that would bring the replica there are not coming (a missed
-                    # resync after the server came back): no merge can happen until this robot
-                    # acts, so fetch the snapshot now instead of waiting out the lockstep wait.
-                    resynced_for = k
-                    resync(f"replica at version {replica.version}, the clock says {clock.map_version}")
-                    continue
-                if waiting and now - clock_since < cfg.world.lockstep_wait_s:
-                    continue
-                if waiting:
-                    log.warning("tick %d: going on without %s", k, ", ".join(waiting))
-                for task in sorted((t for t in pending_tasks if t.task_id <= want_task), key=lambda t: t.task_id):
-                    brain.set_task(task)
-                pending_tasks[:] = [t for t in pending_tasks if t.task_id > want_task]
-                process(k, st)
-            elif states:
-                k = max(states)
-                if k > done_tick:
-                    process(k, states[k])
-        node.publish_stats(max([s.stamp for s in states.values()], default=0.0), final=True)
-    finally:
-        node.close()
+    RobotProcess(session, namespace, cfg, robot_id, design, stop, log, start_timeout_s=start_timeout_s,
+                 wall_clock=wall_clock).run()
 
 
 def _fields(s: RobotStatus) -> dict[str, object]:

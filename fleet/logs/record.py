@@ -6,8 +6,8 @@ Two layers:
   nothing about Zenoh: one channel per key (created on the key's first message, no schema,
   message encoding ``msgpack``), ``log_time`` = when the recorder received the message,
   ``publish_time`` = the envelope's ``stamp`` (simulated seconds) in nanoseconds.
-* :func:`run_recorder` is the node: it subscribes to ``f"{namespace}/**"``, queues samples
-  from the Zenoh callback and writes them on the calling thread.
+* :class:`RecorderProcess` (run by :func:`run_recorder`) is the node: it subscribes to
+  ``f"{namespace}/**"``, lets samples queue in Zenoh's FIFO and writes them on a writer thread.
 
 Crash behaviour: the MCAP writer keeps the current chunk in memory; each finished chunk is
 written and the file flushed to the OS at once, and a chunk is also closed once its oldest
@@ -206,6 +206,87 @@ class RecorderStats:
     wall_s: float = 0.0
 
 
+class RecorderProcess:
+    """The recorder as a process: one subscription on everything under the namespace (the
+    wiring, in :attr:`routes`), :meth:`on_message` for each sample, :meth:`on_poll` to close
+    old chunks. Samples wait in Zenoh's own FIFO and a writer thread takes them
+    (:meth:`write_queued`), so no Python callback runs on Zenoh's threads."""
+
+    def __init__(self, session: Any, namespace: str, recorder: McapRecorder, stop_event: threading.Event,
+                 clock_ns: Callable[[], int], *, max_chunk_age_s: float, batch_s: float, queue_capacity: int) -> None:
+        self.session, self.namespace, self.recorder, self.stop_event = session, namespace, recorder, stop_event
+        self.clock_ns, self.max_chunk_age_s, self.batch_s = clock_ns, max_chunk_age_s, batch_s
+        self.queue_capacity = queue_capacity
+        self.lock = threading.Lock()  # the writer thread and the chunk-age check share the file
+        self.failure: BaseException | None = None  # what ended the writer thread, if it failed
+        #: Key (under the namespace) -> handler of each sample on it.
+        self.routes: dict[str, Callable[[str, bytes, int], None]] = {"**": self.on_message}
+
+    def on_message(self, key: str, payload: bytes, log_time_ns: int) -> None:
+        """One sample, as received on its full key (the caller holds :attr:`lock`)."""
+        self.recorder.log(key, payload, log_time_ns)
+
+    def on_poll(self) -> None:
+        """Close a chunk older than ``max_chunk_age_s`` (bounds what a crash loses on a quiet stream)."""
+        with self.lock:
+            pending = self.recorder.pending_since_s
+            if pending is not None and time.monotonic() - pending >= self.max_chunk_age_s:
+                self.recorder.flush_chunk()
+
+    def write_queued(self, receiver: Any, handler: Callable[[str, bytes, int], None]) -> None:
+        """The writer thread: block for a sample, let a batch gather, write everything queued."""
+        try:
+            while True:
+                try:
+                    sample = receiver.recv()
+                except Exception:
+                    return  # empty and closed: the subscriber was undeclared
+                first_ns = self.clock_ns()
+                if self.batch_s > 0:
+                    self.stop_event.wait(self.batch_s)  # let a batch gather; a stop drains at once
+                with self.lock:
+                    handler(str(sample.key_expr), sample.payload.to_bytes(), first_ns)
+                    while True:
+                        try:
+                            sample = receiver.try_recv()
+                        except Exception:
+                            sample = None  # closed: the blocking recv above ends the loop
+                        if sample is None:
+                            break
+                        handler(str(sample.key_expr), sample.payload.to_bytes(), self.clock_ns())
+        except BaseException as exc:  # a write that failed (disk full): end the recording
+            self.failure = exc
+            self.stop_event.set()
+
+    def run(self, poll_s: float, on_ready: Callable[[], None] | None) -> None:
+        """Record until ``stop_event`` is set, then write what is still queued and finish the file."""
+        import zenoh  # the recorder's one Zenoh type, imported where it is used
+
+        subscribers, writers = [], []
+        for key, handler in self.routes.items():
+            subscriber = self.session.declare_subscriber(f"{self.namespace}/{key}",
+                                                         zenoh.handlers.FifoChannel(self.queue_capacity))
+            # The handler is still readable after the undeclare, for what is queued.
+            writer = threading.Thread(target=self.write_queued, args=(subscriber.handler, handler),
+                                      name="recorder-writer", daemon=True)
+            writer.start()
+            subscribers.append(subscriber)
+            writers.append(writer)
+        try:
+            if on_ready is not None:
+                on_ready()
+            while not self.stop_event.wait(poll_s):
+                self.on_poll()
+        finally:
+            for subscriber in subscribers:
+                subscriber.undeclare()
+            for writer in writers:
+                writer.join()  # it writes what was queued, then finds the FIFO closed
+            self.recorder.finish()
+        if self.failure is not None:
+            raise self.failure
+
+
 def run_recorder(
     session: Any,
     namespace: str,
@@ -234,8 +315,6 @@ def run_recorder(
     ``max_chunk_age_s``. The caller's SIGINT/SIGTERM handler sets ``stop_event``.
     ``on_ready`` is called once the subscriber is declared.
     """
-    import zenoh  # the recorder's one Zenoh type, imported where it is used
-
     started = time.monotonic()
     try:
         fh = open(out_path, "wb")
@@ -243,51 +322,8 @@ def run_recorder(
         raise LogError(f"cannot create: {exc.strerror or exc}", file=str(out_path)) from exc
     with fh:
         recorder = McapRecorder(fh, metadata, chunk_size=chunk_size)
-        lock = threading.Lock()  # the writer thread and the chunk-age check share the file
-        failure: list[BaseException] = []
-        subscriber = session.declare_subscriber(f"{namespace}/**", zenoh.handlers.FifoChannel(queue_capacity))
-        receiver = subscriber.handler  # still readable after the undeclare, for what is queued
-
-        def write_all() -> None:
-            try:
-                while True:
-                    try:
-                        sample = receiver.recv()
-                    except Exception:
-                        return  # empty and closed: the subscriber was undeclared
-                    first_ns = clock_ns()
-                    if batch_s > 0:
-                        stop_event.wait(batch_s)  # let a batch gather; a stop drains at once
-                    with lock:
-                        recorder.log(str(sample.key_expr), sample.payload.to_bytes(), first_ns)
-                        while True:
-                            try:
-                                sample = receiver.try_recv()
-                            except Exception:
-                                sample = None  # closed: the blocking recv above ends the loop
-                            if sample is None:
-                                break
-                            recorder.log(str(sample.key_expr), sample.payload.to_bytes(), clock_ns())
-            except BaseException as exc:  # a write that failed (disk full): end the recording
-                failure.append(exc)
-                stop_event.set()
-
-        writer = threading.Thread(target=write_all, name="recorder-writer", daemon=True)
-        writer.start()
-        try:
-            if on_ready is not None:
-                on_ready()
-            while not stop_event.wait(poll_s):
-                with lock:
-                    pending = recorder.pending_since_s
-                    if pending is not None and time.monotonic() - pending >= max_chunk_age_s:
-                        recorder.flush_chunk()
-        finally:
-            subscriber.undeclare()
-            writer.join()  # it writes what was queued, then finds the FIFO closed
-            recorder.finish()
-    if failure:
-        raise failure[0]
+        RecorderProcess(session, namespace, recorder, stop_event, clock_ns, max_chunk_age_s=max_chunk_age_s,
+                        batch_s=batch_s, queue_capacity=queue_capacity).run(poll_s, on_ready)
     return RecorderStats(
         path=str(out_path),
         counts=dict(recorder.counts),

@@ -688,6 +688,103 @@ def key_of(cls: type[Message], **ids: Any) -> str:
     return cls.KEY.format(**ids)
 
 
+# --------------------------------------------------------------------------- the key table
+# Every key a process puts, subscribes to, queries or holds a token on is made here: from the
+# KEY of its message (key_of) or from the names below. The processes' routing tables, the
+# access-control policy (fleet/access/policy.py) and docs/protocol.md come from this table,
+# and tests/test_layering.py fails on a key spelled by hand anywhere else.
+
+#: One chunk of a key expression: ``key_of(Command, id=ANY)`` is every robot's commands.
+ANY = "*"
+#: Any number of chunks: ``under("world")`` is every key of the world.
+EVERYTHING = "**"
+#: Liveliness tokens live under ``alive/``: ``alive_key(robot_token(3))`` is ``alive/robot/3``.
+ALIVE = "alive"
+#: The services' names: their liveliness tokens, their stats keys and their identities.
+WORLD = "world"
+MAP_SERVER = "map_server"
+SCHEDULER = "scheduler"
+RECORDER = "recorder"
+#: A robot answers queries here with msgpack ``{"version": int, "hash": str}``: its replica.
+REPLICA_KEY = "robot/{id}/replica"
+
+
+def robot_token(robot_id: int | str) -> str:
+    """The liveliness token name of robot ``robot_id`` (``robot/3``; ``ANY``: every robot)."""
+    return f"robot/{robot_id}"
+
+
+def robot_of_token(token: str) -> int | None:
+    """The robot id of a token name ``robot/N``, else None."""
+    head, _, tail = token.partition("/")
+    return int(tail) if head == "robot" and tail.isdigit() else None
+
+
+def alive_key(token: str) -> str:
+    """The liveliness key of ``token`` under the namespace (``alive/map_server``)."""
+    return f"{ALIVE}/{token}"
+
+
+def stats_key(process: str) -> str:
+    """Where process ``process`` (``world``, ``robot3``) publishes its :class:`ProcessStats`."""
+    return key_of(ProcessStats, process=process)
+
+
+def is_stats_key(suffix: str) -> bool:
+    """Whether a key suffix is under the :class:`ProcessStats` keys (``stats/...``)."""
+    return suffix.startswith(_STATS_HEAD)
+
+
+_STATS_HEAD = ProcessStats.KEY.split("/", 1)[0] + "/"
+
+
+def replica_key(robot_id: int | str) -> str:
+    """The key robot ``robot_id`` answers replica queries on."""
+    return REPLICA_KEY.format(id=robot_id)
+
+
+def under(key: str) -> str:
+    """Every key below ``key`` (``world/**``)."""
+    return f"{key}/{EVERYTHING}"
+
+
+def key_head(cls: type[Message], **ids: Any) -> str:
+    """The key of ``cls`` without its last chunk (``robot/3`` for Command, ``world`` for Clock)."""
+    return key_of(cls, **ids).rsplit("/", 1)[0]
+
+
+#: The role of every robot in the tables below; ``{id}`` in a key stands for its own id.
+ROBOT = "robot"
+_OWN = "{id}"
+
+#: Per role, the key its process owns: it alone puts below it (and its own stats key).
+OWNS: dict[str, str] = {
+    WORLD: key_head(Clock),
+    MAP_SERVER: key_head(MapDelta),
+    SCHEDULER: key_head(SchedulerTick),
+    ROBOT: key_head(Command, id=_OWN),
+}
+#: Per role, the keys its process subscribes to.
+SUBSCRIBES: dict[str, tuple[str, ...]] = {
+    WORLD: (key_of(Command, id=ANY), key_of(MapDelta), key_of(SchedulerTick)),
+    MAP_SERVER: (key_of(RayBatch, id=ANY), key_of(Clock)),
+    SCHEDULER: (key_of(Report, id=ANY), key_of(Reports)),
+    ROBOT: (key_of(RobotState, id=_OWN), key_of(Scan, id=_OWN), key_of(Clock), key_of(MapDelta),
+            key_of(RobotStatus, id=ANY), key_of(Path, id=ANY), key_of(Task, id=_OWN)),
+}
+#: Per role, the keys its process answers queries on (a queryable).
+SERVES: dict[str, tuple[str, ...]] = {MAP_SERVER: (key_of(MapSnapshot),)}
+#: Per role, the keys its process sends queries to.
+QUERIES: dict[str, tuple[str, ...]] = {ROBOT: (key_of(MapSnapshot),)}
+
+
+def role_keys(table: Mapping[str, Any], role: str, robot_id: int | str | None = None) -> tuple[str, ...]:
+    """The keys of ``role`` in one of the tables above, ``{id}`` filled with ``robot_id``."""
+    entry = table.get(role, ())
+    keys = (entry,) if isinstance(entry, str) else tuple(entry)
+    return tuple(k.replace(_OWN, str(robot_id)) for k in keys)
+
+
 def protocol_markdown() -> str:
     """The key space and every field of every message, as the tables of ``docs/protocol.md``."""
     lines = []

@@ -20,7 +20,8 @@ import zenoh
 
 from fleet.config import FleetConfig
 from fleet.grid import GridGraph, encode_grid
-from fleet.messages import Clock, MapDelta, MapSnapshot, RayBatch
+from fleet.messages import (ANY, MAP_SERVER, Clock, MapDelta, MapSnapshot, RayBatch, alive_key, key_of, robot_of_token,
+                            robot_token)
 from fleet.runtime.node import Node
 from fleet.runtime.routes import Routes, on_liveliness, on_message
 
@@ -86,9 +87,9 @@ class MapServerProcess:
         self.gone: set[int] = set()  # robots whose token went away (not: not yet seen)
         self.now_s = wall_clock()  # wall time of the current pass of the loop
         self.routes = Routes(self.node, {
-            "robot/*/rays": on_message(RayBatch, self.on_rays),
-            "world/clock": on_message(Clock, self.on_clock),
-            "alive/robot/*": on_liveliness(self.on_robot_liveliness),
+            key_of(RayBatch, id=ANY): on_message(RayBatch, self.on_rays),
+            key_of(Clock): on_message(Clock, self.on_clock),
+            alive_key(robot_token(ANY)): on_liveliness(self.on_robot_liveliness),
         })
 
     # ------------------------------------------------------------------ messages and queries
@@ -99,7 +100,7 @@ class MapServerProcess:
         query.reply(query.key_expr, snap.encode())
 
     def on_robot_liveliness(self, token: str, alive: bool) -> None:
-        rid = _int_or_none(token.rsplit("/", 1)[-1])
+        rid = robot_of_token(token)
         if rid is not None:
             (self.gone.discard if alive else self.gone.add)(rid)
             if not alive:
@@ -114,7 +115,7 @@ class MapServerProcess:
             self.expect[clock.tick] = (set(clock.robots), self.now_s)
 
     def on_rays(self, key: str, batch: RayBatch) -> None:
-        if key != f"robot/{batch.robot_id}/rays":
+        if key != key_of(RayBatch, id=batch.robot_id):
             self.node.rejections.reject(key, f"robot {batch.robot_id} published under another robot's key")
             return
         if self.lockstep:
@@ -136,7 +137,7 @@ class MapServerProcess:
         delta = MapDelta(stamp=stamp, seq=self.seq, version=grid.version, tick=tick, cells=cells.astype(np.int32),
                          values=values.astype(np.uint8), hash=digest, rays=rays)
         # A replica cannot do without a delta: block rather than drop.
-        self.node.put("map/delta", delta, drop=False)
+        self.node.put(key_of(MapDelta), delta, drop=False)
 
     def persist(self) -> None:
         if self.state_dir is None:
@@ -185,10 +186,10 @@ class MapServerProcess:
 
     def run(self) -> GridGraph:
         """Serve until ``stop`` is set; returns the final grid."""
-        queryable = self.session.declare_queryable(f"{self.namespace}/map/snapshot", self.on_snapshot_query)
+        queryable = self.session.declare_queryable(f"{self.namespace}/{key_of(MapSnapshot)}", self.on_snapshot_query)
         try:
             self.routes.subscribe()
-            self.node.declare_alive("map_server")
+            self.node.declare_alive(MAP_SERVER)
             self.log.info("serving the map: version %d, hash %s", self.grid.version, self.grid.content_hash()[:12])
             last_persist = last_stats = started = self.wall_clock()
             while not self.stop.is_set():
@@ -219,10 +220,3 @@ def run_map_server(session: zenoh.Session, namespace: str, cfg: FleetConfig, gri
                    wall_clock: Callable[[], float] = time.monotonic) -> GridGraph:
     """Serve ``grid`` until ``stop`` is set; returns the final grid."""
     return MapServerProcess(session, namespace, cfg, grid, state_dir, stop, log, wall_clock).run()
-
-
-def _int_or_none(text: str) -> int | None:
-    try:
-        return int(text)
-    except ValueError:
-        return None

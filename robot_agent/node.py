@@ -25,8 +25,9 @@ import zenoh
 from fleet.config import FleetConfig
 from fleet.errors import FleetError, MapError
 from fleet.grid import GridGraph, decode_grid
-from fleet.messages import Clock, Command, MapDelta, MapSnapshot, Path as PathMsg, RayBatch, Report, RobotState, \
-    RobotStatus, Scan, Task
+from fleet.messages import (ANY, MAP_SERVER, Clock, Command, MapDelta, MapSnapshot, Path as PathMsg, RayBatch, Report,
+                            RobotState, RobotStatus, Scan, Task, alive_key, key_of, replica_key, robot_of_token,
+                            robot_token)
 from fleet.runtime.node import Node
 from fleet.runtime.routes import Routes, on_liveliness, on_message
 
@@ -98,7 +99,7 @@ class Replica:
 
 def fetch_snapshot(session: zenoh.Session, namespace: str, timeout_s: float) -> MapSnapshot | None:
     """Ask the map server for its full state; None if nobody answers in time."""
-    for reply in session.get(f"{namespace}/map/snapshot", timeout=timeout_s):
+    for reply in session.get(f"{namespace}/{key_of(MapSnapshot)}", timeout=timeout_s):
         if reply.ok is not None:
             try:
                 return MapSnapshot.decode(reply.ok.payload.to_bytes())
@@ -121,7 +122,7 @@ class RobotProcess:
         self.session, self.namespace, self.cfg, self.robot_id, self.design = session, namespace, cfg, robot_id, design
         self.stop, self.log, self.start_timeout_s, self.wall_clock = stop, log, start_timeout_s, wall_clock
         self.node = Node(session, namespace, f"robot{robot_id}", log, stop)
-        self.token = f"robot/{robot_id}"
+        self.token = robot_token(robot_id)
         self.replica_lock = threading.Lock()  # the replica queryable runs on a Zenoh thread
         self.states: dict[int, RobotState] = {}  # tick -> this robot's state
         self.scans: dict[int, Scan] = {}  # tick -> this robot's scan
@@ -140,15 +141,15 @@ class RobotProcess:
         self.server_alive = True
         self.now_s = wall_clock()  # wall time of the current pass of the loop
         self.routes = Routes(self.node, {
-            f"world/robot/{robot_id}/state": on_message(RobotState, self.on_state),
-            f"world/robot/{robot_id}/scan": on_message(Scan, self.on_scan),
-            "world/clock": on_message(Clock, self.on_clock),
-            "map/delta": on_message(MapDelta, self.on_map_delta),
-            "robot/*/status": on_message(RobotStatus, self.on_status, remote_only=True),
-            "robot/*/path": on_message(PathMsg, self.on_path, remote_only=True),
-            f"scheduler/task/{robot_id}": on_message(Task, self.on_task),
-            "alive/map_server": on_liveliness(self.on_map_server_liveliness),
-            "alive/robot/*": on_liveliness(self.on_robot_liveliness),
+            key_of(RobotState, id=robot_id): on_message(RobotState, self.on_state),
+            key_of(Scan, id=robot_id): on_message(Scan, self.on_scan),
+            key_of(Clock): on_message(Clock, self.on_clock),
+            key_of(MapDelta): on_message(MapDelta, self.on_map_delta),
+            key_of(RobotStatus, id=ANY): on_message(RobotStatus, self.on_status, remote_only=True),
+            key_of(PathMsg, id=ANY): on_message(PathMsg, self.on_path, remote_only=True),
+            key_of(Task, id=robot_id): on_message(Task, self.on_task),
+            alive_key(MAP_SERVER): on_liveliness(self.on_map_server_liveliness),
+            alive_key(robot_token(ANY)): on_liveliness(self.on_robot_liveliness),
         })
 
     # ------------------------------------------------------------------ messages and queries
@@ -175,7 +176,7 @@ class RobotProcess:
                 self.brain.on_map_change(changed)
 
     def on_status(self, key: str, status: RobotStatus) -> None:
-        if key != f"robot/{status.robot_id}/status":
+        if key != key_of(RobotStatus, id=status.robot_id):
             self.node.rejections.reject(key, f"status of robot {status.robot_id} under another key")
             return
         hist = self.statuses.setdefault(status.robot_id, {})
@@ -184,7 +185,7 @@ class RobotProcess:
             del hist[t]
 
     def on_path(self, key: str, path: PathMsg) -> None:
-        if key == f"robot/{path.robot_id}/path" and path.robot_id != self.robot_id:
+        if key == key_of(PathMsg, id=path.robot_id) and path.robot_id != self.robot_id:
             hist = self.paths.setdefault(path.robot_id, {})
             hist[path.tick] = path.points.astype(np.float64)
             for t in sorted(hist)[:-PATH_HISTORY]:
@@ -204,10 +205,10 @@ class RobotProcess:
     def on_robot_liveliness(self, token: str, alive: bool) -> None:
         if not alive:
             # A robot that is gone is no neighbour: its body is an obstacle to the LiDAR now.
-            gone_id = token.rsplit("/", 1)[-1]
-            if gone_id.isdigit():
-                self.statuses.pop(int(gone_id), None)
-                self.paths.pop(int(gone_id), None)
+            gone_id = robot_of_token(token)
+            if gone_id is not None:
+                self.statuses.pop(gone_id, None)
+                self.paths.pop(gone_id, None)
 
     def on_map_server_liveliness(self, token: str, alive: bool) -> None:
         if alive and not self.server_alive:
@@ -255,12 +256,12 @@ class RobotProcess:
             while snapshot is None and not self.stop.is_set():
                 snapshot = fetch_snapshot(self.session, self.namespace, 1.0)
                 if snapshot is None and self.wall_clock() > deadline:
-                    raise FleetError(f"no map server answered on {self.namespace}/map/snapshot within "
+                    raise FleetError(f"no map server answered on {self.namespace}/{key_of(MapSnapshot)} within "
                                      f"{self.start_timeout_s:.0f} s")
             if snapshot is None:
                 return
             self.load_map(snapshot)
-            node.declare_queryable(f"robot/{robot_id}/replica", self.on_replica_query)
+            node.declare_queryable(replica_key(robot_id), self.on_replica_query)
             node.declare_alive(self.token)
             self.log.info("robot %d up: map version %d, r_jn %.3f m, tube %.3f m", robot_id, snapshot.version,
                           self.design.max_radius, self.design.safety.tube_m)
@@ -365,7 +366,7 @@ class RobotProcess:
                                  ends=sensed.ends, hit=sensed.hit.astype(np.uint8))
             else:
                 batch = RayBatch(stamp=stamp, seq=seq, robot_id=robot_id, tick=k)
-            node.put(f"robot/{robot_id}/rays", batch, drop=False)
+            node.put(key_of(RayBatch, id=robot_id), batch, drop=False)
         used = neighbour_paths(others, self.paths, lockstep=lockstep)
         decision = brain.step(k, state, scan, others, used, speed_factor=speed)
         if decision.rays is not None and not self.server_alive:
@@ -377,13 +378,13 @@ class RobotProcess:
         if decision.path is not None:
             # Before the status, which names it (path_tick): lockstep neighbours wait for it.
             self.my_path_tick = k
-            node.put(f"robot/{robot_id}/path", PathMsg(
+            node.put(key_of(PathMsg, id=robot_id), PathMsg(
                 stamp=stamp, seq=self.next_seq(), robot_id=robot_id, tick=k,
                 goal=np.asarray(decision.goal or (state.x, state.y), np.float64),
                 points=decision.path.astype(np.float32)), drop=False)
         status = _status(robot_id, k, stamp, self.next_seq(), state, decision, self.replica.version,
                          node.rejections.total, self.my_path_tick)
-        node.put(f"robot/{robot_id}/status", status)
+        node.put(key_of(RobotStatus, id=robot_id), status)
         # The scheduler acts on a robot's task id and arrival only: it hears of each change
         # at once, and of the rest (pose, that the robot is alive) once a period.
         seen = (decision.task_id, decision.phase == "arrived")
@@ -391,10 +392,10 @@ class RobotProcess:
         if report:
             self.last_report = (k, seen)
             # Before the command, which tells the world (and so the scheduler) it exists.
-            node.put(f"robot/{robot_id}/report", Report(**{**_fields(status), "seq": self.next_seq()},
+            node.put(key_of(Report, id=robot_id), Report(**{**_fields(status), "seq": self.next_seq()},
                                                         lockstep=self.clock is None or self.clock.lockstep),
                      drop=False)
-        node.put(f"robot/{robot_id}/cmd", Command(stamp=stamp, seq=self.next_seq(), robot_id=robot_id, tick=k,
+        node.put(key_of(Command, id=robot_id), Command(stamp=stamp, seq=self.next_seq(), robot_id=robot_id, tick=k,
                                                   v=decision.v, w=decision.w, reason=decision.reason[:128],
                                                   report=report))
         self.done_tick = k

@@ -20,7 +20,9 @@ import numpy as np
 import zenoh
 
 from fleet.config import FleetConfig
-from fleet.messages import (Clock, Collision, Command, MapDelta, Obstacles, Reports, RobotState, Scan, SchedulerTick)
+from fleet.messages import (ANY, EVERYTHING, MAP_SERVER, SCHEDULER, WORLD, Clock, Collision, Command, MapDelta,
+                            Obstacles, Reports, RobotState, Scan, SchedulerTick, alive_key, key_of, robot_of_token,
+                            robot_token)
 from fleet.runtime.node import Node
 from fleet.runtime.routes import Routes, on_liveliness, on_message
 from simworld.physics import World
@@ -95,22 +97,22 @@ class WorldProcess:
         self.prev_robots: tuple[int, ...] = ()  # robots whose command of the previous tick arrived
         self.prev_reports: tuple[int, ...] = ()  # robots that reported to the scheduler at the previous tick
         self.routes = Routes(self.node, {
-            "robot/*/cmd": on_message(Command, self.on_command),
-            "map/delta": on_message(MapDelta, self.on_map_delta),
-            "scheduler/tick": on_message(SchedulerTick, self.on_scheduler_tick),
-            "alive/**": on_liveliness(self.on_liveliness),
+            key_of(Command, id=ANY): on_message(Command, self.on_command),
+            key_of(MapDelta): on_message(MapDelta, self.on_map_delta),
+            key_of(SchedulerTick): on_message(SchedulerTick, self.on_scheduler_tick),
+            alive_key(EVERYTHING): on_liveliness(self.on_liveliness),
         })
 
     # ------------------------------------------------------------------ messages
     def on_liveliness(self, token: str, alive: bool) -> None:
         (self.alive.add if alive else self.alive.discard)(token)
-        rid = _robot_of(token)
+        rid = robot_of_token(token)
         if rid is not None and alive and self.started:
             self.rejoining.add(rid)
 
     def on_command(self, key: str, cmd: Command) -> None:
         slot = self.slots.get(cmd.robot_id)
-        if slot is None or key != f"robot/{cmd.robot_id}/cmd":
+        if slot is None or key != key_of(Command, id=cmd.robot_id):
             self.node.rejections.reject(key, f"command for robot {cmd.robot_id} on {key}")
             return
         if abs(cmd.v) > self.cfg.robot.v_max_mps + 1e-9 or abs(cmd.w) > self.cfg.robot.w_max_radps + 1e-9:
@@ -151,7 +153,7 @@ class WorldProcess:
         """Run for ``duration_s`` simulated seconds (``inf``: until stopped); the ticks run."""
         try:
             self.routes.subscribe()
-            self.node.declare_alive("world")
+            self.node.declare_alive(WORLD)
             if not self.wait_for_processes():
                 return 0
             return self.run_ticks(duration_s)
@@ -159,7 +161,7 @@ class WorldProcess:
             self.node.close()
 
     def live_robots(self) -> list[int]:
-        return [r for r in self.slots if f"robot/{r}" in self.alive]
+        return [r for r in self.slots if robot_token(r) in self.alive]
 
     def wait_for_processes(self) -> bool:
         """Wait for every process the run needs before tick 0; False if one never came."""
@@ -214,11 +216,11 @@ class WorldProcess:
             slot = self.slots[rid]
             if scan_tick:
                 ranges = world.scan(rid)
-                node.put(f"world/robot/{rid}/scan", Scan(
+                node.put(key_of(Scan, id=rid), Scan(
                     stamp=stamp, seq=self.next_seq(), robot_id=rid, tick=k, x=truth.x, y=truth.y, theta=truth.theta,
                     angle_min=0.0, angle_increment=2 * math.pi / len(ranges), range_min=cfg.lidar.range_min_m,
                     range_max=cfg.lidar.range_max_m, ranges=ranges.astype(np.float32)))
-            node.put(f"world/robot/{rid}/state", RobotState(
+            node.put(key_of(RobotState, id=rid), RobotState(
                 stamp=stamp, seq=self.next_seq(), robot_id=rid, tick=k, x=truth.x, y=truth.y, theta=truth.theta,
                 v=truth.v, w=truth.w, scan=scan_tick, watchdog=slot.watchdog,
                 collisions=int(world.robot_collisions(rid)) if hasattr(world, "robot_collisions") else 0))
@@ -228,16 +230,16 @@ class WorldProcess:
         # appears or vanishes (every tick would be a tenth of all messages for nothing).
         if obstacles and (scan_tick or present != self.obstacles_sent):
             self.obstacles_sent = present
-            node.put("world/obstacles", Obstacles(
+            node.put(key_of(Obstacles), Obstacles(
                 stamp=stamp, seq=self.next_seq(), tick=k, kinds=tuple(o.kind for o in obstacles),
                 xy=np.array([[o.x, o.y] for o in obstacles], np.float32),
                 size=np.array([o.size if o.kind == "box" else (o.radius, o.radius) for o in obstacles], np.float32),
                 present=np.array([o.present for o in obstacles], np.uint8)))
         if self.prev_reports:
-            node.put("world/reports", Reports(stamp=max(0.0, stamp - self.dt_s), seq=self.next_seq(), tick=k - 1,
+            node.put(key_of(Reports), Reports(stamp=max(0.0, stamp - self.dt_s), seq=self.next_seq(), tick=k - 1,
                                               robots=self.prev_reports), drop=False)
         robots_now = tuple(sorted(self.live_robots())) if k == 0 else self.prev_robots
-        node.put("world/clock", Clock(stamp=stamp, seq=self.next_seq(), tick=k, dt_s=self.dt_s,
+        node.put(key_of(Clock), Clock(stamp=stamp, seq=self.next_seq(), tick=k, dt_s=self.dt_s,
                                       lockstep=self.lockstep, scan=scan_tick, map_version=self.map_version,
                                       robots=robots_now, tasks=np.asarray(self.tasks_seen, np.int64).reshape(-1, 2)),
                  drop=False)
@@ -251,16 +253,16 @@ class WorldProcess:
         """
         alive = self.alive
         gate = LockstepGate(tick=k, robots={r for r in self.live_robots() if r not in self.rejoining},
-                            need_map="map_server" in self.wait_for and scan_tick and "map_server" in alive,
-                            need_scheduler="scheduler" in self.wait_for and bool(self.prev_reports)
-                            and "scheduler" in alive)
+                            need_map=MAP_SERVER in self.wait_for and scan_tick and MAP_SERVER in alive,
+                            need_scheduler=SCHEDULER in self.wait_for and bool(self.prev_reports)
+                            and SCHEDULER in alive)
         self.gate = gate
         waited_from = self.wall_clock()
         try:
             while not self.stop.is_set():
-                gone = {r for r in self.slots if f"robot/{r}" not in alive}
-                gate.need_map = gate.need_map and "map_server" in alive
-                gate.need_scheduler = gate.need_scheduler and "scheduler" in alive
+                gone = {r for r in self.slots if robot_token(r) not in alive}
+                gate.need_map = gate.need_map and MAP_SERVER in alive
+                gate.need_scheduler = gate.need_scheduler and SCHEDULER in alive
                 if gate.done(gone):
                     break
                 if self.wall_clock() - waited_from > self.cfg.world.lockstep_wait_s:
@@ -299,7 +301,7 @@ class WorldProcess:
             seq = self.next_seq()
             self.log.warning("collision %s: robot %d with %s at (%.2f, %.2f)", contact.kind, contact.robot_id,
                              contact.other, contact.x, contact.y)
-            self.node.put("world/collision", Collision(stamp=contact.t_s, seq=seq, tick=result.tick,
+            self.node.put(key_of(Collision), Collision(stamp=contact.t_s, seq=seq, tick=result.tick,
                                                        kind=contact.kind, robot_id=contact.robot_id,
                                                        other=contact.other, x=contact.x, y=contact.y), drop=False)
 
@@ -315,9 +317,3 @@ def run_world(session: zenoh.Session, namespace: str, cfg: FleetConfig, world: W
     """
     return WorldProcess(session, namespace, cfg, world, lockstep, stop, log, wait_for=wait_for,
                         start_timeout_s=start_timeout_s, wall_clock=wall_clock, progress=progress).run(duration_s)
-
-
-def _robot_of(token: str) -> int | None:
-    """The robot id of a liveliness token name ``robot/N``, else None."""
-    head, _, tail = token.partition("/")
-    return int(tail) if head == "robot" and tail.isdigit() else None

@@ -3,6 +3,7 @@ ruff and mypy, each with its settings in pyproject.toml (docs/architecture.md)."
 
 from __future__ import annotations
 
+import ast
 import os
 import re
 import shutil
@@ -34,3 +35,68 @@ def test_import_contracts_are_kept() -> None:
 def test_ruff_is_clean() -> None:
     out = _run("ruff", "check", ".")
     assert out.returncode == 0, out.stdout[-4000:] + out.stderr[-2000:]
+
+
+#: What a key looks like inside a string: a key of the protocol (``world/clock``,
+#: ``robot/{}``, ``robot/*/cmd``, ``alive/...``, ``stats/...``, also after a namespace or the
+#: node's ``!`` of liveliness), or the last chunk of a robot's key tested on its own (``"/cmd"``).
+_KEY_IN_TEXT = re.compile(
+    r"(?:^|[/!])(?:world/(?:clock|robot|reports|collision|obstacles|map_version)|robot/[{*]|map/(?:delta|snapshot)"
+    r"|scheduler/(?:task|tick)|alive/|stats/)"
+    r"|^/(?:cmd|rays|status|report|path|state|scan|replica)$")
+
+
+def _strings_outside_docstrings(tree: ast.AST) -> list[tuple[int, str]]:
+    """Every string literal but docstrings and ``help=`` texts (documentation: a command's help
+    may show a key pattern), f-strings with ``{}`` for their fields."""
+    docstrings = set()
+    for node in ast.walk(tree):
+        if isinstance(node, (ast.Module, ast.ClassDef, ast.FunctionDef, ast.AsyncFunctionDef)) and node.body:
+            first = node.body[0]
+            if isinstance(first, ast.Expr) and isinstance(first.value, ast.Constant):
+                docstrings.add(id(first.value))
+        if isinstance(node, ast.keyword) and node.arg == "help":
+            docstrings.update(id(n) for n in ast.walk(node.value))
+    out = []
+    inner = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.JoinedStr) and id(node) not in docstrings:
+            text = "".join(v.value if isinstance(v, ast.Constant) else "{}" for v in node.values)
+            inner.update(id(v) for v in node.values)
+            out.append((node.lineno, text))
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Constant) and isinstance(node.value, str) and id(node) not in docstrings \
+                and id(node) not in inner:
+            out.append((node.lineno, node.value))
+    return out
+
+
+def test_key_pattern_catches_keys_spelled_by_hand() -> None:
+    """The check below can fail: each of these ways of spelling a key is caught."""
+    code = '''
+"""A docstring may name world/clock."""
+a = "world/clock"
+b = f"{ns}/map/snapshot"
+c = f"robot/{rid}"
+d = key.endswith("/cmd")
+e = "!alive/map_server"
+f = f"stats/{name}"
+g = "robot/*/status"
+'''
+    caught = {n for n, text in _strings_outside_docstrings(ast.parse(code)) if _KEY_IN_TEXT.search(text)}
+    assert caught == set(range(3, 10))
+
+
+def test_no_key_is_spelled_by_hand_outside_the_key_table() -> None:
+    """Every Zenoh key comes from fleet.messages' table (issue 13): a literal such as
+    ``"/robot/"`` or ``f"{ns}/world/clock"`` in a process or the policy is a defect."""
+    offenders = []
+    for folder in ("fleet", "map_server", "robot_agent", "simworld"):
+        for path in sorted((REPO / folder).rglob("*.py")):
+            if path.name == "messages.py" and path.parent.name == "fleet":
+                continue
+            tree = ast.parse(path.read_text(encoding="utf-8"))
+            for n, text in _strings_outside_docstrings(tree):
+                if _KEY_IN_TEXT.search(text):
+                    offenders.append(f"{path.relative_to(REPO)}:{n}: {text!r}")
+    assert not offenders, "keys spelled by hand:\n" + "\n".join(sorted(offenders))

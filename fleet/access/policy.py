@@ -37,6 +37,8 @@ from typing import Any, Literal
 
 from fleet.access.certs import SERVICE_NAMES, make_certificates, robot_name
 from fleet.errors import ConfigError
+from fleet.messages import (ALIVE, EVERYTHING, MAP_SERVER, OWNS, QUERIES, RECORDER, ROBOT, SCHEDULER, SERVES,
+                            SUBSCRIBES, WORLD, MapSnapshot, alive_key, key_of, robot_token, role_keys, stats_key, under)
 
 IdentifyBy = Literal["username", "cert"]
 Security = Literal["none", "tls", "usrpwd", "tls-usrpwd", "mtls"]
@@ -129,6 +131,35 @@ def _token(key: str) -> list[Grant]:
     return [Grant("liveliness token", "ingress", ("liveliness_token",), (key,))]
 
 
+def _role_table_grants(role: str, ns: str, robot_id: int | str | None, identity: str) -> list[Grant]:
+    """What ``role`` does by the key table of :mod:`fleet.messages`: put below the key it owns
+    and on its stats key, hold its token, read what it subscribes to, answer and send its
+    queries."""
+    def full(table: dict[str, Any]) -> tuple[str, ...]:
+        return tuple(f"{ns}/{k}" for k in role_keys(table, role, robot_id))
+
+    token = robot_token(robot_id) if role == ROBOT else role
+    owned = tuple(f"{ns}/{under(k)}" for k in role_keys(OWNS, role, robot_id))
+    grants = [*_writes((*owned, f"{ns}/{stats_key(identity)}")), *_token(f"{ns}/{alive_key(token)}"),
+              *_reads(full(SUBSCRIBES))]
+    for keys in _by_head(full(QUERIES), ns):
+        what = keys[0][len(ns) + 1:].split("/", 1)[0]  # named as before: "query map", "map replies"
+        grants += [Grant(f"query {what}", "ingress", ("query",), keys), Grant(f"{what} replies", "egress", ("reply",), keys)]
+    for keys in _by_head(full(SERVES), ns):
+        what = keys[0][len(ns) + 1:].split("/", 1)[0]
+        grants += [Grant(f"serve {what}", "ingress", ("declare_queryable", "reply"), keys),
+                   Grant(f"{what} queries", "egress", ("query",), keys)]
+    return grants
+
+
+def _by_head(keys: tuple[str, ...], ns: str) -> list[tuple[str, ...]]:
+    """``keys`` grouped by their first chunk under ``ns`` (one pair of rules per group)."""
+    groups: dict[str, list[str]] = {}
+    for k in keys:
+        groups.setdefault(k[len(ns) + 1:].split("/", 1)[0], []).append(k)
+    return [tuple(g) for g in groups.values()]
+
+
 def role_grants(name: str, ns: str) -> list[Grant]:
     """What identity ``name`` (a role or ``robotN``) may do in namespace ``ns``.
 
@@ -136,43 +167,27 @@ def role_grants(name: str, ns: str) -> list[Grant]:
     from :func:`common_grants`.
     """
     m = re.fullmatch(r"robot([1-9]\d*)", name)
-    snapshot = f"{ns}/map/snapshot"
     if m is not None:
-        n = m.group(1)
-        return [
-            *_writes((f"{ns}/robot/{n}/**", f"{ns}/stats/{name}")),
-            *_token(f"{ns}/alive/robot/{n}"),
-            *_reads((f"{ns}/world/robot/{n}/*", f"{ns}/world/clock", f"{ns}/map/delta", f"{ns}/robot/*/status",
-                     f"{ns}/robot/*/path", f"{ns}/scheduler/task/{n}")),
-            Grant("query map", "ingress", ("query",), (snapshot,)),
-            Grant("map replies", "egress", ("reply",), (snapshot,)),
-        ]
-    if name == "world":
-        return [*_writes((f"{ns}/world/**", f"{ns}/stats/world")), *_token(f"{ns}/alive/world"),
-                *_reads((f"{ns}/robot/*/cmd", f"{ns}/map/delta", f"{ns}/scheduler/tick"))]
-    if name == "map_server":
-        return [*_writes((f"{ns}/map/**", f"{ns}/stats/map_server")), *_token(f"{ns}/alive/map_server"),
-                *_reads((f"{ns}/robot/*/rays", f"{ns}/world/clock")),
-                Grant("serve map", "ingress", ("declare_queryable", "reply"), (snapshot,)),
-                Grant("map queries", "egress", ("query",), (snapshot,))]
-    if name == "scheduler":
-        return [*_writes((f"{ns}/scheduler/**", f"{ns}/stats/scheduler")), *_token(f"{ns}/alive/scheduler"),
-                *_reads((f"{ns}/robot/*/report", f"{ns}/world/reports"))]
-    if name == "recorder":
-        return [*_token(f"{ns}/alive/recorder"), *_reads((f"{ns}/**",))]
+        return _role_table_grants(ROBOT, ns, m.group(1), name)
+    if name in (WORLD, MAP_SERVER, SCHEDULER):
+        return _role_table_grants(name, ns, None, name)
+    if name == RECORDER:
+        return [*_token(f"{ns}/{alive_key(RECORDER)}"), *_reads((f"{ns}/{EVERYTHING}",))]
     if name == "admin":
         # An operator's read-only view: everything, and the map snapshot; it publishes nothing.
-        return [*_reads((f"{ns}/**",)), Grant("query map", "ingress", ("query",), (snapshot,)),
-                Grant("map replies", "egress", ("reply",), (snapshot,))]
+        snapshot = (f"{ns}/{key_of(MapSnapshot)}",)
+        return [*_reads((f"{ns}/{EVERYTHING}",)), Grant("query map", "ingress", ("query",), snapshot),
+                Grant("map replies", "egress", ("reply",), snapshot)]
     raise ConfigError(f"unknown identity {name!r} (expected one of {', '.join(ROLE_NAMES)} or robotN)", field="identity")
 
 
 def common_grants(ns: str) -> list[Grant]:
     """Liveliness reads and declaration forwarding, which every fleet identity needs."""
+    alive = (f"{ns}/{under(ALIVE)}",)
     return [
-        Grant("watch liveliness", "ingress", ("declare_liveliness_subscriber", "liveliness_query"), (f"{ns}/alive/**",)),
-        Grant("see liveliness", "egress", ("liveliness_token",), (f"{ns}/alive/**",)),
-        Grant("hear declarations", "egress", ("declare_subscriber", "declare_queryable"), (f"{ns}/**",)),
+        Grant("watch liveliness", "ingress", ("declare_liveliness_subscriber", "liveliness_query"), alive),
+        Grant("see liveliness", "egress", ("liveliness_token",), alive),
+        Grant("hear declarations", "egress", ("declare_subscriber", "declare_queryable"), (f"{ns}/{EVERYTHING}",)),
     ]
 
 

@@ -94,6 +94,7 @@ def world(scenario: str = ScenarioOpt, robots: Optional[int] = RobotsOpt, map: O
     import numpy as np
 
     from fleet.runtime.transport import open_session
+    from fleet.messages import MAP_SERVER, SCHEDULER, robot_token
     from simworld.node import run_world
     from simworld.physics import World
 
@@ -101,7 +102,7 @@ def world(scenario: str = ScenarioOpt, robots: Optional[int] = RobotsOpt, map: O
     sc, occ, _ = load_scenario_checked(scenario, robots, map, c.cfg)
     log, stop, zconf = _session_and_stop(c, "world")
     w = World(sc, occ, c.cfg, np.random.default_rng(seed))
-    waits = tuple(wait_for) or ("map_server", "scheduler", *(f"robot/{r}" for r in sc.robot_ids()))
+    waits = tuple(wait_for) or (MAP_SERVER, SCHEDULER, *(robot_token(r) for r in sc.robot_ids()))
     with open_session(zconf) as session:
         run_world(session, c.namespace, c.cfg, w, duration, not realtime, stop, log, wait_for=waits)
 
@@ -187,7 +188,7 @@ def record(out: Path = typer.Option(Path("run.mcap"), "--out", help="The MCAP fi
            log_level: str = LogOpt) -> None:
     """Write every message of the fleet's namespace to one MCAP file."""
     from fleet.launch.options import common, scenario_path
-    from fleet.runtime.node import ALIVE
+    from fleet.messages import RECORDER, alive_key
     from fleet.logs.record import fleet_metadata, run_recorder
     from fleet.scenario import load_scenario
     from fleet.runtime.transport import open_session
@@ -203,7 +204,7 @@ def record(out: Path = typer.Option(Path("run.mcap"), "--out", help="The MCAP fi
 
         def ready() -> None:
             nonlocal token
-            token = session.liveliness().declare_token(f"{c.namespace}/{ALIVE}/recorder")
+            token = session.liveliness().declare_token(f"{c.namespace}/{alive_key(RECORDER)}")
             log.info("recording %s/** to %s", c.namespace, out)
 
         stats = run_recorder(session, c.namespace, str(out), meta, stop, on_ready=ready)

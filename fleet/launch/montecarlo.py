@@ -31,6 +31,7 @@ from typing import IO, Any, Protocol
 
 from fleet.errors import ConfigError, DecodeError, LogError
 from fleet.logs.reader import until_damage
+from fleet.messages import ANY, RobotState, RobotStatus, key_of, key_suffix, message_type_for_key
 
 #: Collision kinds a robot causes; a walker running into a robot that stands still is not one.
 ROBOT_CAUSED = ("robot_robot", "robot_obstacle")
@@ -97,7 +98,6 @@ def goal_distances(messages: Iterable[LogMessageLike]) -> GoalDistances:
     of the same tick when recorded, else the status's own position. A log that ends in
     damage gives the distances up to the damage, with ``error`` set.
     """
-    from fleet.messages import RobotState, RobotStatus
 
     last_state: dict[int, tuple[int, float, float]] = {}  # robot -> (tick, x, y)
     state_at: dict[tuple[int, int], tuple[float, float]] = {}
@@ -152,13 +152,9 @@ _UNSEEN = object()
 def _goal_kind(key: str) -> type | None:
     """The type :func:`goal_distances` reads a message on ``key`` as: the world's robot states
     and the robots' statuses, under any namespace; None for every other key."""
-    from fleet.messages import RobotState, RobotStatus
-
-    if key.endswith("/state") and "/world/robot/" in "/" + key:
-        return RobotState
-    if key.endswith("/status") and "/robot/" in "/" + key:
-        return RobotStatus
-    return None
+    suffix = key_suffix(key)
+    kind = message_type_for_key(suffix) if suffix is not None else None
+    return kind if kind in (RobotState, RobotStatus) else None
 
 
 def _num(value: Any) -> float | int | None:
@@ -487,7 +483,8 @@ def _analyse(r: _Running, exit_code: int | None, wall: float, error: str | None)
     mcap = r.out / "run.mcap"
     if summary is not None and mcap.is_file():
         try:
-            goals = goal_distances(iter_messages(str(mcap), topics=["*/world/robot/*/state", "*/robot/*/status"]))
+            topics = [f"*/{key_of(RobotState, id=ANY)}", f"*/{key_of(RobotStatus, id=ANY)}"]
+            goals = goal_distances(iter_messages(str(mcap), topics=topics))
         except LogError as exc:  # cannot even open it
             goals = GoalDistances(error=exc.one_line())
     if error is None and summary is None and exit_code != 0:

@@ -24,6 +24,7 @@ from pathlib import Path
 from typing import IO, Any
 
 from fleet.errors import FleetError
+from fleet.messages import ALIVE, EVERYTHING, MAP_SERVER, SCHEDULER, Clock, key_of, robot_token
 from fleet.launch.forkserver import ForkedProcess, ForkServer, set_parent_death_signal
 
 #: What each forked child runs: the command line's entry point, named as data (this package
@@ -213,7 +214,7 @@ def run_up(opts: UpOptions, err: IO[str] | None = None) -> dict[str, Any]:
                     extra = [a for s in opts.robot_sets.get(r.id, ()) for a in ("--set", s)]
                     fleet.start(f"robot{r.id}", ["robot", "--id", str(r.id), "--cache-dir", str(opts.design_cache_dir()),
                                                  *base, *extra])
-                names = ["map_server", "scheduler", *(f"robot/{r.id}" for r in scenario.robots)]
+                names = [MAP_SERVER, SCHEDULER, *(robot_token(r.id) for r in scenario.robots)]
                 watcher.wait_alive(names, opts.start_timeout_s, fleet)
                 mode = ["--realtime"] if opts.realtime else ["--lockstep"]
                 world = fleet.start("world", ["world", *scen, "--seed", str(opts.seed), "--duration",
@@ -294,7 +295,7 @@ class _Watcher:
         self.alive: set[str] = set()
         self.sim_s = 0.0
         self._lock = threading.Lock()
-        prefix = f"{namespace}/alive/"
+        prefix = f"{namespace}/{ALIVE}/"
 
         def on_token(sample: zenoh.Sample) -> None:
             name = str(sample.key_expr)[len(prefix):]
@@ -303,8 +304,8 @@ class _Watcher:
 
         # Only the newest clock matters, read when the progress is shown: a ring of one keeps
         # it without a Python callback for each of the world's ticks.
-        self._clock = session.declare_subscriber(f"{namespace}/world/clock", zenoh.handlers.RingChannel(1))
-        self._subs = [session.liveliness().declare_subscriber(prefix + "**", on_token, history=True), self._clock]
+        self._clock = session.declare_subscriber(f"{namespace}/{key_of(Clock)}", zenoh.handlers.RingChannel(1))
+        self._subs = [session.liveliness().declare_subscriber(prefix + EVERYTHING, on_token, history=True), self._clock]
 
     def sim_time_s(self) -> float:
         """Simulated time (s) of the newest clock heard."""

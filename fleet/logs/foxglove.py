@@ -49,6 +49,7 @@ from fleet.messages import (
     RobotState,
     RobotStatus,
     Scan,
+    key_of,
     key_suffix,
     message_type_for_key,
 )
@@ -533,7 +534,7 @@ def _snapshot_grid(session: Any, namespace: str, timeout_s: float = 3.0) -> Any 
     from fleet.messages import MapSnapshot
 
     try:
-        replies = session.get(f"{namespace}/map/snapshot", timeout=timeout_s)
+        replies = session.get(f"{namespace}/{key_of(MapSnapshot)}", timeout=timeout_s)
         for reply in replies:
             ok = getattr(reply, "ok", None)
             if ok is None:
@@ -592,7 +593,7 @@ def run_view(zenoh_config: Any, namespace: str, host: str, port: int, stop: thre
                         key, payload, t_ns = inbox.get(timeout=0.1)
                     except queue.Empty:
                         continue
-                    if conv.grid is None and key.endswith("/map/delta") and time.monotonic() >= next_query:
+                    if conv.grid is None and key.endswith("/" + key_of(MapDelta)) and time.monotonic() >= next_query:
                         # a map server has appeared: start the grid from its snapshot
                         next_query = time.monotonic() + 5.0
                         g = _snapshot_grid(session, namespace, timeout_s=1.0)

@@ -35,7 +35,7 @@ from fleet.config import FleetConfig, from_dict, load_config
 from fleet.errors import ConfigError, DecodeError, LogError
 from fleet.logs.reader import until_damage
 from fleet.messages import (Clock, Collision, Command, Message, Obstacles, ProcessStats, RobotState, RobotStatus, Task,
-                            key_suffix, message_type_for_key)
+                            is_stats_key, key_suffix, message_type_for_key)
 
 COLLISION_KINDS = ("robot_robot", "robot_obstacle", "walker_into_stopped_robot")
 #: Input bounds are checked with this slack (floating-point noise of the controller).
@@ -154,7 +154,7 @@ def summarize(messages: Iterable[LogMessageLike], meta: Mapping[str, Any], occup
         except DecodeError:
             undecodable += 1
 
-    published = sum(v for s in last_stats.values() for k, v in s.published.items() if not _is_stats(k))
+    published = sum(v for s in last_stats.values() for k, v in s.published.items() if not is_stats_key(k))
     sim_time = (last_clock[0] + 1) * last_clock[1] if last_clock is not None else 0.0
     wall_time = (t_max - t_min) / 1e9 if t_min is not None and t_max is not None else 0.0
     robot_ids = sorted({rid for per_tick in states.values() for rid in per_tick})
@@ -226,10 +226,6 @@ def summarize(messages: Iterable[LogMessageLike], meta: Mapping[str, Any], occup
 # --------------------------------------------------------------------------- keys and metadata
 
 
-def _is_stats(suffix: str) -> bool:
-    return suffix.startswith("stats/")
-
-
 def _route(key: str, namespace: str | None) -> tuple[bool, type[Message] | None]:
     """Whether a message on ``key`` counts as logged (all but ``stats/*``), and the type the
     summary decodes it as (None: only counted)."""
@@ -237,7 +233,7 @@ def _route(key: str, namespace: str | None) -> tuple[bool, type[Message] | None]
     if suffix is None:
         return True, None
     cls = message_type_for_key(suffix)
-    return not _is_stats(suffix), cls if cls in _NEEDED else None
+    return not is_stats_key(suffix), cls if cls in _NEEDED else None
 
 
 def _suffix(key: str, namespace: str | None) -> str | None:
@@ -247,7 +243,7 @@ def _suffix(key: str, namespace: str | None) -> str | None:
     namespace = namespace.rstrip("/") if namespace else None
     if namespace and key.startswith(namespace + "/"):
         rest = key[len(namespace) + 1:]
-        return rest if message_type_for_key(rest) is not None or _is_stats(rest) else None
+        return rest if message_type_for_key(rest) is not None or is_stats_key(rest) else None
     return key_suffix(key)
 
 

@@ -18,13 +18,12 @@ from collections.abc import Callable
 import zenoh
 
 from fleet.errors import DecodeError
-from fleet.messages import Message, ProcessStats
+from fleet.messages import ALIVE, Message, ProcessStats, alive_key, is_stats_key, stats_key
 from fleet.runtime.transport import Outbox
 
 M = TypeVar("M", bound=Message)
 
-#: Key under the namespace where liveliness tokens live: ``alive/robot/3``, ``alive/map_server``.
-ALIVE = "alive"
+__all__ = ["ALIVE", "Node", "Rejections", "setup_logging"]  # ALIVE: from fleet.messages' key table
 
 
 @dataclass
@@ -96,7 +95,7 @@ class Node:
             put(("!" + str(sample.key_expr)[prefix_len:], b"1" if alive else b"0"))
 
         self._declared.append(
-            self.session.liveliness().declare_subscriber(f"{self._prefix}{ALIVE}/{suffix}", on_sample, history=True))
+            self.session.liveliness().declare_subscriber(self.alive_key(suffix), on_sample, history=True))
 
     def declare_queryable(self, suffix: str, handler: Callable[[zenoh.Query], None]) -> None:
         """Answer queries on ``namespace/suffix`` (the handler runs on a Zenoh thread)."""
@@ -126,15 +125,15 @@ class Node:
         """Tell the recorder what this process has published and rejected so far."""
         self._stats_seq += 1
         prefix_len = len(self._prefix)
-        published = {k[prefix_len:]: v for k, v in self.published.items() if not k[prefix_len:].startswith("stats/")}
+        published = {k[prefix_len:]: v for k, v in self.published.items() if not is_stats_key(k[prefix_len:])}
         msg = ProcessStats(stamp=max(0.0, stamp_s), seq=self._stats_seq, process=self.name, published=published,
                            rejected=dict(self.rejections.counts), final=final)
         # Blocking: the count of what was published must not itself be lost.
-        self.outbox.put(f"stats/{self.name}", msg.encode(), drop=False)
+        self.outbox.put(stats_key(self.name), msg.encode(), drop=False)
 
     # ------------------------------------------------------------------ liveliness
     def alive_key(self, suffix: str) -> str:
-        return f"{self._prefix}{ALIVE}/{suffix}"
+        return self._prefix + alive_key(suffix)
 
     def token_exists(self, suffix: str, timeout_s: float = 1.0) -> bool:
         """Whether some process already holds the liveliness token ``alive/suffix``."""

@@ -15,8 +15,8 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
-from fleet.messages import Message
-from fleet.runtime.node import ALIVE, Node
+from fleet.messages import ALIVE, Message
+from fleet.runtime.node import Node
 
 #: Keys remembered with the route they matched (a fleet has a few keys per robot; the bound
 #: keeps a flood of made-up keys from growing the cache).

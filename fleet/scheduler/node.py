@@ -30,7 +30,8 @@ import numpy as np
 import zenoh
 
 from fleet.config import FleetConfig
-from fleet.messages import Report, Reports, RobotStatus, SchedulerTick, Task
+from fleet.messages import (ANY, SCHEDULER, Report, Reports, RobotStatus, SchedulerTick, Task, alive_key, key_of,
+                            message_type_for_key, robot_token)
 from fleet.runtime.node import Node
 from fleet.scenario import Scenario
 from fleet.scheduler.rule import Assignment, Scheduler, summarize_records
@@ -72,14 +73,14 @@ def run_scheduler(session: zenoh.Session, namespace: str, scenario: Scenario, cf
             task = Task(stamp=a.tick * dt, seq=next_seq(), robot_id=a.robot_id, task_id=a.task_id, tick=a.tick,
                         zone=a.zone, goal=np.array(a.goal, np.float64))
             # A robot cannot do without its task: block rather than drop.
-            node.put(f"scheduler/task/{a.robot_id}", task, drop=False)
+            node.put(key_of(Task, id=a.robot_id), task, drop=False)
             log.info("tick %d: task %d -> robot %d: zone %s (%.2f, %.2f)", a.tick, a.task_id, a.robot_id, a.zone,
                      a.goal[0], a.goal[1])
 
     def publish_tick(tick: int) -> None:
         latest = rule.latest_task_ids()
         tasks = np.array(sorted(latest.items()), np.int64).reshape(-1, 2)
-        node.put("scheduler/tick", SchedulerTick(stamp=max(0.0, tick * dt), seq=next_seq(), tick=tick, tasks=tasks),
+        node.put(key_of(SchedulerTick), SchedulerTick(stamp=max(0.0, tick * dt), seq=next_seq(), tick=tick, tasks=tasks),
                  drop=False)
 
     def run_rule(tick: int) -> None:
@@ -96,7 +97,7 @@ def run_scheduler(session: zenoh.Session, namespace: str, scenario: Scenario, cf
 
     def handle(key: str, payload: bytes, calls: list[Reports]) -> None:
         """Take one inbox item; the world's calls are queued for the main loop."""
-        if key.startswith("!alive/robot/"):
+        if key.startswith("!" + alive_key(robot_token(""))):
             try:
                 rid = int(key.rsplit("/", 1)[1])
             except ValueError:
@@ -109,16 +110,16 @@ def run_scheduler(session: zenoh.Session, namespace: str, scenario: Scenario, cf
                 log.warning("robot %d went away%s", rid,
                             f"; task {returned.task_id} ({returned.zone}) returned" if returned else "")
             return
-        if key == "world/reports":
+        if key == key_of(Reports):
             call = node.decode(Reports, key, payload)
             if call is not None:
                 calls.append(call)
             return
-        if key.startswith("robot/") and key.endswith("/report"):
+        if message_type_for_key(key) is Report:
             st = node.decode(Report, key, payload)
             if st is None:
                 return
-            if key != f"robot/{st.robot_id}/report":
+            if key != key_of(Report, id=st.robot_id):
                 node.rejections.reject(key, f"report of robot {st.robot_id} on {key}")
                 return
             if not st.lockstep:
@@ -136,10 +137,10 @@ def run_scheduler(session: zenoh.Session, namespace: str, scenario: Scenario, cf
         return robots - gone <= got
 
     try:
-        node.subscribe("robot/*/report")
-        node.subscribe("world/reports")
-        node.subscribe_liveliness("robot/*")
-        node.declare_alive("scheduler")
+        node.subscribe(key_of(Report, id=ANY))
+        node.subscribe(key_of(Reports))
+        node.subscribe_liveliness(robot_token(ANY))
+        node.declare_alive(SCHEDULER)
         if on_ready is not None:
             on_ready()
         calls: list[Reports] = []

@@ -33,7 +33,7 @@ from fleet.config import load_config
 from fleet.grid import GridGraph
 from fleet.mapio import read_ros_map
 from fleet.messages import MapDelta, RayBatch
-from map_server.node import MapMerger
+from fleet.merge import MapMerger
 
 REPO = Path(__file__).resolve().parents[1]
 PAPER_MAP = REPO.parent / "shared" / "maps" / "paper-factory" / "map.yaml"

@@ -20,6 +20,7 @@ import zenoh
 
 from fleet.config import FleetConfig
 from fleet.grid import GridGraph, encode_grid
+from fleet.merge import MapMerger
 from fleet.messages import (ANY, MAP_SERVER, Clock, MapDelta, MapSnapshot, RayBatch, alive_key, key_of, robot_of_token,
                             robot_token)
 from fleet.runtime.node import Node
@@ -28,43 +29,6 @@ from fleet.runtime.routes import Routes, on_liveliness, on_message
 SNAPSHOT_FILE = "map_snapshot.msgpack"
 #: A delta carries the content hash when its version is a multiple of this.
 HASH_EVERY = 10
-
-
-class MapMerger:
-    """The pure part of the map server: which batches to merge when, in which order."""
-
-    def __init__(self, grid: GridGraph, free_margin_m: float = 0.0) -> None:
-        self.grid = grid
-        self.free_margin_m = free_margin_m
-        self.tick = 0  # the next tick to merge
-        self.pending: dict[int, dict[int, RayBatch]] = {}  # tick -> robot -> batch
-
-    def add(self, batch: RayBatch) -> None:
-        self.pending.setdefault(batch.tick, {})[batch.robot_id] = batch
-
-    def ready(self, tick: int, expected: set[int]) -> bool:
-        return expected.issubset(self.pending.get(tick, {}))
-
-    def merge(self, batches: list[RayBatch]) -> tuple[np.ndarray, np.ndarray, int]:
-        """Merge ``batches`` (in the order given) as one update; returns (cells, values, rays)."""
-        batches = [b for b in batches if len(b.hit)]
-        if batches:
-            origins = np.concatenate([np.broadcast_to(b.origin, (len(b.hit), 2)) for b in batches])
-            ends = np.concatenate([b.ends.astype(np.float64) for b in batches])
-            hit = np.concatenate([b.hit.astype(bool) for b in batches])
-            changed = self.grid.update(origins, ends, hit, free_margin_m=self.free_margin_m)
-        else:
-            changed = self.grid.update(np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0, bool))
-        cells, values = self.grid.delta(changed)
-        return cells, values, sum(len(b.hit) for b in batches)
-
-    def merge_tick(self, tick: int) -> tuple[np.ndarray, np.ndarray, int]:
-        """Merge every batch of ``tick`` in robot-id order and forget older ticks."""
-        batches = self.pending.pop(tick, {})
-        for old in [t for t in self.pending if t < tick]:
-            del self.pending[old]
-        self.tick = tick + 1
-        return self.merge([batches[r] for r in sorted(batches)])
 
 
 class MapServerProcess:

@@ -25,6 +25,7 @@ import zenoh
 from fleet.config import FleetConfig
 from fleet.errors import FleetError, MapError
 from fleet.grid import GridGraph, decode_grid
+from fleet.merge import merge_rays
 from fleet.messages import (ANY, MAP_SERVER, Clock, Command, MapDelta, MapSnapshot, Path as PathMsg, RayBatch, Report,
                             RobotState, RobotStatus, Scan, Task, alive_key, key_of, replica_key, robot_of_token,
                             robot_token)
@@ -371,10 +372,9 @@ class RobotProcess:
         decision = brain.step(k, state, scan, others, used, speed_factor=speed)
         if decision.rays is not None and not self.server_alive:
             # The map server is away: keep the replica going on this robot's own rays.
-            rays = decision.rays
+            # The same merge as the map server's (fleet.merge), on this robot's rays alone.
             with self.replica_lock:
-                self.replica.grid.update(np.broadcast_to(rays.origin, rays.ends.shape), rays.ends.astype(np.float64),
-                                         rays.hit, free_margin_m=cfg.grid.free_margin_m)
+                merge_rays(self.replica.grid, [decision.rays], cfg.grid.free_margin_m)
         if decision.path is not None:
             # Before the status, which names it (path_tick): lockstep neighbours wait for it.
             self.my_path_tick = k

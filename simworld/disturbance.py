@@ -6,6 +6,9 @@ the robot then moves with (1 - d_v) v and (1 - d_w) w. Two modes:
 - ``"uniform"``: d_v ~ U[-eps_v, eps_v], d_w ~ U[-eps_w, eps_w], independent;
 - ``"corners"``: each of d_v, d_w is -eps or +eps with probability 1/2 (the vertices of the
   box, where the bound r_d of the disturbance on the virtual point is attained).
+
+The draws are :func:`fleet.unicycle.draw_disturbances`, the model's one copy; this module
+checks the configuration and keeps the generator.
 """
 
 from __future__ import annotations
@@ -15,8 +18,9 @@ from collections.abc import Sequence
 import numpy as np
 
 from fleet.errors import ConfigError
+from fleet.unicycle import DISTURBANCE_MODES, draw_disturbances
 
-DISTURBANCE_MODES = ("uniform", "corners")
+__all__ = ["DISTURBANCE_MODES", "DisturbanceSampler"]
 
 
 class DisturbanceSampler:
@@ -42,10 +46,5 @@ class DisturbanceSampler:
 
     def sample(self, robot_ids: Sequence[int]) -> dict[int, tuple[float, float]]:
         """One (d_v, d_w) per robot, drawn in the order of ``robot_ids`` (dimensionless)."""
-        n = len(robot_ids)
-        if self.mode == "uniform":
-            unit = self._rng.uniform(-1.0, 1.0, size=(n, 2))
-        else:
-            unit = self._rng.integers(0, 2, size=(n, 2)).astype(np.float64) * 2.0 - 1.0
-        d = unit * self._eps
+        d = draw_disturbances(self._rng, self._eps, len(robot_ids), self.mode)
         return {int(rid): (float(d[i, 0]), float(d[i, 1])) for i, rid in enumerate(robot_ids)}

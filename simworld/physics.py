@@ -33,6 +33,7 @@ import pymunk
 
 from fleet.config import FleetConfig
 from fleet.scenario import ObstacleSpec, Scenario
+from fleet.unicycle import applied_speeds, chord_velocity, sinc
 from simworld.actors import Polyline, walker_local_time
 from simworld.disturbance import DisturbanceSampler
 from simworld.raycast import Lidar, SolidRaster, merge_rectangles, world_raster
@@ -165,20 +166,8 @@ class _Scene:
     index: dict[int, int] = field(default_factory=dict)
 
 
-def _sinc(x: float) -> float:
-    """sin(x) / x, exact to rounding near 0."""
-    return 1.0 - x * x / 6.0 if abs(x) < 1e-4 else math.sin(x) / x
-
-
 def _wrap(a: float) -> float:
     return math.atan2(math.sin(a), math.cos(a))
-
-
-def _chord_velocity(theta: float, v: float, w: float, dt: float) -> tuple[float, float]:
-    """The constant velocity (m/s) that moves a point along the unicycle arc of (v, w) over dt."""
-    half = 0.5 * w * dt
-    s = v * _sinc(half)
-    return s * math.cos(theta + half), s * math.sin(theta + half)
 
 
 class World:
@@ -482,12 +471,12 @@ class World:
             w = min(max(w, -self._w_max), self._w_max)
             d_v, d_w = disturbances[rid]
             r.command = (v, w)
-            r.effective = ((1.0 - d_v) * v, (1.0 - d_w) * w)
+            r.effective = applied_speeds(v, w, d_v, d_w)
             p = r.body.position
             starts[rid] = (float(p.x), float(p.y), float(r.body.angle))
             r.control.position = p
             if r.touching == 0:
-                r.body.velocity = _chord_velocity(r.body.angle, r.effective[0], r.effective[1], dt)
+                r.body.velocity = chord_velocity(r.body.angle, r.effective[0], r.effective[1], dt)
                 r.body.angular_velocity = r.effective[1]
         self._pending = []
         t0 = self.tick * self._period_s
@@ -499,7 +488,7 @@ class World:
                 ve, we = r.effective
                 # Heading at the start of the next sub-step (positions move before the solve).
                 theta_next = r.body.angle + r.body.angular_velocity * dt
-                r.control.velocity = _chord_velocity(theta_next, ve, we, dt)
+                r.control.velocity = chord_velocity(theta_next, ve, we, dt)
                 r.control.angular_velocity = we
             self._t_contact = t + dt
             self._space.step(dt)
@@ -513,7 +502,7 @@ class World:
             dth = float(r.body.angle) - a0
             mid = a0 + 0.5 * dth
             r.w_meas = dth / self._period_s
-            r.v_meas = ((p.x - x0) * math.cos(mid) + (p.y - y0) * math.sin(mid)) / (self._period_s * _sinc(0.5 * dth))
+            r.v_meas = ((p.x - x0) * math.cos(mid) + (p.y - y0) * math.sin(mid)) / (self._period_s * sinc(0.5 * dth))
         self._scene = None
         return StepResult(tick=self.tick, t_s=self.t_s, collisions=tuple(self._pending), disturbances=disturbances)
 

@@ -8,7 +8,7 @@ from fleet.grid import GridGraph
 from fleet.mapio import FREE, OCCUPIED, OccupancyMap
 from fleet.messages import RayBatch
 from fleet.grid import decode_grid, encode_grid
-from map_server.node import MapMerger
+from fleet.merge import MapMerger
 
 
 def _grid() -> GridGraph:

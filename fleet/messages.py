@@ -427,6 +427,17 @@ class Reports(Message):
 
 
 @dataclass(frozen=True, kw_only=True)
+class MapVersion(Message):
+    """The reply to a query on ``world/map_version``: the highest map version the world has
+    seen in a delta, and the tick it is on. A restarted map server asks for it when it starts,
+    to continue past that version at once instead of waiting for the next clock."""
+
+    KEY: ClassVar[str] = "world/map_version"
+    tick: int = _num(0, 2**62)
+    version: int = _num(0, 2**62)
+
+
+@dataclass(frozen=True, kw_only=True)
 class RobotState(Message):
     """Ground-truth state of one robot at the start of tick ``tick`` (the paper assumes it known)."""
 
@@ -654,7 +665,7 @@ class ProcessStats(Message):
 
 
 ALL_MESSAGES: tuple[type[Message], ...] = (
-    Clock, Reports, RobotState, Scan, Collision, Obstacles, Command, RayBatch, RobotStatus, Report, Path, MapDelta,
+    Clock, Reports, MapVersion, RobotState, Scan, Collision, Obstacles, Command, RayBatch, RobotStatus, Report, Path, MapDelta,
     MapSnapshot,
     Task, SchedulerTick, ProcessStats,
 )
@@ -773,9 +784,9 @@ SUBSCRIBES: dict[str, tuple[str, ...]] = {
             key_of(RobotStatus, id=ANY), key_of(Path, id=ANY), key_of(Task, id=_OWN)),
 }
 #: Per role, the keys its process answers queries on (a queryable).
-SERVES: dict[str, tuple[str, ...]] = {MAP_SERVER: (key_of(MapSnapshot),)}
+SERVES: dict[str, tuple[str, ...]] = {MAP_SERVER: (key_of(MapSnapshot),), WORLD: (key_of(MapVersion),)}
 #: Per role, the keys its process sends queries to.
-QUERIES: dict[str, tuple[str, ...]] = {ROBOT: (key_of(MapSnapshot),)}
+QUERIES: dict[str, tuple[str, ...]] = {ROBOT: (key_of(MapSnapshot),), MAP_SERVER: (key_of(MapVersion),)}
 
 
 def role_keys(table: Mapping[str, Any], role: str, robot_id: int | str | None = None) -> tuple[str, ...]:

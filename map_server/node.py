@@ -21,14 +21,27 @@ import zenoh
 from fleet.config import FleetConfig
 from fleet.grid import GridGraph, encode_grid
 from fleet.merge import MapMerger
-from fleet.messages import (ANY, MAP_SERVER, Clock, MapDelta, MapSnapshot, RayBatch, alive_key, key_of, robot_of_token,
+from fleet.messages import (ANY, MAP_SERVER, Clock, MapDelta, MapSnapshot, MapVersion, RayBatch, alive_key, key_of, robot_of_token,
                             robot_token)
 from fleet.runtime.node import Node
 from fleet.runtime.routes import Routes, on_liveliness, on_message
 
 SNAPSHOT_FILE = "map_snapshot.msgpack"
+#: Wall seconds between two questions to the world for the fleet's map version, until one is answered.
+ASK_VERSION_EVERY_S = 0.5
 #: A delta carries the content hash when its version is a multiple of this.
 HASH_EVERY = 10
+
+
+def fetch_map_version(session: zenoh.Session, namespace: str, timeout_s: float) -> MapVersion | None:
+    """Ask the world for the highest map version the fleet has seen; None if no world answers."""
+    try:
+        for reply in session.get(f"{namespace}/{key_of(MapVersion)}", timeout=timeout_s):
+            if reply.ok is not None:
+                return MapVersion.decode(reply.ok.payload.to_bytes())
+    except Exception:
+        return None
+    return None
 
 
 class MapServerProcess:
@@ -74,7 +87,7 @@ class MapServerProcess:
         self.lockstep = clock.lockstep
         self.last_stamp_s = max(self.last_stamp_s, clock.stamp)
         if not self.synced:
-            self.continue_versions(clock)
+            self.continue_versions(clock.map_version, clock.tick, clock.stamp)
         if self.lockstep and clock.scan and clock.tick >= self.merger.tick:
             self.expect[clock.tick] = (set(clock.robots), self.now_s)
 
@@ -112,24 +125,34 @@ class MapServerProcess:
             tmp.write_bytes(encode_grid(self.grid))
         tmp.replace(self.state_dir / SNAPSHOT_FILE)  # atomic: a crash never leaves half a snapshot
 
-    def continue_versions(self, clock: Clock | None) -> None:
-        """Make this server's versions follow every version the fleet has seen.
+    def ask_world_version(self) -> bool:
+        """Ask the world for the fleet's map version and continue past it; False if no world answered."""
+        answer = fetch_map_version(self.session, self.namespace, 1.0)
+        if answer is None:
+            return False
+        self.continue_versions(answer.version, answer.tick, answer.stamp)
+        return True
+
+    def continue_versions(self, fleet_version: int | None, tick: int = 0, stamp: float = 0.0) -> None:
+        """Make this server's versions follow every version the fleet has seen (``fleet_version``;
+        None: nobody has seen any), at the world's ``tick`` and ``stamp``.
 
         A server restarted from its last snapshot (or from the prior map) is behind the
-        versions its previous run published: the world's clock carries the highest one
-        seen. Jump past it with an empty delta carrying the full hash, so that versions stay
-        monotonic, a replica still on the old numbering finds a gap (or a hash that differs)
-        and reloads the snapshot, and lockstep robots waiting for the clock's version go on.
+        versions its previous run published: the world knows the highest one seen (its
+        answer to ``world/map_version``, and its clock). Jump past it with an empty delta
+        carrying the full hash, so that versions stay monotonic, a replica still on the old
+        numbering finds a gap (or a hash that differs) and reloads the snapshot, and lockstep
+        robots waiting for the clock's version go on.
         """
         self.synced = True
         grid = self.grid
-        if clock is not None and clock.map_version >= grid.version and clock.map_version > 0:
+        if fleet_version is not None and fleet_version >= grid.version and fleet_version > 0:
             before = grid.version
             with self.lock:
-                grid.version = clock.map_version + 1
-            self.publish(np.zeros(0, np.int32), np.zeros(0, np.uint8), 0, clock.tick, clock.stamp, full_hash=True)
+                grid.version = fleet_version + 1
+            self.publish(np.zeros(0, np.int32), np.zeros(0, np.uint8), 0, tick, stamp, full_hash=True)
             self.log.warning("the fleet has seen map version %d, this server started at %d: continuing at %d",
-                             clock.map_version, before, grid.version)
+                             fleet_version, before, grid.version)
 
     def merge_ready_ticks(self) -> None:
         """Lockstep: merge tick k once every live robot the clock lists has sent its batch
@@ -153,12 +176,20 @@ class MapServerProcess:
         queryable = self.session.declare_queryable(f"{self.namespace}/{key_of(MapSnapshot)}", self.on_snapshot_query)
         try:
             self.routes.subscribe()
+            # Before the token: a world that runs already says which version the fleet is at,
+            # and robots that see the token come back reload a snapshot past it. (Waiting for
+            # the next clock instead could wait for ever: a lockstep world whose clock came
+            # before this server's subscription waits for the robots, and they for the version.)
+            self.ask_world_version()
             self.node.declare_alive(MAP_SERVER)
             self.log.info("serving the map: version %d, hash %s", self.grid.version, self.grid.content_hash()[:12])
-            last_persist = last_stats = started = self.wall_clock()
+            last_persist = last_stats = started = last_ask = self.wall_clock()
             while not self.stop.is_set():
                 item = self.node.get(0.05)
                 self.now_s = now = self.wall_clock()
+                if not self.synced and now - last_ask >= ASK_VERSION_EVERY_S:
+                    last_ask = now
+                    self.ask_world_version()
                 if not self.synced and now - started > self.cfg.world.lockstep_wait_s + 1.0:
                     self.continue_versions(None)  # no world runs: nobody has seen other versions
                 if now - last_persist >= self.cfg.map_server.snapshot_interval_s:

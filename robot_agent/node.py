@@ -41,6 +41,8 @@ STATUS_HISTORY = 8
 PATH_HISTORY = 4
 #: Simulated seconds between two reports to the scheduler when nothing it acts on changed.
 REPORT_PERIOD_S = 1.0
+#: Wall seconds between two snapshot reloads while the replica stays behind the clock's version.
+RESYNC_RETRY_S = 0.5
 
 
 def neighbour_paths(statuses: list[RobotStatus], paths: dict[int, dict[int, np.ndarray]], *,
@@ -132,7 +134,7 @@ class RobotProcess:
         self.my_path_tick = -1
         self.latest_task = -1  # the highest task id received
         self.pending_tasks: list[Task] = []  # lockstep: received, not yet named by a clock
-        self.resynced_for = -1  # the tick at which a missing map version last forced a snapshot
+        self.resynced_at_s = -math.inf  # wall time a missing map version last forced a snapshot
         self.clock: Clock | None = None
         self.clock_since_s = 0.0  # wall time the newest clock came
         self.done_tick = -1
@@ -312,11 +314,14 @@ class RobotProcess:
         if want_task > self.latest_task:
             waiting.append(f"task {want_task}")
         if self.server_alive and replica.version < clock.map_version and now - self.clock_since_s > 0.5 and \
-                self.resynced_for != k:
+                now - self.resynced_at_s >= RESYNC_RETRY_S:
             # The deltas that would bring the replica there are not coming (a missed
             # resync after the server came back): no merge can happen until this robot
             # acts, so fetch the snapshot now instead of waiting out the lockstep wait.
-            self.resynced_for = k
+            # Again every RESYNC_RETRY_S, not once per tick: a snapshot reloaded just before
+            # the server continued its versions is still behind, and once per tick would
+            # then leave the robot waiting for a delta that was already sent.
+            self.resynced_at_s = now
             self.resync(f"replica at version {replica.version}, the clock says {clock.map_version}")
             return
         if waiting and now - self.clock_since_s < self.cfg.world.lockstep_wait_s:

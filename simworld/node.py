@@ -21,7 +21,7 @@ import zenoh
 
 from fleet.config import FleetConfig
 from fleet.messages import (ANY, EVERYTHING, MAP_SERVER, SCHEDULER, WORLD, Clock, Collision, Command, MapDelta,
-                            Obstacles, Reports, RobotState, Scan, SchedulerTick, alive_key, key_of, robot_of_token,
+                            MapVersion, Obstacles, Reports, RobotState, Scan, SchedulerTick, alive_key, key_of, robot_of_token,
                             robot_token)
 from fleet.runtime.node import Node
 from fleet.runtime.routes import Routes, on_liveliness, on_message
@@ -143,6 +143,12 @@ class WorldProcess:
             self.gate.map_version = delta.version
         self.map_version = max(self.map_version, delta.version)
 
+    def on_map_version_query(self, query: zenoh.Query) -> None:
+        """Tell a (restarted) map server the highest map version seen. Runs on a Zenoh thread:
+        it only reads two ints the main loop writes."""
+        answer = MapVersion(stamp=self.world.t_s, seq=self.seq, tick=self.world.tick, version=self.map_version)
+        query.reply(query.key_expr, answer.encode())
+
     def on_scheduler_tick(self, key: str, done: SchedulerTick) -> None:
         self.tasks_seen = done.tasks
         if self.gate is not None and done.tick == self.gate.tick - 1:
@@ -152,13 +158,18 @@ class WorldProcess:
     def run(self, duration_s: float) -> int:
         """Run for ``duration_s`` simulated seconds (``inf``: until stopped); the ticks run."""
         try:
-            self.routes.subscribe()
-            self.node.declare_alive(WORLD)
+            self.declare()
             if not self.wait_for_processes():
                 return 0
             return self.run_ticks(duration_s)
         finally:
             self.node.close()
+
+    def declare(self) -> None:
+        """Subscribe to the table's keys, answer ``world/map_version``, hold the token."""
+        self.routes.subscribe()
+        self.node.declare_queryable(key_of(MapVersion), self.on_map_version_query)
+        self.node.declare_alive(WORLD)
 
     def live_robots(self) -> list[int]:
         return [r for r in self.slots if robot_token(r) in self.alive]

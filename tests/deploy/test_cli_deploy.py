@@ -104,9 +104,10 @@ def expected(subject: str, flow: str, message: str, key: str) -> bool:
             return k == f"alive/robot/{n}"
         return subject != "admin" and k == f"alive/{subject}"
     if (flow, message) == ("ingress", "query"):
-        return (n is not None or subject == "admin") and k == "map/snapshot"
+        return (n is not None or subject == "admin") and k == "map/snapshot" or \
+            subject == "map_server" and k == "world/map_version"
     if (flow, message) in (("ingress", "declare_queryable"), ("ingress", "reply")):
-        return subject == "map_server" and k == "map/snapshot"
+        return subject == "map_server" and k == "map/snapshot" or subject == "world" and k == "world/map_version"
     if (flow, message) in (("ingress", "declare_liveliness_subscriber"), ("ingress", "liveliness_query"),
                            ("egress", "liveliness_token")):
         return parts[0] == "alive"
@@ -115,7 +116,7 @@ def expected(subject: str, flow: str, message: str, key: str) -> bool:
 
 def protocol_keys(robot_ids: tuple[int, ...]) -> list[str]:
     """Every concrete key of docs/protocol.md for these robots, and a few near misses."""
-    keys = ["world/clock", "world/reports", "world/collision", "world/obstacles", "map/delta", "map/snapshot", "scheduler/tick",
+    keys = ["world/clock", "world/reports", "world/map_version", "world/collision", "world/obstacles", "map/delta", "map/snapshot", "scheduler/tick",
             *(f"stats/{p}" for p in ROLES), "alive/world", "alive/map_server", "alive/scheduler", "alive/recorder",
             "alive/admin"]
     for r in (*robot_ids, 4, 120):

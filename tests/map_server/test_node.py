@@ -1,14 +1,29 @@
-"""The map server's pure part: which ray batches are merged when, and the snapshot codec."""
+"""The map server: its pure part (which ray batches are merged when, the snapshot codec) and,
+over a loopback router, how a restarted server learns the fleet's map version."""
 
 from __future__ import annotations
 
+import logging
+import threading
+from pathlib import Path
+
 import numpy as np
+import pytest
 
 from fleet.grid import GridGraph
 from fleet.mapio import FREE, OCCUPIED, OccupancyMap
 from fleet.messages import RayBatch
 from fleet.grid import decode_grid, encode_grid
 from fleet.merge import MapMerger
+from fleet.config import load_config
+from fleet.mapio import read_ros_map
+from fleet.runtime.loopback import loopback_router, loopback_session, unique_namespace, wait_until
+from fleet.scenario import load_scenario
+from map_server.node import MapServerProcess
+from simworld.node import WorldProcess
+from simworld.physics import World
+
+SCENARIOS = Path(__file__).resolve().parents[2] / "fleet" / "data" / "scenarios"
 
 
 def _grid() -> GridGraph:
@@ -59,3 +74,30 @@ def test_snapshot_codec_round_trip() -> None:
     back = decode_grid(encode_grid(g))
     assert back.content_hash() == g.content_hash() and back.version == g.version
     assert np.array_equal(back.vertices, g.vertices)
+
+
+@pytest.mark.process
+@pytest.mark.timeout(60)
+def test_a_restarted_map_server_asks_the_world_for_the_fleets_version() -> None:
+    """Issue 11, item 5: the server learns the version to continue past from the world at
+    once, not from a clock that may have come before its subscription."""
+    cfg = load_config(None)
+    scenario = load_scenario(SCENARIOS / "default.toml")
+    world = World(scenario, read_ros_map(scenario.map_yaml), cfg, np.random.default_rng(0))
+    ns, stop, log = unique_namespace("mapver"), threading.Event(), logging.getLogger("test.mapver")
+    with loopback_router() as (_router, endpoint), loopback_session(endpoint) as s_world, \
+            loopback_session(endpoint) as s_map:
+        world_process = WorldProcess(s_world, ns, cfg, world, True, stop, log)
+        grid = _grid()
+        grid.version = 10  # the snapshot a restarted server resumes from
+        server = MapServerProcess(s_map, ns, cfg, grid, None, stop, log)
+        try:
+            world_process.declare()
+            world_process.map_version = 75  # the fleet has seen deltas up to 75
+            assert wait_until(server.ask_world_version, 10.0), "no world answered world/map_version"
+            assert server.synced and grid.version == 76
+            # The continuation delta reaches the world (which subscribes to map/delta), with its hash.
+            assert wait_until(lambda: world_process.routes.drain(0.05) or world_process.map_version == 76, 10.0)
+        finally:
+            server.node.close()
+            world_process.node.close()

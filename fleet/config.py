@@ -288,7 +288,7 @@ def load_config(text: str | None, source: str = "<defaults>", overrides: Sequenc
         except tomllib.TOMLDecodeError as exc:
             raise ConfigError(f"not valid TOML: {exc}", file=source) from exc
     raw = apply_overrides(raw, overrides)
-    cfg = from_dict(FleetConfig, raw, source)
+    cfg: FleetConfig = from_dict(FleetConfig, raw, source)
     cfg.validate(source)
     return cfg
 
@@ -326,7 +326,7 @@ def to_dict(obj: Any) -> Any:
     return obj
 
 
-def from_dict(cls: type, raw: Mapping[str, Any], source: str, prefix: str = "") -> Any:
+def from_dict(cls: Any, raw: Mapping[str, Any], source: str, prefix: str = "") -> Any:
     """Build dataclass ``cls`` from ``raw``; unknown keys and wrong types are errors."""
     if not isinstance(raw, Mapping):
         raise ConfigError(f"expected a table, got {type(raw).__name__}", file=source, field=prefix.rstrip(".") or None)

@@ -104,7 +104,8 @@ def unique_cells(cells: np.ndarray) -> np.ndarray:
 def label_components(vertices: np.ndarray) -> np.ndarray:
     """Connected components of the vertex matrix under the planner's adjacency (int32, 0 = none)."""
     labels, _ = ndimage.label(vertices, structure=_FOUR)
-    return labels.astype(np.int32, copy=False)
+    components: np.ndarray = labels.astype(np.int32, copy=False)
+    return components
 
 
 def nearest_true(mask: np.ndarray, rc: tuple[int, int]) -> tuple[int, int] | None:
@@ -173,7 +174,8 @@ class GridGraph:
 
     def _evidence_of(self, occ: np.ndarray, known: np.ndarray) -> np.ndarray:
         if self.unknown_is_obstacle:
-            return occ | ~known
+            evidence: np.ndarray = occ | ~known
+            return evidence
         return occ
 
     # ------------------------------------------------------------------- geometry
@@ -420,7 +422,7 @@ class GridGraph:
             self._clearable.reshape(-1)[cells] = new_occ | ~new_known
             vert = self.vertices.reshape(-1)
             new_v = (values & BIT_VERTEX) != 0
-            changed = cells[vert[cells] != new_v]
+            changed: np.ndarray = cells[vert[cells] != new_v]
             vert[cells] = new_v
             self._near_stale = True
             self.version = self.version + 1 if version is None else int(version)
@@ -500,7 +502,8 @@ class GridGraph:
 
 def encode_grid(grid: GridGraph) -> bytes:
     """The grid's snapshot as msgpack bytes (the blob of a MapSnapshot and of the file on disk)."""
-    return msgpack.packb(grid.snapshot(), use_bin_type=True)
+    blob: bytes = msgpack.packb(grid.snapshot(), use_bin_type=True)
+    return blob
 
 
 def decode_grid(blob: bytes) -> GridGraph:

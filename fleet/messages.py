@@ -67,7 +67,8 @@ class Message:
                 value = {"dt": arr.dtype.str, "sh": list(arr.shape), "b": arr.tobytes()}
             # Tuples need no list(): msgpack packs any tuple as an array, byte for byte as a list.
             out[name] = value
-        return msgpack.packb(out, use_bin_type=True)
+        packed: bytes = msgpack.packb(out, use_bin_type=True)
+        return packed
 
     @classmethod
     def decode(cls, payload: bytes) -> typing.Self:
@@ -144,7 +145,7 @@ def _absent(f: dataclasses.Field) -> Callable[[str], Any]:  # type: ignore[type-
         default = f.default
         return lambda name: default
     if f.default_factory is not dataclasses.MISSING:
-        return lambda name: f.default_factory()  # type: ignore[misc]
+        return lambda name: f.default_factory()  # type: ignore[misc, operator]
 
     def missing(name: str) -> Any:
         raise DecodeError("missing", field=name)
@@ -179,36 +180,40 @@ def _checker(hint: Any, meta: Mapping[str, Any]) -> _Check:
     if hint is float:
         lo, hi = meta.get("lo", -_BIG), meta.get("hi", _BIG)
 
-        def check_float(value: Any, name: str) -> float:
+        def check_float(value: object, name: str) -> float:
             if type(value) is float and lo <= value <= hi:  # NaN fails the comparison
                 return value
-            return _check(float, meta, value, name)
+            checked: float = _check(float, meta, value, name)
+            return checked
 
         return check_float
     if hint is int:
         lo_i, hi_i = meta.get("lo", -(2**63)), meta.get("hi", 2**63)
 
-        def check_int(value: Any, name: str) -> int:
+        def check_int(value: object, name: str) -> int:
             if type(value) is int and lo_i <= value <= hi_i:  # type(True) is bool, not int
                 return value
-            return _check(int, meta, value, name)
+            checked: int = _check(int, meta, value, name)
+            return checked
 
         return check_int
     if hint is bool:
 
-        def check_bool(value: Any, name: str) -> bool:
+        def check_bool(value: object, name: str) -> bool:
             if value is True or value is False:
                 return value
-            return _check(bool, meta, value, name)
+            checked: bool = _check(bool, meta, value, name)
+            return checked
 
         return check_bool
     if hint is str:
         max_len = meta.get("max_len", 256)
 
-        def check_str(value: Any, name: str) -> str:
+        def check_str(value: object, name: str) -> str:
             if type(value) is str and len(value) <= max_len:
                 return value
-            return _check(str, meta, value, name)
+            checked: str = _check(str, meta, value, name)
+            return checked
 
         return check_str
     if hint is np.ndarray:
@@ -232,14 +237,15 @@ def _tuple_checker(hint: Any, meta: Mapping[str, Any]) -> _Check:
     else:
         return lambda value, name: _check(hint, meta, value, name)
 
-    def check_tuple(value: Any, name: str) -> tuple[Any, ...]:
+    def check_tuple(value: object, name: str) -> tuple[Any, ...]:
         if type(value) is list and len(value) <= max_len:
             for v in value:
                 if not item_ok(v):
                     break
             else:
                 return tuple(value)
-        return _check(hint, meta, value, name)
+        checked: tuple[Any, ...] = _check(hint, meta, value, name)
+        return checked
 
     return check_tuple
 

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from scipy import ndimage
@@ -82,7 +83,7 @@ class _Route:
     #: The graph's vertex bits (flat) when the plan was made.
     vertices_at_plan: np.ndarray
     #: The extra-cost spots ((x, y), cost) the plan was made with.
-    spots: tuple
+    spots: tuple[Any, ...]
     #: Whether the path ends at the goal's own cell (False: the goal was snapped).
     reaches_goal: bool
     claim: int | None = None  # index of the way-point claimed at the previous tick
@@ -118,7 +119,7 @@ class RobotBrain:
     avoid: dict[int, tuple[float, float]] = field(default_factory=dict)  # blockers to plan around
     plans: int = 0  # global plans made
     replans_skipped: int = 0  # periodic replans found unable to shorten the path
-    _opened: list = field(default_factory=list)  # flat cells that became vertices since the plan
+    _opened: list[Any] = field(default_factory=list)  # flat cells that became vertices since the plan
 
     def __post_init__(self) -> None:
         self.controller = Controller(self.design, self.cfg)
@@ -443,7 +444,8 @@ class RobotBrain:
             marks[rc[ok, 0], rc[ok, 1]] = True
             if not marks.any():
                 return np.full((rows, cols), np.inf)
-            return ndimage.distance_transform_edt(~marks) * res
+            distance: np.ndarray = ndimage.distance_transform_edt(~marks) * res
+            return distance
 
         holds = [n.hold for n in neighbours if n.robot_id != other.robot_id]
         off_path = grid.vertices & (distance_to(self._remaining(other, path)) >= sep + 2 * res)
@@ -600,10 +602,10 @@ class RobotBrain:
                             to_go_m=np.concatenate([np.cumsum(seg[::-1])[::-1], [0.0]]),
                             vertices_at_plan=self.grid.vertices.reshape(-1).copy(),
                             spots=self._cost_spots(neighbours),
-                            reaches_goal=tuple(result.goal_rc) == (int(goal_rc[0]), int(goal_rc[1])))
+                            reaches_goal=tuple(result.goal_rc) == (int(goal_rc[0]), int(goal_rc[1])))  # type: ignore[arg-type]
         return planner.path
 
-    def _cost_spots(self, neighbours: list[Neighbour]) -> tuple:
+    def _cost_spots(self, neighbours: list[Neighbour]) -> tuple[Any, ...]:
         """The extra-cost spots ((x, y), cost (m)) planning uses now: parked robots and blockers."""
         spots = [(tuple(n.hold), self.cfg.planner.robot_cost_m) for n in neighbours if n.parked]
         spots += [(tuple(hold), BLOCKER_COST_M) for rid, hold in sorted(self.avoid.items())]

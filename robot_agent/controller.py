@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 import scipy.sparse as sp
@@ -100,7 +100,7 @@ class Controller:
         # The direction table of Theta: (theta_rad, sets) to map theta_g modulo pi.
         self._dirs = [(math.radians(s.theta_deg), s) for s in design.sets]
         self._radii: dict[tuple[float, float], _Radii] = {}
-        self._osqp = None
+        self._osqp: Any = None
         if method == "osqp":
             self._setup_osqp()
 
@@ -171,7 +171,7 @@ class Controller:
                 got = _Radii(np.array([r0]), growth, self.T_s * r_w)
             else:
                 n = max(int(math.ceil((top - r0) / growth - 1e-12)), 0)
-                got = _Radii(r0 + growth * np.arange(n + 1), growth, self.T_s * r_w)
+                got = _Radii(np.asarray(r0 + growth * np.arange(n + 1), np.float64), growth, self.T_s * r_w)
         self._radii[key] = got
         return got
 

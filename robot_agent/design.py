@@ -28,6 +28,7 @@ import json
 import math
 import os
 import tempfile
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
@@ -160,7 +161,7 @@ class LmiProblem:
     n_vars: int
     blocks: list[tuple[Float, list[Float]]] = dataclasses.field(default_factory=list)
 
-    def add_lmi(self, m0: ArrayLike, coeffs: list[ArrayLike]) -> None:
+    def add_lmi(self, m0: ArrayLike, coeffs: Sequence[ArrayLike]) -> None:
         """Add ``m0 + sum_i x_i coeffs[i] >= 0`` (``coeffs`` has one matrix per variable)."""
         if len(coeffs) != self.n_vars:
             raise ValueError(f"expected {self.n_vars} coefficient matrices, got {len(coeffs)}")

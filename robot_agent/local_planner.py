@@ -111,7 +111,7 @@ class LocalPlanner:
         b = self.design.b
         zx, zy = x + b * math.cos(theta), y + b * math.sin(theta)
         w = self.path[nxt]
-        return math.hypot(zx - w[0], zy - w[1]) <= self._top[nxt] - self.margin_m
+        return bool(math.hypot(zx - w[0], zy - w[1]) <= self._top[nxt] - self.margin_m)
 
     def update(self, x: float, y: float, theta: float, max_index: int | None = None) -> LocalTarget:
         """Advance at most one way-point for the pose (m, m, rad) and return this tick's target.

@@ -129,7 +129,8 @@ def _search(vertices: np.ndarray, cost: np.ndarray, start: tuple[int, int], goal
 def _octile(dr: np.ndarray, dc: np.ndarray, c_w: int, d_w: int) -> np.ndarray:
     lo = np.minimum(np.abs(dr), np.abs(dc))
     hi = np.maximum(np.abs(dr), np.abs(dc))
-    return lo * d_w + (hi - lo) * c_w
+    octile: np.ndarray = lo * d_w + (hi - lo) * c_w
+    return octile
 
 
 def _exit_bound(shape: tuple[int, int], win: tuple[int, int, int, int], s: tuple[int, int],

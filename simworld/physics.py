@@ -243,8 +243,8 @@ class World:
             self._add_robot(spec.id, *spec.pose)
 
         self._obstacles: list[_Obstacle] = []
-        for i, spec in enumerate(scenario.obstacles):
-            self._obstacles.append(self._make_obstacle(i, spec))
+        for i, obstacle in enumerate(scenario.obstacles):
+            self._obstacles.append(self._make_obstacle(i, obstacle))
 
         self._contacts: dict[tuple[int, str], int] = {}
         # A robot sliding along a wall made of several rectangles loses touch for a single

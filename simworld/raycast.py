@@ -333,7 +333,8 @@ def cast_circles(x: float, y: float, cos: np.ndarray, sin: np.ndarray, centers: 
     t = np.subtract(b, disc, out=b)
     t[inside[:, 0]] = 0.0
     t[~valid] = np.inf
-    return t.min(axis=0)
+    nearest: np.ndarray = t.min(axis=0)
+    return nearest
 
 
 def cast_boxes(x: float, y: float, cos: np.ndarray, sin: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
@@ -356,7 +357,8 @@ def cast_boxes(x: float, y: float, cos: np.ndarray, sin: np.ndarray, lo: np.ndar
     t_near = np.maximum(np.minimum(tx1, tx2), np.minimum(ty1, ty2))
     t_far = np.minimum(np.maximum(tx1, tx2), np.maximum(ty1, ty2))
     t_near = np.maximum(t_near, 0.0)
-    return np.where(t_far >= t_near, t_near, np.inf).min(axis=1)
+    nearest: np.ndarray = np.where(t_far >= t_near, t_near, np.inf).min(axis=1)
+    return nearest
 
 
 class Lidar:

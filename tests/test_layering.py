@@ -100,3 +100,9 @@ def test_no_key_is_spelled_by_hand_outside_the_key_table() -> None:
                 if _KEY_IN_TEXT.search(text):
                     offenders.append(f"{path.relative_to(REPO)}:{n}: {text!r}")
     assert not offenders, "keys spelled by hand:\n" + "\n".join(sorted(offenders))
+
+
+@pytest.mark.timeout(600)
+def test_mypy_is_clean_on_the_vocabulary_and_the_pure_cores() -> None:
+    out = _run("mypy", timeout_s=540.0)
+    assert out.returncode == 0, out.stdout[-4000:] + out.stderr[-2000:]

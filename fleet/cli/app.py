@@ -64,15 +64,15 @@ RobotsOpt = typer.Option(None, "--robots", help="Run this many robots, adding so
 MapOpt = typer.Option(None, "--map", help="Use this ROS map YAML instead of the scenario's.")
 
 
-def _session_and_stop(c: Common, name: str, mode: str = "client") -> tuple[Any, threading.Event, Any]:
+def _session_and_stop(common_opts: Common, name: str, mode: str = "client") -> tuple[Any, threading.Event, Any]:
     from fleet.launch.options import zenoh_config
     from fleet.runtime.node import setup_logging
     from fleet.runtime.signals import install_stop_signals
 
-    log = setup_logging(c.log_level, name)
+    log = setup_logging(common_opts.log_level, name)
     stop = threading.Event()
     install_stop_signals(stop)
-    return log, stop, zenoh_config(c, mode)
+    return log, stop, zenoh_config(common_opts, mode)
 
 
 # ----------------------------------------------------------------------------- processes
@@ -98,13 +98,13 @@ def world(scenario: str = ScenarioOpt, robots: Optional[int] = RobotsOpt, map: O
     from simworld.node import run_world
     from simworld.physics import World
 
-    c = common(connect, listen, namespace, config, set, zenoh_config, log_level)
-    sc, occ, _ = load_scenario_checked(scenario, robots, map, c.cfg)
-    log, stop, zconf = _session_and_stop(c, "world")
-    w = World(sc, occ, c.cfg, np.random.default_rng(seed))
+    common_opts = common(connect, listen, namespace, config, set, zenoh_config, log_level)
+    sc, occ, _ = load_scenario_checked(scenario, robots, map, common_opts.cfg)
+    log, stop, zconf = _session_and_stop(common_opts, "world")
+    w = World(sc, occ, common_opts.cfg, np.random.default_rng(seed))
     waits = tuple(wait_for) or (MAP_SERVER, SCHEDULER, *(robot_token(r) for r in sc.robot_ids()))
     with open_session(zconf) as session:
-        run_world(session, c.namespace, c.cfg, w, duration, not realtime, stop, log, wait_for=waits)
+        run_world(session, common_opts.namespace, common_opts.cfg, w, duration, not realtime, stop, log, wait_for=waits)
 
 
 @app.command("map-server")
@@ -121,8 +121,8 @@ def map_server(scenario: str = ScenarioOpt, map: Optional[Path] = MapOpt,
     from fleet.grid import decode_grid
     from map_server.node import SNAPSHOT_FILE, run_map_server
 
-    c = common(connect, listen, namespace, config, set, zenoh_config, log_level)
-    log, stop, zconf = _session_and_stop(c, "map_server")
+    common_opts = common(connect, listen, namespace, config, set, zenoh_config, log_level)
+    log, stop, zconf = _session_and_stop(common_opts, "map_server")
     grid = None
     if state_dir is not None and (state_dir / SNAPSHOT_FILE).exists():
         try:
@@ -131,9 +131,9 @@ def map_server(scenario: str = ScenarioOpt, map: Optional[Path] = MapOpt,
         except Exception as exc:  # a damaged snapshot: say so and start from the prior map
             log.warning("cannot resume from %s (%s); starting from the prior map", state_dir / SNAPSHOT_FILE, exc)
     if grid is None:
-        _, _, grid = load_scenario_checked(scenario, None, map, c.cfg)
+        _, _, grid = load_scenario_checked(scenario, None, map, common_opts.cfg)
     with open_session(zconf) as session:
-        run_map_server(session, c.namespace, c.cfg, grid, state_dir, stop, log)
+        run_map_server(session, common_opts.namespace, common_opts.cfg, grid, state_dir, stop, log)
 
 
 @app.command()
@@ -151,13 +151,13 @@ def robot(id: int = typer.Option(..., "--id", help="This robot's id (a positive 
 
     if id < 1:
         raise FleetError(f"must be a positive integer, got {id}", field="--id")
-    c = common(connect, listen, namespace, config, set, zenoh_config, log_level)
+    common_opts = common(connect, listen, namespace, config, set, zenoh_config, log_level)
     # An unsafe configuration is refused before anything touches the network.
-    design = design_controller(c.cfg, DirectoryDesignCache(cache_dir) if cache_dir else None)
-    check_safety(design, c.cfg, c.source)
-    log, stop, zconf = _session_and_stop(c, f"robot{id}")
+    design = design_controller(common_opts.cfg, DirectoryDesignCache(cache_dir) if cache_dir else None)
+    check_safety(design, common_opts.cfg, common_opts.source)
+    log, stop, zconf = _session_and_stop(common_opts, f"robot{id}")
     with open_session(zconf) as session:
-        run_robot(session, c.namespace, c.cfg, id, design, stop, log)
+        run_robot(session, common_opts.namespace, common_opts.cfg, id, design, stop, log)
 
 
 @app.command()
@@ -171,11 +171,11 @@ def scheduler(scenario: str = ScenarioOpt, robots: Optional[int] = RobotsOpt,
     from fleet.scheduler.node import run_scheduler
     from fleet.runtime.transport import open_session
 
-    c = common(connect, listen, namespace, config, set, zenoh_config, log_level)
-    sc, _, _ = load_scenario_checked(scenario, robots, None, c.cfg)
-    log, stop, zconf = _session_and_stop(c, "scheduler")
+    common_opts = common(connect, listen, namespace, config, set, zenoh_config, log_level)
+    sc, _, _ = load_scenario_checked(scenario, robots, None, common_opts.cfg)
+    log, stop, zconf = _session_and_stop(common_opts, "scheduler")
     with open_session(zconf) as session:
-        run_scheduler(session, c.namespace, sc, c.cfg, stop, log)
+        run_scheduler(session, common_opts.namespace, sc, common_opts.cfg, stop, log)
 
 
 @app.command()
@@ -193,10 +193,10 @@ def record(out: Path = typer.Option(Path("run.mcap"), "--out", help="The MCAP fi
     from fleet.scenario import load_scenario
     from fleet.runtime.transport import open_session
 
-    c = common(connect, listen, namespace, config, set, zenoh_config, log_level)
+    common_opts = common(connect, listen, namespace, config, set, zenoh_config, log_level)
     sc = load_scenario(scenario_path(scenario))
-    log, stop, zconf = _session_and_stop(c, "recorder")
-    meta = fleet_metadata(c.config_text, sc.text, seed, {"namespace": c.namespace, "scenario_name": sc.name,
+    log, stop, zconf = _session_and_stop(common_opts, "recorder")
+    meta = fleet_metadata(common_opts.config_text, sc.text, seed, {"namespace": common_opts.namespace, "scenario_name": sc.name,
                                                          "robots": str(robots or len(sc.robots))})
     out.parent.mkdir(parents=True, exist_ok=True)
     with open_session(zconf) as session:
@@ -204,10 +204,10 @@ def record(out: Path = typer.Option(Path("run.mcap"), "--out", help="The MCAP fi
 
         def ready() -> None:
             nonlocal token
-            token = session.liveliness().declare_token(f"{c.namespace}/{alive_key(RECORDER)}")
-            log.info("recording %s/** to %s", c.namespace, out)
+            token = session.liveliness().declare_token(f"{common_opts.namespace}/{alive_key(RECORDER)}")
+            log.info("recording %s/** to %s", common_opts.namespace, out)
 
-        stats = run_recorder(session, c.namespace, str(out), meta, stop, on_ready=ready)
+        stats = run_recorder(session, common_opts.namespace, str(out), meta, stop, on_ready=ready)
         if token is not None:
             token.undeclare()
     log.info("wrote %d messages on %d keys to %s", stats.messages, len(stats.counts), out)
@@ -225,13 +225,13 @@ def router(listen: list[str] = typer.Option([DEFAULT_ENDPOINT], "--listen", help
 
     from fleet.launch.up import ROUTER_JSON5
 
-    c = common(connect, listen, "fleet", config, set, zenoh_config, log_level)
-    log, stop, _ = _session_and_stop(c, "router", mode="router")
+    common_opts = common(connect, listen, "fleet", config, set, zenoh_config, log_level)
+    log, stop, _ = _session_and_stop(common_opts, "router", mode="router")
     # Without a deployment file, the hub's own settings (a stalled subscriber's link is closed
     # after 0.1 s instead of holding the whole fleet; see fleet.launch.up.ROUTER_JSON5).
     run_router(ZenohEndpoints(connect=tuple(connect), listen=tuple(listen), mode="router"), stop,
-               lease_ms=c.cfg.zenoh.lease_ms, keep_alive_per_lease=c.cfg.zenoh.keep_alive_per_lease,
-               extra_json5=c.zenoh_json5 or ROUTER_JSON5,
+               lease_ms=common_opts.cfg.zenoh.lease_ms, keep_alive_per_lease=common_opts.cfg.zenoh.keep_alive_per_lease,
+               extra_json5=common_opts.zenoh_json5 or ROUTER_JSON5,
                on_ready=lambda s: log.info("routing on %s", ", ".join(listen)))
 
 
@@ -243,13 +243,13 @@ def design(json_out: bool = typer.Option(False, "--json", help="Print JSON inste
     from fleet.launch.options import common
     from robot_agent.design import check_safety, design_controller, design_table, design_to_dict
 
-    c = common([], [], "fleet", config, set, None, "warning")
-    d = design_controller(c.cfg)
+    common_opts = common([], [], "fleet", config, set, None, "warning")
+    d = design_controller(common_opts.cfg)
     if json_out:
         typer.echo(json.dumps(design_to_dict(d), indent=2))
     else:
         typer.echo(design_table(d))
-    check_safety(d, c.cfg, c.source)
+    check_safety(d, common_opts.cfg, common_opts.source)
 
 
 @app.command()

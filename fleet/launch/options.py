@@ -86,6 +86,6 @@ def load_scenario_checked(name: str, robots: Optional[int], map_override: Option
     return scenario, occ, grid
 
 
-def zenoh_config(c: Common, mode: str = "client") -> Any:
-    return make_zenoh_config(ZenohEndpoints(connect=c.connect, listen=c.listen, mode=mode),  # type: ignore[arg-type]
-                             c.cfg.zenoh.lease_ms, c.cfg.zenoh.keep_alive_per_lease, c.zenoh_json5)
+def zenoh_config(common_opts: Common, mode: str = "client") -> Any:
+    return make_zenoh_config(ZenohEndpoints(connect=common_opts.connect, listen=common_opts.listen, mode=mode),  # type: ignore[arg-type]
+                             common_opts.cfg.zenoh.lease_ms, common_opts.cfg.zenoh.keep_alive_per_lease, common_opts.zenoh_json5)

@@ -134,31 +134,31 @@ class Fleet:
             self._server.close()
 
     def check(self) -> None:
-        for c in self.children:
-            code = c.proc.poll()
+        for child in self.children:
+            code = child.proc.poll()
             if code is not None and code != 0:
-                tail = c.log_path.read_text(errors="replace").strip().splitlines()[-5:]
-                raise FleetError(f"{c.name} exited with code {code}: " + " | ".join(tail), file=str(c.log_path))
+                tail = child.log_path.read_text(errors="replace").strip().splitlines()[-5:]
+                raise FleetError(f"{child.name} exited with code {code}: " + " | ".join(tail), file=str(child.log_path))
 
     def stop(self, names: list[str], timeout_s: float = 10.0) -> None:
         """SIGINT the named children and wait; SIGKILL what does not stop in time."""
-        chosen = [c for c in self.children if c.name in names and c.proc.poll() is None]
-        for c in chosen:
-            c.proc.send_signal(signal.SIGINT)
+        chosen = [child for child in self.children if child.name in names and child.proc.poll() is None]
+        for child in chosen:
+            child.proc.send_signal(signal.SIGINT)
         deadline = time.monotonic() + timeout_s
-        for c in chosen:
+        for child in chosen:
             try:
-                c.proc.wait(max(0.1, deadline - time.monotonic()))
+                child.proc.wait(max(0.1, deadline - time.monotonic()))
             except subprocess.TimeoutExpired:
-                c.proc.kill()
-                c.proc.wait()
+                child.proc.kill()
+                child.proc.wait()
 
     def kill_all(self) -> None:
-        for c in self.children:
-            if c.proc.poll() is None:
-                c.proc.kill()
-        for c in self.children:
-            c.proc.wait()
+        for child in self.children:
+            if child.proc.poll() is None:
+                child.proc.kill()
+        for child in self.children:
+            child.proc.wait()
         self.close()
 
 
@@ -172,14 +172,14 @@ def run_up(opts: UpOptions, err: IO[str] | None = None) -> dict[str, Any]:
 
     err = err or sys.stderr
     out = opts.out
-    c = common([], [], opts.namespace or "fleet", opts.config, list(opts.sets), None, opts.log_level)
-    scenario, occ, _ = load_scenario_checked(opts.scenario, opts.robots, None, c.cfg)
-    _check_safety(c.cfg, c.source, opts.design_cache_dir())
+    common_opts = common([], [], opts.namespace or "fleet", opts.config, list(opts.sets), None, opts.log_level)
+    scenario, occ, _ = load_scenario_checked(opts.scenario, opts.robots, None, common_opts.cfg)
+    _check_safety(common_opts.cfg, common_opts.source, opts.design_cache_dir())
     out.mkdir(parents=True, exist_ok=True)
     namespace = opts.namespace or f"fleet_{uuid.uuid4().hex[:8]}"
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     config_path = out / "config.toml"
-    config_path.write_text(c.config_text)  # the resolved configuration, shared by every child
+    config_path.write_text(common_opts.config_text)  # the resolved configuration, shared by every child
     base = ["--connect", endpoint, "--namespace", namespace, "--config", str(config_path)]
     print(f"fleet up: router on {endpoint}, namespace {namespace}, output in {out}", file=err, flush=True)
     scen = ["--scenario", opts.scenario] + (["--robots", str(opts.robots)] if opts.robots else [])
@@ -200,8 +200,8 @@ def run_up(opts: UpOptions, err: IO[str] | None = None) -> dict[str, Any]:
         fleet.start("router", ["router", "--listen", endpoint, "--config", str(config_path),
                                "--zenoh-config", str(router_json5)])
         _wait_port(endpoint, fleet)
-        zconf = make_zenoh_config(ZenohEndpoints(connect=(endpoint,), mode="client"), c.cfg.zenoh.lease_ms,
-                                  c.cfg.zenoh.keep_alive_per_lease)
+        zconf = make_zenoh_config(ZenohEndpoints(connect=(endpoint,), mode="client"), common_opts.cfg.zenoh.lease_ms,
+                                  common_opts.cfg.zenoh.keep_alive_per_lease)
         with open_session(zconf) as session:
             watcher = _Watcher(session, namespace)
             try:
@@ -371,13 +371,13 @@ ESSENTIAL = ("router", "recorder")
 
 
 def _check_others(fleet: Fleet, world: Child, err: IO[str]) -> None:
-    for c in fleet.children:
-        if c is world or c.proc.poll() is None or c.name in fleet.lost:
+    for child in fleet.children:
+        if child is world or child.proc.poll() is None or child.name in fleet.lost:
             continue
-        tail = c.log_path.read_text(errors="replace").strip().splitlines()[-3:]
-        if c.name in ESSENTIAL:
-            raise FleetError(f"{c.name} stopped during the run (code {c.proc.returncode}): " + " | ".join(tail),
-                             file=str(c.log_path))
-        fleet.lost.append(c.name)
-        print(f"fleet up: {c.name} stopped during the run (code {c.proc.returncode}); going on without it",
+        tail = child.log_path.read_text(errors="replace").strip().splitlines()[-3:]
+        if child.name in ESSENTIAL:
+            raise FleetError(f"{child.name} stopped during the run (code {child.proc.returncode}): " + " | ".join(tail),
+                             file=str(child.log_path))
+        fleet.lost.append(child.name)
+        print(f"fleet up: {child.name} stopped during the run (code {child.proc.returncode}); going on without it",
               file=err, flush=True)

@@ -305,7 +305,7 @@ def summarize_records(records: Iterable[TaskRecord]) -> TaskSummary:
     per_zone: dict[str, int] = {}
     for r in recs:
         per_zone[r.zone] = per_zone.get(r.zone, 0) + 1
-    mean = sum(r.arrived_tick - r.assigned_tick for r in done) / len(done) if done else None  # type: ignore[operator]
+    mean = sum(r.arrived_tick - r.assigned_tick for r in done) / len(done) if done else None  # type: ignore[operator, misc]
     return TaskSummary(
         assigned=len(recs),
         arrived=len(done),

@@ -199,3 +199,18 @@ def test_decode_fields_gives_defaults_and_runs_cross_field_checks() -> None:
     ray["hit"] = {"dt": "|u1", "sh": [1], "b": b"\x01"}
     with pytest.raises(DecodeError):
         m.RayBatch.decode_fields(msgpack.packb(ray), ["tick"])
+
+
+def test_the_key_table() -> None:
+    assert m.key_of(m.Command, id=3) == "robot/3/cmd" and m.key_of(m.Command, id=m.ANY) == "robot/*/cmd"
+    assert m.alive_key(m.robot_token(3)) == "alive/robot/3" and m.robot_of_token("robot/3") == 3
+    assert m.robot_of_token("map_server") is None and m.robot_of_token("robot/x") is None
+    assert m.stats_key("robot3") == "stats/robot3" and m.is_stats_key("stats/world")
+    assert not m.is_stats_key("world/clock")
+    assert m.key_head(m.Command, id=3) == "robot/3" and m.under("world") == "world/**"
+    assert m.role_keys(m.SUBSCRIBES, m.ROBOT, 4)[0] == "world/robot/4/state"
+    assert m.role_keys(m.OWNS, m.ROBOT, 4) == ("robot/4",)
+    # Every message's key lies below the key its publisher owns (or is a stats key).
+    for cls in m.ALL_MESSAGES:
+        owners = [role for role, head in m.OWNS.items() if cls.KEY.startswith(head + "/")]
+        assert len(owners) == 1 or cls is m.ProcessStats, cls

@@ -72,3 +72,35 @@ def test_doc_key_table_check_can_fail(row: str, wrong: str) -> None:
     assert row in text
     with pytest.raises(AssertionError):
         check_key_table(text.replace(row, wrong))
+
+
+class _StubWorld:
+    tick = 0
+    t_s = 0.0
+
+    def robot_ids(self) -> list[int]:
+        return [1, 2]
+
+
+def test_processes_subscribe_to_what_the_key_table_says() -> None:
+    """The processes' routing tables (their wiring) against SUBSCRIBES, from which the ACL is
+    built: a process that subscribes to a key its role lacks would be refused by the router."""
+    import logging
+    import threading
+
+    from fleet.config import load_config
+    from fleet.messages import role_keys
+    from map_server.node import MapServerProcess
+    from robot_agent.node import RobotProcess
+    from simworld.node import WorldProcess
+
+    cfg, stop, log = load_config(None), threading.Event(), logging.getLogger("test.routes")
+    processes = {
+        WORLD: WorldProcess(None, "ns", cfg, _StubWorld(), True, stop, log),  # type: ignore[arg-type]
+        MAP_SERVER: MapServerProcess(None, "ns", cfg, None, None, stop, log),  # type: ignore[arg-type]
+        ROBOT: RobotProcess(None, "ns", cfg, 3, None, stop, log),  # type: ignore[arg-type]
+    }
+    for role, process in processes.items():
+        messages = {k for k, r in process.routes.table.items() if r.message is not None}
+        assert messages == set(role_keys(SUBSCRIBES, role, 3)), role
+        assert all(k.startswith(ALIVE + "/") for k, r in process.routes.table.items() if r.message is None), role

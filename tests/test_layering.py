@@ -42,7 +42,7 @@ def test_ruff_is_clean() -> None:
 #: node's ``!`` of liveliness), or the last chunk of a robot's key tested on its own (``"/cmd"``).
 _KEY_IN_TEXT = re.compile(
     r"(?:^|[/!])(?:world/(?:clock|robot|reports|collision|obstacles|map_version)|robot/[{*]|map/(?:delta|snapshot)"
-    r"|scheduler/(?:task|tick)|alive/|stats/)"
+    r"|scheduler/(?:task|tick)|replay/clock|alive/|stats/)"
     r"|^/(?:cmd|rays|status|report|path|state|scan|replica)$")
 
 
@@ -106,3 +106,13 @@ def test_no_key_is_spelled_by_hand_outside_the_key_table() -> None:
 def test_mypy_is_clean_on_the_vocabulary_and_the_pure_cores() -> None:
     out = _run("mypy", timeout_s=540.0)
     assert out.returncode == 0, out.stdout[-4000:] + out.stderr[-2000:]
+
+
+def test_every_vocabulary_module_is_under_the_vocabulary_contract() -> None:
+    """A module added to fleet/'s top level is vocabulary, and the contract must name it."""
+    import tomllib
+
+    contracts = tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["importlinter"]["contracts"]
+    vocabulary = next(c for c in contracts if c["name"].startswith("The vocabulary"))
+    modules = {f"fleet.{p.stem}" for p in (REPO / "fleet").glob("*.py") if p.stem != "__init__"}
+    assert set(vocabulary["source_modules"]) == modules

@@ -206,6 +206,25 @@ class RecorderStats:
     wall_s: float = 0.0
 
 
+def _close_quietly(fh: BinaryIO) -> None:
+    """Close a file whose last write failed: what reached the disk stays as it is (a log
+    cut after its last whole chunk, which :mod:`fleet.logs.reader` reads), and the buffered
+    rest, which cannot be written either, is dropped instead of raising a second time."""
+    try:
+        fh.close()
+    except OSError:
+        pass
+
+
+def _write_failure(exc: BaseException, out_path: str, flushed: int) -> BaseException:
+    """The one-line error for a recording that ended because a write failed (disk full,
+    device gone); anything else is passed on as it is."""
+    if isinstance(exc, OSError):
+        return LogError(f"cannot write: {exc.strerror or exc}; recording stopped, the log keeps the "
+                        f"{flushed} messages written before", file=str(out_path))
+    return exc
+
+
 class RecorderProcess:
     """The recorder as a process: one subscription on everything under the namespace (the
     wiring, in :attr:`routes`), :meth:`on_message` for each sample, :meth:`on_poll` to close
@@ -259,7 +278,8 @@ class RecorderProcess:
             self.stop_event.set()
 
     def run(self, poll_s: float, on_ready: Callable[[], None] | None) -> None:
-        """Record until ``stop_event`` is set, then write what is still queued and finish the file."""
+        """Record until ``stop_event`` is set, then write what is still queued and finish the
+        file; a write that failed is left in :attr:`failure`."""
         import zenoh  # the recorder's one Zenoh type, imported where it is used
 
         subscribers, writers = [], []
@@ -282,9 +302,11 @@ class RecorderProcess:
                 subscriber.undeclare()
             for writer in writers:
                 writer.join()  # it writes what was queued, then finds the FIFO closed
-            self.recorder.finish()
-        if self.failure is not None:
-            raise self.failure
+            if self.failure is None:
+                try:
+                    self.recorder.finish()
+                except OSError as exc:  # the disk filled while writing the summary section
+                    self.failure = exc
 
 
 def run_recorder(
@@ -322,8 +344,13 @@ def run_recorder(
         raise LogError(f"cannot create: {exc.strerror or exc}", file=str(out_path)) from exc
     with fh:
         recorder = McapRecorder(fh, metadata, chunk_size=chunk_size)
-        RecorderProcess(session, namespace, recorder, stop_event, clock_ns, max_chunk_age_s=max_chunk_age_s,
-                        batch_s=batch_s, queue_capacity=queue_capacity).run(poll_s, on_ready)
+        process = RecorderProcess(session, namespace, recorder, stop_event, clock_ns, max_chunk_age_s=max_chunk_age_s,
+                                  batch_s=batch_s, queue_capacity=queue_capacity)
+        process.run(poll_s, on_ready)
+        if process.failure is not None:
+            _close_quietly(fh)
+    if process.failure is not None:
+        raise _write_failure(process.failure, out_path, recorder.messages_flushed)
     return RecorderStats(
         path=str(out_path),
         counts=dict(recorder.counts),

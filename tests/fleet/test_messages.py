@@ -210,7 +210,9 @@ def test_the_key_table() -> None:
     assert m.key_head(m.Command, id=3) == "robot/3" and m.under("world") == "world/**"
     assert m.role_keys(m.SUBSCRIBES, m.ROBOT, 4)[0] == "world/robot/4/state"
     assert m.role_keys(m.OWNS, m.ROBOT, 4) == ("robot/4",)
-    # Every message's key lies below the key its publisher owns (or is a stats key).
+    # No message's key lies below the keys of two roles (the ACL would let both put it).
     for cls in m.ALL_MESSAGES:
         owners = [role for role, head in m.OWNS.items() if cls.KEY.startswith(head + "/")]
-        assert len(owners) == 1 or cls is m.ProcessStats, cls
+        assert len(owners) <= 1, cls
+    assert all(any(cls.KEY.startswith(head + "/") for head in m.OWNS.values())
+               for cls in (m.Clock, m.Command, m.MapDelta, m.Task))

@@ -142,6 +142,9 @@ class RobotProcess:
         self.report_every = max(1, math.ceil(REPORT_PERIOD_S / cfg.controller.sample_time_s - 1e-9))
         self.last_report: tuple[int, tuple[int, bool]] | None = None  # (tick, what the scheduler saw)
         self.server_alive = True
+        # Whether the replica holds rays merged by this robot alone since its last reload (the
+        # map server was away): only then does the server's return call for a reload.
+        self.own_merges = False
         self.now_s = wall_clock()  # wall time of the current pass of the loop
         self.routes = Routes(self.node, {
             key_of(RobotState, id=robot_id): on_message(RobotState, self.on_state),
@@ -215,7 +218,13 @@ class RobotProcess:
 
     def on_map_server_liveliness(self, token: str, alive: bool) -> None:
         if alive and not self.server_alive:
-            self.resync("the map server is back")
+            if self.own_merges:
+                self.resync("the map server is back")
+            else:
+                # Already reloaded from the restarted server (its continuation delta came
+                # first): a second snapshot now would only delay this robot's next tick.
+                self.log.info("the map server is back; the replica is already on it (version %d)",
+                              self.replica.version)
         elif not alive and self.server_alive:
             self.log.warning("the map server is gone: running on own rays at %.0f%% speed",
                              100 * self.cfg.traffic.degraded_speed_factor)
@@ -241,6 +250,7 @@ class RobotProcess:
             return
         with self.replica_lock:
             self.replica = Replica(decode_grid(snapshot.blob), snapshot.version)
+        self.own_merges = False
         self.brain.grid = self.replica.grid
         self.brain.need_plan = True
         self.log.info("%s; replica reloaded at version %d", reason, snapshot.version)
@@ -380,6 +390,7 @@ class RobotProcess:
             # The same merge as the map server's (fleet.merge), on this robot's rays alone.
             with self.replica_lock:
                 merge_rays(self.replica.grid, [decision.rays], cfg.grid.free_margin_m)
+            self.own_merges = True
         if decision.path is not None:
             # Before the status, which names it (path_tick): lockstep neighbours wait for it.
             self.my_path_tick = k

@@ -202,6 +202,10 @@ class WorldConfig:
     physics_substeps: int = 5
     #: How long lockstep waits for a robot or the map server before it counts as late.
     lockstep_wait_s: float = 5.0
+    #: A live robot that has sent no command for this long (wall s, counted from the first
+    #: tick stepped without it) is dropped from the lockstep set until it commands again:
+    #: a token held by a session that sends nothing must not slow the world for ever.
+    lockstep_drop_s: float = 10.0
     #: Walkers see robots and get round them (slow down, side-step, resume their route);
     #: false keeps the blind walker, who walks into standing robots (for stress tests).
     walkers_avoid_robots: bool = True
@@ -211,6 +215,9 @@ class WorldConfig:
         if self.physics_substeps < 1:
             raise ConfigError(f"must be at least 1, got {self.physics_substeps}", file=where, field="world.physics_substeps")
         _positive(where, "world.lockstep_wait_s", self.lockstep_wait_s)
+        if not self.lockstep_drop_s >= self.lockstep_wait_s:
+            raise ConfigError(f"must be at least world.lockstep_wait_s = {self.lockstep_wait_s}, got "
+                              f"{self.lockstep_drop_s}", file=where, field="world.lockstep_drop_s")
 
 
 @dataclass(frozen=True)

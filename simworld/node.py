@@ -89,6 +89,10 @@ class WorldProcess:
         # its token again before its subscriptions reach the router, so it misses the tick
         # the world is on, and waiting for it would cost lockstep_wait_s.
         self.rejoining: set[int] = set()
+        # Robots stepped without since this wall time (late at every tick since), and those
+        # dropped from the lockstep set for it (until their next command).
+        self.silent_since: dict[int, float] = {}
+        self.dropped: set[int] = set()
         self.started = False  # tick 0 has begun
         self.map_version = 0  # the highest map version any delta carried
         self.tasks_seen: np.ndarray = np.zeros((0, 2), np.int64)  # the scheduler's latest (robot, task id) pairs
@@ -124,6 +128,10 @@ class WorldProcess:
             self.node.rejections.reject(key, f"stale or future command (tick {cmd.tick}, seq {cmd.seq})")
             return
         self.rejoining.discard(cmd.robot_id)  # a new command: its link works, wait for it from now on
+        self.silent_since.pop(cmd.robot_id, None)
+        if cmd.robot_id in self.dropped:
+            self.dropped.discard(cmd.robot_id)
+            self.log.warning("robot %d commands again (tick %d): back in the lockstep set", cmd.robot_id, cmd.tick)
         # After a watchdog stop only a fresh stream restarts the robot: commands computed
         # for a tick after the stop, and not already too old to be applied. (Not "for the
         # current tick": in realtime a link slower than one period delivers every command
@@ -278,12 +286,26 @@ class WorldProcess:
                     break
                 if self.wall_clock() - waited_from > self.cfg.world.lockstep_wait_s:
                     self.log.warning("tick %d: stepping without %s (late)", k, gate.missing(gone))
+                    self.drop_silent(gate.robots - gone - gate.cmds, waited_from)
                     break
                 self.routes.drain(0.02)
         finally:
             self.gate = None
         self.prev_robots = tuple(sorted(gate.cmds))
         self.prev_reports = tuple(sorted(gate.reports))
+
+    def drop_silent(self, late: set[int], waited_from: float) -> None:
+        """Drop from the lockstep set every robot in ``late`` that has now been silent for
+        ``world.lockstep_drop_s``: it holds its token (so it is live) but sends nothing. It
+        is waited for again from its next command (as a rejoining robot); said once."""
+        now = self.wall_clock()
+        for rid in sorted(late):
+            since = self.silent_since.setdefault(rid, waited_from)
+            if now - since >= self.cfg.world.lockstep_drop_s and rid not in self.dropped:
+                self.dropped.add(rid)
+                self.rejoining.add(rid)
+                self.log.warning("robot %d holds its token but has sent no command for %.1f s: dropped from the "
+                                 "lockstep set until it commands again", rid, now - since)
 
     def wait_realtime(self, k: int, t0: float) -> None:
         """Use what has arrived until tick ``k``'s wall-clock end."""

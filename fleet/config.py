@@ -226,9 +226,16 @@ class MapServerConfig:
 
     #: Period of the snapshot written to disk (and on exit).
     snapshot_interval_s: float = 10.0
+    #: A cell that two robots saw occupied within this window (simulated s) is not cleared by
+    #: free rays until one of those sightings is older: one lying robot cannot open a hole
+    #: in what others see (0: off, every free ray clears, the paper's rule).
+    witness_window_s: float = 2.0
 
     def validate(self, where: str) -> None:
         _positive(where, "map_server.snapshot_interval_s", self.snapshot_interval_s)
+        if not (self.witness_window_s >= 0 and math.isfinite(self.witness_window_s)):
+            raise ConfigError(f"must be finite and >= 0, got {self.witness_window_s}", file=where,
+                              field="map_server.witness_window_s")
 
 
 @dataclass(frozen=True)

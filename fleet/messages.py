@@ -794,7 +794,7 @@ OWNS: dict[str, str] = {
 #: Per role, the keys its process subscribes to.
 SUBSCRIBES: dict[str, tuple[str, ...]] = {
     WORLD: (key_of(Command, id=ANY), key_of(MapDelta), key_of(SchedulerTick)),
-    MAP_SERVER: (key_of(RayBatch, id=ANY), key_of(Clock)),
+    MAP_SERVER: (key_of(RayBatch, id=ANY), key_of(Clock), key_of(RobotState, id=ANY), key_of(RobotStatus, id=ANY)),
     SCHEDULER: (key_of(Report, id=ANY), key_of(Reports)),
     ROBOT: (key_of(RobotState, id=_OWN), key_of(Scan, id=_OWN), key_of(Clock), key_of(MapDelta),
             key_of(RobotStatus, id=ANY), key_of(Path, id=ANY), key_of(Task, id=_OWN)),

@@ -20,15 +20,17 @@ import zenoh
 
 from fleet.config import FleetConfig
 from fleet.grid import GridGraph, encode_grid
-from fleet.merge import MapMerger
-from fleet.messages import (ANY, MAP_SERVER, Clock, MapDelta, MapSnapshot, MapVersion, RayBatch, alive_key, key_of, robot_of_token,
-                            robot_token)
+from fleet.merge import MapMerger, RayLimits
+from fleet.messages import (ANY, MAP_SERVER, Clock, MapDelta, MapSnapshot, MapVersion, RayBatch, RobotState, RobotStatus,
+                            alive_key, key_of, robot_of_token, robot_token)
 from fleet.runtime.node import Node
 from fleet.runtime.routes import Routes, on_liveliness, on_message
 
 SNAPSHOT_FILE = "map_snapshot.msgpack"
 #: Wall seconds between two questions to the world for the fleet's map version, until one is answered.
 ASK_VERSION_EVERY_S = 0.5
+#: Ticks of poses kept per robot for the origin check of its ray batches.
+POSE_HISTORY = 16
 #: A delta carries the content hash when its version is a multiple of this.
 HASH_EVERY = 10
 
@@ -54,7 +56,19 @@ class MapServerProcess:
         self.session, self.namespace, self.cfg, self.grid = session, namespace, cfg, grid
         self.state_dir, self.stop, self.log, self.wall_clock = state_dir, stop, log, wall_clock
         self.node = Node(session, namespace, "map_server", log, stop)
-        self.merger = MapMerger(grid, cfg.grid.free_margin_m)
+        dt_s = cfg.controller.sample_time_s
+        scan_every = max(1, round(1.0 / (cfg.lidar.rate_hz * dt_s)))
+        # Lockstep merges tick k before the world steps it, so an honest batch is at most one
+        # LiDAR period past the newest clock; four periods leave room for reordering.
+        self.merger = MapMerger(grid, cfg.grid.free_margin_m, window_ticks=4 * scan_every + 4,
+                                witness_ticks=round(cfg.map_server.witness_window_s / dt_s))
+        self.limits = RayLimits(n_rays=cfg.lidar.n_rays, range_max_m=cfg.lidar.range_max_m,
+                                origin_tolerance_m=cfg.robot.footprint_radius_m, speed_mps=cfg.robot.v_max_mps,
+                                dt_s=dt_s)
+        # Each robot's pose of recent ticks: {robot: {tick: (x, y)}}, from the world's states
+        # (or, on a floor without a simulated world, from the robot's own statuses).
+        self.poses: dict[int, dict[int, tuple[float, float]]] = {}
+        self.state_seen: set[int] = set()  # robots whose RobotState (ground truth) has come
         self.seq = 0
         self.last_stamp_s = 0.0  # the newest clock's stamp (simulated s)
         self.lock = threading.Lock()  # the queryable runs on a Zenoh thread and reads the grid
@@ -66,6 +80,8 @@ class MapServerProcess:
         self.routes = Routes(self.node, {
             key_of(RayBatch, id=ANY): on_message(RayBatch, self.on_rays),
             key_of(Clock): on_message(Clock, self.on_clock),
+            key_of(RobotState, id=ANY): on_message(RobotState, self.on_state),
+            key_of(RobotStatus, id=ANY): on_message(RobotStatus, self.on_status),
             alive_key(robot_token(ANY)): on_liveliness(self.on_robot_liveliness),
         })
 
@@ -83,7 +99,33 @@ class MapServerProcess:
             if not alive:
                 self.log.info("robot %d is gone: its batches are not waited for", rid)
 
+    def on_state(self, key: str, state: RobotState) -> None:
+        self.state_seen.add(state.robot_id)
+        self.note_pose(state.robot_id, state.tick, state.x, state.y)
+
+    def on_status(self, key: str, status: RobotStatus) -> None:
+        if key == key_of(RobotStatus, id=status.robot_id) and status.robot_id not in self.state_seen:
+            self.note_pose(status.robot_id, status.tick, status.x, status.y)
+
+    def note_pose(self, rid: int, tick: int, x: float, y: float) -> None:
+        hist = self.poses.setdefault(rid, {})
+        if tick in hist or (hist and tick < max(hist) - POSE_HISTORY):
+            return
+        hist[tick] = (x, y)
+        if len(hist) > POSE_HISTORY:
+            del hist[min(hist)]
+
+    def pose_for(self, rid: int, tick: int) -> tuple[int, float, float] | None:
+        """The robot's known pose nearest to ``tick``: (tick, x, y), or None."""
+        hist = self.poses.get(rid)
+        if not hist:
+            return None
+        t = tick if tick in hist else min(hist, key=lambda t: abs(t - tick))
+        x, y = hist[t]
+        return t, x, y
+
     def on_clock(self, key: str, clock: Clock) -> None:
+        self.merger.latest = max(self.merger.latest, clock.tick)
         self.lockstep = clock.lockstep
         self.last_stamp_s = max(self.last_stamp_s, clock.stamp)
         if not self.synced:
@@ -95,9 +137,16 @@ class MapServerProcess:
         if key != key_of(RayBatch, id=batch.robot_id):
             self.node.rejections.reject(key, f"robot {batch.robot_id} published under another robot's key")
             return
+        why = self.limits.check(batch, self.pose_for(batch.robot_id, batch.tick))
+        if why is not None:
+            self.node.rejections.reject(key, f"ray batch of robot {batch.robot_id}, tick {batch.tick}: {why}")
+            # Counted as "done with the tick" with nothing to merge: a bad batch must not
+            # make lockstep wait for one that will never come.
+            batch = RayBatch(stamp=batch.stamp, seq=batch.seq, robot_id=batch.robot_id, tick=batch.tick)
         if self.lockstep:
-            if batch.tick >= self.merger.tick:
-                self.merger.add(batch)
+            if batch.tick >= self.merger.tick and not self.merger.add(batch):
+                self.node.rejections.reject(key, f"ray batch of robot {batch.robot_id} for tick {batch.tick}: more "
+                                                 f"than {self.merger.window_ticks} ticks past {self.merger.latest}")
         else:
             with self.lock:
                 cells, values, rays = self.merger.merge([batch])

@@ -186,6 +186,14 @@ class RobotProcess:
             self.node.rejections.reject(key, f"status of robot {status.robot_id} under another key")
             return
         hist = self.statuses.setdefault(status.robot_id, {})
+        # At most one status per tick and robot, and none far ahead of this robot's own clock:
+        # statuses stamped with made-up future ticks would otherwise push the true ones out
+        # (late ones are kept: a neighbour behind a slow link is still a neighbour).
+        now = self.clock.tick if self.clock is not None else None
+        if status.tick in hist or (now is not None and status.tick > now + STATUS_HISTORY):
+            self.node.rejections.reject(key, f"status of robot {status.robot_id} for tick {status.tick} "
+                                             f"(a second one, or more than {STATUS_HISTORY} ticks past {now})")
+            return
         hist[status.tick] = status
         for t in [t for t in hist if t < status.tick - STATUS_HISTORY]:
             del hist[t]

@@ -124,7 +124,9 @@ class WorldProcess:
             return
         # A command stream is accepted only if it is newer: stamps and sequence numbers
         # both grow, so a replayed or reordered old command is ignored.
-        if cmd.tick < slot.tick or (cmd.tick == slot.tick and cmd.seq <= slot.seq) or cmd.tick > self.world.tick + 1:
+        # At most one command per tick and robot: a second one for a tick already commanded
+        # (a flood on the robot's own key) is dropped and counted.
+        if cmd.tick <= slot.tick or cmd.tick > self.world.tick + 1:
             self.node.rejections.reject(key, f"stale or future command (tick {cmd.tick}, seq {cmd.seq})")
             return
         self.rejoining.discard(cmd.robot_id)  # a new command: its link works, wait for it from now on

@@ -37,8 +37,10 @@ from typing import Any, Literal
 
 from fleet.access.certs import SERVICE_NAMES, make_certificates, robot_name
 from fleet.errors import ConfigError
-from fleet.messages import (ALIVE, EVERYTHING, MAP_SERVER, OWNS, QUERIES, RECORDER, ROBOT, SCHEDULER, SERVES,
-                            SUBSCRIBES, WORLD, MapSnapshot, alive_key, key_of, robot_token, role_keys, stats_key, under)
+from fleet.limits import MAX_GRID_CELLS
+from fleet.messages import (ALIVE, ALL_MESSAGES, ANY, EVERYTHING, MAP_SERVER, OWNS, QUERIES, RECORDER, ROBOT, SCHEDULER,
+                            SERVES, SUBSCRIBES, WORLD, MapSnapshot, alive_key, key_of, robot_token, role_keys, stats_key,
+                            under)
 
 IdentifyBy = Literal["username", "cert"]
 Security = Literal["none", "tls", "usrpwd", "tls-usrpwd", "mtls"]
@@ -139,7 +141,12 @@ def _role_table_grants(role: str, ns: str, robot_id: int | str | None, identity:
         return tuple(f"{ns}/{k}" for k in role_keys(table, role, robot_id))
 
     token = robot_token(robot_id) if role == ROBOT else role
-    owned = tuple(f"{ns}/{under(k)}" for k in role_keys(OWNS, role, robot_id))
+    if role == ROBOT:
+        # Exactly the protocol's keys under the robot's own prefix, not robot/N/**: a key the
+        # protocol does not define (robot/1/anything) is refused at the router.
+        owned = tuple(f"{ns}/{k}" for k in robot_keys(robot_id if robot_id is not None else ANY))
+    else:
+        owned = tuple(f"{ns}/{under(k)}" for k in role_keys(OWNS, role, robot_id))
     grants = [*_writes((*owned, f"{ns}/{stats_key(identity)}")), *_token(f"{ns}/{alive_key(token)}"),
               *_reads(full(SUBSCRIBES))]
     for keys in _by_head(full(QUERIES), ns):
@@ -150,6 +157,13 @@ def _role_table_grants(role: str, ns: str, robot_id: int | str | None, identity:
         grants += [Grant(f"serve {what}", "ingress", ("declare_queryable", "reply"), keys),
                    Grant(f"{what} queries", "egress", ("query",), keys)]
     return grants
+
+
+def robot_keys(robot_id: int | str) -> tuple[str, ...]:
+    """The keys robot ``robot_id`` publishes: every message key under ``robot/{id}/``."""
+    own = role_keys(OWNS, ROBOT, robot_id)[0]
+    return tuple(cls.KEY.replace("{id}", str(robot_id)) for cls in ALL_MESSAGES
+                 if cls.KEY.replace("{id}", str(robot_id)).startswith(own + "/"))
 
 
 def _by_head(keys: tuple[str, ...], ns: str) -> list[tuple[str, ...]]:
@@ -332,20 +346,49 @@ def _tls(mode: Security) -> bool:
     return mode in ("tls", "tls-usrpwd", "mtls")
 
 
-def router_config(security: Security, paths: Paths = Paths(), acl: dict[str, Any] | None = None) -> dict[str, Any]:
+def message_size_limit(n_cells: int) -> int:
+    """The router's ``transport/link/rx/max_message_size`` (bytes) for a grid of ``n_cells``:
+    its snapshot reply (two bit-packed layers; zlib adds at most a few per mille, msgpack a
+    few hundred bytes) with 5 % and 64 KiB to spare, and never below the 4 MiB that the
+    largest other message needs (a Path at most 1.6 MB, a RayBatch 0.9 MB by their codecs)."""
+    return max(4 * 1024 * 1024, int(1.05 * 2 * ((n_cells + 7) // 8)) + 65536)
+
+
+#: For the largest grid the fleet builds (fleet.limits.MAX_GRID_CELLS): 26.3 MB.
+MAX_MESSAGE_BYTES = message_size_limit(MAX_GRID_CELLS)
+#: Each robot key passes the router at most this often per client: lockstep reaches about
+#: 80 ticks/s with 3 robots and a few hundred with one, one message per key and tick.
+ROBOT_KEY_RATE_HZ = 1000.0
+
+
+def router_limits(max_message_size_b: int = MAX_MESSAGE_BYTES, rate_hz: float = ROBOT_KEY_RATE_HZ,
+                  namespace: str = EVERYTHING) -> dict[str, Any]:
+    """What the router itself enforces on every client: the largest message it reassembles
+    (``transport/link/rx/max_message_size``), and per client a maximum rate of each robot
+    key (``downsampling`` on ingress: a sample closer than 1/rate_hz to the previous one on
+    the same key is dropped). ``namespace``: the fleet's, or ``**`` for any."""
+    rules = [{"key_expr": f"{namespace}/{k}", "freq": float(rate_hz)} for k in robot_keys(ANY)]
+    return {"transport": {"link": {"rx": {"max_message_size": int(max_message_size_b)}}},
+            "downsampling": [{"id": "robot_keys", "flows": ["ingress"], "messages": ["put", "delete"], "rules": rules}]}
+
+
+def router_config(security: Security, paths: Paths = Paths(), acl: dict[str, Any] | None = None, *,
+                  limits: dict[str, Any] | None = None) -> dict[str, Any]:
     """The hub router's extra Zenoh configuration for ``security``, with ``acl`` (an
-    ``access_control`` section) if given. Endpoints are not here: ``fleet router --listen``
-    sets them (``tls/HOST:7447`` for the TLS modes)."""
+    ``access_control`` section) if given, and ``limits`` (default :func:`router_limits`).
+    Endpoints are not here: ``fleet router --listen`` sets them (``tls/HOST:7447`` for the
+    TLS modes)."""
     _check_security(security)
-    conf: dict[str, Any] = {}
-    transport: dict[str, Any] = {}
+    limits = router_limits() if limits is None else limits
+    conf: dict[str, Any] = {k: v for k, v in limits.items() if k != "transport"}
+    transport: dict[str, Any] = json.loads(json.dumps(limits.get("transport", {})))
     if _tls(security):
         c = paths.certs_dir
         tls = {"listen_private_key": f"{c}/router.key", "listen_certificate": f"{c}/router.pem"}
         if security == "mtls":
             tls.update({"root_ca_certificate": f"{c}/ca.pem", "enable_mtls": True})
         # Only TLS links: a stray --listen tcp/... fails instead of opening a plain door.
-        transport["link"] = {"protocols": ["tls"], "tls": tls}
+        transport.setdefault("link", {}).update({"protocols": ["tls"], "tls": tls})
     if security in ("usrpwd", "tls-usrpwd"):
         transport["auth"] = {"usrpwd": {"dictionary_file": paths.dictionary_file}}
     if transport:

@@ -24,6 +24,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
 
+from fleet.access.policy import router_limits
 from fleet.errors import FleetError, LogError
 from fleet.messages import ALIVE, EVERYTHING, MAP_SERVER, SCHEDULER, Clock, key_of, robot_token
 from fleet.launch.forkserver import ForkedProcess, ForkServer, set_parent_death_signal
@@ -45,7 +46,15 @@ PRELOAD = ("fleet.cli", "fleet.cli.deploy", "fleet.logs.record", "fleet.schedule
 #: the whole lockstep fleet for ~10 s (tests/faults/test_stalled_subscriber.py). The kernel's
 #: socket buffers absorb several seconds of the fleet's traffic before the wait starts, so a
 #: subscriber only briefly starved of CPU is not affected.
-ROUTER_JSON5 = "{ transport: { link: { tx: { queue: { congestion_control: { block: { wait_before_close: 100000 } } } } } } }"
+def _router_json5() -> str:
+    """The loopback router's settings: blocking puts wait long before a link is closed, and
+    the same size and rate limits as a deployed hub (:func:`fleet.access.policy.router_limits`)."""
+    conf = router_limits()
+    conf["transport"]["link"]["tx"] = {"queue": {"congestion_control": {"block": {"wait_before_close": 100000}}}}
+    return json.dumps(conf)
+
+
+ROUTER_JSON5 = _router_json5()
 
 
 @dataclass(frozen=True)

@@ -23,7 +23,13 @@ from fleet.runtime.transport import Outbox
 
 M = TypeVar("M", bound=Message)
 
-__all__ = ["ALIVE", "Node", "Rejections", "setup_logging"]  # ALIVE: from fleet.messages' key table
+__all__ = ["ALIVE", "INBOX_LIMIT", "Node", "Rejections", "setup_logging"]
+
+#: Items an inbox holds before it drops its oldest (counted as rejections of the dropped
+#: item's key, "inbox full"). A process reads a few keys per robot per tick: at 100 robots
+#: and 10 keys this is ten ticks of backlog; its memory is bounded by this many times the
+#: router's transport/link/rx/max_message_size (docs/security.md, "Budgets").
+INBOX_LIMIT = 10_000  # ALIVE: from fleet.messages' key table
 
 
 @dataclass
@@ -51,7 +57,7 @@ class Node:
     """One fleet process's link to Zenoh: inbox, outbox, rejections, stats, liveliness."""
 
     def __init__(self, session: zenoh.Session, namespace: str, name: str, log: logging.Logger,
-                 stop_event: threading.Event) -> None:
+                 stop_event: threading.Event, inbox_limit: int = INBOX_LIMIT) -> None:
         self.session = session
         self.namespace = namespace
         self.name = name
@@ -62,6 +68,8 @@ class Node:
         self.rejections = Rejections(log)
         # SimpleQueue: a fifth of queue.Queue's cost per put and get, and a process makes ~10 gets a tick.
         self.inbox: queue.SimpleQueue[tuple[str, bytes]] = queue.SimpleQueue()
+        self.inbox_limit = inbox_limit
+        self.inbox_dropped = 0  # items dropped because the inbox was full
         self._declared: list[Any] = []
         self._stats_seq = 0
         self._prefix = namespace + "/"
@@ -74,13 +82,28 @@ class Node:
         on ``robot/*/status``: decoding it every tick only to drop it was a sixth of its reads).
         """
         prefix_len = len(self._prefix)
-        put = self.inbox.put
+        put, inbox, limit = self.inbox.put, self.inbox, self.inbox_limit
 
         def on_sample(sample: zenoh.Sample) -> None:
+            if inbox.qsize() >= limit:
+                self._drop_oldest()
             put((str(sample.key_expr)[prefix_len:], sample.payload.to_bytes()))
 
         origin = zenoh.Locality.REMOTE if remote_only else zenoh.Locality.ANY
         self._declared.append(self.session.declare_subscriber(self._prefix + suffix, on_sample, allowed_origin=origin))
+
+    def _drop_oldest(self) -> None:
+        """The inbox is full (a flood, or a main loop that stalls): drop its oldest item and
+        count it. A liveliness change is never dropped: it goes back at the end."""
+        try:
+            key, payload = self.inbox.get_nowait()
+        except queue.Empty:
+            return
+        if key.startswith("!"):
+            self.inbox.put((key, payload))
+            return
+        self.inbox_dropped += 1
+        self.rejections.reject(key, f"inbox full ({self.inbox_limit} items): dropped the oldest")
 
     def subscribe_liveliness(self, suffix: str, on_change: Callable[[str, bool], None] | None = None) -> None:
         """Queue liveliness changes under ``namespace/alive/suffix`` as ("!alive/<rest>", b"1" or b"0").

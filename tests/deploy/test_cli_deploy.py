@@ -19,7 +19,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from typer.testing import CliRunner
 
-from fleet.access.policy import (Paths, acl_policy, format_robot_ids, client_config, dictionary_text, example_files, make_passwords,
+from fleet.access.policy import (MAX_GRID_CELLS, Paths, message_size_limit, router_limits, acl_policy, format_robot_ids, client_config, dictionary_text, example_files, make_passwords,
                               merge_json5, parse_robot_ids, render_json5, router_config, write_bundle)
 from fleet.cli.deploy import register
 from fleet.errors import ConfigError, FleetError
@@ -85,12 +85,16 @@ def expected(subject: str, flow: str, message: str, key: str) -> bool:
     reads = {
         "world": lambda: (parts[0] == "robot" and len(parts) == 3 and parts[2] == "cmd") or k in ("map/delta",
                                                                                                   "scheduler/tick"),
-        "map_server": lambda: (parts[0] == "robot" and len(parts) == 3 and parts[2] == "rays") or k == "world/clock",
+        # The robots' poses too: a ray batch's origin is checked against them.
+        "map_server": lambda: (parts[0] == "robot" and len(parts) == 3 and parts[2] in ("rays", "status"))
+        or k == "world/clock" or (parts[:2] == ["world", "robot"] and len(parts) == 4 and parts[3] == "state"),
         "scheduler": lambda: (parts[0] == "robot" and len(parts) == 3 and parts[2] == "report") or k == "world/reports",
     }
     if (flow, message) == ("ingress", "put"):
         if n is not None:
-            return parts[:2] == ["robot", str(n)] and len(parts) > 2 or k == f"stats/robot{n}"
+            # Exactly the protocol's keys of its own id, nothing else under robot/N/.
+            return (parts[:2] == ["robot", str(n)] and len(parts) == 3
+                    and parts[2] in ("cmd", "rays", "status", "report", "path")) or k == f"stats/robot{n}"
         own = {"world": "world", "map_server": "map", "scheduler": "scheduler"}.get(subject)
         return own is not None and (parts[0] == own and len(parts) > 1 or k == f"stats/{subject}")
     if (flow, message) in (("ingress", "declare_subscriber"), ("egress", "put")):
@@ -122,7 +126,7 @@ def protocol_keys(robot_ids: tuple[int, ...]) -> list[str]:
     for r in (*robot_ids, 4, 120):
         keys += [f"world/robot/{r}/state", f"world/robot/{r}/scan", f"robot/{r}/cmd", f"robot/{r}/rays",
                  f"robot/{r}/status", f"robot/{r}/report", f"robot/{r}/path", f"scheduler/task/{r}", f"stats/robot{r}",
-                 f"alive/robot/{r}"]
+                 f"alive/robot/{r}", f"robot/{r}/anything", f"robot/{r}/cmd/x", f"robot/{r}/replica"]
     return [f"{NS}/{k}" for k in keys] + ["other/robot/1/cmd", "other/map/delta", f"{NS}x/robot/1/cmd"]
 
 
@@ -246,7 +250,13 @@ def test_committed_examples_match_the_generator_and_parse() -> None:
 
 def test_client_and_router_configs() -> None:
     p = Paths(certs_dir="/c", dictionary_file="/d.txt")
-    assert router_config("none", p) == {}
+    limits = router_limits()
+    assert router_config("none", p) == limits
+    assert router_config("none", p, limits={}) == {}
+    assert limits["transport"]["link"]["rx"]["max_message_size"] == message_size_limit(MAX_GRID_CELLS)
+    assert [r["key_expr"] for r in limits["downsampling"][0]["rules"]] == [
+        f"**/robot/*/{k}" for k in ("cmd", "rays", "status", "report", "path")]
+    assert router_config("mtls", p)["transport"]["link"]["rx"] == limits["transport"]["link"]["rx"]
     assert router_config("mtls", p)["transport"]["link"]["tls"] == {
         "listen_private_key": "/c/router.key", "listen_certificate": "/c/router.pem",
         "root_ca_certificate": "/c/ca.pem", "enable_mtls": True}

@@ -1,0 +1,126 @@
+"""Issue 12, items 2 and 4, on the map server's pure parts: what a ray batch may hold, how
+far ahead pending lockstep batches may lie, evidence several robots saw against one robot's
+free rays, and a bounded inbox. Figures: docs/security.md ("Budgets")."""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from fleet.config import load_config
+from fleet.grid import GridGraph
+from fleet.mapio import FREE, OCCUPIED, OccupancyMap
+from fleet.merge import MapMerger, RayLimits
+from fleet.messages import RayBatch
+from fleet.runtime.loopback import loopback_router, loopback_session, unique_namespace
+from fleet.runtime.node import Node
+
+CFG = load_config(None)
+LIMITS = RayLimits(n_rays=CFG.lidar.n_rays, range_max_m=CFG.lidar.range_max_m,
+                   origin_tolerance_m=CFG.robot.footprint_radius_m, speed_mps=CFG.robot.v_max_mps,
+                   dt_s=CFG.controller.sample_time_s)
+
+
+def _grid() -> GridGraph:
+    data = np.full((60, 60), FREE, dtype=np.int8)
+    data[0, :] = data[-1, :] = data[:, 0] = data[:, -1] = OCCUPIED
+    return GridGraph.from_occupancy(OccupancyMap(data, 0.05, (0.0, 0.0)), 0.2)
+
+
+def _rays(robot: int, tick: int, origin: tuple[float, float], ends: list[tuple[float, float]], hit: bool) -> RayBatch:
+    return RayBatch(stamp=tick * 0.05, seq=tick, robot_id=robot, tick=tick, origin=np.array(origin, float),
+                    ends=np.array(ends, np.float32).reshape(-1, 2), hit=np.full(len(ends), hit, np.uint8))
+
+
+def test_a_ray_batch_must_fit_the_lidar_and_start_at_the_robot() -> None:
+    pose = (10, 1.0, 1.0)
+    honest = _rays(1, 10, (1.0, 1.0), [(1.0 + CFG.lidar.range_max_m, 1.0), (1.5, 1.5)], True)
+    assert LIMITS.check(honest, pose) is None
+    assert LIMITS.check(_rays(1, 10, (1.0, 1.0), [], True), None) is None  # "done with the tick"
+    too_many = _rays(1, 10, (1.0, 1.0), [(1.5, 1.5)] * (CFG.lidar.n_rays + 1), False)
+    assert "rays" in (LIMITS.check(too_many, pose) or "")
+    too_long = _rays(1, 10, (1.0, 1.0), [(1.0 + CFG.lidar.range_max_m + 0.01, 1.0)], False)
+    assert "reaches" in (LIMITS.check(too_long, pose) or "")
+    elsewhere = _rays(1, 10, (2.0, 1.0), [(2.5, 1.0)], False)  # a metre from where the world has it
+    assert "origin" in (LIMITS.check(elsewhere, pose) or "")
+    assert "no pose" in (LIMITS.check(honest, None) or "")
+    # A pose a few ticks old widens the tolerance by v_max per tick, no more.
+    step = CFG.robot.v_max_mps * CFG.controller.sample_time_s
+    near = _rays(1, 14, (1.0 + CFG.robot.footprint_radius_m + 3.5 * step, 1.0), [(1.5, 1.5)], False)
+    assert LIMITS.check(near, pose) is None
+    assert LIMITS.check(near, (13, 1.0, 1.0)) is not None
+
+
+def test_far_future_batches_are_not_kept() -> None:
+    """The red-team pass: 300 batches stamped with far-future ticks stayed in pending for ever
+    (+329 MB). Now only ticks within the window of the newest clock are kept."""
+    window = 44
+    m = MapMerger(_grid(), window_ticks=window)
+    m.latest = 1000
+    ends = np.zeros((100_000, 2), np.float32)
+    big = [RayBatch(stamp=0.0, seq=i, robot_id=1, tick=2000 + 1000 * i, origin=np.zeros(2), ends=ends,
+                    hit=np.zeros(100_000, np.uint8)) for i in range(300)]
+    kept = sum(m.add(b) for b in big)
+    assert kept == 0 and m.pending == {}
+    assert m.add(_rays(1, 1000 + window, (1.0, 1.0), [(1.5, 1.0)], True))
+    assert not m.add(_rays(1, 1001 + window, (1.0, 1.0), [(1.5, 1.0)], True))
+    unlimited = MapMerger(_grid())
+    assert all(unlimited.add(b) for b in big[:5]) and len(unlimited.pending) == 5  # the test can fail
+
+
+def _cell(grid: GridGraph, xy: tuple[float, float]) -> tuple[int, int]:
+    rc = grid.world_to_cell(np.array([xy]))[0]
+    return int(rc[0]), int(rc[1])
+
+
+@pytest.mark.parametrize("window_ticks", [0, 40])
+def test_what_two_robots_saw_one_robot_cannot_clear(window_ticks: int) -> None:
+    m = MapMerger(_grid(), witness_ticks=window_ticks)
+    box = (1.5, 1.5)
+    r, c = _cell(m.grid, box)
+    m.merge([_rays(1, 10, (1.0, 1.5), [box], True), _rays(2, 10, (1.5, 1.0), [box], True)])
+    assert m.grid.occ[r, c]
+    # Robot 3 alone claims the cell free (a ray through it), two ticks later.
+    m.merge([_rays(3, 12, (1.0, 1.0), [(2.0, 2.0)], False)])
+    if window_ticks == 0:
+        assert not m.grid.occ[r, c]  # the paper's rule: any free ray clears (so the test can fail)
+        return
+    assert m.grid.occ[r, c]
+    # Past the window without new sightings (the box is gone), free rays clear it.
+    m.merge([_rays(3, 10 + window_ticks + 1, (1.0, 1.0), [(2.0, 2.0)], False)])
+    assert not m.grid.occ[r, c]
+
+
+def test_one_robots_own_sightings_do_not_protect_a_cell() -> None:
+    m = MapMerger(_grid(), witness_ticks=40)
+    box = (1.5, 1.5)
+    r, c = _cell(m.grid, box)
+    for t in (10, 11, 12):
+        m.merge([_rays(1, t, (1.0, 1.5), [box], True)])
+    m.merge([_rays(2, 13, (1.0, 1.0), [(2.0, 2.0)], False)])
+    assert not m.grid.occ[r, c]
+
+
+def test_a_full_inbox_drops_its_oldest_and_counts_it() -> None:
+    ns, stop = unique_namespace("inbox"), threading.Event()
+    with loopback_router() as (_router, endpoint), loopback_session(endpoint) as s_pub, \
+            loopback_session(endpoint) as s_sub:
+        node = Node(s_sub, ns, "probe", logging.getLogger("test.inbox"), stop, inbox_limit=100)
+        node.subscribe("flood/*")
+        time.sleep(0.5)
+        pub = s_pub.declare_publisher(f"{ns}/flood/x")
+        for i in range(2000):
+            pub.put(str(i).encode())
+        deadline = time.monotonic() + 10
+        while node.inbox_dropped + node.inbox.qsize() < 2000 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert node.inbox.qsize() <= 100
+        assert node.inbox_dropped >= 1500  # (Zenoh itself may drop a few under the burst)
+        assert node.rejections.counts["flood/x"] == node.inbox_dropped
+        first = node.get(0.1)
+        assert first is not None and int(first[1]) >= 1900  # the newest are kept
+        node.close()

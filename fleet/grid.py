@@ -284,8 +284,8 @@ class GridGraph:
         return unique_cells(changed)
 
     def update_state(self, origins: np.ndarray, ends: np.ndarray, hit: np.ndarray,
-                     free_margin_m: float = 0.0, keep: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """:meth:`update`, also returning the cells whose (occ, known) changed. ``keep``: flat
+                     free_margin_m: float = 0.0, protect: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`update`, also returning the cells whose (occ, known) changed. ``protect``: flat
         cells that no free ray of this update clears (evidence several robots saw, see
         :class:`fleet.merge.Witnesses`).
 
@@ -332,11 +332,11 @@ class GridGraph:
             mark[hit_cells] = True
             free = free[~mark[free]]
             mark[hit_cells] = False  # the scratch buffer is all-False between calls
-        if keep is not None and keep.size and free.size:
+        if protect is not None and protect.size and free.size:
             mark = self._scratch
-            mark[keep] = True
+            mark[protect] = True
             free = free[~mark[free]]
-            mark[keep] = False
+            mark[protect] = False
         free_ch = unique_cells(free)
         occ = self.occ.reshape(-1)
         known = self.known.reshape(-1)

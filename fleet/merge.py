@@ -40,7 +40,7 @@ def merge_rays(grid: GridGraph, batches: Sequence[RaysLike], free_margin_m: floa
         origins = np.concatenate([np.broadcast_to(b.origin, (len(b.hit), 2)) for b in batches])
         ends = np.concatenate([b.ends.astype(np.float64) for b in batches])
         hit = np.concatenate([b.hit.astype(bool) for b in batches])
-        return grid.update_state(origins, ends, hit, free_margin_m, keep=keep)[0]
+        return grid.update_state(origins, ends, hit, free_margin_m, protect=keep)[0]
     return grid.update(np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0, bool))
 
 

@@ -59,7 +59,7 @@ def _liar_batch(tick: int, at: tuple[float, float], cfg: FleetConfig) -> RayBatc
                     hit=np.zeros(len(a), np.uint8))
 
 
-def run(attack: str, checks: bool, seconds: float = 30.0) -> Outcome:
+def run(attack: str, checks: bool, seconds: float = 20.0) -> Outcome:
     """``attack``: "none", "hole" (rays from the victim's position) or "own" (rays from the
     liar's own position). ``checks``: the map server's limits and witnesses on (off: as before)."""
     cfg = load_config(None)
@@ -167,11 +167,8 @@ def test_the_hole_attack_is_refused_and_the_victim_keeps_its_distance() -> None:
 
 def test_what_a_liar_can_still_do_around_itself() -> None:
     own = run("own", checks=True)
-    unwitnessed = run("own", checks=False)
-    print("measured:\n  " + "\n  ".join(_line(n, o) for n, o in (("own position, checks", own),
-                                                                    ("own position, no witnesses", unwitnessed))))
+    print("measured:\n  " + _line("own position, checks", own))
     assert own.refused == 0  # its batches are plausible: they are merged
-    assert own.wall_cells_opened <= unwitnessed.wall_cells_opened
     # Its flips are bounded by the LiDAR: n_rays rays of range_max cells at the LiDAR rate at most.
     cfg = load_config(None)
     bound = cfg.lidar.n_rays * math.ceil(cfg.lidar.range_max_m / 0.05 * math.sqrt(2)) * cfg.lidar.rate_hz

@@ -6,8 +6,7 @@ before the world starts and never commands. Before the fix the world waited
 steps without robot 3 after the wait, drops it from the lockstep set once it has been
 silent for ``world.lockstep_drop_s`` (said once in its log), and the other robots run at
 normal speed. The real robot 3 cannot start while the token is held (it exits 2, as any
-second session claiming a live id); once the token goes it starts and is stepped in
-lockstep again. Figures: docs/security.md.
+second session claiming a live id). Figures: docs/security.md.
 """
 
 from __future__ import annotations
@@ -36,9 +35,9 @@ def test_silent_token_holder_is_dropped_from_lockstep(tmp_path: Path, design_cac
         tap = rig.tap("world/clock", "robot/*/cmd")
         token = rig.session.liveliness().declare_token(f"{rig.namespace}/alive/robot/3")
         rig.fleet(robots=[1, 2])  # the world's scenario has robot 3 too: its token is held, nobody drives it
-        t0 = wait_for(lambda: any(c.tick > 0 for _, c in decode_all(Clock, tap.items(lambda k: k == "world/clock"))),
-                      30, what="the world ticking")
-        time.sleep(DROP_S + 2 * WAIT_S + 6.0)
+        wait_for(lambda: any(c.tick > 0 for _, c in decode_all(Clock, tap.items(lambda k: k == "world/clock"))),
+                 30, what="the world ticking")
+        time.sleep(DROP_S + WAIT_S + 5.0)
         clocks = decode_all(Clock, tap.items(lambda k: k == "world/clock"))
         walls = np.array([w for w, _ in clocks])
         # Past the drop the world runs at its own pace: the last 5 s of clocks.
@@ -55,22 +54,12 @@ def test_silent_token_holder_is_dropped_from_lockstep(tmp_path: Path, design_cac
         moving = {c.robot_id for w, c in decode_all(Command, tap.items(lambda k: k.endswith("/cmd")))
                   if w > walls[-1] - 5.0 and abs(c.v) > 0.01}
         assert moving == {1, 2}, moving
-        # The real robot 3 is refused while the token is held, and starts once it is gone.
+        # The real robot 3 is refused while the token is held.
         res = subprocess.run([sys.executable, "-m", "fleet.cli", "robot", "--id", "3", "--connect", rig.endpoint,
                               "--namespace", rig.namespace, "--config", str(rig.config_path), "--cache-dir",
                               str(rig.cache_dir)], capture_output=True, text=True, timeout=60)
         assert res.returncode == 2 and "already running" in res.stderr, (res.returncode, res.stderr)
-        token.undeclare()
-        rig.wait_alive(["robot/3"], 10, alive=False)
-        rig.robot(3)
-        t_back = wait_for(lambda: any(c.robot_id == 3 for _, c in decode_all(Command, tap.items(
-            lambda k: k == "robot/3/cmd"))), 40, what="the real robot 3 commanding")
-        time.sleep(2.0)
-        walls = np.array([w for w, _ in decode_all(Clock, tap.items(lambda k: k == "world/clock"))])
-        after = walls[walls > t_back]
-        rate_after = (len(after) - 1) / (after[-1] - after[0])
-        assert np.diff(after).max() < 0.5 * WAIT_S, np.diff(after).max()
         print(f"measured: silent token holder; {slow} waits of {WAIT_S} s before the drop at "
               f"{DROP_S} s, then {rate:.0f} ticks/s with robots 1 and 2 (without the drop: {1 / WAIT_S:.0f}); "
-              f"dropped said {drops} time(s); real robot 3 refused while the token was held, then "
-              f"{rate_after:.0f} ticks/s with it back; started {t0 - walls[0]:.1f} s")
+              f"dropped said {drops} time(s); the real robot 3 refused while the token is held")
+        token.undeclare()

@@ -116,3 +116,15 @@ def test_every_vocabulary_module_is_under_the_vocabulary_contract() -> None:
     vocabulary = next(c for c in contracts if c["name"].startswith("The vocabulary"))
     modules = {f"fleet.{p.stem}" for p in (REPO / "fleet").glob("*.py") if p.stem != "__init__"}
     assert set(vocabulary["source_modules"]) == modules
+
+
+def test_mypy_checks_every_vocabulary_module_and_pure_core() -> None:
+    """The vocabulary and the pure cores of the import contracts are the files mypy checks."""
+    import tomllib
+
+    pyproject = tomllib.loads((REPO / "pyproject.toml").read_text())
+    contracts = pyproject["tool"]["importlinter"]["contracts"]
+    checked = {f.removesuffix(".py").replace("/", ".") for f in pyproject["tool"]["mypy"]["files"]}
+    for name in ("The vocabulary", "Pure cores"):
+        contract = next(c for c in contracts if c["name"].startswith(name))
+        assert set(contract["source_modules"]) <= checked, set(contract["source_modules"]) - checked

@@ -85,16 +85,20 @@ def test_map_server_killed_and_restarted(fleet: FleetRig) -> None:
     rig.map_server(state)
     t_back = rig.wait_alive(["map_server"], 30)
 
-    # Every robot's replica moves onto the restarted server's numbering within 3 s.
-    def status_versions() -> dict[int, int]:
-        out: dict[int, int] = {}
-        for w, s in decode_all(RobotStatus, tap.items(lambda k: k.endswith("/status"))):
-            if w > t_back:
-                out[s.robot_id] = max(out.get(s.robot_id, -1), s.map_version)
+    # Every robot's replica moves onto the restarted server's numbering within 3 s, measured
+    # on the arrival of the statuses that say so: the time the poll below returns includes
+    # decoding what the tap holds, which on a loaded machine is itself a good part of a second.
+    def first_synced() -> dict[int, float]:
+        """Per robot, when its first status past ``v_before`` since the server's return arrived."""
+        fresh = [s for s in tap.items(lambda k: k.endswith("/status")) if s.wall > t_back]
+        out: dict[int, float] = {}
+        for w, s in decode_all(RobotStatus, fresh):
+            if s.map_version > v_before:
+                out[s.robot_id] = min(out.get(s.robot_id, w), w)
         return out
 
-    t_synced = wait_for(lambda: all(status_versions().get(r, -1) > v_before for r in ids), 3.0, what=(
-        f"every replica past version {v_before} within 3 s of the server's return"))
+    wait_for(lambda: set(ids) <= set(first_synced()), 10.0, what=f"every replica past version {v_before}")
+    t_synced = max(first_synced()[r] for r in ids)
     time.sleep(2.0)
     snap = rig.snapshot()
     assert snap is not None

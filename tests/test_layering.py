@@ -115,7 +115,11 @@ def test_every_vocabulary_module_is_under_the_vocabulary_contract() -> None:
     contracts = tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["importlinter"]["contracts"]
     vocabulary = next(c for c in contracts if c["name"].startswith("The vocabulary"))
     modules = {f"fleet.{p.stem}" for p in (REPO / "fleet").glob("*.py") if p.stem != "__init__"}
-    assert set(vocabulary["source_modules"]) == modules
+    named = set(vocabulary["source_modules"])
+    assert modules <= named, sorted(modules - named)
+    for name in named:  # and nothing named is gone (a vocabulary subpackage such as fleet.ros2 may be named too)
+        path = REPO / name.replace(".", "/")
+        assert path.with_suffix(".py").is_file() or (path / "__init__.py").is_file(), name
 
 
 def test_mypy_checks_every_vocabulary_module_and_pure_core() -> None:
@@ -127,4 +131,8 @@ def test_mypy_checks_every_vocabulary_module_and_pure_core() -> None:
     checked = {f.removesuffix(".py").replace("/", ".") for f in pyproject["tool"]["mypy"]["files"]}
     for name in ("The vocabulary", "Pure cores"):
         contract = next(c for c in contracts if c["name"].startswith(name))
-        assert set(contract["source_modules"]) <= checked, set(contract["source_modules"]) - checked
+        for module in contract["source_modules"]:
+            folder = REPO / module.replace(".", "/")
+            inside = [f"{module}.{p.stem}" for p in folder.glob("*.py") if p.stem != "__init__"] if folder.is_dir() \
+                else [module]  # a subpackage: every module in it
+            assert set(inside) <= checked, sorted(set(inside) - checked)

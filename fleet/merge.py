@@ -146,7 +146,8 @@ class MapMerger:
         #: ``latest`` (None: no limit), so pending memory stays within window x robots x batch.
         self.window_ticks = window_ticks
         #: Sightings of occupied cells (None: every free ray clears, the paper's rule).
-        self.witnesses = Witnesses(grid.n_cells, witness_ticks) if witness_ticks > 0 else None
+        self.witness_ticks = witness_ticks
+        self.witnesses: Witnesses | None = None  # made at the first merge
 
     def add(self, batch: RayBatch) -> bool:
         """Keep ``batch`` for its tick; False (not kept) if it lies outside the window."""
@@ -160,6 +161,8 @@ class MapMerger:
 
     def merge(self, batches: Sequence[RayBatch]) -> tuple[np.ndarray, np.ndarray, int]:
         """Merge ``batches`` (in the order given) as one update; returns (cells, values, rays)."""
+        if self.witnesses is None and self.witness_ticks > 0:
+            self.witnesses = Witnesses(self.grid.n_cells, self.witness_ticks)
         witnesses = self.witnesses
         if witnesses is None:
             changed = merge_rays(self.grid, batches, self.free_margin_m)

@@ -20,6 +20,7 @@ import sys
 import threading
 import time
 import uuid
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
@@ -46,15 +47,17 @@ PRELOAD = ("fleet.cli", "fleet.cli.deploy", "fleet.logs.record", "fleet.schedule
 #: the whole lockstep fleet for ~10 s (tests/faults/test_stalled_subscriber.py). The kernel's
 #: socket buffers absorb several seconds of the fleet's traffic before the wait starts, so a
 #: subscriber only briefly starved of CPU is not affected.
-def _router_json5() -> str:
+def router_json5_text(robot_ids: Sequence[int] = (), namespace: str = EVERYTHING) -> str:
     """The loopback router's settings: blocking puts wait long before a link is closed, and
-    the same size and rate limits as a deployed hub (:func:`fleet.access.policy.router_limits`)."""
-    conf = router_limits()
+    the same size and rate limits as a deployed hub (:func:`fleet.access.policy.router_limits`;
+    rates only for ``robot_ids`` in ``namespace``)."""
+    conf = router_limits(robot_ids, namespace)
     conf["transport"]["link"]["tx"] = {"queue": {"congestion_control": {"block": {"wait_before_close": 100000}}}}
     return json.dumps(conf)
 
 
-ROUTER_JSON5 = _router_json5()
+#: Without robot ids (``fleet router`` with no --zenoh-config): the size limit only.
+ROUTER_JSON5 = router_json5_text()
 
 
 @dataclass(frozen=True)
@@ -213,7 +216,7 @@ def run_up(opts: UpOptions, err: IO[str] | None = None) -> dict[str, Any]:
     previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
         router_json5 = out / "router.json5"
-        router_json5.write_text(ROUTER_JSON5 + "\n")
+        router_json5.write_text(router_json5_text(tuple(r.id for r in scenario.robots), namespace) + "\n")
         fleet.start("router", ["router", "--listen", endpoint, "--config", str(config_path),
                                "--zenoh-config", str(router_json5)])
         _wait_port(endpoint, fleet)

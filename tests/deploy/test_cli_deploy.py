@@ -251,11 +251,12 @@ def test_committed_examples_match_the_generator_and_parse() -> None:
 def test_client_and_router_configs() -> None:
     p = Paths(certs_dir="/c", dictionary_file="/d.txt")
     limits = router_limits()
-    assert router_config("none", p) == limits
+    assert router_config("none", p) == limits == {"transport": {"link": {"rx": {
+        "max_message_size": message_size_limit(MAX_GRID_CELLS)}}}}
     assert router_config("none", p, limits={}) == {}
-    assert limits["transport"]["link"]["rx"]["max_message_size"] == message_size_limit(MAX_GRID_CELLS)
-    assert [r["key_expr"] for r in limits["downsampling"][0]["rules"]] == [
-        f"**/robot/*/{k}" for k in ("cmd", "rays", "status", "report", "path")]
+    rated = router_limits((1, 3), "fleet")
+    assert [r["key_expr"] for r in rated["downsampling"][0]["rules"]] == [
+        f"fleet/robot/{n}/{k}" for n in (1, 3) for k in ("cmd", "rays", "status", "report", "path")]
     assert router_config("mtls", p)["transport"]["link"]["rx"] == limits["transport"]["link"]["rx"]
     assert router_config("mtls", p)["transport"]["link"]["tls"] == {
         "listen_private_key": "/c/router.key", "listen_certificate": "/c/router.pem",

@@ -1,4 +1,4 @@
-"""Issue 12, item 2, at the router: what ``fleet router`` (and ``fleet up``'s hub) lets a
+"""Issue 12, item 2, at the router: what ``fleet up``'s hub (and a deployed one) lets a
 client put on a robot's own keys. The red-team pass got 3 of 4 payloads of 50 MB through
 (into the log: +158 MB) and 24.6k statuses/s to every subscriber; the router now refuses
 messages above ``transport/link/rx/max_message_size`` and passes each robot key at most
@@ -14,6 +14,7 @@ import pytest
 import zenoh
 
 from fleet.access.policy import MAX_MESSAGE_BYTES, ROBOT_KEY_RATE_HZ
+from fleet.launch.up import router_json5_text
 from fleet.runtime.transport import ZenohEndpoints, make_zenoh_config, open_session
 from tests.faults.harness import FleetRig
 
@@ -22,7 +23,7 @@ pytestmark = [pytest.mark.process, pytest.mark.timeout(90)]
 
 def test_router_caps_size_and_rate_of_a_robots_keys(tmp_path: Path) -> None:
     with FleetRig(tmp_path, max_wall_s=80, name="rlimits") as rig:
-        rig.router()
+        rig.router(zenoh_json5=router_json5_text((1, 2, 3), rig.namespace))  # as fleet up writes it
         got: dict[str, list[tuple[float, int]]] = {"rays": [], "status": [], "world": []}
 
         def on_sample(sample: zenoh.Sample) -> None:

@@ -84,7 +84,8 @@ def load_scenario_checked(name: str, robots: Optional[int], map_override: Option
     occ = read_ros_map(scenario.map_yaml)
     check_grid_limits(cfg, occ.data.shape[0], occ.data.shape[1], occ.resolution_m, source)
     grid = GridGraph.from_occupancy(occ, cfg.grid.inflation_radius_m, cfg.grid.unknown_is_obstacle)
-    check_against_map(scenario, grid.vertices, occ.origin_xy_m, occ.resolution_m, occ.data == OCCUPIED)
+    check_against_map(scenario, grid.vertices, occ.origin_xy_m, occ.resolution_m, occ.data == OCCUPIED,
+                      occ.yaw_rad)
     return scenario, occ, grid
 
 

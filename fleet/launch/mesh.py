@@ -34,6 +34,7 @@ from pathlib import Path
 from typing import Any
 
 from fleet.errors import FleetError
+from fleet.messages import MAP_SERVER, SCHEDULER, robot_token
 from fleet.launch.forkserver import ForkServer
 from fleet.launch.netns import link_counters
 from fleet.launch.up import CLI_ENTRY, PRELOAD, Child, Fleet, _check_safety, _wait_port, _Watcher
@@ -228,7 +229,7 @@ def run_mesh(opts: MeshOptions) -> dict[str, Any]:
                     i = placement[r.id]
                     fleet.start_in(opts.routers[i].netns, f"robot{r.id}",
                                    ["robot", "--id", str(r.id), "--cache-dir", str(design_cache), *base(i)])
-                watcher.wait_alive(["map_server", "scheduler", *(f"robot/{r.id}" for r in scenario.robots)],
+                watcher.wait_alive([MAP_SERVER, SCHEDULER, *(robot_token(r.id) for r in scenario.robots)],
                                    opts.start_timeout_s, fleet)
                 result["routing"] = routing_tables(session)
                 start = _probe(fleet, opts.routers)

@@ -32,7 +32,7 @@ from fleet.messages import (ANY, MAP_SERVER, Clock, Command, MapDelta, MapSnapsh
 from fleet.runtime.node import Node
 from fleet.runtime.routes import Routes, on_liveliness, on_message
 
-from robot_agent.brain import Decision, RobotBrain
+from robot_agent.brain import DONE_PHASES, Decision, RobotBrain
 from robot_agent.design import Design
 
 #: Statuses kept per neighbour (ticks), enough for lockstep's k-1 and a little slack.
@@ -63,6 +63,17 @@ def missing_paths(statuses: list[RobotStatus], paths: dict[int, dict[int, np.nda
     """(robot, tick) of each path these statuses name that has not arrived: lockstep waits for them."""
     return [(s.robot_id, s.path_tick) for s in statuses
             if s.path_tick >= 0 and s.path_tick not in paths.get(s.robot_id, {})]
+
+
+def _log_task_change(log: logging.Logger, tick: int, d: Decision) -> None:
+    """One INFO line when the robot's task or its outcome changes."""
+    if d.task_id < 0:
+        log.info("tick %d: no task", tick)
+    elif d.phase in DONE_PHASES:
+        log.info("tick %d: task %d %s, %.3f m from its goal", tick, d.task_id, d.phase, d.arrival_distance_m)
+    else:
+        goal = d.goal or (math.nan, math.nan)
+        log.info("tick %d: task %d, going to (%.2f, %.2f)", tick, d.task_id, goal[0], goal[1])
 
 
 def report_due(last: tuple[int, tuple[int, bool]] | None, tick: int, seen: tuple[int, bool], every_ticks: int) -> bool:
@@ -392,6 +403,8 @@ class RobotProcess:
                 merge_rays(self.replica.grid, [decision.rays], cfg.grid.free_margin_m)
             self.own_merges = True
         if decision.path is not None:
+            self.log.info("tick %d: planned %d way-points to (%.2f, %.2f)", k, len(decision.path),
+                          *(decision.goal or (state.x, state.y)))
             # Before the status, which names it (path_tick): lockstep neighbours wait for it.
             self.my_path_tick = k
             node.put(key_of(PathMsg, id=robot_id), PathMsg(
@@ -403,9 +416,11 @@ class RobotProcess:
         node.put(key_of(RobotStatus, id=robot_id), status)
         # The scheduler acts on a robot's task id and arrival only: it hears of each change
         # at once, and of the rest (pose, that the robot is alive) once a period.
-        seen = (decision.task_id, decision.phase == "arrived")
+        seen = (decision.task_id, decision.phase in DONE_PHASES)
         report = report_due(self.last_report, k, seen, self.report_every)
         if report:
+            if self.last_report is None or self.last_report[1] != seen:
+                _log_task_change(self.log, k, decision)
             self.last_report = (k, seen)
             # Before the command, which tells the world (and so the scheduler) it exists.
             node.put(key_of(Report, id=robot_id), Report(**{**_fields(status), "seq": self.next_seq()},
@@ -448,4 +463,4 @@ def _status(robot_id: int, k: int, stamp: float, seq: int, state: RobotState, d:
                        v=d.v, w=d.w, phase=d.phase, task_id=d.task_id, goal=goal,
                        waypoint=np.asarray(d.waypoint, dtype=np.float64), set_index=d.set_index, map_version=version,
                        holds=d.holds, priority=d.priority, rejected=rejected, blocked_by=d.blocked_by,
-                       yielding_to=d.yielding_to, path_tick=path_tick)
+                       yielding_to=d.yielding_to, path_tick=path_tick, arrival_distance_m=d.arrival_distance_m)

@@ -25,8 +25,20 @@ if TYPE_CHECKING:
     from fleet.launch.options import Common
 from fleet.config import DEFAULT_ENDPOINT
 
-app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
+app = typer.Typer(add_completion=True, no_args_is_help=True, pretty_exceptions_enable=False,
                   help="A fleet of unicycle robots on one LiDAR-updated grid graph (RGB-RHC).")
+
+
+def _print_version(value: bool) -> None:
+    if value:
+        typer.echo(__version__)
+        raise typer.Exit()
+
+
+@app.callback()
+def _root(version: bool = typer.Option(False, "--version", callback=_print_version, is_eager=True,
+                                       help="Print the version and exit.")) -> None:
+    """A fleet of unicycle robots on one LiDAR-updated grid graph (RGB-RHC)."""
 
 
 
@@ -59,20 +71,29 @@ ConfigOpt = typer.Option(None, "--config", help="Fleet configuration TOML file (
 SetOpt = typer.Option([], "--set", help="Override one value: section.key=value (repeatable).")
 ZenohOpt = typer.Option(None, "--zenoh-config", help="Extra Zenoh json5 (TLS, auth, access control), see deploy/.")
 LogOpt = typer.Option("info", "--log-level", help="debug, info, warning or error.")
+
+
+def check_duration(value: float, *, allow_inf: bool = False) -> None:
+    """Refuse a duration that is not a positive number of seconds (NaN, 0, negative; inf unless allowed)."""
+    import math
+
+    if not (value > 0 and (math.isfinite(value) or (allow_inf and value == math.inf))):
+        what = "a positive number of seconds" + (" (or inf: until stopped)" if allow_inf else "")
+        raise FleetError(f"must be {what}, got {value}", field="--duration")
 ScenarioOpt = typer.Option("default", "--scenario", help="Scenario TOML file, or a built-in: default, paper.")
 RobotsOpt = typer.Option(None, "--robots", help="Run this many robots, adding some on free cells of the default layout.")
 MapOpt = typer.Option(None, "--map", help="Use this ROS map YAML instead of the scenario's.")
 
 
-def _session_and_stop(common_opts: Common, name: str, mode: str = "client") -> tuple[Any, threading.Event, Any]:
+def _session_and_stop(c: Common, name: str, mode: str = "client") -> tuple[Any, threading.Event, Any]:
     from fleet.launch.options import zenoh_config
     from fleet.runtime.node import setup_logging
     from fleet.runtime.signals import install_stop_signals
 
-    log = setup_logging(common_opts.log_level, name)
+    log = setup_logging(c.log_level, name)
     stop = threading.Event()
     install_stop_signals(stop)
-    return log, stop, zenoh_config(common_opts, mode)
+    return log, stop, zenoh_config(c, mode)
 
 
 # ----------------------------------------------------------------------------- processes
@@ -93,18 +114,20 @@ def world(scenario: str = ScenarioOpt, robots: Optional[int] = RobotsOpt, map: O
     from fleet.launch.options import common, load_scenario_checked
     import numpy as np
 
+    check_duration(duration, allow_inf=True)
+
     from fleet.runtime.transport import open_session
     from fleet.messages import MAP_SERVER, SCHEDULER, robot_token
     from simworld.node import run_world
     from simworld.physics import World
 
-    common_opts = common(connect, listen, namespace, config, set, zenoh_config, log_level)
-    sc, occ, _ = load_scenario_checked(scenario, robots, map, common_opts.cfg)
-    log, stop, zconf = _session_and_stop(common_opts, "world")
-    w = World(sc, occ, common_opts.cfg, np.random.default_rng(seed))
+    c = common(connect, listen, namespace, config, set, zenoh_config, log_level, scenario=scenario)
+    sc, occ, _ = load_scenario_checked(scenario, robots, map, c.cfg, seed=seed)
+    log, stop, zconf = _session_and_stop(c, "world")
+    w = World(sc, occ, c.cfg, np.random.default_rng(seed))
     waits = tuple(wait_for) or (MAP_SERVER, SCHEDULER, *(robot_token(r) for r in sc.robot_ids()))
     with open_session(zconf) as session:
-        run_world(session, common_opts.namespace, common_opts.cfg, w, duration, not realtime, stop, log, wait_for=waits)
+        run_world(session, c.namespace, c.cfg, w, duration, not realtime, stop, log, wait_for=waits)
 
 
 @app.command("tb3-emulator")
@@ -129,12 +152,12 @@ def tb3_emulator(scenario: str = ScenarioOpt, robots: Optional[int] = RobotsOpt,
         raise FleetError("needs the [ros2] extra: pip install 'rgbrhc-fleet[ros2]'", field="tb3-emulator")
     if ros2_cmd not in ("twist", "twist-stamped"):
         raise FleetError(f"must be twist or twist-stamped, got {ros2_cmd!r}", field="--ros2-cmd")
-    common_opts = common(connect, listen, "fleet", config, set, zenoh_config, log_level)
-    sc, occ, _ = load_scenario_checked(scenario, robots, map, common_opts.cfg)
-    log, stop, zconf = _session_and_stop(common_opts, "tb3_emulator")
-    w = World(sc, occ, common_opts.cfg, np.random.default_rng(seed))
+    c = common(connect, listen, "fleet", config, set, zenoh_config, log_level)
+    sc, occ, _ = load_scenario_checked(scenario, robots, map, c.cfg)
+    log, stop, zconf = _session_and_stop(c, "tb3_emulator")
+    w = World(sc, occ, c.cfg, np.random.default_rng(seed))
     with open_session(zconf) as session:
-        result = run_tb3_emulator(session, w, common_opts.cfg, stop, log, domain_id=ros2_domain,
+        result = run_tb3_emulator(session, w, c.cfg, stop, log, domain_id=ros2_domain,
                                   cmd_stamped=ros2_cmd == "twist-stamped", duration_s=duration)
     final = {str(r): [round(v, 4) for v in p] for r, p in result.final.items()}
     typer.echo(json.dumps({"ticks": result.ticks, "collisions": result.collisions, "final": final}))
@@ -154,8 +177,8 @@ def map_server(scenario: str = ScenarioOpt, map: Optional[Path] = MapOpt,
     from fleet.grid import decode_grid
     from map_server.node import SNAPSHOT_FILE, run_map_server
 
-    common_opts = common(connect, listen, namespace, config, set, zenoh_config, log_level)
-    log, stop, zconf = _session_and_stop(common_opts, "map_server")
+    c = common(connect, listen, namespace, config, set, zenoh_config, log_level, scenario=scenario)
+    log, stop, zconf = _session_and_stop(c, "map_server")
     grid = None
     if state_dir is not None and (state_dir / SNAPSHOT_FILE).exists():
         try:
@@ -164,9 +187,9 @@ def map_server(scenario: str = ScenarioOpt, map: Optional[Path] = MapOpt,
         except Exception as exc:  # a damaged snapshot: say so and start from the prior map
             log.warning("cannot resume from %s (%s); starting from the prior map", state_dir / SNAPSHOT_FILE, exc)
     if grid is None:
-        _, _, grid = load_scenario_checked(scenario, None, map, common_opts.cfg)
+        _, _, grid = load_scenario_checked(scenario, None, map, c.cfg)
     with open_session(zconf) as session:
-        run_map_server(session, common_opts.namespace, common_opts.cfg, grid, state_dir, stop, log)
+        run_map_server(session, c.namespace, c.cfg, grid, state_dir, stop, log)
 
 
 @app.command()
@@ -192,27 +215,35 @@ def robot(id: int = typer.Option(..., "--id", help="This robot's id (a positive 
 
     from fleet.launch.options import common
     from fleet.runtime.transport import open_session
-    from robot_agent.design import DirectoryDesignCache, check_safety, design_controller
+    from robot_agent.design import DirectoryDesignCache, check_safety, design_controller, settle_inflation
     from robot_agent.node import run_robot
 
     from fleet.scenario import MAX_ROBOT_ID
 
     if not 1 <= id <= MAX_ROBOT_ID:
         raise FleetError(f"must be an integer from 1 to {MAX_ROBOT_ID}, got {id}", field="--id")
-    common_opts = common(connect, listen, namespace, config, set, zenoh_config, log_level)
+    c = common(connect, listen, namespace, config, set, zenoh_config, log_level)
     link = None
     if ros2 is not None:
         link = _ros2_link(id, ros2, ros2_domain if ros2_domain is not None else _env_domain(os.environ),
                           ros2_cmd, ros2_distro, ros2_odom_origin)
     # An unsafe configuration is refused before anything touches the network.
-    design = design_controller(common_opts.cfg, DirectoryDesignCache(cache_dir) if cache_dir else None)
-    check_safety(design, common_opts.cfg, common_opts.source)
-    log, stop, zconf = _session_and_stop(common_opts, f"robot{id}")
+    cache = DirectoryDesignCache(cache_dir) if cache_dir else None
+    design = design_controller(c.cfg, cache)
+    cfg = settle_inflation(design, c.cfg)
+    if cfg != c.cfg:
+        design = design_controller(cfg, cache)
+    check_safety(design, cfg, c.source)
+    if cfg != c.cfg:
+        import dataclasses
+
+        c = dataclasses.replace(c, cfg=cfg)
+    log, stop, zconf = _session_and_stop(c, f"robot{id}")
     with open_session(zconf) as session:
         if link is None:
-            run_robot(session, common_opts.namespace, common_opts.cfg, id, design, stop, log)
+            run_robot(session, c.namespace, c.cfg, id, design, stop, log)
             return
-        _run_robot_ros2(session, common_opts, id, design, stop, log, link, ros2_connect)
+        _run_robot_ros2(session, c, id, design, stop, log, link, ros2_connect)
 
 
 def _env_domain(env: Any) -> int:
@@ -247,7 +278,7 @@ def _find_spec(name: str) -> Any:
     return importlib.util.find_spec(name)
 
 
-def _run_robot_ros2(session: Any, common_opts: Common, rid: int, design: Any, stop: threading.Event, log: Any, link: Any,
+def _run_robot_ros2(session: Any, c: Common, rid: int, design: Any, stop: threading.Event, log: Any, link: Any,
                     ros2_connect: Optional[str]) -> None:
     """The robot process and its ROS 2 link side by side; either one ending stops both."""
     import contextlib
@@ -260,13 +291,13 @@ def _run_robot_ros2(session: Any, common_opts: Common, rid: int, design: Any, st
         ros_session = session
         if ros2_connect:
             ros_conf = make_zenoh_config(ZenohEndpoints(connect=(ros2_connect,), listen=(), mode="client"),
-                                         common_opts.cfg.zenoh.lease_ms, common_opts.cfg.zenoh.keep_alive_per_lease)
+                                         c.cfg.zenoh.lease_ms, c.cfg.zenoh.keep_alive_per_lease)
             ros_session = stack.enter_context(open_session(ros_conf))
         failed: list[BaseException] = []
 
         def io() -> None:
             try:
-                run_ros2_io(session, ros_session, common_opts.namespace, common_opts.cfg, link, stop, log)
+                run_ros2_io(session, ros_session, c.namespace, c.cfg, link, stop, log)
             except BaseException as exc:  # reported below, in the main thread
                 failed.append(exc)
             finally:
@@ -275,7 +306,7 @@ def _run_robot_ros2(session: Any, common_opts: Common, rid: int, design: Any, st
         t = threading.Thread(target=io, name=f"ros2io{rid}", daemon=True)
         t.start()
         try:
-            run_robot(session, common_opts.namespace, common_opts.cfg, rid, design, stop, log)
+            run_robot(session, c.namespace, c.cfg, rid, design, stop, log)
         finally:
             stop.set()
             t.join(5.0)
@@ -285,7 +316,9 @@ def _run_robot_ros2(session: Any, common_opts: Common, rid: int, design: Any, st
 
 @app.command()
 @user_errors
-def scheduler(scenario: str = ScenarioOpt, robots: Optional[int] = RobotsOpt,
+def scheduler(scenario: str = ScenarioOpt, robots: Optional[int] = RobotsOpt, map: Optional[Path] = MapOpt,
+              state_dir: Optional[Path] = typer.Option(None, "--state-dir", help="Where the next task id is kept; a "
+                                                       "restart continues from it (and from the robots' reports)."),
               connect: list[str] = ConnectOpt, listen: list[str] = ListenOpt, namespace: str = NamespaceOpt,
               config: Optional[Path] = ConfigOpt, set: list[str] = SetOpt, zenoh_config: Optional[Path] = ZenohOpt,
               log_level: str = LogOpt) -> None:
@@ -294,11 +327,11 @@ def scheduler(scenario: str = ScenarioOpt, robots: Optional[int] = RobotsOpt,
     from fleet.scheduler.node import run_scheduler
     from fleet.runtime.transport import open_session
 
-    common_opts = common(connect, listen, namespace, config, set, zenoh_config, log_level)
-    sc, _, _ = load_scenario_checked(scenario, robots, None, common_opts.cfg)
-    log, stop, zconf = _session_and_stop(common_opts, "scheduler")
+    c = common(connect, listen, namespace, config, set, zenoh_config, log_level, scenario=scenario)
+    sc, _, _ = load_scenario_checked(scenario, robots, map, c.cfg)
+    log, stop, zconf = _session_and_stop(c, "scheduler")
     with open_session(zconf) as session:
-        run_scheduler(session, common_opts.namespace, sc, common_opts.cfg, stop, log)
+        run_scheduler(session, c.namespace, sc, c.cfg, stop, log, state_dir=state_dir)
 
 
 @app.command()
@@ -311,15 +344,15 @@ def record(out: Path = typer.Option(Path("run.mcap"), "--out", help="The MCAP fi
            log_level: str = LogOpt) -> None:
     """Write every message of the fleet's namespace to one MCAP file."""
     from fleet.launch.options import common, scenario_path
-    from fleet.messages import RECORDER, alive_key
+    from fleet.runtime.node import ALIVE
     from fleet.logs.record import fleet_metadata, run_recorder
     from fleet.scenario import load_scenario
     from fleet.runtime.transport import open_session
 
-    common_opts = common(connect, listen, namespace, config, set, zenoh_config, log_level)
+    c = common(connect, listen, namespace, config, set, zenoh_config, log_level, scenario=scenario)
     sc = load_scenario(scenario_path(scenario))
-    log, stop, zconf = _session_and_stop(common_opts, "recorder")
-    meta = fleet_metadata(common_opts.config_text, sc.text, seed, {"namespace": common_opts.namespace, "scenario_name": sc.name,
+    log, stop, zconf = _session_and_stop(c, "recorder")
+    meta = fleet_metadata(c.config_text, sc.text, seed, {"namespace": c.namespace, "scenario_name": sc.name,
                                                          "robots": str(robots or len(sc.robots))})
     out.parent.mkdir(parents=True, exist_ok=True)
     with open_session(zconf) as session:
@@ -327,10 +360,10 @@ def record(out: Path = typer.Option(Path("run.mcap"), "--out", help="The MCAP fi
 
         def ready() -> None:
             nonlocal token
-            token = session.liveliness().declare_token(f"{common_opts.namespace}/{alive_key(RECORDER)}")
-            log.info("recording %s/** to %s", common_opts.namespace, out)
+            token = session.liveliness().declare_token(f"{c.namespace}/{ALIVE}/recorder")
+            log.info("recording %s/** to %s", c.namespace, out)
 
-        stats = run_recorder(session, common_opts.namespace, str(out), meta, stop, on_ready=ready)
+        stats = run_recorder(session, c.namespace, str(out), meta, stop, on_ready=ready)
         if token is not None:
             token.undeclare()
     log.info("wrote %d messages on %d keys to %s", stats.messages, len(stats.counts), out)
@@ -348,31 +381,35 @@ def router(listen: list[str] = typer.Option([DEFAULT_ENDPOINT], "--listen", help
 
     from fleet.launch.up import ROUTER_JSON5
 
-    common_opts = common(connect, listen, "fleet", config, set, zenoh_config, log_level)
-    log, stop, _ = _session_and_stop(common_opts, "router", mode="router")
+    c = common(connect, listen, "fleet", config, set, zenoh_config, log_level)
+    log, stop, _ = _session_and_stop(c, "router", mode="router")
     # Without a deployment file, the hub's own settings (a stalled subscriber's link is closed
     # after 0.1 s instead of holding the whole fleet; see fleet.launch.up.ROUTER_JSON5).
     run_router(ZenohEndpoints(connect=tuple(connect), listen=tuple(listen), mode="router"), stop,
-               lease_ms=common_opts.cfg.zenoh.lease_ms, keep_alive_per_lease=common_opts.cfg.zenoh.keep_alive_per_lease,
-               extra_json5=common_opts.zenoh_json5 or ROUTER_JSON5,
+               lease_ms=c.cfg.zenoh.lease_ms, keep_alive_per_lease=c.cfg.zenoh.keep_alive_per_lease,
+               extra_json5=c.zenoh_json5 or ROUTER_JSON5,
                on_ready=lambda s: log.info("routing on %s", ", ".join(listen)))
 
 
 @app.command()
 @user_errors
 def design(json_out: bool = typer.Option(False, "--json", help="Print JSON instead of a table."),
+           scenario: Optional[str] = typer.Option(None, "--scenario", help="Take the [config] table of this scenario."),
            config: Optional[Path] = ConfigOpt, set: list[str] = SetOpt) -> None:
     """Print the offline controller design: r_d, r_q, K, the sets and the safety inequality."""
     from fleet.launch.options import common
-    from robot_agent.design import check_safety, design_controller, design_table, design_to_dict
+    from robot_agent.design import check_safety, design_controller, design_table, design_to_dict, settle_inflation
 
-    common_opts = common([], [], "fleet", config, set, None, "warning")
-    d = design_controller(common_opts.cfg)
+    c = common([], [], "fleet", config, set, None, "warning", scenario=scenario)
+    d = design_controller(c.cfg)
+    cfg = settle_inflation(d, c.cfg)
+    if cfg != c.cfg:
+        d = design_controller(cfg)
     if json_out:
         typer.echo(json.dumps(design_to_dict(d), indent=2))
     else:
         typer.echo(design_table(d))
-    check_safety(d, common_opts.cfg, common_opts.source)
+    check_safety(d, cfg, c.source)
 
 
 @app.command()
@@ -380,9 +417,12 @@ def design(json_out: bool = typer.Option(False, "--json", help="Print JSON inste
 def up(scenario: str = ScenarioOpt, robots: Optional[int] = RobotsOpt,
        seed: int = typer.Option(0, "--seed"), duration: float = typer.Option(60.0, "--duration", help="Simulated seconds."),
        out: Path = typer.Option(Path("out"), "--out", help="Where run.mcap and summary.json go."),
+       map: Optional[Path] = MapOpt,
        realtime: bool = typer.Option(False, "--realtime/--lockstep"),
        namespace: Optional[str] = typer.Option(None, "--namespace", help="Default: a fresh one per run."),
-       config: Optional[Path] = ConfigOpt, set: list[str] = SetOpt, log_level: str = typer.Option("warning", "--log-level"),
+       config: Optional[Path] = ConfigOpt, set: list[str] = SetOpt,
+       log_level: str = typer.Option("info", "--log-level", help="Log level of the processes' logs in OUT/logs: "
+                                     "debug, info, warning or error."),
        progress: Optional[bool] = typer.Option(None, "--progress/--no-progress", help="Default: a bar on a terminal."),
        design_cache: Optional[Path] = typer.Option(None, "--design-cache",
                                                    help="Folder caching the controller design (default OUT/design_cache)."),
@@ -392,8 +432,9 @@ def up(scenario: str = ScenarioOpt, robots: Optional[int] = RobotsOpt,
     """Run the whole fleet locally for a scenario and write OUT/run.mcap and OUT/summary.json."""
     from fleet.launch.up import UpOptions, run_up
 
+    check_duration(duration)
     # run_up refuses a bad scenario or an unsafe configuration before it starts anything.
-    summary = run_up(UpOptions(scenario=scenario, robots=robots, seed=seed, duration_s=duration, out=out,
+    summary = run_up(UpOptions(scenario=scenario, robots=robots, seed=seed, duration_s=duration, out=out, map=map,
                                realtime=realtime, namespace=namespace, config=config, sets=tuple(set),
                                log_level=log_level, progress=sys.stderr.isatty() if progress is None else progress,
                                design_cache=design_cache, preload=preload))

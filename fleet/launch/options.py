@@ -10,7 +10,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any, Optional
 
-from fleet.config import FleetConfig, load_config, to_dict
+from fleet.config import FleetConfig, load_config, smallest_safe_inflation_m, to_dict
 from fleet.default_map import default_starts
 from fleet.errors import FleetError
 from fleet.files import read_text
@@ -18,9 +18,35 @@ from fleet.limits import check_grid_limits
 from fleet.grid import GridGraph
 from fleet.mapio import OCCUPIED, read_ros_map
 from fleet.runtime.transport import ZenohEndpoints, make_zenoh_config, read_json5_file
-from fleet.scenario import check_against_map, load_scenario, with_extra_robots
+from fleet.scenario import check_against_map, check_reachable, load_scenario, with_extra_robots
 
 BUILTIN_SCENARIOS = ("default", "paper")
+#: The built-in factory map, whose start layout (:func:`fleet.default_map.default_starts`) is hand-made.
+FACTORY_MAP = Path(str(resources.files("fleet") / "data" / "maps" / "factory.yaml"))
+
+
+def free_starts(grid: GridGraph, scenario: Any, seed: int, limit: int = 20000) -> list[tuple[float, float, float]]:
+    """Candidate start poses (x m, y m, theta rad) on vertices of the main component of G_0 (the
+    component of the scenario's first robot, else the largest), in an order drawn from
+    ``seed``; :func:`with_extra_robots` keeps those at least 1 m from every robot."""
+    import numpy as np
+
+    from fleet.grid import label_components
+
+    labels = label_components(grid.vertices)
+    rc = grid.world_to_cell(np.array([scenario.robots[0].pose[:2]]))[0]
+    main = int(labels[rc[0], rc[1]]) if grid.in_bounds(rc.reshape(1, 2))[0] else 0
+    if main == 0:
+        sizes = np.bincount(labels.reshape(-1))
+        if len(sizes) < 2:
+            return []
+        main = int(np.argmax(sizes[1:])) + 1
+    cells = np.argwhere(labels == main)
+    rng = np.random.default_rng(seed)
+    order = rng.permutation(len(cells))[:limit]
+    xy = grid.cell_to_world(cells[order])
+    theta = rng.uniform(-np.pi, np.pi, len(order))
+    return [(float(x), float(y), float(t)) for (x, y), t in zip(xy, theta)]
 
 
 @dataclass(frozen=True)
@@ -39,19 +65,52 @@ class Common:
 
 
 def common(connect: list[str], listen: list[str], namespace: str, config: Optional[Path], sets: list[str],
-           zenoh_config: Optional[Path], log_level: str) -> Common:
-    """Load the configuration and validate the shared options."""
+           zenoh_config: Optional[Path], log_level: str, scenario: Optional[str] = None) -> Common:
+    """Load the configuration and validate the shared options.
+
+    ``scenario`` (a name or file): its ``[config]`` table lies under the file and ``--set``.
+    """
+    base: dict[str, Any] = {}
+    base_source = "<scenario [config]>"
+    if scenario is not None:
+        sc = load_scenario(scenario_path(scenario))
+        base, base_source = dict(sc.config), f"{sc.source} [config]"
     text = None
     source = "--set" if sets else "<defaults>"
     if config is not None:
         source = str(config)
         text = read_text(config, "configuration")
-    cfg = load_config(text, source, sets)
+    cfg = load_config(text, source, sets, base=base, base_source=base_source)
+    check_log_level(log_level)
     if not namespace or any(c in namespace for c in "*$?#") or namespace.startswith("/") or namespace.endswith("/"):
         raise FleetError(f"not a usable key prefix: {namespace!r}", field="--namespace")
     return Common(connect=tuple(connect), listen=tuple(listen), namespace=namespace, cfg=cfg,
                   config_text=config_toml(cfg), zenoh_json5=read_json5_file(str(zenoh_config)) if zenoh_config else None,
                   log_level=log_level, source=source)
+
+
+LOG_LEVELS = ("debug", "info", "warning", "error")
+
+
+def check_log_level(level: str) -> None:
+    """Refuse a log level the processes do not know (never a silent fallback to INFO)."""
+    if level.lower() not in LOG_LEVELS:
+        raise FleetError(f"must be one of {', '.join(LOG_LEVELS)}, got {level!r}", field="--log-level")
+
+
+def settled(c: Common, cache: Any = None) -> Common:
+    """The options with the configuration settled on the controller design: an ``"auto"``
+    inflation raised if the design's tube needs it, and the safety inequality checked
+    (refused with the key named). The design takes seconds; ``cache`` keeps it."""
+    from dataclasses import replace
+
+    from robot_agent.design import check_safety, design_controller, settle_inflation
+
+    cfg = settle_inflation(design_controller(c.cfg, cache), c.cfg)
+    if cfg.grid.inflation_radius_m != c.cfg.grid.inflation_radius_m:
+        c = replace(c, cfg=cfg, config_text=config_toml(cfg))
+    check_safety(design_controller(c.cfg, cache), c.cfg, c.source)
+    return c
 
 
 def config_toml(cfg: FleetConfig) -> str:
@@ -73,21 +132,52 @@ def scenario_path(name: str) -> Path:
 
 
 def load_scenario_checked(name: str, robots: Optional[int], map_override: Optional[Path], cfg: FleetConfig,
-                          source: str = "<configuration>") -> Any:
+                          source: str = "<configuration>", *, seed: int = 0) -> Any:
     """Load a scenario, grow it to ``robots``, and check it against its map's graph G_0 and
-    the size limits (:mod:`fleet.limits`); ``source`` names the configuration in errors."""
+    the size limits (:mod:`fleet.limits`); ``source`` names the configuration in errors.
+
+    Extra robots stand on vertices of the main component of G_0 (the one the scenario's first
+    robot starts in), at least 1 m from every other robot, drawn in an order fixed by ``seed``
+    (the built-in factory map keeps its hand-made start layout, :func:`default_starts`). Only
+    the extra robots' poses depend on the seed, never their ids.
+    """
     scenario = load_scenario(scenario_path(name), map_override)
-    if robots is not None:
-        if robots < 1:
-            raise FleetError(f"must be at least 1, got {robots}", field="--robots")
-        scenario = with_extra_robots(scenario, robots, default_starts(max(robots * 2, 40)))
     occ = read_ros_map(scenario.map_yaml)
     check_grid_limits(cfg, occ.data.shape[0], occ.data.shape[1], occ.resolution_m, source)
     grid = GridGraph.from_occupancy(occ, cfg.grid.inflation_radius_m, cfg.grid.unknown_is_obstacle)
-    check_against_map(scenario, grid.vertices, occ.origin_xy_m, occ.resolution_m, occ.data == OCCUPIED)
+    if robots is not None:
+        if robots < 1:
+            raise FleetError(f"must be at least 1, got {robots}", field="--robots")
+        if robots > len(scenario.robots):
+            if Path(scenario.map_yaml).resolve() == FACTORY_MAP.resolve():
+                starts = default_starts(max(robots * 2, 40))
+            else:
+                starts = free_starts(grid, scenario, seed)
+            scenario = with_extra_robots(scenario, robots, starts)
+        else:
+            scenario = with_extra_robots(scenario, robots, [])
+    check_against_map(scenario, grid.vertices, occ.origin_xy_m, occ.resolution_m, occ.data == OCCUPIED,
+                      occ.yaw_rad, vertex_check=False)
+
+    def vertices_at(r_f: float) -> Any:
+        if r_f == cfg.grid.inflation_radius_m:
+            return grid.vertices
+        return GridGraph.from_occupancy(occ, r_f, cfg.grid.unknown_is_obstacle).vertices
+
+    check_reachable(scenario, vertices_at, cfg.grid.inflation_radius_m, occ.origin_xy_m, occ.resolution_m,
+                    smallest_safe_inflation_for(cfg), occ.yaw_rad)
     return scenario, occ, grid
 
 
-def zenoh_config(common_opts: Common, mode: str = "client") -> Any:
-    return make_zenoh_config(ZenohEndpoints(connect=common_opts.connect, listen=common_opts.listen, mode=mode),  # type: ignore[arg-type]
-                             common_opts.cfg.zenoh.lease_ms, common_opts.cfg.zenoh.keep_alive_per_lease, common_opts.zenoh_json5)
+def smallest_safe_inflation_for(cfg: FleetConfig) -> float:
+    """The smallest safe R_F (m) for the configured robot by the start term of the tube (what
+    ``"auto"`` gives before the design; the design can only raise it)."""
+    import math
+
+    b, res = cfg.controller.b_m, cfg.grid.resolution_m
+    return smallest_safe_inflation_m(b + math.sqrt(2.0) / 2.0 * res, b, cfg.robot.footprint_radius_m, res)
+
+
+def zenoh_config(c: Common, mode: str = "client") -> Any:
+    return make_zenoh_config(ZenohEndpoints(connect=c.connect, listen=c.listen, mode=mode),  # type: ignore[arg-type]
+                             c.cfg.zenoh.lease_ms, c.cfg.zenoh.keep_alive_per_lease, c.zenoh_json5)

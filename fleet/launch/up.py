@@ -57,11 +57,13 @@ class UpOptions:
     seed: int
     duration_s: float
     out: Path
+    #: A ROS map YAML used instead of the scenario's (``fleet up --map``).
+    map: Path | None = None
     realtime: bool = False
     namespace: str | None = None
     config: Path | None = None
     sets: tuple[str, ...] = ()
-    log_level: str = "warning"
+    log_level: str = "info"
     progress: bool = False
     start_timeout_s: float = 60.0
     #: Extra ``--set`` for one robot only: {robot id: ("section.key=value", ...)}
@@ -137,31 +139,31 @@ class Fleet:
             self._server.close()
 
     def check(self) -> None:
-        for child in self.children:
-            code = child.proc.poll()
+        for c in self.children:
+            code = c.proc.poll()
             if code is not None and code != 0:
-                tail = child.log_path.read_text(errors="replace").strip().splitlines()[-5:]
-                raise FleetError(f"{child.name} exited with code {code}: " + " | ".join(tail), file=str(child.log_path))
+                tail = c.log_path.read_text(errors="replace").strip().splitlines()[-5:]
+                raise FleetError(f"{c.name} exited with code {code}: " + " | ".join(tail), file=str(c.log_path))
 
     def stop(self, names: list[str], timeout_s: float = 10.0) -> None:
         """SIGINT the named children and wait; SIGKILL what does not stop in time."""
-        chosen = [child for child in self.children if child.name in names and child.proc.poll() is None]
-        for child in chosen:
-            child.proc.send_signal(signal.SIGINT)
+        chosen = [c for c in self.children if c.name in names and c.proc.poll() is None]
+        for c in chosen:
+            c.proc.send_signal(signal.SIGINT)
         deadline = time.monotonic() + timeout_s
-        for child in chosen:
+        for c in chosen:
             try:
-                child.proc.wait(max(0.1, deadline - time.monotonic()))
+                c.proc.wait(max(0.1, deadline - time.monotonic()))
             except subprocess.TimeoutExpired:
-                child.proc.kill()
-                child.proc.wait()
+                c.proc.kill()
+                c.proc.wait()
 
     def kill_all(self) -> None:
-        for child in self.children:
-            if child.proc.poll() is None:
-                child.proc.kill()
-        for child in self.children:
-            child.proc.wait()
+        for c in self.children:
+            if c.proc.poll() is None:
+                c.proc.kill()
+        for c in self.children:
+            c.proc.wait()
         self.close()
 
 
@@ -175,21 +177,27 @@ def run_up(opts: UpOptions, err: IO[str] | None = None) -> dict[str, Any]:
 
     err = err or sys.stderr
     out = opts.out
-    common_opts = common([], [], opts.namespace or "fleet", opts.config, list(opts.sets), None, opts.log_level)
-    scenario, occ, _ = load_scenario_checked(opts.scenario, opts.robots, None, common_opts.cfg, common_opts.source)
+    c = common([], [], opts.namespace or "fleet", opts.config, list(opts.sets), None, opts.log_level,
+               scenario=opts.scenario)
     summary_file = SummaryFile.reserve(out / "summary.json")  # before anything writes there
     try:
-        _check_safety(common_opts.cfg, common_opts.source, opts.design_cache_dir())
+        # The inflation is settled on the design first: the graph the scenario is checked on follows from it.
+        c = _check_safety(c, opts.design_cache_dir())
+        scenario, occ, _ = load_scenario_checked(opts.scenario, opts.robots, opts.map, c.cfg, c.source,
+                                                 seed=opts.seed)
     except FleetError:
         summary_file.discard()  # a refused run leaves no summary behind
         raise
     namespace = opts.namespace or f"fleet_{uuid.uuid4().hex[:8]}"
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    # A fresh run's task ids start at 1: the state kept is for a scheduler restarted within a run.
+    (out / "scheduler_state" / "scheduler_state.json").unlink(missing_ok=True)
     config_path = out / "config.toml"
-    config_path.write_text(common_opts.config_text)  # the resolved configuration, shared by every child
+    config_path.write_text(c.config_text)  # the resolved configuration, shared by every child
     base = ["--connect", endpoint, "--namespace", namespace, "--config", str(config_path)]
     print(f"fleet up: router on {endpoint}, namespace {namespace}, output in {out}", file=err, flush=True)
     scen = ["--scenario", opts.scenario] + (["--robots", str(opts.robots)] if opts.robots else [])
+    map_args = ["--map", str(Path(opts.map).resolve())] if opts.map is not None else []
     mcap_path = out / "run.mcap"
     fleet = Fleet(out, opts.log_level, preload=opts.preload, info={"endpoint": endpoint, "namespace": namespace})
     t_wall0 = time.monotonic()
@@ -208,16 +216,17 @@ def run_up(opts: UpOptions, err: IO[str] | None = None) -> dict[str, Any]:
         fleet.start("router", ["router", "--listen", endpoint, "--config", str(config_path),
                                "--zenoh-config", str(router_json5)])
         _wait_port(endpoint, fleet)
-        zconf = make_zenoh_config(ZenohEndpoints(connect=(endpoint,), mode="client"), common_opts.cfg.zenoh.lease_ms,
-                                  common_opts.cfg.zenoh.keep_alive_per_lease)
+        zconf = make_zenoh_config(ZenohEndpoints(connect=(endpoint,), mode="client"), c.cfg.zenoh.lease_ms,
+                                  c.cfg.zenoh.keep_alive_per_lease)
         with open_session(zconf) as session:
             watcher = _Watcher(session, namespace)
             try:
                 fleet.start("recorder", ["record", "--out", str(mcap_path), "--seed", str(opts.seed), *scen, *base])
                 watcher.wait_alive(["recorder"], opts.start_timeout_s, fleet)
-                fleet.start("map_server", ["map-server", "--scenario", opts.scenario,
+                fleet.start("map_server", ["map-server", "--scenario", opts.scenario, *map_args,
                                            "--state-dir", str(out / "map_state"), *base])
-                fleet.start("scheduler", ["scheduler", *scen, *base])
+                fleet.start("scheduler", ["scheduler", *scen, *map_args, "--state-dir", str(out / "scheduler_state"),
+                                          *base])
                 for r in scenario.robots:
                     extra = [a for s in opts.robot_sets.get(r.id, ()) for a in ("--set", s)]
                     fleet.start(f"robot{r.id}", ["robot", "--id", str(r.id), "--cache-dir", str(opts.design_cache_dir()),
@@ -225,7 +234,7 @@ def run_up(opts: UpOptions, err: IO[str] | None = None) -> dict[str, Any]:
                 names = [MAP_SERVER, SCHEDULER, *(robot_token(r.id) for r in scenario.robots)]
                 watcher.wait_alive(names, opts.start_timeout_s, fleet)
                 mode = ["--realtime"] if opts.realtime else ["--lockstep"]
-                world = fleet.start("world", ["world", *scen, "--seed", str(opts.seed), "--duration",
+                world = fleet.start("world", ["world", *scen, *map_args, "--seed", str(opts.seed), "--duration",
                                               str(opts.duration_s), *mode, *base])
                 try:
                     _follow(world, watcher, opts, fleet, err)
@@ -320,16 +329,18 @@ class SummaryFile:
             raise FleetError(f"cannot write the summary: {exc.strerror or exc}", file=str(self.path)) from None
 
 
-def _check_safety(cfg: Any, source: str, cache_dir: Path) -> None:
-    """Refuse a configuration that breaks the safety inequality before anything starts.
+def _check_safety(c: Any, cache_dir: Path) -> Any:
+    """Refuse a configuration that breaks the safety inequality before anything starts, and
+    settle an ``"auto"`` inflation on the design; returns the options with that configuration.
 
     Every robot checks it too, but then each robot process would exit with it in turn and
     the user would get ``fleet up``'s view of a child that died. The design is cached where
     the robots look for it, so this costs them nothing.
     """
-    from robot_agent.design import DirectoryDesignCache, check_safety, design_controller
+    from fleet.launch.options import settled
+    from robot_agent.design import DirectoryDesignCache
 
-    check_safety(design_controller(cfg, DirectoryDesignCache(cache_dir)), cfg, source)
+    return settled(c, DirectoryDesignCache(cache_dir))
 
 
 def _wait_port(endpoint: str, fleet: Fleet, timeout_s: float = 20.0) -> None:
@@ -463,13 +474,13 @@ def exit_reason(code: int | None, log_tail: list[str], out: Path | None = None) 
 
 
 def _check_others(fleet: Fleet, world: Child, err: IO[str]) -> None:
-    for child in fleet.children:
-        if child is world or child.proc.poll() is None or child.name in fleet.lost:
+    for c in fleet.children:
+        if c is world or c.proc.poll() is None or c.name in fleet.lost:
             continue
-        tail = child.log_path.read_text(errors="replace").strip().splitlines()[-3:]
-        if child.name in ESSENTIAL:
-            raise EssentialLost(f"{child.name} stopped during the run ({exit_reason(child.proc.returncode, tail, fleet.out)})",
-                                file=str(child.log_path))
-        fleet.lost.append(child.name)
-        print(f"fleet up: {child.name} stopped during the run (code {child.proc.returncode}); going on without it",
+        tail = c.log_path.read_text(errors="replace").strip().splitlines()[-3:]
+        if c.name in ESSENTIAL:
+            raise EssentialLost(f"{c.name} stopped during the run ({exit_reason(c.proc.returncode, tail, fleet.out)})",
+                                file=str(c.log_path))
+        fleet.lost.append(c.name)
+        print(f"fleet up: {c.name} stopped during the run (code {c.proc.returncode}); going on without it",
               file=err, flush=True)

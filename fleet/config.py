@@ -279,6 +279,10 @@ class WorldConfig:
     physics_substeps: int = 5
     #: How long lockstep waits for a robot or the map server before it counts as late.
     lockstep_wait_s: float = 5.0
+    #: A live robot that has sent no command for this long (wall s, counted from the first
+    #: tick stepped without it) is dropped from the lockstep set until it commands again:
+    #: a token held by a session that sends nothing must not slow the world for ever.
+    lockstep_drop_s: float = 10.0
     #: Walkers see robots and get round them (slow down, side-step, resume their route);
     #: false keeps the blind walker, who walks into standing robots (for stress tests).
     walkers_avoid_robots: bool = True
@@ -288,6 +292,9 @@ class WorldConfig:
         if self.physics_substeps < 1:
             raise ConfigError(f"must be at least 1, got {self.physics_substeps}", file=where, field="world.physics_substeps")
         _positive(where, "world.lockstep_wait_s", self.lockstep_wait_s)
+        if not self.lockstep_drop_s >= self.lockstep_wait_s:
+            raise ConfigError(f"must be at least world.lockstep_wait_s = {self.lockstep_wait_s}, got "
+                              f"{self.lockstep_drop_s}", file=where, field="world.lockstep_drop_s")
 
 
 @dataclass(frozen=True)
@@ -296,9 +303,16 @@ class MapServerConfig:
 
     #: Period of the snapshot written to disk (and on exit).
     snapshot_interval_s: float = 10.0
+    #: A cell that two robots saw occupied within this window (simulated s) is not cleared by
+    #: free rays until one of those sightings is older: one lying robot cannot open a hole
+    #: in what others see (0: off, every free ray clears, the paper's rule).
+    witness_window_s: float = 2.0
 
     def validate(self, where: str) -> None:
         _positive(where, "map_server.snapshot_interval_s", self.snapshot_interval_s)
+        if not (self.witness_window_s >= 0 and math.isfinite(self.witness_window_s)):
+            raise ConfigError(f"must be finite and >= 0, got {self.witness_window_s}", file=where,
+                              field="map_server.witness_window_s")
 
 
 @dataclass(frozen=True)
@@ -408,7 +422,7 @@ def load_config(text: str | None, source: str = "<defaults>", overrides: Sequenc
         except tomllib.TOMLDecodeError as exc:
             raise ConfigError(f"not valid TOML: {exc}", file=source) from exc
     raw = apply_overrides(raw, overrides)
-    cfg = from_dict(FleetConfig, raw, source)
+    cfg: FleetConfig = from_dict(FleetConfig, raw, source)
     cfg.validate(source)
     return cfg
 
@@ -446,7 +460,7 @@ def to_dict(obj: Any) -> Any:
     return obj
 
 
-def from_dict(cls: type, raw: Mapping[str, Any], source: str, prefix: str = "") -> Any:
+def from_dict(cls: Any, raw: Mapping[str, Any], source: str, prefix: str = "") -> Any:
     """Build dataclass ``cls`` from ``raw``; unknown keys and wrong types are errors."""
     if not isinstance(raw, Mapping):
         raise ConfigError(f"expected a table, got {type(raw).__name__}", file=source, field=prefix.rstrip(".") or None)

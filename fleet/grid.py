@@ -144,7 +144,8 @@ def unique_cells(cells: np.ndarray) -> np.ndarray:
 def label_components(vertices: np.ndarray) -> np.ndarray:
     """Connected components of the vertex matrix under the planner's adjacency (int32, 0 = none)."""
     labels, _ = ndimage.label(vertices, structure=_FOUR)
-    return labels.astype(np.int32, copy=False)
+    components: np.ndarray = labels.astype(np.int32, copy=False)
+    return components
 
 
 def nearest_true(mask: np.ndarray, rc: tuple[int, int]) -> tuple[int, int] | None:
@@ -217,7 +218,8 @@ class GridGraph:
 
     def _evidence_of(self, occ: np.ndarray, known: np.ndarray) -> np.ndarray:
         if self.unknown_is_obstacle:
-            return occ | ~known
+            evidence: np.ndarray = occ | ~known
+            return evidence
         return occ
 
     # ------------------------------------------------------------------- geometry
@@ -323,8 +325,10 @@ class GridGraph:
         return unique_cells(changed)
 
     def update_state(self, origins: np.ndarray, ends: np.ndarray, hit: np.ndarray,
-                     free_margin_m: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
-        """:meth:`update`, also returning the cells whose (occ, known) changed.
+                     free_margin_m: float = 0.0, protect: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`update`, also returning the cells whose (occ, known) changed. ``protect``: flat
+        cells that no free ray of this update clears (evidence several robots saw, see
+        :class:`fleet.merge.Witnesses`).
 
         Returns (vertex-changed flat int64, state-changed flat int64).
         """
@@ -366,6 +370,11 @@ class GridGraph:
             mark[hit_cells] = True
             free = free[~mark[free]]
             mark[hit_cells] = False  # the scratch buffer is all-False between calls
+        if protect is not None and protect.size and free.size:
+            mark = self._scratch
+            mark[protect] = True
+            free = free[~mark[free]]
+            mark[protect] = False
         free_ch = unique_cells(free)
         occ = self.occ.reshape(-1)
         known = self.known.reshape(-1)
@@ -458,7 +467,7 @@ class GridGraph:
             self._clearable.reshape(-1)[cells] = new_occ | ~new_known
             vert = self.vertices.reshape(-1)
             new_v = (values & BIT_VERTEX) != 0
-            changed = cells[vert[cells] != new_v]
+            changed: np.ndarray = cells[vert[cells] != new_v]
             vert[cells] = new_v
             self._near_stale = True
             self.version = self.version + 1 if version is None else int(version)
@@ -543,7 +552,8 @@ class GridGraph:
 
 def encode_grid(grid: GridGraph) -> bytes:
     """The grid's snapshot as msgpack bytes (the blob of a MapSnapshot and of the file on disk)."""
-    return msgpack.packb(grid.snapshot(), use_bin_type=True)
+    blob: bytes = msgpack.packb(grid.snapshot(), use_bin_type=True)
+    return blob
 
 
 def decode_grid(blob: bytes) -> GridGraph:

@@ -67,7 +67,8 @@ class Message:
                 value = {"dt": arr.dtype.str, "sh": list(arr.shape), "b": arr.tobytes()}
             # Tuples need no list(): msgpack packs any tuple as an array, byte for byte as a list.
             out[name] = value
-        return msgpack.packb(out, use_bin_type=True)
+        packed: bytes = msgpack.packb(out, use_bin_type=True)
+        return packed
 
     @classmethod
     def decode(cls, payload: bytes) -> typing.Self:
@@ -144,7 +145,7 @@ def _absent(f: dataclasses.Field) -> Callable[[str], Any]:  # type: ignore[type-
         default = f.default
         return lambda name: default
     if f.default_factory is not dataclasses.MISSING:
-        return lambda name: f.default_factory()  # type: ignore[misc]
+        return lambda name: f.default_factory()  # type: ignore[misc, operator]
 
     def missing(name: str) -> Any:
         raise DecodeError("missing", field=name)
@@ -179,36 +180,40 @@ def _checker(hint: Any, meta: Mapping[str, Any]) -> _Check:
     if hint is float:
         lo, hi = meta.get("lo", -_BIG), meta.get("hi", _BIG)
 
-        def check_float(value: Any, name: str) -> float:
+        def check_float(value: object, name: str) -> float:
             if type(value) is float and lo <= value <= hi:  # NaN fails the comparison
                 return value
-            return _check(float, meta, value, name)
+            checked: float = _check(float, meta, value, name)
+            return checked
 
         return check_float
     if hint is int:
         lo_i, hi_i = meta.get("lo", -(2**63)), meta.get("hi", 2**63)
 
-        def check_int(value: Any, name: str) -> int:
+        def check_int(value: object, name: str) -> int:
             if type(value) is int and lo_i <= value <= hi_i:  # type(True) is bool, not int
                 return value
-            return _check(int, meta, value, name)
+            checked: int = _check(int, meta, value, name)
+            return checked
 
         return check_int
     if hint is bool:
 
-        def check_bool(value: Any, name: str) -> bool:
+        def check_bool(value: object, name: str) -> bool:
             if value is True or value is False:
                 return value
-            return _check(bool, meta, value, name)
+            checked: bool = _check(bool, meta, value, name)
+            return checked
 
         return check_bool
     if hint is str:
         max_len = meta.get("max_len", 256)
 
-        def check_str(value: Any, name: str) -> str:
+        def check_str(value: object, name: str) -> str:
             if type(value) is str and len(value) <= max_len:
                 return value
-            return _check(str, meta, value, name)
+            checked: str = _check(str, meta, value, name)
+            return checked
 
         return check_str
     if hint is np.ndarray:
@@ -232,14 +237,15 @@ def _tuple_checker(hint: Any, meta: Mapping[str, Any]) -> _Check:
     else:
         return lambda value, name: _check(hint, meta, value, name)
 
-    def check_tuple(value: Any, name: str) -> tuple[Any, ...]:
+    def check_tuple(value: object, name: str) -> tuple[Any, ...]:
         if type(value) is list and len(value) <= max_len:
             for v in value:
                 if not item_ok(v):
                     break
             else:
                 return tuple(value)
-        return _check(hint, meta, value, name)
+        checked: tuple[Any, ...] = _check(hint, meta, value, name)
+        return checked
 
     return check_tuple
 
@@ -424,6 +430,17 @@ class Reports(Message):
     KEY: ClassVar[str] = "world/reports"
     tick: int = _num(0, 2**62)
     robots: tuple[int, ...] = ()
+
+
+@dataclass(frozen=True, kw_only=True)
+class MapVersion(Message):
+    """The reply to a query on ``world/map_version``: the highest map version the world has
+    seen in a delta, and the tick it is on. A restarted map server asks for it when it starts,
+    to continue past that version at once instead of waiting for the next clock."""
+
+    KEY: ClassVar[str] = "world/map_version"
+    tick: int = _num(0, 2**62)
+    version: int = _num(0, 2**62)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -675,7 +692,7 @@ class ProcessStats(Message):
 
 
 ALL_MESSAGES: tuple[type[Message], ...] = (
-    Clock, Reports, RobotState, Scan, Collision, Obstacles, Command, RayBatch, RobotStatus, Report, Path, MapDelta,
+    Clock, Reports, MapVersion, RobotState, Scan, Collision, Obstacles, Command, RayBatch, RobotStatus, Report, Path, MapDelta,
     MapSnapshot,
     Task, SchedulerTick, ReplayClock, ProcessStats,
 )
@@ -707,6 +724,103 @@ def key_suffix(key: str, namespace: str | None = None) -> str | None:
 def key_of(cls: type[Message], **ids: Any) -> str:
     """The key suffix of ``cls`` with its placeholders filled (``key_of(Command, id=3)``)."""
     return cls.KEY.format(**ids)
+
+
+# --------------------------------------------------------------------------- the key table
+# Every key a process puts, subscribes to, queries or holds a token on is made here: from the
+# KEY of its message (key_of) or from the names below. The processes' routing tables, the
+# access-control policy (fleet/access/policy.py) and docs/protocol.md come from this table,
+# and tests/test_layering.py fails on a key spelled by hand anywhere else.
+
+#: One chunk of a key expression: ``key_of(Command, id=ANY)`` is every robot's commands.
+ANY = "*"
+#: Any number of chunks: ``under("world")`` is every key of the world.
+EVERYTHING = "**"
+#: Liveliness tokens live under ``alive/``: ``alive_key(robot_token(3))`` is ``alive/robot/3``.
+ALIVE = "alive"
+#: The services' names: their liveliness tokens, their stats keys and their identities.
+WORLD = "world"
+MAP_SERVER = "map_server"
+SCHEDULER = "scheduler"
+RECORDER = "recorder"
+#: A robot answers queries here with msgpack ``{"version": int, "hash": str}``: its replica.
+REPLICA_KEY = "robot/{id}/replica"
+
+
+def robot_token(robot_id: int | str) -> str:
+    """The liveliness token name of robot ``robot_id`` (``robot/3``; ``ANY``: every robot)."""
+    return f"robot/{robot_id}"
+
+
+def robot_of_token(token: str) -> int | None:
+    """The robot id of a token name ``robot/N``, else None."""
+    head, _, tail = token.partition("/")
+    return int(tail) if head == "robot" and tail.isdigit() else None
+
+
+def alive_key(token: str) -> str:
+    """The liveliness key of ``token`` under the namespace (``alive/map_server``)."""
+    return f"{ALIVE}/{token}"
+
+
+def stats_key(process: str) -> str:
+    """Where process ``process`` (``world``, ``robot3``) publishes its :class:`ProcessStats`."""
+    return key_of(ProcessStats, process=process)
+
+
+def is_stats_key(suffix: str) -> bool:
+    """Whether a key suffix is under the :class:`ProcessStats` keys (``stats/...``)."""
+    return suffix.startswith(_STATS_HEAD)
+
+
+_STATS_HEAD = ProcessStats.KEY.split("/", 1)[0] + "/"
+
+
+def replica_key(robot_id: int | str) -> str:
+    """The key robot ``robot_id`` answers replica queries on."""
+    return REPLICA_KEY.format(id=robot_id)
+
+
+def under(key: str) -> str:
+    """Every key below ``key`` (``world/**``)."""
+    return f"{key}/{EVERYTHING}"
+
+
+def key_head(cls: type[Message], **ids: Any) -> str:
+    """The key of ``cls`` without its last chunk (``robot/3`` for Command, ``world`` for Clock)."""
+    return key_of(cls, **ids).rsplit("/", 1)[0]
+
+
+#: The role of every robot in the tables below; ``{id}`` in a key stands for its own id.
+ROBOT = "robot"
+_OWN = "{id}"
+
+#: Per role, the key its process owns: it alone puts below it (and its own stats key).
+OWNS: dict[str, str] = {
+    WORLD: key_head(Clock),
+    MAP_SERVER: key_head(MapDelta),
+    SCHEDULER: key_head(SchedulerTick),
+    ROBOT: key_head(Command, id=_OWN),
+}
+#: Per role, the keys its process subscribes to.
+SUBSCRIBES: dict[str, tuple[str, ...]] = {
+    WORLD: (key_of(Command, id=ANY), key_of(MapDelta), key_of(SchedulerTick)),
+    MAP_SERVER: (key_of(RayBatch, id=ANY), key_of(Clock), key_of(RobotState, id=ANY), key_of(RobotStatus, id=ANY)),
+    SCHEDULER: (key_of(Report, id=ANY), key_of(Reports)),
+    ROBOT: (key_of(RobotState, id=_OWN), key_of(Scan, id=_OWN), key_of(Clock), key_of(MapDelta),
+            key_of(RobotStatus, id=ANY), key_of(Path, id=ANY), key_of(Task, id=_OWN)),
+}
+#: Per role, the keys its process answers queries on (a queryable).
+SERVES: dict[str, tuple[str, ...]] = {MAP_SERVER: (key_of(MapSnapshot),), WORLD: (key_of(MapVersion),)}
+#: Per role, the keys its process sends queries to.
+QUERIES: dict[str, tuple[str, ...]] = {ROBOT: (key_of(MapSnapshot),), MAP_SERVER: (key_of(MapVersion),)}
+
+
+def role_keys(table: Mapping[str, Any], role: str, robot_id: int | str | None = None) -> tuple[str, ...]:
+    """The keys of ``role`` in one of the tables above, ``{id}`` filled with ``robot_id``."""
+    entry = table.get(role, ())
+    keys = (entry,) if isinstance(entry, str) else tuple(entry)
+    return tuple(k.replace(_OWN, str(robot_id)) for k in keys)
 
 
 def protocol_markdown() -> str:

@@ -244,7 +244,7 @@ def _strips(u0: np.ndarray, u1: np.ndarray, shape: tuple[int, int], work: Worksp
             clipped = _clip_exactly((u0[i, 0], u0[i, 1]), (u1[i, 0], u1[i, 1]), box)
             # A segment that misses the box becomes a point outside the grid (no cell).
             u0[i], u1[i] = clipped if clipped is not None else ((box[0], box[2]), (box[0], box[2]))
-        out0[both_out] = False
+        out0[both_out] = False  # type: ignore[index]  # any(axis=1) of a 2-d array is an array
     # Per ray, a = major axis, b = minor axis (|da| >= |db|, so |slope| <= 1).
     xmajor = np.abs(u1[:, 0] - u0[:, 0]) >= np.abs(u1[:, 1] - u0[:, 1])
     a0 = np.where(xmajor, u0[:, 0], u0[:, 1])

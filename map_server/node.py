@@ -20,186 +20,247 @@ import zenoh
 
 from fleet.config import FleetConfig
 from fleet.grid import GridGraph, encode_grid
-from fleet.messages import Clock, MapDelta, MapSnapshot, RayBatch
+from fleet.merge import MapMerger, RayLimits
+from fleet.messages import (ANY, MAP_SERVER, Clock, MapDelta, MapSnapshot, MapVersion, RayBatch, RobotState, RobotStatus,
+                            alive_key, key_of, robot_of_token, robot_token)
 from fleet.runtime.node import Node
+from fleet.runtime.routes import Routes, on_liveliness, on_message
 
 SNAPSHOT_FILE = "map_snapshot.msgpack"
+#: Wall seconds between two questions to the world for the fleet's map version, until one is answered.
+ASK_VERSION_EVERY_S = 0.5
+#: Ticks of poses kept per robot for the origin check of its ray batches.
+POSE_HISTORY = 16
 #: A delta carries the content hash when its version is a multiple of this.
 HASH_EVERY = 10
 
 
-class MapMerger:
-    """The pure part of the map server: which batches to merge when, in which order."""
+def fetch_map_version(session: zenoh.Session, namespace: str, timeout_s: float) -> MapVersion | None:
+    """Ask the world for the highest map version the fleet has seen; None if no world answers."""
+    try:
+        for reply in session.get(f"{namespace}/{key_of(MapVersion)}", timeout=timeout_s):
+            if reply.ok is not None:
+                return MapVersion.decode(reply.ok.payload.to_bytes())
+    except Exception:
+        return None
+    return None
 
-    def __init__(self, grid: GridGraph, free_margin_m: float = 0.0) -> None:
-        self.grid = grid
-        self.free_margin_m = free_margin_m
-        self.tick = 0  # the next tick to merge
-        self.pending: dict[int, dict[int, RayBatch]] = {}  # tick -> robot -> batch
 
-    def add(self, batch: RayBatch) -> None:
-        self.pending.setdefault(batch.tick, {})[batch.robot_id] = batch
+class MapServerProcess:
+    """The map server as a process: one ``on_<message>`` method per message it takes, the
+    wiring to keys in :attr:`routes`, the merge itself in :class:`MapMerger`."""
 
-    def ready(self, tick: int, expected: set[int]) -> bool:
-        return expected.issubset(self.pending.get(tick, {}))
+    def __init__(self, session: zenoh.Session, namespace: str, cfg: FleetConfig, grid: GridGraph,
+                 state_dir: Path | None, stop: threading.Event, log: logging.Logger,
+                 wall_clock: Callable[[], float] = time.monotonic) -> None:
+        self.session, self.namespace, self.cfg, self.grid = session, namespace, cfg, grid
+        self.state_dir, self.stop, self.log, self.wall_clock = state_dir, stop, log, wall_clock
+        self.node = Node(session, namespace, "map_server", log, stop)
+        dt_s = cfg.controller.sample_time_s
+        scan_every = max(1, round(1.0 / (cfg.lidar.rate_hz * dt_s)))
+        # Lockstep merges tick k before the world steps it, so an honest batch is at most one
+        # LiDAR period past the newest clock; four periods leave room for reordering.
+        self.merger = MapMerger(grid, cfg.grid.free_margin_m, window_ticks=4 * scan_every + 4,
+                                witness_ticks=round(cfg.map_server.witness_window_s / dt_s))
+        self.limits = RayLimits(n_rays=cfg.lidar.n_rays, range_max_m=cfg.lidar.range_max_m,
+                                origin_tolerance_m=cfg.robot.footprint_radius_m, speed_mps=cfg.robot.v_max_mps,
+                                dt_s=dt_s)
+        # Each robot's pose of recent ticks: {robot: {tick: (x, y)}}, from the world's states
+        # (or, on a floor without a simulated world, from the robot's own statuses).
+        self.poses: dict[int, dict[int, tuple[float, float]]] = {}
+        self.state_seen: set[int] = set()  # robots whose RobotState (ground truth) has come
+        self.seq = 0
+        self.last_stamp_s = 0.0  # the newest clock's stamp (simulated s)
+        self.lock = threading.Lock()  # the queryable runs on a Zenoh thread and reads the grid
+        self.lockstep = True
+        self.synced = False  # whether the versions have been checked against the fleet's (first clock)
+        self.expect: dict[int, tuple[set[int], float]] = {}  # tick -> (robots, wall time the clock came)
+        self.gone: set[int] = set()  # robots whose token went away (not: not yet seen)
+        self.now_s = wall_clock()  # wall time of the current pass of the loop
+        self.routes = Routes(self.node, {
+            key_of(RayBatch, id=ANY): on_message(RayBatch, self.on_rays),
+            key_of(Clock): on_message(Clock, self.on_clock),
+            key_of(RobotState, id=ANY): on_message(RobotState, self.on_state),
+            key_of(RobotStatus, id=ANY): on_message(RobotStatus, self.on_status),
+            alive_key(robot_token(ANY)): on_liveliness(self.on_robot_liveliness),
+        })
 
-    def merge(self, batches: list[RayBatch]) -> tuple[np.ndarray, np.ndarray, int]:
-        """Merge ``batches`` (in the order given) as one update; returns (cells, values, rays)."""
-        batches = [b for b in batches if len(b.hit)]
-        if batches:
-            origins = np.concatenate([np.broadcast_to(b.origin, (len(b.hit), 2)) for b in batches])
-            ends = np.concatenate([b.ends.astype(np.float64) for b in batches])
-            hit = np.concatenate([b.hit.astype(bool) for b in batches])
-            changed = self.grid.update(origins, ends, hit, free_margin_m=self.free_margin_m)
+    # ------------------------------------------------------------------ messages and queries
+    def on_snapshot_query(self, query: zenoh.Query) -> None:
+        with self.lock:
+            snap = MapSnapshot(stamp=self.last_stamp_s, seq=self.seq, version=self.grid.version, tick=self.merger.tick,
+                               hash=self.grid.content_hash(), blob=encode_grid(self.grid))
+        query.reply(query.key_expr, snap.encode())
+
+    def on_robot_liveliness(self, token: str, alive: bool) -> None:
+        rid = robot_of_token(token)
+        if rid is not None:
+            (self.gone.discard if alive else self.gone.add)(rid)
+            if not alive:
+                self.log.info("robot %d is gone: its batches are not waited for", rid)
+
+    def on_state(self, key: str, state: RobotState) -> None:
+        self.state_seen.add(state.robot_id)
+        self.note_pose(state.robot_id, state.tick, state.x, state.y)
+
+    def on_status(self, key: str, status: RobotStatus) -> None:
+        if key == key_of(RobotStatus, id=status.robot_id) and status.robot_id not in self.state_seen:
+            self.note_pose(status.robot_id, status.tick, status.x, status.y)
+
+    def note_pose(self, rid: int, tick: int, x: float, y: float) -> None:
+        hist = self.poses.setdefault(rid, {})
+        if tick in hist or (hist and tick < max(hist) - POSE_HISTORY):
+            return
+        hist[tick] = (x, y)
+        if len(hist) > POSE_HISTORY:
+            del hist[min(hist)]
+
+    def pose_for(self, rid: int, tick: int) -> tuple[int, float, float] | None:
+        """The robot's known pose nearest to ``tick``: (tick, x, y), or None."""
+        hist = self.poses.get(rid)
+        if not hist:
+            return None
+        t = tick if tick in hist else min(hist, key=lambda t: abs(t - tick))
+        x, y = hist[t]
+        return t, x, y
+
+    def on_clock(self, key: str, clock: Clock) -> None:
+        self.merger.latest = max(self.merger.latest, clock.tick)
+        self.lockstep = clock.lockstep
+        self.last_stamp_s = max(self.last_stamp_s, clock.stamp)
+        if not self.synced:
+            self.continue_versions(clock.map_version, clock.tick, clock.stamp)
+        if self.lockstep and clock.scan and clock.tick >= self.merger.tick:
+            self.expect[clock.tick] = (set(clock.robots), self.now_s)
+
+    def on_rays(self, key: str, batch: RayBatch) -> None:
+        if key != key_of(RayBatch, id=batch.robot_id):
+            self.node.rejections.reject(key, f"robot {batch.robot_id} published under another robot's key")
+            return
+        why = self.limits.check(batch, self.pose_for(batch.robot_id, batch.tick))
+        if why is not None:
+            self.node.rejections.reject(key, f"ray batch of robot {batch.robot_id}, tick {batch.tick}: {why}")
+            # Counted as "done with the tick" with nothing to merge: a bad batch must not
+            # make lockstep wait for one that will never come.
+            batch = RayBatch(stamp=batch.stamp, seq=batch.seq, robot_id=batch.robot_id, tick=batch.tick)
+        if self.lockstep:
+            if batch.tick >= self.merger.tick and not self.merger.add(batch):
+                self.node.rejections.reject(key, f"ray batch of robot {batch.robot_id} for tick {batch.tick}: more "
+                                                 f"than {self.merger.window_ticks} ticks past {self.merger.latest}")
         else:
-            changed = self.grid.update(np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0, bool))
-        cells, values = self.grid.delta(changed)
-        return cells, values, sum(len(b.hit) for b in batches)
+            with self.lock:
+                cells, values, rays = self.merger.merge([batch])
+            self.publish(cells, values, rays, batch.tick, batch.stamp)
 
-    def merge_tick(self, tick: int) -> tuple[np.ndarray, np.ndarray, int]:
-        """Merge every batch of ``tick`` in robot-id order and forget older ticks."""
-        batches = self.pending.pop(tick, {})
-        for old in [t for t in self.pending if t < tick]:
-            del self.pending[old]
-        self.tick = tick + 1
-        return self.merge([batches[r] for r in sorted(batches)])
+    # ------------------------------------------------------------------ the rest
+    def publish(self, cells: np.ndarray, values: np.ndarray, rays: int, tick: int, stamp: float,
+                full_hash: bool = False) -> None:
+        self.seq += 1
+        grid = self.grid
+        # The content hash costs a pass over the whole grid: send it every HASH_EVERY versions
+        # (replicas check their own against it then), and an empty string in between.
+        digest = grid.content_hash() if full_hash or grid.version % HASH_EVERY == 0 else ""
+        delta = MapDelta(stamp=stamp, seq=self.seq, version=grid.version, tick=tick, cells=cells.astype(np.int32),
+                         values=values.astype(np.uint8), hash=digest, rays=rays)
+        # A replica cannot do without a delta: block rather than drop.
+        self.node.put(key_of(MapDelta), delta, drop=False)
+
+    def persist(self) -> None:
+        if self.state_dir is None:
+            return
+        self.state_dir.mkdir(parents=True, exist_ok=True)
+        tmp = self.state_dir / (SNAPSHOT_FILE + ".tmp")
+        with self.lock:
+            tmp.write_bytes(encode_grid(self.grid))
+        tmp.replace(self.state_dir / SNAPSHOT_FILE)  # atomic: a crash never leaves half a snapshot
+
+    def ask_world_version(self) -> bool:
+        """Ask the world for the fleet's map version and continue past it; False if no world answered."""
+        answer = fetch_map_version(self.session, self.namespace, 1.0)
+        if answer is None:
+            return False
+        self.continue_versions(answer.version, answer.tick, answer.stamp)
+        return True
+
+    def continue_versions(self, fleet_version: int | None, tick: int = 0, stamp: float = 0.0) -> None:
+        """Make this server's versions follow every version the fleet has seen (``fleet_version``;
+        None: nobody has seen any), at the world's ``tick`` and ``stamp``.
+
+        A server restarted from its last snapshot (or from the prior map) is behind the
+        versions its previous run published: the world knows the highest one seen (its
+        answer to ``world/map_version``, and its clock). Jump past it with an empty delta
+        carrying the full hash, so that versions stay monotonic, a replica still on the old
+        numbering finds a gap (or a hash that differs) and reloads the snapshot, and lockstep
+        robots waiting for the clock's version go on.
+        """
+        self.synced = True
+        grid = self.grid
+        if fleet_version is not None and fleet_version >= grid.version and fleet_version > 0:
+            before = grid.version
+            with self.lock:
+                grid.version = fleet_version + 1
+            self.publish(np.zeros(0, np.int32), np.zeros(0, np.uint8), 0, tick, stamp, full_hash=True)
+            self.log.warning("the fleet has seen map version %d, this server started at %d: continuing at %d",
+                             fleet_version, before, grid.version)
+
+    def merge_ready_ticks(self) -> None:
+        """Lockstep: merge tick k once every live robot the clock lists has sent its batch
+        (or it is late beyond the lockstep wait), in tick order."""
+        wait_s = self.cfg.world.lockstep_wait_s
+        for tick in sorted(self.expect):
+            robots, since = self.expect[tick]
+            late = self.now_s - since > wait_s
+            if not (self.merger.ready(tick, robots - self.gone) or late):
+                break
+            if late:
+                self.log.warning("tick %d: merging without %s (late)", tick,
+                                 sorted(robots - set(self.merger.pending.get(tick, {}))))
+            with self.lock:
+                cells, values, rays = self.merger.merge_tick(tick)
+            del self.expect[tick]
+            self.publish(cells, values, rays, tick, self.last_stamp_s)
+
+    def run(self) -> GridGraph:
+        """Serve until ``stop`` is set; returns the final grid."""
+        queryable = self.session.declare_queryable(f"{self.namespace}/{key_of(MapSnapshot)}", self.on_snapshot_query)
+        try:
+            self.routes.subscribe()
+            # Before the token: a world that runs already says which version the fleet is at,
+            # and robots that see the token come back reload a snapshot past it. (Waiting for
+            # the next clock instead could wait for ever: a lockstep world whose clock came
+            # before this server's subscription waits for the robots, and they for the version.)
+            self.ask_world_version()
+            self.node.declare_alive(MAP_SERVER)
+            self.log.info("serving the map: version %d, hash %s", self.grid.version, self.grid.content_hash()[:12])
+            last_persist = last_stats = started = last_ask = self.wall_clock()
+            while not self.stop.is_set():
+                item = self.node.get(0.05)
+                self.now_s = now = self.wall_clock()
+                if not self.synced and now - last_ask >= ASK_VERSION_EVERY_S:
+                    last_ask = now
+                    self.ask_world_version()
+                if not self.synced and now - started > self.cfg.world.lockstep_wait_s + 1.0:
+                    self.continue_versions(None)  # no world runs: nobody has seen other versions
+                if now - last_persist >= self.cfg.map_server.snapshot_interval_s:
+                    self.persist()
+                    last_persist = now
+                if now - last_stats >= 5.0:
+                    self.node.publish_stats(self.last_stamp_s)
+                    last_stats = now
+                if item is not None:
+                    self.routes.dispatch(*item)
+                self.merge_ready_ticks()
+            self.persist()
+            self.node.publish_stats(self.last_stamp_s, final=True)
+            self.log.info("stopped at version %d, hash %s", self.grid.version, self.grid.content_hash()[:12])
+            return self.grid
+        finally:
+            queryable.undeclare()
+            self.node.close()
 
 
 def run_map_server(session: zenoh.Session, namespace: str, cfg: FleetConfig, grid: GridGraph,
                    state_dir: Path | None, stop: threading.Event, log: logging.Logger,
                    wall_clock: Callable[[], float] = time.monotonic) -> GridGraph:
     """Serve ``grid`` until ``stop`` is set; returns the final grid."""
-    node = Node(session, namespace, "map_server", log, stop)
-    merger = MapMerger(grid, cfg.grid.free_margin_m)
-    seq = 0
-    last_stamp = 0.0
-    lock = threading.Lock()  # the queryable runs on a Zenoh thread and reads the grid
-
-    def on_query(query: zenoh.Query) -> None:
-        with lock:
-            snap = MapSnapshot(stamp=last_stamp, seq=seq, version=grid.version, tick=merger.tick,
-                               hash=grid.content_hash(), blob=encode_grid(grid))
-        query.reply(query.key_expr, snap.encode())
-
-    def publish(cells: np.ndarray, values: np.ndarray, rays: int, tick: int, stamp: float,
-                full_hash: bool = False) -> None:
-        nonlocal seq
-        seq += 1
-        # The content hash costs a pass over the whole grid: send it every HASH_EVERY versions
-        # (replicas check their own against it then), and an empty string in between.
-        digest = grid.content_hash() if full_hash or grid.version % HASH_EVERY == 0 else ""
-        delta = MapDelta(stamp=stamp, seq=seq, version=grid.version, tick=tick, cells=cells.astype(np.int32),
-                         values=values.astype(np.uint8), hash=digest, rays=rays)
-        # A replica cannot do without a delta: block rather than drop.
-        node.put("map/delta", delta, drop=False)
-
-    def persist() -> None:
-        if state_dir is None:
-            return
-        state_dir.mkdir(parents=True, exist_ok=True)
-        tmp = state_dir / (SNAPSHOT_FILE + ".tmp")
-        with lock:
-            tmp.write_bytes(encode_grid(grid))
-        tmp.replace(state_dir / SNAPSHOT_FILE)  # atomic: a crash never leaves half a snapshot
-
-    def continue_versions(clock: Clock | None) -> None:
-        """Make this server's versions follow every version the fleet has seen.
-
-        A server restarted from its last snapshot (or from the prior map) is behind the
-        versions its previous run published: the world's clock carries the highest one
-        seen. Jump past it with an empty delta carrying the full hash, so that versions stay
-        monotonic, a replica still on the old numbering finds a gap (or a hash that differs)
-        and reloads the snapshot, and lockstep robots waiting for the clock's version go on.
-        """
-        nonlocal synced
-        synced = True
-        if clock is not None and clock.map_version >= grid.version and clock.map_version > 0:
-            before = grid.version
-            with lock:
-                grid.version = clock.map_version + 1
-            publish(np.zeros(0, np.int32), np.zeros(0, np.uint8), 0, clock.tick, clock.stamp, full_hash=True)
-            log.warning("the fleet has seen map version %d, this server started at %d: continuing at %d",
-                        clock.map_version, before, grid.version)
-
-    synced = False  # whether the versions have been checked against the fleet's (first clock)
-    queryable = session.declare_queryable(f"{namespace}/map/snapshot", on_query)
-    try:
-        node.subscribe("robot/*/rays")
-        node.subscribe("world/clock")
-        node.declare_alive("map_server")
-        log.info("serving the map: version %d, hash %s", grid.version, grid.content_hash()[:12])
-        node.subscribe_liveliness("robot/*")
-        lockstep = True
-        expect: dict[int, tuple[set[int], float]] = {}  # tick -> (robots, wall time the clock came)
-        gone: set[int] = set()  # robots whose token went away (not: not yet seen)
-        last_persist = wall_clock()
-        last_stats = wall_clock()
-        started = wall_clock()
-        while not stop.is_set():
-            item = node.get(0.05)
-            now = wall_clock()
-            if not synced and now - started > cfg.world.lockstep_wait_s + 1.0:
-                continue_versions(None)  # no world runs: nobody has seen other versions
-            if now - last_persist >= cfg.map_server.snapshot_interval_s:
-                persist()
-                last_persist = now
-            if now - last_stats >= 5.0:
-                node.publish_stats(last_stamp)
-                last_stats = now
-            if item is not None:
-                key, payload = item
-                if key.startswith("!alive/robot/"):
-                    rid = _int_or_none(key.rsplit("/", 1)[-1])
-                    if rid is not None:
-                        (gone.discard if payload == b"1" else gone.add)(rid)
-                        if payload != b"1":
-                            log.info("robot %d is gone: its batches are not waited for", rid)
-                elif key == "world/clock":
-                    msg = node.decode(Clock, key, payload)
-                    if msg is not None:
-                        lockstep = msg.lockstep
-                        last_stamp = max(last_stamp, msg.stamp)
-                        if not synced:
-                            continue_versions(msg)
-                        if lockstep and msg.scan and msg.tick >= merger.tick:
-                            expect[msg.tick] = (set(msg.robots), now)
-                elif key.endswith("/rays"):
-                    batch = node.decode(RayBatch, key, payload)
-                    if batch is None:
-                        continue
-                    if key != f"robot/{batch.robot_id}/rays":
-                        node.rejections.reject(key, f"robot {batch.robot_id} published under another robot's key")
-                        continue
-                    if lockstep:
-                        if batch.tick >= merger.tick:
-                            merger.add(batch)
-                    else:
-                        with lock:
-                            cells, values, rays = merger.merge([batch])
-                        publish(cells, values, rays, batch.tick, batch.stamp)
-            # Lockstep: merge tick k once every live robot the clock lists has sent its batch
-            # (or it is late beyond the lockstep wait), in tick order.
-            for tick in sorted(expect):
-                robots, since = expect[tick]
-                if not (merger.ready(tick, robots - gone) or now - since > cfg.world.lockstep_wait_s):
-                    break
-                if now - since > cfg.world.lockstep_wait_s:
-                    log.warning("tick %d: merging without %s (late)", tick, sorted(robots - set(merger.pending.get(tick, {}))))
-                with lock:
-                    cells, values, rays = merger.merge_tick(tick)
-                del expect[tick]
-                publish(cells, values, rays, tick, last_stamp)
-        persist()
-        node.publish_stats(last_stamp, final=True)
-        log.info("stopped at version %d, hash %s", grid.version, grid.content_hash()[:12])
-        return grid
-    finally:
-        queryable.undeclare()
-        node.close()
-
-
-def _int_or_none(text: str) -> int | None:
-    try:
-        return int(text)
-    except ValueError:
-        return None
+    return MapServerProcess(session, namespace, cfg, grid, state_dir, stop, log, wall_clock).run()

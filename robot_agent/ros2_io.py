@@ -38,7 +38,7 @@ import numpy as np
 
 from fleet.config import FleetConfig
 from fleet.errors import FleetError
-from fleet.messages import Clock, Command, Message, RobotState, Scan
+from fleet.messages import Clock, Command, Message, RobotState, Scan, key_of
 
 if TYPE_CHECKING:
     import zenoh
@@ -155,18 +155,18 @@ class Ros2IoCore:
             _, spose, _, _ = min(self._odoms, key=lambda o: abs(o[0] - ts))
             lx, ly, lth = compose(spose, self.link.laser_offset)
             self.seq += 1
-            out.append((f"world/robot/{rid}/scan", Scan(
+            out.append((key_of(Scan, id=rid), Scan(
                 stamp=t, seq=self.seq, robot_id=rid, tick=k, x=lx, y=ly, theta=lth, angle_min=float(scan.angle_min),
                 angle_increment=max(float(scan.angle_increment), 1e-6), range_min=float(scan.range_min),
                 range_max=float(scan.range_max),
                 ranges=clean_ranges(scan.ranges, float(scan.range_min), float(scan.range_max)))))
         self.seq += 1
-        out.append((f"world/robot/{rid}/state", RobotState(
+        out.append((key_of(RobotState, id=rid), RobotState(
             stamp=t, seq=self.seq, robot_id=rid, tick=k, x=pose[0], y=pose[1], theta=pose[2], v=v, w=w,
             scan=scan is not None, collisions=0)))
         self.seq += 1
-        out.append(("world/clock", Clock(stamp=t, seq=self.seq, tick=k, dt_s=self.dt_s, lockstep=False,
-                                         scan=scan is not None, map_version=0, robots=(rid,))))
+        out.append((key_of(Clock), Clock(stamp=t, seq=self.seq, tick=k, dt_s=self.dt_s, lockstep=False,
+                                          scan=scan is not None, map_version=0, robots=(rid,))))
         return out
 
     def twist(self, v: float, w: float, t_ros_s: float) -> tuple[str, Any]:
@@ -215,7 +215,7 @@ def run_ros2_io(fleet_session: zenoh.Session, ros_session: zenoh.Session, namesp
         ros.subscribe(link.odom_topic, T.ODOMETRY, on_odom)
         ros.subscribe(link.scan_topic, T.LASER_SCAN, on_scan, qos=rmw.SENSOR_DATA)
         cmd_pub = ros.publisher(link.cmd_topic, T.TWIST_STAMPED if link.cmd_stamped else T.TWIST)
-        node.subscribe(f"robot/{rid}/cmd")
+        node.subscribe(key_of(Command, id=rid))
         log.info("ros2 link up: robot %d <-> %s (domain %d): %s, %s, %s", rid, ros.info.namespace, link.domain_id,
                  ros.resolve(link.odom_topic), ros.resolve(link.scan_topic), cmd_pub.key)
         last_cmd = wall_clock()
@@ -231,11 +231,11 @@ def run_ros2_io(fleet_session: zenoh.Session, ros_session: zenoh.Session, namesp
                         continue
                     out = core.on_odom(msg)
                 for suffix, m in out:
-                    node.put(suffix, m, drop=suffix != "world/clock")
+                    node.put(suffix, m, drop=suffix != key_of(Clock))
             item = node.get(0.0)
             while item is not None:
                 key, payload = item
-                if key == f"robot/{rid}/cmd":
+                if key == key_of(Command, id=rid):
                     cmd = node.decode(Command, key, payload)
                     if cmd is not None and cmd.robot_id == rid:
                         cmd_pub.put(core.twist(cmd.v, cmd.w, clock())[1])

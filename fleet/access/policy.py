@@ -37,6 +37,10 @@ from typing import Any, Literal
 
 from fleet.access.certs import SERVICE_NAMES, make_certificates, robot_name
 from fleet.errors import ConfigError
+from fleet.limits import MAX_GRID_CELLS
+from fleet.messages import (ALIVE, ALL_MESSAGES, ANY, EVERYTHING, MAP_SERVER, OWNS, QUERIES, RECORDER, ROBOT, SCHEDULER,
+                            SERVES, SUBSCRIBES, WORLD, MapSnapshot, alive_key, key_of, robot_token, role_keys, stats_key,
+                            under)
 
 IdentifyBy = Literal["username", "cert"]
 Security = Literal["none", "tls", "usrpwd", "tls-usrpwd", "mtls"]
@@ -129,6 +133,47 @@ def _token(key: str) -> list[Grant]:
     return [Grant("liveliness token", "ingress", ("liveliness_token",), (key,))]
 
 
+def _role_table_grants(role: str, ns: str, robot_id: int | str | None, identity: str) -> list[Grant]:
+    """What ``role`` does by the key table of :mod:`fleet.messages`: put below the key it owns
+    and on its stats key, hold its token, read what it subscribes to, answer and send its
+    queries."""
+    def full(table: dict[str, Any]) -> tuple[str, ...]:
+        return tuple(f"{ns}/{k}" for k in role_keys(table, role, robot_id))
+
+    token = robot_token(robot_id) if role == ROBOT else role
+    if role == ROBOT:
+        # Exactly the protocol's keys under the robot's own prefix, not robot/N/**: a key the
+        # protocol does not define (robot/1/anything) is refused at the router.
+        owned = tuple(f"{ns}/{k}" for k in robot_keys(robot_id if robot_id is not None else ANY))
+    else:
+        owned = tuple(f"{ns}/{under(k)}" for k in role_keys(OWNS, role, robot_id))
+    grants = [*_writes((*owned, f"{ns}/{stats_key(identity)}")), *_token(f"{ns}/{alive_key(token)}"),
+              *_reads(full(SUBSCRIBES))]
+    for keys in _by_head(full(QUERIES), ns):
+        what = keys[0][len(ns) + 1:].split("/", 1)[0]  # named as before: "query map", "map replies"
+        grants += [Grant(f"query {what}", "ingress", ("query",), keys), Grant(f"{what} replies", "egress", ("reply",), keys)]
+    for keys in _by_head(full(SERVES), ns):
+        what = keys[0][len(ns) + 1:].split("/", 1)[0]
+        grants += [Grant(f"serve {what}", "ingress", ("declare_queryable", "reply"), keys),
+                   Grant(f"{what} queries", "egress", ("query",), keys)]
+    return grants
+
+
+def robot_keys(robot_id: int | str) -> tuple[str, ...]:
+    """The keys robot ``robot_id`` publishes: every message key under ``robot/{id}/``."""
+    own = role_keys(OWNS, ROBOT, robot_id)[0]
+    return tuple(cls.KEY.replace("{id}", str(robot_id)) for cls in ALL_MESSAGES
+                 if cls.KEY.replace("{id}", str(robot_id)).startswith(own + "/"))
+
+
+def _by_head(keys: tuple[str, ...], ns: str) -> list[tuple[str, ...]]:
+    """``keys`` grouped by their first chunk under ``ns`` (one pair of rules per group)."""
+    groups: dict[str, list[str]] = {}
+    for k in keys:
+        groups.setdefault(k[len(ns) + 1:].split("/", 1)[0], []).append(k)
+    return [tuple(g) for g in groups.values()]
+
+
 def role_grants(name: str, ns: str) -> list[Grant]:
     """What identity ``name`` (a role or ``robotN``) may do in namespace ``ns``.
 
@@ -136,43 +181,27 @@ def role_grants(name: str, ns: str) -> list[Grant]:
     from :func:`common_grants`.
     """
     m = re.fullmatch(r"robot([1-9]\d*)", name)
-    snapshot = f"{ns}/map/snapshot"
     if m is not None:
-        n = m.group(1)
-        return [
-            *_writes((f"{ns}/robot/{n}/**", f"{ns}/stats/{name}")),
-            *_token(f"{ns}/alive/robot/{n}"),
-            *_reads((f"{ns}/world/robot/{n}/*", f"{ns}/world/clock", f"{ns}/map/delta", f"{ns}/robot/*/status",
-                     f"{ns}/robot/*/path", f"{ns}/scheduler/task/{n}")),
-            Grant("query map", "ingress", ("query",), (snapshot,)),
-            Grant("map replies", "egress", ("reply",), (snapshot,)),
-        ]
-    if name == "world":
-        return [*_writes((f"{ns}/world/**", f"{ns}/stats/world")), *_token(f"{ns}/alive/world"),
-                *_reads((f"{ns}/robot/*/cmd", f"{ns}/map/delta", f"{ns}/scheduler/tick"))]
-    if name == "map_server":
-        return [*_writes((f"{ns}/map/**", f"{ns}/stats/map_server")), *_token(f"{ns}/alive/map_server"),
-                *_reads((f"{ns}/robot/*/rays", f"{ns}/world/clock")),
-                Grant("serve map", "ingress", ("declare_queryable", "reply"), (snapshot,)),
-                Grant("map queries", "egress", ("query",), (snapshot,))]
-    if name == "scheduler":
-        return [*_writes((f"{ns}/scheduler/**", f"{ns}/stats/scheduler")), *_token(f"{ns}/alive/scheduler"),
-                *_reads((f"{ns}/robot/*/report", f"{ns}/world/reports"))]
-    if name == "recorder":
-        return [*_token(f"{ns}/alive/recorder"), *_reads((f"{ns}/**",))]
+        return _role_table_grants(ROBOT, ns, m.group(1), name)
+    if name in (WORLD, MAP_SERVER, SCHEDULER):
+        return _role_table_grants(name, ns, None, name)
+    if name == RECORDER:
+        return [*_token(f"{ns}/{alive_key(RECORDER)}"), *_reads((f"{ns}/{EVERYTHING}",))]
     if name == "admin":
         # An operator's read-only view: everything, and the map snapshot; it publishes nothing.
-        return [*_reads((f"{ns}/**",)), Grant("query map", "ingress", ("query",), (snapshot,)),
-                Grant("map replies", "egress", ("reply",), (snapshot,))]
+        snapshot = (f"{ns}/{key_of(MapSnapshot)}",)
+        return [*_reads((f"{ns}/{EVERYTHING}",)), Grant("query map", "ingress", ("query",), snapshot),
+                Grant("map replies", "egress", ("reply",), snapshot)]
     raise ConfigError(f"unknown identity {name!r} (expected one of {', '.join(ROLE_NAMES)} or robotN)", field="identity")
 
 
 def common_grants(ns: str) -> list[Grant]:
     """Liveliness reads and declaration forwarding, which every fleet identity needs."""
+    alive = (f"{ns}/{under(ALIVE)}",)
     return [
-        Grant("watch liveliness", "ingress", ("declare_liveliness_subscriber", "liveliness_query"), (f"{ns}/alive/**",)),
-        Grant("see liveliness", "egress", ("liveliness_token",), (f"{ns}/alive/**",)),
-        Grant("hear declarations", "egress", ("declare_subscriber", "declare_queryable"), (f"{ns}/**",)),
+        Grant("watch liveliness", "ingress", ("declare_liveliness_subscriber", "liveliness_query"), alive),
+        Grant("see liveliness", "egress", ("liveliness_token",), alive),
+        Grant("hear declarations", "egress", ("declare_subscriber", "declare_queryable"), (f"{ns}/{EVERYTHING}",)),
     ]
 
 
@@ -317,20 +346,56 @@ def _tls(mode: Security) -> bool:
     return mode in ("tls", "tls-usrpwd", "mtls")
 
 
-def router_config(security: Security, paths: Paths = Paths(), acl: dict[str, Any] | None = None) -> dict[str, Any]:
+def message_size_limit(n_cells: int) -> int:
+    """The router's ``transport/link/rx/max_message_size`` (bytes) for a grid of ``n_cells``:
+    its snapshot reply (two bit-packed layers; zlib adds at most a few per mille, msgpack a
+    few hundred bytes) with 5 % and 64 KiB to spare, and never below the 4 MiB that the
+    largest other message needs (a Path at most 1.6 MB, a RayBatch 0.9 MB by their codecs)."""
+    return max(4 * 1024 * 1024, int(1.05 * 2 * ((n_cells + 7) // 8)) + 65536)
+
+
+#: For the largest grid the fleet builds (fleet.limits.MAX_GRID_CELLS): 26.3 MB.
+MAX_MESSAGE_BYTES = message_size_limit(MAX_GRID_CELLS)
+#: Each robot key passes the router at most this often per client: lockstep reaches about
+#: 80 ticks/s with 3 robots and a few hundred with one, one message per key and tick.
+ROBOT_KEY_RATE_HZ = 1000.0
+
+
+def router_limits(robot_ids: Sequence[int] = (), namespace: str = EVERYTHING, *,
+                  max_message_size_b: int = MAX_MESSAGE_BYTES, rate_hz: float = ROBOT_KEY_RATE_HZ) -> dict[str, Any]:
+    """What the router itself enforces on every client: the largest message it reassembles
+    (``transport/link/rx/max_message_size``), and for each robot of ``robot_ids`` a maximum
+    rate of each of its keys (``downsampling`` on ingress: a sample closer than 1/rate_hz
+    to the previous one on the same rule and link is dropped). One rule per robot and key,
+    since Zenoh keeps one time per rule and link: a rule on ``robot/*/status`` would let a
+    session that replays a log (several robots' statuses in the same millisecond) pass only
+    the first. ``namespace``: the fleet's, or ``**`` for any."""
+    conf: dict[str, Any] = {"transport": {"link": {"rx": {"max_message_size": int(max_message_size_b)}}}}
+    rules = [{"key_expr": f"{namespace}/{k}", "freq": float(rate_hz)} for r in sorted(set(robot_ids))
+             for k in robot_keys(r)]
+    if rules:
+        conf["downsampling"] = [{"id": "robot_keys", "flows": ["ingress"], "messages": ["put", "delete"],
+                                 "rules": rules}]
+    return conf
+
+
+def router_config(security: Security, paths: Paths = Paths(), acl: dict[str, Any] | None = None, *,
+                  limits: dict[str, Any] | None = None) -> dict[str, Any]:
     """The hub router's extra Zenoh configuration for ``security``, with ``acl`` (an
-    ``access_control`` section) if given. Endpoints are not here: ``fleet router --listen``
-    sets them (``tls/HOST:7447`` for the TLS modes)."""
+    ``access_control`` section) if given, and ``limits`` (default :func:`router_limits`).
+    Endpoints are not here: ``fleet router --listen`` sets them (``tls/HOST:7447`` for the
+    TLS modes)."""
     _check_security(security)
-    conf: dict[str, Any] = {}
-    transport: dict[str, Any] = {}
+    limits = router_limits() if limits is None else limits
+    conf: dict[str, Any] = {k: v for k, v in limits.items() if k != "transport"}
+    transport: dict[str, Any] = json.loads(json.dumps(limits.get("transport", {})))
     if _tls(security):
         c = paths.certs_dir
         tls = {"listen_private_key": f"{c}/router.key", "listen_certificate": f"{c}/router.pem"}
         if security == "mtls":
             tls.update({"root_ca_certificate": f"{c}/ca.pem", "enable_mtls": True})
         # Only TLS links: a stray --listen tcp/... fails instead of opening a plain door.
-        transport["link"] = {"protocols": ["tls"], "tls": tls}
+        transport.setdefault("link", {}).update({"protocols": ["tls"], "tls": tls})
     if security in ("usrpwd", "tls-usrpwd"):
         transport["auth"] = {"usrpwd": {"dictionary_file": paths.dictionary_file}}
     if transport:
@@ -432,7 +497,8 @@ def example_files() -> dict[str, str]:
     add("robot-usrpwd.json5", client_config("robot1", "usrpwd", p, "CHANGE-ME"), "Robot 1 with user/password "
         "authentication (over plain TCP the traffic is not encrypted: prefer tls-usrpwd or mtls).",
         "fleet robot --id 1 --connect tcp/HUB:7447 --zenoh-config robot-usrpwd.json5")
-    add("router-mtls-acl.json5", router_config("mtls", p, acl_policy("fleet", (1, 2, 3), identify_by="cert")),
+    add("router-mtls-acl.json5", router_config("mtls", p, acl_policy("fleet", (1, 2, 3), identify_by="cert"),
+                                               limits=router_limits((1, 2, 3), "fleet")),
         "Hub router, mutual TLS and deny-by-default access control for namespace 'fleet', robots 1-3\n"
         "(subjects by certificate common name). Regenerate for other robots with fleet deploy policy.",
         "fleet router --listen tls/0.0.0.0:7447 --zenoh-config router-mtls-acl.json5")
@@ -484,7 +550,8 @@ def write_bundle(out_dir: Path, namespace: str, robot_ids: Sequence[int], securi
         _write_secret(dict_file, dictionary_text(passwords))
     policy = acl_policy(namespace, robot_ids, identify_by="cert" if security == "mtls" else "username") if acl else None
     router_file = out_dir / "router.json5"
-    _write_secret(router_file, render_json5(router_config(security, paths, policy),
+    limits = router_limits(robot_ids, namespace)
+    _write_secret(router_file, render_json5(router_config(security, paths, policy, limits=limits),
                                             f"Hub router of fleet namespace {namespace!r} ({security}). Generated by "
                                             "'fleet deploy bundle'.\nUse: fleet router --listen "
                                             f"{endpoint_for(security, '0.0.0.0')} --zenoh-config router.json5"))

@@ -117,6 +117,7 @@ def world(scenario: str = ScenarioOpt, robots: Optional[int] = RobotsOpt, map: O
     check_duration(duration, allow_inf=True)
 
     from fleet.runtime.transport import open_session
+    from fleet.messages import MAP_SERVER, SCHEDULER, robot_token
     from simworld.node import run_world
     from simworld.physics import World
 
@@ -124,7 +125,7 @@ def world(scenario: str = ScenarioOpt, robots: Optional[int] = RobotsOpt, map: O
     sc, occ, _ = load_scenario_checked(scenario, robots, map, c.cfg, seed=seed)
     log, stop, zconf = _session_and_stop(c, "world")
     w = World(sc, occ, c.cfg, np.random.default_rng(seed))
-    waits = tuple(wait_for) or ("map_server", "scheduler", *(f"robot/{r}" for r in sc.robot_ids()))
+    waits = tuple(wait_for) or (MAP_SERVER, SCHEDULER, *(robot_token(r) for r in sc.robot_ids()))
     with open_session(zconf) as session:
         run_world(session, c.namespace, c.cfg, w, duration, not realtime, stop, log, wait_for=waits)
 

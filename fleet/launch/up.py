@@ -20,11 +20,14 @@ import sys
 import threading
 import time
 import uuid
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
 
+from fleet.access.policy import router_limits
 from fleet.errors import FleetError, LogError
+from fleet.messages import ALIVE, EVERYTHING, MAP_SERVER, SCHEDULER, Clock, key_of, robot_token
 from fleet.launch.forkserver import ForkedProcess, ForkServer, set_parent_death_signal
 
 #: What each forked child runs: the command line's entry point, named as data (this package
@@ -44,7 +47,17 @@ PRELOAD = ("fleet.cli", "fleet.cli.deploy", "fleet.logs.record", "fleet.schedule
 #: the whole lockstep fleet for ~10 s (tests/faults/test_stalled_subscriber.py). The kernel's
 #: socket buffers absorb several seconds of the fleet's traffic before the wait starts, so a
 #: subscriber only briefly starved of CPU is not affected.
-ROUTER_JSON5 = "{ transport: { link: { tx: { queue: { congestion_control: { block: { wait_before_close: 100000 } } } } } } }"
+def router_json5_text(robot_ids: Sequence[int] = (), namespace: str = EVERYTHING) -> str:
+    """The loopback router's settings: blocking puts wait long before a link is closed, and
+    the same size and rate limits as a deployed hub (:func:`fleet.access.policy.router_limits`;
+    rates only for ``robot_ids`` in ``namespace``)."""
+    conf = router_limits(robot_ids, namespace)
+    conf["transport"]["link"]["tx"] = {"queue": {"congestion_control": {"block": {"wait_before_close": 100000}}}}
+    return json.dumps(conf)
+
+
+#: Without robot ids (``fleet router`` with no --zenoh-config): the size limit only.
+ROUTER_JSON5 = router_json5_text()
 
 
 @dataclass(frozen=True)
@@ -211,7 +224,7 @@ def run_up(opts: UpOptions, err: IO[str] | None = None) -> dict[str, Any]:
     previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
         router_json5 = out / "router.json5"
-        router_json5.write_text(ROUTER_JSON5 + "\n")
+        router_json5.write_text(router_json5_text(tuple(r.id for r in scenario.robots), namespace) + "\n")
         fleet.start("router", ["router", "--listen", endpoint, "--config", str(config_path),
                                "--zenoh-config", str(router_json5)])
         _wait_port(endpoint, fleet)
@@ -230,7 +243,7 @@ def run_up(opts: UpOptions, err: IO[str] | None = None) -> dict[str, Any]:
                     extra = [a for s in opts.robot_sets.get(r.id, ()) for a in ("--set", s)]
                     fleet.start(f"robot{r.id}", ["robot", "--id", str(r.id), "--cache-dir", str(opts.design_cache_dir()),
                                                  *base, *extra])
-                names = ["map_server", "scheduler", *(f"robot/{r.id}" for r in scenario.robots)]
+                names = [MAP_SERVER, SCHEDULER, *(robot_token(r.id) for r in scenario.robots)]
                 watcher.wait_alive(names, opts.start_timeout_s, fleet)
                 mode = ["--realtime"] if opts.realtime else ["--lockstep"]
                 world = fleet.start("world", ["world", *scen, *map_args, "--seed", str(opts.seed), "--duration",
@@ -366,7 +379,7 @@ class _Watcher:
         self.alive: set[str] = set()
         self.sim_s = 0.0
         self._lock = threading.Lock()
-        prefix = f"{namespace}/alive/"
+        prefix = f"{namespace}/{ALIVE}/"
 
         def on_token(sample: zenoh.Sample) -> None:
             name = str(sample.key_expr)[len(prefix):]
@@ -375,8 +388,8 @@ class _Watcher:
 
         # Only the newest clock matters, read when the progress is shown: a ring of one keeps
         # it without a Python callback for each of the world's ticks.
-        self._clock = session.declare_subscriber(f"{namespace}/world/clock", zenoh.handlers.RingChannel(1))
-        self._subs = [session.liveliness().declare_subscriber(prefix + "**", on_token, history=True), self._clock]
+        self._clock = session.declare_subscriber(f"{namespace}/{key_of(Clock)}", zenoh.handlers.RingChannel(1))
+        self._subs = [session.liveliness().declare_subscriber(prefix + EVERYTHING, on_token, history=True), self._clock]
 
     def sim_time_s(self) -> float:
         """Simulated time (s) of the newest clock heard."""

@@ -26,6 +26,7 @@ from pathlib import Path
 from typing import Any
 
 from fleet.config import FleetConfig
+from fleet.messages import MapDelta, key_of
 from fleet.logs.ros2bag import (
     LATCHED_TOPICS,
     TOPIC_CLOCK,
@@ -87,7 +88,7 @@ def run_ros2_bridge(fleet_session: Any, ros_session: Any, namespace: str, stop: 
                 key, payload = inbox.get(timeout=0.1)
             except queue.Empty:
                 continue
-            if conv.grid is None and key.endswith("/map/delta") and time.monotonic() >= next_query:
+            if conv.grid is None and key.endswith("/" + key_of(MapDelta)) and time.monotonic() >= next_query:
                 next_query = time.monotonic() + 5.0
                 g = _snapshot_grid(fleet_session, namespace, timeout_s=1.0)
                 if g is not None:

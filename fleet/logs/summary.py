@@ -44,7 +44,7 @@ from scipy import ndimage
 from fleet.config import FleetConfig, from_dict, load_config
 from fleet.errors import ConfigError, DecodeError, LogError
 from fleet.logs.reader import until_damage
-from fleet.messages import (Clock, Collision, Command, Message, Obstacles, ProcessStats, RobotState, RobotStatus, Task,
+from fleet.messages import (is_stats_key, Clock, Collision, Command, Message, Obstacles, ProcessStats, RobotState, RobotStatus, Task,
                             key_suffix, message_type_for_key)
 
 COLLISION_KINDS = ("robot_robot", "robot_obstacle", "walker_into_stopped_robot")
@@ -259,7 +259,7 @@ def summarize(messages: Iterable[LogMessageLike], meta: Mapping[str, Any], occup
 
 
 def _is_stats(suffix: str) -> bool:
-    return suffix.startswith("stats/")
+    return is_stats_key(suffix)
 
 
 def _route(key: str, namespace: str | None) -> tuple[bool, type[Message] | None, int | None]:
@@ -283,7 +283,7 @@ def _route(key: str, namespace: str | None) -> tuple[bool, type[Message] | None,
 def _key_name(key: str, namespace: str | None) -> str:
     """The process a ``stats/<name>`` key belongs to: ``<name>``."""
     suffix = _suffix(key, namespace) or key
-    return suffix[len("stats/"):] if _is_stats(suffix) else suffix
+    return suffix.split("/", 1)[1] if _is_stats(suffix) else suffix
 
 
 # --------------------------------------------------------------------------- tasks

@@ -44,7 +44,7 @@ import numpy as np
 import zenoh
 
 from fleet.config import FleetConfig
-from fleet.messages import Report, Reports, SchedulerTick, Task
+from fleet.messages import ALIVE, ANY, Report, Reports, SchedulerTick, Task, key_of, robot_token
 from fleet.runtime.node import Node
 from fleet.scenario import Scenario
 from fleet.scheduler.rule import Assignment, Scheduler, summarize_records
@@ -59,12 +59,14 @@ HOLD_S = 2.0
 #: The persisted state under ``--state-dir``.
 STATE_FILE = "scheduler_state.json"
 
+#: The node's liveliness keys start with this (``!alive/robot/3``), as fleet.runtime.node queues them.
+_LIVELINESS = "!" + ALIVE + "/"
 #: Inputs, wired in one place: key pattern under the namespace -> handler method name.
 #: ``!alive/`` keys are liveliness tokens.
 ROUTES: tuple[tuple[str, str], ...] = (
-    ("robot/*/report", "on_report"),
-    ("world/reports", "on_reports"),
-    ("!alive/robot/*", "on_alive"),
+    (key_of(Report, id=ANY), "on_report"),
+    (key_of(Reports), "on_reports"),
+    (_LIVELINESS + robot_token(ANY), "on_alive"),
 )
 
 
@@ -146,8 +148,8 @@ class SchedulerNode:
 
     def start(self) -> None:
         for pattern, _ in ROUTES:
-            if pattern.startswith("!alive/"):
-                self.node.subscribe_liveliness(pattern[len("!alive/"):])
+            if pattern.startswith(_LIVELINESS):
+                self.node.subscribe_liveliness(pattern[len(_LIVELINESS):])
             else:
                 self.node.subscribe(pattern)
         self.node.declare_alive("scheduler")
@@ -188,7 +190,7 @@ class SchedulerNode:
         st = self.node.decode(Report, key, payload)
         if st is None:
             return
-        if key != f"robot/{st.robot_id}/report":
+        if key != key_of(Report, id=st.robot_id):
             self.node.rejections.reject(key, f"report of robot {st.robot_id} on {key}")
             return
         self.reported.add(st.robot_id)
@@ -224,14 +226,14 @@ class SchedulerNode:
             task = Task(stamp=a.tick * self.dt, seq=self.next_seq(), robot_id=a.robot_id, task_id=a.task_id,
                         tick=a.tick, zone=a.zone, goal=np.array(a.goal, np.float64))
             # A robot cannot do without its task: block rather than drop.
-            self.node.put(f"scheduler/task/{a.robot_id}", task, drop=False)
+            self.node.put(key_of(Task, id=a.robot_id), task, drop=False)
             self.log.info("tick %d: task %d -> robot %d: zone %s (%.2f, %.2f)", a.tick, a.task_id, a.robot_id,
                           a.zone, a.goal[0], a.goal[1])
 
     def publish_tick(self, tick: int) -> None:
         latest = self.rule.latest_task_ids()
         tasks = np.array(sorted(latest.items()), np.int64).reshape(-1, 2)
-        self.node.put("scheduler/tick", SchedulerTick(stamp=max(0.0, tick * self.dt), seq=self.next_seq(), tick=tick,
+        self.node.put(key_of(SchedulerTick), SchedulerTick(stamp=max(0.0, tick * self.dt), seq=self.next_seq(), tick=tick,
                                                       tasks=tasks), drop=False)
 
     # ------------------------------------------------------------------ the rule

@@ -212,3 +212,20 @@ def test_path_ticks_round_trip_and_an_untimed_path_stays_untimed() -> None:
     assert m.Path.decode(msgpack.packb(raw, use_bin_type=True)).ticks.size == 0
     with pytest.raises(DecodeError, match="ticks"):
         m.Path(stamp=1.0, seq=1, robot_id=2, tick=7, points=pts, ticks=np.array([7, 9]))
+
+
+def test_the_key_table() -> None:
+    assert m.key_of(m.Command, id=3) == "robot/3/cmd" and m.key_of(m.Command, id=m.ANY) == "robot/*/cmd"
+    assert m.alive_key(m.robot_token(3)) == "alive/robot/3" and m.robot_of_token("robot/3") == 3
+    assert m.robot_of_token("map_server") is None and m.robot_of_token("robot/x") is None
+    assert m.stats_key("robot3") == "stats/robot3" and m.is_stats_key("stats/world")
+    assert not m.is_stats_key("world/clock")
+    assert m.key_head(m.Command, id=3) == "robot/3" and m.under("world") == "world/**"
+    assert m.role_keys(m.SUBSCRIBES, m.ROBOT, 4)[0] == "world/robot/4/state"
+    assert m.role_keys(m.OWNS, m.ROBOT, 4) == ("robot/4",)
+    # No message's key lies below the keys of two roles (the ACL would let both put it).
+    for cls in m.ALL_MESSAGES:
+        owners = [role for role, head in m.OWNS.items() if cls.KEY.startswith(head + "/")]
+        assert len(owners) <= 1, cls
+    assert all(any(cls.KEY.startswith(head + "/") for head in m.OWNS.values())
+               for cls in (m.Clock, m.Command, m.MapDelta, m.Task))

@@ -659,8 +659,9 @@ class RobotBrain:
                             to_go_m=np.concatenate([np.cumsum(seg[::-1])[::-1], [0.0]]),
                             vertices_at_plan=self.grid.vertices.reshape(-1).copy(),
                             spots=self._cost_spots(neighbours),
-                            reaches_goal=tuple(result.goal_rc) == (int(goal_rc[0]), int(goal_rc[1])),
-                            ticks=ticks)  # type: ignore[arg-type]
+                            reaches_goal=(result.goal_rc is not None
+                                          and tuple(result.goal_rc) == (int(goal_rc[0]), int(goal_rc[1]))),
+                            ticks=ticks)
         return planner.path
 
     def _cost_spots(self, neighbours: list[Neighbour]) -> tuple[Any, ...]:

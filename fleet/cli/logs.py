@@ -91,6 +91,36 @@ class _RichProgress:
         self.progress.stop()
 
 
+class _ReportProgress:
+    """``fleet report``'s progress: a rich bar on a terminal, else a line per stage on stderr."""
+
+    def __init__(self, bar: bool) -> None:
+        self.stage: str | None = None
+        self.progress: Any = None
+        self.task: Any = None
+        if bar:
+            from rich.console import Console
+            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+            self.progress = Progress(TextColumn("[bold]report[/] {task.description}"), BarColumn(),
+                                     MofNCompleteColumn(), TimeElapsedColumn(), console=Console(stderr=True))
+            self.progress.start()
+
+    def __call__(self, stage: str, done: int, total: int | None) -> None:
+        if self.progress is None:
+            if stage != self.stage:
+                print(f"report: {stage} ...", file=sys.stderr, flush=True)
+        else:
+            if stage != self.stage:
+                self.task = self.progress.add_task(stage, total=total)
+            self.progress.update(self.task, completed=done, total=total)
+        self.stage = stage
+
+    def close(self) -> None:
+        if self.progress is not None:
+            self.progress.stop()
+
+
 # ----------------------------------------------------------------------------- zenoh put
 
 
@@ -340,8 +370,12 @@ def _register_report(app: typer.Typer, user_errors: Callable[[Callable[..., Any]
 
         check_figure_options(fmt, dpi)
         cfg = common([], [], "fleet", config, [], None, "warning").cfg if config is not None else None
-        result = write_report(path, out, at_s=tuple(at), map_yaml=map, design=design_controller, config=cfg,
-                              fmt=fmt, dpi=dpi)
+        shown = _ReportProgress(sys.stderr.isatty())
+        try:
+            result = write_report(path, out, at_s=tuple(at), map_yaml=map, design=design_controller, config=cfg,
+                                  fmt=fmt, dpi=dpi, progress=shown)
+        finally:
+            shown.close()
         for line in result.notes:
             if result.error is not None and result.error.one_line() in line:
                 continue  # said once, below, as the error it is

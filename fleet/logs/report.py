@@ -1123,13 +1123,31 @@ def check_figure_options(fmt: str, dpi: float) -> None:
         raise FleetError(f"must be a number from 10 to 1200, got {dpi}", field="--dpi")
 
 
+#: ``progress(stage, done, total)``: ``"reading"`` with messages read of those the log's
+#: counts promise (total None when it has none), then ``"drawing"`` figure by figure.
+ProgressFn = Callable[[str, int, "int | None"], None]
+
+
+def _expected_messages(mcap: Path) -> int | None:
+    from fleet.logs.reader import recorded_counts
+
+    try:
+        counts = recorded_counts(mcap)
+    except LogError:
+        return None
+    return None if counts is None else sum(counts.values())
+
+
 def report_run(mcap: Path, out: Path, at_s: Sequence[float] = (), map_yaml: Path | None = None,
                design: DesignFn | None = None, title: str | None = None,
-               config: FleetConfig | None = None, fmt: str = "png", dpi: float = DEFAULT_DPI) -> ReportResult:
+               config: FleetConfig | None = None, fmt: str = "png", dpi: float = DEFAULT_DPI,
+               progress: ProgressFn | None = None) -> ReportResult:
     """Every figure of one run (``fmt``: png, pdf or svg, at ``dpi``), ``metrics.json`` and
-    ``index.html`` into ``out``."""
+    ``index.html`` into ``out``; ``progress`` hears how far it is (:data:`ProgressFn`)."""
     from fleet.logs.reader import iter_messages, read_metadata
     from fleet.logs.summary import summarize
+
+    tell: ProgressFn = progress or (lambda stage, done, total: None)
 
     result = ReportResult()
     meta = read_metadata(mcap)
@@ -1142,10 +1160,17 @@ def report_run(mcap: Path, out: Path, at_s: Sequence[float] = (), map_yaml: Path
     collector = Collector(log_namespace(meta))
     errors: list[LogError] = []
 
+    expected = _expected_messages(mcap)
+
     def tee() -> Iterator[LogMessage]:
+        n = 0
         for m in until_damage(iter_messages(mcap), errors):
             collector.add(m)
+            n += 1
+            if n % 2000 == 0:
+                tell("reading", n, expected)
             yield m
+        tell("reading", n, n)
 
     metrics = summarize(tee(), meta, occ)
     run = collector.result()
@@ -1160,6 +1185,7 @@ def report_run(mcap: Path, out: Path, at_s: Sequence[float] = (), map_yaml: Path
     floor = floor_map_data(run, occ, cfg, info.zones)
     draw_floor_map(floor, out / f"floor_map.{fmt}", dpi)
     sections.append(("Floor map (Fig. 1)", [f"floor_map.{fmt}"]))
+    tell("drawing", len(sections), None)
     if at_s:
         if occ is None:
             result.notes.append("no prior map, so no map at --at times")
@@ -1170,6 +1196,7 @@ def report_run(mcap: Path, out: Path, at_s: Sequence[float] = (), map_yaml: Path
                 draw_map_at(d, out / name, dpi)
                 names.append(name)
             sections.append(("The map at chosen times", names))
+            tell("drawing", len(sections), None)
     if occ is not None:
         ok, msg = check_map_hash(occ, cfg, run.deltas)
         if ok is not None:
@@ -1178,16 +1205,19 @@ def report_run(mcap: Path, out: Path, at_s: Sequence[float] = (), map_yaml: Path
     if pairs.pairs:
         draw_pair_distances(pairs, out / f"distances.{fmt}", dpi)
         sections.append(("Inter-robot distances (Fig. 2)", [f"distances.{fmt}"]))
+        tell("drawing", len(sections), None)
     vel_names = []
     for v in velocity_data(run, cfg):
         name = f"velocities_robot_{v.robot_id}.{fmt}"
         draw_velocities(v, out / name, dpi)
         vel_names.append(name)
     sections.append(("Commands and actual velocities (Fig. 3)", vel_names))
+    tell("drawing", len(sections), None)
     timeline = task_timeline_data(metrics)
     if timeline.bars:
         draw_task_timeline(timeline, out / f"tasks.{fmt}", dpi)
         sections.append(("Task timeline", [f"tasks.{fmt}"]))
+        tell("drawing", len(sections), None)
     radii, rnote = design_radii(cfg, design)
     if rnote:
         result.notes.append(rnote)
@@ -1195,6 +1225,7 @@ def report_run(mcap: Path, out: Path, at_s: Sequence[float] = (), map_yaml: Path
     if track.errors:
         draw_tracking(track, out / f"tracking.{fmt}", dpi)
         sections.append(("Tracking error to the current way-point", [f"tracking.{fmt}"]))
+        tell("drawing", len(sections), None)
     if run.undecodable:
         result.notes.append(f"{run.undecodable} messages could not be decoded and were left out")
     result.figures = [n for _, names in sections for n in names]
@@ -1317,7 +1348,7 @@ def is_trials_folder(path: Path) -> bool:
 
 def write_report(path: Path, out: Path, at_s: Sequence[float] = (), map_yaml: Path | None = None,
                  design: DesignFn | None = None, config: FleetConfig | None = None, fmt: str = "png",
-                 dpi: float = DEFAULT_DPI) -> ReportResult:
+                 dpi: float = DEFAULT_DPI, progress: ProgressFn | None = None) -> ReportResult:
     """``fleet report``: a run's MCAP file, a run folder (``run.mcap`` inside), or a Monte
     Carlo folder; figures in ``fmt`` (png, pdf or svg) at ``dpi``. Raises :class:`LogError`
     for a path that is none of these, :class:`~fleet.errors.MissingExtraError` without
@@ -1332,7 +1363,8 @@ def write_report(path: Path, out: Path, at_s: Sequence[float] = (), map_yaml: Pa
         if is_trials_folder(path):
             return report_trials(path, out, at_s, map_yaml, design, config, fmt, dpi)
         if (path / "run.mcap").is_file():
-            return report_run(path / "run.mcap", out, at_s, map_yaml, design, config=config, fmt=fmt, dpi=dpi)
+            return report_run(path / "run.mcap", out, at_s, map_yaml, design, config=config, fmt=fmt, dpi=dpi,
+                              progress=progress)
         raise LogError("neither a run folder (run.mcap) nor a Monte Carlo folder (summary.json with 'trials')",
                        file=str(path))
-    return report_run(path, out, at_s, map_yaml, design, config=config, fmt=fmt, dpi=dpi)
+    return report_run(path, out, at_s, map_yaml, design, config=config, fmt=fmt, dpi=dpi, progress=progress)

@@ -224,3 +224,14 @@ def test_monte_carlo_folder(tmp_path: Path) -> None:
                              "min_inter_robot_distance_m": 0.5})], 0.4)
     assert td.tasks_per_hour[0] == pytest.approx(4 / 120 * 3600) and td.collisions[0] == 2
     assert td.min_distance_m[0] == 0.5
+
+
+def test_report_tells_its_progress(run, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    """Issue 16 item 4: fleet report shows progress (it took 13 to 50 s with no sign of life)."""
+    heard: list[tuple[str, int, int | None]] = []
+    res = write_report(run.mcap, tmp_path / "rep", progress=lambda s, d, t: heard.append((s, d, t)))
+    reading = [h for h in heard if h[0] == "reading"]
+    drawing = [h for h in heard if h[0] == "drawing"]
+    assert reading and reading[-1][1] == reading[-1][2] > 0  # every message read
+    assert [d for _, d, _ in drawing] == sorted(d for _, d, _ in drawing) and len(drawing) >= 3
+    assert heard.index(reading[-1]) < heard.index(drawing[0]) and res.figures

@@ -659,7 +659,7 @@ class RobotBrain:
                             to_go_m=np.concatenate([np.cumsum(seg[::-1])[::-1], [0.0]]),
                             vertices_at_plan=self.grid.vertices.reshape(-1).copy(),
                             spots=self._cost_spots(neighbours),
-                            reaches_goal=tuple(result.goal_rc) == (int(goal_rc[0]), int(goal_rc[1])),
+                            reaches_goal=tuple(result.goal_rc) == (int(goal_rc[0]), int(goal_rc[1])),  # type: ignore[arg-type]
                             ticks=ticks)  # type: ignore[arg-type]
         return planner.path
 

@@ -185,10 +185,11 @@ def run_mesh(opts: MeshOptions) -> dict[str, Any]:
 
     out = opts.out
     out.mkdir(parents=True, exist_ok=True)
-    c = common([], [], "fleet", None, list(opts.sets), None, opts.log_level)
-    scenario, occ, _ = load_scenario_checked(opts.scenario, opts.robots, None, c.cfg, c.source)
+    c = common([], [], "fleet", None, list(opts.sets), None, opts.log_level, scenario=opts.scenario)
     design_cache = opts.design_cache or out / "design_cache"
-    _check_safety(c.cfg, c.source, design_cache)
+    # As fleet up: the inflation is settled on the design first, then the scenario is checked on its graph.
+    c = _check_safety(c, design_cache)
+    scenario, occ, _ = load_scenario_checked(opts.scenario, opts.robots, None, c.cfg, c.source)
     namespace = f"mesh_{uuid.uuid4().hex[:8]}"
     config_path = out / "config.toml"
     config_path.write_text(c.config_text)

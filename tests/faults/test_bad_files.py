@@ -24,7 +24,7 @@ DEFAULT_SCENARIO = Path(str(resources.files("fleet") / "data" / "scenarios" / "d
 #: A cell of the packaged factory map that is a wall, and a free one within the inflation
 #: radius of a wall (not a vertex of G_0); checked against the map in the test.
 WALL_XY = (0.025, -3.525)
-NEAR_WALL_XY = (0.025, -3.125)
+NEAR_WALL_XY = (0.025, -3.175)
 YAML_TAIL = "resolution: 0.05\norigin: [-16.25, -16.25, 0.0]\nnegate: 0\noccupied_thresh: 0.65\nfree_thresh: 0.196\n"
 
 

@@ -137,8 +137,9 @@ def subscribers(key: str, robots: list[int]) -> list[str]:
     out = []
     if key.endswith("/cmd") or key in ("map/delta", "scheduler/tick"):
         out.append("world")
-    if key.endswith("/rays") or key == "world/clock":
-        out.append("map_server")
+    if key.endswith(("/rays", "/status")) or key == "world/clock" or (key.startswith("world/robot/")
+                                                                      and key.endswith("/state")):
+        out.append("map_server")  # states and statuses: where each robot is, to check its rays' origin
     if key.endswith("/report") or key == "world/reports":
         out.append("scheduler")
     for r in robots:
@@ -189,12 +190,14 @@ def test_garbage_on_every_key_moves_nothing_and_is_counted(make_rig) -> None:  #
         for _, p in garbage_for(cls, rng, 48):
             if rejected(cls, p):
                 garbage.append((key, p))
+    # Larger than the router's max_message_size: dropped by the router, counted by no process.
     garbage.append(("robot/1/cmd", oversized()))
     order = rng.permutation(len(garbage))
     garbage = [garbage[i] for i in order]
 
     q_codes, q_states, q_finals, _, robots = run(make_rig, [])
     g_codes, g_states, g_finals, sent, _ = run(make_rig, garbage)
+    sent["robot/1/cmd"] -= 1  # the oversized one never reaches a process (issue 12 item 2)
 
     assert all(c == 0 for c in q_codes.values()), q_codes
     assert all(c == 0 for c in g_codes.values()), g_codes  # nothing crashed

@@ -278,7 +278,8 @@ def test_replayed_rays_rebuild_the_recorded_map(tmp_path: Path) -> None:
     map server (own router, own namespace); the server's last delta hash must be the one the
     original map server recorded at the end of the run.
 
-    The clock goes along with the rays because the map server merges in lockstep: on
+    The robots' states go along because the map server places each batch's origin on its
+    robot's pose. The clock goes along with the rays because the map server merges in lockstep: on
     ``world/clock`` k it waits for tick k's batch of every robot the clock lists and merges
     them in robot-id order as one merge, as in the original run. Rays alone would leave a
     lockstep server waiting for clocks that never come, and a realtime server merges batch
@@ -319,8 +320,11 @@ def test_replayed_rays_rebuild_the_recorded_map(tmp_path: Path) -> None:
             alive = session.liveliness().declare_subscriber(f"{ns}/alive/map_server", history=True,
                                                             handler=lambda s: started.set())
             assert wait_until(started.is_set, 60), (tmp_path / "map_server.log").read_text()
+            # The robots' states too: the map server checks each batch's origin against its
+            # robot's pose (issue 12 item 4) and refuses a batch it cannot place.
             rep = _cli("replay", str(mcap), "--speed", "0", "--topics", "*/world/clock", "--topics", "*/robot/*/rays",
-                       "--namespace", ns, "--connect", endpoint, "--no-progress", timeout=300)
+                       "--topics", "*/world/robot/*/state", "--namespace", ns, "--connect", endpoint,
+                       "--no-progress", timeout=300)
             assert rep.returncode == 0, rep.stderr
             assert wait_until(lambda: any(d.version >= last_version for d in got), 60), (
                 f"{len(got)} deltas, last version {max((d.version for d in got), default=None)} of {last_version}; "

@@ -303,7 +303,8 @@ def test_design_to_dict_shape(des):
     d = dz.design_to_dict(des)
     json.dumps(d)
     assert set(d) == {"r_d", "r_q", "b", "T_s", "sets", "safety"}
-    assert set(d["safety"]) == {"tube_m", "b_m", "footprint_m", "inflation_radius_m", "margin_m", "ok"}
+    assert set(d["safety"]) == {"tube_m", "b_m", "footprint_m", "inflation_radius_m", "margin_m", "ok",
+                                "arrival_bound_m"}
     for s in d["sets"]:
         assert set(s) == {"theta_deg", "K", "terminal_radius", "radii", "j_n"}
         assert np.array(s["K"]).shape == (2, 2) and len(s["radii"]) == s["j_n"] + 1

@@ -114,7 +114,8 @@ def test_three_ros2_robots_through_the_emulator_match_the_native_run(tmp_path: P
     for r in (native, ros):
         assert r["arrived"] == set(LAYOUT), report
         assert r["collisions"] == 0, report
-        assert r["summary"]["tasks"] == {"assigned": 3, "completed": 3}, report  # type: ignore[index]
+        tasks = r["summary"]["tasks"]  # type: ignore[index]
+        assert (tasks["assigned"], tasks["completed"]) == (3, 3), report
         for rid, (_, zone) in LAYOUT.items():
             x, y = r["final"][rid]  # type: ignore[index]
             assert math.hypot(x - zone[0], y - zone[1]) < 0.35, (rid, (x, y), zone)

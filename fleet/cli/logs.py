@@ -92,7 +92,7 @@ class _RichProgress:
 
 
 class _ReportProgress:
-    """``fleet report``'s progress: a rich bar on a terminal, else a line per stage on stderr."""
+    """``fleet report``'s progress: a rich bar on a terminal (stderr), else a line per stage on stdout."""
 
     def __init__(self, bar: bool) -> None:
         self.stage: str | None = None
@@ -108,8 +108,8 @@ class _ReportProgress:
 
     def __call__(self, stage: str, done: int, total: int | None) -> None:
         if self.progress is None:
-            if stage != self.stage:
-                print(f"report: {stage} ...", file=sys.stderr, flush=True)
+            if stage != self.stage:  # informational, as the report's other lines: stdout
+                print(f"report: {stage} ...", flush=True)
         else:
             if stage != self.stage:
                 self.task = self.progress.add_task(stage, total=total)

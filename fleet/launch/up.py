@@ -193,6 +193,8 @@ def run_up(opts: UpOptions, err: IO[str] | None = None) -> dict[str, Any]:
                scenario=opts.scenario)
     summary_file = SummaryFile.reserve(out / "summary.json")  # before anything writes there
     try:
+        # Sizes first (a second, before the design's several): the map and the configuration's limits.
+        _check_sizes(opts, c)
         # The inflation is settled on the design first: the graph the scenario is checked on follows from it.
         c = _check_safety(c, opts.design_cache_dir())
         scenario, occ, _ = load_scenario_checked(opts.scenario, opts.robots, opts.map, c.cfg, c.source,
@@ -339,6 +341,19 @@ class SummaryFile:
                 fh.truncate(len(data))
         except OSError as exc:
             raise FleetError(f"cannot write the summary: {exc.strerror or exc}", file=str(self.path)) from None
+
+
+def _check_sizes(opts: UpOptions, c: Any) -> None:
+    """Refuse a map or configuration beyond :mod:`fleet.limits` before the design is computed
+    (the full check of the scenario against its graph needs the settled inflation, later)."""
+    from fleet.launch.options import scenario_path
+    from fleet.limits import check_grid_limits
+    from fleet.mapio import read_ros_map
+    from fleet.scenario import load_scenario
+
+    scenario = load_scenario(scenario_path(opts.scenario), opts.map)
+    occ = read_ros_map(scenario.map_yaml)
+    check_grid_limits(c.cfg, occ.data.shape[0], occ.data.shape[1], occ.resolution_m, c.source)
 
 
 def _check_safety(c: Any, cache_dir: Path) -> Any:

@@ -35,31 +35,16 @@ import pytest
 from fleet.runtime.loopback import unique_namespace
 from tests.deploy.conftest import Launcher, Placement, make_bundle, read_text, run_fleet, start_router, write_scenario
 
+from fleet.launch.netns import ip, skip_reason
+
 pytestmark = [pytest.mark.timeout(150)]
 
 PORT = 7447
 
 
-def _ip(*args: str, check: bool = True) -> subprocess.CompletedProcess[str]:
-    r = subprocess.run(["ip", *args], capture_output=True, text=True, timeout=20)
-    if check and r.returncode != 0:
-        raise RuntimeError(f"ip {' '.join(args)}: {r.stderr.strip()}")
-    return r
-
-
-def _skip_reason() -> str | None:
-    if sys.platform != "linux":
-        return "network namespaces are Linux only"
-    if os.geteuid() != 0:
-        return "needs root to create network namespaces (ip netns add)"
-    if shutil.which("ip") is None:
-        return "the 'ip' command is missing (Debian: apt-get install -y iproute2)"
-    probe = f"h7probe{uuid.uuid4().hex[:6]}"
-    r = _ip("netns", "add", probe, check=False)
-    if r.returncode != 0:
-        return f"'ip netns add' does not work here: {r.stderr.strip()}"
-    _ip("netns", "del", probe, check=False)
-    return None
+# The namespace helpers are fleet.launch.netns's (the mesh benchmark builds its hosts with them too).
+_ip = ip
+_skip_reason = skip_reason
 
 
 def _free_subnet() -> str:

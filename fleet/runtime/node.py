@@ -32,6 +32,14 @@ __all__ = ["ALIVE", "INBOX_LIMIT", "Node", "Rejections", "setup_logging"]
 INBOX_LIMIT = 10_000  # ALIVE: from fleet.messages' key table
 
 
+def _direct(on_sample: Callable[[zenoh.Sample], None]) -> zenoh.handlers.Callback[zenoh.Sample]:
+    """``on_sample`` run on Zenoh's receiving thread. zenoh-python runs a plain callable on a
+    Python thread of its own per subscriber, so samples of two keys from one sender reached the
+    inbox out of the order they were sent in (a lockstep map server took a tick's ray batches
+    before its clock). The callbacks only queue the sample, so they never hold that thread."""
+    return zenoh.handlers.Callback(on_sample, indirect=False)
+
+
 @dataclass
 class Rejections:
     """Counts bad messages per key and logs them once per burst, not once per message."""
@@ -90,7 +98,8 @@ class Node:
             put((str(sample.key_expr)[prefix_len:], sample.payload.to_bytes()))
 
         origin = zenoh.Locality.REMOTE if remote_only else zenoh.Locality.ANY
-        self._declared.append(self.session.declare_subscriber(self._prefix + suffix, on_sample, allowed_origin=origin))
+        self._declared.append(self.session.declare_subscriber(self._prefix + suffix, _direct(on_sample),
+                                                              allowed_origin=origin))
 
     def _drop_oldest(self) -> None:
         """The inbox is full (a flood, or a main loop that stalls): drop its oldest item and
@@ -118,7 +127,7 @@ class Node:
             put(("!" + str(sample.key_expr)[prefix_len:], b"1" if alive else b"0"))
 
         self._declared.append(
-            self.session.liveliness().declare_subscriber(self.alive_key(suffix), on_sample, history=True))
+            self.session.liveliness().declare_subscriber(self.alive_key(suffix), _direct(on_sample), history=True))
 
     def declare_queryable(self, suffix: str, handler: Callable[[zenoh.Query], None]) -> None:
         """Answer queries on ``namespace/suffix`` (the handler runs on a Zenoh thread)."""

@@ -6,9 +6,10 @@ import logging
 import threading
 
 import pytest
+import zenoh
 
 from fleet.runtime.node import Node
-from fleet.runtime.loopback import loopback_router, loopback_session, unique_namespace
+from fleet.runtime.loopback import loopback_router, loopback_session, unique_namespace, wait_until
 
 
 @pytest.mark.timeout(30)
@@ -43,3 +44,39 @@ def test_remote_only_leaves_out_the_sessions_own_samples() -> None:
         finally:
             me.close()
             other.close()
+
+
+@pytest.mark.timeout(60)
+def test_the_inbox_keeps_the_order_samples_were_sent_in_across_keys() -> None:
+    """Regression (CI, issue 11): a map server fed by a fast replay took tick 98's ray batches
+    before clocks 85..98, because zenoh-python runs each callback subscriber on its own Python
+    thread by default and the inbox interleaved the threads. A lockstep process depends on
+    the order one sender put its keys in (a clock, then the batches of its tick)."""
+    ns = unique_namespace("order")
+    stop = threading.Event()
+    log = logging.getLogger("test.node")
+    keys = ["world/clock", "robot/1/rays", "robot/2/rays", "world/robot/1/state"]
+    with loopback_router() as (_router, endpoint), loopback_session(endpoint) as sender, \
+            loopback_session(endpoint) as receiver:
+        node = Node(receiver, ns, "receiver", log, stop)
+        try:
+            for key in keys:
+                node.subscribe(key)
+            pubs = {k: sender.declare_publisher(f"{ns}/{k}", congestion_control=zenoh.CongestionControl.BLOCK)
+                    for k in keys}
+            # Until the subscriptions are known to the sender's router, samples go nowhere.
+            assert wait_until(lambda: (pubs[keys[0]].put(b"probe"), node.get(0.05))[1] is not None, 20)
+            while node.get(0.2) is not None:
+                pass
+            sent = [(keys[i % len(keys)], str(i).encode()) for i in range(4000)]
+            for key, payload in sent:
+                pubs[key].put(payload)
+            got: list[tuple[str, bytes]] = []
+            while len(got) < len(sent):
+                item = node.get(5.0)
+                assert item is not None, f"{len(got)} of {len(sent)} arrived"
+                if item[1] != b"probe":
+                    got.append(item)
+            assert got == sent
+        finally:
+            node.close()

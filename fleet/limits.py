@@ -32,7 +32,8 @@ def check_grid_limits(cfg: FleetConfig, rows: int, cols: int, resolution_m: floa
     ``source`` names the configuration in the error."""
     if rows > MAX_GRID_SIDE_CELLS or cols > MAX_GRID_SIDE_CELLS or rows * cols > MAX_GRID_CELLS:
         raise ConfigError(f"the map is {rows} x {cols} cells at {resolution_m} m; the limit is {MAX_GRID_SIDE_CELLS} "
-                          f"a side and {MAX_GRID_CELLS} in all: use a coarser resolution", field="map.resolution")
+                          f"a side and {MAX_GRID_CELLS} in all: use a coarser resolution", file=source,
+                          field="grid.resolution_m")
     inflation = cfg.grid.inflation_radius_m
     if isinstance(inflation, (int, float)) and inflation / resolution_m > MAX_INFLATION_CELLS:
         raise ConfigError(f"{inflation} m is {inflation / resolution_m:.3g} cells at {resolution_m} m; the limit is "

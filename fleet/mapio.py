@@ -531,14 +531,86 @@ def image_path_of(meta: MapYaml, yaml_path: Path) -> Path:
     return image_path if image_path.is_absolute() else Path(yaml_path).parent / image_path
 
 
-def read_ros_map(yaml_path: Path) -> OccupancyMap:
-    """Read a ``map_server`` map; the image path is relative to the YAML file."""
+def read_ros_map(yaml_path: Path, resolution_m: float | None = None) -> OccupancyMap:
+    """Read a ``map_server`` map; the image path is relative to the YAML file.
+
+    ``resolution_m`` (the fleet's ``grid.resolution_m``): the map comes back on cells of that
+    side (:func:`resample`); None keeps the file's own resolution (for tools that look at the
+    file itself). Every process of a fleet reads its map with its configuration's value, so
+    the graph, the world's raster and ray caster, the map server and the design agree.
+    """
     yaml_path = Path(yaml_path)
     meta = read_map_yaml(yaml_path)
     image_path = image_path_of(meta, yaml_path)
     raw = read_map_file(image_path, MAX_IMAGE_BYTES, "map image", file=str(yaml_path), field="image")
     grey, alpha = decode_image(raw, str(image_path))
-    return decode_map(meta, grey, alpha)
+    m = decode_map(meta, grey, alpha)
+    return m if resolution_m is None else resample(m, resolution_m, str(yaml_path))
+
+
+#: Relative slack of the resampling's cell bounds: a boundary that floating point puts a hair
+#: inside a neighbouring cell does not drag that cell in (0.15 / 0.05 is 2.9999999999999996).
+_RESAMPLE_EPS = 1e-9
+#: Rank of each trinary value in :func:`resample`: the worse value wins.
+_RANK_VALUES = np.array([FREE, UNKNOWN, OCCUPIED], dtype=np.int8)
+
+
+def _cover(n_src: int, src_m: float, dst_m: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Along one axis: for each target cell, the first and one-past-last source cell it
+    overlaps (with positive length), and whether it reaches past the source's last cell."""
+    n_dst = max(1, math.ceil(n_src * src_m / dst_m - _RESAMPLE_EPS))
+    j = np.arange(n_dst, dtype=np.float64)
+    lo = np.floor(j * dst_m / src_m + _RESAMPLE_EPS).astype(np.int64)
+    end = (j + 1.0) * dst_m / src_m
+    hi = np.ceil(end - _RESAMPLE_EPS).astype(np.int64)
+    partial = end > n_src + _RESAMPLE_EPS
+    return np.clip(lo, 0, n_src - 1), np.clip(hi, 1, n_src), partial
+
+
+def _worst_along(rank: np.ndarray, lo: np.ndarray, hi: np.ndarray, axis: int) -> np.ndarray:
+    out = rank.take(lo, axis=axis)
+    for o in range(1, int((hi - lo).max())):
+        out = np.maximum(out, rank.take(np.minimum(lo + o, hi - 1), axis=axis))
+    return out
+
+
+def resample(m: OccupancyMap, resolution_m: float, source: str = "<map>") -> OccupancyMap:
+    """``m`` on square cells of side ``resolution_m`` (m), conservatively, finer or coarser.
+
+    The new grid has the same origin and yaw (its cell (0, 0) starts at the same corner,
+    its axes are the same), and covers the whole of ``m``. Each new cell takes the worst
+    value of the cells of ``m`` it overlaps with positive area: occupied if any is
+    occupied, else unknown if any is unknown (or the cell reaches past the edge of ``m``,
+    where nothing is known), else free. So a free cell is free everywhere in ``m``, and an
+    obstacle of ``m`` lies wholly inside occupied cells. A map whose resolution is
+    already ``resolution_m`` (to 1e-9) is returned as is, with that exact resolution.
+    A grid beyond :data:`MAX_MAP_SIDE_CELLS` / :data:`MAX_MAP_CELLS` is refused first,
+    naming ``source`` and the fix.
+    """
+    res = float(resolution_m)
+    if not (res > 0 and math.isfinite(res)):
+        raise MapError(f"must be > 0, got {resolution_m}", field="grid.resolution_m")
+    src = float(m.resolution_m)
+    if abs(src - res) <= _RESAMPLE_EPS * res:
+        return m if src == res else OccupancyMap(m.data, res, m.origin_xy_m, m.yaw_rad)
+    data = np.asarray(m.data)
+    bad = ~np.isin(data, (FREE, OCCUPIED, UNKNOWN))
+    if bad.any():
+        raise MapError(f"{int(bad.sum())} cells hold values other than 0, 100, -1", file=source, field="data")
+    rows, cols = data.shape
+    n_r = max(1, math.ceil(rows * src / res - _RESAMPLE_EPS))
+    n_c = max(1, math.ceil(cols * src / res - _RESAMPLE_EPS))
+    if n_r > MAX_MAP_SIDE_CELLS or n_c > MAX_MAP_SIDE_CELLS or n_r * n_c > MAX_MAP_CELLS:
+        raise MapError(f"its {rows} x {cols} cells of {src:g} m are {n_r} x {n_c} cells at grid.resolution_m = "
+                       f"{res:g} m; the limit is {MAX_MAP_SIDE_CELLS} a side and {MAX_MAP_CELLS} in all: set a "
+                       "coarser grid.resolution_m", file=source, field="resolution")
+    rank = np.where(data == OCCUPIED, 2, np.where(data == UNKNOWN, 1, 0)).astype(np.int8)
+    lo_r, hi_r, part_r = _cover(rows, src, res)
+    lo_c, hi_c, part_c = _cover(cols, src, res)
+    out = _worst_along(_worst_along(rank, lo_r, hi_r, 0), lo_c, hi_c, 1)
+    out[part_r, :] = np.maximum(out[part_r, :], 1)
+    out[:, part_c] = np.maximum(out[:, part_c], 1)
+    return OccupancyMap(np.ascontiguousarray(_RANK_VALUES[out]), res, m.origin_xy_m, m.yaw_rad)
 
 
 def write_ros_map(m: OccupancyMap, yaml_path: Path) -> None:

@@ -24,6 +24,7 @@ import numpy as np
 from scipy import ndimage
 
 from fleet.config import FleetConfig
+from fleet.errors import ConfigError
 from fleet.grid import GridGraph, unique_cells
 from fleet.mapio import world_to_grid_units
 from fleet.messages import RobotState, RobotStatus, Scan, Task
@@ -136,6 +137,12 @@ class RobotBrain:
     _opened: list[Any] = field(default_factory=list)  # flat cells that became vertices since the plan
 
     def __post_init__(self) -> None:
+        if abs(self.grid.resolution_m - self.cfg.grid.resolution_m) > 1e-9 * self.cfg.grid.resolution_m:
+            # The design (tube, arrival bound, safe inflation) is for cells of grid.resolution_m;
+            # a graph of other cells would break it silently (fleet.mapio.resample makes them agree).
+            raise ConfigError(f"the map's graph has cells of {self.grid.resolution_m:g} m, the design "
+                              f"{self.cfg.grid.resolution_m:g} m: every process must read the map with "
+                              "fleet.mapio.read_ros_map(path, grid.resolution_m)", field="grid.resolution_m")
         self.controller = Controller(self.design, self.cfg, grid_yaw_rad=self.grid.yaw_rad)
         self.rule = TrafficRule.from_radii(self.design.safety.tube_m, self.design.b, self.cfg.robot.footprint_radius_m,
                                            margin_m=2.0 * self.cfg.grid.resolution_m)

@@ -142,7 +142,9 @@ def load_scenario_checked(name: str, robots: Optional[int], map_override: Option
     the extra robots' poses depend on the seed, never their ids.
     """
     scenario = load_scenario(scenario_path(name), map_override)
-    occ = read_ros_map(scenario.map_yaml)
+    # Every process reads its map here, on cells of grid.resolution_m (fleet.mapio.resample):
+    # the graph, the world's raster and caster, the map server and the design all agree.
+    occ = read_ros_map(scenario.map_yaml, cfg.grid.resolution_m)
     check_grid_limits(cfg, occ.data.shape[0], occ.data.shape[1], occ.resolution_m, source)
     grid = GridGraph.from_occupancy(occ, cfg.grid.inflation_radius_m, cfg.grid.unknown_is_obstacle)
     if robots is not None:

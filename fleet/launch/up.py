@@ -352,7 +352,7 @@ def _check_sizes(opts: UpOptions, c: Any) -> None:
     from fleet.scenario import load_scenario
 
     scenario = load_scenario(scenario_path(opts.scenario), opts.map)
-    occ = read_ros_map(scenario.map_yaml)
+    occ = read_ros_map(scenario.map_yaml, c.cfg.grid.resolution_m)
     check_grid_limits(c.cfg, occ.data.shape[0], occ.data.shape[1], occ.resolution_m, c.source)
 
 

@@ -473,7 +473,7 @@ def converter_for_log(meta: Mapping[str, Mapping[str, str]], log_path: Path, map
     rec = meta.get("fleet", {})
     cfg = run_config(rec, source=str(log_path))
     notes = []
-    occ, note = find_prior_map(rec, log_path, map_yaml)
+    occ, note = find_prior_map(rec, log_path, map_yaml, cfg.grid.resolution_m)
     grid = None
     if occ is not None:
         grid = GridState.from_graph(initial_graph(occ, cfg))
@@ -598,7 +598,7 @@ def run_view(zenoh_config: Any, namespace: str, host: str, port: int, stop: thre
             # to it; the prior map's G_0 is right only for a fleet that has not started yet.
             grid = _snapshot_grid(session, namespace)
             if grid is None and map_yaml is not None:
-                occ = read_ros_map(Path(map_yaml))
+                occ = read_ros_map(Path(map_yaml), cfg.grid.resolution_m)
                 grid = GridGraph.from_occupancy(occ, cfg.grid.inflation_radius_m, cfg.grid.unknown_is_obstacle)
             conv = Converter(cfg=cfg, namespace=namespace, grid=GridState.from_graph(grid) if grid is not None else None,
                              map_period_s=map_period_s)

@@ -1154,7 +1154,7 @@ def report_run(mcap: Path, out: Path, at_s: Sequence[float] = (), map_yaml: Path
     rec = meta.get("fleet", {})
     cfg = run_config(rec, config, str(mcap))
     info = scenario_info(rec)
-    occ, note = find_prior_map(rec, mcap, map_yaml)
+    occ, note = find_prior_map(rec, mcap, map_yaml, cfg.grid.resolution_m)
     if note:
         result.notes.append(note)
     collector = Collector(log_namespace(meta))

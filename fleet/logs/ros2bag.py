@@ -285,7 +285,7 @@ def export_ros2_bag(src: Path, out_dir: Path, map_yaml: Path | None = None,
     rec = meta.get("fleet", {})
     cfg = run_config(rec)
     notes: list[str] = []
-    occ, note = find_prior_map(rec, Path(src), map_yaml)
+    occ, note = find_prior_map(rec, Path(src), map_yaml, cfg.grid.resolution_m)
     grid = GridState.from_graph(initial_graph(occ, cfg)) if occ is not None else None
     if occ is None and note:
         notes.append(note + " (no /map topic)")

@@ -52,7 +52,7 @@ def run_ros2_bridge(fleet_session: Any, ros_session: Any, namespace: str, stop: 
     cfg = FleetConfig()
     grid = _snapshot_grid(fleet_session, namespace)
     if grid is None and map_yaml is not None:
-        grid = GridGraph.from_occupancy(read_ros_map(Path(map_yaml)), cfg.grid.inflation_radius_m,
+        grid = GridGraph.from_occupancy(read_ros_map(Path(map_yaml), cfg.grid.resolution_m), cfg.grid.inflation_radius_m,
                                         cfg.grid.unknown_is_obstacle)
     conv = BagConverter(cfg=cfg, namespace=namespace, grid=GridState.from_graph(grid) if grid is not None else None,
                         zones=dict(zones or {}), map_period_s=map_period_s)

@@ -101,19 +101,20 @@ def map_candidates(map_rel: str | None, log_path: Path, scenario_name: str | Non
     return out
 
 
-def find_prior_map(fleet_meta: Mapping[str, str], log_path: Path, map_yaml: Path | None = None
-                   ) -> tuple[Any, str | None]:
+def find_prior_map(fleet_meta: Mapping[str, str], log_path: Path, map_yaml: Path | None = None,
+                   resolution_m: float | None = None) -> tuple[Any, str | None]:
     """The prior map (:class:`fleet.mapio.OccupancyMap`) and a note on where it came from (or
     why there is none). ``map_yaml`` (the ``--map`` option) wins; a map given but unreadable
-    raises :class:`MapError`."""
+    raises :class:`MapError`. ``resolution_m``: the run's ``grid.resolution_m``, the cells the
+    fleet's processes resampled the map to (:func:`fleet.mapio.read_ros_map`)."""
     if map_yaml is not None:
-        return read_ros_map(Path(map_yaml)), f"prior map from {map_yaml}"
+        return read_ros_map(Path(map_yaml), resolution_m), f"prior map from {map_yaml}"
     info = scenario_info(fleet_meta)
     tried = map_candidates(info.map_yaml, log_path, info.name)
     for p in tried:
         if p.is_file():
             try:
-                return read_ros_map(p), f"prior map from {p}"
+                return read_ros_map(p, resolution_m), f"prior map from {p}"
             except MapError as exc:
                 return None, f"the scenario's map {p} is unreadable ({exc.one_line()}); pass --map"
     if not info.map_yaml:

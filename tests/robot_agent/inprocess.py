@@ -49,7 +49,7 @@ def run(scenario: Scenario | str, seconds: float, cfg: FleetConfig | None = None
     if isinstance(scenario, str):
         scenario = load_scenario(SCENARIOS / scenario)
     cfg = cfg or load_config(None)
-    occ = read_ros_map(scenario.map_yaml)
+    occ = read_ros_map(scenario.map_yaml, cfg.grid.resolution_m)
     grid = GridGraph.from_occupancy(occ, cfg.grid.inflation_radius_m, cfg.grid.unknown_is_obstacle)
     world = World(scenario, occ, cfg, np.random.default_rng(seed))
     design = design_controller(cfg, _CACHE)

@@ -25,7 +25,7 @@ from scipy import ndimage
 
 from fleet.config import FleetConfig
 from fleet.errors import ConfigError
-from fleet.grid import GridGraph, unique_cells
+from fleet.grid import GridGraph, label_components, nearest_true, unique_cells
 from fleet.mapio import world_to_grid_units
 from fleet.messages import RobotState, RobotStatus, Scan, Task
 from robot_agent.controller import Controller
@@ -101,6 +101,9 @@ class _Route:
     dirty: bool = False
     #: A space-time plan's earliest entry tick per way-point of ``planner.path`` (None: untimed).
     ticks: np.ndarray | None = None
+    #: The goal is a vertex of another component than the robot's: this path ends at the
+    #: vertex of the robot's component nearest it (see :meth:`RobotBrain._plan`).
+    cut_off: bool = False
 
 
 @dataclass
@@ -134,6 +137,8 @@ class RobotBrain:
     plans: int = 0  # global plans made
     replans_skipped: int = 0  # periodic replans found unable to shorten the path
     deadlock_firings: int = 0  # times this robot declared a deadlock (blocked_by set)
+    #: Tick since which the robot has stood at the vertex nearest a goal cut off from it.
+    cut_since: int | None = None
     _opened: list[Any] = field(default_factory=list)  # flat cells that became vertices since the plan
 
     def __post_init__(self) -> None:
@@ -167,6 +172,7 @@ class RobotBrain:
             return
         self.task = task
         self.need_plan = True
+        self.cut_since = None
         if self.yielding_to < 0:
             self.route = None
             self.phase = "moving"
@@ -546,6 +552,12 @@ class RobotBrain:
         # At the end of the path: the task is done only if that is at its zone. A path that
         # ends elsewhere (the zone's cell is no vertex the robot can reach) says how far.
         d = math.hypot(x - float(self.task.goal[0]), y - float(self.task.goal[1]))
+        if self.route is not None and self.route.cut_off and d > self.cfg.tasks.arrival_tolerance_m:
+            # As close as the graph lets it to a zone that was cut off on the way: wait there
+            # for the cut to clear or to stand (:meth:`_plan` decides, every tick).
+            self.phase, self.route, self.need_plan = "blocked", None, True
+            return
+        self.cut_since = None
         self.phase = self.done_phase = "arrived" if d <= self.cfg.tasks.arrival_tolerance_m else "unreachable"
         self.done_distance_m = d
         self.done_task = self.task.task_id
@@ -630,6 +642,28 @@ class RobotBrain:
         extra = self._robot_cost(neighbours)
         result = plan(self.grid.vertices, (int(start[0]), int(start[1])), (int(goal_rc[0]), int(goal_rc[1])),
                       extra_cost=extra, resolution_m=self.grid.resolution_m)
+        cut_off = False
+        if result.ok:
+            self.cut_since = None
+        elif self.yielding_to < 0 and self.task is not None and result.start_rc is not None:
+            # The goal is a vertex, but of another component: an obstacle seen since the
+            # assignment cut the zone off (robots never do: their hits stay out of the map).
+            # Decide as for a zone off the graph at assignment: drive to the vertex of this
+            # component nearest the goal, and report the task unreachable, with its distance,
+            # once the cut has stood there for traffic.deadlock_timeout_s (the robot's own
+            # LiDAR looking at it from as close as it gets; a person walking through is gone
+            # by then). A replan that finds the goal connected again drives on to it.
+            near = self._nearest_reachable(result.start_rc, (int(goal_rc[0]), int(goal_rc[1])))
+            if near is not None and near == result.start_rc:
+                self.cut_since = tick if self.cut_since is None else self.cut_since
+                if tick - self.cut_since >= self.deadlock_ticks:
+                    self.route = None
+                    self._arrive(tick, x, y)
+                    return None
+            elif near is not None:
+                cut_off = True
+                result = plan(self.grid.vertices, result.start_rc, near, extra_cost=extra,
+                              resolution_m=self.grid.resolution_m)
         if not result.ok:
             self.route = None
             if self.yielding_to < 0:
@@ -668,8 +702,20 @@ class RobotBrain:
                             spots=self._cost_spots(neighbours),
                             reaches_goal=(result.goal_rc is not None
                                           and tuple(result.goal_rc) == (int(goal_rc[0]), int(goal_rc[1]))),
-                            ticks=ticks)
+                            ticks=ticks, cut_off=cut_off)
         return planner.path
+
+    def _nearest_reachable(self, start_rc: tuple[int, int], goal_rc: tuple[int, int]) -> tuple[int, int] | None:
+        """The vertex of ``start_rc``'s component nearest ``goal_rc`` (cells, Euclidean), when
+        ``goal_rc`` is a vertex of another component; else None."""
+        v = self.grid.vertices
+        rows, cols = v.shape
+        if not (0 <= goal_rc[0] < rows and 0 <= goal_rc[1] < cols and v[goal_rc] and v[start_rc]):
+            return None
+        labels = label_components(v)
+        if labels[goal_rc] == labels[start_rc]:
+            return None  # connected: the plan failed for another reason
+        return nearest_true(labels == labels[start_rc], goal_rc)
 
     def _cost_spots(self, neighbours: list[Neighbour]) -> tuple[Any, ...]:
         """The extra-cost spots ((x, y), cost (m)) planning uses now: parked robots and blockers."""

@@ -690,7 +690,7 @@ class RobotBrain:
                                           self.grid.resolution_m, self.grid.yaw_rad)
             kept = smooth_path_from(self.grid.vertices, result.cells, here_gu)
         points = np.concatenate([np.asarray(here, dtype=float).reshape(1, 2), path_to_world(self.grid, kept)])
-        planner = LocalPlanner(points, self.design, self.cfg.grid.resolution_m)
+        planner = LocalPlanner(points, self.design, self.cfg.grid.resolution_m, grid_yaw_rad=self.grid.yaw_rad)
         ticks = None if timed is None else retime(points, np.concatenate([[tick], timed.ticks[1:]]), planner.path)
         # The cells the densified path runs through: a map change there triggers a replan.
         rc = self.grid.world_to_cell(planner.path)

@@ -72,6 +72,7 @@ class LocalPlanner:
         design: Design,
         resolution_m: float | FleetConfig | None = None,
         margin_m: float = 1e-3,
+        grid_yaw_rad: float = 0.0,
     ) -> None:
         """``path``: (n, 2) world way-points (m), the first the point the robot tracks now (its
         cell's centre for a first path, the last ``w_curr`` for a replan: docs/controller.md,
@@ -79,7 +80,9 @@ class LocalPlanner:
 
         ``resolution_m`` is the cell size R (a FleetConfig is accepted too; default the
         design's). ``margin_m`` is kept between z and the edge of the next way-point's
-        largest set when switching.
+        largest set when switching. ``grid_yaw_rad``: the grid's yaw in the world; the sets
+        belong to directions of the grid (as in :class:`~robot_agent.controller.Controller`),
+        so a step's world heading is taken relative to it.
         """
         if isinstance(resolution_m, FleetConfig):
             resolution_m = resolution_m.grid.resolution_m
@@ -97,8 +100,12 @@ class LocalPlanner:
         # fleet map), so each distinct heading's set is looked up once.
         top_of: dict[float, float] = {}
         top = [tops[design.nearest_set(0.0).theta_deg]]
+        yaw = float(grid_yaw_rad)
         for dx, dy in np.diff(self.path, axis=0).tolist():
-            theta = math.atan2(dy, dx)
+            # The controller picks the set of the step's direction in the grid's frame; the
+            # switching rule must use that same set (a world heading on a turned map picked
+            # another set's radius: the robot advanced where the controller's set did not allow).
+            theta = math.atan2(dy, dx) - yaw
             r = top_of.get(theta)
             if r is None:
                 r = top_of[theta] = tops[design.nearest_set(theta).theta_deg]

@@ -152,3 +152,22 @@ def test_densify_and_set_radii_match_the_step_by_step_rule(des, seed):
         d = lp.path[i] - lp.path[i - 1]
         expected.append(tops[des.nearest_set(math.atan2(d[1], d[0])).theta_deg])
     np.testing.assert_array_equal(lp._top, expected)
+
+
+@pytest.mark.parametrize("yaw", [0.6, -1.1, math.pi / 4])
+def test_set_radii_follow_the_grid_not_the_world_on_a_turned_map(des, cfg, yaw):
+    """The controller picks the set of a step's direction in the grid's frame
+    (Controller(grid_yaw_rad=...)); the switching rule must use the same set's radius. On a
+    map turned by ``yaw`` the same grid path, turned, gets the same radii (it used the world
+    heading: other sets, and the rotated depot's robots drifted 0.22 m apart in 40 s)."""
+    grid_path = np.array([[0, 0], [1, 0], [2, 0], [3, 1], [4, 2], [4, 3], [4, 4], [3, 5], [2, 5]], float) * R
+    c, s = math.cos(yaw), math.sin(yaw)
+    turned = grid_path @ np.array([[c, s], [-s, c]])
+    flat = LocalPlanner(grid_path, des, cfg)
+    on_turned = LocalPlanner(turned, des, cfg, grid_yaw_rad=yaw)
+    np.testing.assert_allclose(on_turned._top, flat._top, rtol=0, atol=1e-12)
+    # And they are the radii of the controller's own choice of set for each step.
+    ctl = Controller(des, cfg, grid_yaw_rad=yaw)
+    for i in range(1, len(turned)):
+        theta_deg, _ = ctl._direction(turned[i - 1], turned[i], 0.0)
+        assert on_turned._top[i] == des.extended_radii(theta_deg)[-1]

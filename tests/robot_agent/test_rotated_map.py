@@ -33,11 +33,14 @@ def _scenario(tmp: Path, yaw: float) -> Scenario:
 
 
 def test_rotated_depot_gives_the_same_paths_turned(tmp_path: Path) -> None:
-    # Inflation 0.40 m, not the auto 0.39 m: at 0.39 one of robot 1's path-smoothing
-    # line-of-sight checks on this layout grazes the inflation's edge exactly, and the
-    # rotation's rounding decides it (robot 1 then drifts 0.22 m from tick 17). The check
-    # is rounding-sensitive at any inflation; this test is about the yaw, so it avoids that
-    # knife edge (left open: a tolerance in the smoothing's line of sight).
+    # Inflation 0.40 m, not the auto 0.39 m. Measured (issue 14 item 4): the drift at 0.39 was
+    # not a line of sight grazing the inflation edge. (1) The local planner took the set radii
+    # of each step's *world* heading while the controller uses the grid's: fixed, the worst
+    # drift at 0.39 fell from 0.216 to 0.065 m (0.40: 3.2 -> 1.5 mm). (2) What remains is
+    # rounding amplified by the closed loop, ~3x a second (1e-15 m at tick 10, 1e-8 m by tick
+    # 140, microns by tick 160), until a LiDAR ray grazing a wall corner hits a different cell
+    # (tick 166 at 0.39) and the maps part. No tolerance in our own checks removes that; at
+    # 0.39 this layout meets such a ray within 40 s, at 0.40-0.42 it does not (1.5-4.3 mm).
     cfg = load_config(None, "<test>", ["grid.inflation_radius_m=0.40"])
     a = run(_scenario(tmp_path, 0.0), 40.0, cfg, stop_when_done=False)
     b = run(_scenario(tmp_path, YAW), 40.0, cfg, stop_when_done=False)

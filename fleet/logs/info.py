@@ -14,14 +14,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from fleet.errors import LogError
-from fleet.logs.reader import LogHealth, iter_messages, read_metadata
+from fleet.logs.reader import LogHealth, iter_messages, read_metadata, topic_namespace
 from fleet.logs.run_info import log_namespace
 from fleet.messages import key_suffix, message_type_for_key
 
 
 @dataclass
 class TopicInfo:
-    """One recorded key: its suffix under the namespace, message type and count."""
+    """One recorded key: its suffix under the namespace (the stable topic), message type and count."""
 
     topic: str
     type: str
@@ -45,6 +45,9 @@ class LogInfo:
     mode: str | None
     version: str | None
     config_sha256: str | None
+    #: The channel topics are the keys under the namespace (False: an older log, whose
+    #: topics are the full keys, namespace included).
+    topics_relative: bool = False
     topics: list[TopicInfo] = field(default_factory=list)
     damage: str | None = None  # the reader's one line on damage and a cut-short end, or None
     messages_lost: int | None = 0
@@ -87,7 +90,7 @@ def log_info(path: str | os.PathLike[str]) -> LogInfo:
         namespace=namespace, scenario=rec.get("scenario_name") or None, seed=rec.get("seed"),
         robots=rec.get("robots"), mode=rec.get("mode"), version=rec.get("version"),
         config_sha256=hashlib.sha256(config.encode()).hexdigest() if config else None,
-        topics=topics, damage=health.describe(), messages_lost=health.messages_lost,
+        topics_relative=topic_namespace(meta) is not None, topics=topics, damage=health.describe(), messages_lost=health.messages_lost,
     )
 
 
@@ -109,7 +112,8 @@ def format_info(info: LogInfo) -> str:
         ("Start", "-" if info.start_s is None else f"{info.start_s:.3f} s"),
         ("End", "-" if info.end_s is None else f"{info.end_s:.3f} s"),
         ("Messages", str(info.messages)),
-        ("Namespace", info.namespace or "-"),
+        ("Namespace", (info.namespace or "-") + ("" if info.topics_relative or not info.namespace
+                                                 else " (an older log: in every recorded topic)")),
         ("Scenario", info.scenario or "-"),
         ("Seed", info.seed or "-"),
         ("Robots", info.robots or "-"),

@@ -17,6 +17,11 @@ Iteration yields every intact message, then raises one :class:`~fleet.errors.Log
 naming the file, where the first damage is, what was skipped and how many messages were
 lost, and whether the file ends cut short. :func:`read_health` reports the same as data.
 
+Channel topics are namespace-relative in logs whose ``fleet`` metadata record has
+``topic_namespace`` (:data:`fleet.logs.record.TOPIC_NAMESPACE`), and full keys in older
+logs; every function here gives full keys (``namespace/world/robot/1/scan``) either way
+(:func:`full_key`), so consumers never see the difference.
+
 Only :func:`_open` touches the file system.
 """
 
@@ -27,7 +32,7 @@ import io
 import os
 import struct
 import zlib
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import BinaryIO, NamedTuple
 
@@ -38,7 +43,7 @@ from mcap.records import Channel, Chunk, DataEnd, Footer, Header, McapRecord, Me
 
 from fleet.errors import LogError
 from fleet.files import open_regular
-from fleet.logs.record import COUNTS_METADATA
+from fleet.logs.record import COUNTS_METADATA, FLEET_METADATA, TOPIC_NAMESPACE
 
 MAGIC = b"\x89MCAP0\r\n"
 #: Largest uncompressed chunk we agree to inflate; a corrupt size field must not exhaust memory.
@@ -46,7 +51,8 @@ MAX_CHUNK_BYTES = 1 << 30
 
 
 class LogMessage(NamedTuple):
-    """One recorded message: the Zenoh key, when the recorder got it (``log_time_ns``, ns of
+    """One recorded message: the full Zenoh key (namespace included, whatever the log's
+    topic format; see :func:`full_key`), when the recorder got it (``log_time_ns``, ns of
     the recorder's clock), the envelope's stamp (``publish_time_ns``, simulated ns; equal to
     ``log_time_ns`` for a payload that was not a fleet envelope) and the raw msgpack bytes."""
 
@@ -316,6 +322,18 @@ def _counted(health: LogHealth, chunk: Damage, more: int) -> Damage:
     return counted
 
 
+def topic_namespace(meta: Mapping[str, Mapping[str, str]]) -> str | None:
+    """The namespace a log's channel topics are relative to (the ``fleet`` record's
+    ``topic_namespace``), or ``None`` for a log whose topics are the full keys."""
+    return meta.get(FLEET_METADATA, {}).get(TOPIC_NAMESPACE) or None
+
+
+def full_key(topic: str, namespace: str | None) -> str:
+    """The Zenoh key of a channel ``topic``: ``namespace + "/" + topic`` in a log whose topics
+    are relative to ``namespace`` (:func:`topic_namespace`), the topic itself otherwise."""
+    return topic if namespace is None else f"{namespace}/{topic}"
+
+
 def _matches(key: str, topics: Sequence[str] | None) -> bool:
     return topics is None or any(fnmatch.fnmatchcase(key, pattern) for pattern in topics)
 
@@ -330,7 +348,7 @@ def iter_messages(
     """The intact messages of the log at ``path`` in file (= receive) order.
 
     ``topics``: glob patterns (:func:`fnmatch.fnmatchcase`; ``*`` also matches ``/``), a
-    message is kept if its key matches any. ``start_s`` / ``end_s``: keep messages whose
+    message is kept if its full key (:func:`full_key`) matches any. ``start_s`` / ``end_s``: keep messages whose
     ``publish_time`` (the envelope's simulated stamp, s) lies in ``[start_s, end_s]``.
     Damaged chunks are skipped and reading goes on; after the last intact message a damaged
     or cut-short log raises one :class:`LogError` (file, where, what was skipped, messages
@@ -342,6 +360,9 @@ def iter_messages(
     end_ns = None if end_s is None else int(round(end_s * 1e9))
     channels: dict[int, str] = {}
     wanted: dict[int, bool] = {}  # channel id -> whether its key matches ``topics`` (matched once per channel)
+    # The recorder writes the fleet record right after the header, before any channel, so the
+    # topic format is known before the first channel is.
+    namespace: str | None = None
     with _open(path) as fh:
         for item in _records(fh, name, inflate_chunks=True, health=health):
             record = item.record
@@ -361,8 +382,15 @@ def iter_messages(
                     continue
                 yield LogMessage(key, record.log_time, record.publish_time, bytes(record.data))
             elif isinstance(record, Channel):
-                channels[record.id] = record.topic
-                wanted[record.id] = _matches(record.topic, topics)
+                key = full_key(record.topic, namespace)
+                channels[record.id] = key
+                wanted[record.id] = _matches(key, topics)
+            elif isinstance(record, Metadata) and record.name == FLEET_METADATA:
+                found = topic_namespace({FLEET_METADATA: record.metadata})
+                if found != namespace and channels:
+                    raise LogError(f"byte {item.offset}, record {item.number}: the fleet metadata record, which says "
+                                   "what the topics are relative to, comes after channels", file=name)
+                namespace = found
     problem = health.describe()
     if problem is not None:
         raise LogError(problem, file=name)
@@ -414,12 +442,14 @@ def summary_counts(path: str | os.PathLike[str], *, strict: bool = True) -> dict
 
 
 def recorded_counts(path: str | os.PathLike[str]) -> dict[str, int] | None:
-    """The per-key counts the recorder wrote at finish (metadata ``fleet.counts``), or
-    ``None`` when it never finished."""
-    meta = read_metadata(path).get(COUNTS_METADATA)
-    if meta is None:
+    """The per-key counts the recorder wrote at finish (metadata ``fleet.counts``), by full
+    key, or ``None`` when it never finished."""
+    meta = read_metadata(path)
+    counts = meta.get(COUNTS_METADATA)
+    if counts is None:
         return None
-    return {key: int(value) for key, value in meta.items() if not key.startswith("_")}
+    namespace = topic_namespace(meta)
+    return {full_key(topic, namespace): int(value) for topic, value in counts.items() if not topic.startswith("_")}
 
 
 def until_damage(messages: Iterable[LogMessage], sink: list[LogError]) -> Iterator[LogMessage]:

@@ -6,6 +6,9 @@ Two layers:
   nothing about Zenoh: one channel per key (created on the key's first message, no schema,
   message encoding ``msgpack``), ``log_time`` = when the recorder received the message,
   ``publish_time`` = the envelope's ``stamp`` (simulated seconds) in nanoseconds.
+  Given the run's namespace, a channel's topic is the key *under* it (``world/robot/1/scan``,
+  the same in every run) and the ``fleet`` record says so in ``topic_namespace``; the reader
+  joins the two back into the full key.
 * :class:`RecorderProcess` (run by :func:`run_recorder`) is the node: it subscribes to
   ``f"{namespace}/**"``, lets samples queue in Zenoh's FIFO and writes them on a writer thread.
 
@@ -38,6 +41,12 @@ PROFILE = ""
 LIBRARY = f"rgbrhc-fleet {__version__}"
 #: Name of the metadata record the recorder writes at ``finish`` with per-key counts.
 COUNTS_METADATA = "fleet.counts"
+#: Name of the metadata record with the run's config, scenario, seed and namespace.
+FLEET_METADATA = "fleet"
+#: Field of the ``fleet`` record naming the namespace the channel topics (and the keys of
+#: ``fleet.counts``) are relative to: full key = ``topic_namespace + "/" + topic``. A log
+#: without it (recorded before this field existed) has the full key as every topic.
+TOPIC_NAMESPACE = "topic_namespace"
 #: Uncompressed bytes per chunk: small enough that a crash loses little, big enough to
 #: compress well.
 DEFAULT_CHUNK_SIZE = 256 * 1024
@@ -70,6 +79,12 @@ class McapRecorder:
     after the header; the node writes one named ``"fleet"`` with the config, scenario, seed
     and project version (all strings). The stream must support ``write``, ``tell`` and
     ``flush``; it is not closed here.
+
+    ``namespace``: the run's namespace, which every logged key must start with. Each channel's
+    topic is then the key without it (stable from run to run), the ``fleet.counts`` keys
+    likewise, and the ``fleet`` record gets ``topic_namespace`` (created if absent) so that
+    readers can rebuild the full keys. Without it every topic is the key as given, as in logs
+    recorded before ``topic_namespace`` existed.
     """
 
     def __init__(
@@ -77,12 +92,24 @@ class McapRecorder:
         stream: BinaryIO,
         metadata: Mapping[str, Mapping[str, str]],
         chunk_size: int = DEFAULT_CHUNK_SIZE,
+        *,
+        namespace: str | None = None,
     ) -> None:
         if chunk_size < 1:
             raise ValueError(f"chunk_size must be positive, got {chunk_size}")
         for name, record in metadata.items():
             if not isinstance(name, str) or not all(isinstance(k, str) and isinstance(v, str) for k, v in record.items()):
                 raise LogError(f"metadata record {name!r} must map strings to strings", field="metadata")
+        if namespace is not None:
+            if not namespace or namespace.startswith("/") or namespace.endswith("/"):
+                raise LogError(f"must be a non-empty key prefix without leading/trailing '/', got {namespace!r}",
+                               field="namespace")
+            recorded = metadata.get(FLEET_METADATA, {}).get("namespace")
+            if recorded is not None and recorded.strip("/") != namespace:
+                raise LogError(f"the fleet record's namespace {recorded!r} is not the recorded one {namespace!r}",
+                               field="namespace")
+            metadata = {**metadata, FLEET_METADATA: {**metadata.get(FLEET_METADATA, {}), TOPIC_NAMESPACE: namespace}}
+        self._prefix = None if namespace is None else namespace + "/"
         self._stream = stream
         self._writer = Writer(stream, chunk_size=chunk_size, compression=CompressionType.ZSTD)
         self._writer.start(profile=PROFILE, library=LIBRARY)
@@ -120,7 +147,8 @@ class McapRecorder:
             raise LogError("recorder already finished", field=key)
         channel_id = self._channels.get(key)
         if channel_id is None:
-            channel_id = self._writer.register_channel(topic=key, message_encoding=MESSAGE_ENCODING, schema_id=0)
+            channel_id = self._writer.register_channel(topic=self._topic(key), message_encoding=MESSAGE_ENCODING,
+                                                       schema_id=0)
             self._channels[key] = channel_id
         publish_ns, seq = stamp_ns(payload)
         if publish_ns is None:
@@ -142,6 +170,14 @@ class McapRecorder:
         if self._pending_since_s is None:
             self._pending_since_s = time.monotonic()
         self._after_write()
+
+    def _topic(self, key: str) -> str:
+        """The channel topic of ``key``: the key under the namespace, when there is one."""
+        if self._prefix is None:
+            return key
+        if not key.startswith(self._prefix) or len(key) == len(self._prefix):
+            raise LogError(f"key is not under the recorded namespace {self._prefix[:-1]!r}", field=key)
+        return key[len(self._prefix):]
 
     def flush_chunk(self) -> None:
         """Close the open chunk now and flush it to the file (bounds what a crash loses on a
@@ -175,7 +211,7 @@ class McapRecorder:
         """Write the per-key counts (metadata ``fleet.counts``), the index and summary, and flush."""
         if self._finished:
             return
-        counts = {key: str(n) for key, n in sorted(self.counts.items())}
+        counts = {self._topic(key): str(n) for key, n in sorted(self.counts.items())}
         counts["_undecodable"] = str(self.undecodable)
         self._writer.add_metadata(COUNTS_METADATA, counts)
         for name, record in (extra_metadata or {}).items():
@@ -191,7 +227,7 @@ def fleet_metadata(config_toml: str, scenario_toml: str, seed: int | str, extra:
     """The ``"fleet"`` metadata record: config and scenario (TOML text), seed, project version."""
     record = {"config": config_toml, "scenario": scenario_toml, "seed": str(seed), "version": __version__}
     record.update(extra or {})
-    return {"fleet": record}
+    return {FLEET_METADATA: record}
 
 
 @dataclass
@@ -343,7 +379,7 @@ def run_recorder(
     except OSError as exc:
         raise LogError(f"cannot create: {exc.strerror or exc}", file=str(out_path)) from exc
     with fh:
-        recorder = McapRecorder(fh, metadata, chunk_size=chunk_size)
+        recorder = McapRecorder(fh, metadata, chunk_size=chunk_size, namespace=namespace)
         process = RecorderProcess(session, namespace, recorder, stop_event, clock_ns, max_chunk_age_s=max_chunk_age_s,
                                   batch_s=batch_s, queue_capacity=queue_capacity)
         process.run(poll_s, on_ready)

@@ -19,8 +19,9 @@ from fleet.mapio import read_ros_map
 
 def log_namespace(meta: dict[str, dict[str, str]], first_key: str | None = None) -> str | None:
     """The namespace a log was recorded under: the ``fleet`` metadata record's
-    ``namespace``, else the first key chunk of ``first_key`` (``None`` if neither is known)."""
-    ns = meta.get("fleet", {}).get("namespace")
+    ``namespace`` (else its ``topic_namespace``), else the first key chunk of ``first_key``
+    (``None`` if none is known)."""
+    ns = meta.get("fleet", {}).get("namespace") or meta.get("fleet", {}).get("topic_namespace")
     if ns:
         return ns.strip("/")
     if first_key:

@@ -167,7 +167,10 @@ class SyntheticRun:
 
 def build_run(out_dir: Path, ticks: int = 50, namespace: str = "fleet", chunk_size: int = 16 * 1024,
               finish: bool = True, with_namespace_meta: bool = True) -> SyntheticRun:
-    """Write map, scenario and ``run.mcap`` of the made-up run into ``out_dir``."""
+    """Write map, scenario and ``run.mcap`` of the made-up run into ``out_dir``.
+
+    ``with_namespace_meta=False`` writes a log as recorded before the namespace was kept in
+    the metadata: no ``namespace`` and every topic the full key."""
     from fleet.launch.options import config_toml
 
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -188,7 +191,7 @@ def build_run(out_dir: Path, ticks: int = 50, namespace: str = "fleet", chunk_si
     t_ns = T0_NS
     run = SyntheticRun(out_dir, mcap, map_yaml, scen_path, namespace, ticks, config=cfg)
     with open(mcap, "wb") as fh:
-        rec = McapRecorder(fh, meta, chunk_size=chunk_size)
+        rec = McapRecorder(fh, meta, chunk_size=chunk_size, namespace=namespace if with_namespace_meta else None)
 
         def put(suffix: str, cls: type, **kw: object) -> None:
             nonlocal t_ns

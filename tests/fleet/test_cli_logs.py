@@ -42,9 +42,13 @@ class FakeClock:
 
 
 def raw_messages(path: Path) -> list[tuple[str, int, int, bytes]]:
-    """Every message of a complete file, read by the mcap package (not by fleet.logs.reader)."""
+    """Every message of a complete file, read by the mcap package (not by fleet.logs.reader),
+    keyed as docs/recording.md says: ``topic_namespace/topic``, or the topic in an older log."""
     with open(path, "rb") as fh:
-        return [(c.topic, m.log_time, m.publish_time, m.data) for _, c, m in make_reader(fh).iter_messages(
+        reader = make_reader(fh)
+        fleet = next((m.metadata for m in reader.iter_metadata() if m.name == "fleet"), {})
+        prefix = fleet["topic_namespace"] + "/" if "topic_namespace" in fleet else ""
+        return [(prefix + c.topic, m.log_time, m.publish_time, m.data) for _, c, m in reader.iter_messages(
             log_time_order=False)]
 
 

@@ -37,7 +37,8 @@ def test_info_counts_every_topic_as_the_mcap_package_reads_it(run) -> None:  # t
     found = log_info(run.mcap)
     oracle = _oracle_counts(run.mcap)
     assert found.messages == sum(oracle.values())
-    assert {f"fleet/{t.topic}": t.count for t in found.topics} == oracle  # suffixes under the namespace
+    assert {t.topic: t.count for t in found.topics} == oracle  # the recorded topics: no namespace in them
+    assert found.topics_relative
     assert found.namespace == "fleet" and found.damage is None and found.messages_lost == 0
     assert found.seed == "7" and found.size_bytes == run.mcap.stat().st_size
     config = read_metadata(run.mcap)["fleet"]["config"]
@@ -47,6 +48,17 @@ def test_info_counts_every_topic_as_the_mcap_package_reads_it(run) -> None:  # t
     assert by_topic["world/clock"] == "fleet/Clock" and by_topic["robot/1/cmd"] == "fleet/Command"
     text = format_info(found)
     assert "Damage:" in text and "none" in text and "robot/1/cmd" in text
+    assert text.count("fleet/robot") == 0 and "Namespace:" in text and "older log" not in text
+
+
+def test_info_of_an_older_log_shows_the_same_topics(run, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    """A log recorded before the namespace left the topics: the same topics under the
+    namespace, and the namespace named once, with a word on where it is."""
+    old = build_run(tmp_path, ticks=40, with_namespace_meta=False)
+    assert all(t.startswith("fleet/") for t in _oracle_counts(old.mcap))
+    found, new = log_info(old.mcap), log_info(run.mcap)
+    assert [(t.topic, t.type, t.count) for t in found.topics] == [(t.topic, t.type, t.count) for t in new.topics]
+    assert not found.topics_relative
 
 
 def test_info_says_what_a_damaged_log_lost(run, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]

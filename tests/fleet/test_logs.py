@@ -11,10 +11,19 @@ import pytest
 from mcap.reader import make_reader
 from mcap.records import Chunk, Message
 from mcap.stream_reader import StreamReader, breakup_chunk
+from mcap.writer import CompressionType, Writer
 
 from fleet.errors import LogError
-from fleet.logs.reader import LogMessage, iter_messages, read_health, read_metadata, summary_counts
+from fleet.logs.reader import (
+    LogMessage,
+    iter_messages,
+    read_health,
+    read_metadata,
+    recorded_counts,
+    summary_counts,
+)
 from fleet.logs.record import McapRecorder, fleet_metadata
+from fleet.logs.run_info import log_namespace
 
 KEYS = ("fleet/world/clock", "fleet/robot/1/state", "fleet/robot/2/state", "fleet/robot/1/rays", "fleet/map/delta")
 
@@ -23,7 +32,7 @@ def _write(path: Path, n: int = 240, chunk_size: int = 1024, seed: int = 0) -> l
     rng = np.random.default_rng(seed)
     expected = []
     with open(path, "wb") as fh:
-        rec = McapRecorder(fh, fleet_metadata("cfg", "scn", seed), chunk_size=chunk_size)
+        rec = McapRecorder(fh, fleet_metadata("cfg", "scn", seed), chunk_size=chunk_size, namespace="fleet")
         for i in range(n):
             key = KEYS[int(rng.integers(len(KEYS)))]
             stamp = i * 0.1
@@ -80,12 +89,14 @@ def test_chunked_messages_read_as_the_mcap_package_reads_them(tmp_path: Path) ->
     empty payloads and chunks spanning several channels included."""
     path = tmp_path / "sizes.mcap"
     with open(path, "wb") as fh:
-        rec = McapRecorder(fh, fleet_metadata("cfg", "scn", 0), chunk_size=300)
+        rec = McapRecorder(fh, fleet_metadata("cfg", "scn", 0), chunk_size=300, namespace="fleet")
         for i in range(200):
             rec.log(KEYS[i % len(KEYS)], bytes(range(i % 40)), 1_000 + i)  # payloads of 0..39 bytes
         rec.finish()
     with open(path, "rb") as fh:
-        want = [(c.topic, m.log_time, m.publish_time, m.data) for _, c, m in make_reader(fh).iter_messages()]
+        reader = make_reader(fh)
+        namespace = next(m.metadata["topic_namespace"] for m in reader.iter_metadata() if m.name == "fleet")
+        want = [(f"{namespace}/{c.topic}", m.log_time, m.publish_time, m.data) for _, c, m in reader.iter_messages()]
     got, err = _read(path)
     assert err is None and len(want) == 200
     assert [(m.key, m.log_time_ns, m.publish_time_ns, m.payload) for m in got] == want
@@ -223,3 +234,117 @@ def test_missing_file(tmp_path: Path) -> None:
     with pytest.raises(LogError, match="no such file") as info:
         list(iter_messages(tmp_path / "nope.mcap"))
     assert info.value.file == str(tmp_path / "nope.mcap")
+
+
+# --------------------------------------------------------------------------- topic formats
+# Logs recorded before ``topic_namespace`` have the full key as every topic; the recorder now
+# writes the key under the namespace (issue 16 item 4). Both must read as the same keys.
+
+SUFFIXES = ("world/clock", "robot/1/state", "robot/2/state", "world/robot/2/scan", "map/delta", "scheduler/task/1")
+
+
+def _messages(namespace: str, n: int = 90) -> list[LogMessage]:
+    out = []
+    for i in range(n):
+        payload = msgpack.packb({"v": 1, "stamp": i * 0.1, "seq": i, "x": [i] * (i % 7)})
+        out.append(LogMessage(f"{namespace}/{SUFFIXES[(i * 5) % len(SUFFIXES)]}", 9_000_000_000 + i * 3_000_000,
+                              round(i * 0.1 * 1e9), payload))
+    return out
+
+
+def _write_old_format(path: Path, messages: list[LogMessage], namespace: str) -> None:
+    """A log as the recorder wrote it before ``topic_namespace``, written with the mcap
+    package's own writer: every channel's topic is the full key, the counts too."""
+    counts: dict[str, str] = {}
+    with open(path, "wb") as fh:
+        writer = Writer(fh, chunk_size=700, compression=CompressionType.ZSTD)
+        writer.start(profile="", library="rgbrhc-fleet 0.1.0")
+        writer.add_metadata("fleet", {"config": "", "scenario": "", "seed": "0", "version": "0.1.0",
+                                      "namespace": namespace})
+        channels: dict[str, int] = {}
+        for m in messages:
+            if m.key not in channels:
+                channels[m.key] = writer.register_channel(topic=m.key, message_encoding="msgpack", schema_id=0)
+            writer.add_message(channel_id=channels[m.key], log_time=m.log_time_ns, data=m.payload,
+                               publish_time=m.publish_time_ns)
+            counts[m.key] = str(int(counts.get(m.key, "0")) + 1)
+        writer.add_metadata("fleet.counts", {**counts, "_undecodable": "0"})
+        writer.finish()
+
+
+def _write_new_format(path: Path, messages: list[LogMessage], namespace: str) -> None:
+    with open(path, "wb") as fh:
+        rec = McapRecorder(fh, fleet_metadata("", "", 0, {"namespace": namespace}), chunk_size=700, namespace=namespace)
+        for m in messages:
+            rec.log(m.key, m.payload, m.log_time_ns)
+        rec.finish()
+
+
+def _mcap_topics(path: Path) -> tuple[set[str], dict[str, dict[str, str]]]:
+    """Channel topics and metadata as the mcap package reads them (not fleet.logs.reader)."""
+    with open(path, "rb") as fh:
+        reader = make_reader(fh)
+        topics = {c.topic for _, c, _ in reader.iter_messages()}
+        return topics, {m.name: dict(m.metadata) for m in reader.iter_metadata()}
+
+
+@pytest.mark.parametrize("namespace", ["fleet_f99901e9", "lab/run_2"])
+def test_old_and_new_topic_formats_read_as_the_same_full_keys(tmp_path: Path, namespace: str) -> None:
+    messages = _messages(namespace)
+    old, new = tmp_path / "old.mcap", tmp_path / "new.mcap"
+    _write_old_format(old, messages, namespace)
+    _write_new_format(new, messages, namespace)
+    old_topics, old_meta = _mcap_topics(old)
+    new_topics, new_meta = _mcap_topics(new)
+    assert old_topics == {m.key for m in messages}
+    assert new_topics == set(SUFFIXES)  # the namespace is in no topic...
+    assert new_meta["fleet"]["topic_namespace"] == namespace  # ...but once in the metadata
+    assert "topic_namespace" not in old_meta["fleet"]
+    assert set(new_meta["fleet.counts"]) - {"_undecodable"} == set(SUFFIXES)
+    for path in (old, new):
+        assert list(iter_messages(path)) == messages
+        assert [m.key for m in iter_messages(path, topics=["*/map/delta"])] == [
+            m.key for m in messages if m.key.endswith("/map/delta")]
+        assert [m.key for m in iter_messages(path, topics=[f"{namespace}/robot/*/state"])] == [
+            m.key for m in messages if m.key.endswith("/state")]
+        assert list(iter_messages(path, topics=["robot/*"])) == []  # the globs are on full keys
+        want = {k: sum(m.key == k for m in messages) for k in {m.key for m in messages}}
+        assert summary_counts(path) == want and recorded_counts(path) == want
+        assert log_namespace(read_metadata(path)) == namespace
+
+
+def test_two_namespaces_record_the_same_topics(tmp_path: Path) -> None:
+    paths = {ns: tmp_path / f"{ns}.mcap" for ns in ("fleet_0a1b2c3d", "fleet_4e5f6a7b")}
+    for ns, path in paths.items():
+        _write_new_format(path, _messages(ns), ns)
+    first, second = (_mcap_topics(p)[0] for p in paths.values())
+    assert first == second == set(SUFFIXES)
+    for ns, path in paths.items():
+        assert {m.key for m in iter_messages(path)} == {f"{ns}/{s}" for s in SUFFIXES}
+
+
+def test_recorder_refuses_keys_outside_its_namespace() -> None:
+    rec = McapRecorder(io.BytesIO(), fleet_metadata("", "", 0), namespace="fleet_a")
+    rec.log("fleet_a/world/clock", b"", 1)
+    for key in ("fleet_b/world/clock", "fleet_a", "fleet_a/", "fleet_ab/world/clock"):
+        with pytest.raises(LogError, match="not under the recorded namespace"):
+            rec.log(key, b"", 2)
+    with pytest.raises(LogError, match="namespace"):
+        McapRecorder(io.BytesIO(), fleet_metadata("", "", 0, {"namespace": "other"}), namespace="fleet_a")
+    with pytest.raises(LogError, match="namespace"):
+        McapRecorder(io.BytesIO(), {}, namespace="/fleet_a")
+
+
+def test_a_fleet_record_after_the_channels_is_refused(tmp_path: Path) -> None:
+    """The topic format must be known before the first channel: a record saying the topics
+    are relative after channels were read would have given wrong keys, so it is an error."""
+    path = tmp_path / "late.mcap"
+    with open(path, "wb") as fh:
+        writer = Writer(fh, use_chunking=False)  # records in call order
+        writer.start(profile="", library="x")
+        cid = writer.register_channel(topic="world/clock", message_encoding="msgpack", schema_id=0)
+        writer.add_message(channel_id=cid, log_time=1, data=b"", publish_time=1)
+        writer.add_metadata("fleet", {"topic_namespace": "fleet"})
+        writer.finish()
+    with pytest.raises(LogError, match="after channels"):
+        list(iter_messages(path))

@@ -194,6 +194,60 @@ def test_run_recorder_logs_everything_published(tmp_path: Path) -> None:
     assert all(seqs == sorted(seqs) for seqs in per_key.values())  # order kept per publisher
 
 
+def _channel_topics(path: Path) -> tuple[set[str], dict[str, str]]:
+    """The channel topics and the ``fleet`` record, read by the mcap package's own reader."""
+    with open(path, "rb") as fh:
+        reader = make_reader(fh)
+        summary = reader.get_summary()
+        assert summary is not None
+        fleet = next(dict(m.metadata) for m in reader.iter_metadata() if m.name == "fleet")
+        return {c.topic for c in summary.channels.values()}, fleet
+
+
+@pytest.mark.timeout(60)
+def test_recorded_topics_carry_no_namespace(tmp_path: Path) -> None:
+    """Two recorders on one router, each under its own namespace, hear the same suffixes:
+    their files have the same channel topics, none with the namespace, which the ``fleet``
+    record holds once; the reader gives the full keys back."""
+    namespaces = [unique_namespace(), unique_namespace()]
+    assert namespaces[0] != namespaces[1]
+    suffixes = ["world/clock", "robot/1/state", "world/robot/2/scan", "map/delta"]
+    stop, ready = threading.Event(), [threading.Event() for _ in namespaces]
+    paths = [tmp_path / f"{ns}.mcap" for ns in namespaces]
+    results: list = []
+    with loopback_router() as (_router, endpoint), loopback_session(endpoint) as rec_s, loopback_session(endpoint) as pub_s:
+        threads = [threading.Thread(target=lambda ns=ns, path=path, ev=ev: results.append(run_recorder(
+            rec_s, ns, str(path), fleet_metadata("c", "s", 1, {"namespace": ns}), stop, on_ready=ev.set)), daemon=True)
+            for ns, path, ev in zip(namespaces, paths, ready)]
+        for thread in threads:
+            thread.start()
+        try:
+            assert all(ev.wait(10) for ev in ready)
+            probes = [pub_s.declare_publisher(f"{ns}/probe") for ns in namespaces]
+            assert wait_until(lambda: all(_matching(p) for p in probes), 10.0)
+            outs = [Outbox(pub_s, ns, {}) for ns in namespaces]
+            for i in range(40):
+                for out in outs:
+                    out.put(suffixes[i % len(suffixes)], _envelope(i * 0.1, i), drop=False)
+            want = 40 * len(namespaces)
+            time.sleep(0.3)  # the rest reaches the recorders' queues, which they drain on stop
+        finally:
+            stop.set()
+            for thread in threads:
+                thread.join(20)
+    assert len(results) == len(namespaces) and sum(r.messages for r in results) == want
+    topic_sets = []
+    for ns, path in zip(namespaces, paths):
+        topics, fleet = _channel_topics(path)
+        assert topics == set(suffixes)
+        assert not any(ns in t for t in topics)
+        assert fleet["topic_namespace"] == ns and fleet["namespace"] == ns
+        topic_sets.append(topics)
+        assert {m.key for m in iter_messages(path)} == {f"{ns}/{s}" for s in suffixes}
+        assert recorded_counts(path) == {f"{ns}/{s}": 10 for s in suffixes}
+    assert topic_sets[0] == topic_sets[1]
+
+
 _RECORDER_CHILD = """
 import sys, threading
 from fleet.logs.record import fleet_metadata, run_recorder

@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 
 from fleet.logs.reader import LogMessage, iter_messages
 from fleet.logs.record import McapRecorder, fleet_metadata
-from fleet.logs.replay import MonotonicClock, replay, rewrite_namespace
+from fleet.logs.replay import MonotonicClock, replay, replay_log, rewrite_namespace
 
 
 class FakeClock:
@@ -162,6 +162,25 @@ def test_replay_of_a_recorded_file_reproduces_it(tmp_path: Path) -> None:
         (m.key.replace("fleet/", "b/", 1), m.payload) for m in iter_messages(path)
     ]
     assert stats.wall_s == pytest.approx(99 * 0.05 / 5.0)
+
+
+def test_replay_of_a_log_with_namespace_free_topics_into_a_new_namespace(tmp_path: Path) -> None:
+    """The recorder keeps the namespace out of the topics (in the metadata instead); a replay
+    still puts the full keys, rewritten into the namespace asked for."""
+    path = tmp_path / "r.mcap"
+    keys = ["fleet_9f/robot/1/state", "fleet_9f/world/clock", "fleet_9f/map/delta"]
+    with open(path, "wb") as fh:
+        rec = McapRecorder(fh, fleet_metadata("", "", 0, {"namespace": "fleet_9f"}), chunk_size=512, namespace="fleet_9f")
+        for i in range(30):
+            rec.log(keys[i % 3], msgpack.packb({"v": 1, "stamp": i * 0.1, "seq": i}), 7_000_000_000 + i * 50_000_000)
+        rec.finish()
+    puts: list[str] = []
+    outcome = replay_log(path, lambda k, p: puts.append(k), FakeClock(), speed=0, namespace="replay1/b")
+    assert outcome.error is None
+    assert puts == [keys[i % 3].replace("fleet_9f/", "replay1/b/", 1) for i in range(30)]
+    puts.clear()
+    replay_log(path, lambda k, p: puts.append(k), FakeClock(), speed=0, topics=["*/map/delta"])
+    assert puts == ["fleet_9f/map/delta"] * 10
 
 
 def test_monotonic_clock_sleeps() -> None:

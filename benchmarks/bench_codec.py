@@ -27,15 +27,14 @@ from tests.fleet import codec_reference as ref  # noqa: E402
 
 
 def _payloads_from_mcap(path: Path, per_type: int) -> dict[type[m.Message], list[bytes]]:
-    from mcap.reader import make_reader
+    from fleet.logs.reader import iter_messages
 
     found: dict[type[m.Message], list[bytes]] = defaultdict(list)
-    with path.open("rb") as fh:
-        for _, channel, message in make_reader(fh).iter_messages():
-            suffix = m.key_suffix(channel.topic)
-            cls = m.message_type_for_key(suffix) if suffix else None
-            if cls is not None:
-                found[cls].append(message.data)
+    for message in iter_messages(path):  # full keys, whatever the log's topic format
+        suffix = m.key_suffix(message.key)
+        cls = m.message_type_for_key(suffix) if suffix else None
+        if cls is not None:
+            found[cls].append(message.payload)
     out = {}
     for cls, payloads in found.items():
         step = max(1, len(payloads) // per_type)

@@ -27,10 +27,10 @@ from types import ModuleType
 from typing import Any
 
 import numpy as np
-from mcap.reader import make_reader
 
 from fleet.config import load_config
 from fleet.grid import GridGraph
+from fleet.logs.reader import iter_messages
 from fleet.mapio import read_ros_map
 from fleet.messages import MapDelta, RayBatch
 from fleet.merge import MapMerger
@@ -62,14 +62,13 @@ def baseline_grid_module(rev: str, tmp: Path) -> ModuleType:
 def read_run(mcap: Path) -> tuple[dict[int, dict[int, RayBatch]], dict[int, MapDelta]]:
     ticks: dict[int, dict[int, RayBatch]] = {}
     deltas: dict[int, MapDelta] = {}
-    with mcap.open("rb") as f:
-        for _schema, channel, msg in make_reader(f).iter_messages():
-            if channel.topic.endswith("/rays"):
-                b = RayBatch.decode(msg.data)
-                ticks.setdefault(b.tick, {})[b.robot_id] = b
-            elif channel.topic.endswith("map/delta"):
-                d = MapDelta.decode(msg.data)
-                deltas[d.version] = d
+    for msg in iter_messages(mcap, topics=["*/robot/*/rays", "*/map/delta"]):  # full keys, old log or new
+        if msg.key.endswith("/rays"):
+            b = RayBatch.decode(msg.payload)
+            ticks.setdefault(b.tick, {})[b.robot_id] = b
+        else:
+            d = MapDelta.decode(msg.payload)
+            deltas[d.version] = d
     return ticks, deltas
 
 

@@ -77,6 +77,8 @@ def log_info(path: str | os.PathLike[str]) -> LogInfo:
     except LogError:
         if health.describe() is None:
             raise
+    if namespace is None and counts:  # an older log that records no namespace: its keys' first chunk
+        namespace = log_namespace(meta, min(counts))
     topics = []
     for key, count in sorted(counts.items()):
         suffix = key_suffix(key, namespace) or key

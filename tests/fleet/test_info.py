@@ -58,7 +58,8 @@ def test_info_of_an_older_log_shows_the_same_topics(run, tmp_path: Path) -> None
     assert all(t.startswith("fleet/") for t in _oracle_counts(old.mcap))
     found, new = log_info(old.mcap), log_info(run.mcap)
     assert [(t.topic, t.type, t.count) for t in found.topics] == [(t.topic, t.type, t.count) for t in new.topics]
-    assert not found.topics_relative
+    assert not found.topics_relative and found.namespace == "fleet"  # from the keys: the log records none
+    assert "fleet (an older log: in every recorded topic)" in format_info(found)
 
 
 def test_info_says_what_a_damaged_log_lost(run, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]

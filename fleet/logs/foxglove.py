@@ -43,6 +43,7 @@ import numpy as np
 from fleet.config import FleetConfig
 from fleet.errors import DecodeError, FleetError, LogError
 from fleet.extras import require_extra
+from fleet.logs.record import TOPIC_NAMESPACE
 from fleet.messages import (
     MapDelta,
     Message,
@@ -503,7 +504,8 @@ class ExportResult:
 def export_foxglove(src: Path, dst: Path, map_yaml: Path | None = None, map_period_s: float = 1.0) -> ExportResult:
     """Write ``dst``, an MCAP file with Foxglove's protobuf schemas, from the fleet log ``src``.
 
-    The fleet metadata records are carried over. A damaged ``src`` is exported up to the
+    The fleet metadata records are carried over (but for ``topic_namespace``, which is about
+    the source's topics). A damaged ``src`` is exported up to the
     damage (``error`` says where); ``dst`` is always a complete, indexed file.
     """
     import foxglove
@@ -524,7 +526,9 @@ def export_foxglove(src: Path, dst: Path, map_yaml: Path | None = None, map_peri
     last_ns = 0
     try:
         for name, record in meta.items():
-            writer.write_metadata(name, dict(record))
+            # topic_namespace says what the source's topics are relative to; this file's
+            # topics (/tf, /robot_1/scan, ...) are not, so a reader must not prefix them.
+            writer.write_metadata(name, {k: v for k, v in record.items() if k != TOPIC_NAMESPACE})
         try:
             for m in iter_messages(src):
                 if offset_ns is None:

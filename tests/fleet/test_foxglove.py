@@ -239,6 +239,9 @@ def test_exported_messages_decode_to_the_run(run, exported) -> None:
     with open(path, "rb") as fh:
         reader = make_reader(fh)
         msgs = [(s, c, m) for s, c, m in reader.iter_messages(log_time_order=False)]
+        fleet = next(dict(r.metadata) for r in reader.iter_metadata() if r.name == "fleet")
+    # The run's fleet record comes along, but not topic_namespace: this file's topics are not under it.
+    assert fleet["namespace"] == run.namespace and fleet["seed"] == "7" and "topic_namespace" not in fleet
     # concatenated FileDescriptorSets are one set (repeated fields merge)
     pb = Protobuf(b"".join({s.id: s.data for s, _, _ in msgs}.values()))
     # poses: every transform is the robot's closed-form pose at the message's simulated time

@@ -19,6 +19,8 @@ import numpy as np
 from fleet.config import unknown_key_reason
 from fleet.errors import ConfigError
 from fleet.files import read_text
+from fleet.grid import label_components
+from fleet.mapio import grid_units_to_world, world_to_grid_units
 
 #: Robot ids travel as int32 in every message.
 MAX_ROBOT_ID = 2**31 - 1
@@ -43,7 +45,6 @@ class ObstacleSpec:
     ``route`` back and forth at ``speed`` (m/s). Each exists from ``appear_s`` to
     ``vanish_s`` (simulated seconds; ``None`` for always).
     """
-
     kind: str
     center: tuple[float, float] = (0.0, 0.0)
     size: tuple[float, float] = (0.0, 0.0)
@@ -282,8 +283,6 @@ def check_against_map(scenario: Scenario, vertices: np.ndarray, origin_xy_m: tup
     ``vertex_check=False`` leaves the vertex test to :func:`check_reachable`, which says how
     far off and which inflation would do.
     """
-    from fleet.mapio import world_to_grid_units
-
     rows, cols = vertices.shape
 
     def cell(x: float, y: float) -> tuple[int, int] | None:
@@ -356,9 +355,6 @@ def check_reachable(scenario: Scenario, vertices_at: Callable[[float], np.ndarra
     Call it after :func:`check_against_map` (every start and zone is a vertex).
     """
     from scipy import ndimage
-
-    from fleet.grid import label_components
-    from fleet.mapio import grid_units_to_world, world_to_grid_units
 
     vertices = vertices_at(inflation_m)
     labels = label_components(vertices)

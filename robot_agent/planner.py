@@ -33,6 +33,7 @@ import tcod.path
 from numpy.typing import ArrayLike
 
 from fleet.grid import GridGraph, label_components, nearest_true
+from fleet.traversal import traverse_grid_units
 
 # Convergents p/q of sqrt(2), ascending precision: (cardinal q, diagonal p).
 _SQRT2_CONVERGENTS: tuple[tuple[int, int], ...] = (
@@ -362,8 +363,6 @@ def _farthest_clear(flat_v: np.ndarray, shape: tuple[int, int], origin: np.ndarr
                     max_skip: int) -> int | None:
     """The largest index ``j`` in ``first .. first + max_skip - 1`` (at most the last) whose
     segment from ``origin`` to ``centre[j]`` (grid units) touches only vertices, or None."""
-    from fleet.traversal import traverse_grid_units
-
     last = min(len(centre), first + max_skip) - 1
     if last < first:
         return None

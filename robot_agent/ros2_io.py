@@ -39,6 +39,10 @@ import numpy as np
 from fleet.config import FleetConfig
 from fleet.errors import FleetError
 from fleet.messages import Clock, Command, Message, RobotState, Scan, key_of
+from fleet.ros2 import rmw, types as T
+from fleet.ros2.types import time_s, yaw_of
+from fleet.runtime.node import Node
+from fleet.runtime.rmw_zenoh import Received, RosNode
 
 if TYPE_CHECKING:
     import zenoh
@@ -58,7 +62,6 @@ class Ros2Link:
     pose in the robot's base frame; ``epoch_s``: subtracted from ROS stamps (``None``: 0 for
     simulated time, stamps below 1e9 s, else :data:`WALL_EPOCH_S`).
     """
-
     robot_id: int
     namespace: str = "/"
     domain_id: int = 0
@@ -90,8 +93,6 @@ def compose(a: tuple[float, float, float], b: tuple[float, float, float]) -> tup
 
 def odom_pose(odom: Any) -> tuple[float, float, float]:
     """(x, y, yaw) of a nav_msgs/Odometry's pose."""
-    from fleet.ros2.types import yaw_of
-
     p = odom.pose.pose
     return float(p.position.x), float(p.position.y), yaw_of(p.orientation)
 
@@ -121,7 +122,6 @@ class Ros2IoCore:
     scans_dropped: int = 0
 
     def _t(self, stamp: Any) -> float:
-        from fleet.ros2.types import time_s
 
         t = time_s(stamp)
         if self.epoch is None:
@@ -171,8 +171,6 @@ class Ros2IoCore:
 
     def twist(self, v: float, w: float, t_ros_s: float) -> tuple[str, Any]:
         """(ROS type, message) of a velocity command ``v`` m/s, ``w`` rad/s at ROS time ``t_ros_s``."""
-        from fleet.ros2 import types as T
-
         if not (math.isfinite(v) and math.isfinite(w)):
             v = w = 0.0
         if self.link.cmd_stamped:
@@ -188,11 +186,6 @@ def run_ros2_io(fleet_session: zenoh.Session, ros_session: zenoh.Session, namesp
 
     ``fleet_session`` and ``ros_session`` may be the same session (one router for both).
     """
-    from fleet.ros2 import rmw
-    from fleet.ros2 import types as T
-    from fleet.runtime.node import Node
-    from fleet.runtime.rmw_zenoh import Received, RosNode
-
     rid = link.robot_id
     node = Node(fleet_session, namespace, f"ros2io{rid}", log, stop)
     ros = RosNode(ros_session, link.domain_id, link.namespace, f"fleet_robot_{rid}", distro=link.distro, log=log,

@@ -30,6 +30,8 @@ from typing import TYPE_CHECKING, Any
 
 from fleet.config import FleetConfig
 from simworld.physics import World
+from fleet.ros2 import rmw, types as T
+from fleet.runtime.rmw_zenoh import Received, RosNode
 
 if TYPE_CHECKING:
     import zenoh
@@ -75,7 +77,6 @@ class Tb3Core:
         return max(1, round(1.0 / (self.cfg.lidar.rate_hz * self.cfg.controller.sample_time_s)))
 
     def odometry(self, rid: int, t_s: float) -> Any:
-        from fleet.ros2 import types as T
 
         truth = self.world.truth(rid)
         x, y, th = relative(self.origins[rid], (truth.x, truth.y, truth.theta))
@@ -83,7 +84,6 @@ class Tb3Core:
         return T.odometry(t_s, f"{p}/odom", f"{p}/base_footprint", x, y, th, truth.v, truth.w)
 
     def laser_scan(self, rid: int, t_s: float) -> Any:
-        from fleet.ros2 import types as T
 
         ranges = self.world.scan(rid)
         lid = self.cfg.lidar
@@ -120,10 +120,6 @@ def run_tb3_emulator(session: zenoh.Session, world: World, cfg: FleetConfig, sto
                      on_tick: Callable[[World], None] | None = None) -> EmulatorResult:
     """Emulate every robot of ``world`` on ``session`` at the wall-clock pace until ``stop``
     or ``duration_s`` simulated seconds."""
-    from fleet.ros2 import rmw
-    from fleet.ros2 import types as T
-    from fleet.runtime.rmw_zenoh import Received, RosNode
-
     core = Tb3Core(world, cfg)
     dt = cfg.controller.sample_time_s
     nodes: dict[int, RosNode] = {}

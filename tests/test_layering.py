@@ -136,3 +136,41 @@ def test_mypy_checks_every_vocabulary_module_and_pure_core() -> None:
             inside = [f"{module}.{p.stem}" for p in folder.glob("*.py") if p.stem != "__init__"] if folder.is_dir() \
                 else [module]  # a subpackage: every module in it
             assert set(inside) <= checked, sorted(set(inside) - checked)
+
+
+PROJECT_PACKAGES = ("fleet", "map_server", "robot_agent", "simworld")
+
+
+def imports_inside_functions(source: str) -> list[tuple[int, str]]:
+    """(line, module) of every project import inside a function body of ``source``."""
+    found = []
+    for fn in ast.walk(ast.parse(source)):
+        if not isinstance(fn, (ast.FunctionDef, ast.AsyncFunctionDef)):
+            continue
+        for node in ast.walk(fn):
+            if isinstance(node, ast.ImportFrom) and (node.level > 0 or (
+                    node.module or "").split(".")[0] in PROJECT_PACKAGES):
+                found.append((node.lineno, "." * node.level + (node.module or "")))
+            elif isinstance(node, ast.Import):
+                found += [(node.lineno, a.name) for a in node.names if a.name.split(".")[0] in PROJECT_PACKAGES]
+    return sorted(set(found))
+
+
+def test_the_import_counter_sees_imports_in_functions_and_methods() -> None:
+    src = ("from fleet.grid import GridGraph\n"
+           "def f():\n    from fleet.mapio import read_ros_map\n    import numpy\n"
+           "class C:\n    def m(self):\n        import robot_agent.design\n        from . import x\n")
+    assert imports_inside_functions(src) == [(3, "fleet.mapio"), (7, "robot_agent.design"), (8, ".")]
+
+
+def test_project_imports_sit_at_the_top_of_modules_outside_the_cli() -> None:
+    """Issue 13: an import inside a function hid two import loops; only ``fleet/cli/`` keeps
+    lazy imports, so that ``fleet --help`` stays fast."""
+    lazy = []
+    for package in PROJECT_PACKAGES:
+        for path in sorted((REPO / package).rglob("*.py")):
+            if path.relative_to(REPO).parts[:2] == ("fleet", "cli"):
+                continue
+            lazy += [f"{path.relative_to(REPO)}:{line} {module}"
+                     for line, module in imports_inside_functions(path.read_text())]
+    assert not lazy, "move these imports to the top of their module:\n" + "\n".join(lazy)

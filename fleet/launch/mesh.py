@@ -38,6 +38,10 @@ from fleet.messages import MAP_SERVER, SCHEDULER, robot_token
 from fleet.launch.forkserver import ForkServer
 from fleet.launch.netns import link_counters
 from fleet.launch.up import CLI_ENTRY, PRELOAD, Child, Fleet, _check_safety, _wait_port, _Watcher
+from fleet.launch.options import common, load_scenario_checked
+from fleet.logs.reader import iter_messages, read_metadata
+from fleet.logs.summary import summarize
+from fleet.runtime.transport import ZenohEndpoints, make_zenoh_config, open_session
 
 #: Zenoh 1.x puts a message of 3 kB or more (``transport/shared_memory/transport_optimization``)
 #: into shared memory when both ends of a link are on one machine, and sends only its handle.
@@ -178,11 +182,6 @@ def routing_tables(session: Any, timeout_s: float = 3.0) -> dict[str, Any]:
 
 def run_mesh(opts: MeshOptions) -> dict[str, Any]:
     """Run the fleet over the mesh; returns what is written to ``OUT/mesh.json``."""
-    from fleet.launch.options import common, load_scenario_checked
-    from fleet.logs.reader import iter_messages, read_metadata
-    from fleet.logs.summary import summarize
-    from fleet.runtime.transport import ZenohEndpoints, make_zenoh_config, open_session
-
     out = opts.out
     out.mkdir(parents=True, exist_ok=True)
     c = common([], [], "fleet", None, list(opts.sets), None, opts.log_level, scenario=opts.scenario)

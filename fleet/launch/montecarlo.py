@@ -30,7 +30,7 @@ from pathlib import Path
 from typing import IO, Any, Protocol
 
 from fleet.errors import ConfigError, DecodeError, LogError
-from fleet.logs.reader import until_damage
+from fleet.logs.reader import iter_messages, until_damage
 from fleet.messages import ANY, RobotState, RobotStatus, key_of, key_suffix, message_type_for_key
 
 #: Collision kinds a robot causes; a walker running into a robot that stands still is not one.
@@ -481,8 +481,6 @@ def _write_json(path: Path, data: Mapping[str, Any]) -> None:
 
 def _analyse(r: _Running, exit_code: int | None, wall: float, error: str | None) -> dict[str, Any]:
     """The row of a trial that has ended: its summary and the goal distances from its log."""
-    from fleet.logs.reader import iter_messages
-
     summary: dict[str, Any] | None = None
     spath = r.out / "summary.json"
     if spath.is_file():

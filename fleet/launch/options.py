@@ -15,10 +15,11 @@ from fleet.default_map import default_starts
 from fleet.errors import FleetError
 from fleet.files import read_text
 from fleet.limits import check_grid_limits
-from fleet.grid import GridGraph
+from fleet.grid import GridGraph, label_components
 from fleet.mapio import OCCUPIED, read_ros_map
 from fleet.runtime.transport import ZenohEndpoints, make_zenoh_config, read_json5_file
 from fleet.scenario import check_against_map, check_reachable, load_scenario, with_extra_robots
+from robot_agent.design import check_safety, design_controller, settle_inflation
 
 BUILTIN_SCENARIOS = ("default", "paper")
 #: The built-in factory map, whose start layout (:func:`fleet.default_map.default_starts`) is hand-made.
@@ -30,8 +31,6 @@ def free_starts(grid: GridGraph, scenario: Any, seed: int, limit: int = 20000) -
     component of the scenario's first robot, else the largest), in an order drawn from
     ``seed``; :func:`with_extra_robots` keeps those at least 1 m from every robot."""
     import numpy as np
-
-    from fleet.grid import label_components
 
     labels = label_components(grid.vertices)
     rc = grid.world_to_cell(np.array([scenario.robots[0].pose[:2]]))[0]
@@ -103,8 +102,6 @@ def settled(c: Common, cache: Any = None) -> Common:
     inflation raised if the design's tube needs it, and the safety inequality checked
     (refused with the key named). The design takes seconds; ``cache`` keeps it."""
     from dataclasses import replace
-
-    from robot_agent.design import check_safety, design_controller, settle_inflation
 
     cfg = settle_inflation(design_controller(c.cfg, cache), c.cfg)
     if cfg.grid.inflation_radius_m != c.cfg.grid.inflation_radius_m:

@@ -29,6 +29,15 @@ from fleet.access.policy import router_limits
 from fleet.errors import FleetError, LogError
 from fleet.messages import ALIVE, EVERYTHING, MAP_SERVER, SCHEDULER, Clock, key_of, robot_token
 from fleet.launch.forkserver import ForkedProcess, ForkServer, set_parent_death_signal
+from fleet.launch.options import common, load_scenario_checked, scenario_path, settled
+from fleet.limits import check_grid_limits
+from fleet.logs.reader import iter_messages, read_metadata
+from fleet.logs.summary import summarize
+from fleet.mapio import read_ros_map
+from fleet.runtime.loopback import free_tcp_port
+from fleet.runtime.transport import ZenohEndpoints, make_zenoh_config, open_session
+from fleet.scenario import load_scenario
+from robot_agent.design import DirectoryDesignCache
 
 #: What each forked child runs: the command line's entry point, named as data (this package
 #: does not import the CLI; the CLI imports it).
@@ -181,12 +190,6 @@ class Fleet:
 
 def run_up(opts: UpOptions, err: IO[str] | None = None) -> dict[str, Any]:
     """Run the fleet; returns the summary (also written to ``OUT/summary.json``)."""
-    from fleet.launch.options import common, load_scenario_checked
-    from fleet.logs.reader import iter_messages, read_metadata
-    from fleet.logs.summary import summarize
-    from fleet.runtime.loopback import free_tcp_port
-    from fleet.runtime.transport import ZenohEndpoints, make_zenoh_config, open_session
-
     err = err or sys.stderr
     out = opts.out
     c = common([], [], opts.namespace or "fleet", opts.config, list(opts.sets), None, opts.log_level,
@@ -346,11 +349,6 @@ class SummaryFile:
 def _check_sizes(opts: UpOptions, c: Any) -> None:
     """Refuse a map or configuration beyond :mod:`fleet.limits` before the design is computed
     (the full check of the scenario against its graph needs the settled inflation, later)."""
-    from fleet.launch.options import scenario_path
-    from fleet.limits import check_grid_limits
-    from fleet.mapio import read_ros_map
-    from fleet.scenario import load_scenario
-
     scenario = load_scenario(scenario_path(opts.scenario), opts.map)
     occ = read_ros_map(scenario.map_yaml)
     check_grid_limits(c.cfg, occ.data.shape[0], occ.data.shape[1], occ.resolution_m, c.source)
@@ -364,9 +362,6 @@ def _check_safety(c: Any, cache_dir: Path) -> Any:
     the user would get ``fleet up``'s view of a child that died. The design is cached where
     the robots look for it, so this costs them nothing.
     """
-    from fleet.launch.options import settled
-    from robot_agent.design import DirectoryDesignCache
-
     return settled(c, DirectoryDesignCache(cache_dir))
 
 
@@ -408,8 +403,6 @@ class _Watcher:
 
     def sim_time_s(self) -> float:
         """Simulated time (s) of the newest clock heard."""
-        from fleet.messages import Clock
-
         sample = self._clock.handler.try_recv()
         if sample is not None:
             try:

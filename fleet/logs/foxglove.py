@@ -44,17 +44,15 @@ from fleet.config import FleetConfig
 from fleet.errors import DecodeError, FleetError, LogError
 from fleet.extras import require_extra
 from fleet.messages import (
-    MapDelta,
-    Message,
-    Obstacles,
-    RobotState,
-    RobotStatus,
-    Scan,
-    key_of,
-    key_suffix,
+    MapDelta, MapSnapshot, Message, Obstacles, RobotState, RobotStatus, Scan, key_of, key_suffix,
     message_type_for_key,
 )
 from fleet.messages import Path as PathMsg
+from fleet.grid import GridGraph
+from fleet.logs.reader import iter_messages, read_metadata
+from fleet.logs.run_info import find_prior_map, initial_graph, log_namespace, run_config, scenario_info
+from fleet.mapio import read_ros_map
+from fleet.runtime.transport import open_session
 
 #: Topic names (see the module docstring).
 TOPIC_MAP = "/map"
@@ -462,14 +460,6 @@ class Channels:
 def converter_for_log(meta: Mapping[str, Mapping[str, str]], log_path: Path, map_yaml: Path | None,
                       map_period_s: float) -> tuple[Converter, list[str]]:
     """A :class:`Converter` set up from a log's metadata (config, scenario zones, prior map)."""
-    from fleet.logs.run_info import (
-        find_prior_map,
-        initial_graph,
-        log_namespace,
-        run_config,
-        scenario_info,
-    )
-
     rec = meta.get("fleet", {})
     cfg = run_config(rec, source=str(log_path))
     notes = []
@@ -507,8 +497,6 @@ def export_foxglove(src: Path, dst: Path, map_yaml: Path | None = None, map_peri
     damage (``error`` says where); ``dst`` is always a complete, indexed file.
     """
     import foxglove
-
-    from fleet.logs.reader import iter_messages, read_metadata
 
     sdk_version()
     meta = read_metadata(src)
@@ -553,9 +541,6 @@ def _snapshot_grid(session: Any, namespace: str, timeout_s: float = 3.0) -> Any 
     """The map server's current grid (``map/snapshot`` query), or ``None`` if nobody answers."""
     import msgpack
 
-    from fleet.grid import GridGraph
-    from fleet.messages import MapSnapshot
-
     try:
         replies = session.get(f"{namespace}/{key_of(MapSnapshot)}", timeout=timeout_s)
         for reply in replies:
@@ -581,10 +566,6 @@ def run_view(zenoh_config: Any, namespace: str, host: str, port: int, stop: thre
     import queue
 
     import foxglove
-
-    from fleet.grid import GridGraph
-    from fleet.mapio import read_ros_map
-    from fleet.runtime.transport import open_session
 
     sdk_version()
     cfg = FleetConfig()

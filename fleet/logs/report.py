@@ -32,7 +32,7 @@ import numpy as np
 from fleet.config import FleetConfig
 from fleet.errors import DecodeError, FleetError, LogError, MapError
 from fleet.extras import require_extra
-from fleet.logs.reader import LogMessage, until_damage
+from fleet.logs.reader import LogMessage, iter_messages, read_metadata, recorded_counts, until_damage
 from fleet.logs.run_info import (
     find_prior_map,
     initial_graph,
@@ -52,6 +52,8 @@ from fleet.messages import (
     message_type_for_key,
 )
 from fleet.messages import Path as PathMsg
+from fleet.logs.summary import summarize
+from fleet.mapio import grid_units_to_world
 
 #: Value bits of a map delta (fleet.grid): evidence, known, vertex.
 BIT_OCC, BIT_KNOWN, BIT_VERTEX = 1, 2, 4
@@ -237,8 +239,6 @@ class MapImage:
 
     def to_world(self, uv: np.ndarray) -> np.ndarray:
         """Points (n, 2) in cell units (col, row) -> world (m)."""
-        from fleet.mapio import grid_units_to_world
-
         return grid_units_to_world(np.asarray(uv, dtype=np.float64).reshape(-1, 2), self.origin_xy_m,
                                    self.resolution_m, self.yaw_rad)
 
@@ -1129,7 +1129,6 @@ ProgressFn = Callable[[str, int, "int | None"], None]
 
 
 def _expected_messages(mcap: Path) -> int | None:
-    from fleet.logs.reader import recorded_counts
 
     try:
         counts = recorded_counts(mcap)
@@ -1144,9 +1143,6 @@ def report_run(mcap: Path, out: Path, at_s: Sequence[float] = (), map_yaml: Path
                progress: ProgressFn | None = None) -> ReportResult:
     """Every figure of one run (``fmt``: png, pdf or svg, at ``dpi``), ``metrics.json`` and
     ``index.html`` into ``out``; ``progress`` hears how far it is (:data:`ProgressFn`)."""
-    from fleet.logs.reader import iter_messages, read_metadata
-    from fleet.logs.summary import summarize
-
     tell: ProgressFn = progress or (lambda stage, done, total: None)
 
     result = ReportResult()
@@ -1298,7 +1294,6 @@ def report_trials(folder: Path, out: Path, at_s: Sequence[float] = (), map_yaml:
     cfg = config or FleetConfig()
     first_log = next((d / "run.mcap" for _, d, _ in trials if (d / "run.mcap").is_file()), None)
     if first_log is not None:
-        from fleet.logs.reader import read_metadata
 
         cfg = run_config(read_metadata(first_log).get("fleet", {}), config, str(first_log))
     data = trials_data([(n, s) for n, _, s in trials], safety_distance(cfg))

@@ -38,7 +38,7 @@ import numpy as np
 
 from fleet.config import FleetConfig
 from fleet.errors import DecodeError, FleetError, LogError
-from fleet.logs.foxglove import robot_frames
+from fleet.logs.foxglove import GridState, robot_frames
 from fleet.messages import (
     Clock,
     MapDelta,
@@ -52,6 +52,8 @@ from fleet.messages import (
 from fleet.messages import Path as PathMsg
 from fleet.ros2 import rmw
 from fleet.ros2 import types as T
+from fleet.logs.reader import iter_messages, read_metadata, recorded_counts
+from fleet.logs.report import find_prior_map, initial_graph, run_config, scenario_info
 
 MAP_FRAME = "map"
 TOPIC_CLOCK = "/clock"
@@ -249,8 +251,6 @@ def _robot_ids(meta: Mapping[str, Mapping[str, str]], src: Path) -> list[int]:
     """The robots of the run: from the recorded counts' keys, else by reading the keys once."""
     import re
 
-    from fleet.logs.reader import iter_messages, recorded_counts
-
     keys = list((recorded_counts(src) or {}).keys())
     if not keys:
         try:
@@ -268,15 +268,6 @@ def export_ros2_bag(src: Path, out_dir: Path, map_yaml: Path | None = None,
     complete. Raises FleetError if ``out_dir`` exists, LogError if ``src`` is unreadable.
     """
     from rosbags.rosbag2 import StoragePlugin, Writer
-
-    from fleet.logs.foxglove import GridState
-    from fleet.logs.reader import iter_messages, read_metadata
-    from fleet.logs.report import (
-        find_prior_map,
-        initial_graph,
-        run_config,
-        scenario_info,
-    )
 
     out_dir = Path(out_dir)
     if out_dir.exists():

@@ -33,6 +33,11 @@ from fleet.logs.ros2bag import (
     TOPIC_TF_STATIC,
     BagConverter,
 )
+from fleet.grid import GridGraph
+from fleet.logs.foxglove import GridState, _snapshot_grid
+from fleet.mapio import read_ros_map
+from fleet.ros2 import rmw, types as T
+from fleet.runtime.rmw_zenoh import RosNode, RosPublisher
 
 
 def run_ros2_bridge(fleet_session: Any, ros_session: Any, namespace: str, stop: threading.Event,
@@ -42,13 +47,6 @@ def run_ros2_bridge(fleet_session: Any, ros_session: Any, namespace: str, stop: 
                     on_ready: Callable[[], None] | None = None) -> dict[str, int]:
     """Bridge ``namespace`` until ``stop`` (or ``duration_s`` wall seconds); returns messages
     published per topic."""
-    from fleet.grid import GridGraph
-    from fleet.logs.foxglove import GridState, _snapshot_grid
-    from fleet.mapio import read_ros_map
-    from fleet.ros2 import rmw
-    from fleet.ros2 import types as T
-    from fleet.runtime.rmw_zenoh import RosNode, RosPublisher
-
     cfg = FleetConfig()
     grid = _snapshot_grid(fleet_session, namespace)
     if grid is None and map_yaml is not None:

@@ -390,10 +390,10 @@ def router_config(security: Security, paths: Paths = Paths(), acl: dict[str, Any
     conf: dict[str, Any] = {k: v for k, v in limits.items() if k != "transport"}
     transport: dict[str, Any] = json.loads(json.dumps(limits.get("transport", {})))
     if _tls(security):
-        c = paths.certs_dir
-        tls = {"listen_private_key": f"{c}/router.key", "listen_certificate": f"{c}/router.pem"}
+        certs = paths.certs_dir
+        tls = {"listen_private_key": f"{certs}/router.key", "listen_certificate": f"{certs}/router.pem"}
         if security == "mtls":
-            tls.update({"root_ca_certificate": f"{c}/ca.pem", "enable_mtls": True})
+            tls.update({"root_ca_certificate": f"{certs}/ca.pem", "enable_mtls": True})
         # Only TLS links: a stray --listen tcp/... fails instead of opening a plain door.
         transport.setdefault("link", {}).update({"protocols": ["tls"], "tls": tls})
     if security in ("usrpwd", "tls-usrpwd"):
@@ -411,10 +411,10 @@ def client_config(name: str, security: Security, paths: Paths = Paths(), passwor
     _check_security(security)
     transport: dict[str, Any] = {}
     if _tls(security):
-        c = paths.certs_dir
-        tls: dict[str, Any] = {"root_ca_certificate": f"{c}/ca.pem"}
+        certs = paths.certs_dir
+        tls: dict[str, Any] = {"root_ca_certificate": f"{certs}/ca.pem"}
         if security == "mtls":
-            tls.update({"connect_private_key": f"{c}/{name}.key", "connect_certificate": f"{c}/{name}.pem",
+            tls.update({"connect_private_key": f"{certs}/{name}.key", "connect_certificate": f"{certs}/{name}.pem",
                         "enable_mtls": True})
         transport["link"] = {"protocols": ["tls"], "tls": tls}
     if security in ("usrpwd", "tls-usrpwd"):

@@ -85,15 +85,15 @@ RobotsOpt = typer.Option(None, "--robots", help="Run this many robots, adding so
 MapOpt = typer.Option(None, "--map", help="Use this ROS map YAML instead of the scenario's.")
 
 
-def _session_and_stop(c: Common, name: str, mode: str = "client") -> tuple[Any, threading.Event, Any]:
+def _session_and_stop(shared: Common, name: str, mode: str = "client") -> tuple[Any, threading.Event, Any]:
     from fleet.launch.options import zenoh_config
     from fleet.runtime.node import setup_logging
     from fleet.runtime.signals import install_stop_signals
 
-    log = setup_logging(c.log_level, name)
+    log = setup_logging(shared.log_level, name)
     stop = threading.Event()
     install_stop_signals(stop)
-    return log, stop, zenoh_config(c, mode)
+    return log, stop, zenoh_config(shared, mode)
 
 
 # ----------------------------------------------------------------------------- processes
@@ -121,13 +121,13 @@ def world(scenario: str = ScenarioOpt, robots: Optional[int] = RobotsOpt, map: O
     from simworld.node import run_world
     from simworld.physics import World
 
-    c = common(connect, listen, namespace, config, set, zenoh_config, log_level, scenario=scenario)
-    sc, occ, _ = load_scenario_checked(scenario, robots, map, c.cfg, seed=seed)
-    log, stop, zconf = _session_and_stop(c, "world")
-    w = World(sc, occ, c.cfg, np.random.default_rng(seed))
+    shared = common(connect, listen, namespace, config, set, zenoh_config, log_level, scenario=scenario)
+    sc, occ, _ = load_scenario_checked(scenario, robots, map, shared.cfg, seed=seed)
+    log, stop, zconf = _session_and_stop(shared, "world")
+    w = World(sc, occ, shared.cfg, np.random.default_rng(seed))
     waits = tuple(wait_for) or (MAP_SERVER, SCHEDULER, *(robot_token(r) for r in sc.robot_ids()))
     with open_session(zconf) as session:
-        run_world(session, c.namespace, c.cfg, w, duration, not realtime, stop, log, wait_for=waits)
+        run_world(session, shared.namespace, shared.cfg, w, duration, not realtime, stop, log, wait_for=waits)
 
 
 @app.command("tb3-emulator")
@@ -152,12 +152,12 @@ def tb3_emulator(scenario: str = ScenarioOpt, robots: Optional[int] = RobotsOpt,
         raise FleetError("needs the [ros2] extra: pip install 'rgbrhc-fleet[ros2]'", field="tb3-emulator")
     if ros2_cmd not in ("twist", "twist-stamped"):
         raise FleetError(f"must be twist or twist-stamped, got {ros2_cmd!r}", field="--ros2-cmd")
-    c = common(connect, listen, "fleet", config, set, zenoh_config, log_level)
-    sc, occ, _ = load_scenario_checked(scenario, robots, map, c.cfg)
-    log, stop, zconf = _session_and_stop(c, "tb3_emulator")
-    w = World(sc, occ, c.cfg, np.random.default_rng(seed))
+    shared = common(connect, listen, "fleet", config, set, zenoh_config, log_level)
+    sc, occ, _ = load_scenario_checked(scenario, robots, map, shared.cfg)
+    log, stop, zconf = _session_and_stop(shared, "tb3_emulator")
+    w = World(sc, occ, shared.cfg, np.random.default_rng(seed))
     with open_session(zconf) as session:
-        result = run_tb3_emulator(session, w, c.cfg, stop, log, domain_id=ros2_domain,
+        result = run_tb3_emulator(session, w, shared.cfg, stop, log, domain_id=ros2_domain,
                                   cmd_stamped=ros2_cmd == "twist-stamped", duration_s=duration)
     final = {str(r): [round(v, 4) for v in p] for r, p in result.final.items()}
     typer.echo(json.dumps({"ticks": result.ticks, "collisions": result.collisions, "final": final}))
@@ -177,8 +177,8 @@ def map_server(scenario: str = ScenarioOpt, map: Optional[Path] = MapOpt,
     from fleet.grid import decode_grid
     from map_server.node import SNAPSHOT_FILE, run_map_server
 
-    c = common(connect, listen, namespace, config, set, zenoh_config, log_level, scenario=scenario)
-    log, stop, zconf = _session_and_stop(c, "map_server")
+    shared = common(connect, listen, namespace, config, set, zenoh_config, log_level, scenario=scenario)
+    log, stop, zconf = _session_and_stop(shared, "map_server")
     grid = None
     if state_dir is not None and (state_dir / SNAPSHOT_FILE).exists():
         try:
@@ -187,9 +187,9 @@ def map_server(scenario: str = ScenarioOpt, map: Optional[Path] = MapOpt,
         except Exception as exc:  # a damaged snapshot: say so and start from the prior map
             log.warning("cannot resume from %s (%s); starting from the prior map", state_dir / SNAPSHOT_FILE, exc)
     if grid is None:
-        _, _, grid = load_scenario_checked(scenario, None, map, c.cfg)
+        _, _, grid = load_scenario_checked(scenario, None, map, shared.cfg)
     with open_session(zconf) as session:
-        run_map_server(session, c.namespace, c.cfg, grid, state_dir, stop, log)
+        run_map_server(session, shared.namespace, shared.cfg, grid, state_dir, stop, log)
 
 
 @app.command()
@@ -222,28 +222,28 @@ def robot(id: int = typer.Option(..., "--id", help="This robot's id (a positive 
 
     if not 1 <= id <= MAX_ROBOT_ID:
         raise FleetError(f"must be an integer from 1 to {MAX_ROBOT_ID}, got {id}", field="--id")
-    c = common(connect, listen, namespace, config, set, zenoh_config, log_level)
+    shared = common(connect, listen, namespace, config, set, zenoh_config, log_level)
     link = None
     if ros2 is not None:
         link = _ros2_link(id, ros2, ros2_domain if ros2_domain is not None else _env_domain(os.environ),
                           ros2_cmd, ros2_distro, ros2_odom_origin)
     # An unsafe configuration is refused before anything touches the network.
     cache = DirectoryDesignCache(cache_dir) if cache_dir else None
-    design = design_controller(c.cfg, cache)
-    cfg = settle_inflation(design, c.cfg)
-    if cfg != c.cfg:
+    design = design_controller(shared.cfg, cache)
+    cfg = settle_inflation(design, shared.cfg)
+    if cfg != shared.cfg:
         design = design_controller(cfg, cache)
-    check_safety(design, cfg, c.source)
-    if cfg != c.cfg:
+    check_safety(design, cfg, shared.source)
+    if cfg != shared.cfg:
         import dataclasses
 
-        c = dataclasses.replace(c, cfg=cfg)
-    log, stop, zconf = _session_and_stop(c, f"robot{id}")
+        shared = dataclasses.replace(shared, cfg=cfg)
+    log, stop, zconf = _session_and_stop(shared, f"robot{id}")
     with open_session(zconf) as session:
         if link is None:
-            run_robot(session, c.namespace, c.cfg, id, design, stop, log)
+            run_robot(session, shared.namespace, shared.cfg, id, design, stop, log)
             return
-        _run_robot_ros2(session, c, id, design, stop, log, link, ros2_connect)
+        _run_robot_ros2(session, shared, id, design, stop, log, link, ros2_connect)
 
 
 def _env_domain(env: Any) -> int:
@@ -278,7 +278,7 @@ def _find_spec(name: str) -> Any:
     return importlib.util.find_spec(name)
 
 
-def _run_robot_ros2(session: Any, c: Common, rid: int, design: Any, stop: threading.Event, log: Any, link: Any,
+def _run_robot_ros2(session: Any, shared: Common, rid: int, design: Any, stop: threading.Event, log: Any, link: Any,
                     ros2_connect: Optional[str]) -> None:
     """The robot process and its ROS 2 link side by side; either one ending stops both."""
     import contextlib
@@ -291,13 +291,13 @@ def _run_robot_ros2(session: Any, c: Common, rid: int, design: Any, stop: thread
         ros_session = session
         if ros2_connect:
             ros_conf = make_zenoh_config(ZenohEndpoints(connect=(ros2_connect,), listen=(), mode="client"),
-                                         c.cfg.zenoh.lease_ms, c.cfg.zenoh.keep_alive_per_lease)
+                                         shared.cfg.zenoh.lease_ms, shared.cfg.zenoh.keep_alive_per_lease)
             ros_session = stack.enter_context(open_session(ros_conf))
         failed: list[BaseException] = []
 
         def io() -> None:
             try:
-                run_ros2_io(session, ros_session, c.namespace, c.cfg, link, stop, log)
+                run_ros2_io(session, ros_session, shared.namespace, shared.cfg, link, stop, log)
             except BaseException as exc:  # reported below, in the main thread
                 failed.append(exc)
             finally:
@@ -306,7 +306,7 @@ def _run_robot_ros2(session: Any, c: Common, rid: int, design: Any, stop: thread
         t = threading.Thread(target=io, name=f"ros2io{rid}", daemon=True)
         t.start()
         try:
-            run_robot(session, c.namespace, c.cfg, rid, design, stop, log)
+            run_robot(session, shared.namespace, shared.cfg, rid, design, stop, log)
         finally:
             stop.set()
             t.join(5.0)
@@ -327,11 +327,11 @@ def scheduler(scenario: str = ScenarioOpt, robots: Optional[int] = RobotsOpt, ma
     from fleet.scheduler.node import run_scheduler
     from fleet.runtime.transport import open_session
 
-    c = common(connect, listen, namespace, config, set, zenoh_config, log_level, scenario=scenario)
-    sc, _, _ = load_scenario_checked(scenario, robots, map, c.cfg)
-    log, stop, zconf = _session_and_stop(c, "scheduler")
+    shared = common(connect, listen, namespace, config, set, zenoh_config, log_level, scenario=scenario)
+    sc, _, _ = load_scenario_checked(scenario, robots, map, shared.cfg)
+    log, stop, zconf = _session_and_stop(shared, "scheduler")
     with open_session(zconf) as session:
-        run_scheduler(session, c.namespace, sc, c.cfg, stop, log, state_dir=state_dir)
+        run_scheduler(session, shared.namespace, sc, shared.cfg, stop, log, state_dir=state_dir)
 
 
 @app.command()
@@ -349,10 +349,10 @@ def record(out: Path = typer.Option(Path("run.mcap"), "--out", help="The MCAP fi
     from fleet.scenario import load_scenario
     from fleet.runtime.transport import open_session
 
-    c = common(connect, listen, namespace, config, set, zenoh_config, log_level, scenario=scenario)
+    shared = common(connect, listen, namespace, config, set, zenoh_config, log_level, scenario=scenario)
     sc = load_scenario(scenario_path(scenario))
-    log, stop, zconf = _session_and_stop(c, "recorder")
-    meta = fleet_metadata(c.config_text, sc.text, seed, {"namespace": c.namespace, "scenario_name": sc.name,
+    log, stop, zconf = _session_and_stop(shared, "recorder")
+    meta = fleet_metadata(shared.config_text, sc.text, seed, {"namespace": shared.namespace, "scenario_name": sc.name,
                                                          "robots": str(robots or len(sc.robots))})
     out.parent.mkdir(parents=True, exist_ok=True)
     with open_session(zconf) as session:
@@ -360,10 +360,10 @@ def record(out: Path = typer.Option(Path("run.mcap"), "--out", help="The MCAP fi
 
         def ready() -> None:
             nonlocal token
-            token = session.liveliness().declare_token(f"{c.namespace}/{ALIVE}/recorder")
-            log.info("recording %s/** to %s", c.namespace, out)
+            token = session.liveliness().declare_token(f"{shared.namespace}/{ALIVE}/recorder")
+            log.info("recording %s/** to %s", shared.namespace, out)
 
-        stats = run_recorder(session, c.namespace, str(out), meta, stop, on_ready=ready)
+        stats = run_recorder(session, shared.namespace, str(out), meta, stop, on_ready=ready)
         if token is not None:
             token.undeclare()
     log.info("wrote %d messages on %d keys to %s", stats.messages, len(stats.counts), out)
@@ -381,13 +381,13 @@ def router(listen: list[str] = typer.Option([DEFAULT_ENDPOINT], "--listen", help
 
     from fleet.launch.up import ROUTER_JSON5
 
-    c = common(connect, listen, "fleet", config, set, zenoh_config, log_level)
-    log, stop, _ = _session_and_stop(c, "router", mode="router")
+    shared = common(connect, listen, "fleet", config, set, zenoh_config, log_level)
+    log, stop, _ = _session_and_stop(shared, "router", mode="router")
     # Without a deployment file, the hub's own settings (a stalled subscriber's link is closed
     # after 0.1 s instead of holding the whole fleet; see fleet.launch.up.ROUTER_JSON5).
     run_router(ZenohEndpoints(connect=tuple(connect), listen=tuple(listen), mode="router"), stop,
-               lease_ms=c.cfg.zenoh.lease_ms, keep_alive_per_lease=c.cfg.zenoh.keep_alive_per_lease,
-               extra_json5=c.zenoh_json5 or ROUTER_JSON5,
+               lease_ms=shared.cfg.zenoh.lease_ms, keep_alive_per_lease=shared.cfg.zenoh.keep_alive_per_lease,
+               extra_json5=shared.zenoh_json5 or ROUTER_JSON5,
                on_ready=lambda s: log.info("routing on %s", ", ".join(listen)))
 
 
@@ -400,16 +400,16 @@ def design(json_out: bool = typer.Option(False, "--json", help="Print JSON inste
     from fleet.launch.options import common
     from robot_agent.design import check_safety, design_controller, design_table, design_to_dict, settle_inflation
 
-    c = common([], [], "fleet", config, set, None, "warning", scenario=scenario)
-    d = design_controller(c.cfg)
-    cfg = settle_inflation(d, c.cfg)
-    if cfg != c.cfg:
+    shared = common([], [], "fleet", config, set, None, "warning", scenario=scenario)
+    d = design_controller(shared.cfg)
+    cfg = settle_inflation(d, shared.cfg)
+    if cfg != shared.cfg:
         d = design_controller(cfg)
     if json_out:
         typer.echo(json.dumps(design_to_dict(d), indent=2))
     else:
         typer.echo(design_table(d))
-    check_safety(d, cfg, c.source)
+    check_safety(d, cfg, shared.source)
 
 
 @app.command()

@@ -49,8 +49,8 @@ def register(app: Any, user_errors: Callable[[Callable[..., Any]], Callable[...,
         if not (duration > 0 and math.isfinite(duration)):
             raise ConfigError(f"must be a positive number of seconds, got {duration}", field="--duration")
         seed_list = parse_seeds(seeds) if seeds is not None else tuple(range(trials if trials is not None else 100))
-        c = common([], [], "fleet", config, list(set), None, log_level, scenario=scenario)
-        load_scenario_checked(scenario, robots, None, c.cfg)  # refuse a bad scenario before the first trial
+        shared = common([], [], "fleet", config, list(set), None, log_level, scenario=scenario)
+        load_scenario_checked(scenario, robots, None, shared.cfg)  # refuse a bad scenario before the first trial
         opts = MonteCarloOptions(out=out, seeds=seed_list, scenario=scenario, duration_s=duration, jobs=jobs,
                                  robots=robots, config=config, sets=tuple(set), realtime=realtime, log_level=log_level,
                                  trial_timeout_s=trial_timeout)

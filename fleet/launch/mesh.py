@@ -150,10 +150,10 @@ class _Probe:
 
 def _probe(fleet: MeshFleet, routers: tuple[RouterSpec, ...]) -> _Probe:
     p = _Probe(t=time.monotonic())
-    for c in fleet.children:
-        v = cpu_s(c.proc.pid)
+    for child in fleet.children:
+        v = cpu_s(child.proc.pid)
         if v is not None:
-            p.cpu[c.name] = v
+            p.cpu[child.name] = v
     for i, r in enumerate(routers):
         if r.link is not None:
             p.links[f"router{i}"] = link_counters(None, r.link)
@@ -184,14 +184,14 @@ def run_mesh(opts: MeshOptions) -> dict[str, Any]:
     """Run the fleet over the mesh; returns what is written to ``OUT/mesh.json``."""
     out = opts.out
     out.mkdir(parents=True, exist_ok=True)
-    c = common([], [], "fleet", None, list(opts.sets), None, opts.log_level, scenario=opts.scenario)
+    shared = common([], [], "fleet", None, list(opts.sets), None, opts.log_level, scenario=opts.scenario)
     design_cache = opts.design_cache or out / "design_cache"
     # As fleet up: the inflation is settled on the design first, then the scenario is checked on its graph.
-    c = _check_safety(c, design_cache)
-    scenario, occ, _ = load_scenario_checked(opts.scenario, opts.robots, None, c.cfg, c.source)
+    shared = _check_safety(shared, design_cache)
+    scenario, occ, _ = load_scenario_checked(opts.scenario, opts.robots, None, shared.cfg, shared.source)
     namespace = f"mesh_{uuid.uuid4().hex[:8]}"
     config_path = out / "config.toml"
-    config_path.write_text(c.config_text)
+    config_path.write_text(shared.config_text)
     router_path = out / "router.json5"
     router_path.write_text(router_json5(opts.shm) + "\n")
     client_path = out / "client.json5"
@@ -215,8 +215,8 @@ def run_mesh(opts: MeshOptions) -> dict[str, Any]:
             fleet.start_in(r.netns, f"router{i}", ["router", "--listen", r.endpoint, *connect, "--config",
                                                    str(config_path), "--zenoh-config", str(router_path)])
         _wait_port(hub.endpoint, fleet)
-        zconf = make_zenoh_config(ZenohEndpoints(connect=(hub.endpoint,), mode="client"), c.cfg.zenoh.lease_ms,
-                                  c.cfg.zenoh.keep_alive_per_lease)
+        zconf = make_zenoh_config(ZenohEndpoints(connect=(hub.endpoint,), mode="client"), shared.cfg.zenoh.lease_ms,
+                                  shared.cfg.zenoh.keep_alive_per_lease)
         with open_session(zconf) as session:
             watcher = _Watcher(session, namespace)
             try:

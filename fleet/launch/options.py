@@ -97,17 +97,17 @@ def check_log_level(level: str) -> None:
         raise FleetError(f"must be one of {', '.join(LOG_LEVELS)}, got {level!r}", field="--log-level")
 
 
-def settled(c: Common, cache: Any = None) -> Common:
+def settled(shared: Common, cache: Any = None) -> Common:
     """The options with the configuration settled on the controller design: an ``"auto"``
     inflation raised if the design's tube needs it, and the safety inequality checked
     (refused with the key named). The design takes seconds; ``cache`` keeps it."""
     from dataclasses import replace
 
-    cfg = settle_inflation(design_controller(c.cfg, cache), c.cfg)
-    if cfg.grid.inflation_radius_m != c.cfg.grid.inflation_radius_m:
-        c = replace(c, cfg=cfg, config_text=config_toml(cfg))
-    check_safety(design_controller(c.cfg, cache), c.cfg, c.source)
-    return c
+    cfg = settle_inflation(design_controller(shared.cfg, cache), shared.cfg)
+    if cfg.grid.inflation_radius_m != shared.cfg.grid.inflation_radius_m:
+        shared = replace(shared, cfg=cfg, config_text=config_toml(cfg))
+    check_safety(design_controller(shared.cfg, cache), shared.cfg, shared.source)
+    return shared
 
 
 def config_toml(cfg: FleetConfig) -> str:
@@ -175,6 +175,6 @@ def smallest_safe_inflation_for(cfg: FleetConfig) -> float:
     return smallest_safe_inflation_m(b + math.sqrt(2.0) / 2.0 * res, b, cfg.robot.footprint_radius_m, res)
 
 
-def zenoh_config(c: Common, mode: str = "client") -> Any:
-    return make_zenoh_config(ZenohEndpoints(connect=c.connect, listen=c.listen, mode=mode),  # type: ignore[arg-type]
-                             c.cfg.zenoh.lease_ms, c.cfg.zenoh.keep_alive_per_lease, c.zenoh_json5)
+def zenoh_config(shared: Common, mode: str = "client") -> Any:
+    return make_zenoh_config(ZenohEndpoints(connect=shared.connect, listen=shared.listen, mode=mode),  # type: ignore[arg-type]
+                             shared.cfg.zenoh.lease_ms, shared.cfg.zenoh.keep_alive_per_lease, shared.zenoh_json5)

@@ -160,31 +160,31 @@ class Fleet:
             self._server.close()
 
     def check(self) -> None:
-        for c in self.children:
-            code = c.proc.poll()
+        for child in self.children:
+            code = child.proc.poll()
             if code is not None and code != 0:
-                tail = c.log_path.read_text(errors="replace").strip().splitlines()[-5:]
-                raise FleetError(f"{c.name} exited with code {code}: " + " | ".join(tail), file=str(c.log_path))
+                tail = child.log_path.read_text(errors="replace").strip().splitlines()[-5:]
+                raise FleetError(f"{child.name} exited with code {code}: " + " | ".join(tail), file=str(child.log_path))
 
     def stop(self, names: list[str], timeout_s: float = 10.0) -> None:
         """SIGINT the named children and wait; SIGKILL what does not stop in time."""
-        chosen = [c for c in self.children if c.name in names and c.proc.poll() is None]
-        for c in chosen:
-            c.proc.send_signal(signal.SIGINT)
+        chosen = [child for child in self.children if child.name in names and child.proc.poll() is None]
+        for child in chosen:
+            child.proc.send_signal(signal.SIGINT)
         deadline = time.monotonic() + timeout_s
-        for c in chosen:
+        for child in chosen:
             try:
-                c.proc.wait(max(0.1, deadline - time.monotonic()))
+                child.proc.wait(max(0.1, deadline - time.monotonic()))
             except subprocess.TimeoutExpired:
-                c.proc.kill()
-                c.proc.wait()
+                child.proc.kill()
+                child.proc.wait()
 
     def kill_all(self) -> None:
-        for c in self.children:
-            if c.proc.poll() is None:
-                c.proc.kill()
-        for c in self.children:
-            c.proc.wait()
+        for child in self.children:
+            if child.proc.poll() is None:
+                child.proc.kill()
+        for child in self.children:
+            child.proc.wait()
         self.close()
 
 
@@ -192,15 +192,15 @@ def run_up(opts: UpOptions, err: IO[str] | None = None) -> dict[str, Any]:
     """Run the fleet; returns the summary (also written to ``OUT/summary.json``)."""
     err = err or sys.stderr
     out = opts.out
-    c = common([], [], opts.namespace or "fleet", opts.config, list(opts.sets), None, opts.log_level,
+    shared = common([], [], opts.namespace or "fleet", opts.config, list(opts.sets), None, opts.log_level,
                scenario=opts.scenario)
     summary_file = SummaryFile.reserve(out / "summary.json")  # before anything writes there
     try:
         # Sizes first (a second, before the design's several): the map and the configuration's limits.
-        _check_sizes(opts, c)
+        _check_sizes(opts, shared)
         # The inflation is settled on the design first: the graph the scenario is checked on follows from it.
-        c = _check_safety(c, opts.design_cache_dir())
-        scenario, occ, _ = load_scenario_checked(opts.scenario, opts.robots, opts.map, c.cfg, c.source,
+        shared = _check_safety(shared, opts.design_cache_dir())
+        scenario, occ, _ = load_scenario_checked(opts.scenario, opts.robots, opts.map, shared.cfg, shared.source,
                                                  seed=opts.seed)
     except FleetError:
         summary_file.discard()  # a refused run leaves no summary behind
@@ -210,7 +210,7 @@ def run_up(opts: UpOptions, err: IO[str] | None = None) -> dict[str, Any]:
     # A fresh run's task ids start at 1: the state kept is for a scheduler restarted within a run.
     (out / "scheduler_state" / "scheduler_state.json").unlink(missing_ok=True)
     config_path = out / "config.toml"
-    config_path.write_text(c.config_text)  # the resolved configuration, shared by every child
+    config_path.write_text(shared.config_text)  # the resolved configuration, shared by every child
     base = ["--connect", endpoint, "--namespace", namespace, "--config", str(config_path)]
     print(f"fleet up: router on {endpoint}, namespace {namespace}, output in {out}", file=err, flush=True)
     scen = ["--scenario", opts.scenario] + (["--robots", str(opts.robots)] if opts.robots else [])
@@ -233,8 +233,8 @@ def run_up(opts: UpOptions, err: IO[str] | None = None) -> dict[str, Any]:
         fleet.start("router", ["router", "--listen", endpoint, "--config", str(config_path),
                                "--zenoh-config", str(router_json5)])
         _wait_port(endpoint, fleet)
-        zconf = make_zenoh_config(ZenohEndpoints(connect=(endpoint,), mode="client"), c.cfg.zenoh.lease_ms,
-                                  c.cfg.zenoh.keep_alive_per_lease)
+        zconf = make_zenoh_config(ZenohEndpoints(connect=(endpoint,), mode="client"), shared.cfg.zenoh.lease_ms,
+                                  shared.cfg.zenoh.keep_alive_per_lease)
         with open_session(zconf) as session:
             watcher = _Watcher(session, namespace)
             try:
@@ -346,15 +346,15 @@ class SummaryFile:
             raise FleetError(f"cannot write the summary: {exc.strerror or exc}", file=str(self.path)) from None
 
 
-def _check_sizes(opts: UpOptions, c: Any) -> None:
+def _check_sizes(opts: UpOptions, shared: Any) -> None:
     """Refuse a map or configuration beyond :mod:`fleet.limits` before the design is computed
     (the full check of the scenario against its graph needs the settled inflation, later)."""
     scenario = load_scenario(scenario_path(opts.scenario), opts.map)
     occ = read_ros_map(scenario.map_yaml)
-    check_grid_limits(c.cfg, occ.data.shape[0], occ.data.shape[1], occ.resolution_m, c.source)
+    check_grid_limits(shared.cfg, occ.data.shape[0], occ.data.shape[1], occ.resolution_m, shared.source)
 
 
-def _check_safety(c: Any, cache_dir: Path) -> Any:
+def _check_safety(shared: Any, cache_dir: Path) -> Any:
     """Refuse a configuration that breaks the safety inequality before anything starts, and
     settle an ``"auto"`` inflation on the design; returns the options with that configuration.
 
@@ -362,7 +362,7 @@ def _check_safety(c: Any, cache_dir: Path) -> Any:
     the user would get ``fleet up``'s view of a child that died. The design is cached where
     the robots look for it, so this costs them nothing.
     """
-    return settled(c, DirectoryDesignCache(cache_dir))
+    return settled(shared, DirectoryDesignCache(cache_dir))
 
 
 def _wait_port(endpoint: str, fleet: Fleet, timeout_s: float = 20.0) -> None:
@@ -494,13 +494,13 @@ def exit_reason(code: int | None, log_tail: list[str], out: Path | None = None) 
 
 
 def _check_others(fleet: Fleet, world: Child, err: IO[str]) -> None:
-    for c in fleet.children:
-        if c is world or c.proc.poll() is None or c.name in fleet.lost:
+    for child in fleet.children:
+        if child is world or child.proc.poll() is None or child.name in fleet.lost:
             continue
-        tail = c.log_path.read_text(errors="replace").strip().splitlines()[-3:]
-        if c.name in ESSENTIAL:
-            raise EssentialLost(f"{c.name} stopped during the run ({exit_reason(c.proc.returncode, tail, fleet.out)})",
-                                file=str(c.log_path))
-        fleet.lost.append(c.name)
-        print(f"fleet up: {c.name} stopped during the run (code {c.proc.returncode}); going on without it",
+        tail = child.log_path.read_text(errors="replace").strip().splitlines()[-3:]
+        if child.name in ESSENTIAL:
+            raise EssentialLost(f"{child.name} stopped during the run ({exit_reason(child.proc.returncode, tail, fleet.out)})",
+                                file=str(child.log_path))
+        fleet.lost.append(child.name)
+        print(f"fleet up: {child.name} stopped during the run (code {child.proc.returncode}); going on without it",
               file=err, flush=True)

@@ -176,10 +176,10 @@ class Collector:
 
 def collect(messages: Iterable[LogMessage], namespace: str | None) -> RunData:
     """:class:`RunData` of ``messages`` (pure)."""
-    c = Collector(namespace)
+    collector = Collector(namespace)
     for m in messages:
-        c.add(m)
-    return c.result()
+        collector.add(m)
+    return collector.result()
 
 
 # ----------------------------------------------------------------------------- figure data
@@ -246,8 +246,8 @@ class MapImage:
     def bounds(self) -> tuple[float, float, float, float]:
         """x0, x1, y0, y1 (m): the world bounding box of the (possibly rotated) map."""
         rows, cols = self.state.shape
-        c = self.to_world(np.array([[0, 0], [cols, 0], [0, rows], [cols, rows]]))
-        return (float(c[:, 0].min()), float(c[:, 0].max()), float(c[:, 1].min()), float(c[:, 1].max()))
+        corners = self.to_world(np.array([[0, 0], [cols, 0], [0, rows], [cols, rows]]))
+        return (float(corners[:, 0].min()), float(corners[:, 0].max()), float(corners[:, 1].min()), float(corners[:, 1].max()))
 
     def transform(self, ax: Any) -> Any:
         """The data transform that places the image in the world: a rotation about the origin."""
@@ -616,9 +616,9 @@ def trials_data(summaries: Sequence[tuple[str, Mapping[str, Any]]], safety_m: fl
         # a run's summary nests the tasks; a `fleet montecarlo` row is flat
         done = num(s["tasks"].get("completed")) if isinstance(s.get("tasks"), Mapping) else num(s.get("tasks_completed"))
         tph.append(done / sim * 3600.0 if sim > 0 else math.nan)
-        c = s.get("collisions")
-        col.append(float(sum(v for v in c.values() if isinstance(v, (int, float)))) if isinstance(c, Mapping)
-                   else num(c))
+        collisions = s.get("collisions")
+        col.append(float(sum(v for v in collisions.values() if isinstance(v, (int, float)))) if isinstance(collisions, Mapping)
+                   else num(collisions))
     return TrialsData(names, np.array(dmin), np.array(cmin), np.array(tph), np.array(col), safety_m)
 
 
@@ -747,7 +747,7 @@ def _map_handles(img: MapImage | None, vertices_label: str = "vertices (free cel
 
     if img is None:
         return []
-    green = tuple((1 - vertices_alpha) * 1.0 + vertices_alpha * c for c in _RGB_VERTEX)
+    green = tuple((1 - vertices_alpha) * 1.0 + vertices_alpha * channel for channel in _RGB_VERTEX)
     out = [Patch(facecolor=_RGB_OCC, label="evidence (occupied)")]
     if img.vertices.any():
         out.append(Patch(facecolor=green, edgecolor="0.6", label=vertices_label))
@@ -804,10 +804,10 @@ def draw_floor_map(data: FloorMapData, path: Path, dpi: float = DEFAULT_DPI) -> 
         _draw_map_image(ax, data.map)
     for rid in ids:
         xy = data.trajectories[rid]
-        c = _color(rid, ids)
-        ax.plot(xy[:, 0], xy[:, 1], "-", color=c, linewidth=1.6)
-        ax.plot(xy[0, 0], xy[0, 1], "o", color=c, markersize=6)
-        ax.plot(xy[-1, 0], xy[-1, 1], "s", color=c, markersize=6)
+        color = _color(rid, ids)
+        ax.plot(xy[:, 0], xy[:, 1], "-", color=color, linewidth=1.6)
+        ax.plot(xy[0, 0], xy[0, 1], "o", color=color, markersize=6)
+        ax.plot(xy[-1, 0], xy[-1, 1], "s", color=color, markersize=6)
     for trail in data.walkers:
         ax.plot(trail[:, 0], trail[:, 1], ":", color="tab:purple", linewidth=1.0)
     _draw_obstacles(ax, data.obstacles)
@@ -954,14 +954,14 @@ def draw_tracking(data: TrackingData, path: Path, dpi: float = DEFAULT_DPI) -> N
     for ax, col, bins, point in ((top, 1, data.z_bins, "z"), (bottom, 2, data.p_bins, "p")):
         for rid in ids:
             e = data.errors[rid]
-            c = _color(rid, ids)
+            color = _color(rid, ids)
             worst = float(np.nanmax(e[:, col])) if len(e) else math.nan
             b = bins.get(rid)
             if _binned_worthwhile(b, len(e)) and b is not None:
-                ax.fill_between(b.t_s, b.lo * 100, b.hi * 100, color=c, alpha=0.18, linewidth=0)
-                ax.plot(b.t_s, b.hi * 100, "-", color=c, linewidth=1.2, label=f"robot {rid} (worst {_cm(worst)})")
+                ax.fill_between(b.t_s, b.lo * 100, b.hi * 100, color=color, alpha=0.18, linewidth=0)
+                ax.plot(b.t_s, b.hi * 100, "-", color=color, linewidth=1.2, label=f"robot {rid} (worst {_cm(worst)})")
             else:
-                ax.plot(e[:, 0], e[:, col] * 100, "-", color=c, linewidth=1.1, label=f"robot {rid} (worst {_cm(worst)})")
+                ax.plot(e[:, 0], e[:, col] * 100, "-", color=color, linewidth=1.1, label=f"robot {rid} (worst {_cm(worst)})")
         ax.set_ylabel(f"$\\|{point} - w_{{\\mathrm{{curr}}}}\\|$ [cm]")
         worst_all = max((float(np.nanmax(e[:, col])) for e in data.errors.values() if len(e)), default=0.0)
         bound = (data.tube_m + (data.b_m if col == 2 else 0.0)) if data.tube_m is not None else 0.0
@@ -1034,10 +1034,10 @@ def draw_task_timeline(data: TaskTimelineData, path: Path, dpi: float = DEFAULT_
     ax.grid(axis="x", alpha=0.3)
     if seen:
         _legend_right(ax)  # inside, it would hide the bars of the top robot
-    c = data.counts
+    counts = data.counts
     tol = f", tolerance {data.tolerance_m:.3f} m" if isinstance(data.tolerance_m, (int, float)) else ""
-    fig.suptitle(f"Tasks: {c.get('assigned', 0)} assigned, {c.get('completed', 0)} completed at their zone, "
-                 f"{c.get('failed', 0)} failed, {c.get('in_progress', 0)} in progress{tol}", fontsize=9)
+    fig.suptitle(f"Tasks: {counts.get('assigned', 0)} assigned, {counts.get('completed', 0)} completed at their zone, "
+                 f"{counts.get('failed', 0)} failed, {counts.get('in_progress', 0)} in progress{tol}", fontsize=9)
     _save(fig, path, dpi)
 
 

@@ -187,29 +187,29 @@ class SchedulerNode:
 
     def on_report(self, key: str, payload: bytes) -> None:
         """A robot's report: applied now (realtime) or at its tick's call (lockstep)."""
-        st = self.node.decode(Report, key, payload)
-        if st is None:
+        report = self.node.decode(Report, key, payload)
+        if report is None:
             return
-        if key != key_of(Report, id=st.robot_id):
-            self.node.rejections.reject(key, f"report of robot {st.robot_id} on {key}")
+        if key != key_of(Report, id=report.robot_id):
+            self.node.rejections.reject(key, f"report of robot {report.robot_id} on {key}")
             return
-        self.reported.add(st.robot_id)
+        self.reported.add(report.robot_id)
         if self.hold_until is None:
             self.hold_until = self.wall_clock() + HOLD_S
-        self.restarted = self.restarted or st.task_id >= 0
-        if st.task_id >= self.rule.next_task_id:
+        self.restarted = self.restarted or report.task_id >= 0
+        if report.task_id >= self.rule.next_task_id:
             # An id an earlier instance issued: never hand it out again, whenever the report is applied.
-            self.rule.continue_after(st.task_id)
-        if st.phase == "unreachable" and st.task_id >= 0:
-            self.log.warning("robot %d: task %d unreachable, %.2f m short of its zone", st.robot_id, st.task_id,
-                             st.arrival_distance_m)
-        if not st.lockstep:
-            self.rule.observe(st)
-            if st.robot_id not in self.gone:
-                self.run_rule(st.tick)
-                self.publish_tick(st.tick)
+            self.rule.continue_after(report.task_id)
+        if report.phase == "unreachable" and report.task_id >= 0:
+            self.log.warning("robot %d: task %d unreachable, %.2f m short of its zone", report.robot_id, report.task_id,
+                             report.arrival_distance_m)
+        if not report.lockstep:
+            self.rule.observe(report)
+            if report.robot_id not in self.gone:
+                self.run_rule(report.tick)
+                self.publish_tick(report.tick)
         else:
-            self.pending.append(st)
+            self.pending.append(report)
 
     # ------------------------------------------------------------------ outputs
 

@@ -23,12 +23,11 @@ from collections.abc import Callable
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from fleet import messages as m  # noqa: E402
+from fleet.logs.reader import iter_messages  # noqa: E402
 from tests.fleet import codec_reference as ref  # noqa: E402
 
 
 def _payloads_from_mcap(path: Path, per_type: int) -> dict[type[m.Message], list[bytes]]:
-    from fleet.logs.reader import iter_messages
-
     found: dict[type[m.Message], list[bytes]] = defaultdict(list)
     for message in iter_messages(path):  # full keys, whatever the log's topic format
         suffix = m.key_suffix(message.key)

@@ -339,6 +339,8 @@ def scheduler(scenario: str = ScenarioOpt, robots: Optional[int] = RobotsOpt, ma
 def record(out: Path = typer.Option(Path("run.mcap"), "--out", help="The MCAP file to write."),
            scenario: str = ScenarioOpt, seed: int = typer.Option(0, "--seed", help="Recorded in the metadata."),
            robots: Optional[int] = RobotsOpt,
+           mode: Optional[str] = typer.Option(None, "--mode", help="lockstep or realtime: recorded in the metadata "
+                                              "(fleet up passes the world's)."),
            connect: list[str] = ConnectOpt, listen: list[str] = ListenOpt, namespace: str = NamespaceOpt,
            config: Optional[Path] = ConfigOpt, set: list[str] = SetOpt, zenoh_config: Optional[Path] = ZenohOpt,
            log_level: str = LogOpt) -> None:
@@ -352,8 +354,10 @@ def record(out: Path = typer.Option(Path("run.mcap"), "--out", help="The MCAP fi
     shared = common(connect, listen, namespace, config, set, zenoh_config, log_level, scenario=scenario)
     sc = load_scenario(scenario_path(scenario))
     log, stop, zconf = _session_and_stop(shared, "recorder")
-    meta = fleet_metadata(shared.config_text, sc.text, seed, {"namespace": shared.namespace, "scenario_name": sc.name,
-                                                         "robots": str(robots or len(sc.robots))})
+    if mode not in (None, "lockstep", "realtime"):
+        raise FleetError(f"must be lockstep or realtime, got {mode!r}", field="--mode")
+    extra = {"namespace": shared.namespace, "scenario_name": sc.name, "robots": str(robots or len(sc.robots))}
+    meta = fleet_metadata(shared.config_text, sc.text, seed, extra | ({"mode": mode} if mode else {}))
     out.parent.mkdir(parents=True, exist_ok=True)
     with open_session(zconf) as session:
         token = None

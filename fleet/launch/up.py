@@ -238,7 +238,8 @@ def run_up(opts: UpOptions, err: IO[str] | None = None) -> dict[str, Any]:
         with open_session(zconf) as session:
             watcher = _Watcher(session, namespace)
             try:
-                fleet.start("recorder", ["record", "--out", str(mcap_path), "--seed", str(opts.seed), *scen, *base])
+                fleet.start("recorder", ["record", "--out", str(mcap_path), "--seed", str(opts.seed), "--mode",
+                                         "realtime" if opts.realtime else "lockstep", *scen, *base])
                 watcher.wait_alive(["recorder"], opts.start_timeout_s, fleet)
                 fleet.start("map_server", ["map-server", "--scenario", opts.scenario, *map_args,
                                            "--state-dir", str(out / "map_state"), *base])

@@ -304,6 +304,7 @@ def test_replayed_rays_rebuild_the_recorded_map(tmp_path: Path) -> None:
     assert hashed, "no recorded delta carries a hash"
     last_version = max(d.version for d in deltas)
     meta = read_metadata(mcap)["fleet"]
+    assert meta["mode"] == "lockstep"  # fleet up tells the recorder the world's mode (fleet info shows it)
     config = tmp_path / "config.toml"
     config.write_text(meta["config"])
     scenario = meta.get("scenario_name") or "default"

@@ -193,7 +193,7 @@ def run_up(opts: UpOptions, err: IO[str] | None = None) -> dict[str, Any]:
     err = err or sys.stderr
     out = opts.out
     shared = common([], [], opts.namespace or "fleet", opts.config, list(opts.sets), None, opts.log_level,
-               scenario=opts.scenario)
+                    scenario=opts.scenario)
     summary_file = SummaryFile.reserve(out / "summary.json")  # before anything writes there
     try:
         # Sizes first (a second, before the design's several): the map and the configuration's limits.

@@ -43,18 +43,17 @@ import numpy as np
 from fleet.config import FleetConfig
 from fleet.errors import DecodeError, FleetError, LogError
 from fleet.extras import require_extra
+from fleet.logs.record import TOPIC_NAMESPACE
 from fleet.messages import (
-    MapDelta,
-    Message,
-    Obstacles,
-    RobotState,
-    RobotStatus,
-    Scan,
-    key_of,
-    key_suffix,
+    MapDelta, MapSnapshot, Message, Obstacles, RobotState, RobotStatus, Scan, key_of, key_suffix,
     message_type_for_key,
 )
 from fleet.messages import Path as PathMsg
+from fleet.grid import GridGraph
+from fleet.logs.reader import iter_messages, read_metadata
+from fleet.logs.run_info import find_prior_map, initial_graph, log_namespace, run_config, scenario_info
+from fleet.mapio import read_ros_map
+from fleet.runtime.transport import open_session
 
 #: Topic names (see the module docstring).
 TOPIC_MAP = "/map"
@@ -462,14 +461,6 @@ class Channels:
 def converter_for_log(meta: Mapping[str, Mapping[str, str]], log_path: Path, map_yaml: Path | None,
                       map_period_s: float) -> tuple[Converter, list[str]]:
     """A :class:`Converter` set up from a log's metadata (config, scenario zones, prior map)."""
-    from fleet.logs.run_info import (
-        find_prior_map,
-        initial_graph,
-        log_namespace,
-        run_config,
-        scenario_info,
-    )
-
     rec = meta.get("fleet", {})
     cfg = run_config(rec, source=str(log_path))
     notes = []
@@ -503,12 +494,11 @@ class ExportResult:
 def export_foxglove(src: Path, dst: Path, map_yaml: Path | None = None, map_period_s: float = 1.0) -> ExportResult:
     """Write ``dst``, an MCAP file with Foxglove's protobuf schemas, from the fleet log ``src``.
 
-    The fleet metadata records are carried over. A damaged ``src`` is exported up to the
+    The fleet metadata records are carried over (but for ``topic_namespace``, which is about
+    the source's topics). A damaged ``src`` is exported up to the
     damage (``error`` says where); ``dst`` is always a complete, indexed file.
     """
     import foxglove
-
-    from fleet.logs.reader import iter_messages, read_metadata
 
     sdk_version()
     meta = read_metadata(src)
@@ -524,7 +514,9 @@ def export_foxglove(src: Path, dst: Path, map_yaml: Path | None = None, map_peri
     last_ns = 0
     try:
         for name, record in meta.items():
-            writer.write_metadata(name, dict(record))
+            # topic_namespace says what the source's topics are relative to; this file's
+            # topics (/tf, /robot_1/scan, ...) are not, so a reader must not prefix them.
+            writer.write_metadata(name, {k: v for k, v in record.items() if k != TOPIC_NAMESPACE})
         try:
             for m in iter_messages(src):
                 if offset_ns is None:
@@ -553,9 +545,6 @@ def _snapshot_grid(session: Any, namespace: str, timeout_s: float = 3.0) -> Any 
     """The map server's current grid (``map/snapshot`` query), or ``None`` if nobody answers."""
     import msgpack
 
-    from fleet.grid import GridGraph
-    from fleet.messages import MapSnapshot
-
     try:
         replies = session.get(f"{namespace}/{key_of(MapSnapshot)}", timeout=timeout_s)
         for reply in replies:
@@ -581,10 +570,6 @@ def run_view(zenoh_config: Any, namespace: str, host: str, port: int, stop: thre
     import queue
 
     import foxglove
-
-    from fleet.grid import GridGraph
-    from fleet.mapio import read_ros_map
-    from fleet.runtime.transport import open_session
 
     sdk_version()
     cfg = FleetConfig()

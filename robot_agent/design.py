@@ -539,12 +539,19 @@ class DirectoryDesignCache:
             return None
 
     def put(self, key: str, data: bytes) -> None:
-        self.directory.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=self.directory, prefix=".design-", suffix=".tmp")
+        """Store ``data``; a folder that cannot be written (a read-only home, a full disk) only
+        costs the next run the design again, so it is not an error."""
+        try:
+            self.directory.mkdir(parents=True, exist_ok=True)
+            fd, tmp = tempfile.mkstemp(dir=self.directory, prefix=".design-", suffix=".tmp")
+        except OSError:
+            return
         try:
             with os.fdopen(fd, "wb") as fh:
                 fh.write(data)
             os.replace(tmp, self._path(key))
+        except OSError:
+            Path(tmp).unlink(missing_ok=True)
         except BaseException:
             Path(tmp).unlink(missing_ok=True)
             raise

@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import os
+import shutil
 import signal
 import subprocess
 import sys
+import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -14,6 +16,15 @@ import pytest
 REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared"
 PAPER_MAP = SHARED / "maps" / "paper-factory" / "map.yaml"
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    """One design cache for every ``fleet up`` of the session (each process the tests start
+    inherits it), in a folder of the session's own rather than the user's ~/.cache."""
+    if "FLEET_CACHE_DIR" not in os.environ:
+        folder = tempfile.mkdtemp(prefix="fleet-test-cache-")
+        os.environ["FLEET_CACHE_DIR"] = folder
+        config.add_cleanup(lambda: shutil.rmtree(folder, ignore_errors=True))
 
 
 @pytest.fixture

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import functools
 import json
+import os
 import sys
 import threading
 from pathlib import Path
@@ -429,11 +430,13 @@ def up(scenario: str = ScenarioOpt, robots: Optional[int] = RobotsOpt,
                                      "debug, info, warning or error."),
        progress: Optional[bool] = typer.Option(None, "--progress/--no-progress", help="Default: a bar on a terminal."),
        design_cache: Optional[Path] = typer.Option(None, "--design-cache",
-                                                   help="Folder caching the controller design (default OUT/design_cache)."),
+                                                   help="Folder caching the controller design (default: the "
+                                                   "user's, $FLEET_CACHE_DIR/design or ~/.cache/rgbrhc-fleet/design)."),
        preload: bool = typer.Option(True, "--preload/--no-preload",
                                     help="Fork each process from one that imported the fleet's modules once (default), "
                                          "or start each as a fresh python -m fleet.cli.")) -> None:
     """Run the whole fleet locally for a scenario and write OUT/run.mcap and OUT/summary.json."""
+    from fleet.launch.options import user_design_cache
     from fleet.launch.up import UpOptions, run_up
 
     check_duration(duration)
@@ -441,7 +444,7 @@ def up(scenario: str = ScenarioOpt, robots: Optional[int] = RobotsOpt,
     summary = run_up(UpOptions(scenario=scenario, robots=robots, seed=seed, duration_s=duration, out=out, map=map,
                                realtime=realtime, namespace=namespace, config=config, sets=tuple(set),
                                log_level=log_level, progress=sys.stderr.isatty() if progress is None else progress,
-                               design_cache=design_cache, preload=preload))
+                               design_cache=design_cache or user_design_cache(os.environ), preload=preload))
     typer.echo(json.dumps(summary, indent=2))
     if summary.get("failed"):
         raise typer.Exit(1)

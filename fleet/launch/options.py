@@ -8,6 +8,7 @@ import json
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
+from collections.abc import Mapping
 from typing import Any, Optional
 
 from fleet.config import FleetConfig, load_config, smallest_safe_inflation_m, to_dict
@@ -20,6 +21,20 @@ from fleet.mapio import OCCUPIED, read_ros_map
 from fleet.runtime.transport import ZenohEndpoints, make_zenoh_config, read_json5_file
 from fleet.scenario import check_against_map, check_reachable, load_scenario, with_extra_robots
 from robot_agent.design import check_safety, design_controller, settle_inflation
+
+def user_design_cache(environ: Mapping[str, str]) -> Path:
+    """Where ``fleet up`` caches the controller design by default: ``$FLEET_CACHE_DIR/design``,
+    else ``$XDG_CACHE_HOME/rgbrhc-fleet/design``, else ``~/.cache/rgbrhc-fleet/design``.
+
+    The design takes seconds and depends only on the configuration (its key is the hash of
+    what it reads), so one cache serves every run of the user; ``--design-cache`` overrides it.
+    """
+    if environ.get("FLEET_CACHE_DIR"):
+        return Path(environ["FLEET_CACHE_DIR"]) / "design"
+    base = Path(environ["XDG_CACHE_HOME"]) if environ.get("XDG_CACHE_HOME") else Path(
+        environ.get("HOME") or Path.home()) / ".cache"
+    return base / "rgbrhc-fleet" / "design"
+
 
 BUILTIN_SCENARIOS = ("default", "paper")
 #: The built-in factory map, whose start layout (:func:`fleet.default_map.default_starts`) is hand-made.

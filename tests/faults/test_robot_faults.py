@@ -75,7 +75,9 @@ def test_frozen_robot_is_stopped_by_the_watchdog_and_resumes(fleet: FleetRig) ->
                                     for _, s in states(rig, 3, t_cont)), 15, what="robot 3 moving after SIGCONT")
     assert rig.proc("robot3").pid == pid and rig.proc("robot3").alive()
 
-    last_cmd_w, last_cmd = [(w, c) for w, c in commands(rig, 3) if w < t_stop][-1]
+    # Its last command: the newest heard before the thaw (a frozen process sends nothing, and
+    # on a loaded machine the tap may hear a command sent just before the SIGSTOP after it).
+    last_cmd_w, last_cmd = [(w, c) for w, c in commands(rig, 3) if w < t_cont][-1]
     frozen = [(w, s) for w, s in states(rig, 3) if t_stop <= w < t_cont]
     assert frozen, "no state of robot 3 while it was frozen"
     stop_tick = last_cmd.tick + n_timeout + 1  # the first tick whose state the watchdog has zeroed

@@ -7,6 +7,8 @@ the real multi-process fleet.
 
 from __future__ import annotations
 
+import os
+
 import pytest
 
 from fleet.config import load_config
@@ -25,9 +27,25 @@ CASES = {
 PLANNER = {"traffic_single_lane.toml": "spacetime"}
 
 
+#: The disturbance seed of each case in the default suite: both seeds are run with
+#: ``FLEET_SLOW=1`` (the ten cases take about five minutes, a quarter of the suite's budget).
+SEED_OF = {"traffic_corridor.toml": 0, "traffic_doorway.toml": 3, "traffic_crossing.toml": 0,
+           "traffic_parked.toml": 3, "traffic_single_lane.toml": 3}
+SEEDS = (0, 3)
+
+
+def _cases() -> list[tuple[str, int]]:
+    if os.environ.get("FLEET_SLOW") == "1":
+        return [(name, seed) for name in sorted(CASES) for seed in SEEDS]
+    return [(name, SEED_OF[name]) for name in sorted(CASES)]
+
+
+def test_every_case_has_a_default_seed() -> None:
+    assert set(SEED_OF) == set(CASES) and set(SEED_OF.values()) <= set(SEEDS)
+
+
 @pytest.mark.timeout(240)
-@pytest.mark.parametrize("scenario", sorted(CASES))
-@pytest.mark.parametrize("seed", [0, 3])
+@pytest.mark.parametrize(("scenario", "seed"), _cases())
 def test_deadlock_case_finishes(scenario: str, seed: int) -> None:
     planner = PLANNER.get(scenario)
     cfg = load_config(f'[traffic]\nplanner = "{planner}"\n' if planner else None)

@@ -60,8 +60,15 @@ def test_restarted_scheduler_continues_task_ids(make_rig: Callable[..., FleetRig
     tap.clear()
     wait_for(lambda: any(t.task_id > max(before) for _, t in decode_all(Task, tap.items())), 60.0,
              what="a task of the new scheduler")
+    # Run on until the new scheduler has handed out a task more than there are robots (one
+    # robot at least served twice by it), then end the run: the checks below hold at any end.
     world = rig.proc("world")
-    world.popen.wait(timeout=250.0 - (time.monotonic() - killed_at))
+    new_tasks = lambda: len({t.task_id for _, t in decode_all(Task, tap.items()) if t.task_id > max(before)})  # noqa: E731
+    end_by = killed_at + 250.0
+    while new_tasks() <= len(ids) and world.alive() and time.monotonic() < end_by:
+        time.sleep(0.2)
+    assert new_tasks() > len(ids) or not world.alive(), f"the new scheduler issued {new_tasks()} tasks"
+    rig.stop(["world"], timeout_s=30.0)
     rig.stop(["scheduler", *(f"robot{r}" for r in ids), "map_server"])
     time.sleep(0.5)
     rig.stop(["recorder"], timeout_s=30.0)

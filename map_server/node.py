@@ -69,6 +69,7 @@ class MapServerProcess:
         # (or, on a floor without a simulated world, from the robot's own statuses).
         self.poses: dict[int, dict[int, tuple[float, float]]] = {}
         self.state_seen: set[int] = set()  # robots whose RobotState (ground truth) has come
+        self.realtime_tick: dict[int, int] = {}  # realtime: the tick of each robot's last batch taken
         self.seq = 0
         self.last_stamp_s = 0.0  # the newest clock's stamp (simulated s)
         self.lock = threading.Lock()  # the queryable runs on a Zenoh thread and reads the grid
@@ -137,6 +138,8 @@ class MapServerProcess:
         if key != key_of(RayBatch, id=batch.robot_id):
             self.node.rejections.reject(key, f"robot {batch.robot_id} published under another robot's key")
             return
+        if not self.lockstep and not self.take_realtime(key, batch):
+            return
         why = self.limits.check(batch, self.pose_for(batch.robot_id, batch.tick))
         if why is not None:
             self.node.rejections.reject(key, f"ray batch of robot {batch.robot_id}, tick {batch.tick}: {why}")
@@ -147,10 +150,27 @@ class MapServerProcess:
             if batch.tick >= self.merger.tick and not self.merger.add(batch):
                 self.node.rejections.reject(key, f"ray batch of robot {batch.robot_id} for tick {batch.tick}: more "
                                                  f"than {self.merger.window_ticks} ticks past {self.merger.latest}")
-        else:
-            with self.lock:
-                cells, values, rays = self.merger.merge([batch])
-            self.publish(cells, values, rays, batch.tick, batch.stamp)
+            return
+        if len(batch.hit) == 0:
+            return  # realtime: nothing to merge, so no delta and no version
+        with self.lock:
+            cells, values, rays = self.merger.merge([batch])
+        self.publish(cells, values, rays, batch.tick, batch.stamp)
+
+    def take_realtime(self, key: str, batch: RayBatch) -> bool:
+        """Realtime merges each batch as it comes, so the budgets that lockstep keeps through
+        ``merger.pending`` are kept here: one batch per tick and robot, and only for ticks
+        within the window around the newest clock (a tick far from the robot's known poses
+        would widen the origin check's tolerance without bound). A flood of batches, empty
+        ones included, was a merge, a delta and a version to every robot per batch."""
+        window = self.merger.window_ticks or 0
+        latest = self.merger.latest
+        if batch.tick <= self.realtime_tick.get(batch.robot_id, -1) or abs(batch.tick - latest) > window:
+            self.node.rejections.reject(key, f"ray batch of robot {batch.robot_id} for tick {batch.tick}: one per "
+                                             f"tick and robot, within {window} ticks of {latest}")
+            return False
+        self.realtime_tick[batch.robot_id] = batch.tick
+        return True
 
     # ------------------------------------------------------------------ the rest
     def publish(self, cells: np.ndarray, values: np.ndarray, rays: int, tick: int, stamp: float,

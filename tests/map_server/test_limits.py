@@ -15,9 +15,10 @@ from fleet.config import load_config
 from fleet.grid import GridGraph
 from fleet.mapio import FREE, OCCUPIED, OccupancyMap
 from fleet.merge import MapMerger, RayLimits
-from fleet.messages import RayBatch
+from fleet.messages import Clock, RayBatch, RobotState
 from fleet.runtime.loopback import loopback_router, loopback_session, unique_namespace
 from fleet.runtime.node import Node
+from map_server.node import MapServerProcess
 
 CFG = load_config(None)
 LIMITS = RayLimits(n_rays=CFG.lidar.n_rays, range_max_m=CFG.lidar.range_max_m,
@@ -124,3 +125,48 @@ def test_a_full_inbox_drops_its_oldest_and_counts_it() -> None:
         first = node.get(0.1)
         assert first is not None and int(first[1]) >= 1900  # the newest are kept
         node.close()
+
+
+def _realtime_server(grid: GridGraph) -> tuple[MapServerProcess, list[int]]:
+    """A map server on a realtime clock, without a session: what it would publish is listed
+    (the tick of each delta) instead of put."""
+    server = MapServerProcess(None, "rt", CFG, grid, None, threading.Event(),  # type: ignore[arg-type]
+                              logging.getLogger("test.rt"))
+    published: list[int] = []
+    server.publish = lambda cells, values, rays, tick, stamp, full_hash=False: published.append(tick)  # type: ignore[method-assign]
+    server.on_clock("world/clock", Clock(stamp=10.0, seq=1, tick=100, dt_s=0.1, lockstep=False, map_version=0,
+                                         robots=(1,)))
+    server.on_state("world/robot/1/state", RobotState(stamp=10.0, seq=1, robot_id=1, tick=100, x=1.0, y=1.0,
+                                                      theta=0.0, v=0.0, w=0.0, collisions=0))
+    return server, published
+
+
+def test_realtime_takes_one_batch_per_tick_and_robot_and_no_empty_delta() -> None:
+    """The red-team pass's 29.5k empty batches/s: in realtime each was merged and published as
+    a delta (a version to every robot per batch, 622/s through the router's cap). Now a
+    realtime server takes one batch per tick and robot, and an empty one publishes nothing."""
+    server, published = _realtime_server(_grid())
+    key = "robot/1/rays"
+    for _ in range(500):
+        server.on_rays(key, RayBatch(stamp=10.0, seq=1, robot_id=1, tick=100))
+    assert published == []
+    assert server.node.rejections.counts[key] == 499
+    ray = _rays(1, 101, (1.0, 1.0), [(1.5, 1.0)], True)
+    server.on_rays(key, ray)
+    server.on_rays(key, ray)  # the same tick again
+    assert published == [101] and server.node.rejections.counts[key] == 500
+
+
+def test_realtime_refuses_ticks_far_from_the_clock() -> None:
+    """A far-future (or far-past) tick widens the origin check's tolerance by v_max per tick:
+    a batch of tick 10^6 "from" 1.8 m away passed it, and realtime merged it at once."""
+    grid = _grid()
+    server, published = _realtime_server(grid)
+    far = _rays(1, 10**6, (2.0, 2.5), [(2.0, 2.8)], True)  # 1.8 m from robot 1, a wall into free space
+    assert LIMITS.check(far, (100, 1.0, 1.0)) is None  # what the origin check alone lets through
+    server.on_rays("robot/1/rays", far)
+    server.on_rays("robot/1/rays", _rays(1, 0, (2.0, 2.5), [(2.0, 2.8)], True))
+    assert published == [] and server.node.rejections.counts["robot/1/rays"] == 2
+    window = server.merger.window_ticks or 0
+    server.on_rays("robot/1/rays", _rays(1, 100 + window, (1.0, 1.0), [(1.5, 1.0)], True))
+    assert published == [100 + window]

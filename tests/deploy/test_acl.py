@@ -32,6 +32,10 @@ from tests.deploy.conftest import (Launcher, client_config, make_bundle, read_te
 pytestmark = [pytest.mark.process, pytest.mark.timeout(90)]
 
 
+#: Keys under robot 1's own prefix that no message has.
+UNDEFINED_OWN_KEYS = ("robot/1/anything", "robot/1/cmd/x")
+
+
 class Seen:
     """Keys received by a subscriber, thread-safe."""
 
@@ -49,7 +53,8 @@ class Seen:
 
 
 def _forgery_run(tmp_path: Path, launcher: Launcher, security: str, acl: bool) -> tuple[list[str], list[str], list[str]]:
-    """robot 1 puts its own status and command and four forgeries; returns what the admin
+    """robot 1 puts its own status and command, four forgeries and two keys of its own the
+    protocol does not define; returns what the admin
     (everything), the world (commands) and robot 2 (map deltas, its task) received, and the
     liveliness tokens the admin saw."""
     ns = unique_namespace("acl")
@@ -70,7 +75,9 @@ def _forgery_run(tmp_path: Path, launcher: Launcher, security: str, acl: bool) -
                                    in admin_seen.snapshot()), 10.0, poll_s=0.1), "robot 1's own status never arrived"
         own = robot1.liveliness().declare_token(f"{ns}/alive/robot/1")
         forged_token = robot1.liveliness().declare_token(f"{ns}/alive/robot/2")
-        for key in ("robot/2/cmd", "map/delta", "scheduler/task/2", "world/robot/2/state"):
+        # Issue 12: keys under robot 1's own prefix that the protocol does not define were
+        # accepted by the router and recorded (the pass had robot/1/** in the policy).
+        for key in ("robot/2/cmd", "map/delta", "scheduler/task/2", "world/robot/2/state", *UNDEFINED_OWN_KEYS):
             robot1.put(f"{ns}/{key}", b"forged")
         robot1.put(f"{ns}/robot/1/cmd", b"own")
         time.sleep(2.0)
@@ -95,7 +102,7 @@ def test_robot_cannot_forge_with_acl(tmp_path: Path, launcher: Launcher, securit
 def test_forgeries_arrive_without_acl(tmp_path: Path, launcher: Launcher) -> None:
     """The control: same identities, no policy; every forgery gets through."""
     admin, world, robot2, tokens = _forgery_run(tmp_path, launcher, "usrpwd", acl=False)
-    assert {"robot/2/cmd", "map/delta", "scheduler/task/2", "world/robot/2/state"} <= set(admin)
+    assert {"robot/2/cmd", "map/delta", "scheduler/task/2", "world/robot/2/state", *UNDEFINED_OWN_KEYS} <= set(admin)
     assert world == ["robot/1/cmd", "robot/2/cmd"]
     assert robot2 == ["map/delta", "scheduler/task/2"]
     assert tokens == ["alive/robot/1", "alive/robot/2"]

@@ -193,7 +193,7 @@ def run_up(opts: UpOptions, err: IO[str] | None = None) -> dict[str, Any]:
     err = err or sys.stderr
     out = opts.out
     shared = common([], [], opts.namespace or "fleet", opts.config, list(opts.sets), None, opts.log_level,
-               scenario=opts.scenario)
+                    scenario=opts.scenario)
     summary_file = SummaryFile.reserve(out / "summary.json")  # before anything writes there
     try:
         # Sizes first (a second, before the design's several): the map and the configuration's limits.
@@ -238,7 +238,8 @@ def run_up(opts: UpOptions, err: IO[str] | None = None) -> dict[str, Any]:
         with open_session(zconf) as session:
             watcher = _Watcher(session, namespace)
             try:
-                fleet.start("recorder", ["record", "--out", str(mcap_path), "--seed", str(opts.seed), *scen, *base])
+                fleet.start("recorder", ["record", "--out", str(mcap_path), "--seed", str(opts.seed), "--mode",
+                                         "realtime" if opts.realtime else "lockstep", *scen, *base])
                 watcher.wait_alive(["recorder"], opts.start_timeout_s, fleet)
                 fleet.start("map_server", ["map-server", "--scenario", opts.scenario, *map_args,
                                            "--state-dir", str(out / "map_state"), *base])
@@ -350,7 +351,7 @@ def _check_sizes(opts: UpOptions, shared: Any) -> None:
     """Refuse a map or configuration beyond :mod:`fleet.limits` before the design is computed
     (the full check of the scenario against its graph needs the settled inflation, later)."""
     scenario = load_scenario(scenario_path(opts.scenario), opts.map)
-    occ = read_ros_map(scenario.map_yaml)
+    occ = read_ros_map(scenario.map_yaml, shared.cfg.grid.resolution_m)
     check_grid_limits(shared.cfg, occ.data.shape[0], occ.data.shape[1], occ.resolution_m, shared.source)
 
 

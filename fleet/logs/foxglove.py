@@ -43,6 +43,7 @@ import numpy as np
 from fleet.config import FleetConfig
 from fleet.errors import DecodeError, FleetError, LogError
 from fleet.extras import require_extra
+from fleet.logs.record import TOPIC_NAMESPACE
 from fleet.messages import (
     MapDelta, MapSnapshot, Message, Obstacles, RobotState, RobotStatus, Scan, key_of, key_suffix,
     message_type_for_key,
@@ -463,7 +464,7 @@ def converter_for_log(meta: Mapping[str, Mapping[str, str]], log_path: Path, map
     rec = meta.get("fleet", {})
     cfg = run_config(rec, source=str(log_path))
     notes = []
-    occ, note = find_prior_map(rec, log_path, map_yaml)
+    occ, note = find_prior_map(rec, log_path, map_yaml, cfg.grid.resolution_m)
     grid = None
     if occ is not None:
         grid = GridState.from_graph(initial_graph(occ, cfg))
@@ -493,7 +494,8 @@ class ExportResult:
 def export_foxglove(src: Path, dst: Path, map_yaml: Path | None = None, map_period_s: float = 1.0) -> ExportResult:
     """Write ``dst``, an MCAP file with Foxglove's protobuf schemas, from the fleet log ``src``.
 
-    The fleet metadata records are carried over. A damaged ``src`` is exported up to the
+    The fleet metadata records are carried over (but for ``topic_namespace``, which is about
+    the source's topics). A damaged ``src`` is exported up to the
     damage (``error`` says where); ``dst`` is always a complete, indexed file.
     """
     import foxglove
@@ -512,7 +514,9 @@ def export_foxglove(src: Path, dst: Path, map_yaml: Path | None = None, map_peri
     last_ns = 0
     try:
         for name, record in meta.items():
-            writer.write_metadata(name, dict(record))
+            # topic_namespace says what the source's topics are relative to; this file's
+            # topics (/tf, /robot_1/scan, ...) are not, so a reader must not prefix them.
+            writer.write_metadata(name, {k: v for k, v in record.items() if k != TOPIC_NAMESPACE})
         try:
             for m in iter_messages(src):
                 if offset_ns is None:
@@ -579,7 +583,7 @@ def run_view(zenoh_config: Any, namespace: str, host: str, port: int, stop: thre
             # to it; the prior map's G_0 is right only for a fleet that has not started yet.
             grid = _snapshot_grid(session, namespace)
             if grid is None and map_yaml is not None:
-                occ = read_ros_map(Path(map_yaml))
+                occ = read_ros_map(Path(map_yaml), cfg.grid.resolution_m)
                 grid = GridGraph.from_occupancy(occ, cfg.grid.inflation_radius_m, cfg.grid.unknown_is_obstacle)
             conv = Converter(cfg=cfg, namespace=namespace, grid=GridState.from_graph(grid) if grid is not None else None,
                              map_period_s=map_period_s)

@@ -42,9 +42,13 @@ class FakeClock:
 
 
 def raw_messages(path: Path) -> list[tuple[str, int, int, bytes]]:
-    """Every message of a complete file, read by the mcap package (not by fleet.logs.reader)."""
+    """Every message of a complete file, read by the mcap package (not by fleet.logs.reader),
+    keyed as docs/recording.md says: ``topic_namespace/topic``, or the topic in an older log."""
     with open(path, "rb") as fh:
-        return [(c.topic, m.log_time, m.publish_time, m.data) for _, c, m in make_reader(fh).iter_messages(
+        reader = make_reader(fh)
+        fleet = next((m.metadata for m in reader.iter_metadata() if m.name == "fleet"), {})
+        prefix = fleet["topic_namespace"] + "/" if "topic_namespace" in fleet else ""
+        return [(prefix + c.topic, m.log_time, m.publish_time, m.data) for _, c, m in reader.iter_messages(
             log_time_order=False)]
 
 
@@ -300,6 +304,7 @@ def test_replayed_rays_rebuild_the_recorded_map(tmp_path: Path) -> None:
     assert hashed, "no recorded delta carries a hash"
     last_version = max(d.version for d in deltas)
     meta = read_metadata(mcap)["fleet"]
+    assert meta["mode"] == "lockstep"  # fleet up tells the recorder the world's mode (fleet info shows it)
     config = tmp_path / "config.toml"
     config.write_text(meta["config"])
     scenario = meta.get("scenario_name") or "default"

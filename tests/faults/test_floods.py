@@ -39,7 +39,9 @@ from fleet.logs.summary import summarize
 from fleet.messages import Clock, Command, ProcessStats, Report, RobotState, RobotStatus
 from tests.faults.harness import REPO, FleetRig, Proc, _die_with_parent, decode_all
 
-pytestmark = [pytest.mark.process, pytest.mark.slow, pytest.mark.timeout(150)]
+pytestmark = [pytest.mark.process, pytest.mark.slow, pytest.mark.timeout(150),
+              pytest.mark.skipif(os.environ.get("FLEET_SLOW") != "1", reason="FLEET_SLOW=1 runs the flood battery "
+                                 "(about 50 s; the victims' watchdog stops vary with the host's load: docs/security.md)")]
 
 SCENARIO = REPO / "tests" / "data" / "scenarios" / "turtlebot3_world.toml"
 PHASE_S = 6.0

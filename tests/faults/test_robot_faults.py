@@ -135,9 +135,10 @@ def test_frozen_robot_is_stopped_by_the_watchdog_and_resumes(fleet: FleetRig) ->
 
 def test_killed_robot_old_commands_replayed_then_restarted(fleet: FleetRig) -> None:
     rig = fleet
-    # Robot 2 drives a task when it is killed.
-    wait_for(lambda: any(s.robot_id == 2 and s.task_id >= 0 and s.phase == "moving" for s in statuses(rig)[-30:]),
-             20, what="robot 2 moving on a task")
+    # Robot 2 drives a task when it is killed, with a stream of commands behind it to replay
+    # (on a loaded machine it can be moving after fewer than the 20 the replay below needs).
+    wait_for(lambda: any(s.robot_id == 2 and s.task_id >= 0 and s.phase == "moving" for s in statuses(rig)[-30:])
+             and len(commands(rig, 2)) >= 20, 40, what="robot 2 moving on a task, 20 commands sent")
     t_kill_epoch = time.time()
     t_kill = rig.kill("robot2")
 
@@ -185,9 +186,10 @@ def test_killed_robot_old_commands_replayed_then_restarted(fleet: FleetRig) -> N
     t_move = wait_for(lambda: any(not s.watchdog for _, s in states(rig, 2, t_restart)), 10,
                       what="robot 2 accepted again")
     # 3 s, of which a Python process importing numpy, scipy, tcod and zenoh takes ~1 s on an
-    # idle core; on a machine loaded beyond twice its cores the start-up alone can take 3 s,
-    # and the bound is doubled (said in docs/reliability.md).
-    budget = 3.0 if os.getloadavg()[0] <= 2 * (os.cpu_count() or 1) else 6.0
+    # idle core. On a loaded machine a process gets about a core over the load per core, so
+    # the bound grows by that factor (said in docs/reliability.md): 7 s were measured at load
+    # 13 on two cores.
+    budget = 3.0 * max(1.0, os.getloadavg()[0] / (os.cpu_count() or 1))
     assert t_alive - t_restart < budget, (t_alive - t_restart, os.getloadavg())
     assert t_move - t_restart < budget + 0.5, (t_move - t_restart, os.getloadavg())
     print(f"measured: killed robot's token gone after {t_gone - t_kill:.3f} s; restarted robot alive after "

@@ -322,16 +322,19 @@ def test_caches_roundtrip_and_warm_start_is_fast(cfg, tmp_path):
     t_warm = time.perf_counter() - t0
     assert warm == cold
     assert t_warm < 0.02 and t_warm < t_cold / 10
+    # A damaged entry on disk is recomputed (the one other cold design of this test: each
+    # takes seconds), and the good one replaces it for the next reader.
     disk = dz.DirectoryDesignCache(tmp_path / "c")
+    disk.put(dz.design_key(cfg), b"{not json")
     first = dz.design_controller(cfg, disk)
-    assert list((tmp_path / "c").glob("design-*.json"))
+    assert first == cold
+    assert len(list((tmp_path / "c").glob("design-*.json"))) == 1
+    t0 = time.perf_counter()
     assert dz.design_controller(cfg, dz.DirectoryDesignCache(tmp_path / "c")) == first
-    # Any parameter change changes the key; a damaged entry is recomputed.
+    assert time.perf_counter() - t0 < t_cold / 10
+    # Any parameter change changes the key.
     other = dataclasses.replace(cfg, controller=dataclasses.replace(cfg.controller, b_m=0.06))
     assert dz.design_key(other) != dz.design_key(cfg)
-    bad = dz.MemoryDesignCache()
-    bad.put(dz.design_key(cfg), b"{not json")
-    assert dz.design_controller(cfg, bad) == cold
 
 
 def test_nearest_set_modulo_pi(des):

@@ -358,6 +358,8 @@ def _register_report(app: typer.Typer, user_errors: Callable[[Callable[..., Any]
                                 "preview for the page)."),
         dpi: float = typer.Option(150.0, "--dpi", help="Dots per inch of PNG figures (and of the raster parts of "
                                   "PDF and SVG)."),
+        progress: Optional[bool] = typer.Option(None, "--progress/--no-progress", help="A bar (default on a "
+                                                "terminal), or a plain line per stage."),
     ) -> None:
         """Draw a run's figures (map, distances, velocities, tracking) and write an HTML page."""
         from fleet.extras import require_extra
@@ -370,7 +372,7 @@ def _register_report(app: typer.Typer, user_errors: Callable[[Callable[..., Any]
 
         check_figure_options(fmt, dpi)
         cfg = common([], [], "fleet", config, [], None, "warning").cfg if config is not None else None
-        shown = _ReportProgress(sys.stderr.isatty())
+        shown = _ReportProgress(sys.stderr.isatty() if progress is None else progress)
         try:
             result = write_report(path, out, at_s=tuple(at), map_yaml=map, design=design_controller, config=cfg,
                                   fmt=fmt, dpi=dpi, progress=shown)

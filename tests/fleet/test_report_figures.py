@@ -240,9 +240,11 @@ def test_cli_format_and_dpi(small_run, tmp_path: Path) -> None:
     run = small_run
     env = dict(os.environ, PYTHONPATH=str(REPO))
     p = subprocess.run([sys.executable, "-m", "fleet.cli", "report", str(run.mcap), "--out", str(tmp_path / "r"),
-                        "--format", "svg", "--dpi", "72"], capture_output=True, text=True, env=env, timeout=180)
+                        "--format", "svg", "--dpi", "72", "--no-progress"], capture_output=True, text=True, env=env,
+                       timeout=180)
     assert p.returncode == 0, p.stderr
     assert (tmp_path / "r" / "tracking.svg").is_file() and "tracking.svg" in (tmp_path / "r" / "index.html").read_text()
+    assert "report: reading ..." in p.stdout  # --no-progress: plain lines, as fleet up and fleet replay take it
     p = subprocess.run([sys.executable, "-m", "fleet.cli", "report", str(run.mcap), "--out", str(tmp_path / "q"),
                         "--format", "gif"], capture_output=True, text=True, env=env, timeout=180)
     assert p.returncode == 2 and "Traceback" not in p.stderr

@@ -17,7 +17,13 @@ from pathlib import Path
 
 import pytest
 
-pytestmark = [pytest.mark.timeout(180)]
+pytestmark = [pytest.mark.timeout(600)]  # a guard against a hang; each case has its own bound
+
+
+def load_factor() -> float:
+    """How much slower than on an idle machine a process runs now: the 1-minute load average
+    per core, at least 1 (14 cases took over 180 s at load 15 on two cores, 20 s when idle)."""
+    return max(1.0, os.getloadavg()[0] / (os.cpu_count() or 1))
 
 MAPS = Path(str(resources.files("fleet") / "data" / "maps"))
 DEFAULT_SCENARIO = Path(str(resources.files("fleet") / "data" / "scenarios" / "default.toml"))
@@ -201,6 +207,7 @@ def test_inputs_are_bounded_before_they_are_read(tmp_path: Path) -> None:
         Case("--id 2^40", ["robot", "--id", str(2**40), "--connect", "tcp/127.0.0.1:9"], "", "--id", "from 1 to"),
     ]
     started = time.monotonic()
+    slow = load_factor()  # a Python start-up with numpy and scipy alone takes 20 s at load 15 on two cores
     with ThreadPoolExecutor(2) as pool:
         results = list(pool.map(lambda c: (time.monotonic(), run(c.argv, t), time.monotonic()), cases))
     failures = []
@@ -209,13 +216,13 @@ def test_inputs_are_bounded_before_they_are_read(tmp_path: Path) -> None:
         line = lines[-1] if lines else ""
         problems = [p for p, bad in (
             (f"exit code {r.returncode}", r.returncode != 2), (f"{len(lines)} stderr lines", len(lines) != 1),
-            ("a traceback", "Traceback" in r.stderr), (f"took {t1 - t0:.1f} s", t1 - t0 > 20),
+            ("a traceback", "Traceback" in r.stderr), (f"took {t1 - t0:.1f} s", t1 - t0 > 20 * slow),
             *((f"no {what} {text!r}", text not in line) for what, text in (("file", c.file), ("field", c.field),
                                                                           ("reason", c.reason)))) if bad]
         if problems:
             failures.append(f"{c.name}: {', '.join(problems)}\n  stderr: {r.stderr.strip()[:600]}")
     assert not failures, "\n".join(failures)
-    assert time.monotonic() - started < 120
+    assert time.monotonic() - started < 120 * max(slow, load_factor())
     for i in range(1, 7):
         assert not (t / f"o{i}" / "logs").exists(), i
 

@@ -63,7 +63,10 @@ def test_restarted_scheduler_continues_task_ids(make_rig: Callable[..., FleetRig
     # Run on until the new scheduler has handed out a task more than there are robots (one
     # robot at least served twice by it), then end the run: the checks below hold at any end.
     world = rig.proc("world")
-    new_tasks = lambda: len({t.task_id for _, t in decode_all(Task, tap.items()) if t.task_id > max(before)})  # noqa: E731
+
+    def new_tasks() -> int:
+        return len({t.task_id for _, t in decode_all(Task, tap.items()) if t.task_id > max(before)})
+
     end_by = killed_at + 250.0
     while new_tasks() <= len(ids) and world.alive() and time.monotonic() < end_by:
         time.sleep(0.2)

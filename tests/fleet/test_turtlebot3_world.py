@@ -12,38 +12,21 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import signal
-import subprocess
-import sys
 import tomllib
 from pathlib import Path
 
 import pytest
 
-from fleet.logs.reader import iter_messages
-from fleet.messages import RobotState, RobotStatus, Task
+from tests.fleet.fleet_runs import measured_outcomes, run_fleet
 
 pytestmark = [pytest.mark.process, pytest.mark.timeout(300)]
 
 SCENARIO = Path(__file__).resolve().parents[1] / "data" / "scenarios" / "turtlebot3_world.toml"
 
 
-def _run(args: list[str], timeout_s: float) -> subprocess.CompletedProcess[bytes]:
-    proc = subprocess.Popen([sys.executable, "-m", "fleet.cli", *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            start_new_session=True)
-    try:
-        out, err = proc.communicate(timeout=timeout_s)
-    finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait()
-    return subprocess.CompletedProcess(proc.args, proc.returncode, out, err)
-
-
 def test_three_burgers_on_the_turtlebot3_world(tmp_path: Path) -> None:
     out = tmp_path / "run"
-    res = _run(["up", "--scenario", str(SCENARIO), "--duration", "90", "--out", str(out), "--no-progress"], 280.0)
+    res = run_fleet(["up", "--scenario", str(SCENARIO), "--duration", "90", "--out", str(out), "--no-progress"], 280.0)
     assert res.returncode == 0, res.stderr.decode(errors="replace")[-3000:]
     s = json.loads((out / "summary.json").read_text())
     assert s["collisions"] == {"robot_robot": 0, "robot_obstacle": 0, "walker_into_stopped_robot": 0}
@@ -54,34 +37,17 @@ def test_three_burgers_on_the_turtlebot3_world(tmp_path: Path) -> None:
 
     # From the log itself: the tasks issued, the robots' arrival reports, the world's states.
     zones = tomllib.loads(SCENARIO.read_text())["zones"]
-    issued: dict[int, tuple[int, str]] = {}
-    first_done: dict[int, tuple[int, str]] = {}  # task id -> (tick, phase) of its robot's first report
-    states: dict[tuple[int, int], tuple[float, float]] = {}
-    for m in iter_messages(str(out / "run.mcap")):
-        key = m.key.split("/", 1)[1]
-        if key.startswith("scheduler/task/"):
-            t = Task.decode(m.payload)
-            issued.setdefault(t.task_id, (t.robot_id, t.zone))
-        elif key.startswith("world/robot/") and key.endswith("/state"):
-            st = RobotState.decode(m.payload)
-            states[(st.robot_id, st.tick)] = (st.x, st.y)
-        elif key.startswith("robot/") and key.endswith("/status"):
-            st = RobotStatus.decode(m.payload)
-            if st.phase in ("arrived", "unreachable") and st.task_id in issued and issued[st.task_id][0] == st.robot_id:
-                first_done.setdefault(st.task_id, (st.tick, st.phase))
+    n_issued, outcomes = measured_outcomes(out / "run.mcap", zones)
     completed = 0
-    for task_id, (tick, phase) in first_done.items():
-        rid, zone = issued[task_id]
-        x, y = states[(rid, tick)]
-        d = math.hypot(x - zones[zone][0], y - zones[zone][1])
-        if phase == "arrived":
-            assert d <= tol + 1e-9, f"task {task_id} counted arrived {d:.3f} m from zone {zone}"
+    for o in outcomes:
+        if o.phase == "arrived":
+            assert o.distance_m <= tol + 1e-9, f"task {o.task_id} counted arrived {o.distance_m:.3f} m from zone {o.zone}"
             completed += 1
         else:
-            assert d > tol, f"task {task_id} reported unreachable {d:.3f} m from zone {zone}"
+            assert o.distance_m > tol, f"task {o.task_id} reported unreachable {o.distance_m:.3f} m from zone {o.zone}"
     assert completed >= 6  # three robots make trips
     assert s["tasks"]["completed"] == completed
-    assert s["tasks"]["assigned"] == len(issued)
+    assert s["tasks"]["assigned"] == n_issued
     assert s["tasks"]["arrival_distance_m"]["max"] <= tol
     # The process logs hold INFO lines at fleet up's default level: start, tasks, plans.
     robot_log = (out / "logs" / "robot1.log").read_text()
@@ -92,7 +58,7 @@ def test_three_burgers_on_the_turtlebot3_world(tmp_path: Path) -> None:
 
 def test_the_default_robot_is_refused_before_the_run(tmp_path: Path) -> None:
     out = tmp_path / "run"
-    res = _run(["up", "--scenario", str(SCENARIO), "--set", 'robot.model="turtlebot3_waffle"', "--duration", "10",
+    res = run_fleet(["up", "--scenario", str(SCENARIO), "--set", 'robot.model="turtlebot3_waffle"', "--duration", "10",
                 "--out", str(out), "--no-progress"], 120.0)
     err = res.stderr.decode()
     assert res.returncode == 2, err

@@ -45,6 +45,13 @@ REPO = Path(__file__).resolve().parents[2]
 SHARED = REPO.parent / "shared"
 
 
+def load_factor() -> float:
+    """How much slower than on an idle machine a process runs now: the 1-minute load average
+    per core, at least 1. Time bounds of start-ups scale by it (a Python process importing
+    numpy, scipy and zenoh starts in about 1 s idle, 7 s at load 13 on two cores)."""
+    return max(1.0, os.getloadavg()[0] / (os.cpu_count() or 1))
+
+
 def config_toml(sets: Sequence[str]) -> str:
     """The fleet configuration with ``sets`` applied, as TOML text (as ``fleet up`` writes it)."""
     import json

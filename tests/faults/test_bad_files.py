@@ -17,13 +17,10 @@ from pathlib import Path
 
 import pytest
 
+from tests.faults.harness import load_factor
+
 pytestmark = [pytest.mark.timeout(600)]  # a guard against a hang; each case has its own bound
 
-
-def load_factor() -> float:
-    """How much slower than on an idle machine a process runs now: the 1-minute load average
-    per core, at least 1 (14 cases took over 180 s at load 15 on two cores, 20 s when idle)."""
-    return max(1.0, os.getloadavg()[0] / (os.cpu_count() or 1))
 
 MAPS = Path(str(resources.files("fleet") / "data" / "maps"))
 DEFAULT_SCENARIO = Path(str(resources.files("fleet") / "data" / "scenarios" / "default.toml"))

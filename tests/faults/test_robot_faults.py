@@ -19,7 +19,7 @@ from pathlib import Path
 import pytest
 
 from fleet.messages import Command, ProcessStats, RobotState, RobotStatus, Task
-from tests.faults.harness import FleetRig, decode_all, log_times, wait_for
+from tests.faults.harness import FleetRig, decode_all, load_factor, log_times, wait_for
 
 pytestmark = [pytest.mark.process, pytest.mark.timeout(120)]
 
@@ -189,7 +189,7 @@ def test_killed_robot_old_commands_replayed_then_restarted(fleet: FleetRig) -> N
     # idle core. On a loaded machine a process gets about a core over the load per core, so
     # the bound grows by that factor (said in docs/reliability.md): 7 s were measured at load
     # 13 on two cores.
-    budget = 3.0 * max(1.0, os.getloadavg()[0] / (os.cpu_count() or 1))
+    budget = 3.0 * load_factor()
     assert t_alive - t_restart < budget, (t_alive - t_restart, os.getloadavg())
     assert t_move - t_restart < budget + 0.5, (t_move - t_restart, os.getloadavg())
     print(f"measured: killed robot's token gone after {t_gone - t_kill:.3f} s; restarted robot alive after "

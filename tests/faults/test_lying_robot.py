@@ -24,13 +24,13 @@ from fleet.config import FleetConfig, load_config
 from fleet.grid import GridGraph
 from fleet.mapio import OCCUPIED, read_ros_map
 from fleet.merge import MapMerger, RayLimits
-from fleet.messages import RayBatch, RobotState, RobotStatus, Scan, Task
+from fleet.messages import RayBatch, RobotStatus, Task
 from fleet.scenario import load_scenario
 from fleet.scheduler.rule import Scheduler
 from robot_agent.brain import RobotBrain
 from robot_agent.design import MemoryDesignCache, design_controller
 from simworld.physics import World
-from tests.robot_agent.inprocess import SCENARIOS
+from tests.robot_agent.inprocess import SCENARIOS, sense
 
 pytestmark = pytest.mark.timeout(200)
 
@@ -90,14 +90,7 @@ def run(attack: str, checks: bool, seconds: float = 20.0) -> Outcome:
         for rid, brain in brains.items():
             t = truths[rid]
             seq += 1
-            state = RobotState(stamp=world.t_s, seq=seq, robot_id=rid, tick=k, x=t.x, y=t.y, theta=t.theta, v=t.v,
-                               w=t.w, scan=k % scan_every == 0, collisions=0)
-            scan = None
-            if state.scan:
-                ranges = world.scan(rid)
-                scan = Scan(stamp=world.t_s, seq=seq, robot_id=rid, tick=k, x=t.x, y=t.y, theta=t.theta, angle_min=0.0,
-                            angle_increment=2 * math.pi / len(ranges), range_min=cfg.lidar.range_min_m,
-                            range_max=cfg.lidar.range_max_m, ranges=ranges)
+            state, scan = sense(world, cfg, rid, t, k, seq, scan_every)
             others = [s for r, s in statuses.items() if r != rid]
             d = brain.step(k, state, scan, others, {r: p for r, p in paths.items() if r != rid})
             cmds[rid] = (d.v, d.w)

@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -41,6 +42,20 @@ class Trace:
     #: The tick at which each robot was last seen arriving (phase turned "arrived").
     arrival_tick: dict[int, int] = field(default_factory=dict)
     brains: dict = field(default_factory=dict)  # robot -> its RobotBrain at the end (stats)
+
+
+def sense(world: World, cfg: FleetConfig, rid: int, t: Any, k: int, seq: int,
+          scan_every: int) -> tuple[RobotState, Scan | None]:
+    """What robot ``rid`` hears from the world at tick ``k``: its state from the truth ``t``,
+    and a scan on the ticks of the LiDAR's rate (every ``scan_every`` ticks)."""
+    state = RobotState(stamp=world.t_s, seq=seq, robot_id=rid, tick=k, x=t.x, y=t.y, theta=t.theta, v=t.v,
+                       w=t.w, scan=k % scan_every == 0, collisions=0)
+    if not state.scan:
+        return state, None
+    ranges = world.scan(rid)
+    return state, Scan(stamp=world.t_s, seq=seq, robot_id=rid, tick=k, x=t.x, y=t.y, theta=t.theta, angle_min=0.0,
+                       angle_increment=2 * math.pi / len(ranges), range_min=cfg.lidar.range_min_m,
+                       range_max=cfg.lidar.range_max_m, ranges=ranges)
 
 
 def run(scenario: Scenario | str, seconds: float, cfg: FleetConfig | None = None, seed: int = 0,
@@ -80,14 +95,7 @@ def run(scenario: Scenario | str, seconds: float, cfg: FleetConfig | None = None
         for rid, brain in brains.items():
             t = truths[rid]
             seq += 1
-            state = RobotState(stamp=world.t_s, seq=seq, robot_id=rid, tick=k, x=t.x, y=t.y, theta=t.theta, v=t.v,
-                               w=t.w, scan=k % scan_every == 0, collisions=0)
-            scan = None
-            if state.scan:
-                ranges = world.scan(rid)
-                scan = Scan(stamp=world.t_s, seq=seq, robot_id=rid, tick=k, x=t.x, y=t.y, theta=t.theta, angle_min=0.0,
-                            angle_increment=2 * math.pi / len(ranges), range_min=cfg.lidar.range_min_m,
-                            range_max=cfg.lidar.range_max_m, ranges=ranges)
+            state, scan = sense(world, cfg, rid, t, k, seq, scan_every)
             others = [s for r, s in statuses.items() if r != rid]
             d = brain.step(k, state, scan, others, {r: p for r, p in paths.items() if r != rid},
                            path_ticks={r: t for r, t in path_ticks.items() if r != rid})

@@ -172,6 +172,7 @@ class LogHealth:
     truncated: str | None = None  # why the file ends early (recorder killed, disk full), or None
     messages_read: int = 0
     messages_in_summary: int | None = None  # the summary's statistics, when the file has them
+    orphaned: int = 0  # intact messages on a channel defined only inside a damaged stretch
 
     @property
     def messages_lost(self) -> int | None:
@@ -180,7 +181,7 @@ class LogHealth:
         counted = [d.messages_lost for d in self.damage]
         if any(n is None for n in counted):
             return None
-        return sum(n for n in counted if n is not None)
+        return sum(n for n in counted if n is not None) + self.orphaned
 
     def describe(self) -> str | None:
         """One line on the damage and the end of the file, or None for a whole, intact log."""
@@ -315,6 +316,41 @@ def _records(fh: BinaryIO, name: str, *, inflate_chunks: bool, health: LogHealth
         number += 1
 
 
+def _summary_channels(fh: BinaryIO) -> dict[int, Channel]:
+    """The channels the summary section repeats, by id; empty when the file has no footer or
+    summary (a killed recorder) or they do not parse. The file position is left anywhere."""
+    footer_size = 9 + 20  # opcode, length, summary start, summary offset start, CRC
+    fh.seek(0, os.SEEK_END)
+    size = fh.tell()
+    if size < len(MAGIC) * 2 + footer_size:
+        return {}
+    fh.seek(size - len(MAGIC) - footer_size)
+    head = fh.read(footer_size)
+    if head[0] != Opcode.FOOTER:
+        return {}
+    (summary_start,) = struct.unpack_from("<Q", head, 9)
+    end = size - len(MAGIC) - footer_size
+    if not len(MAGIC) <= summary_start < end:
+        return {}
+    found: dict[int, Channel] = {}
+    fh.seek(summary_start)
+    pos = summary_start
+    while pos + 9 <= end:
+        opcode, length = struct.unpack("<BQ", fh.read(9))
+        if length > end - pos - 9:
+            break
+        body = fh.read(length)
+        if opcode == Opcode.CHANNEL:
+            try:
+                channel = Channel.read(ReadDataStream(io.BytesIO(body)))
+            except Exception:  # a damaged summary record: the other channels still count
+                channel = None
+            if channel is not None:
+                found[channel.id] = channel
+        pos += 9 + length
+    return found
+
+
 def _counted(health: LogHealth, chunk: Damage, more: int) -> Damage:
     """``chunk`` with ``more`` messages counted lost (its message indexes follow it)."""
     counted = Damage(chunk.offset, chunk.number, chunk.reason, chunk.skipped_bytes, (chunk.messages_lost or 0) + more)
@@ -363,11 +399,24 @@ def iter_messages(
     # The recorder writes the fleet record right after the header, before any channel, so the
     # topic format is known before the first channel is.
     namespace: str | None = None
+    repeated: dict[int, Channel] | None = None  # the summary's channels, read once if damage needs them
     with _open(path) as fh:
         for item in _records(fh, name, inflate_chunks=True, health=health):
             record = item.record
             if isinstance(record, (_ChunkMessage, Message)):
                 key = channels.get(record.channel_id)
+                if key is None and health.damage:
+                    # Its Channel record was in the damaged stretch: the summary repeats it.
+                    if repeated is None:
+                        with _open(path) as again:
+                            repeated = _summary_channels(again)
+                    channel = repeated.get(record.channel_id)
+                    if channel is None:
+                        health.orphaned += 1
+                        continue
+                    key = full_key(channel.topic, namespace)
+                    channels[channel.id] = key
+                    wanted[channel.id] = _matches(key, topics)
                 if key is None:
                     raise LogError(
                         f"byte {item.offset}, record {item.number}: message on unknown channel {record.channel_id}",

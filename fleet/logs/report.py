@@ -1172,7 +1172,7 @@ def report_run(mcap: Path, out: Path, at_s: Sequence[float] = (), map_yaml: Path
     run = collector.result()
     if errors:
         result.error = errors[0]
-        result.notes.append(f"the log is damaged; everything before the damage is shown: {errors[0].one_line()}")
+        result.notes.append(f"the log is damaged; every intact message is shown: {errors[0].one_line()}")
     out.mkdir(parents=True, exist_ok=True)
     result.metrics = metrics
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")

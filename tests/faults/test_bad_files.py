@@ -169,6 +169,9 @@ def _config(tmp: Path, section: str, line: str) -> Path:
     return path
 
 
+DURATIONS = ("nan", "-5.0", "0.0", "inf")  # as the error echoes them back
+
+
 def test_inputs_are_bounded_before_they_are_read(tmp_path: Path) -> None:
     """Issue 12 item 5: a FIFO, a binary file, absurd sizes and ids each end in one line and
     exit 2 at once (before: a hang, a UnicodeDecodeError traceback, a 22.7 PiB allocation, a
@@ -202,6 +205,10 @@ def test_inputs_are_bounded_before_they_are_read(tmp_path: Path) -> None:
         Case("robot id 2^40", ["up", "--scenario", str(scenario(t, "s_id", edit=("id = 1", f"id = {2**40}"))),
                                "--out", str(t / "o6"), *out], "s_id.toml", "robots[0].id", "int32"),
         Case("--id 2^40", ["robot", "--id", str(2**40), "--connect", "tcp/127.0.0.1:9"], "", "--id", "from 1 to"),
+        *(Case(f"up --duration {v}", ["up", "--duration", v, "--out", str(t / f"o{7 + i}"), "--no-progress"], "",
+               "--duration", f"must be a positive number of seconds, got {v}") for i, v in enumerate(DURATIONS)),
+        *(Case(f"world --duration {v}", ["world", "--duration", v, "--connect", "tcp/127.0.0.1:9"], "", "--duration",
+               "positive number of seconds (or inf: until stopped)") for v in ("nan", "-5")),
     ]
     started = time.monotonic()
     slow = load_factor()  # a Python start-up with numpy and scipy alone takes 20 s at load 15 on two cores
@@ -220,8 +227,10 @@ def test_inputs_are_bounded_before_they_are_read(tmp_path: Path) -> None:
             failures.append(f"{c.name}: {', '.join(problems)}\n  stderr: {r.stderr.strip()[:600]}")
     assert not failures, "\n".join(failures)
     assert time.monotonic() - started < 120 * max(slow, load_factor())
-    for i in range(1, 7):
+    for i in range(1, 7 + len(DURATIONS)):
         assert not (t / f"o{i}" / "logs").exists(), i
+    for i in range(7, 7 + len(DURATIONS)):
+        assert not (t / f"o{i}").exists(), i  # a refused --duration makes no run folder either
 
 
 def test_map_files_get_one_line_and_exit_code_2(tmp_path: Path) -> None:

@@ -11,11 +11,15 @@ tests can check the report against them instead of against the report's own outp
 
 from __future__ import annotations
 
+import io
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from mcap.reader import make_reader
+from mcap.records import Chunk, Message
+from mcap.stream_reader import StreamReader, breakup_chunk
 
 from fleet.config import FleetConfig
 from fleet.grid import GridGraph
@@ -270,3 +274,21 @@ def build_run(out_dir: Path, ticks: int = 50, namespace: str = "fleet", chunk_si
         if finish:
             rec.finish()
     return run
+
+
+def chunk_ends(path: Path) -> list[tuple[int, int]]:
+    """(end offset, messages inside) of every chunk of the MCAP file at ``path``, from the
+    summary's chunk index and the mcap package's own chunk parser: the oracle for what a
+    truncated or damaged file must still give."""
+    data = path.read_bytes()
+    with open(path, "rb") as fh:
+        summary = make_reader(fh).get_summary()
+    assert summary is not None
+    out = []
+    for index in sorted(summary.chunk_indexes, key=lambda i: i.chunk_start_offset):
+        stream = io.BytesIO(data[index.chunk_start_offset : index.chunk_start_offset + index.chunk_length])
+        chunk = next(iter(StreamReader(stream, skip_magic=True, emit_chunks=True).records))
+        assert isinstance(chunk, Chunk)
+        n = sum(isinstance(r, Message) for r in breakup_chunk(chunk))
+        out.append((index.chunk_start_offset + index.chunk_length, n))
+    return out

@@ -47,17 +47,6 @@ def test_version_and_shell_completion() -> None:
     assert "--install-completion" in helptext and "--show-completion" in helptext
 
 
-@pytest.mark.parametrize("value", ["nan", "-5", "0", "inf"])
-def test_up_refuses_a_duration_that_is_not_positive_and_finite(value: str, tmp_path: Path) -> None:
-    one_line_error(fleet("up", "--duration", value, "--out", str(tmp_path / "o"), "--no-progress"), "--duration")
-    assert not (tmp_path / "o").exists()
-
-
-@pytest.mark.parametrize("value", ["nan", "-5"])
-def test_world_refuses_a_bad_duration(value: str) -> None:
-    one_line_error(fleet("world", "--duration", value, "--connect", "tcp/127.0.0.1:1"), "--duration")
-
-
 def test_an_unknown_log_level_is_a_usage_error(tmp_path: Path) -> None:
     one_line_error(fleet("up", "--log-level", "verbose", "--duration", "1", "--out", str(tmp_path / "o")),
                    "--log-level", "verbose")

@@ -1,5 +1,5 @@
-"""``fleet info`` (issue 16 item 4, issue 12 item 7) and ``fleet report``'s refusal of a log
-whose stored configuration cannot be read (issue 12 item 7)."""
+"""``fleet info`` (issue 16 item 4, issue 12 item 7). Damaged logs through the CLI, and the
+refusal of a log whose stored configuration cannot be read: tests/faults/test_damaged_logs.py."""
 
 from __future__ import annotations
 
@@ -11,12 +11,8 @@ from mcap.reader import make_reader
 from typer.testing import CliRunner
 
 from fleet.cli import app
-from fleet.errors import LogError
 from fleet.logs.info import format_info, log_info
 from fleet.logs.reader import read_metadata
-from fleet.logs.record import McapRecorder, fleet_metadata
-from fleet.logs.report import write_report
-from fleet.config import FleetConfig
 from tests.fleet.synthetic_log import build_run
 
 
@@ -77,25 +73,3 @@ def test_info_says_what_a_damaged_log_lost(run, tmp_path: Path) -> None:  # type
     assert found.messages + found.messages_lost == sum(_oracle_counts(run.mcap).values())
     result = CliRunner().invoke(app, ["info", str(bad)])
     assert result.exit_code == 0 and "messages lost" in result.output
-
-
-def _log_with_config(path: Path, config_text: str) -> Path:
-    with open(path, "wb") as fh:
-        rec = McapRecorder(fh, fleet_metadata(config_text, "", 0, {"namespace": "fleet"}))
-        rec.finish()
-    return path
-
-
-def test_report_refuses_a_log_whose_stored_config_cannot_be_read(tmp_path: Path) -> None:
-    bad = _log_with_config(tmp_path / "bad.mcap", "[grid]\nno_such_key = 1\n")
-    with pytest.raises(LogError, match="cannot be read.*--config"):
-        write_report(bad, tmp_path / "rep")
-    result = CliRunner().invoke(app, ["report", str(bad), "--out", str(tmp_path / "rep")])
-    assert result.exit_code == 2 and "--config" in result.output and "Traceback" not in result.output
-    # With the run's configuration given, it draws what it can.
-    write_report(bad, tmp_path / "rep2", config=FleetConfig())
-    assert (tmp_path / "rep2" / "index.html").is_file()
-    (tmp_path / "cfg.toml").write_text("")
-    ok = CliRunner().invoke(app, ["report", str(bad), "--out", str(tmp_path / "rep3"), "--config",
-                                  str(tmp_path / "cfg.toml")])
-    assert ok.exit_code == 0, ok.output

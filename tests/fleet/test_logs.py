@@ -9,8 +9,6 @@ import msgpack
 import numpy as np
 import pytest
 from mcap.reader import make_reader
-from mcap.records import Chunk, Message
-from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.writer import CompressionType, Writer
 
 from fleet.errors import LogError
@@ -24,6 +22,7 @@ from fleet.logs.reader import (
 )
 from fleet.logs.record import McapRecorder, fleet_metadata
 from fleet.logs.run_info import log_namespace
+from tests.fleet.synthetic_log import chunk_ends
 
 KEYS = ("fleet/world/clock", "fleet/robot/1/state", "fleet/robot/2/state", "fleet/robot/1/rays", "fleet/map/delta")
 
@@ -42,23 +41,6 @@ def _write(path: Path, n: int = 240, chunk_size: int = 1024, seed: int = 0) -> l
             expected.append(LogMessage(key, log_ns, round(stamp * 1e9), payload))
         rec.finish()
     return expected
-
-
-def _chunk_ends(path: Path) -> list[tuple[int, int]]:
-    """(end offset, messages inside) of every chunk, from the summary's chunk index and the
-    mcap package's own chunk parser: the oracle for what a truncated file must still give."""
-    data = path.read_bytes()
-    with open(path, "rb") as fh:
-        summary = make_reader(fh).get_summary()
-    assert summary is not None
-    out = []
-    for index in summary.chunk_indexes:
-        stream = io.BytesIO(data[index.chunk_start_offset : index.chunk_start_offset + index.chunk_length])
-        chunk = next(iter(StreamReader(stream, skip_magic=True, emit_chunks=True).records))
-        assert isinstance(chunk, Chunk)
-        n = sum(isinstance(r, Message) for r in breakup_chunk(chunk))
-        out.append((index.chunk_start_offset + index.chunk_length, n))
-    return out
 
 
 def _read(path: Path, **kw: object) -> tuple[list[LogMessage], LogError | None]:
@@ -122,10 +104,10 @@ def test_truncated_at_many_offsets_yields_every_complete_chunk(
 ) -> None:
     path, expected = full_log
     data = path.read_bytes()
-    chunk_ends = _chunk_ends(path)
-    assert len(chunk_ends) >= 5, "need several chunks for this test to mean anything"
-    first_chunk = min(end for end, _ in chunk_ends)
-    cuts = sorted(set(np.linspace(0, len(data) - 1, 97).astype(int).tolist()) | {end for end, _ in chunk_ends} | {8, 9, 17})
+    ends = chunk_ends(path)
+    assert len(ends) >= 5, "need several chunks for this test to mean anything"
+    first_chunk = min(end for end, _ in ends)
+    cuts = sorted(set(np.linspace(0, len(data) - 1, 97).astype(int).tolist()) | {end for end, _ in ends} | {8, 9, 17})
     cut_path = tmp_path / "cut.mcap"
     for cut in cuts:
         cut_path.write_bytes(data[:cut])
@@ -135,7 +117,7 @@ def test_truncated_at_many_offsets_yields_every_complete_chunk(
         if cut >= len("\x89MCAP0\r\n"):
             assert "byte" in err.reason, err.reason
         # Exactly the messages of the chunks that end at or before the cut.
-        want = sum(n for end, n in chunk_ends if end <= cut)
+        want = sum(n for end, n in ends if end <= cut)
         assert got == expected[: len(got)], f"cut at {cut}: not a prefix"
         assert len(got) == want, f"cut at {cut}: {len(got)} messages, expected {want}"
         if cut >= first_chunk:
@@ -151,20 +133,20 @@ def test_flipped_bytes_inside_a_chunk_lose_that_chunk_only(full_log: tuple[Path,
     # says how many messages were lost (from the message indexes after the chunk).
     path, expected = full_log
     data = bytearray(path.read_bytes())
-    chunk_ends = _chunk_ends(path)
+    ends = chunk_ends(path)
     rng = np.random.default_rng(1)
     bad = tmp_path / "bad.mcap"
-    for k in (1, 3, len(chunk_ends) - 1):
-        start = chunk_ends[k - 1][0] if k > 0 else 0
-        end = chunk_ends[k][0]
+    for k in (1, 3, len(ends) - 1):
+        start = ends[k - 1][0] if k > 0 else 0
+        end = ends[k][0]
         corrupt = bytearray(data)
         pos = int(rng.integers(end - 40, end - 1))  # inside the compressed payload
         corrupt[pos] ^= 0xFF
         bad.write_bytes(bytes(corrupt))
         got, err = _read(bad)
         assert err is not None and "corrupt" in err.reason, (k, err)
-        before = sum(n for e, n in chunk_ends[:k])
-        lost = chunk_ends[k][1]
+        before = sum(n for e, n in ends[:k])
+        lost = ends[k][1]
         assert got == expected[:before] + expected[before + lost:]
         assert f"{lost} messages lost" in err.reason, err.reason
         health = read_health(bad)
@@ -176,7 +158,7 @@ def test_a_damaged_record_frame_is_skipped_to_the_next_chunk(full_log: tuple[Pat
                                                                tmp_path: Path) -> None:
     path, expected = full_log
     data = bytearray(path.read_bytes())
-    chunk_ends = _chunk_ends(path)
+    ends = chunk_ends(path)
     k = 2
     with open(path, "rb") as fh:
         summary = make_reader(fh).get_summary()
@@ -188,10 +170,53 @@ def test_a_damaged_record_frame_is_skipped_to_the_next_chunk(full_log: tuple[Pat
     bad.write_bytes(bytes(data))
     got, err = _read(bad)
     assert err is not None and "skipped" in err.reason, err
-    before = sum(n for e, n in chunk_ends[:k])
+    before = sum(n for e, n in ends[:k])
     assert got[:before] == expected[:before]
     assert got[before:] == expected[len(expected) - (len(got) - before):]  # then the chunks after it
-    assert len(got) == len(expected) - chunk_ends[k][1]
+    assert len(got) == len(expected) - ends[k][1]
+
+
+def _late_channel_log(path: Path) -> tuple[list[LogMessage], list[tuple[int, int]]]:
+    """A log whose second channel (``map/delta``) is first used, and so defined, in chunk 1."""
+    expected = []
+    with open(path, "wb") as fh:
+        rec = McapRecorder(fh, fleet_metadata("cfg", "scn", 0), chunk_size=1024, namespace="fleet")
+        for i in range(200):
+            key = "fleet/map/delta" if i >= 40 and i % 2 else "fleet/world/clock"
+            payload = msgpack.packb({"v": 1, "stamp": i * 0.1, "seq": i, "pad": "x" * 40})
+            log_ns = 5_000_000_000 + i * 1_000_000
+            rec.log(key, payload, log_ns)
+            expected.append(LogMessage(key, log_ns, round(i * 0.1 * 1e9), payload))
+        rec.finish()
+    return expected, chunk_ends(path)
+
+
+def test_a_channel_defined_in_a_damaged_chunk_is_taken_from_the_summary(tmp_path: Path) -> None:
+    # Found by tests/faults/test_damaged_logs.py: a flipped bit in the chunk that held a
+    # Channel record stopped the reader at the next message on that channel ("unknown
+    # channel"). The summary section repeats every channel.
+    path = tmp_path / "late.mcap"
+    expected, ends = _late_channel_log(path)
+    first_delta = next(i for i, m in enumerate(expected) if m.key == "fleet/map/delta")
+    k = next(j for j in range(len(ends)) if sum(n for _, n in ends[: j + 1]) > first_delta)
+    assert 0 < k < len(ends) - 2, (k, len(ends))
+    data = bytearray(path.read_bytes())
+    data[ends[k][0] - 20] ^= 0x04
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(bytes(data))
+    got, err = _read(bad)
+    before = sum(n for _, n in ends[:k])
+    assert got == expected[:before] + expected[before + ends[k][1]:]
+    assert err is not None and f"{ends[k][1]} messages lost" in err.reason, err
+    # Without a summary (the file cut after chunk k + 1) those messages cannot be named:
+    # counted lost, and reading goes on.
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(bytes(data[: ends[k + 1][0]]))
+    health = read_health(cut)
+    kept = [m for m in expected[before + ends[k][1]: before + ends[k][1] + ends[k + 1][1]] if m.key != "fleet/map/delta"]
+    assert _read(cut)[0] == expected[:before] + kept
+    assert health.orphaned == ends[k + 1][1] - len(kept) > 0
+    assert health.messages_lost == ends[k][1] + health.orphaned
 
 
 def test_garbage_after_the_header(full_log: tuple[Path, list[LogMessage]], tmp_path: Path) -> None:

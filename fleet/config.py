@@ -283,6 +283,11 @@ class WorldConfig:
     #: tick stepped without it) is dropped from the lockstep set until it commands again:
     #: a token held by a session that sends nothing must not slow the world for ever.
     lockstep_drop_s: float = 10.0
+    #: Realtime only: the first this many ticks wait for every live robot's command (up to
+    #: ``lockstep_wait_s`` each) and are never shorter than a period; real time runs from the
+    #: last of them: 61 of a 15-robot fleet's 62 late ticks fell in its first second
+    #: (docs/benchmarks.md). 0: real time from tick 0.
+    start_barrier_ticks: int = 10
     #: Walkers see robots and get round them (slow down, side-step, resume their route);
     #: false keeps the blind walker, who walks into standing robots (for stress tests).
     walkers_avoid_robots: bool = True
@@ -292,6 +297,9 @@ class WorldConfig:
         if self.physics_substeps < 1:
             raise ConfigError(f"must be at least 1, got {self.physics_substeps}", file=where, field="world.physics_substeps")
         _positive(where, "world.lockstep_wait_s", self.lockstep_wait_s)
+        if not 0 <= self.start_barrier_ticks <= 100_000:
+            raise ConfigError(f"must be from 0 to 100000 ticks, got {self.start_barrier_ticks}", file=where,
+                              field="world.start_barrier_ticks")
         if not self.lockstep_drop_s >= self.lockstep_wait_s:
             raise ConfigError(f"must be at least world.lockstep_wait_s = {self.lockstep_wait_s}, got "
                               f"{self.lockstep_drop_s}", file=where, field="world.lockstep_drop_s")

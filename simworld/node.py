@@ -94,6 +94,7 @@ class WorldProcess:
         self.silent_since: dict[int, float] = {}
         self.dropped: set[int] = set()
         self.started = False  # tick 0 has begun
+        self.started_wall = 0.0  # wall time of tick 0
         self.map_version = 0  # the highest map version any delta carried
         self.tasks_seen: np.ndarray = np.zeros((0, 2), np.int64)  # the scheduler's latest (robot, task id) pairs
         self.obstacles_sent: tuple[bool, ...] | None = None  # presence last published
@@ -201,15 +202,25 @@ class WorldProcess:
         n_ticks = int(round(duration_s / self.dt_s)) if math.isfinite(duration_s) else None
         self.prev_robots = tuple(sorted(self.live_robots()))
         self.prev_reports = ()
-        t0 = self.wall_clock()
+        t0 = self.started_wall = self.wall_clock()
         last_stats = t0
         self.started = True
+        barrier = 0 if self.lockstep else self.cfg.world.start_barrier_ticks
         while not self.stop.is_set() and (n_ticks is None or world.tick < n_ticks):
             k = world.tick
             scan_tick = k % self.scan_every == 0
             self.publish_tick(k, scan_tick)
             if self.lockstep:
                 self.wait_lockstep(k, scan_tick)
+            elif k < barrier:
+                ended, complete = self.wait_start(k, t0 + k * self.dt_s)
+                t0 = ended - (k + 1) * self.dt_s  # real time resumes from this tick's end
+                if not complete:
+                    barrier = k + 1  # a robot late past the wait: the barrier ends, as said in the log
+                if k == barrier - 1 or (n_ticks is not None and k == n_ticks - 1):
+                    self.log.info("start barrier: %d ticks in %.2f s wall (%.2f s of simulated time), real time "
+                                  "from tick %d", k + 1, self.wall_clock() - self.started_wall, (k + 1) * self.dt_s,
+                                  k + 1)
             else:
                 self.wait_realtime(k, t0)
             self.step(k)
@@ -308,6 +319,35 @@ class WorldProcess:
                 self.rejoining.add(rid)
                 self.log.warning("robot %d holds its token but has sent no command for %.1f s: dropped from the "
                                  "lockstep set until it commands again", rid, now - since)
+
+    def wait_start(self, k: int, began: float) -> tuple[float, bool]:
+        """A start-barrier tick of a realtime run: wait for every live robot's command of tick
+        ``k`` and for the period that ``began`` (wall s) to end, whichever is later, but no
+        longer than ``world.lockstep_wait_s`` from the barrier's start in all (a live robot
+        that sends nothing must not hold the start for ever). Returns the wall time it ended
+        and whether every live robot's command came."""
+        gate = LockstepGate(tick=k, robots=set(self.live_robots()), need_map=False, need_scheduler=False)
+        gate.cmds = {r for r in gate.robots if self.slots[r].tick == k}  # commands that came before the gate
+        self.gate = gate
+        try:
+            while not self.stop.is_set():
+                now = self.wall_clock()
+                gone = {r for r in self.slots if robot_token(r) not in self.alive}
+                if now >= began + self.dt_s and gate.done(gone):
+                    complete = True
+                    break
+                if now - self.started_wall > self.cfg.world.lockstep_wait_s:
+                    self.log.warning("tick %d: the start barrier ends without %s (late past world.lockstep_wait_s)",
+                                     k, gate.missing(gone))
+                    complete = False
+                    break
+                self.routes.drain(0.005)
+            else:
+                complete = False
+        finally:
+            self.gate = None
+        self.prev_robots = tuple(sorted(r for r in self.slots if self.slots[r].tick == k))
+        return self.wall_clock(), complete
 
     def wait_realtime(self, k: int, t0: float) -> None:
         """Use what has arrived until tick ``k``'s wall-clock end."""

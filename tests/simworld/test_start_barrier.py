@@ -1,0 +1,108 @@
+"""The realtime world's start barrier (issue 17 item 4), over a loopback router.
+
+A stand-in robot 1 answers every clock with a command, but its first ``SLOW_TICKS`` answers
+take ``SLOW_S`` each: a process still settling (first plans, first deliveries on new
+routes). With the barrier, those ticks wait for it and no tick of the run is stepped
+without its command; real time then runs from the barrier's last tick. Without it
+(``world.start_barrier_ticks = 0``) the world steps those ticks without robot 1, which is
+what a large fleet's first second of late ticks was.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zenoh
+
+from fleet.config import load_config
+from fleet.mapio import read_ros_map
+from fleet.messages import Clock, Command, key_of, robot_token
+from fleet.runtime.loopback import loopback_router, loopback_session, unique_namespace
+from fleet.scenario import load_scenario
+from simworld.node import WorldProcess
+from simworld.physics import World
+
+pytestmark = pytest.mark.timeout(60)
+
+SCENARIOS = Path(__file__).resolve().parents[2] / "fleet" / "data" / "scenarios"
+SLOW_TICKS = 3
+SLOW_S = 0.35
+TICKS = 20
+
+
+def _run(barrier: int, *, answers: bool = True, wait_s: float = 5.0) -> tuple[list[Clock], list[float], str]:
+    """Run the realtime world for TICKS ticks with the stand-in robot (which sends nothing
+    unless ``answers``): (clocks, their wall receive times, the world's log)."""
+    cfg = load_config(None, "<test>", [f"world.start_barrier_ticks={barrier}", f"world.lockstep_wait_s={wait_s}"])
+    scenario = load_scenario(SCENARIOS / "default.toml")
+    world = World(scenario, read_ros_map(scenario.map_yaml), cfg, np.random.default_rng(0))
+    ns, stop = unique_namespace("barrier"), threading.Event()
+    log = logging.getLogger(f"test.barrier.{barrier}")
+    records: list[str] = []
+    handler = logging.Handler()
+    handler.emit = lambda record: records.append(record.getMessage())  # type: ignore[method-assign]
+    log.addHandler(handler)
+    log.setLevel(logging.INFO)
+    clocks: list[Clock] = []
+    walls: list[float] = []
+    with loopback_router() as (_router, endpoint), loopback_session(endpoint) as s_world, \
+            loopback_session(endpoint) as s_robot:
+        seq = [0]
+
+        def on_clock(sample: zenoh.Sample) -> None:  # runs on a Zenoh thread: answers in turn
+            clock = Clock.decode(sample.payload.to_bytes())
+            clocks.append(clock)
+            walls.append(time.monotonic())
+            if not answers:
+                return
+            if clock.tick < SLOW_TICKS:
+                time.sleep(SLOW_S)
+            seq[0] += 1
+            cmd = Command(stamp=clock.stamp, seq=seq[0], robot_id=1, tick=clock.tick, v=0.0, w=0.0)
+            s_robot.put(f"{ns}/{key_of(Command, id=1)}", cmd.encode())
+
+        sub = s_robot.declare_subscriber(f"{ns}/{key_of(Clock)}", on_clock)
+        token = s_robot.liveliness().declare_token(f"{ns}/alive/{robot_token(1)}")
+        process = WorldProcess(s_world, ns, cfg, world, False, stop, log, wait_for=(robot_token(1),),
+                               start_timeout_s=20.0)
+        try:
+            process.run(TICKS * cfg.controller.sample_time_s)
+        finally:
+            token.undeclare()
+            sub.undeclare()
+            log.removeHandler(handler)
+    return clocks, walls, "\n".join(records)
+
+
+def test_the_first_ticks_wait_for_a_settling_robot_then_real_time_runs() -> None:
+    barrier = 5
+    clocks, walls, log = _run(barrier)
+    assert [c.tick for c in clocks] == list(range(TICKS)), [c.tick for c in clocks]
+    # Clock k+1 lists the robots whose command of tick k the world stepped with.
+    stepped_without = [c.tick - 1 for c in clocks[1:] if 1 not in c.robots]
+    assert stepped_without == [], stepped_without
+    gaps = np.diff(walls)
+    assert (gaps[:SLOW_TICKS] >= SLOW_S - 0.02).all(), gaps  # the barrier waited for the slow answers
+    after = gaps[barrier:]  # real time from the barrier's last tick: one period a tick
+    assert np.median(after) == pytest.approx(0.1, abs=0.02), after
+    assert f"start barrier: {barrier} ticks" in log and "real time from tick 5" in log, log
+
+
+def test_without_the_barrier_the_settling_ticks_are_stepped_without_the_robot() -> None:
+    clocks, _walls, log = _run(0)
+    stepped_without = [c.tick - 1 for c in clocks[1:] if 1 not in c.robots]
+    assert set(stepped_without) >= {0, 1}, stepped_without  # the control: the test can fail
+    assert "start barrier" not in log
+
+
+def test_a_robot_that_never_answers_holds_the_start_for_the_lockstep_wait_in_all() -> None:
+    clocks, walls, log = _run(10, answers=False, wait_s=1.0)
+    assert [c.tick for c in clocks] == list(range(TICKS))
+    # One wait of world.lockstep_wait_s for the whole barrier, not one per barrier tick.
+    assert walls[-1] - walls[0] < 1.0 + (TICKS - 1) * 0.1 + 0.6, walls[-1] - walls[0]
+    assert log.count("the start barrier ends without robot 1") == 1, log

@@ -36,6 +36,10 @@ def fleet(tmp_path_factory: pytest.TempPathFactory, design_cache: Path) -> Itera
         # Every robot has a task and drives.
         wait_for(lambda: {s.robot_id for s in statuses(rig) if s.task_id >= 0 and abs(s.v) > 0} >= {1, 2, 3},
                  40, what="every robot driving a task")
+        # Past the start barrier, whose ticks wait for every live robot: the faults here are
+        # those of a fleet running in real time.
+        past = rig.cfg.world.start_barrier_ticks + 5
+        wait_for(lambda: any(s.tick >= past for _, s in states(rig, 1)), 30, what=f"the world at tick {past}")
         yield rig
     finally:
         rig.close()

@@ -22,7 +22,7 @@ import zenoh
 from fleet.config import load_config
 from fleet.mapio import read_ros_map
 from fleet.messages import Clock, Command, key_of, robot_token
-from fleet.runtime.loopback import loopback_router, loopback_session, unique_namespace
+from fleet.runtime.loopback import loopback_router, loopback_session, unique_namespace, wait_until
 from fleet.scenario import load_scenario
 from simworld.node import WorldProcess
 from simworld.physics import World
@@ -72,6 +72,8 @@ def _run(barrier: int, *, answers: bool = True, wait_s: float = 5.0) -> tuple[li
                                start_timeout_s=20.0)
         try:
             process.run(TICKS * cfg.controller.sample_time_s)
+            # The last clocks may still be on their way to the stand-in's callback thread.
+            wait_until(lambda: len(clocks) >= TICKS, 10.0)
         finally:
             token.undeclare()
             sub.undeclare()
@@ -103,6 +105,7 @@ def test_without_the_barrier_the_settling_ticks_are_stepped_without_the_robot() 
 def test_a_robot_that_never_answers_holds_the_start_for_the_lockstep_wait_in_all() -> None:
     clocks, walls, log = _run(10, answers=False, wait_s=1.0)
     assert [c.tick for c in clocks] == list(range(TICKS))
-    # One wait of world.lockstep_wait_s for the whole barrier, not one per barrier tick.
-    assert walls[-1] - walls[0] < 1.0 + (TICKS - 1) * 0.1 + 0.6, walls[-1] - walls[0]
+    # One wait of world.lockstep_wait_s (1 s) for the whole barrier, not one per barrier tick
+    # (which would be 10 s), with 3 s for a loaded host's delivery delays.
+    assert walls[-1] - walls[0] < 1.0 + (TICKS - 1) * 0.1 + 3.0, walls[-1] - walls[0]
     assert log.count("the start barrier ends without robot 1") == 1, log

@@ -96,8 +96,12 @@ def default_zones() -> dict[str, tuple[float, float]]:
     return dict(_ZONES)
 
 
+#: How many start poses the staging area's 1 m lattice holds (:func:`default_starts`).
+DEFAULT_STARTS = 7 * 6
+
+
 def default_starts(n: int) -> list[tuple[float, float, float]]:
-    """``n`` (<= 42) start poses (x m, y m, theta rad) on a 1 m lattice in the staging area.
+    """``n`` (<= :data:`DEFAULT_STARTS`) start poses (x m, y m, theta rad) on a 1 m lattice in the staging area.
 
     The first three are the paper's (0, 0), (0, 1), (0, 2); the rest follow by distance
     from (0, 1), then by y, then by x. All face +x (theta = 0).

@@ -12,7 +12,7 @@ from collections.abc import Mapping
 from typing import Any, Optional
 
 from fleet.config import FleetConfig, load_config, smallest_safe_inflation_m, to_dict
-from fleet.default_map import default_starts
+from fleet.default_map import DEFAULT_STARTS, default_starts
 from fleet.errors import FleetError
 from fleet.files import read_text
 from fleet.limits import check_grid_limits
@@ -164,7 +164,10 @@ def load_scenario_checked(name: str, robots: Optional[int], map_override: Option
             raise FleetError(f"must be at least 1, got {robots}", field="--robots")
         if robots > len(scenario.robots):
             if Path(scenario.map_yaml).resolve() == FACTORY_MAP.resolve():
-                starts = default_starts(max(robots * 2, 40))
+                want = max(robots * 2, 40)
+                starts = default_starts(min(want, DEFAULT_STARTS))
+                if want > DEFAULT_STARTS:  # the staging lattice is full: the rest on free vertices
+                    starts += free_starts(grid, scenario, seed)
             else:
                 starts = free_starts(grid, scenario, seed)
             scenario = with_extra_robots(scenario, robots, starts)

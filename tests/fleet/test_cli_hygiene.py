@@ -71,6 +71,24 @@ def test_replay_without_a_router_says_to_start_one(tmp_path: Path) -> None:
 # ----------------------------------------------------------------- --robots N on any map
 
 
+def test_thirty_robots_on_the_default_floor_fill_the_staging_lattice_then_free_vertices() -> None:
+    """``fleet up --robots 30`` stopped with a ValueError traceback: the staging lattice has
+    42 poses and the launcher asked it for twice the fleet."""
+    from fleet.default_map import DEFAULT_STARTS, default_starts
+    from fleet.launch.options import common, load_scenario_checked
+
+    c = common([], [], "fleet", None, [], None, "info")
+    for n in (21, 30, 60):
+        scenario, _, _ = load_scenario_checked("default", n, None, c.cfg, seed=0)
+        assert scenario.robot_ids() == list(range(1, n + 1))
+        lattice = {p[:2] for p in default_starts(DEFAULT_STARTS)}
+        on_lattice = sum(1 for r in scenario.robots if r.pose[:2] in lattice)
+        assert on_lattice == min(n, DEFAULT_STARTS), (n, on_lattice)  # the hand-made layout first
+        for i, r in enumerate(scenario.robots):
+            for s in scenario.robots[i + 1:]:
+                assert math.dist(r.pose[:2], s.pose[:2]) >= 1.0
+
+
 def test_extra_robots_stand_on_the_main_component_apart_and_follow_the_seed() -> None:
     from fleet.grid import label_components
     from fleet.launch.options import common, load_scenario_checked

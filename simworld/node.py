@@ -327,7 +327,6 @@ class WorldProcess:
         that sends nothing must not hold the start for ever). Returns the wall time it ended
         and whether every live robot's command came."""
         gate = LockstepGate(tick=k, robots=set(self.live_robots()), need_map=False, need_scheduler=False)
-        gate.cmds = {r for r in gate.robots if self.slots[r].tick == k}  # commands that came before the gate
         self.gate = gate
         try:
             while not self.stop.is_set():

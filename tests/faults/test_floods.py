@@ -130,6 +130,28 @@ def attack(proc: Proc, command: str) -> subprocess.Popen:  # type: ignore[type-a
     return proc.popen
 
 
+def stop_fleet(rig: FleetRig, attacker: Proc, ids: list[int]) -> None:
+    """Check every fleet process outlived the attack, quit the attacker, and stop the fleet
+    in order (world, then robots, scheduler and map server, then the recorder): all exit 0."""
+    rig.check_running(["world", "map_server", "scheduler", "recorder", *(f"robot{r}" for r in ids)])
+    attack(attacker, "quit")
+    codes = rig.stop(["world"])
+    codes.update(rig.stop([*(f"robot{r}" for r in ids), "scheduler", "map_server"]))
+    codes.update(rig.stop(["recorder"], timeout_s=30))
+    assert all(c == 0 for c in codes.values()), codes
+
+
+def claimed_arrivals(mcap: Path, robot_id: int = 1) -> set[int]:
+    """Task ids that ``robot_id``'s keys claimed "arrived" for (statuses and reports), as recorded."""
+    claimed: set[int] = set()
+    for m in iter_messages(str(mcap)):
+        if m.key.endswith((f"robot/{robot_id}/status", f"robot/{robot_id}/report")):
+            msg = (Report if m.key.endswith("report") else RobotStatus).decode(m.payload)
+            if msg.phase == "arrived":
+                claimed.add(msg.task_id)
+    return claimed
+
+
 def victim_motion(states: list[tuple[float, RobotState]], cmds: list[tuple[float, Command]],
                   t0: float, t1: float) -> dict[str, float]:
     """Robots 2 and 3 between wall times t0 and t1: distance per second (both), commands per
@@ -177,12 +199,7 @@ def test_floods_on_a_robots_own_keys_leave_the_fleet_running(tmp_path: Path, des
             watch.during(name, ready)
             replies[name] = json.loads(got[0])
         time.sleep(1.5)  # let the last phase's reports reach the scheduler and the log
-        rig.check_running(["world", "map_server", "scheduler", "recorder", *(f"robot{r}" for r in ids)])
-        attack(attacker, "quit")
-        codes = rig.stop(["world"])
-        codes.update(rig.stop([*(f"robot{r}" for r in ids), "scheduler", "map_server"]))
-        codes.update(rig.stop(["recorder"], timeout_s=30))
-        assert all(c == 0 for c in codes.values()), codes
+        stop_fleet(rig, attacker, ids)
 
         states = decode_all(RobotState, tap.items(lambda k: k.endswith("/state")))
         cmds = decode_all(Command, tap.items(lambda k: k.endswith("/cmd")))
@@ -208,14 +225,10 @@ def test_floods_on_a_robots_own_keys_leave_the_fleet_running(tmp_path: Path, des
             row.update({k: v for k, v in ph.items() if k not in ("start", "end")})
             report[name] = row
         map_stats = []
-        claimed: set[int] = set()  # task ids robot 1's key claimed "arrived" for, as recorded
+        claimed = claimed_arrivals(mcap)
         for m in iter_messages(str(mcap)):
             if m.key.endswith("stats/map_server"):
                 map_stats.append(ProcessStats.decode(m.payload))
-            elif m.key.endswith(("robot/1/status", "robot/1/report")):
-                st = (Report if m.key.endswith("report") else RobotStatus).decode(m.payload)
-                if st.phase == "arrived":
-                    claimed.add(st.task_id)
         rejected = map_stats[-1].rejected if map_stats else {}
         measured = {"phases": report, "sent": replies, "map_server_rejected": rejected, "claimed_arrivals": len(claimed),
                     "tasks": {k: v for k, v in summary["tasks"].items() if not isinstance(v, dict)},

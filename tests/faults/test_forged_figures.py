@@ -21,9 +21,8 @@ import pytest
 from fleet.launch.up import router_json5_text
 from fleet.logs.reader import iter_messages, read_metadata
 from fleet.logs.summary import summarize
-from fleet.messages import Report, RobotStatus
 from tests.faults.harness import FleetRig
-from tests.faults.test_floods import SCENARIO, attack, start_attacker
+from tests.faults.test_floods import SCENARIO, attack, claimed_arrivals, start_attacker, stop_fleet
 
 pytestmark = [pytest.mark.process, pytest.mark.timeout(150)]
 
@@ -41,20 +40,10 @@ def test_forged_arrivals_and_stats_count_nothing(tmp_path: Path, design_cache: P
         assert popen.stdout is not None
         sent = json.loads(popen.stdout.readline())
         time.sleep(3.0)  # the forged reports reach the scheduler and the log; real trips go on
-        rig.check_running(["world", "map_server", "scheduler", "recorder", *(f"robot{r}" for r in ids)])
-        attack(attacker, "quit")
-        codes = rig.stop(["world"])
-        codes.update(rig.stop([*(f"robot{r}" for r in ids), "scheduler", "map_server"]))
-        codes.update(rig.stop(["recorder"], timeout_s=30))
-        assert all(c == 0 for c in codes.values()), codes
+        stop_fleet(rig, attacker, ids)
 
         summary = summarize(iter_messages(str(mcap)), read_metadata(str(mcap)))
-        claimed: set[int] = set()  # task ids robot 1's key claimed "arrived" for, as recorded
-        for m in iter_messages(str(mcap)):
-            if m.key.endswith(("robot/1/status", "robot/1/report")):
-                msg = (Report if m.key.endswith("report") else RobotStatus).decode(m.payload)
-                if msg.phase == "arrived":
-                    claimed.add(msg.task_id)
+        claimed = claimed_arrivals(mcap)
         tasks = summary["tasks"]
         r1 = summary["per_robot"]["1"]
         print("measured:", json.dumps({"sent": sent, "claimed_arrivals": len(claimed),

@@ -407,8 +407,11 @@ class Clock(Message):
     """The world's tick. Sent after the tick's states and scans.
 
     ``robots`` are the robots whose tick k-1 the world saw (their statuses of k-1 exist);
-    ``map_version`` is the map version after the merge of tick k-1; ``tasks`` pairs
-    (robot id, latest task id) that the scheduler had issued by tick k-1 (lockstep inputs).
+    ``tiles`` rows (robot id, tx, ty): the floor tile of each robot's pose of tick k-1, the
+    tile its status of k-1 is published under (fleet.tiles; a robot waits only for the
+    statuses on the tiles it hears); ``map_version`` is the map version after the merge of
+    tick k-1; ``tasks`` pairs (robot id, latest task id) that the scheduler had issued by
+    tick k-1 (lockstep inputs).
     """
 
     KEY: ClassVar[str] = "world/clock"
@@ -419,6 +422,7 @@ class Clock(Message):
     map_version: int = _num(0, 2**62)
     robots: tuple[int, ...] = ()
     tasks: np.ndarray = _arr("<i8", (-1, 2), default=lambda: np.zeros((0, 2), np.int64))
+    tiles: np.ndarray = _arr("<i8", (-1, 3), default=lambda: np.zeros((0, 3), np.int64))
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -548,9 +552,11 @@ class RobotStatus(Message):
     ``holds`` are disks (x, y, radius) in metres that the robot occupies or has reserved
     (traffic rule): the first is the current way-point, the second (if any) the claimed next
     one; ``phase`` is idle | moving | arrived | unreachable | yielding | waiting | blocked | trapped.
+    Published under the floor tile (``tx``, ``ty``) of the pose (x, y) (:mod:`fleet.tiles`),
+    so that a robot subscribes to the tiles around it only.
     """
 
-    KEY: ClassVar[str] = "robot/{id}/status"
+    KEY: ClassVar[str] = "robot/{id}/status/{tx}/{ty}"
     robot_id: int = _num(1, 2**31)
     tick: int = _num(0, 2**62)
     x: float = _num()
@@ -781,6 +787,32 @@ def replica_key(robot_id: int | str) -> str:
     return REPLICA_KEY.format(id=robot_id)
 
 
+def status_key(robot_id: int | str, tile: tuple[int, int] | tuple[str, str]) -> str:
+    """The key robot ``robot_id`` publishes its status of a pose in ``tile`` under."""
+    return key_of(RobotStatus, id=robot_id, tx=tile[0], ty=tile[1])
+
+
+def statuses_on(tile: tuple[int, int]) -> str:
+    """Every robot's statuses published under ``tile``."""
+    return key_of(RobotStatus, id=ANY, tx=tile[0], ty=tile[1])
+
+
+#: Every robot's statuses, on every tile.
+EVERY_STATUS = key_of(RobotStatus, id=ANY, tx=ANY, ty=ANY)
+
+
+def status_key_parts(key: str) -> tuple[int, tuple[int, int]] | None:
+    """(robot id, tile) of a status key suffix (``robot/3/status/-1/2``), else None."""
+    pattern, parts = RobotStatus.KEY.split("/"), key.split("/")
+    if len(parts) != len(pattern) or any(not p.startswith("{") and p != q for p, q in zip(pattern, parts)):
+        return None
+    try:
+        return (int(parts[pattern.index("{id}")]),
+                (int(parts[pattern.index("{tx}")]), int(parts[pattern.index("{ty}")])))
+    except ValueError:
+        return None
+
+
 def under(key: str) -> str:
     """Every key below ``key`` (``world/**``)."""
     return f"{key}/{EVERYTHING}"
@@ -805,10 +837,10 @@ OWNS: dict[str, str] = {
 #: Per role, the keys its process subscribes to.
 SUBSCRIBES: dict[str, tuple[str, ...]] = {
     WORLD: (key_of(Command, id=ANY), key_of(MapDelta), key_of(SchedulerTick)),
-    MAP_SERVER: (key_of(RayBatch, id=ANY), key_of(Clock), key_of(RobotState, id=ANY), key_of(RobotStatus, id=ANY)),
+    MAP_SERVER: (key_of(RayBatch, id=ANY), key_of(Clock), key_of(RobotState, id=ANY), EVERY_STATUS),
     SCHEDULER: (key_of(Report, id=ANY), key_of(Reports)),
     ROBOT: (key_of(RobotState, id=_OWN), key_of(Scan, id=_OWN), key_of(Clock), key_of(MapDelta),
-            key_of(RobotStatus, id=ANY), key_of(Path, id=ANY), key_of(Task, id=_OWN)),
+            EVERY_STATUS, key_of(Path, id=ANY), key_of(Task, id=_OWN)),
 }
 #: Per role, the keys its process answers queries on (a queryable).
 SERVES: dict[str, tuple[str, ...]] = {MAP_SERVER: (key_of(MapSnapshot),), WORLD: (key_of(MapVersion),)}

@@ -21,8 +21,8 @@ import zenoh
 from fleet.config import FleetConfig
 from fleet.grid import GridGraph, encode_grid
 from fleet.merge import MapMerger, RayLimits
-from fleet.messages import (ANY, MAP_SERVER, Clock, MapDelta, MapSnapshot, MapVersion, RayBatch, RobotState, RobotStatus,
-                            alive_key, key_of, robot_of_token, robot_token)
+from fleet.messages import (ANY, EVERY_STATUS, MAP_SERVER, Clock, MapDelta, MapSnapshot, MapVersion, RayBatch,
+                            RobotState, RobotStatus, alive_key, key_of, robot_of_token, robot_token, status_key_parts)
 from fleet.runtime.node import Node
 from fleet.runtime.routes import Routes, on_liveliness, on_message
 
@@ -82,7 +82,7 @@ class MapServerProcess:
             key_of(RayBatch, id=ANY): on_message(RayBatch, self.on_rays),
             key_of(Clock): on_message(Clock, self.on_clock),
             key_of(RobotState, id=ANY): on_message(RobotState, self.on_state),
-            key_of(RobotStatus, id=ANY): on_message(RobotStatus, self.on_status),
+            EVERY_STATUS: on_message(RobotStatus, self.on_status),
             alive_key(robot_token(ANY)): on_liveliness(self.on_robot_liveliness),
         })
 
@@ -105,7 +105,8 @@ class MapServerProcess:
         self.note_pose(state.robot_id, state.tick, state.x, state.y)
 
     def on_status(self, key: str, status: RobotStatus) -> None:
-        if key == key_of(RobotStatus, id=status.robot_id) and status.robot_id not in self.state_seen:
+        parts = status_key_parts(key)
+        if parts is not None and parts[0] == status.robot_id and status.robot_id not in self.state_seen:
             self.note_pose(status.robot_id, status.tick, status.x, status.y)
 
     def note_pose(self, rid: int, tick: int, x: float, y: float) -> None:

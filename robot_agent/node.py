@@ -26,11 +26,12 @@ from fleet.config import FleetConfig
 from fleet.errors import FleetError, MapError
 from fleet.grid import GridGraph, decode_grid
 from fleet.merge import merge_rays
-from fleet.messages import (ANY, MAP_SERVER, Clock, Command, MapDelta, MapSnapshot, Path as PathMsg, RayBatch, Report,
-                            RobotState, RobotStatus, Scan, Task, alive_key, key_of, replica_key, robot_of_token,
-                            robot_token)
+from fleet.messages import (ANY, EVERY_STATUS, MAP_SERVER, Clock, Command, MapDelta, MapSnapshot, Path as PathMsg,
+                            RayBatch, Report, RobotState, RobotStatus, Scan, Task, alive_key, key_of, replica_key,
+                            robot_of_token, robot_token, status_key, status_key_parts, statuses_on)
 from fleet.runtime.node import Node
 from fleet.runtime.routes import Routes, on_liveliness, on_message
+from fleet.tiles import Tile, TileSubscriptions, tile_of
 
 from robot_agent.brain import DONE_PHASES, Decision, RobotBrain
 from robot_agent.design import Design
@@ -72,6 +73,14 @@ def neighbour_path_ticks(statuses: list[RobotStatus], paths: dict[int, dict[int,
         if t is not None and key in hist:
             out[s.robot_id] = t
     return out
+
+
+def expected_neighbours(clock: Clock, robot_id: int, heard: frozenset[Tile] | None) -> list[int]:
+    """The robots whose statuses of tick k-1 a lockstep robot waits for at clock k: those
+    the clock lists whose status of k-1 was published on a tile this robot hears
+    (``heard``; None: every tile)."""
+    tiles = {int(r): (int(tx), int(ty)) for r, tx, ty in clock.tiles}
+    return [r for r in clock.robots if r != robot_id and (heard is None or tiles.get(r) in heard)]
 
 
 def missing_paths(statuses: list[RobotStatus], paths: dict[int, dict[int, np.ndarray]]) -> list[tuple[int, int]]:
@@ -173,12 +182,19 @@ class RobotProcess:
         # map server was away): only then does the server's return call for a reload.
         self.own_merges = False
         self.now_s = wall_clock()  # wall time of the current pass of the loop
+        # The statuses this robot hears: the tiles round it (fleet.tiles), subscribed here
+        # and moved in process(); every tile at the start, and always with hear_every_robot.
+        self.hear_all = cfg.traffic.hear_every_robot
+        self.tiles = TileSubscriptions(cfg.traffic.tile_side_m, cfg.traffic.tile_hysteresis_m)
+        self.tile_subscribers: dict[Tile, object] = {}
+        self.every_status_subscriber: object | None = None
+        self.statuses_received = 0  # status samples delivered to this robot (benchmarks, tests)
         self.routes = Routes(self.node, {
             key_of(RobotState, id=robot_id): on_message(RobotState, self.on_state),
             key_of(Scan, id=robot_id): on_message(Scan, self.on_scan),
             key_of(Clock): on_message(Clock, self.on_clock),
             key_of(MapDelta): on_message(MapDelta, self.on_map_delta),
-            key_of(RobotStatus, id=ANY): on_message(RobotStatus, self.on_status, remote_only=True),
+            EVERY_STATUS: on_message(RobotStatus, self.on_status, remote_only=True, declare=False),
             key_of(PathMsg, id=ANY): on_message(PathMsg, self.on_path, remote_only=True),
             key_of(Task, id=robot_id): on_message(Task, self.on_task),
             alive_key(MAP_SERVER): on_liveliness(self.on_map_server_liveliness),
@@ -209,10 +225,14 @@ class RobotProcess:
                 self.brain.on_map_change(changed)
 
     def on_status(self, key: str, status: RobotStatus) -> None:
-        if key != key_of(RobotStatus, id=status.robot_id):
-            self.node.rejections.reject(key, f"status of robot {status.robot_id} under another key")
+        self.statuses_received += 1
+        tile = tile_of(status.x, status.y, self.cfg.traffic.tile_side_m)
+        if status_key_parts(key) != (status.robot_id, tile):
+            self.node.rejections.reject(key, f"status of robot {status.robot_id} in tile {tile} under another key")
             return
         hist = self.statuses.setdefault(status.robot_id, {})
+        if status.tick in hist and hist[status.tick].seq == status.seq:
+            return  # the same message twice: on a tile and on every tile, while both are subscribed
         # At most one status per tick and robot, and none far ahead of this robot's own clock:
         # statuses stamped with made-up future ticks would otherwise push the true ones out
         # (late ones are kept: a neighbour behind a slow link is still a neighbour).
@@ -304,6 +324,7 @@ class RobotProcess:
                 raise FleetError(f"robot {robot_id} is already running in namespace {self.namespace!r}; refusing to "
                                  "start a second one", field="--id")
             self.routes.subscribe()
+            self.every_status_subscriber = node.subscribe(EVERY_STATUS, remote_only=True)
             snapshot = None
             deadline = self.wall_clock() + self.start_timeout_s
             while snapshot is None and not self.stop.is_set():
@@ -356,9 +377,9 @@ class RobotProcess:
         if self.server_alive and replica.version < clock.map_version:
             waiting.append(f"map version {clock.map_version}")
         if k > 0:
-            waiting += [f"status of robot {r}" for r in clock.robots
-                        if r != robot_id and k - 1 not in statuses.get(r, {})]
-            named = [statuses[r][k - 1] for r in clock.robots if r != robot_id and k - 1 in statuses.get(r, {})]
+            expected = expected_neighbours(clock, robot_id, self.heard_on(k - 1))
+            waiting += [f"status of robot {r}" for r in expected if k - 1 not in statuses.get(r, {})]
+            named = [statuses[r][k - 1] for r in expected if k - 1 in statuses.get(r, {})]
             waiting += [f"path {t} of robot {r}" for r, t in missing_paths(named, self.paths)]
         want_task = next((int(t) for r, t in clock.tasks if int(r) == robot_id), -1)
         if want_task > self.latest_task:
@@ -387,18 +408,48 @@ class RobotProcess:
         self.seq += 1
         return self.seq
 
+    def heard_on(self, tick: int) -> frozenset[Tile] | None:
+        """The tiles the statuses of ``tick`` are heard on (None: every tile)."""
+        return None if self.hear_all else self.tiles.heard_on(tick)
+
+    def move_tiles(self, k: int, state: RobotState) -> None:
+        """Subscribe to the tiles round this robot's pose of tick ``k`` (new ones first), then
+        undeclare those it no longer needs. Called before the command of tick ``k``, so that the
+        block is in place before any neighbour publishes its status of k+1."""
+        if self.hear_all:
+            return
+        add, drop, drop_every = self.tiles.move(k, state.x, state.y)
+        for tile in add:
+            self.tile_subscribers[tile] = self.node.subscribe(statuses_on(tile), remote_only=True)
+        for tile in drop:
+            self.node.undeclare(self.tile_subscribers.pop(tile))
+        if drop_every and self.every_status_subscriber is not None:
+            self.node.undeclare(self.every_status_subscriber)
+            self.every_status_subscriber = None
+
     def neighbours(self, k: int, state: RobotState) -> list[RobotStatus]:
         """The neighbours' statuses tick ``k`` uses: of tick k-1 in lockstep, else the newest."""
+        side = self.cfg.traffic.tile_side_m
         if self.clock is not None and self.clock.lockstep:
-            return [self.statuses[r][k - 1] for r in sorted(self.statuses)
-                    if r != self.robot_id and k - 1 in self.statuses[r]]
-        # Realtime: the newest status of each neighbour, unless it is stale.
+            # Those on the tiles the statuses of k-1 are heard on: one from a tile this robot
+            # no longer needs may still come in while it is being undeclared, or not.
+            heard = self.heard_on(k - 1)
+            return [s for s in (self.statuses[r][k - 1] for r in sorted(self.statuses)
+                                if r != self.robot_id and k - 1 in self.statuses[r])
+                    if heard is None or tile_of(s.x, s.y, side) in heard]
+        # Realtime: the newest status of each neighbour, unless it is stale. A stale one out
+        # of range is forgotten: it has left the tiles this robot hears (or is far anyway),
+        # and is heard again when it comes back.
         others = []
-        for r, hist in self.statuses.items():
+        for r, hist in list(self.statuses.items()):
             if r == self.robot_id or not hist:
                 continue
             newest = hist[max(hist)]
             if state.stamp - newest.stamp > self.cfg.traffic.neighbour_timeout_s:
+                if not self.hear_all and math.hypot(newest.x - state.x, newest.y - state.y) > \
+                        self.cfg.traffic.comm_radius_m:
+                    del self.statuses[r]
+                    continue
                 newest = _silent(newest)
             others.append(newest)
         return others
@@ -444,7 +495,7 @@ class RobotProcess:
                 ticks=decision.path_ticks if decision.path_ticks is not None else np.zeros(0, np.int64)), drop=False)
         status = _status(robot_id, k, stamp, self.next_seq(), state, decision, self.replica.version,
                          node.rejections.total, self.my_path_tick)
-        node.put(key_of(RobotStatus, id=robot_id), status)
+        node.put(status_key(robot_id, tile_of(state.x, state.y, cfg.traffic.tile_side_m)), status)
         # The scheduler acts on a robot's task id and arrival only: it hears of each change
         # at once, and of the rest (pose, that the robot is alive) once a period.
         seen = (decision.task_id, decision.phase in DONE_PHASES)
@@ -457,6 +508,7 @@ class RobotProcess:
             node.put(key_of(Report, id=robot_id), Report(**{**_fields(status), "seq": self.next_seq()},
                                                         lockstep=self.clock is None or self.clock.lockstep),
                      drop=False)
+        self.move_tiles(k, state)
         node.put(key_of(Command, id=robot_id), Command(stamp=stamp, seq=self.next_seq(), robot_id=robot_id, tick=k,
                                                   v=decision.v, w=decision.w, reason=decision.reason[:128],
                                                   report=report))

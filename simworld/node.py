@@ -23,6 +23,7 @@ from fleet.config import FleetConfig
 from fleet.messages import (ANY, EVERYTHING, MAP_SERVER, SCHEDULER, WORLD, Clock, Collision, Command, MapDelta,
                             MapVersion, Obstacles, Reports, RobotState, Scan, SchedulerTick, alive_key, key_of, robot_of_token,
                             robot_token)
+from fleet.tiles import Tile, tile_of
 from fleet.runtime.node import Node
 from fleet.runtime.routes import Routes, on_liveliness, on_message
 from simworld.physics import World
@@ -101,6 +102,9 @@ class WorldProcess:
         self.gate: LockstepGate | None = None  # what the lockstep wait of the current tick still needs
         self.prev_robots: tuple[int, ...] = ()  # robots whose command of the previous tick arrived
         self.prev_reports: tuple[int, ...] = ()  # robots that reported to the scheduler at the previous tick
+        # Each robot's floor tile at the previous tick's state: its status of that tick is
+        # published under it, and the clock tells the robots (fleet.tiles).
+        self.prev_tiles: dict[int, Tile] = {}
         self.routes = Routes(self.node, {
             key_of(Command, id=ANY): on_message(Command, self.on_command),
             key_of(MapDelta): on_message(MapDelta, self.on_map_delta),
@@ -243,9 +247,12 @@ class WorldProcess:
         """Scans and states of tick ``k``, the obstacles, last tick's reports, then the clock."""
         world, cfg, node = self.world, self.cfg, self.node
         stamp = world.t_s
+        side = cfg.traffic.tile_side_m
+        tiles_now: dict[int, Tile] = {}
         for rid in world.robot_ids():
             truth = world.truth(rid)
             slot = self.slots[rid]
+            tiles_now[rid] = tile_of(truth.x, truth.y, side)
             if scan_tick:
                 ranges = world.scan(rid)
                 node.put(key_of(Scan, id=rid), Scan(
@@ -271,10 +278,13 @@ class WorldProcess:
             node.put(key_of(Reports), Reports(stamp=max(0.0, stamp - self.dt_s), seq=self.next_seq(), tick=k - 1,
                                               robots=self.prev_reports), drop=False)
         robots_now = tuple(sorted(self.live_robots())) if k == 0 else self.prev_robots
+        tiles = [(r, *self.prev_tiles[r]) for r in robots_now if r in self.prev_tiles] if k > 0 else []
         node.put(key_of(Clock), Clock(stamp=stamp, seq=self.next_seq(), tick=k, dt_s=self.dt_s,
                                       lockstep=self.lockstep, scan=scan_tick, map_version=self.map_version,
-                                      robots=robots_now, tasks=np.asarray(self.tasks_seen, np.int64).reshape(-1, 2)),
+                                      robots=robots_now, tasks=np.asarray(self.tasks_seen, np.int64).reshape(-1, 2),
+                                      tiles=np.asarray(tiles, np.int64).reshape(-1, 3)),
                  drop=False)
+        self.prev_tiles = tiles_now
 
     def wait_lockstep(self, k: int, scan_tick: bool) -> None:
         """Wait for every live robot, also one that was late last tick and is back.

@@ -162,8 +162,9 @@ def _role_table_grants(role: str, ns: str, robot_id: int | str | None, identity:
 def robot_keys(robot_id: int | str) -> tuple[str, ...]:
     """The keys robot ``robot_id`` publishes: every message key under ``robot/{id}/``."""
     own = role_keys(OWNS, ROBOT, robot_id)[0]
-    return tuple(cls.KEY.replace("{id}", str(robot_id)) for cls in ALL_MESSAGES
-                 if cls.KEY.replace("{id}", str(robot_id)).startswith(own + "/"))
+    # Other placeholders (a status's tile) are any chunk: a robot puts its status on any tile.
+    keys = (re.sub(r"\{[a-z]+\}", ANY, cls.KEY.replace("{id}", str(robot_id))) for cls in ALL_MESSAGES)
+    return tuple(k for k in keys if k.startswith(own + "/"))
 
 
 def _by_head(keys: tuple[str, ...], ns: str) -> list[tuple[str, ...]]:

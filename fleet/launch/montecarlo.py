@@ -31,7 +31,7 @@ from typing import IO, Any, Protocol
 
 from fleet.errors import ConfigError, DecodeError, LogError
 from fleet.logs.reader import iter_messages, until_damage
-from fleet.messages import ANY, RobotState, RobotStatus, key_of, key_suffix, message_type_for_key
+from fleet.messages import ANY, EVERY_STATUS, RobotState, RobotStatus, key_of, key_suffix, message_type_for_key
 
 #: Collision kinds a robot causes; a walker running into a robot that stands still is not one.
 ROBOT_CAUSED = ("robot_robot", "robot_obstacle")
@@ -493,7 +493,7 @@ def _analyse(r: _Running, exit_code: int | None, wall: float, error: str | None)
     mcap = r.out / "run.mcap"
     if summary is not None and mcap.is_file():
         try:
-            topics = [f"*/{key_of(RobotState, id=ANY)}", f"*/{key_of(RobotStatus, id=ANY)}"]
+            topics = [f"*/{key_of(RobotState, id=ANY)}", f"*/{EVERY_STATUS}"]
             goals = goal_distances(iter_messages(str(mcap), topics=topics))
         except LogError as exc:  # cannot even open it
             goals = GoalDistances(error=exc.one_line())

@@ -83,8 +83,9 @@ class Node:
         self._prefix = namespace + "/"
 
     # ------------------------------------------------------------------ receiving
-    def subscribe(self, suffix: str, *, remote_only: bool = False) -> None:
-        """Queue every sample on ``namespace/suffix`` (wildcards allowed) as (key suffix, bytes).
+    def subscribe(self, suffix: str, *, remote_only: bool = False) -> Any:
+        """Queue every sample on ``namespace/suffix`` (wildcards allowed) as (key suffix, bytes);
+        returns the subscriber (for :meth:`undeclare`).
 
         ``remote_only`` leaves out what this session itself publishes (a robot's own status
         on ``robot/*/status``: decoding it every tick only to drop it was a sixth of its reads).
@@ -98,8 +99,14 @@ class Node:
             put((str(sample.key_expr)[prefix_len:], sample.payload.to_bytes()))
 
         origin = zenoh.Locality.REMOTE if remote_only else zenoh.Locality.ANY
-        self._declared.append(self.session.declare_subscriber(self._prefix + suffix, _direct(on_sample),
-                                                              allowed_origin=origin))
+        subscriber = self.session.declare_subscriber(self._prefix + suffix, _direct(on_sample), allowed_origin=origin)
+        self._declared.append(subscriber)
+        return subscriber
+
+    def undeclare(self, item: Any) -> None:
+        """Undeclare one subscriber (or queryable, token) this node declared."""
+        self._declared.remove(item)
+        item.undeclare()
 
     def _drop_oldest(self) -> None:
         """The inbox is full (a flood, or a main loop that stalls): drop its oldest item and

@@ -29,17 +29,21 @@ class Route:
 
     ``message=None`` marks a liveliness key: the handler gets ``(token, alive)``, the token
     name without ``alive/`` (``robot/3``) and whether it was declared (True) or went away.
-    ``remote_only`` leaves out what this process itself publishes on the key.
+    ``remote_only`` leaves out what this process itself publishes on the key. ``declare``
+    False: :meth:`Routes.subscribe` does not subscribe to the key, the process declares
+    narrower subscriptions itself (a robot's status tiles) and the route only decodes.
     """
 
     message: type[Message] | None
     handler: Callable[[str, Any], None]
     remote_only: bool = False
+    declare: bool = True
 
 
-def on_message(message: type[Message], handler: Callable[[str, Any], None], *, remote_only: bool = False) -> Route:
+def on_message(message: type[Message], handler: Callable[[str, Any], None], *, remote_only: bool = False,
+               declare: bool = True) -> Route:
     """A route for messages of type ``message``."""
-    return Route(message, handler, remote_only)
+    return Route(message, handler, remote_only, declare)
 
 
 def on_liveliness(handler: Callable[[str, bool], None]) -> Route:
@@ -77,7 +81,7 @@ class Routes:
                 if not key.startswith(alive_prefix):
                     raise ValueError(f"liveliness route {key!r} is not under {alive_prefix}")
                 self.node.subscribe_liveliness(key[len(alive_prefix):])
-            else:
+            elif route.declare:
                 self.node.subscribe(key, remote_only=route.remote_only)
 
     def route_of(self, key: str) -> Route | None:

@@ -7,13 +7,13 @@ from pathlib import Path
 import pytest
 
 from fleet.messages import (ALIVE, ALL_MESSAGES, MAP_SERVER, OWNS, RECORDER, REPLICA_KEY, ROBOT, SCHEDULER, SUBSCRIBES,
-                            WORLD, alive_key, protocol_markdown, robot_token)
+                            WORLD, alive_key, message_type_for_key, protocol_markdown, robot_token)
 
 DOC = Path(__file__).resolve().parents[2] / "docs" / "protocol.md"
 #: How the key table names each role.
 ROLE_WORDS = {WORLD: "world", MAP_SERVER: "map server", SCHEDULER: "scheduler", ROBOT: "robot"}
 #: How the key table writes placeholders: robot/N/cmd, stats/PROCESS.
-DOC_PLACEHOLDERS = {"N": "{id}", "PROCESS": "{process}"}
+DOC_PLACEHOLDERS = {"N": "{id}", "PROCESS": "{process}", "TX": "{tx}", "TY": "{ty}"}
 
 
 def test_protocol_doc_matches_code() -> None:
@@ -53,7 +53,9 @@ def check_key_table(text: str) -> None:
             assert ROLE_WORDS[role] in rows[cls.KEY][1], f"{cls.KEY}: publisher should be the {ROLE_WORDS[role]}"
     for role, keys in SUBSCRIBES.items():
         for key in keys:
-            pattern = "/".join("{id}" if chunk in ("*", "{id}") else chunk for chunk in key.split("/"))
+            cls = message_type_for_key(key)  # a wildcard chunk stands for the placeholder it covers
+            pattern = cls.KEY if cls is not None and "*" in key.split("/") else \
+                "/".join("{id}" if chunk in ("*", "{id}") else chunk for chunk in key.split("/"))
             assert pattern in rows, f"{role} subscribes to {key}, which the doc does not list"
             assert ROLE_WORDS[role] in rows[pattern][2], f"{pattern}: subscribers should name the {ROLE_WORDS[role]}"
 

@@ -358,6 +358,8 @@ class RobotProcess:
                     if k > self.done_tick:
                         self.process(k, self.states[k])
             node.publish_stats(self.newest_stamp_s(), final=True)
+            self.log.info("heard %d statuses of other robots in %d ticks (%s)", self.statuses_received,
+                          self.done_tick + 1, "every tile" if self.hear_all else "the tiles round this robot")
         finally:
             node.close()
 

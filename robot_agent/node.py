@@ -316,6 +316,12 @@ class RobotProcess:
         self.log.info("%s; replica reloaded at version %d", reason, snapshot.version)
 
     # ------------------------------------------------------------------ the loop
+    def listen(self) -> None:
+        """Subscribe to the routes' keys and, until the first ticks place this robot on its
+        tiles (:meth:`move_tiles`), to every robot's status."""
+        self.routes.subscribe()
+        self.every_status_subscriber = self.node.subscribe(EVERY_STATUS, remote_only=True)
+
     def run(self) -> None:
         """Run until ``stop`` is set."""
         node, robot_id = self.node, self.robot_id
@@ -323,8 +329,7 @@ class RobotProcess:
             if node.token_exists(self.token):
                 raise FleetError(f"robot {robot_id} is already running in namespace {self.namespace!r}; refusing to "
                                  "start a second one", field="--id")
-            self.routes.subscribe()
-            self.every_status_subscriber = node.subscribe(EVERY_STATUS, remote_only=True)
+            self.listen()
             snapshot = None
             deadline = self.wall_clock() + self.start_timeout_s
             while snapshot is None and not self.stop.is_set():

@@ -82,6 +82,37 @@ def test_same_seed_same_run_bit_for_bit(tmp_path: Path) -> None:
     assert c["robots"] == 3
 
 
+def heard_statuses(out: Path) -> dict[str, int]:
+    """Per robot, the statuses of others it says it heard (its last log line)."""
+    heard = {}
+    for log in sorted((out / "logs").glob("robot*.log")):
+        for line in log.read_text().splitlines():
+            if " heard " in line and " statuses of other robots" in line:
+                heard[log.stem] = int(line.split(" heard ", 1)[1].split()[0])
+    return heard
+
+
+@pytest.mark.slow
+def test_tiled_statuses_change_nothing_but_what_robots_hear(tmp_path: Path) -> None:
+    """Issue 17 item 1: hearing only the tiles round it, each robot takes the same decisions
+    as hearing every robot (the run is the same bit for bit) and is delivered fewer
+    statuses. A small R_C (3 m, 3.6 m tiles) so that the robots leave each other's tiles
+    within 20 s."""
+    small = ("--set", "traffic.comm_radius_m=3.0", "--set", "traffic.tile_side_m=3.6")
+    a = fleet_up(tmp_path / "tiles", "--duration", "20", "--seed", "3", *small)
+    b = fleet_up(tmp_path / "all", "--duration", "20", "--seed", "3", *small, "--set", "traffic.hear_every_robot=true")
+    assert states(tmp_path / "tiles" / "run.mcap") == states(tmp_path / "all" / "run.mcap")
+    assert a["tasks"] == b["tasks"]
+    tiles, every = heard_statuses(tmp_path / "tiles"), heard_statuses(tmp_path / "all")
+    assert set(tiles) == set(every) == {"robot1", "robot2", "robot3"}
+    assert all(n == 2 * 200 for n in every.values())  # two others, 200 ticks
+    assert all(tiles[r] < every[r] for r in tiles), (tiles, every)
+    assert sum(tiles.values()) < 0.85 * sum(every.values()), (tiles, every)
+    for out in ("tiles", "all"):  # no robot waited out a lockstep wait for a status it could not hear
+        for log in (tmp_path / out / "logs").glob("robot*.log"):
+            assert "going on without" not in log.read_text(), log
+
+
 def test_killed_robot_is_seen_gone_and_the_fleet_goes_on(tmp_path: Path) -> None:
     namespace = f"kill_{os.getpid()}"
     out = tmp_path / "run"

@@ -33,7 +33,7 @@ pytestmark = [pytest.mark.process, pytest.mark.timeout(90)]
 
 
 #: Keys under robot 1's own prefix that no message has.
-UNDEFINED_OWN_KEYS = ("robot/1/anything", "robot/1/cmd/x")
+UNDEFINED_OWN_KEYS = ("robot/1/anything", "robot/1/cmd/x", "robot/1/status", "robot/1/status/0/0/x")
 
 
 class Seen:
@@ -71,7 +71,7 @@ def _forgery_run(tmp_path: Path, launcher: Launcher, security: str, acl: bool) -
                 robot2.declare_subscriber(f"{ns}/map/delta", robot2_seen),
                 robot2.declare_subscriber(f"{ns}/scheduler/task/2", robot2_seen)]
         # Barrier: robot 1's own status reaches the admin, so every route is in place.
-        assert wait_until(lambda: (robot1.put(f"{ns}/robot/1/status", b"s") or f"{ns}/robot/1/status"
+        assert wait_until(lambda: (robot1.put(f"{ns}/robot/1/status/0/0", b"s") or f"{ns}/robot/1/status/0/0"
                                    in admin_seen.snapshot()), 10.0, poll_s=0.1), "robot 1's own status never arrived"
         own = robot1.liveliness().declare_token(f"{ns}/alive/robot/1")
         forged_token = robot1.liveliness().declare_token(f"{ns}/alive/robot/2")
@@ -93,7 +93,7 @@ def _forgery_run(tmp_path: Path, launcher: Launcher, security: str, acl: bool) -
 @pytest.mark.parametrize("security", ["usrpwd", "mtls"])
 def test_robot_cannot_forge_with_acl(tmp_path: Path, launcher: Launcher, security: str) -> None:
     admin, world, robot2, tokens = _forgery_run(tmp_path, launcher, security, acl=True)
-    assert admin == ["robot/1/cmd", "robot/1/status"]
+    assert admin == ["robot/1/cmd", "robot/1/status/0/0"]
     assert world == ["robot/1/cmd"]
     assert robot2 == []
     assert tokens == ["alive/robot/1"]

@@ -80,21 +80,25 @@ def expected(subject: str, flow: str, message: str, key: str) -> bool:
     def robot_reads() -> bool:
         return (k in ("world/clock", "map/delta", f"scheduler/task/{n}")
                 or (parts[:3] == ["world", "robot", str(n)] and len(parts) == 4)
-                or (parts[0] == "robot" and len(parts) == 3 and parts[2] in ("status", "path")))
+                or (parts[0] == "robot" and len(parts) == 3 and parts[2] == "path")
+                or (parts[0] == "robot" and len(parts) == 5 and parts[2] == "status"))
 
     reads = {
         "world": lambda: (parts[0] == "robot" and len(parts) == 3 and parts[2] == "cmd") or k in ("map/delta",
                                                                                                   "scheduler/tick"),
         # The robots' poses too: a ray batch's origin is checked against them.
-        "map_server": lambda: (parts[0] == "robot" and len(parts) == 3 and parts[2] in ("rays", "status"))
+        "map_server": lambda: (parts[0] == "robot" and len(parts) == 3 and parts[2] == "rays")
+        or (parts[0] == "robot" and len(parts) == 5 and parts[2] == "status")
         or k == "world/clock" or (parts[:2] == ["world", "robot"] and len(parts) == 4 and parts[3] == "state"),
         "scheduler": lambda: (parts[0] == "robot" and len(parts) == 3 and parts[2] == "report") or k == "world/reports",
     }
     if (flow, message) == ("ingress", "put"):
         if n is not None:
             # Exactly the protocol's keys of its own id, nothing else under robot/N/.
+            # (a status under its tile: robot/N/status/TX/TY, any tile)
             return (parts[:2] == ["robot", str(n)] and len(parts) == 3
-                    and parts[2] in ("cmd", "rays", "status", "report", "path")) or k == f"stats/robot{n}"
+                    and parts[2] in ("cmd", "rays", "report", "path")) or k == f"stats/robot{n}" or (
+                parts[:3] == ["robot", str(n), "status"] and len(parts) == 5)
         own = {"world": "world", "map_server": "map", "scheduler": "scheduler"}.get(subject)
         return own is not None and (parts[0] == own and len(parts) > 1 or k == f"stats/{subject}")
     if (flow, message) in (("ingress", "declare_subscriber"), ("egress", "put")):
@@ -125,7 +129,7 @@ def protocol_keys(robot_ids: tuple[int, ...]) -> list[str]:
             "alive/admin"]
     for r in (*robot_ids, 4, 120):
         keys += [f"world/robot/{r}/state", f"world/robot/{r}/scan", f"robot/{r}/cmd", f"robot/{r}/rays",
-                 f"robot/{r}/status", f"robot/{r}/report", f"robot/{r}/path", f"scheduler/task/{r}", f"stats/robot{r}",
+                 f"robot/{r}/status", f"robot/{r}/status/0/-1", f"robot/{r}/status/12/3/x", f"robot/{r}/report", f"robot/{r}/path", f"scheduler/task/{r}", f"stats/robot{r}",
                  f"alive/robot/{r}", f"robot/{r}/anything", f"robot/{r}/cmd/x", f"robot/{r}/replica"]
     return [f"{NS}/{k}" for k in keys] + ["other/robot/1/cmd", "other/map/delta", f"{NS}x/robot/1/cmd"]
 
@@ -147,9 +151,10 @@ def test_policy_matches_the_table_on_every_protocol_key(identify_by: str) -> Non
 def test_the_subscriptions_processes_really_declare() -> None:
     """The wildcard keys the nodes subscribe to (robot_agent/node.py, ...) pass; broader ones do not."""
     p = acl_policy(NS, (1, 2))
-    ok = {"robot1": ["world/robot/1/state", "world/robot/1/scan", "world/clock", "map/delta", "robot/*/status",
-                     "robot/*/path", "scheduler/task/1"],
-          "world": ["robot/*/cmd", "map/delta", "scheduler/tick"], "map_server": ["robot/*/rays", "world/clock"],
+    ok = {"robot1": ["world/robot/1/state", "world/robot/1/scan", "world/clock", "map/delta", "robot/*/status/*/*",
+                     "robot/*/status/-1/2", "robot/*/path", "scheduler/task/1"],
+          "world": ["robot/*/cmd", "map/delta", "scheduler/tick"],
+          "map_server": ["robot/*/rays", "world/clock", "robot/*/status/*/*"],
           "scheduler": ["robot/*/report", "world/reports"], "recorder": ["**"], "admin": ["**"]}
     for who, keys in ok.items():
         for k in keys:
@@ -161,7 +166,7 @@ def test_the_subscriptions_processes_really_declare() -> None:
     for who in ("robot1", "world", "map_server", "scheduler"):
         for k in ("alive/robot/*", "alive/map_server", "alive/**"):
             assert allowed(p, who, "ingress", "declare_liveliness_subscriber", f"{NS}/{k}")
-        for k in ("robot/*/cmd", "**", "robot/*/status"):
+        for k in ("robot/*/cmd", "**", "robot/*/status/*/*"):
             assert allowed(p, who, "egress", "declare_subscriber", f"{NS}/{k}")
     assert not allowed(p, "robot1", "egress", "declare_subscriber", "other/**")
 
@@ -256,7 +261,7 @@ def test_client_and_router_configs() -> None:
     assert router_config("none", p, limits={}) == {}
     rated = router_limits((1, 3), "fleet")
     assert [r["key_expr"] for r in rated["downsampling"][0]["rules"]] == [
-        f"fleet/robot/{n}/{k}" for n in (1, 3) for k in ("cmd", "rays", "status", "report", "path")]
+        f"fleet/robot/{n}/{k}" for n in (1, 3) for k in ("cmd", "rays", "status/*/*", "report", "path")]
     assert router_config("mtls", p)["transport"]["link"]["rx"] == limits["transport"]["link"]["rx"]
     assert router_config("mtls", p)["transport"]["link"]["tls"] == {
         "listen_private_key": "/c/router.key", "listen_certificate": "/c/router.pem",

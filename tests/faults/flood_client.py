@@ -30,8 +30,10 @@ import time
 import numpy as np
 import zenoh
 
-from fleet.messages import ProcessStats, RayBatch, Report, RobotState, RobotStatus, key_of, stats_key
+from fleet.config import FleetConfig
+from fleet.messages import ProcessStats, RayBatch, Report, RobotState, RobotStatus, key_of, stats_key, status_key
 from fleet.runtime.transport import ZenohEndpoints, make_zenoh_config, open_session
+from fleet.tiles import tile_of
 
 N_RAYS = 360
 LONG_RAY_M = 30.0
@@ -44,9 +46,10 @@ class Attacker:
         self.state: RobotState | None = None
         self.seq = 0
         block = zenoh.CongestionControl.DROP if os.environ.get("FLOOD_DROP") else zenoh.CongestionControl.BLOCK
+        self.block = block
         self.pubs = {k: session.declare_publisher(f"{namespace}/{k}", congestion_control=block)
-                     for k in (key_of(RayBatch, id=robot_id), key_of(RobotStatus, id=robot_id),
-                               key_of(Report, id=robot_id), stats_key(f"robot{robot_id}"))}
+                     for k in (key_of(RayBatch, id=robot_id), key_of(Report, id=robot_id),
+                               stats_key(f"robot{robot_id}"))}
         session.declare_subscriber(f"{namespace}/{key_of(RobotState, id=robot_id)}", self.on_state)
 
     def on_state(self, sample: zenoh.Sample) -> None:
@@ -64,6 +67,8 @@ class Attacker:
             return self.state
 
     def put(self, key: str, payload: bytes) -> None:
+        if key not in self.pubs:  # a status key: its tile is the pose's (robot/N/status/TX/TY)
+            self.pubs[key] = self.session.declare_publisher(f"{self.ns}/{key}", congestion_control=self.block)
         self.pubs[key].put(payload)
 
     def paced(self, seconds: float, rate_hz: float, make: callable) -> int:  # type: ignore[valid-type]
@@ -109,7 +114,7 @@ class Attacker:
             s = RobotStatus(stamp=st.stamp, seq=self.seq, robot_id=self.rid, tick=st.tick, x=st.x, y=st.y,
                             theta=st.theta, v=st.v, w=st.w, phase="moving", task_id=-1, set_index=-1,
                             map_version=0, priority=0, rejected=0)
-            return key_of(RobotStatus, id=self.rid), s.encode()
+            return status_key(self.rid, tile_of(st.x, st.y, FleetConfig().traffic.tile_side_m)), s.encode()
 
         return {"sent": self.paced(seconds, rate, make)}
 

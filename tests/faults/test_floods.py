@@ -145,7 +145,7 @@ def claimed_arrivals(mcap: Path, robot_id: int = 1) -> set[int]:
     """Task ids that ``robot_id``'s keys claimed "arrived" for (statuses and reports), as recorded."""
     claimed: set[int] = set()
     for m in iter_messages(str(mcap)):
-        if m.key.endswith((f"robot/{robot_id}/status", f"robot/{robot_id}/report")):
+        if f"robot/{robot_id}/status/" in m.key or m.key.endswith(f"robot/{robot_id}/report"):
             msg = (Report if m.key.endswith("report") else RobotStatus).decode(m.payload)
             if msg.phase == "arrived":
                 claimed.add(msg.task_id)
@@ -177,7 +177,7 @@ def test_floods_on_a_robots_own_keys_leave_the_fleet_running(tmp_path: Path, des
         ids = rig.robot_ids()
         rig.router(zenoh_json5=router_json5_text(ids, rig.namespace))  # as fleet up writes it
         tap = rig.tap("world/robot/*/state", "world/clock", *(f"robot/{r}/cmd" for r in VICTIMS))
-        flood_tap = rig.tap("robot/1/status", "robot/1/rays")
+        flood_tap = rig.tap("robot/1/status/*/*", "robot/1/rays")
         mcap = rig.root / "run.mcap"
         rig.fleet(realtime=True, recorder=mcap)
         attacker = start_attacker(rig)
@@ -218,7 +218,8 @@ def test_floods_on_a_robots_own_keys_leave_the_fleet_running(tmp_path: Path, des
             k0, k1 = tick_at(ph["start"]), tick_at(ph["end"])
             row["tasks"] = sum(1 for t in summary["task_log"] if t["robot"] in VICTIMS and t["outcome"] == "completed"
                                and t["arrived_s"] is not None and k0 * dt <= t["arrived_s"] < k1 * dt)
-            delivered = {k: sum(1 for s in flood_tap.items(lambda key, k=k: key == k)
+            # A status key is robot/1/status/TX/TY: counted over every tile.
+            delivered = {k: sum(1 for s in flood_tap.items(lambda key, k=k: key == k or key.startswith(k + "/"))
                                 if ph["start"] <= s.wall < ph["end"]) / ph["wall_s"]
                          for k in ("robot/1/status", "robot/1/rays")}
             row.update({f"{k} Hz": v for k, v in delivered.items()})

@@ -127,7 +127,7 @@ def test_atheris_finds_no_crash(tmp_path: Path) -> None:
 ATTACKED = {
     "world/clock": m.Clock, "world/robot/1/state": m.RobotState, "world/robot/1/scan": m.Scan,
     "robot/1/cmd": m.Command, "robot/2/cmd": m.Command, "robot/1/rays": m.RayBatch, "robot/3/rays": m.RayBatch,
-    "robot/2/status": m.RobotStatus, "robot/2/report": m.Report, "map/delta": m.MapDelta,
+    "robot/2/status/0/0": m.RobotStatus, "robot/2/report": m.Report, "map/delta": m.MapDelta,
     "scheduler/task/1": m.Task, "scheduler/tick": m.SchedulerTick, "world/reports": m.Reports,
 }
 
@@ -137,14 +137,14 @@ def subscribers(key: str, robots: list[int]) -> list[str]:
     out = []
     if key.endswith("/cmd") or key in ("map/delta", "scheduler/tick"):
         out.append("world")
-    if key.endswith(("/rays", "/status")) or key == "world/clock" or (key.startswith("world/robot/")
+    if key.endswith("/rays") or "/status/" in key or key == "world/clock" or (key.startswith("world/robot/")
                                                                       and key.endswith("/state")):
         out.append("map_server")  # states and statuses: where each robot is, to check its rays' origin
     if key.endswith("/report") or key == "world/reports":
         out.append("scheduler")
     for r in robots:
         if key in (f"world/robot/{r}/state", f"world/robot/{r}/scan", "world/clock", "map/delta",
-                   f"scheduler/task/{r}") or key.endswith("/status"):
+                   f"scheduler/task/{r}") or "/status/" in key:
             out.append(f"robot{r}")
     return out
 

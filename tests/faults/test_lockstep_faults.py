@@ -54,7 +54,7 @@ def fleet(tmp_path_factory: pytest.TempPathFactory, design_cache: Path) -> Itera
                    name="lockstep", sets=["map_server.snapshot_interval_s=1.0"])
     try:
         rig.router()
-        rig.taps = rig.tap("map/delta", "robot/*/status", "robot/*/cmd", "world/clock",  # type: ignore[attr-defined]
+        rig.taps = rig.tap("map/delta", "robot/*/status/*/*", "robot/*/cmd", "world/clock",  # type: ignore[attr-defined]
                            "world/robot/*/state")
         rig.fleet(state_dir=rig.root / "map_state")  # lockstep, runs until killed
         yield rig
@@ -90,7 +90,7 @@ def test_map_server_killed_and_restarted(fleet: FleetRig) -> None:
     # decoding what the tap holds, which on a loaded machine is itself a good part of a second.
     def first_synced() -> dict[int, float]:
         """Per robot, when its first status past ``v_before`` since the server's return arrived."""
-        fresh = [s for s in tap.items(lambda k: k.endswith("/status")) if s.wall > t_back]
+        fresh = [s for s in tap.items(lambda k: "/status/" in k) if s.wall > t_back]
         out: dict[int, float] = {}
         for w, s in decode_all(RobotStatus, fresh):
             if s.map_version > v_before:
@@ -108,7 +108,7 @@ def test_map_server_killed_and_restarted(fleet: FleetRig) -> None:
 
     deltas = decode_all(MapDelta, tap.items(lambda k: k == "map/delta"))
     clocks = decode_all(Clock, tap.items(lambda k: k == "world/clock"))
-    statuses = decode_all(RobotStatus, tap.items(lambda k: k.endswith("/status")))
+    statuses = decode_all(RobotStatus, tap.items(lambda k: "/status/" in k))
     cmds = decode_all(Command, tap.items(lambda k: k.endswith("/cmd")))
 
     # --- while away: the world went on and every robot drove at the reduced speed (or stood).

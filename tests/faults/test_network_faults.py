@@ -77,7 +77,7 @@ def run_fleet(rig, ns: str):  # type: ignore[no-untyped-def]
     sock = str(rig.root / "router.sock")
     rig.router(extra_listen=[f"unixsock-stream/{sock}"])
     proxy, port = start_delay_proxy(rig, ns, sock, DELAY_S)
-    tap = rig.tap("world/robot/*/state", "robot/*/cmd", "robot/*/status", "map/delta", "world/collision")
+    tap = rig.tap("world/robot/*/state", "robot/*/cmd", "robot/*/status/*/*", "map/delta", "world/collision")
     rig.map_server()
     rig.scheduler()
     ids = rig.robot_ids()
@@ -109,7 +109,7 @@ def check(rig, scenario: Path, dropped: int, stats: dict, snap, tap, ids: list[i
     assert not [c for c in collisions if c.kind in ("robot_robot", "robot_obstacle")], collisions
 
     # Tasks still complete, every robot's.
-    statuses = decode_all(RobotStatus, tap.items(lambda k: k.endswith("/status")))
+    statuses = decode_all(RobotStatus, tap.items(lambda k: "/status/" in k))
     arrived = {(s.robot_id, s.task_id) for _, s in statuses if s.phase == "arrived" and s.task_id >= 0}
     # On failure, say where each robot ended up and what it was doing.
     last = {s.robot_id: (round(s.stamp, 1), s.phase, s.task_id, round(s.x, 2), round(s.y, 2), s.blocked_by,

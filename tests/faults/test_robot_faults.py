@@ -30,7 +30,7 @@ def fleet(tmp_path_factory: pytest.TempPathFactory, design_cache: Path) -> Itera
                    name="robotfaults")
     try:
         rig.router()
-        rig.taps = rig.tap("world/robot/*/state", "robot/*/cmd", "robot/*/status", "scheduler/task/*",  # type: ignore[attr-defined]
+        rig.taps = rig.tap("world/robot/*/state", "robot/*/cmd", "robot/*/status/*/*", "scheduler/task/*",  # type: ignore[attr-defined]
                            "stats/world")
         rig.fleet(realtime=True)
         # Every robot has a task and drives.
@@ -56,7 +56,7 @@ def commands(rig: FleetRig, rid: int, since: float = -math.inf) -> list[tuple[fl
 
 
 def statuses(rig: FleetRig) -> list[RobotStatus]:
-    return [s for _, s in decode_all(RobotStatus, rig.taps.items(lambda k: k.endswith("/status")))]  # type: ignore[attr-defined]
+    return [s for _, s in decode_all(RobotStatus, rig.taps.items(lambda k: "/status/" in k))]  # type: ignore[attr-defined]
 
 
 # ------------------------------------------------------------------------------------ item 2

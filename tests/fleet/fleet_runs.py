@@ -54,7 +54,7 @@ def measured_outcomes(mcap: Path, zones: Mapping[str, tuple[float, float]]) -> t
         elif key.startswith("world/robot/") and key.endswith("/state"):
             st = RobotState.decode(m.payload)
             states[(st.robot_id, st.tick)] = (st.x, st.y)
-        elif key.startswith("robot/") and key.endswith("/status"):
+        elif key.startswith("robot/") and "/status/" in key:
             st = RobotStatus.decode(m.payload)
             if st.phase in ("arrived", "unreachable") and st.task_id in issued and issued[st.task_id][0] == st.robot_id:
                 first_done.setdefault(st.task_id, (st.tick, st.phase))

@@ -25,8 +25,9 @@ from fleet.config import FleetConfig
 from fleet.grid import GridGraph
 from fleet.mapio import FREE, OCCUPIED, OccupancyMap, write_ros_map
 from fleet.messages import (Clock, Command, MapDelta, Obstacles, Path as PathMsg, ProcessStats, RayBatch, RobotState,
-                            RobotStatus, Scan, SchedulerTick, Task)
+                            RobotStatus, Scan, SchedulerTick, Task, status_key)
 from fleet.logs.record import McapRecorder, fleet_metadata
+from fleet.tiles import tile_of
 
 RES = 0.05
 ORIGIN = (-2.0, -2.0)
@@ -232,7 +233,7 @@ def build_run(out_dir: Path, ticks: int = 50, namespace: str = "fleet", chunk_si
             for rid in MOTION:
                 x, y, th = pose(rid, t)
                 wx, wy = waypoint(rid, t)
-                put(f"robot/{rid}/status", RobotStatus, stamp=t, robot_id=rid, tick=k, x=x, y=y, theta=th,
+                put(status_key(rid, tile_of(x, y, FleetConfig().traffic.tile_side_m)), RobotStatus, stamp=t, robot_id=rid, tick=k, x=x, y=y, theta=th,
                     v=MOTION[rid][3], w=0.0, phase="moving", task_id=rid, goal=np.array([-1.0, 1.2]),
                     waypoint=np.array([wx, wy]), set_index=3, map_version=grid.version,
                     holds=np.array([[x, y, 0.3]], np.float32), priority=rid, rejected=0)

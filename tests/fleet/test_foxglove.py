@@ -148,7 +148,7 @@ def _truth_counts(run) -> dict[str, int]:
         if key.endswith("/state"):
             c["/tf"] += n
             c["/scene/robots"] += n
-        elif key.endswith("/status"):
+        elif "/status/" in key:
             c["/scene/waypoints"] += n
         elif key.endswith("/path"):
             c["/scene/paths"] += n

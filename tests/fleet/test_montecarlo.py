@@ -89,7 +89,7 @@ def _status(ns: str, rid: int, tick: int, x: float, y: float, task: int, goal: t
             phase: str = "moving") -> Msg:
     m = _make(RobotStatus, stamp=tick * 0.1, seq=tick, robot_id=rid, tick=tick, x=x, y=y, phase=phase, task_id=task,
               goal=np.asarray(goal, float))
-    return Msg(f"{ns}/robot/{rid}/status", tick, tick, m.encode())
+    return Msg(f"{ns}/robot/{rid}/status/0/0", tick, tick, m.encode())
 
 
 coord = st.floats(-15, 15, allow_nan=False)
@@ -151,7 +151,7 @@ def test_goal_distances_skip_exactly_what_decode_refuses() -> None:
     clean = [_state("n", 1, 0, 0.0, 0.0), _status("n", 1, 0, 0.0, 0.0, 4, (3.0, 4.0)),
              _state("n", 1, 1, 1.0, 0.0), _status("n", 1, 1, 1.0, 0.0, 4, (3.0, 4.0), "arrived")]
     garbage = [Msg("n/world/robot/1/state", 2, 2, p) for _, p in garbage_for(RobotState, rng, 200)]
-    garbage += [Msg("n/robot/1/status", 2, 2, p) for _, p in garbage_for(RobotStatus, rng, 200)]
+    garbage += [Msg("n/robot/1/status/0/0", 2, 2, p) for _, p in garbage_for(RobotStatus, rng, 200)]
     for i in range(0, len(garbage), 25):  # a few at a time: each decodable one may move the answer
         msgs = clean + garbage[i:i + 25]
         assert goal_distances(msgs) == with_decode(msgs)
@@ -162,7 +162,7 @@ def test_goal_distances_stop_at_damage_and_skip_robots_without_tasks() -> None:
         yield _state("n", 1, 0, 0.0, 0.0)
         yield _status("n", 1, 0, 0.0, 0.0, 4, (3.0, 4.0))
         yield _state("n", 2, 0, 1.0, 1.0)  # robot 2 never has a task
-        yield Msg("n/robot/1/status", 0, 0, b"\x00garbage")  # undecodable: skipped
+        yield Msg("n/robot/1/status/0/0", 0, 0, b"\x00garbage")  # undecodable: skipped
         raise LogError("byte 99: truncated", file="run.mcap")
         yield _state("n", 1, 1, 3.0, 4.0)  # never reached
 

@@ -406,7 +406,7 @@ def test_scheduler_node_lockstep_over_zenoh() -> None:
     with scheduler_process() as h:
         h.put("robot/1/report", b"not msgpack at all")
         h.put("robot/2/report", report(1, 0, (0.0, 0.0)))  # robot 1's report on robot 2's key
-        h.put("robot/1/status", status(1, 0, (5.0, 5.0)))  # statuses are for robots: not heard
+        h.put("robot/1/status/0/0", status(1, 0, (5.0, 5.0)))  # statuses are for robots: not heard
         h.put("robot/1/report", report(1, 0, (0.0, 0.0)))
         # the world's call for tick 0 before robot 2's report: the scheduler must wait for it
         h.put("world/reports", call(0, (1, 2)))

@@ -14,7 +14,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from fleet.messages import (Clock, Collision, Command, Obstacles, ProcessStats, RayBatch, RobotState, RobotStatus,
-                            Scan, Task)
+                            Scan, Task, status_key)
 from fleet.logs.summary import _Clearance, summarize
 
 NS = "fleet"
@@ -122,7 +122,7 @@ def build_run(rng: np.random.Generator, n_robots: int, n_ticks: int):
             s.put(f"robot/{rid}/rays", RayBatch(stamp=k * 0.1, seq=k, robot_id=rid, tick=k))
             phase = str(rng.choice(["moving", "arrived", "idle"]))
             tid = int(rng.integers(-1, task_id + 1))
-            s.put(f"robot/{rid}/status", status(rid, k, float(pos[rid][0]), float(pos[rid][1]), phase, tid))
+            s.put(status_key(rid, (0, 0)), status(rid, k, float(pos[rid][0]), float(pos[rid][1]), phase, tid))
             if phase == "arrived" and tid >= 0:
                 truth["arrived"].add(tid)
                 truth["reports"].append((rid, tid, k, float(pos[rid][0]), float(pos[rid][1])))
@@ -194,7 +194,7 @@ def test_summary_matches_brute_force() -> None:
                                           published={"world/clock": n, "stats/world": 3}))
     s.put("stats/scheduler", ProcessStats(stamp=1.0, seq=1, process="scheduler", final=True,
                                           published={"scheduler/tick": 40, "scheduler/task/1": 5}))
-    s.out.append(Msg(f"{NS}/robot/1/status", s.t_ns + 5, 0, b"\xc1garbage"))
+    s.out.append(Msg(f"{NS}/{status_key(1, (0, 0))}", s.t_ns + 5, 0, b"\xc1garbage"))
     logged_wo_stats += 1
     meta = {"fleet": {"scenario": 'name = "synthetic"\n[map]\nyaml = "x.yaml"\n', "seed": "42", "config": ""}}
     got = summarize(s.out, meta, occupancy=grid)
@@ -299,7 +299,7 @@ def test_garbage_of_every_decoded_type_counts_as_undecodable_exactly_when_decode
     clean = summarize(s.out, {})
     assert clean["undecodable"] == 0
     keys = {Clock: "world/clock", RobotState: "world/robot/2/state", Collision: "world/collision",
-            Obstacles: "world/obstacles", Task: "scheduler/task/2", RobotStatus: "robot/2/status",
+            Obstacles: "world/obstacles", Task: "scheduler/task/2", RobotStatus: status_key(2, (0, 0)),
             Command: "robot/2/cmd", ProcessStats: "stats/world"}
     rng = np.random.default_rng(22)
     bad: list[Msg] = []
@@ -363,8 +363,8 @@ def _trip_stream(arrive_at: dict[int, tuple[float, float]], extra=None) -> Strea
             s.put(f"world/robot/{rid}/state", RobotState(stamp=k * 0.1, seq=k, robot_id=rid, tick=k, x=x, y=y,
                                                          theta=0.0, v=0.0, w=0.0, collisions=0))
         if k == 10:
-            s.put("robot/1/status", status(1, k, *arrive_at[1], "arrived", 1))
-            s.put("robot/2/status", status(2, k, *arrive_at[2], "arrived", 2))
+            s.put(status_key(1, (0, 0)), status(1, k, *arrive_at[1], "arrived", 1))
+            s.put(status_key(2, (0, 0)), status(2, k, *arrive_at[2], "arrived", 2))
         if extra is not None:
             extra(s, k)
     return s
@@ -389,11 +389,11 @@ def test_an_unreachable_report_is_a_failure_with_its_distance() -> None:
     def unreachable(s: Stream, k: int) -> None:
         if k == 11:
             st = status(2, k, 3.0, 0.7, "unreachable", 2)
-            s.put("robot/2/status", dataclasses.replace(st, arrival_distance_m=0.7))
+            s.put(status_key(2, (0, 0)), dataclasses.replace(st, arrival_distance_m=0.7))
 
     s = _trip_stream({1: (1.0, 0.0), 2: (3.0, 0.7)})
     # robot 2's "arrived" is replaced by an unreachable report
-    s.out = [m for m in s.out if not (m.key.endswith("robot/2/status"))]
+    s.out = [m for m in s.out if "/robot/2/status/" not in m.key]
     unreachable(s, 11)
     got = summarize(s.out, _ZONES_META)
     log = {r["task_id"]: r for r in got["task_log"]}
@@ -405,9 +405,9 @@ def test_a_hundred_forged_arrivals_count_no_extra_completion() -> None:
     def forge(s: Stream, k: int) -> None:
         if k == 11:
             for tid in range(1, 101):  # robot 1, task ids 1..100, at its (true) zone position
-                s.put("robot/1/status", status(1, k, 1.0, 0.0, "arrived", tid))
+                s.put(status_key(1, (0, 0)), status(1, k, 1.0, 0.0, "arrived", tid))
             # and robot 1 claims robot 2's task on robot 2's key
-            s.put("robot/2/status", status(1, k, 3.0, 0.0, "arrived", 2))
+            s.put(status_key(2, (0, 0)), status(1, k, 3.0, 0.0, "arrived", 2))
 
     base = summarize(_trip_stream({1: (1.0, 0.0), 2: (3.0, 0.0)}).out, _ZONES_META)
     got = summarize(_trip_stream({1: (1.0, 0.0), 2: (3.0, 0.0)}, forge).out, _ZONES_META)
@@ -421,7 +421,7 @@ def test_a_robots_own_report_without_the_task_counts_nothing() -> None:
     # No Task message at all: an "arrived" is no completion.
     s = Stream()
     s.put("world/robot/1/state", RobotState(stamp=0.0, seq=0, robot_id=1, tick=0, x=1.0, y=0.0, theta=0.0, v=0.0, w=0.0, collisions=0))
-    s.put("robot/1/status", status(1, 0, 1.0, 0.0, "arrived", 7))
+    s.put(status_key(1, (0, 0)), status(1, 0, 1.0, 0.0, "arrived", 7))
     got = summarize(s.out, _ZONES_META)
     assert got["tasks"]["completed"] == 0 and got["tasks"]["assigned"] == 0
 

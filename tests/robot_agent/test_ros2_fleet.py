@@ -52,7 +52,7 @@ def _run(root: Path, cache: Path, *, ros2: bool) -> dict[str, object]:
                   name="ros2" if ros2 else "native") as rig:
         rig.router()
         rig.observe()
-        tap = rig.tap("robot/*/status")
+        tap = rig.tap("robot/*/status/*/*")
         rig.recorder(log)
         rig.wait_alive(["recorder"], 30)
         rig.map_server()

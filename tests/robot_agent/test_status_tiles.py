@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from fleet.config import FleetConfig, load_config
-from fleet.messages import RobotState, RobotStatus, status_key
+from fleet.messages import Clock, RobotState, RobotStatus, status_key
 from fleet.runtime.loopback import loopback_router, loopback_session, unique_namespace, wait_until
 from fleet.runtime.node import Node
 from fleet.tiles import tile_of
@@ -110,3 +110,27 @@ def test_a_far_robots_status_is_not_delivered_and_a_near_ones_is(hear_all: bool)
         finally:
             proc.node.close()
             others.close()
+
+
+@pytest.mark.process
+@pytest.mark.timeout(30)
+def test_realtime_forgets_a_stale_neighbour_out_of_range_and_stops_for_one_in_range() -> None:
+    """A neighbour that left the tiles a robot hears is no longer heard and its last status
+    goes stale: beyond R_C it is forgotten (it is heard again when it comes back); within
+    R_C a stale status still makes the robot stop ("silent"), as before tiles."""
+    cfg = load_config(None)
+    ns = unique_namespace("tiles_rt")
+    with loopback_router() as (_router, endpoint), loopback_session(endpoint) as s1:
+        proc = _robot(s1, ns, cfg)
+        try:
+            proc.clock = Clock(stamp=0.0, seq=1, tick=100, dt_s=0.1, lockstep=False, map_version=0)
+            old = 100 - int(round((cfg.traffic.neighbour_timeout_s + 0.5) / 0.1))
+            far = (cfg.traffic.comm_radius_m + 1.0, 0.0)
+            for rid, xy in ((2, NEAR_XY), (3, far)):
+                proc.statuses[rid] = {old: _status(rid, old, xy)}
+            proc.statuses[4] = {99: _status(4, 99, far)}  # fresh: kept, whatever its distance
+            others = {s.robot_id: s.phase for s in proc.neighbours(100, _state(100, (0.0, 0.0)))}
+            assert others == {2: "silent", 4: "idle"}
+            assert 3 not in proc.statuses
+        finally:
+            proc.node.close()

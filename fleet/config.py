@@ -22,7 +22,7 @@ from typing import Any
 from collections.abc import Mapping, Sequence
 
 from fleet.errors import ConfigError
-from fleet.tiles import min_tile_side_m
+from fleet.tiles import reach_tiles
 
 #: Where a process connects, and the hub router listens, when told nothing: this machine.
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
@@ -249,8 +249,9 @@ class TrafficConfig:
     #: robots are not exactly on their timing.
     spacetime_slack_s: float = 1.0
     #: Side of the floor tiles a robot publishes its status under (fleet.tiles): it hears
-    #: only the 3 x 3 tiles around its own, so the side must cover R_C and what robots move
-    #: between statuses (checked against fleet.tiles.min_tile_side_m).
+    #: only the tiles round its own, as many each way as cover the radius it uses (R_C)
+    #: and what robots move between statuses; at least fleet.tiles.min_tile_side_m, the
+    #: default, that is the 3 x 3 tiles round it.
     tile_side_m: float = 8.0
     #: A robot's home tile (the centre of the block it hears) moves only once the robot is
     #: this far outside it: no re-subscription every tick on a border.
@@ -259,11 +260,16 @@ class TrafficConfig:
     #: for the benchmark). The statuses are published under their tiles either way.
     hear_every_robot: bool = False
 
+    @property
+    def hearing_radius_m(self) -> float:
+        """The farthest neighbour a robot's decisions use (m): R_C, the traffic rule's."""
+        return self.comm_radius_m
+
     def validate(self, where: str) -> None:
         _positive(where, "traffic.tile_side_m", self.tile_side_m)
-        if self.tile_hysteresis_m < 0:
-            raise ConfigError(f"must be >= 0, got {self.tile_hysteresis_m}", file=where,
-                              field="traffic.tile_hysteresis_m")
+        if not (0 <= self.tile_hysteresis_m < self.tile_side_m / 2):
+            raise ConfigError(f"must satisfy 0 <= value < traffic.tile_side_m / 2, got {self.tile_hysteresis_m}",
+                              file=where, field="traffic.tile_hysteresis_m")
         if self.planner not in ("spacetime", "reactive"):
             raise ConfigError(f"must be 'spacetime' or 'reactive', got {self.planner!r}", file=where,
                               field="traffic.planner")
@@ -424,15 +430,14 @@ class FleetConfig:
             )
         if self.lidar.range_max_m <= self.grid.resolution_m:
             raise ConfigError("must exceed grid.resolution_m", file=where, field="lidar.range_max_m")
+
+    @property
+    def hearing_reach(self) -> int:
+        """Tiles each way of its home tile a robot hears (fleet.tiles): enough for every
+        neighbour within the radius it uses, R_C (``traffic.hearing_radius_m``)."""
         t = self.traffic
-        need = min_tile_side_m(t.comm_radius_m, t.tile_hysteresis_m, self.robot.v_max_mps,
-                               self.controller.sample_time_s, t.neighbour_timeout_s)
-        if t.tile_side_m < need:
-            raise ConfigError(
-                f"must be at least traffic.comm_radius_m + traffic.tile_hysteresis_m + robot.v_max_mps x "
-                f"(2 controller.sample_time_s + traffic.neighbour_timeout_s) = {need:.3f} m, got {t.tile_side_m} "
-                "(a neighbour within R_C could be outside the tiles a robot hears)", file=where,
-                field="traffic.tile_side_m")
+        return reach_tiles(t.hearing_radius_m, t.tile_side_m, t.tile_hysteresis_m, self.robot.v_max_mps,
+                           self.controller.sample_time_s, t.neighbour_timeout_s)
 
 
 def load_config(text: str | None, source: str = "<defaults>", overrides: Sequence[str] = (),

@@ -3,20 +3,22 @@
 The floor is cut into square tiles of side ``S`` (``traffic.tile_side_m``) in the world
 frame, tile ``(tx, ty)`` holding the points ``tx S <= x < (tx + 1) S``, ``ty S <= y <
 (ty + 1) S``. A robot publishes its status under the tile its pose is in
-(``robot/N/status/TX/TY``) and subscribes to the 3 x 3 block of tiles around its *home*
-tile, the tile it is in with a hysteresis band ``h`` (``traffic.tile_hysteresis_m``): the
-home moves only once the robot is more than ``h`` outside it, so a robot on a border does
-not flip between two blocks every tick.
+(``robot/N/status/TX/TY``) and subscribes to the block of tiles around its *home* tile,
+``reach`` tiles each way (3 x 3 tiles for reach 1), the home being the tile it is in with a
+hysteresis band ``h`` (``traffic.tile_hysteresis_m``): the home moves only once the robot
+is more than ``h`` outside it, so a robot on a border does not flip between two blocks
+every tick.
 
 Why the block holds every neighbour that matters. The robot is within ``h`` of its home
-tile, and the block holds every point within ``S`` of the home tile, so it holds every
-point within ``S - h`` of the robot. The traffic rule uses the neighbours within ``R_C``
-(``traffic.comm_radius_m``) of the robot's pose of tick k, from their statuses of k-1; the
-block a status is received on was chosen from the pose two ticks back in lockstep, and a
-realtime status may be up to ``tau`` (``traffic.neighbour_timeout_s``) old. Both robots move
-at most ``v_max`` per second, so ``S - h >= R_C + v_max (2 T_s + tau)``: every neighbour
-within R_C of the robot is in its block, with the status periods and the message age as
-margin (:func:`min_tile_side_m`).
+tile, and the block holds every point within ``reach S`` of the home tile, so it holds
+every point within ``reach S - h`` of the robot. The robot uses the neighbours within a
+radius ``R`` (``traffic.comm_radius_m``, R_C, for the traffic rule; the space-time planner's
+radius when it plans) of its pose of tick k, from their statuses of k-1; the block a status
+is received on was chosen from the pose two ticks back in lockstep, and a realtime status
+may be up to ``tau`` (``traffic.neighbour_timeout_s``) old. Both robots move at most
+``v_max`` per second, so ``reach S - h >= R + v_max (2 T_s + tau)`` puts every neighbour
+within R of the robot in its block, with the status periods and the message age as margin
+(:func:`reach_tiles`; :func:`min_tile_side_m` for reach 1).
 
 Pure: no I/O, no clock.
 """
@@ -45,10 +47,11 @@ def home_tile(prev: Tile | None, x_m: float, y_m: float, side_m: float, hysteres
     return tile_of(x_m, y_m, side_m)
 
 
-def block(tile: Tile) -> tuple[Tile, ...]:
-    """The 3 x 3 tiles around ``tile`` (itself included), row by row."""
+def block(tile: Tile, reach: int = 1) -> tuple[Tile, ...]:
+    """The (2 reach + 1)^2 tiles around ``tile`` (itself included), row by row."""
     tx, ty = tile
-    return tuple((tx + dx, ty + dy) for dy in (-1, 0, 1) for dx in (-1, 0, 1))
+    span = range(-reach, reach + 1)
+    return tuple((tx + dx, ty + dy) for dy in span for dx in span)
 
 
 def min_tile_side_m(comm_radius_m: float, hysteresis_m: float, v_max_mps: float, sample_time_s: float,
@@ -56,6 +59,15 @@ def min_tile_side_m(comm_radius_m: float, hysteresis_m: float, v_max_mps: float,
     """The smallest tile side (m) for which the 3 x 3 block round a robot's home tile holds
     every neighbour within ``comm_radius_m`` (see the module docstring)."""
     return comm_radius_m + hysteresis_m + v_max_mps * (2.0 * sample_time_s + neighbour_timeout_s)
+
+
+def reach_tiles(radius_m: float, side_m: float, hysteresis_m: float, v_max_mps: float, sample_time_s: float,
+                neighbour_timeout_s: float) -> int:
+    """How many tiles each way the block must reach to hold every neighbour within
+    ``radius_m`` (see the module docstring): 1 (3 x 3 tiles) when ``side_m`` is at least
+    :func:`min_tile_side_m`."""
+    need = min_tile_side_m(radius_m, hysteresis_m, v_max_mps, sample_time_s, neighbour_timeout_s)
+    return max(1, math.ceil(need / side_m - 1e-9))
 
 
 class TileSubscriptions:
@@ -71,8 +83,8 @@ class TileSubscriptions:
     are undeclared, so no neighbour in range is lost in a move.
     """
 
-    def __init__(self, side_m: float, hysteresis_m: float) -> None:
-        self.side_m, self.hysteresis_m = side_m, hysteresis_m
+    def __init__(self, side_m: float, hysteresis_m: float, reach: int = 1) -> None:
+        self.side_m, self.hysteresis_m, self.reach = side_m, hysteresis_m, reach
         self.home: Tile | None = None
         self.blocks: dict[int, frozenset[Tile]] = {}  # tick -> block chosen at that tick
         self.held: set[Tile] = set()  # tiles subscribed now
@@ -90,7 +102,7 @@ class TileSubscriptions:
         if self.first_tick is None:
             self.first_tick = tick
         self.home = home_tile(self.home, x_m, y_m, self.side_m, self.hysteresis_m)
-        self.blocks[tick] = frozenset(block(self.home))
+        self.blocks[tick] = frozenset(block(self.home, self.reach))
         for t in [t for t in self.blocks if t < tick - 1]:
             del self.blocks[t]
         wanted: set[Tile] = set().union(*self.blocks.values())

@@ -185,7 +185,7 @@ class RobotProcess:
         # The statuses this robot hears: the tiles round it (fleet.tiles), subscribed here
         # and moved in process(); every tile at the start, and always with hear_every_robot.
         self.hear_all = cfg.traffic.hear_every_robot
-        self.tiles = TileSubscriptions(cfg.traffic.tile_side_m, cfg.traffic.tile_hysteresis_m)
+        self.tiles = TileSubscriptions(cfg.traffic.tile_side_m, cfg.traffic.tile_hysteresis_m, cfg.hearing_reach)
         self.tile_subscribers: dict[Tile, object] = {}
         self.every_status_subscriber: object | None = None
         self.statuses_received = 0  # status samples delivered to this robot (benchmarks, tests)

@@ -8,7 +8,7 @@ import pytest
 
 from fleet.config import FleetConfig, load_config
 from fleet.errors import ConfigError
-from fleet.tiles import TileSubscriptions, block, home_tile, min_tile_side_m, tile_of
+from fleet.tiles import TileSubscriptions, block, home_tile, min_tile_side_m, reach_tiles, tile_of
 
 
 def test_tile_of_floors_both_axes_and_handles_negative_coordinates() -> None:
@@ -18,10 +18,12 @@ def test_tile_of_floors_both_axes_and_handles_negative_coordinates() -> None:
     assert tile_of(-8.001, 15.9, 8.0) == (-2, 1)
 
 
-def test_block_is_the_3_by_3_tiles_round_a_tile() -> None:
+def test_block_is_the_3_by_3_tiles_round_a_tile_or_wider_with_a_longer_reach() -> None:
     b = block((2, -1))
     assert len(set(b)) == 9 and (2, -1) in b
     assert {t[0] for t in b} == {1, 2, 3} and {t[1] for t in b} == {-2, -1, 0}
+    b3 = block((0, 0), 3)
+    assert len(set(b3)) == 49 and {t[0] for t in b3} == set(range(-3, 4))
 
 
 def test_home_tile_keeps_its_tile_within_the_hysteresis_band_only() -> None:
@@ -47,13 +49,25 @@ def test_min_tile_side_is_r_c_plus_band_plus_motion_between_statuses() -> None:
     assert t.tile_side_m >= need
 
 
-def test_a_tile_side_below_the_bound_is_refused_naming_the_field() -> None:
-    with pytest.raises(ConfigError) as err:
-        load_config(None, "fleet.toml", ("traffic.tile_side_m=6.2",))
-    assert err.value.field == "traffic.tile_side_m"
-    load_config(None, "fleet.toml", ("traffic.tile_side_m=6.6",))
-    with pytest.raises(ConfigError):
-        load_config(None, "fleet.toml", ("traffic.tile_hysteresis_m=-0.1",))
+def test_the_reach_covers_the_radius_and_is_one_at_the_defaults() -> None:
+    cfg = FleetConfig()
+    assert cfg.hearing_reach == 1  # the 3 x 3 tiles: 8 m >= 6.56 m
+    assert load_config(None, "x", ("traffic.tile_side_m=6.6",)).hearing_reach == 1
+    assert load_config(None, "x", ("traffic.tile_side_m=6.5",)).hearing_reach == 2  # just short: 5 x 5
+    assert load_config(None, "x", ("traffic.tile_side_m=2.0",)).hearing_reach == 4
+    for radius, side in ((6.0, 8.0), (20.0, 8.0), (3.0, 1.0), (6.0, 6.562)):
+        r = reach_tiles(radius, side, 0.25, 0.26, 0.1, 1.0)
+        assert r * side - 0.25 >= radius + 0.26 * 1.2 - 1e-9  # covers
+        assert r == 1 or (r - 1) * side - 0.25 < radius + 0.26 * 1.2  # and no more than it must
+
+
+def test_a_bad_tile_setting_is_refused_naming_the_field() -> None:
+    for setting, field in (("traffic.tile_side_m=0", "traffic.tile_side_m"),
+                           ("traffic.tile_hysteresis_m=-0.1", "traffic.tile_hysteresis_m"),
+                           ("traffic.tile_hysteresis_m=4.0", "traffic.tile_hysteresis_m")):
+        with pytest.raises(ConfigError) as err:
+            load_config(None, "fleet.toml", (setting,))
+        assert err.value.field == field
 
 
 def test_every_neighbour_within_r_c_is_on_a_heard_tile() -> None:
@@ -63,12 +77,16 @@ def test_every_neighbour_within_r_c_is_on_a_heard_tile() -> None:
     for the smallest side the bound allows."""
     cfg = FleetConfig()
     t, v, ts = cfg.traffic, cfg.robot.v_max_mps, cfg.controller.sample_time_s
-    side = min_tile_side_m(t.comm_radius_m, t.tile_hysteresis_m, v, ts, t.neighbour_timeout_s)
     rng = random.Random(17)
     for trial in range(20):
-        subs = TileSubscriptions(side, t.tile_hysteresis_m)
+        # The smallest side for the 3 x 3 block, and a wide radius on a reach of several tiles.
+        radius = t.comm_radius_m if trial % 2 == 0 else 20.0
+        side = min_tile_side_m(radius, t.tile_hysteresis_m, v, ts, t.neighbour_timeout_s) if trial % 2 == 0 else 8.0
+        reach = reach_tiles(radius, side, t.tile_hysteresis_m, v, ts, t.neighbour_timeout_s)
+        subs = TileSubscriptions(side, t.tile_hysteresis_m, reach)
         me = [rng.uniform(-20, 20), rng.uniform(-20, 20)]
-        others = [[me[0] + rng.uniform(-8, 8), me[1] + rng.uniform(-8, 8)] for _ in range(30)]
+        others = [[me[0] + rng.uniform(-1.4, 1.4) * radius, me[1] + rng.uniform(-1.4, 1.4) * radius]
+                  for _ in range(30)]
         poses: dict[int, tuple[tuple[float, float], list[tuple[float, float]]]] = {}
         heading = [rng.uniform(0, 2 * math.pi) for _ in range(len(others) + 1)]
         for k in range(400):
@@ -79,7 +97,7 @@ def test_every_neighbour_within_r_c_is_on_a_heard_tile() -> None:
                 assert heard is not None
                 (mx, my), _ = poses[k]
                 for ox, oy in poses[k - 1][1]:
-                    if math.hypot(ox - mx, oy - my) <= t.comm_radius_m:
+                    if math.hypot(ox - mx, oy - my) <= radius:
                         assert tile_of(ox, oy, side) in heard, (trial, k)
                 assert heard <= subs.held  # heard tiles are subscribed
             for i, p in enumerate([me, *others]):

@@ -247,6 +247,10 @@ class TrafficConfig:
     #: Each reservation of a higher-priority robot is widened by this much on both sides:
     #: robots are not exactly on their timing.
     spacetime_slack_s: float = 1.0
+    #: Space-time planning plans against the robots above it within this radius (the rule
+    #: itself needs only R_C): a robot 13 m up a one-lane aisle is out of R_C but decides
+    #: whether to enter the aisle at all. At least ``comm_radius_m``.
+    spacetime_radius_m: float = 20.0
 
     def validate(self, where: str) -> None:
         if self.planner not in ("spacetime", "reactive"):
@@ -257,6 +261,9 @@ class TrafficConfig:
             raise ConfigError(f"must be >= 0, got {self.spacetime_slack_s}", file=where,
                               field="traffic.spacetime_slack_s")
         _positive(where, "traffic.comm_radius_m", self.comm_radius_m)
+        if self.spacetime_radius_m < self.comm_radius_m:
+            raise ConfigError(f"must be >= traffic.comm_radius_m ({self.comm_radius_m}), got {self.spacetime_radius_m}",
+                              file=where, field="traffic.spacetime_radius_m")
         _positive(where, "traffic.neighbour_timeout_s", self.neighbour_timeout_s)
         if self.stop_distance_m < 0:
             raise ConfigError(f"must be >= 0, got {self.stop_distance_m}", file=where, field="traffic.stop_distance_m")

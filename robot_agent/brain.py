@@ -101,6 +101,9 @@ class _Route:
     dirty: bool = False
     #: A space-time plan's earliest entry tick per way-point of ``planner.path`` (None: untimed).
     ticks: np.ndarray | None = None
+    #: The ticks are the path driven at v_max (nobody above in range): being late on them
+    #: is no reason to replan, the robots below shift them by the lag they see.
+    paced: bool = False
     #: The goal is a vertex of another component than the robot's: this path ends at the
     #: vertex of the robot's component nearest it (see :meth:`RobotBrain._plan`).
     cut_off: bool = False
@@ -219,9 +222,14 @@ class RobotBrain:
         if self.spacetime is not None:
             # Space-time: replan when a higher-priority robot's timed path changed or this
             # robot fell behind its own timing (robot_agent.spacetime_follow).
-            self.spacetime.observe(tick, self.priority, neighbours, paths, path_ticks or {})
-            if self.route is not None and not self.avoid and self.spacetime.must_replan(tick, self.route.planned_tick, self.route.ticks,
-                                                                    self.route.planner.index):
+            # It plans against the robots within its own (larger) radius: the rule needs only
+            # R_C, a plan also what comes down a one-lane aisle from further away.
+            ahead = [self._neighbour(s) for s in statuses if s.robot_id != self.robot_id
+                     and in_range(x, y, s.x, s.y, cfg.traffic.spacetime_radius_m)]
+            self.spacetime.observe(tick, self.priority, ahead, paths, path_ticks or {})
+            if self.route is not None and not self.avoid and self.spacetime.must_replan(
+                    tick, self.route.planned_tick, self.route.planner.path, self.route.ticks, self.route.planner.index,
+                    self.route.paced):
                 self.need_plan = True
         if goal is not None and self.phase in ("moving", "yielding", "blocked"):
             if self.route is not None and self.route.dirty and not self.need_plan:
@@ -673,25 +681,38 @@ class RobotBrain:
         if self.phase == "blocked":
             self.phase = "moving"
         timed = None
+        paced = False
         if self.spacetime is not None and not self.avoid and self.yielding_to < 0:
             # Once the deadlock rule has fired on this trip (this robot blocked, or making
             # way), the reactive plan (with the blocker as a cost) is the fallback until the
             # trip ends.
-            timed = self.spacetime.plan(tick, self.priority, result, neighbours)
+            if self.spacetime.higher:
+                timed = self.spacetime.plan(tick, self.priority, result, neighbours)
+            else:
+                # Nobody above in range: nothing to wait for, so the smoothed static plan,
+                # timed at v_max (a timed grid path is a staircase paced to whole ticks).
+                self.spacetime.plan_alone(tick)
+                paced = True
         # The path starts exactly at the way-point held now, not at its cell's centre: on a
         # smoothed, densified path that point is up to sqrt(2)/2 R off the centre, and a jump
         # of w_curr there would add that to ||z - w_curr|| beyond the tube (the start term
         # b + sqrt(2)/2 R holds only for a robot anywhere in its own cell; docs/controller.md,
         # "Replans"). The first shortcut is taken from that point by the same rule.
-        if timed is not None:
-            kept = timed.cells[1:]  # a timed path keeps every cell: each has its tick
+        if timed is not None and self.spacetime is not None:
+            # Every way-point of a timed path has its tick; its wait-free runs are straight
+            # where that stays clear of the reservations.
+            way, way_ticks = self.spacetime.straighten(timed)
         else:
             here_gu = world_to_grid_units(np.asarray(here, dtype=float), self.grid.origin_xy_m,
                                           self.grid.resolution_m, self.grid.yaw_rad)
-            kept = smooth_path_from(self.grid.vertices, result.cells, here_gu)
-        points = np.concatenate([np.asarray(here, dtype=float).reshape(1, 2), path_to_world(self.grid, kept)])
+            way = path_to_world(self.grid, smooth_path_from(self.grid.vertices, result.cells, here_gu))
+        points = np.concatenate([np.asarray(here, dtype=float).reshape(1, 2), way])
         planner = LocalPlanner(points, self.design, self.cfg.grid.resolution_m, grid_yaw_rad=self.grid.yaw_rad)
-        ticks = None if timed is None else retime(points, np.concatenate([[tick], timed.ticks[1:]]), planner.path)
+        ticks = None
+        if timed is not None:
+            ticks = retime(points, np.concatenate([[tick], way_ticks]), planner.path)
+        elif paced and self.spacetime is not None:
+            ticks = self.spacetime.pace(planner.path, tick)
         # The cells the densified path runs through: a map change there triggers a replan.
         rc = self.grid.world_to_cell(planner.path)
         seg = np.hypot(*np.diff(planner.path, axis=0).T)
@@ -702,7 +723,7 @@ class RobotBrain:
                             spots=self._cost_spots(neighbours),
                             reaches_goal=(result.goal_rc is not None
                                           and tuple(result.goal_rc) == (int(goal_rc[0]), int(goal_rc[1]))),
-                            ticks=ticks, cut_off=cut_off)
+                            ticks=ticks, paced=paced, cut_off=cut_off)
         return planner.path
 
     def _nearest_reachable(self, start_rc: tuple[int, int], goal_rc: tuple[int, int]) -> tuple[int, int] | None:

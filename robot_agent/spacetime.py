@@ -40,6 +40,7 @@ import numpy as np
 import tcod.path
 
 from fleet.mapio import world_to_grid_units
+from robot_agent.planner import smooth_path
 
 #: A tick later than any plan: "forever".
 INF = 2**62
@@ -328,6 +329,75 @@ def plan_spacetime(vertices: np.ndarray, start: tuple[int, int], goal: tuple[int
                     parent[ns] = state
                     heapq.heappush(heap, (t + h, -t, ns))
     return SpaceTimeResult(False, empty.cells, empty.ticks, "no conflict-free path", expansions)
+
+
+def smooth_timed(vertices: np.ndarray, cells: np.ndarray, ticks: np.ndarray, reservations: Reservations,
+                 params: SpaceTimeParams, cells_per_tick: float) -> tuple[np.ndarray, np.ndarray]:
+    """A timed grid path with its wait-free runs straightened where that stays conflict-free.
+
+    A plan's cells form a staircase paced to whole ticks per step (:func:`step_ticks`), slower
+    than v_max and turning at every step. Between two waits (a step that takes longer than
+    its duration), the run is shortcut by line of sight (:func:`robot_agent.planner.smooth_path`),
+    sampled every cell and paced at ``cells_per_tick`` (v_max) from the tick the robot leaves
+    the run's first cell. The straightened run is kept only if, in the hold model, every
+    sample's cell is free of ``reservations`` while it is held, and so is the run's last cell
+    from the new (earlier) arrival to the planned one: the result is conflict-free wherever
+    the plan was. Otherwise the run keeps its staircase.
+
+    Returns points (m, 2) in cell coordinates (row, col; cell (r, c)'s centre is (r, c)),
+    without the start cell, and the tick (m,) at which each may be entered.
+    """
+    cells = np.asarray(cells, dtype=np.int64).reshape(-1, 2)
+    ticks = np.asarray(ticks, dtype=np.int64).reshape(-1)
+    if len(cells) < 2:
+        return np.zeros((0, 2)), np.zeros(0, np.int64)
+    diag = np.abs(np.diff(cells, axis=0)).sum(axis=1) == 2
+    dur = np.where(diag, params.diagonal_ticks, params.cardinal_ticks)
+    waits = np.nonzero(np.diff(ticks) > dur)[0]  # the robot waits in cell k before stepping on
+    bounds = [0] + [int(k) for k in waits if k > 0] + [len(cells) - 1]
+    out_p: list[np.ndarray] = []
+    out_t: list[np.ndarray] = []
+    for a, b in zip(bounds[:-1], bounds[1:]):
+        if b <= a:
+            continue
+        stair_p = cells[a + 1:b + 1].astype(np.float64)
+        stair_t = ticks[a + 1:b + 1]
+        got = _straighten(vertices, cells[a:b + 1], int(ticks[a + 1] - dur[a]), int(ticks[b]),
+                          reservations, cells_per_tick)
+        if got is None:
+            out_p.append(stair_p)
+            out_t.append(stair_t)
+        else:
+            out_p.append(got[0])
+            out_t.append(got[1])
+    return np.concatenate(out_p), np.concatenate(out_t)
+
+
+def _straighten(vertices: np.ndarray, run: np.ndarray, leave: int, arrive: int, reservations: Reservations,
+                cells_per_tick: float) -> tuple[np.ndarray, np.ndarray] | None:
+    """One wait-free run ``run`` (cells), left at tick ``leave``, planned to arrive at ``arrive``:
+    the straightened samples and their ticks, or None where they would meet a reservation."""
+    kept = smooth_path(vertices, run).astype(np.float64)
+    if len(kept) >= len(run):
+        return None  # nothing to straighten
+    seg = np.hypot(*np.diff(kept, axis=0).T)
+    pts = [kept[:1]]
+    for p, q, L in zip(kept[:-1], kept[1:], seg):
+        n = max(1, int(math.ceil(L - 1e-9)))
+        pts.append(p + (q - p) * (np.arange(1, n + 1) / n)[:, None])
+    dense = np.concatenate(pts)
+    cum = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(dense, axis=0).T))])
+    t = leave + np.ceil(cum / cells_per_tick - 1e-9).astype(np.int64)
+    if int(t[-1]) > arrive:
+        return None  # no faster than the staircase (it keeps its own pace)
+    rc = np.rint(dense).astype(np.int64)
+    holds_to = np.concatenate([t[1:] - 1, [arrive]])  # the last cell: until the planned arrival
+    for i in range(1, len(dense)):
+        lo, hi = int(t[i]), int(max(holds_to[i], t[i]))
+        for a, b in reservations.intervals(int(rc[i, 0]), int(rc[i, 1])):
+            if a <= hi and b >= lo:
+                return None
+    return dense[1:], t[1:]
 
 
 def _unwind(parent: dict[tuple[int, int, int], tuple[int, int, int] | None], best: dict[tuple[int, int, int], int],

@@ -30,8 +30,11 @@ from robot_agent.spacetime import (
     SpaceTimeResult,
     TimedPath,
     distance_map,
+    INF,
+    DiskReservations,
     plan_spacetime,
     reservations_from_paths,
+    smooth_timed,
     step_ticks,
 )
 from robot_agent.traffic import Neighbour, priority_key
@@ -57,6 +60,7 @@ class SpaceTimeFollower:
     separation_m: float
     plans: int = 0
     failures: int = 0
+    alone_plans: int = 0  # plans with nobody above in range: the smoothed path, timed at v_max
     expansions: int = 0
     higher: dict[int, _Higher] = field(default_factory=dict)
     static: list[tuple[float, float]] = field(default_factory=list)
@@ -65,6 +69,8 @@ class SpaceTimeFollower:
     _last_plan: int = -(10**9)
     _truncated: bool = False
     _dist: tuple[object, np.ndarray] | None = None  # ((goal, box, map version), distance map)
+    _res: DiskReservations | None = None  # the reservations the last successful plan was made against
+    _waits: bool = False  # the last plan waits somewhere (a change above may let it go sooner)
 
     def __post_init__(self) -> None:
         dt = self.cfg.controller.sample_time_s
@@ -104,23 +110,47 @@ class SpaceTimeFollower:
             higher[n.robot_id] = _Higher(TimedPath(pts[idx:], t), lag, ticks)
         self.higher = higher
 
-    def must_replan(self, tick: int, planned_tick: int, route_ticks: np.ndarray | None, index: int) -> bool:
-        """Whether this robot should plan again now (see the module docstring)."""
+    def must_replan(self, tick: int, planned_tick: int, route_points: np.ndarray, route_ticks: np.ndarray | None,
+                    index: int, paced: bool = False) -> bool:
+        """Whether this robot should plan again now (see the module docstring).
+
+        ``route_points`` (n, 2) (m) and ``route_ticks`` (n,) the path it follows (ticks None:
+        untimed), ``index`` the way-point it holds, ``paced``: the ticks are the path driven at
+        v_max with nobody above (being late on them is no reason to replan)."""
         if tick - self._last_plan < MIN_REPLAN_TICKS:
             return False
-        if set(self.higher) != set(self._used):
-            return True
-        for rid, h in self.higher.items():
-            src, lag = self._used[rid]
-            if h.source is not src or h.lag > lag + self.slack:
+        changed = set(self.higher) != set(self._used) or any(
+            h.source is not self._used[rid][0] or h.lag > self._used[rid][1] + self.slack
+            for rid, h in self.higher.items())
+        if changed:
+            # A plan without waits that is still clear of what the robots above publish now
+            # cannot get much better; keeping it spares the robots below a cascade of replans.
+            if route_ticks is None or self._waits or not self._still_clear(tick, route_points, route_ticks, index):
                 return True
-        if route_ticks is None or not self.heard:
+            self._used = {rid: (h.source, h.lag) for rid, h in self.higher.items()}
+        if route_ticks is None or paced or not self.heard:
             return False  # its timing matters to the others only
         if index + 1 < len(route_ticks) and tick - int(route_ticks[index + 1]) > self.slack:
             return True  # behind its own timing: what it published is no longer true
         return self._truncated and tick - planned_tick > self.params.window_ticks // 2
 
     # ------------------------------------------------------------------ planning
+    def plan_alone(self, tick: int) -> None:
+        """Record a plan made with nobody above this robot in range (:meth:`pace` times it)."""
+        self._last_plan = tick
+        self._used = {}
+        self._truncated = False
+        self._waits = False
+        self.alone_plans += 1
+
+    def pace(self, path: np.ndarray, tick: int) -> np.ndarray:
+        """The ticks (n,) of a path (n, 2) (m) driven from ``tick`` at v_max: the earliest the
+        robot can be at each point, so it is never early, and its lateness shows to the robots
+        below it (an untimed path would be estimated from its hold at every tick)."""
+        pts = np.asarray(path, dtype=float).reshape(-1, 2)
+        seg = np.hypot(*np.diff(pts, axis=0).T) if len(pts) > 1 else np.zeros(0)
+        return tick + np.concatenate([[0], np.ceil(np.cumsum(seg) / self.tick_m - 1e-9)]).astype(np.int64)
+
     def plan(self, tick: int, my_priority: int, result: PlanResult, neighbours: list[Neighbour]) -> SpaceTimeResult | None:
         """A timed path from the static plan's (snapped) start to its (snapped) goal, or None (plan alone)."""
         self._last_plan = tick
@@ -143,6 +173,10 @@ class SpaceTimeFollower:
                 self.expansions += got.expansions
                 if got.ok:
                     out = got
+                    self._res = res
+                    diag = np.abs(np.diff(got.cells, axis=0)).sum(axis=1) == 2
+                    dur = np.where(diag, self.params.diagonal_ticks, self.params.cardinal_ticks)
+                    self._waits = bool(np.any(np.diff(got.ticks) > dur))
                     break
             if out is not None or "expansions" in got.reason or not boxed:
                 break  # found, out of budget, or the box was the whole graph already
@@ -153,6 +187,35 @@ class SpaceTimeFollower:
             return None
         self._truncated = out.truncated
         return out
+
+    def _still_clear(self, tick: int, points: np.ndarray, ticks: np.ndarray, index: int) -> bool:
+        """Whether the rest of the route, from the way-point held now, keeps clear of the
+        reservations of the robots above as they publish them now (the hold model)."""
+        higher = list(self.higher.values())
+        res = reservations_from_paths([h.path for h in higher], self.static, origin_xy_m=self.grid.origin_xy_m,
+                                      resolution_m=self.grid.resolution_m, separation_m=self.separation_m,
+                                      now=tick, slack_ticks=self.slack, window_ticks=self.params.window_ticks,
+                                      lags=[h.lag for h in higher], yaw_rad=getattr(self.grid, "yaw_rad", 0.0))
+        rc = self.grid.world_to_cell(np.asarray(points, dtype=float)[index + 1:])
+        t = np.maximum(np.asarray(ticks, dtype=np.int64)[index + 1:], tick)
+        if len(t) == 0:
+            return True
+        until = np.concatenate([t[1:] - 1, [INF]])
+        for (r, c), lo, hi in zip(rc.tolist(), t.tolist(), until.tolist()):
+            for a, b in res.intervals(r, c):
+                if a <= max(hi, lo) and b >= lo:
+                    return False
+        return True
+
+    def straighten(self, timed: SpaceTimeResult) -> tuple[np.ndarray, np.ndarray]:
+        """The last plan's way-points after its start (m, 2) (x, y, m) and their ticks (m,):
+        its wait-free runs straightened where that stays clear of the reservations it was
+        planned against (:func:`robot_agent.spacetime.smooth_timed`)."""
+        if self._res is None:
+            raise RuntimeError("straighten() before a successful plan()")
+        rc, ticks = smooth_timed(self.grid.vertices, timed.cells, timed.ticks, self._res, self.params,
+                                 self.tick_m / self.grid.resolution_m)
+        return self.grid.cell_to_world(rc), ticks
 
     def _distance(self, start: tuple[int, int], goal: tuple[int, int], whole: bool) -> tuple[np.ndarray, bool]:
         """The heuristic: ticks to ``goal`` alone, in a box round start and goal (like the

@@ -139,6 +139,7 @@ def test_integers_are_accepted_for_floats() -> None:
     ("[traffic]\nplanner = \"cooperative\"\n", "traffic.planner"),
     ("[traffic]\nspacetime_window_s = 0\n", "traffic.spacetime_window_s"),
     ("[traffic]\nspacetime_slack_s = -1\n", "traffic.spacetime_slack_s"),
+    ("[traffic]\nspacetime_radius_m = 5.0\n", "traffic.spacetime_radius_m"),
     ("[world]\nphysics_substeps = 0\n", "world.physics_substeps"),
     ("[zenoh]\nlease_ms = 50\n", "zenoh.lease_ms"),
 ])

@@ -19,6 +19,7 @@ from robot_agent.spacetime import (
     distance_map,
     plan_spacetime,
     reservations_from_paths,
+    smooth_timed,
     step_ticks,
 )
 
@@ -275,3 +276,172 @@ def test_reservations_follow_a_rotated_grid() -> None:
                                   slack_ticks=0, window_ticks=10, yaw_rad=math.pi / 2)
     hit = [(r, c) for r in range(-3, 4) for c in range(-3, 4) if res.intervals(r, c)]
     assert hit == [(2, 1)]
+
+
+def _held_clear(points_rc: np.ndarray, ticks: np.ndarray, res, until: int) -> bool:
+    """Whether every point's cell is free of ``res`` while it is held (the last until ``until``)."""
+    ends = np.concatenate([ticks[1:] - 1, [until]])
+    for (r, c), lo, hi in zip(np.rint(points_rc).astype(int).tolist(), ticks.tolist(), ends.tolist()):
+        if any(a <= max(lo, hi) and b >= lo for a, b in res.intervals(r, c)):
+            return False
+    return True
+
+
+def test_a_wait_free_run_is_straightened_and_paced_at_v_max() -> None:
+    """An open floor, a diagonal trip: the staircase (3 ticks per diagonal step) becomes one
+    straight run at the robot's pace, arriving earlier, with nothing reserved."""
+    v = np.ones((20, 20), dtype=bool)
+    params = SpaceTimeParams(2, 3)
+    res = TableReservations({})
+    got = plan_spacetime(v, (0, 0), (6, 18), 0, res, params)
+    assert got.ok
+    pts, ticks = smooth_timed(v, got.cells, got.ticks, res, params, cells_per_tick=0.52)
+    length = float(np.hypot(*np.diff(np.vstack([[0.0, 0.0], pts]), axis=0).T).sum())
+    assert length == pytest.approx(math.hypot(6, 18), rel=1e-6)  # one straight run
+    assert ticks[-1] < got.ticks[-1]
+    assert ticks[-1] == math.ceil(math.hypot(6, 18) / 0.52 - 1e-9)
+    assert (np.diff(np.concatenate([[0], ticks])) >= 1).all()
+    assert np.hypot(*np.diff(pts, axis=0).T).max() <= 1.0 + 1e-9  # sampled every cell
+
+
+def test_a_straightened_run_that_would_meet_a_reservation_keeps_its_staircase() -> None:
+    """A reservation on the straight line, while the straightened run would pass it, but not on
+    the staircase's cells then: the run is kept as planned."""
+    v = np.ones((20, 20), dtype=bool)
+    params = SpaceTimeParams(2, 3)
+    free = plan_spacetime(v, (0, 0), (6, 18), 0, TableReservations({}), params)
+    line = {(int(round(r)), int(round(c))) for r, c in np.linspace((0, 0), (6, 18), 200)}
+    stair = {tuple(x) for x in free.cells.tolist()}
+    only_line = sorted(line - stair)
+    assert only_line
+    res = TableReservations({cell: [(0, 200)] for cell in only_line})
+    got = plan_spacetime(v, (0, 0), (6, 18), 0, res, params)
+    pts, ticks = smooth_timed(v, got.cells, got.ticks, res, params, cells_per_tick=0.52)
+    assert _held_clear(pts, ticks, res, INF)
+    assert np.array_equal(np.rint(pts).astype(int), got.cells[1:]) and np.array_equal(ticks, got.ticks[1:])
+
+
+def test_waits_are_kept_where_the_plan_makes_them() -> None:
+    """The head-on swap into a pocket: the robot below still waits in the pocket until its
+    planned tick; the straightened result stays clear of the robot above."""
+    v = _single_lane()
+    params = SpaceTimeParams(2, 3)
+    above = plan_spacetime(v, (2, 0), (2, 20), 0, TableReservations({}), params)
+    res = reservations_from_paths([TimedPath(above.cells[:, ::-1].astype(float), above.ticks)], [],
+                                  origin_xy_m=(-0.5, -0.5), resolution_m=1.0, separation_m=1.5, now=0,
+                                  slack_ticks=0, window_ticks=1000)
+    got = plan_spacetime(v, (2, 16), (2, 0), 0, res, params)
+    assert got.ok
+    pts, ticks = smooth_timed(v, got.cells, got.ticks, res, params, cells_per_tick=0.52)
+    assert _held_clear(pts, ticks, res, INF)
+    pocket = [i for i, (r, c) in enumerate(np.rint(pts).astype(int).tolist()) if (r, c) == (0, 10)]
+    assert pocket, "the robot below goes into the pocket"
+    i = pocket[-1]
+    k = [j for j, (r, c) in enumerate(got.cells.tolist()) if (r, c) == (0, 10)][-1]
+    assert ticks[i + 1] == got.ticks[k + 1]  # it leaves the pocket when the plan says
+    assert ticks[-1] <= got.ticks[-1]
+
+
+def _follower(robot_id: int = 2):
+    """A robot's space-time state on an open 6 m x 6 m floor at the default resolution."""
+    from fleet.config import load_config
+    from fleet.grid import GridGraph
+    from robot_agent.spacetime_follow import SpaceTimeFollower
+
+    cfg = load_config('[traffic]\nplanner = "spacetime"\n')
+    occ = np.zeros((120, 120), dtype=bool)
+    occ[0, :] = occ[-1, :] = occ[:, 0] = occ[:, -1] = True
+    grid = GridGraph(occ, np.ones_like(occ), 0.05, (0.0, 0.0), cfg.grid.inflation_radius_m)
+    return SpaceTimeFollower(robot_id, cfg, grid, separation_m=0.79), cfg, grid
+
+
+def _above(points: list[tuple[float, float]], t0: int, per_tick_m: float = 0.026):
+    """Robot 1, ranked above robot 2, at its first point now, driving ``points`` at v_max."""
+    from robot_agent.traffic import Neighbour
+
+    pts = np.asarray(points, dtype=float)
+    seg = np.hypot(*np.diff(pts, axis=0).T)
+    ticks = t0 + np.concatenate([[0], np.ceil(np.cumsum(seg) / per_tick_m)]).astype(np.int64)
+    n = Neighbour(robot_id=1, x=pts[0, 0], y=pts[0, 1], hold=(pts[0, 0], pts[0, 1]), claim=None, priority=1,
+                  parked=False)
+    return n, pts, ticks
+
+
+def test_nobody_above_means_the_smoothed_path_timed_at_v_max() -> None:
+    f, cfg, _ = _follower()
+    f.observe(0, 1, [], {}, {})
+    assert not f.higher
+    f.plan_alone(0)
+    path = np.array([[1.0, 1.0], [1.0, 2.0], [2.0, 3.0]])
+    ticks = f.pace(path, 7)
+    dt, v = cfg.controller.sample_time_s, cfg.robot.v_max_mps
+    assert ticks[0] == 7
+    # Never early: no tick before the robot could be there at v_max.
+    assert ((ticks[1:] - 7) * dt * v >= np.cumsum(np.hypot(*np.diff(path, axis=0).T)) - 1e-9).all()
+    assert ticks[-1] - 7 == math.ceil((1.0 + math.sqrt(2.0)) / (v * dt) - 1e-9)
+
+
+def test_a_change_above_that_leaves_the_plan_clear_does_not_replan_but_one_that_crosses_it_does() -> None:
+    from robot_agent.planner import plan as grid_plan
+    from robot_agent.spacetime_follow import MIN_REPLAN_TICKS
+
+    f, cfg, grid = _follower()
+    start, goal = grid.world_to_cell(np.array([[1.0, 1.0], [5.0, 1.0]]))
+    n, pts, ticks = _above([(1.0, 5.0), (5.0, 5.0)], 0)  # robot 1 far off, along the top
+    f.observe(0, 1, [n], {1: pts}, {1: ticks})
+    result = grid_plan(grid.vertices, tuple(start), tuple(goal), resolution_m=grid.resolution_m)
+    timed = f.plan(0, 1, result, [n])
+    assert timed is not None
+    way, way_ticks = f.straighten(timed)
+    route = np.vstack([[1.0, 1.0], way])
+    route_ticks = np.concatenate([[0], way_ticks])
+    t = MIN_REPLAN_TICKS
+    # Robot 1 replans, still along the top: robot 2's plan stays as it is.
+    n2, pts2, ticks2 = _above([(1.0, 5.0), (3.0, 4.5), (5.0, 5.0)], t)
+    f.observe(t, 1, [n2], {1: pts2}, {1: ticks2})
+    assert not f.must_replan(t, 0, route, route_ticks, 0)
+    assert not f.must_replan(t + 1, 0, route, route_ticks, 0)  # taken as planned against: no re-check
+    # Robot 1 now comes down across robot 2's way, just when robot 2 is there: replan.
+    mid = int(np.argmin(np.abs(route[:, 0] - 3.0)))
+    n3, pts3, ticks3 = _above([(3.0, 3.0), (3.0, 1.0), (3.0, 0.4)], int(route_ticks[mid]) - 77)
+    f.observe(t + 2, 1, [n3], {1: pts3}, {1: ticks3})
+    assert f.must_replan(t + 2, 0, route, route_ticks, 0)
+
+
+def test_space_time_plans_against_robots_beyond_r_c_within_its_own_radius() -> None:
+    """A robot 10 m away (beyond R_C = 6 m, within traffic.spacetime_radius_m = 20 m) and
+    ranked above is planned against; the rule's neighbours are still those within R_C."""
+    from fleet.config import load_config
+    from fleet.grid import GridGraph
+    from fleet.mapio import OCCUPIED, OccupancyMap
+    from fleet.messages import RobotState, RobotStatus, Task
+    from robot_agent.brain import RobotBrain
+    from robot_agent.design import design_controller
+
+    from .inprocess import _CACHE  # the in-process runs' designs: one design per process
+
+    data = np.zeros((120, 280), dtype=np.int8)
+    data[0, :] = data[-1, :] = data[:, 0] = data[:, -1] = OCCUPIED
+    occ = OccupancyMap(data, 0.05, (0.0, 0.0))
+    design = design_controller(load_config(None), _CACHE)  # the radius does not change it
+
+    def brain_with(radius_m: float) -> RobotBrain:
+        cfg = load_config(f'[traffic]\nplanner = "spacetime"\nspacetime_radius_m = {radius_m}\n')
+        grid = GridGraph.from_occupancy(occ, cfg.grid.inflation_radius_m, cfg.grid.unknown_is_obstacle)
+        b = RobotBrain(2, cfg, design, grid)
+        b.set_task(Task(stamp=0.0, seq=1, robot_id=2, task_id=1, tick=0, zone="E", goal=np.array([12.0, 3.0])))
+        return b
+
+    far = RobotStatus(stamp=0.0, seq=1, robot_id=1, tick=0, x=12.0, y=3.0, theta=math.pi, v=0.0, w=0.0,
+                      phase="moving", task_id=7, goal=np.array([1.0, 3.0]), waypoint=np.array([12.0, 3.0]),
+                      set_index=0, map_version=0, holds=np.array([[12.0, 3.0]]), priority=1, rejected=0)
+    state = RobotState(stamp=0.0, seq=1, robot_id=2, tick=0, x=2.0, y=3.0, theta=0.0, v=0.0, w=0.0, scan=False,
+                       collisions=0)
+    path = {1: np.array([[12.0, 3.0], [1.0, 3.0]])}
+    wide = brain_with(20.0)
+    wide.step(0, state, None, [far], path, path_ticks={1: np.array([0, 423])})
+    assert set(wide.spacetime.higher) == {1}
+    assert wide.spacetime.plans == 1 and wide.spacetime.alone_plans == 0
+    narrow = brain_with(6.0)
+    narrow.step(0, state, None, [far], path, path_ticks={1: np.array([0, 423])})
+    assert not narrow.spacetime.higher and narrow.spacetime.alone_plans == 1

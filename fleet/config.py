@@ -248,6 +248,10 @@ class TrafficConfig:
     #: Each reservation of a higher-priority robot is widened by this much on both sides:
     #: robots are not exactly on their timing.
     spacetime_slack_s: float = 1.0
+    #: Space-time planning plans against the robots above it within this radius (the rule
+    #: itself needs only R_C): a robot 13 m up a one-lane aisle is out of R_C but decides
+    #: whether to enter the aisle at all. At least ``comm_radius_m``.
+    spacetime_radius_m: float = 20.0
     #: Side of the floor tiles a robot publishes its status under (fleet.tiles): it hears
     #: only the tiles round its own, as many each way as cover the radius it uses (R_C)
     #: and what robots move between statuses; at least fleet.tiles.min_tile_side_m, the
@@ -262,8 +266,10 @@ class TrafficConfig:
 
     @property
     def hearing_radius_m(self) -> float:
-        """The farthest neighbour a robot's decisions use (m): R_C, the traffic rule's."""
-        return self.comm_radius_m
+        """The farthest neighbour a robot's decisions use (m): R_C for the traffic rule, and
+        ``spacetime_radius_m`` when it plans in space and time (it plans against the robots
+        above it that far away)."""
+        return self.spacetime_radius_m if self.planner == "spacetime" else self.comm_radius_m
 
     def validate(self, where: str) -> None:
         _positive(where, "traffic.tile_side_m", self.tile_side_m)
@@ -278,6 +284,9 @@ class TrafficConfig:
             raise ConfigError(f"must be >= 0, got {self.spacetime_slack_s}", file=where,
                               field="traffic.spacetime_slack_s")
         _positive(where, "traffic.comm_radius_m", self.comm_radius_m)
+        if self.spacetime_radius_m < self.comm_radius_m:
+            raise ConfigError(f"must be >= traffic.comm_radius_m ({self.comm_radius_m}), got {self.spacetime_radius_m}",
+                              file=where, field="traffic.spacetime_radius_m")
         _positive(where, "traffic.neighbour_timeout_s", self.neighbour_timeout_s)
         if self.stop_distance_m < 0:
             raise ConfigError(f"must be >= 0, got {self.stop_distance_m}", file=where, field="traffic.stop_distance_m")

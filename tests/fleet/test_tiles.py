@@ -55,6 +55,10 @@ def test_the_reach_covers_the_radius_and_is_one_at_the_defaults() -> None:
     assert load_config(None, "x", ("traffic.tile_side_m=6.6",)).hearing_reach == 1
     assert load_config(None, "x", ("traffic.tile_side_m=6.5",)).hearing_reach == 2  # just short: 5 x 5
     assert load_config(None, "x", ("traffic.tile_side_m=2.0",)).hearing_reach == 4
+    # The space-time planner plans against robots within its own radius (20 m): 7 x 7 tiles.
+    spacetime = load_config(None, "x", ('traffic.planner="spacetime"',))
+    assert spacetime.traffic.hearing_radius_m == spacetime.traffic.spacetime_radius_m > spacetime.traffic.comm_radius_m
+    assert spacetime.hearing_reach == 3
     for radius, side in ((6.0, 8.0), (20.0, 8.0), (3.0, 1.0), (6.0, 6.562)):
         r = reach_tiles(radius, side, 0.25, 0.26, 0.1, 1.0)
         assert r * side - 0.25 >= radius + 0.26 * 1.2 - 1e-9  # covers

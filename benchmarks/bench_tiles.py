@@ -42,6 +42,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from bench_run_cpu import TICK  # noqa: E402
 from fleet.mapio import FREE, OCCUPIED, OccupancyMap, write_ros_map  # noqa: E402
+from fleet.messages import ANY, Path as PathMsg, key_of  # noqa: E402
 
 SIZE_M, RES_M = 64.0, 0.05
 LATTICE = [(x, y) for y in (-20.0, -10.0, 0.0, 10.0, 20.0) for x in (-25.0, -15.0, -5.0, 5.0, 15.0, 25.0)]
@@ -131,9 +132,9 @@ def run(tree: Path, scen: Path, out: Path, duration_s: float, hear_all: bool) ->
             heard[log.stem], ticks[log.stem] = int(m.group(1)), int(m.group(2))
     summary = json.loads((out / "summary.json").read_text()) if (out / "summary.json").is_file() else {}
     code = ("import json, sys\nfrom fleet.logs.reader import iter_messages\n"
-            "print(sum(1 for m in iter_messages(sys.argv[1], topics=['*/robot/*/path'])))\n")
-    paths = int(subprocess.run([sys.executable, "-c", code, str(out / "run.mcap")], capture_output=True, text=True,
-                               check=True, env=env).stdout)
+            "print(sum(1 for m in iter_messages(sys.argv[1], topics=[sys.argv[2]])))\n")
+    paths = int(subprocess.run([sys.executable, "-c", code, str(out / "run.mcap"), f"*/{key_of(PathMsg, id=ANY)}"],
+                               capture_output=True, text=True, check=True, env=env).stdout)
     robots = {k: v for k, v in cpu.items() if re.fullmatch(r"robot\d+", k)}
     return {"load": load, "wall_s": wall, "robot_cpu_s": robots, "cpu_s": cpu, "heard": heard, "ticks": ticks,
             "paths": paths, "collisions": summary.get("collisions"), "sim_s": summary.get("sim_time_s", duration_s)}

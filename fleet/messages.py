@@ -704,11 +704,17 @@ ALL_MESSAGES: tuple[type[Message], ...] = (
 )
 
 
+#: Keys logs recorded before a message moved to its present key: read as that message
+#: (a status was ``robot/N/status`` before it carried its floor tile), never published.
+LEGACY_KEYS: dict[str, type[Message]] = {"robot/{id}/status": RobotStatus}
+
+
 def message_type_for_key(suffix: str) -> type[Message] | None:
-    """The message class for a key suffix under the namespace (``robot/3/cmd`` -> Command)."""
+    """The message class for a key suffix under the namespace (``robot/3/cmd`` -> Command),
+    also for the :data:`LEGACY_KEYS` of older logs."""
     parts = suffix.split("/")
-    for cls in ALL_MESSAGES:
-        pattern = cls.KEY.split("/")
+    for key, cls in (*((c.KEY, c) for c in ALL_MESSAGES), *LEGACY_KEYS.items()):
+        pattern = key.split("/")
         if len(pattern) == len(parts) and all(p.startswith("{") or p == q for p, q in zip(pattern, parts)):
             return cls
     return None

@@ -106,6 +106,14 @@ def test_keys_map_to_types() -> None:
     assert m.message_type_for_key("map/delta") is m.MapDelta
     assert m.message_type_for_key("no/such/key") is None
     assert m.key_of(m.Task, id=4) == "scheduler/task/4"
+    # A status is published under its floor tile; logs from before that are still read.
+    assert m.status_key(3, (-1, 2)) == "robot/3/status/-1/2"
+    assert m.message_type_for_key("robot/3/status/-1/2") is m.RobotStatus
+    assert m.message_type_for_key("robot/3/status") is m.RobotStatus
+    assert m.status_key_parts("robot/3/status/-1/2") == (3, (-1, 2))
+    for bad in ("robot/3/status", "robot/x/status/0/0", "robot/3/status/a/0", "robot/3/path/0/0"):
+        assert m.status_key_parts(bad) is None, bad
+    assert m.statuses_on((4, -5)) == "robot/*/status/4/-5" and m.EVERY_STATUS == "robot/*/status/*/*"
 
 
 @settings(max_examples=300, deadline=None)

@@ -27,10 +27,11 @@ def test_router_caps_size_and_rate_of_a_robots_keys(tmp_path: Path) -> None:
         got: dict[str, list[tuple[float, int]]] = {"rays": [], "status": [], "world": []}
 
         def on_sample(sample: zenoh.Sample) -> None:
-            key = str(sample.key_expr).rsplit("/", 1)[-1]
-            got["world" if key == "state" else key].append((time.monotonic(), len(sample.payload.to_bytes())))
+            key = str(sample.key_expr)[len(rig.namespace) + 1:].split("/")
+            name = "world" if key[0] == "world" else key[2]  # robot/1/rays, robot/1/status/TX/TY
+            got[name].append((time.monotonic(), len(sample.payload.to_bytes())))
 
-        for k in ("robot/1/rays", "robot/1/status", "world/robot/1/state"):
+        for k in ("robot/1/rays", "robot/1/status/*/*", "world/robot/1/state"):
             rig.session.declare_subscriber(f"{rig.namespace}/{k}", on_sample)
         conf = make_zenoh_config(ZenohEndpoints(connect=(rig.endpoint,), mode="client"), rig.cfg.zenoh.lease_ms,
                                  rig.cfg.zenoh.keep_alive_per_lease)
@@ -42,7 +43,7 @@ def test_router_caps_size_and_rate_of_a_robots_keys(tmp_path: Path) -> None:
                 attacker.put(f"{rig.namespace}/robot/1/rays", big, congestion_control=block)
             ok = bytes(1024)
             attacker.put(f"{rig.namespace}/robot/1/rays", ok, congestion_control=block)
-            pub = attacker.declare_publisher(f"{rig.namespace}/robot/1/status", congestion_control=block)
+            pub = attacker.declare_publisher(f"{rig.namespace}/robot/1/status/0/0", congestion_control=block)
             t0 = time.monotonic()
             sent = 0
             while time.monotonic() - t0 < 3.0:

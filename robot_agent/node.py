@@ -3,8 +3,8 @@ M(k), and runs the brain (planner, traffic rule, local planner, controller) once
 
 Lockstep: tick k is processed when the world's clock k, this robot's state (and scan) of
 k, a replica at the clock's map version, the statuses of tick k-1 of the robots the clock
-lists, the paths those statuses name (``path_tick``) and the task the clock says exist have
-all arrived; then ray batch (on LiDAR ticks), path (after a replan), status, report (when
+lists on the floor tiles this robot hears (``Clock.tiles``, :mod:`fleet.tiles`), the paths
+those statuses name (``path_tick``) and the task the clock says exist have all arrived; then ray batch (on LiDAR ticks), path (after a replan), status, report (when
 due, see :class:`~fleet.messages.Report`) and command of tick k are published, in that
 order. Realtime: each state is processed as it comes, with whatever else has arrived.
 """

@@ -53,7 +53,7 @@ PUBLISHERS = {"world": "world", "map": "map_server", "scheduler": "scheduler"}
 
 def key_class(key: str) -> str:
     """``ns/robot/3/rays`` -> ``robot/N/rays``, ``ns/stats/robot3`` -> ``stats/robotN``."""
-    return "/".join("N" if p.isdigit() else re.sub(r"^robot\d+$", "robotN", p) for p in key.split("/")[1:])
+    return "/".join("N" if p.lstrip("-").isdigit() else re.sub(r"^robot\d+$", "robotN", p) for p in key.split("/")[1:])
 
 
 def publisher_router(key: str, placement: dict[str, int]) -> int:

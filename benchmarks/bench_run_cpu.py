@@ -96,7 +96,7 @@ def _key_counts(tree: Path, mcap: Path) -> dict[str, int]:
     """Messages per key pattern (robot ids as N) in the run's log, read with that tree's code."""
     code = ("import collections, json, sys\nfrom fleet.logs.reader import iter_messages\nc = collections.Counter()\n"
             "for m in iter_messages(sys.argv[1]):\n    p = m.key.split('/')[1:]\n"
-            "    c['/'.join('N' if s.isdigit() else s for s in p)] += 1\nprint(json.dumps(c))\n")
+            "    c['/'.join('N' if s.lstrip('-').isdigit() else s for s in p)] += 1\nprint(json.dumps(c))\n")
     res = subprocess.run([sys.executable, "-c", code, str(mcap)], capture_output=True, text=True, check=True,
                          env=dict(os.environ, PYTHONPATH=str(tree)), cwd=tempfile.gettempdir())
     return dict(json.loads(res.stdout))

@@ -24,7 +24,8 @@ from pathlib import Path
 from typing import Any
 
 REPO = Path(__file__).resolve().parents[1]
-GOAL_TOPICS = ["*/world/robot/*/state", "*/robot/*/status"]
+# Statuses under their tiles (robot/N/status/TX/TY), and as a baseline before tiles recorded them.
+GOAL_TOPICS = ["*/world/robot/*/state", "*/robot/*/status", "*/robot/*/status/*/*"]
 
 
 def _child(mcap: str, map_yaml: str) -> None:

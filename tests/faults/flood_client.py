@@ -47,6 +47,7 @@ class Attacker:
         self.seq = 0
         block = zenoh.CongestionControl.DROP if os.environ.get("FLOOD_DROP") else zenoh.CongestionControl.BLOCK
         self.block = block
+        self.tile_side_m = FleetConfig().traffic.tile_side_m
         self.pubs = {k: session.declare_publisher(f"{namespace}/{k}", congestion_control=block)
                      for k in (key_of(RayBatch, id=robot_id), key_of(Report, id=robot_id),
                                stats_key(f"robot{robot_id}"))}
@@ -65,6 +66,10 @@ class Attacker:
         with self.lock:
             assert self.state is not None
             return self.state
+
+    def tile(self, st: RobotState) -> tuple[int, int]:
+        """The floor tile a status of pose ``st`` is published under (robot/N/status/TX/TY)."""
+        return tile_of(st.x, st.y, self.tile_side_m)
 
     def put(self, key: str, payload: bytes) -> None:
         if key not in self.pubs:  # a status key: its tile is the pose's (robot/N/status/TX/TY)
@@ -114,7 +119,7 @@ class Attacker:
             s = RobotStatus(stamp=st.stamp, seq=self.seq, robot_id=self.rid, tick=st.tick, x=st.x, y=st.y,
                             theta=st.theta, v=st.v, w=st.w, phase="moving", task_id=-1, set_index=-1,
                             map_version=0, priority=0, rejected=0)
-            return status_key(self.rid, tile_of(st.x, st.y, FleetConfig().traffic.tile_side_m)), s.encode()
+            return status_key(self.rid, self.tile(st)), s.encode()
 
         return {"sent": self.paced(seconds, rate, make)}
 
@@ -136,7 +141,8 @@ class Attacker:
                 m = cls(stamp=st.stamp, seq=self.seq, robot_id=self.rid, tick=st.tick, x=st.x, y=st.y,
                         theta=st.theta, v=0.0, w=0.0, phase="arrived", task_id=tid, set_index=-1, map_version=0,
                         priority=0, rejected=0, arrival_distance_m=0.0, **extra)
-                self.put(key_of(cls, id=self.rid), m.encode())
+                key = key_of(Report, id=self.rid) if cls is Report else status_key(self.rid, self.tile(st))
+                self.put(key, m.encode())
                 sent += 1
             time.sleep(0.004)  # past the router's 1 ms rate rule (a loaded host may still batch some)
         self.seq += 1

@@ -229,7 +229,7 @@ class RobotBrain:
             self.spacetime.observe(tick, self.priority, ahead, paths, path_ticks or {})
             if self.route is not None and not self.avoid and self.spacetime.must_replan(
                     tick, self.route.planned_tick, self.route.planner.path, self.route.ticks, self.route.planner.index,
-                    self.route.paced):
+                    self.route.paced, refused=self.stuck_since is not None):
                 self.need_plan = True
         if goal is not None and self.phase in ("moving", "yielding", "blocked"):
             if self.route is not None and self.route.dirty and not self.need_plan:

@@ -66,6 +66,10 @@ class SpaceTimeParams:
     window_ticks: int = 600
     #: Search states expanded at most; beyond, the plan fails (the caller falls back).
     max_expansions: int = 40_000
+    #: A reservation that covers the start cell at the start tick counts there only this many
+    #: ticks later (the robot cannot be anywhere else now); None: never (the whole interval
+    #: is ignored).
+    start_grace_ticks: int | None = None
 
 
 @dataclass(frozen=True)
@@ -242,8 +246,9 @@ def plan_spacetime(vertices: np.ndarray, start: tuple[int, int], goal: tuple[int
     """The earliest-arrival path with waits from ``start`` (held at ``t0``) to ``goal`` (then held forever).
 
     ``dist``: :func:`distance_map` to ``goal`` (computed when not given). Reservations that
-    cover the start cell at ``t0`` itself are ignored there: the robot is in that cell now,
-    and the traffic rule, not the plan, answers for the present.
+    cover the start cell at ``t0`` itself are ignored there for ``params.start_grace_ticks``:
+    the robot is in that cell now, and the traffic rule, not the plan, answers for the present;
+    after that it must be gone (no plan, where it cannot be: the caller plans alone).
     """
     v = np.asarray(vertices, dtype=bool)
     rows, cols = v.shape
@@ -265,7 +270,13 @@ def plan_spacetime(vertices: np.ndarray, start: tuple[int, int], goal: tuple[int
         if got is None:
             res = [(a, b) for a, b in reservations.intervals(r, c) if a <= t_end]
             if (r, c) == start:
-                res = [(a, b) for a, b in res if not a <= t0 <= b]
+                # In that cell now: the rule answers for the present, and the plan only for
+                # getting out in time (a robot that sat out a higher robot's pass through its
+                # start would hold that robot up for good).
+                grace = params.start_grace_ticks
+                res = [(a, b) for a, b in res if not a <= t0 <= b] if grace is None else [
+                    (max(a, t0 + grace), b) if a <= t0 <= b else (a, b) for a, b in res]
+                res = [(a, b) for a, b in res if a <= b]
             got = safe_cache[(r, c)] = _safe(res, t0)
         return got
 

@@ -75,8 +75,9 @@ class SpaceTimeFollower:
     def __post_init__(self) -> None:
         dt = self.cfg.controller.sample_time_s
         card, diag = step_ticks(self.cfg.grid.resolution_m, self.cfg.robot.v_max_mps, dt)
-        self.params = SpaceTimeParams(card, diag, window_ticks=max(1, round(self.cfg.traffic.spacetime_window_s / dt)))
         self.slack = round(self.cfg.traffic.spacetime_slack_s / dt)
+        self.params = SpaceTimeParams(card, diag, window_ticks=max(1, round(self.cfg.traffic.spacetime_window_s / dt)),
+                                      start_grace_ticks=self.slack)
         self.tick_m = self.cfg.robot.v_max_mps * dt
 
     # ------------------------------------------------------------------ every tick
@@ -111,21 +112,26 @@ class SpaceTimeFollower:
         self.higher = higher
 
     def must_replan(self, tick: int, planned_tick: int, route_points: np.ndarray, route_ticks: np.ndarray | None,
-                    index: int, paced: bool = False) -> bool:
+                    index: int, paced: bool = False, refused: bool = False) -> bool:
         """Whether this robot should plan again now (see the module docstring).
 
         ``route_points`` (n, 2) (m) and ``route_ticks`` (n,) the path it follows (ticks None:
         untimed), ``index`` the way-point it holds, ``paced``: the ticks are the path driven at
-        v_max with nobody above (being late on them is no reason to replan)."""
+        v_max with nobody above (being late on them is no reason to replan), ``refused``: the
+        rule refuses it its next way-point now (a plan it cannot follow is replanned on any
+        change above)."""
         if tick - self._last_plan < MIN_REPLAN_TICKS:
             return False
-        changed = set(self.higher) != set(self._used) or any(
-            h.source is not self._used[rid][0] or h.lag > self._used[rid][1] + self.slack
-            for rid, h in self.higher.items())
+        if set(self.higher) != set(self._used):
+            return True  # another robot above: plan against it
+        changed = any(h.source is not self._used[rid][0] or h.lag > self._used[rid][1] + self.slack
+                      for rid, h in self.higher.items())
         if changed:
-            # A plan without waits that is still clear of what the robots above publish now
-            # cannot get much better; keeping it spares the robots below a cascade of replans.
-            if route_ticks is None or self._waits or not self._still_clear(tick, route_points, route_ticks, index):
+            # The same robots above with new paths or timing: a plan without waits that is
+            # still clear of what they publish now cannot get much better; keeping it spares
+            # the robots below a cascade of replans.
+            if (route_ticks is None or self._waits or refused
+                    or not self._still_clear(tick, route_points, route_ticks, index)):
                 return True
             self._used = {rid: (h.source, h.lag) for rid, h in self.higher.items()}
         if route_ticks is None or paced or not self.heard:

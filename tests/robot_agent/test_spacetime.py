@@ -445,3 +445,29 @@ def test_space_time_plans_against_robots_beyond_r_c_within_its_own_radius() -> N
     narrow = brain_with(6.0)
     narrow.step(0, state, None, [far], path, path_ticks={1: np.array([0, 423])})
     assert not narrow.spacetime.higher and narrow.spacetime.alone_plans == 1
+
+
+def test_a_robot_does_not_plan_to_sit_out_a_higher_robots_pass_through_its_start() -> None:
+    """The higher robot is next to the lower one's start and drives through it: ignoring the
+    whole reservation there (``start_grace_ticks=None``) gives a plan that stays put while it
+    passes; with a grace the lower robot must be gone by then, or has no plan (and falls back)."""
+    v = _single_lane(length=30, pocket_col=20)
+    params = SpaceTimeParams(2, 3)
+    high = plan_spacetime(v, (2, 9), (2, 29), 0, TableReservations({}), params)
+    res = reservations_from_paths([TimedPath(high.cells[:, ::-1].astype(float), high.ticks)], [],
+                                  origin_xy_m=(-0.5, -0.5), resolution_m=1.0, separation_m=1.5, now=0,
+                                  slack_ticks=0, window_ticks=1000)
+    sat = plan_spacetime(v, (2, 10), (2, 12), 0, res, params)
+    assert sat.ok and conflicts(high.cells, high.ticks, sat.cells, sat.ticks, 1.5) is not None
+    grace = 2
+    got = plan_spacetime(v, (2, 10), (2, 12), 0, res, SpaceTimeParams(2, 3, start_grace_ticks=grace))
+    if got.ok:
+        t = conflicts(high.cells, high.ticks, got.cells, got.ticks, 1.5)
+        assert t is None or t < grace
+    # A higher robot next to the start that drives away is no reason to fail.
+    away = plan_spacetime(v, (2, 9), (2, 0), 0, TableReservations({}), params)
+    res_away = reservations_from_paths([TimedPath(away.cells[:, ::-1].astype(float), away.ticks)], [],
+                                       origin_xy_m=(-0.5, -0.5), resolution_m=1.0, separation_m=1.5, now=0,
+                                       slack_ticks=0, window_ticks=1000)
+    got = plan_spacetime(v, (2, 10), (2, 15), 0, res_away, SpaceTimeParams(2, 3, start_grace_ticks=grace))
+    assert got.ok and got.ticks[-1] == 5 * 2

@@ -32,12 +32,14 @@ from typing import Any
 from collections.abc import Mapping
 
 import msgpack
+import numba
 import numpy as np
 from scipy import ndimage
 
 from fleet.errors import MapError
 from fleet.mapio import FREE, OCCUPIED, UNKNOWN, OccupancyMap, grid_units_to_world, world_to_grid_units
 from fleet.traversal import Workspace, traverse_marked_cells_grid_units
+from fleet.traversal import warm_up as warm_up_traversal
 
 #: Bits of the per-cell values in :meth:`GridGraph.delta`.
 BIT_OCC: int = 1
@@ -98,6 +100,75 @@ def count_near(evidence: np.ndarray, dr: np.ndarray, dc: np.ndarray) -> np.ndarr
         else:
             near[-r:] += hs[: rows + r]
     return near.astype(np.int16)
+
+
+@numba.njit(cache=True, nogil=True)
+def _set_state_kernel(cells: np.ndarray, new_occ: np.ndarray, new_known: np.ndarray, occ: np.ndarray,
+                      known: np.ndarray, clearable: np.ndarray, near: np.ndarray, vert: np.ndarray,
+                      inside: np.ndarray, cols: int, dr: np.ndarray, dc: np.ndarray, unknown_is_obstacle: bool,
+                      old_ev: np.ndarray, cand: np.ndarray) -> int:  # pragma: no cover - compiled
+    """:meth:`GridGraph._set_state` on the flat state arrays, in place.
+
+    Returns ``k``: the cells whose vertex status changed are ``cand[:k]`` (distinct,
+    unsorted). Scratch from the caller: ``old_ev`` (bool, >= ``cells.size``) and ``cand``
+    (int64, >= ``cells.size * (1 + dr.size)``). The numpy version's steps in its order (every
+    read of the old state before any write, all counts before any vertex), so that the
+    result is the same even for repeated cells; ``tests/fleet/grid_reference.py`` keeps that
+    version as the oracle.
+    """
+    n = cells.size
+    rows = occ.size // cols
+    m = 0
+    for i in range(n):  # the old evidence, and the cells whose known bit changes
+        c = cells[i]
+        old_ev[i] = occ[c] or (unknown_is_obstacle and not known[c])
+        if known[c] != new_known[i]:
+            cand[m] = c
+            m += 1
+    for i in range(n):
+        c = cells[i]
+        occ[c] = new_occ[i]
+        known[c] = new_known[i]
+        clearable[c] = new_occ[i] or not new_known[i]
+    for i in range(n):  # inflation: every cell within R_F of an evidence flip, counted up or down
+        new_ev = new_occ[i] or (unknown_is_obstacle and not new_known[i])
+        if new_ev == old_ev[i]:
+            continue
+        sign = 1 if new_ev else -1
+        c = cells[i]
+        r = c // cols
+        cc = c - r * cols
+        for k in range(dr.size):
+            tr = r + dr[k]
+            tc = cc + dc[k]
+            if 0 <= tr < rows and 0 <= tc < cols:
+                t = tr * cols + tc
+                near[t] += sign
+                cand[m] = t
+                m += 1
+    n_changed = 0
+    for i in range(m):  # new vertex = near == 0 & known & inside; changed ones packed in front
+        t = cand[i]
+        new_v = near[t] == 0 and known[t] and inside[t]
+        if vert[t] != new_v:
+            vert[t] = new_v
+            cand[n_changed] = t
+            n_changed += 1
+    return n_changed
+
+
+def warm_up() -> None:
+    """Compile the merge's kernels (this module's and :mod:`fleet.traversal`'s), or load them
+    from numba's on-disk cache (``fleet/__pycache__``).
+
+    Called once by the fork server before it forks the fleet's processes, so that no child
+    compiles; the argument types are exactly those of :meth:`GridGraph._set_state`.
+    """
+    warm_up_traversal()
+    one = np.zeros(1, dtype=np.int64)
+    flag = np.zeros(1, dtype=np.bool_)
+    _set_state_kernel(one, flag, flag, flag.copy(), flag.copy(), flag.copy(), np.zeros(1, dtype=np.int16),
+                      flag.copy(), flag.copy(), 1, one, one, True, flag.copy(), np.zeros(2, dtype=np.int64))
 
 
 def hit_cells_grid_units(ends: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
@@ -195,12 +266,13 @@ class GridGraph:
         self._disk_flat = self._dr * cols + self._dc  # the disk as flat-index offsets
         self.inside = np.zeros(self.shape, dtype=bool)
         self.inside[kr: rows - kr, kr: cols - kr] = True
+        self._inside_flat = self.inside.reshape(-1)
         self.near = count_near(self._evidence_of(self.occ, self.known), self._dr, self._dc)
         self.vertices = (self.near == 0) & self.known & self.inside
         # Cells a free pass would change (derived: occ | ~known).
         self._clearable = self.occ | ~self.known
         self._scratch = np.zeros(self.n_cells, dtype=bool)
-        self._work = Workspace()  # the traversal's scratch arrays, reused merge after merge
+        self._work = Workspace()  # the traversal's and the inflation's buffers, reused merge after merge
         self._near_stale = False
         # Cells whose (occ, known) changed since the last delta(): what replicas need.
         self._pending: list[np.ndarray] = []
@@ -275,54 +347,20 @@ class GridGraph:
             self._near_stale = False
 
     def _set_state(self, cells: np.ndarray, new_occ: np.ndarray, new_known: np.ndarray) -> np.ndarray:
-        """Set (occ, known) of distinct ``cells``; update near/vertices; return changed vertices."""
+        """Set (occ, known) of distinct flat ``cells`` (int64); update near/vertices; return the
+        changed vertices (flat int64, sorted, distinct). Compiled (:func:`_set_state_kernel`)."""
         self._ensure_near()
-        occ = self.occ.reshape(-1)
-        known = self.known.reshape(-1)
-        near = self.near.reshape(-1)
-        vert = self.vertices.reshape(-1)
-        cells = np.asarray(cells, dtype=np.int64)
+        cells = np.ascontiguousarray(cells, dtype=np.int64).reshape(-1)
         if cells.size == 0:
             return np.zeros(0, dtype=np.int64)
-        old_ev = occ[cells] | (self.unknown_is_obstacle & ~known[cells])
-        known_changed = cells[known[cells] != new_known]
-        occ[cells] = new_occ
-        known[cells] = new_known
-        self._clearable.reshape(-1)[cells] = new_occ | ~new_known
-        new_ev = new_occ | (self.unknown_is_obstacle & ~new_known)
-        flip = old_ev != new_ev
-        cand = [known_changed]
-        if flip.any():
-            fc = cells[flip]
-            sign = np.where(new_ev[flip], 1, -1).astype(np.int16)
-            rows, cols = self.shape
-            kr = self._kr
-            r = fc // cols
-            c = fc - r * cols
-            if r.min() >= kr and r.max() < rows - kr and c.min() >= kr and c.max() < cols - kr:
-                # Every disk lies wholly in the grid (the usual case): flat offsets, no clipping.
-                targets = (fc[:, None] + self._disk_flat[None, :]).reshape(-1)
-                np.add.at(near, targets, np.repeat(sign, self._disk_flat.size))
-            else:
-                tr = r[:, None] + self._dr[None, :]
-                tc = c[:, None] + self._dc[None, :]
-                ok = (tr >= 0) & (tr < rows) & (tc >= 0) & (tc < cols)
-                targets = (tr * cols + tc)[ok]
-                np.add.at(near, targets, np.broadcast_to(sign[:, None], ok.shape)[ok])
-            cand.append(targets)
-        cand_all = np.concatenate(cand)
-        if cand_all.size == 0:
-            return np.zeros(0, dtype=np.int64)
-        # new vertex = near == 0 & known & inside; most candidates are near evidence, so
-        # look up known and inside only where near == 0.
-        new_v = near[cand_all] == 0
-        zero = np.flatnonzero(new_v)
-        zc = cand_all[zero]
-        new_v[zero] = known[zc] & self.inside.reshape(-1)[zc]
-        diff = np.flatnonzero(vert[cand_all] != new_v)
-        changed = cand_all[diff]
-        vert[changed] = new_v[diff]
-        return unique_cells(changed)
+        old_ev = self._work.buffer("old_ev", cells.size, np.bool_)
+        cand = self._work.buffer("cand", cells.size * (1 + self._dr.size), np.int64)
+        k = _set_state_kernel(
+            cells, np.ascontiguousarray(new_occ, dtype=np.bool_).reshape(-1),
+            np.ascontiguousarray(new_known, dtype=np.bool_).reshape(-1), self.occ.reshape(-1),
+            self.known.reshape(-1), self._clearable.reshape(-1), self.near.reshape(-1), self.vertices.reshape(-1),
+            self._inside_flat, self.shape[1], self._dr, self._dc, self.unknown_is_obstacle, old_ev, cand)
+        return np.sort(cand[:k])  # a copy: the buffer is reused
 
     def update_state(self, origins: np.ndarray, ends: np.ndarray, hit: np.ndarray,
                      free_margin_m: float = 0.0, protect: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:

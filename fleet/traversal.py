@@ -66,8 +66,10 @@ Coordinates: world ``(x, y)`` in metres, cell ``(row, col)`` with
 
 from __future__ import annotations
 
+import math
 from fractions import Fraction
 
+import numba
 import numpy as np
 
 
@@ -93,6 +95,14 @@ class Workspace:
             self._buffers[name] = buf
         return buf[:size].reshape(shape)
 
+    def buffer(self, name: str, min_size: int, dtype: type) -> np.ndarray:
+        """The whole 1-D buffer called ``name`` (uninitialised), grown to at least ``min_size`` elements."""
+        buf = self._buffers.get(name)
+        if buf is None or buf.size < min_size or buf.dtype != dtype:
+            buf = np.empty(max(min_size, 2 * (0 if buf is None else buf.size)), dtype=dtype)
+            self._buffers[name] = buf
+        return buf
+
 
 def traverse_grid_units(u0: np.ndarray, u1: np.ndarray, shape: tuple[int, int], *, inset: float | None = None
                         ) -> tuple[np.ndarray, np.ndarray]:
@@ -114,10 +124,11 @@ def traverse_cells_grid_units(u0: np.ndarray, u1: np.ndarray, shape: tuple[int, 
     return _traverse(u0, u1, shape, with_ray=False, inset=inset)[1]
 
 
-def traverse_marked_cells_grid_units(u0: np.ndarray, u1: np.ndarray, shape: tuple[int, int],
-                                     marked: np.ndarray, work: Workspace | None = None, *,
-                                     inset: float | None = None) -> np.ndarray:
-    """The cells of :func:`traverse_cells_grid_units` that are ``True`` in ``marked``.
+def traverse_marked_cells_grid_units_numpy(u0: np.ndarray, u1: np.ndarray, shape: tuple[int, int],
+                                           marked: np.ndarray, work: Workspace | None = None, *,
+                                           inset: float | None = None) -> np.ndarray:
+    """The cells of :func:`traverse_cells_grid_units` that are ``True`` in ``marked``, in numpy:
+    the oracle of the compiled :func:`traverse_marked_cells_grid_units` (the same multiset).
 
     ``marked`` is a flat bool array of ``rows * cols`` cells. Returns flat int64 cells, a
     cell touched by several rays once per ray, in an unspecified order: the same multiset
@@ -286,7 +297,9 @@ def _strips(u0: np.ndarray, u1: np.ndarray, shape: tuple[int, int], work: Worksp
     b_base = np.where(from_end, b1, b0)
     huge = np.abs(da) > 2.0 ** 64
     if huge.any():
-        _, e = np.frexp(np.where(huge, da, 1.0))
+        # Only the huge rays: an exponent of 0 leaves the others verbatim (halving them too
+        # would flush a subnormal db, and make a ray's cells depend on its batch).
+        e = np.where(huge, np.frexp(np.where(huge, da, 1.0))[1], 0)
         da = np.ldexp(da, -e)
         db = np.ldexp(db, -e)
     safe_da = np.where(da == 0.0, 1.0, da)  # da == 0 implies db == 0: b is constant
@@ -391,3 +404,201 @@ def traverse(origins: np.ndarray, ends: np.ndarray, origin_xy: tuple[float, floa
         order = np.lexsort((flat, ray))
         ray, flat = ray[order], flat[order]
     return ray, flat
+
+
+# ----------------------------------------------------------------------------- compiled kernels
+#
+# The merge's traversal in numba: one loop over rays and their strips, with the very
+# floating-point operations of :func:`_strips` on the same operands, in the same order (no
+# fastmath, no reassociation), so that it returns the numpy version's cells exactly
+# (tests/fleet/test_traversal.py checks both against each other). Compiled once per machine
+# and cached on disk (``fleet/__pycache__``); :func:`warm_up` loads them.
+
+
+@numba.njit(cache=True, nogil=True)
+def _marked_cover_kernel(u0: np.ndarray, u1: np.ndarray, rows: int, cols: int, inset: float,
+                         marked: np.ndarray, out: np.ndarray) -> int:  # pragma: no cover - compiled
+    """The marked cells of each segment's cover (``inset < 0``: closed; else interior, shrunk by ``inset``).
+
+    Per ray and strip, the operations of :func:`_strips` on the same operands. Writes the
+    cells to ``out`` and returns how many there are (if more than ``out.size``, only the
+    first ``out.size`` are written: call again with a larger ``out``); -1 if a coordinate is
+    not finite, -2 if a segment has both ends outside the clip box (the caller clips those
+    exactly and calls again). The caller's buffer, not one grown here: an array variable
+    reassigned in the loop costs reference counting at every step (and seconds of compile).
+    """
+    n = u0.shape[0]
+    box = float(max(rows, cols, 1))
+    x_lo = -box
+    x_hi = cols + box
+    y_lo = -box
+    y_hi = rows + box
+    far = False
+    for i in range(n):
+        x0 = u0[i, 0]
+        y0 = u0[i, 1]
+        x1 = u1[i, 0]
+        y1 = u1[i, 1]
+        if not (math.isfinite(x0) and math.isfinite(y0) and math.isfinite(x1) and math.isfinite(y1)):
+            return -1
+        if ((x0 < x_lo or x0 > x_hi or y0 < y_lo or y0 > y_hi)
+                and (x1 < x_lo or x1 > x_hi or y1 < y_lo or y1 > y_hi)):
+            far = True
+    if far:
+        return -2
+    interior = inset >= 0.0
+    d = inset
+    cap = out.size
+    m = 0
+    for i in range(n):
+        x0 = u0[i, 0]
+        y0 = u0[i, 1]
+        x1 = u1[i, 0]
+        y1 = u1[i, 1]
+        if abs(x1 - x0) >= abs(y1 - y0):  # a = major axis, b = minor axis
+            a0, b0, a1, b1 = x0, y0, x1, y1
+            n_major = float(cols)
+            n_minor = float(rows)
+            s_major = 1
+            s_minor = cols
+        else:
+            a0, b0, a1, b1 = y0, x0, y1, x1
+            n_major = float(rows)
+            n_minor = float(cols)
+            s_major = cols
+            s_minor = 1
+        amin = min(a0, a1)
+        amax = max(a0, a1)
+        da = a1 - a0
+        db = b1 - b0
+        if interior:
+            c_lo = min(max(np.floor(amin + d), 0.0), n_major)
+            c_hi = min(max(np.ceil(amax - d) - 1.0, -1.0), n_major - 1.0)
+            if da == 0.0:
+                c_hi = c_lo - 1.0
+        else:
+            c_lo = min(max(np.ceil(amin) - 1.0, 0.0), n_major)
+            c_hi = min(max(np.floor(amax), -1.0), n_major - 1.0)
+        count = c_hi - c_lo + 1.0
+        if not count >= 1.0:
+            continue
+        # From the end in the box (the origin unless only the end is there); a huge (da, db)
+        # scaled by a power of two.
+        if x0 < x_lo or x0 > x_hi or y0 < y_lo or y0 > y_hi:
+            a_base = a1
+            b_base = b1
+        else:
+            a_base = a0
+            b_base = b0
+        if abs(da) > 2.0 ** 64:
+            e = math.frexp(da)[1]
+            da = math.ldexp(da, -e)
+            db = math.ldexp(db, -e)
+        safe_da = 1.0 if da == 0.0 else da
+        n_strips = int(count)
+        for j in range(n_strips):
+            major = float(j) + c_lo
+            if interior:
+                ya = min(max(major + d, amin), amax)
+                yb = min(max((float(j + 1) + c_lo) + (-d), amin), amax)
+                if j == 0 and ya == a1:
+                    ya = b1
+                else:
+                    ya = (((ya - a_base) * db) / safe_da) + b_base
+                if j == n_strips - 1 and yb == a1:
+                    yb = b1
+                else:
+                    yb = (((yb - a_base) * db) / safe_da) + b_base
+                r_lo = np.floor(min(ya, yb) + d)
+                r_hi = np.ceil(max(ya, yb) - d) - 1.0
+            else:
+                ya = min(max(major, amin), amax)
+                yb = min(max(float(j + 1) + c_lo, amin), amax)
+                if j == 0 and ya == a1:
+                    ya = b1
+                else:
+                    ya = (((ya - a_base) * db) / safe_da) + b_base
+                if j == n_strips - 1 and yb == a1:
+                    yb = b1
+                else:
+                    yb = (((yb - a_base) * db) / safe_da) + b_base
+                r_lo = np.ceil(min(ya, yb)) - 1.0
+                r_hi = np.floor(max(ya, yb))
+            if r_lo < 0.0:
+                r_lo = 0.0
+            if r_hi > n_minor - 1.0:
+                r_hi = n_minor - 1.0
+            width = r_hi - r_lo
+            if not width >= 0.0:  # also NaN
+                continue
+            start = int(major) * s_major + int(r_lo) * s_minor
+            for o in range(3):
+                if width >= o:
+                    cell = start + o * s_minor
+                    if marked[cell]:
+                        if m < cap:
+                            out[m] = cell
+                        m += 1
+    return m
+
+
+def traverse_marked_cells_grid_units(u0: np.ndarray, u1: np.ndarray, shape: tuple[int, int],
+                                     marked: np.ndarray, work: Workspace | None = None, *,
+                                     inset: float | None = None) -> np.ndarray:
+    """The cells of :func:`traverse_cells_grid_units` that are ``True`` in ``marked``, compiled.
+
+    ``u0``, ``u1`` (n, 2): segment ends in grid units, ``(x, y)`` = (col, row); ``marked``: a
+    flat bool array of ``rows * cols`` cells. Returns flat int64 cells, a cell touched by
+    several rays once per ray, in an unspecified order: the same multiset as
+    ``flat[marked[flat]]`` with ``flat = traverse_cells_grid_units(u0, u1, shape)`` and as
+    :func:`traverse_marked_cells_grid_units_numpy` (its oracle). ``inset`` (cells) selects
+    the cover as for :func:`traverse_grid_units`. A map merge needs only the cells a free
+    pass would change, so the full cell list is never built. ``work`` (optional) keeps the
+    output buffer between calls.
+    """
+    marked = np.ascontiguousarray(marked, dtype=np.bool_).reshape(-1)
+    rows, cols = int(shape[0]), int(shape[1])
+    if marked.size != rows * cols:
+        raise ValueError(f"marked has {marked.size} cells, the grid {shape[0]} x {shape[1]}")
+    u0 = np.ascontiguousarray(u0, dtype=np.float64).reshape(-1, 2)
+    u1 = np.ascontiguousarray(u1, dtype=np.float64).reshape(-1, 2)
+    if u0.shape != u1.shape:
+        raise ValueError(f"origins {u0.shape} and ends {u1.shape} differ in shape")
+    if inset is None:
+        d = -1.0
+    else:
+        d = float(inset)
+        if not 0.0 <= d < 0.5:
+            raise ValueError(f"inset must be in [0, 0.5) cells, got {inset}")
+    work = Workspace() if work is None else work
+    out = work.buffer("cells", 1024, np.int64)
+    m = _marked_cover_kernel(u0, u1, rows, cols, d, marked, out)
+    if m == -1:
+        raise ValueError("ray coordinates must be finite")
+    if m == -2:  # rare (never a LiDAR ray inside its map): clip exactly, as _strips does
+        box = _clip_box(shape)
+        lo_box = np.array([box[0], box[2]])
+        hi_box = np.array([box[1], box[3]])
+        far = ((u0 < lo_box) | (u0 > hi_box)).any(axis=1) & ((u1 < lo_box) | (u1 > hi_box)).any(axis=1)
+        u0 = u0.copy()
+        u1 = u1.copy()
+        for i in np.flatnonzero(far).tolist():
+            clipped = _clip_exactly((u0[i, 0], u0[i, 1]), (u1[i, 0], u1[i, 1]), box)
+            # A segment that misses the box becomes a point outside the grid (no cell).
+            u0[i], u1[i] = clipped if clipped is not None else ((box[0], box[2]), (box[0], box[2]))
+        m = _marked_cover_kernel(u0, u1, rows, cols, d, marked, out)
+        assert m >= 0  # the clipped ends lie in the box
+    if m > out.size:  # more cells than the buffer holds: once more, with room for all
+        out = work.buffer("cells", m, np.int64)
+        m = _marked_cover_kernel(u0, u1, rows, cols, d, marked, out)
+    return out[:m].copy()
+
+
+def warm_up() -> None:
+    """Compile the kernels, or load them from numba's on-disk cache (``__pycache__`` beside this file).
+
+    Called once by the fork server before it forks the fleet's processes, so that no child
+    compiles; the argument types are exactly those of :func:`traverse_marked_cells_grid_units`.
+    """
+    ends = np.zeros((1, 2))
+    _marked_cover_kernel(ends, ends, 1, 1, -1.0, np.zeros(1, dtype=np.bool_), np.zeros(1, dtype=np.int64))

@@ -43,10 +43,11 @@ from robot_agent.design import DirectoryDesignCache
 #: does not import the CLI; the CLI imports it).
 CLI_ENTRY = "fleet.cli:main"
 #: What every fleet process imports; loaded once in the fork server. ``MODULE:FUNCTION`` is
-#: also called there once: the world's numba kernels, loaded from their on-disk cache (or
-#: compiled, on a machine's first run), so that no child compiles.
+#: also called there once: the numba kernels of the world's ray cast and of the map merge,
+#: loaded from their on-disk cache (or compiled, on a machine's first run), so that no child compiles.
 PRELOAD = ("fleet.cli", "fleet.cli.deploy", "fleet.logs.record", "fleet.scheduler.node", "fleet.runtime.transport",
-           "map_server.node", "robot_agent.node", "robot_agent.design", "simworld.node", "simworld.raycast:warm_up")
+           "map_server.node", "robot_agent.node", "robot_agent.design", "simworld.node", "simworld.raycast:warm_up",
+           "fleet.grid:warm_up")
 
 
 #: Zenoh settings of the hub router. ``wait_before_close`` (µs, 0.1 s): a link the router cannot

@@ -11,7 +11,8 @@ from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from fleet.grid import FREE_INSET_CELLS
-from fleet.traversal import Workspace, traverse, traverse_cells_grid_units, traverse_marked_cells_grid_units
+from fleet.traversal import (Workspace, traverse, traverse_cells_grid_units, traverse_marked_cells_grid_units,
+                             traverse_marked_cells_grid_units_numpy)
 
 
 def _segment_touches_square(p0: tuple[Fraction, Fraction], p1: tuple[Fraction, Fraction],
@@ -200,27 +201,94 @@ def test_marked_cells_are_the_marked_part_of_the_traversal(segs, floats, seed, d
     # A larger batch first, so that the reused buffers are bigger than this call needs.
     big0 = rng.uniform(-2.0, 14.0, (40, 2))
     traverse_marked_cells_grid_units(big0, rng.uniform(-2.0, 14.0, (40, 2)), shape, marked, work)
-    for w in (None, work, work):
-        got = traverse_marked_cells_grid_units(u0, u1, shape, marked, w)
-        assert got.dtype == np.int64
-        np.testing.assert_array_equal(np.sort(got), expected)
+    traverse_marked_cells_grid_units_numpy(big0, rng.uniform(-2.0, 14.0, (40, 2)), shape, marked, work)
+    for fn in (traverse_marked_cells_grid_units, traverse_marked_cells_grid_units_numpy):
+        for w in (None, work, work):
+            got = fn(u0, u1, shape, marked, w)
+            assert got.dtype == np.int64
+            np.testing.assert_array_equal(np.sort(got), expected)
 
 
-def test_marked_cells_edge_cases() -> None:
+@pytest.mark.parametrize("fn", [traverse_marked_cells_grid_units, traverse_marked_cells_grid_units_numpy])
+def test_marked_cells_edge_cases(fn) -> None:
     shape = (4, 5)
     marked = np.ones(20, dtype=bool)
     none = np.zeros((0, 2))
-    assert traverse_marked_cells_grid_units(none, none, shape, marked).size == 0
+    assert fn(none, none, shape, marked).size == 0
     # Entirely outside the grid, and a diagonal through lattice corners (three cells per strip).
-    out = traverse_marked_cells_grid_units(np.array([[-3.0, -1.0], [0.0, 0.0]]),
-                                           np.array([[-1.0, -3.0], [4.0, 4.0]]), shape, marked)
+    out = fn(np.array([[-3.0, -1.0], [0.0, 0.0]]), np.array([[-1.0, -3.0], [4.0, 4.0]]), shape, marked)
     assert sorted(set(out.tolist())) == sorted(set(traverse_cells_grid_units(
         np.array([[0.0, 0.0]]), np.array([[4.0, 4.0]]), shape).tolist()))
     assert {0, 1, 5, 6, 7, 11, 12, 13, 17, 18, 19} == set(out.tolist())
     with pytest.raises(ValueError):
-        traverse_marked_cells_grid_units(none, none, shape, np.ones(19, dtype=bool))
+        fn(none, none, shape, np.ones(19, dtype=bool))
     with pytest.raises(ValueError):
-        traverse_marked_cells_grid_units(np.array([[0.0, np.inf]]), np.array([[1.0, 1.0]]), shape, marked)
+        fn(np.array([[0.0, np.inf]]), np.array([[1.0, 1.0]]), shape, marked)
+    with pytest.raises(ValueError, match="inset"):
+        fn(np.array([[0.0, 0.5]]), np.array([[1.0, 1.0]]), shape, marked, inset=0.5)
+
+
+def test_compiled_output_outgrows_its_buffer() -> None:
+    """More marked cells than the first buffer holds (1024): the kernel runs again with room."""
+    shape = (40, 40)
+    marked = np.ones(1600, dtype=bool)
+    u0 = np.tile([[0.5, 0.5]], (60, 1))
+    u1 = np.column_stack([np.full(60, 39.5), np.linspace(0.5, 39.5, 60)])
+    want = np.sort(traverse_marked_cells_grid_units_numpy(u0, u1, shape, marked, inset=FREE_INSET_CELLS))
+    assert want.size > 2048
+    work = Workspace()
+    for _ in range(2):  # the grown buffer is then reused
+        got = traverse_marked_cells_grid_units(u0, u1, shape, marked, work, inset=FREE_INSET_CELLS)
+        np.testing.assert_array_equal(np.sort(got), want)
+
+
+# The compiled traversal against its numpy oracle, cell for cell: rays of every kind the
+# module docstring's precision rules distinguish.
+_small = st.integers(min_value=-24, max_value=8 * 13 + 24).map(lambda v: v / 8.0)  # a 1/8 lattice
+_line = st.integers(min_value=-2, max_value=14).map(float)  # on a grid line
+_float = st.floats(min_value=-3.0, max_value=16.0, allow_nan=False, allow_infinity=False)
+_far = st.floats(min_value=-1e300, max_value=1e300, allow_nan=False, allow_infinity=False)
+
+
+@st.composite
+def _rays(draw: st.DrawFn) -> tuple[tuple[float, float], tuple[float, float]]:
+    kind = draw(st.sampled_from(["lattice", "float", "on_line", "corner", "point", "far_end", "both_far"]))
+    if kind == "lattice":
+        return (draw(_small), draw(_small)), (draw(_small), draw(_small))
+    if kind == "float":
+        return (draw(_float), draw(_float)), (draw(_float), draw(_float))
+    if kind == "on_line":  # along a vertical or a horizontal grid line
+        c, a, b = draw(_line), draw(_float), draw(_float)
+        return ((c, a), (c, b)) if draw(st.booleans()) else ((a, c), (b, c))
+    if kind == "corner":  # through lattice corners at 45 degrees (three cells per strip)
+        x, y, n = draw(_line), draw(_line), draw(st.integers(-6, 6))
+        sy = draw(st.sampled_from([-1.0, 1.0]))
+        return (x, y), (x + n, y + sy * n)
+    if kind == "point":
+        p = (draw(_small), draw(_float))
+        return p, p
+    near = (draw(_float), draw(_float))
+    far = (draw(_far), draw(_far))
+    if kind == "far_end":
+        return (near, far) if draw(st.booleans()) else (far, near)
+    return far, (draw(_far), draw(_far))
+
+
+@settings(max_examples=120, deadline=None)
+@given(rays=st.lists(_rays(), min_size=1, max_size=8), rows=st.integers(1, 13), cols=st.integers(1, 13),
+       seed=st.integers(0, 2**32 - 1), density=st.sampled_from([0.2, 1.0]),
+       inset=st.sampled_from([None, 0.0, FREE_INSET_CELLS, 0.25]))
+def test_compiled_traversal_matches_the_numpy_oracle(rays, rows, cols, seed, density, inset) -> None:
+    u0 = np.array([r[0] for r in rays], dtype=float)
+    u1 = np.array([r[1] for r in rays], dtype=float)
+    marked = np.random.default_rng(seed).random(rows * cols) < density
+    want = np.sort(traverse_marked_cells_grid_units_numpy(u0, u1, (rows, cols), marked, inset=inset))
+    got = traverse_marked_cells_grid_units(u0, u1, (rows, cols), marked, inset=inset)
+    np.testing.assert_array_equal(np.sort(got), want)
+    # Each ray alone gives its part of the batch (no dependence on the batch).
+    alone = [traverse_marked_cells_grid_units(u0[i:i + 1], u1[i:i + 1], (rows, cols), marked, inset=inset)
+             for i in range(len(rays))]
+    np.testing.assert_array_equal(np.sort(np.concatenate(alone)), want)
 
 
 @pytest.mark.parametrize("inset", [0.0, FREE_INSET_CELLS])

@@ -11,6 +11,7 @@ from fleet.errors import MapError
 from fleet.grid import BIT_VERTEX, FREE_INSET_CELLS, GridGraph, unique_cells
 from fleet.mapio import FREE, OCCUPIED, UNKNOWN, OccupancyMap
 from fleet.traversal import traverse
+from tests.fleet.grid_reference import set_state_numpy
 
 RES = 0.25
 ORIGIN = (-1.0, -2.0)
@@ -383,3 +384,33 @@ def test_hit_on_a_face_marks_the_wall_from_either_side_and_grazing_rays_keep_it(
              np.zeros(3, bool))
     assert g.occ[20, 10:30].all()
     assert g.known[19, 4:36].all() and not g.occ[19].any()  # the cells beside the rays are seen
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), r_f=st.sampled_from([0.0, 0.1, 0.25, 0.4]), uio=st.booleans(),
+       rows=st.integers(1, 20), cols=st.integers(1, 20), repeat=st.booleans())
+def test_compiled_state_update_matches_the_numpy_oracle(seed, r_f, uio, rows, cols, repeat) -> None:
+    """The compiled evidence and inflation update (_set_state) against the numpy one it
+    replaced: the same vertex changes and the same occ, known, near, vertices and clearable
+    cells, on random maps and changes (disks in the grid and clipped at its edge; cells
+    repeated in one call too, where the numpy semantics are last write wins)."""
+    rng = np.random.default_rng(seed)
+    m = random_map(rng, rows, cols, 0.1, 0.3)
+    g = GridGraph.from_occupancy(m, r_f, unknown_is_obstacle=uio)
+    ref = GridGraph.from_occupancy(m, r_f, unknown_is_obstacle=uio)
+    for _ in range(4):
+        n = int(rng.integers(0, rows * cols + 1))
+        cells = rng.choice(rows * cols, size=n, replace=repeat).astype(np.int64)
+        if repeat:  # last write wins for a repeated cell: give its copies the same new state
+            cells = np.sort(cells)
+        new_occ = rng.random(n) < 0.3
+        new_known = rng.random(n) < 0.8
+        if repeat:
+            first = np.searchsorted(cells, cells)
+            new_occ, new_known = new_occ[first], new_known[first]
+        got = g._set_state(cells, new_occ, new_known)
+        want = set_state_numpy(ref, cells, new_occ, new_known)
+        assert got.dtype == np.int64
+        np.testing.assert_array_equal(got, want)
+        for name in ("occ", "known", "near", "vertices", "_clearable"):
+            np.testing.assert_array_equal(getattr(g, name), getattr(ref, name), err_msg=name)

@@ -114,7 +114,9 @@ def _set_state_kernel(cells: np.ndarray, new_occ: np.ndarray, new_known: np.ndar
     (int64, >= ``cells.size * (1 + dr.size)``). The numpy version's steps in its order (every
     read of the old state before any write, all counts before any vertex), so that the
     result is the same even for repeated cells; ``tests/fleet/grid_reference.py`` keeps that
-    version as the oracle.
+    version as the oracle. Unlike it, only the cells whose count reaches or leaves 0 and
+    those whose known bit changes are candidates (the vertices are derived, so no other
+    cell's status can change).
     """
     n = cells.size
     rows = occ.size // cols
@@ -143,9 +145,13 @@ def _set_state_kernel(cells: np.ndarray, new_occ: np.ndarray, new_known: np.ndar
             tc = cc + dc[k]
             if 0 <= tr < rows and 0 <= tc < cols:
                 t = tr * cols + tc
-                near[t] += sign
-                cand[m] = t
-                m += 1
+                before = near[t]
+                near[t] = before + sign
+                # Only a count that reaches or leaves 0 can change a vertex (a cell whose count
+                # ends at 0 from elsewhere, or leaves it, passes through such a step).
+                if before == 0 or before + sign == 0:
+                    cand[m] = t
+                    m += 1
     n_changed = 0
     for i in range(m):  # new vertex = near == 0 & known & inside; changed ones packed in front
         t = cand[i]
@@ -155,6 +161,71 @@ def _set_state_kernel(cells: np.ndarray, new_occ: np.ndarray, new_known: np.ndar
             cand[n_changed] = t
             n_changed += 1
     return n_changed
+
+
+@numba.njit(cache=True, nogil=True)
+def _free_and_hits_kernel(free: np.ndarray, ends: np.ndarray, hit: np.ndarray, rows: int, cols: int,
+                          occ: np.ndarray, known: np.ndarray, protect: np.ndarray, mark: np.ndarray,
+                          out_free: np.ndarray, out_hit: np.ndarray) -> tuple[int, int]:  # pragma: no cover
+    """The state changes of a merge, from its free cells and its returns (grid units, (x, y)).
+
+    Writes the distinct ``free`` cells that are neither a hit cell of the batch
+    (:func:`hit_cells_grid_units` of the ends with ``hit``) nor in ``protect`` to
+    ``out_free`` (room for ``free.size``), and the distinct hit cells not yet known occupied
+    to ``out_hit`` (room for 4 per ray); returns how many of each, unsorted. ``mark``
+    (uint8, one per cell) is all 0 on entry and on return.
+    """
+    n_hit = 0
+    for i in range(ends.shape[0]):
+        if not hit[i]:
+            continue
+        x = ends[i, 0]
+        y = ends[i, 1]
+        col_hi = np.floor(x)
+        row_hi = np.floor(y)
+        # On a line (the point is a whole number) the cell below or to the left too.
+        col_lo = col_hi - 1.0 if col_hi == x else col_hi
+        row_lo = row_hi - 1.0 if row_hi == y else row_hi
+        for c in (col_lo, col_hi):
+            if not (c >= 0 and c < cols):
+                continue
+            for r in (row_lo, row_hi):
+                if not (r >= 0 and r < rows):
+                    continue
+                cell = int(r) * cols + int(c)
+                if mark[cell] & 1:
+                    continue
+                mark[cell] |= 1
+                if not occ[cell] or not known[cell]:
+                    out_hit[n_hit] = cell
+                    n_hit += 1
+    for i in range(protect.size):
+        mark[protect[i]] |= 2
+    n_free = 0
+    for i in range(free.size):
+        cell = free[i]
+        if mark[cell] == 0:
+            mark[cell] = 4
+            out_free[n_free] = cell
+            n_free += 1
+    # Back to all 0: every marked cell is a hit, protected or free one.
+    for i in range(n_free):
+        mark[out_free[i]] = 0
+    for i in range(protect.size):
+        mark[protect[i]] = 0
+    for i in range(ends.shape[0]):
+        if hit[i]:
+            x = ends[i, 0]
+            y = ends[i, 1]
+            col_hi = np.floor(x)
+            row_hi = np.floor(y)
+            col_lo = col_hi - 1.0 if col_hi == x else col_hi
+            row_lo = row_hi - 1.0 if row_hi == y else row_hi
+            for c in (col_lo, col_hi):
+                for r in (row_lo, row_hi):
+                    if c >= 0 and c < cols and r >= 0 and r < rows:
+                        mark[int(r) * cols + int(c)] = 0
+    return n_free, n_hit
 
 
 def warm_up() -> None:
@@ -169,6 +240,8 @@ def warm_up() -> None:
     flag = np.zeros(1, dtype=np.bool_)
     _set_state_kernel(one, flag, flag, flag.copy(), flag.copy(), flag.copy(), np.zeros(1, dtype=np.int16),
                       flag.copy(), flag.copy(), 1, one, one, True, flag.copy(), np.zeros(2, dtype=np.int64))
+    _free_and_hits_kernel(np.zeros(0, dtype=np.int64), np.zeros((1, 2)), flag, 1, 1, flag, flag,
+                          np.zeros(0, dtype=np.int64), np.zeros(1, dtype=np.uint8), one.copy(), np.zeros(4, np.int64))
 
 
 def hit_cells_grid_units(ends: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
@@ -271,7 +344,7 @@ class GridGraph:
         self.vertices = (self.near == 0) & self.known & self.inside
         # Cells a free pass would change (derived: occ | ~known).
         self._clearable = self.occ | ~self.known
-        self._scratch = np.zeros(self.n_cells, dtype=bool)
+        self._marks = np.zeros(self.n_cells, dtype=np.uint8)  # all 0 between merges (_free_and_hits_kernel)
         self._work = Workspace()  # the traversal's and the inflation's buffers, reused merge after merge
         self._near_stale = False
         # Cells whose (occ, known) changed since the last delta(): what replicas need.
@@ -399,24 +472,17 @@ class GridGraph:
         # the simulated caster reports no hit there). docs/grid.md, "Update rules".
         free = traverse_marked_cells_grid_units(u0, u1_free, self.shape, clearable, self._work,
                                                 inset=FREE_INSET_CELLS)
-        hit_cells = hit_cells_grid_units(u1[hit], self.shape)
-
         # Free = Gamma minus every hit cell of the batch: that removes each ray's own hit
         # cell and makes a hit win over a free pass in the same merge, whichever robot saw it.
-        if hit_cells.size and free.size:
-            mark = self._scratch
-            mark[hit_cells] = True
-            free = free[~mark[free]]
-            mark[hit_cells] = False  # the scratch buffer is all-False between calls
-        if protect is not None and protect.size and free.size:
-            mark = self._scratch
-            mark[protect] = True
-            free = free[~mark[free]]
-            mark[protect] = False
-        free_ch = unique_cells(free)
-        occ = self.occ.reshape(-1)
-        known = self.known.reshape(-1)
-        hit_ch = unique_cells(hit_cells[~occ[hit_cells] | ~known[hit_cells]])
+        # Hit cells are those of hit_cells_grid_units; the ones already known occupied are no change.
+        u1 = np.ascontiguousarray(u1)
+        out_free = self._work.buffer("free", free.size, np.int64)
+        out_hit = self._work.buffer("hit", 4 * u1.shape[0], np.int64)
+        keep = np.zeros(0, dtype=np.int64) if protect is None else np.ascontiguousarray(protect, dtype=np.int64)
+        n_free, n_hit = _free_and_hits_kernel(free, u1, np.ascontiguousarray(hit), self.shape[0], self.shape[1], self.occ.reshape(-1),
+                                              self.known.reshape(-1), keep, self._marks, out_free, out_hit)
+        free_ch = np.sort(out_free[:n_free])  # copies: the buffers are reused
+        hit_ch = np.sort(out_hit[:n_hit])
         cells = np.concatenate([free_ch, hit_ch])
         if cells.size == 0:
             return np.zeros(0, dtype=np.int64), cells

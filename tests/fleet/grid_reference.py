@@ -1,11 +1,13 @@
-"""The numpy evidence and inflation update that ``fleet.grid._set_state_kernel`` replaced: the
-oracle of the compiled one (tests/fleet/test_grid.py)."""
+"""The numpy map merge that the compiled kernels of ``fleet.grid`` replaced (the evidence and
+inflation update, the hit cells, the free pass): the oracles of tests/fleet/test_grid.py."""
 
 from __future__ import annotations
 
 import numpy as np
 
-from fleet.grid import GridGraph, unique_cells
+from fleet.grid import FREE_INSET_CELLS, GridGraph, hit_cells_grid_units, unique_cells
+from fleet.mapio import world_to_grid_units
+from fleet.traversal import traverse_marked_cells_grid_units_numpy
 
 
 def set_state_numpy(grid: GridGraph, cells: np.ndarray, new_occ: np.ndarray, new_known: np.ndarray) -> np.ndarray:
@@ -58,3 +60,43 @@ def set_state_numpy(grid: GridGraph, cells: np.ndarray, new_occ: np.ndarray, new
     changed = cand_all[diff]
     vert[changed] = new_v[diff]
     return unique_cells(changed)
+
+
+def update_state_numpy(grid: GridGraph, origins: np.ndarray, ends: np.ndarray, hit: np.ndarray,
+                       free_margin_m: float = 0.0, protect: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """:meth:`GridGraph.update_state` with the numpy traversal, hit cells and state update (the
+    version the compiled kernels replaced); the same returns, the same state afterwards."""
+    origins = np.asarray(origins, dtype=np.float64).reshape(-1, 2)
+    ends = np.asarray(ends, dtype=np.float64).reshape(-1, 2)
+    hit = np.asarray(hit, dtype=bool).reshape(-1)
+    grid.version += 1
+    if origins.shape[0] == 0:
+        empty = np.zeros(0, dtype=np.int64)
+        return empty, empty
+    u0 = world_to_grid_units(origins, grid.origin_xy_m, grid.resolution_m, grid.yaw_rad)
+    u1 = world_to_grid_units(ends, grid.origin_xy_m, grid.resolution_m, grid.yaw_rad)
+    if free_margin_m > 0.0 and hit.any():
+        d = u1 - u0
+        length = np.hypot(d[:, 0], d[:, 1])
+        keep = np.clip(1.0 - (free_margin_m / grid.resolution_m) / np.maximum(length, 1e-300), 0.0, 1.0)
+        u1_free = u0 + d * np.where(hit, keep, 1.0)[:, None]
+    else:
+        u1_free = u1
+    free = traverse_marked_cells_grid_units_numpy(u0, u1_free, grid.shape, grid._clearable.reshape(-1),
+                                                  inset=FREE_INSET_CELLS)
+    hit_cells = hit_cells_grid_units(u1[hit], grid.shape)
+    mark = np.zeros(grid.n_cells, dtype=bool)
+    mark[hit_cells] = True
+    if protect is not None:
+        mark[protect] = True
+    free_ch = unique_cells(free[~mark[free]])
+    occ = grid.occ.reshape(-1)
+    known = grid.known.reshape(-1)
+    hit_ch = unique_cells(hit_cells[~occ[hit_cells] | ~known[hit_cells]])
+    cells = np.concatenate([free_ch, hit_ch])
+    if cells.size == 0:
+        return np.zeros(0, dtype=np.int64), cells
+    new_occ = np.concatenate([np.zeros(free_ch.size, bool), np.ones(hit_ch.size, bool)])
+    changed = set_state_numpy(grid, cells, new_occ, np.ones(cells.size, dtype=bool))
+    grid._pending.append(cells)
+    return changed, cells

@@ -11,7 +11,7 @@ from fleet.errors import MapError
 from fleet.grid import BIT_VERTEX, FREE_INSET_CELLS, GridGraph, unique_cells
 from fleet.mapio import FREE, OCCUPIED, UNKNOWN, OccupancyMap
 from fleet.traversal import traverse
-from tests.fleet.grid_reference import set_state_numpy
+from tests.fleet.grid_reference import set_state_numpy, update_state_numpy
 
 RES = 0.25
 ORIGIN = (-1.0, -2.0)
@@ -414,3 +414,32 @@ def test_compiled_state_update_matches_the_numpy_oracle(seed, r_f, uio, rows, co
         np.testing.assert_array_equal(got, want)
         for name in ("occ", "known", "near", "vertices", "_clearable"):
             np.testing.assert_array_equal(getattr(g, name), getattr(ref, name), err_msg=name)
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), r_f=st.sampled_from([0.1, 0.25, 0.4]), uio=st.booleans(),
+       margin=st.sampled_from([0.0, 0.03]), protected=st.booleans(), lattice=st.booleans())
+def test_compiled_merge_matches_the_numpy_merge(seed, r_f, uio, margin, protected, lattice) -> None:
+    """update_state (compiled traversal, hit cells and state update) against the numpy merge it
+    replaced, batch after batch: the same changes and the same state. ``lattice``: ends on
+    cell edges and corners (a hit there marks two or four cells)."""
+    rng = np.random.default_rng(seed)
+    m = random_map(rng, 18, 22, 0.1, 0.3)
+    g = GridGraph.from_occupancy(m, r_f, unknown_is_obstacle=uio)
+    ref = GridGraph.from_occupancy(m, r_f, unknown_is_obstacle=uio)
+    for _ in range(3):
+        n = int(rng.integers(1, 40))
+        origins, ends, hit = random_rays(rng, g, n)
+        if lattice:
+            origins = np.array(ORIGIN) + RES * rng.integers(-2, 24, (n, 2)) / 2.0
+            ends = np.array(ORIGIN) + RES * rng.integers(-2, 24, (n, 2)) / 2.0
+        keep = rng.choice(g.n_cells, size=10, replace=False).astype(np.int64) if protected else None
+        got = g.update_state(origins, ends, hit, margin, protect=keep)
+        want = update_state_numpy(ref, origins, ends, hit, margin, protect=keep)
+        for a, b in zip(got, want):
+            assert a.dtype == b.dtype
+            np.testing.assert_array_equal(a, b)
+        for name in ("occ", "known", "near", "vertices", "_clearable"):
+            np.testing.assert_array_equal(getattr(g, name), getattr(ref, name), err_msg=name)
+        assert not g._marks.any()
+    np.testing.assert_array_equal(g.delta()[0], ref.delta()[0])

@@ -175,7 +175,7 @@ def _free_and_hits_kernel(free: np.ndarray, ends: np.ndarray, hit: np.ndarray, r
     to ``out_hit`` (room for 4 per ray); returns how many of each, unsorted. ``mark``
     (uint8, one per cell) is all 0 on entry and on return.
     """
-    n_hit = 0
+    n_all = 0  # every distinct hit cell, first
     for i in range(ends.shape[0]):
         if not hit[i]:
             continue
@@ -187,18 +187,13 @@ def _free_and_hits_kernel(free: np.ndarray, ends: np.ndarray, hit: np.ndarray, r
         col_lo = col_hi - 1.0 if col_hi == x else col_hi
         row_lo = row_hi - 1.0 if row_hi == y else row_hi
         for c in (col_lo, col_hi):
-            if not (c >= 0 and c < cols):
-                continue
             for r in (row_lo, row_hi):
-                if not (r >= 0 and r < rows):
-                    continue
-                cell = int(r) * cols + int(c)
-                if mark[cell] & 1:
-                    continue
-                mark[cell] |= 1
-                if not occ[cell] or not known[cell]:
-                    out_hit[n_hit] = cell
-                    n_hit += 1
+                if c >= 0 and c < cols and r >= 0 and r < rows:
+                    cell = int(r) * cols + int(c)
+                    if mark[cell] == 0:
+                        mark[cell] = 1
+                        out_hit[n_all] = cell
+                        n_all += 1
     for i in range(protect.size):
         mark[protect[i]] |= 2
     n_free = 0
@@ -213,18 +208,13 @@ def _free_and_hits_kernel(free: np.ndarray, ends: np.ndarray, hit: np.ndarray, r
         mark[out_free[i]] = 0
     for i in range(protect.size):
         mark[protect[i]] = 0
-    for i in range(ends.shape[0]):
-        if hit[i]:
-            x = ends[i, 0]
-            y = ends[i, 1]
-            col_hi = np.floor(x)
-            row_hi = np.floor(y)
-            col_lo = col_hi - 1.0 if col_hi == x else col_hi
-            row_lo = row_hi - 1.0 if row_hi == y else row_hi
-            for c in (col_lo, col_hi):
-                for r in (row_lo, row_hi):
-                    if c >= 0 and c < cols and r >= 0 and r < rows:
-                        mark[int(r) * cols + int(c)] = 0
+    n_hit = 0
+    for i in range(n_all):  # and of the hit cells, those not yet known occupied
+        cell = out_hit[i]
+        mark[cell] = 0
+        if not occ[cell] or not known[cell]:
+            out_hit[n_hit] = cell
+            n_hit += 1
     return n_free, n_hit
 
 

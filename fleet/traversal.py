@@ -448,6 +448,8 @@ def _marked_cover_kernel(u0: np.ndarray, u1: np.ndarray, rows: int, cols: int, i
         return -2
     interior = inset >= 0.0
     d = inset
+    off_a = d if interior else 0.0
+    off_b = -d if interior else -0.0
     cap = out.size
     m = 0
     for i in range(n):
@@ -498,30 +500,22 @@ def _marked_cover_kernel(u0: np.ndarray, u1: np.ndarray, rows: int, cols: int, i
         n_strips = int(count)
         for j in range(n_strips):
             major = float(j) + c_lo
+            # The strip's piece, clipped to the segment: closed [c, c + 1], interior
+            # (c + d, c + 1 - d) (adding off_a = +0.0 and off_b = -0.0 leaves a value as it is).
+            ya = min(max(major + off_a, amin), amax)
+            yb = min(max((float(j + 1) + c_lo) + off_b, amin), amax)
+            if j == 0 and ya == a1:
+                ya = b1
+            else:
+                ya = (((ya - a_base) * db) / safe_da) + b_base
+            if j == n_strips - 1 and yb == a1:
+                yb = b1
+            else:
+                yb = (((yb - a_base) * db) / safe_da) + b_base
             if interior:
-                ya = min(max(major + d, amin), amax)
-                yb = min(max((float(j + 1) + c_lo) + (-d), amin), amax)
-                if j == 0 and ya == a1:
-                    ya = b1
-                else:
-                    ya = (((ya - a_base) * db) / safe_da) + b_base
-                if j == n_strips - 1 and yb == a1:
-                    yb = b1
-                else:
-                    yb = (((yb - a_base) * db) / safe_da) + b_base
                 r_lo = np.floor(min(ya, yb) + d)
                 r_hi = np.ceil(max(ya, yb) - d) - 1.0
             else:
-                ya = min(max(major, amin), amax)
-                yb = min(max(float(j + 1) + c_lo, amin), amax)
-                if j == 0 and ya == a1:
-                    ya = b1
-                else:
-                    ya = (((ya - a_base) * db) / safe_da) + b_base
-                if j == n_strips - 1 and yb == a1:
-                    yb = b1
-                else:
-                    yb = (((yb - a_base) * db) / safe_da) + b_base
                 r_lo = np.ceil(min(ya, yb)) - 1.0
                 r_hi = np.floor(max(ya, yb))
             if r_lo < 0.0:

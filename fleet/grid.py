@@ -102,7 +102,7 @@ def count_near(evidence: np.ndarray, dr: np.ndarray, dc: np.ndarray) -> np.ndarr
     return near.astype(np.int16)
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, error_model="numpy")  # IEEE division: no zero-divisor checks
 def _set_state_kernel(cells: np.ndarray, new_occ: np.ndarray, new_known: np.ndarray, occ: np.ndarray,
                       known: np.ndarray, clearable: np.ndarray, near: np.ndarray, vert: np.ndarray,
                       inside: np.ndarray, cols: int, dr: np.ndarray, dc: np.ndarray, unknown_is_obstacle: bool,
@@ -163,7 +163,7 @@ def _set_state_kernel(cells: np.ndarray, new_occ: np.ndarray, new_known: np.ndar
     return n_changed
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, error_model="numpy")  # IEEE division: no zero-divisor checks
 def _free_and_hits_kernel(free: np.ndarray, ends: np.ndarray, hit: np.ndarray, rows: int, cols: int,
                           occ: np.ndarray, known: np.ndarray, protect: np.ndarray, mark: np.ndarray,
                           out_free: np.ndarray, out_hit: np.ndarray) -> tuple[int, int]:  # pragma: no cover

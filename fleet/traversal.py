@@ -415,7 +415,7 @@ def traverse(origins: np.ndarray, ends: np.ndarray, origin_xy: tuple[float, floa
 # and cached on disk (``fleet/__pycache__``); :func:`warm_up` loads them.
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, error_model="numpy")  # IEEE division: no zero-divisor checks
 def _marked_cover_kernel(u0: np.ndarray, u1: np.ndarray, rows: int, cols: int, inset: float,
                          marked: np.ndarray, out: np.ndarray) -> int:  # pragma: no cover - compiled
     """The marked cells of each segment's cover (``inset < 0``: closed; else interior, shrunk by ``inset``).

@@ -7,8 +7,11 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from fleet import grid as grid_module
+from fleet import traversal
 from fleet.errors import MapError
 from fleet.grid import BIT_VERTEX, FREE_INSET_CELLS, GridGraph, unique_cells
+from fleet.launch.up import PRELOAD
 from fleet.mapio import FREE, OCCUPIED, UNKNOWN, OccupancyMap
 from fleet.traversal import traverse
 from tests.fleet.grid_reference import set_state_numpy, update_state_numpy
@@ -443,3 +446,25 @@ def test_compiled_merge_matches_the_numpy_merge(seed, r_f, uio, margin, protecte
             np.testing.assert_array_equal(getattr(g, name), getattr(ref, name), err_msg=name)
         assert not g._marks.any()
     np.testing.assert_array_equal(g.delta()[0], ref.delta()[0])
+
+
+def test_warm_up_compiles_the_types_a_merge_uses() -> None:
+    """After fleet.grid.warm_up (what the fork server calls), merges, deltas and both covers of
+    the traversal add no specialisation: no forked process compiles (fleet/launch/up.py)."""
+    assert "fleet.grid:warm_up" in PRELOAD
+    grid_module.warm_up()
+    kernels = (traversal._marked_cover_kernel, grid_module._set_state_kernel, grid_module._free_and_hits_kernel)
+    before = [len(k.signatures) for k in kernels]
+    assert before == [1, 1, 1]
+    rng = np.random.default_rng(3)
+    m = random_map(rng, 20, 24, 0.1, 0.3)
+    g = GridGraph.from_occupancy(m, 0.5)
+    replica = GridGraph.from_occupancy(m, 0.5)
+    origins, ends, hit = random_rays(rng, g, 30)
+    g.update_state(origins, ends, hit, 0.03, protect=np.array([5, 7], dtype=np.int64))
+    g.update(origins.astype(np.float32), ends.astype(np.float32), hit.astype(np.uint8))
+    replica.apply_delta(*g.delta())
+    replica.apply_delta(*g.delta(g.update(origins, ends, ~hit)), trust_vertex_bits=True)
+    replica.update(origins, ends, hit)  # rebuilds the counts, then merges
+    traversal.traverse_marked_cells_grid_units(origins, ends, g.shape, g._clearable)
+    assert [len(k.signatures) for k in kernels] == before

@@ -449,8 +449,6 @@ def _marked_cover_kernel(u0: np.ndarray, u1: np.ndarray, rows: int, cols: int, i
     interior = inset >= 0.0
     d = inset
     off_a = d if interior else 0.0
-    # Bounds the rounding of the minor coordinates (a few ulp of the box's extent, 3B + 1).
-    tol = 2.0 ** -30 * (4.0 * box + 4.0)
     off_b = -d if interior else -0.0
     cap = out.size
     m = 0
@@ -499,26 +497,9 @@ def _marked_cover_kernel(u0: np.ndarray, u1: np.ndarray, rows: int, cols: int, i
             da = math.ldexp(da, -e)
             db = math.ldexp(db, -e)
         safe_da = 1.0 if da == 0.0 else da
-        slope = db / safe_da
         n_strips = int(count)
         for j in range(n_strips):
             major = float(j) + c_lo
-            # A cheap superset first: the minor coordinate by one multiply (off the exact one by
-            # far less than ``tol``) and the cells around it. Most strips have none marked
-            # (a merge marks only evidence and unknown cells) and skip the exact arithmetic.
-            pa = (min(max(major, amin), amax) - a_base) * slope + b_base
-            pb = (min(max(major + 1.0, amin), amax) - a_base) * slope + b_base
-            q_lo = max(np.floor(min(pa, pb) - tol) - 1.0, 0.0)
-            q_hi = min(np.floor(max(pa, pb) + tol), n_minor - 1.0)
-            if not q_lo <= q_hi:
-                continue
-            hot = False
-            base = int(major) * s_major
-            for q in range(int(q_lo), int(q_hi) + 1):
-                if marked[base + q * s_minor]:
-                    hot = True
-            if not hot:
-                continue
             # The strip's piece, clipped to the segment: closed [c, c + 1], interior
             # (c + d, c + 1 - d) (adding off_a = +0.0 and off_b = -0.0 leaves a value as it is).
             ya = min(max(major + off_a, amin), amax)

@@ -59,6 +59,12 @@ grid units away). Every floating-point operation on a boundary value is elementw
 reduction, no reassociation), so the result does not depend on the layout of the arrays or
 on which rays share a batch.
 
+Compiled: the map merge's :func:`traverse_marked_cells_grid_units` is a numba kernel that
+does these very operations, ray by ray and strip by strip, so it returns the cells of the
+numpy version (kept as :func:`traverse_marked_cells_grid_units_numpy`, the tests' oracle);
+the other entry points are numpy. The kernel is cached on disk and loaded by
+:func:`warm_up` (the fork server's preload, through :func:`fleet.grid.warm_up`).
+
 Coordinates: world ``(x, y)`` in metres, cell ``(row, col)`` with
 ``row = floor((y - origin_y) / R)``, ``col = floor((x - origin_x) / R)``, flat index
 ``row * cols + col``. Cells outside ``shape`` are dropped.

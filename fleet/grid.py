@@ -325,11 +325,9 @@ class GridGraph:
         self._dr, self._dc = disk_offsets(self.inflation_radius_m, self.resolution_m)
         rows, cols = self.shape
         kr = int(np.abs(self._dr).max(initial=0))
-        self._kr = kr
-        self._disk_flat = self._dr * cols + self._dc  # the disk as flat-index offsets
         self.inside = np.zeros(self.shape, dtype=bool)
         self.inside[kr: rows - kr, kr: cols - kr] = True
-        self._inside_flat = self.inside.reshape(-1)
+        self._inside_flat = self.inside.reshape(-1)  # a view, as the kernels take it
         self.near = count_near(self._evidence_of(self.occ, self.known), self._dr, self._dc)
         self.vertices = (self.near == 0) & self.known & self.inside
         # Cells a free pass would change (derived: occ | ~known).

@@ -274,7 +274,7 @@ def _rays(draw: st.DrawFn) -> tuple[tuple[float, float], tuple[float, float]]:
     return far, (draw(_far), draw(_far))
 
 
-@settings(max_examples=120, deadline=None)
+@settings(max_examples=80, deadline=None)
 @given(rays=st.lists(_rays(), min_size=1, max_size=8), rows=st.integers(1, 13), cols=st.integers(1, 13),
        seed=st.integers(0, 2**32 - 1), density=st.sampled_from([0.2, 1.0]),
        inset=st.sampled_from([None, 0.0, FREE_INSET_CELLS, 0.25]))

@@ -65,7 +65,7 @@ class SpaceTimeParams:
     #: Reservations beginning later than this after the plan's start are ignored.
     window_ticks: int = 600
     #: Search states expanded at most; beyond, the plan fails (the caller falls back).
-    max_expansions: int = 40_000
+    max_expansions: int = 15_000
     #: A reservation that covers the start cell at the start tick counts there only this many
     #: ticks later (the robot cannot be anywhere else now); None: never (the whole interval
     #: is ignored).

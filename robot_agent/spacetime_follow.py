@@ -41,6 +41,9 @@ from robot_agent.traffic import Neighbour, priority_key
 
 #: Space-time replans of one robot are at least this many ticks apart (bounds the work per tick).
 MIN_REPLAN_TICKS = 10
+#: After a plan that found nothing (the robot drives its plan alone meanwhile), the next try
+#: is at least this many ticks later.
+FAILED_REPLAN_TICKS = 30
 
 
 @dataclass
@@ -184,10 +187,13 @@ class SpaceTimeFollower:
                     dur = np.where(diag, self.params.diagonal_ticks, self.params.cardinal_ticks)
                     self._waits = bool(np.any(np.diff(got.ticks) > dur))
                     break
-            if out is not None or "expansions" in got.reason or not boxed:
-                break  # found, out of budget, or the box was the whole graph already
+            if out is not None or not got.reason.startswith("goal") or not boxed:
+                break  # found, out of budget, blocked by reservations, or the box was the whole graph
         self.plans += 1
         if out is None:
+            # A failed search is the costly one (it runs to its budget or exhausts what the
+            # reservations leave): the next try waits longer than a replan.
+            self._last_plan = tick + FAILED_REPLAN_TICKS - MIN_REPLAN_TICKS
             self.failures += 1
             self._truncated = False
             return None

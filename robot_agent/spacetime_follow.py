@@ -4,16 +4,23 @@
 (:meth:`SpaceTimeFollower.observe`, :meth:`SpaceTimeFollower.must_replan`) and when it plans
 (:meth:`SpaceTimeFollower.plan`). The plan itself is :func:`robot_agent.spacetime.plan_spacetime`.
 
-* The robots a robot plans against are its neighbours that rank **above** it in the traffic
-  rule's total order (``priority_key``), with the path each published (``robot/N/path``) and
-  that path's ticks. An untimed path (a reactive robot) is taken as driven on from its hold
-  at v_max; a neighbour without a known path holds its way-point through the window.
+* The robots a robot plans against are those within ``traffic.spacetime_radius_m`` (not
+  only R_C) that rank **above** it in the traffic rule's total order (``priority_key``),
+  with the path each published (``robot/N/path``) and that path's ticks. An untimed path (a
+  reactive robot) is taken as driven on from its hold at v_max; a neighbour without a known
+  path holds its way-point through the window.
 * Parked neighbours (lower in the order, not going anywhere) are held forever: the plan goes
   round them where it can, and through them (the deadlock rule makes them move) where not.
-* It replans when the set of higher-ranked robots or one of their paths changed, when one of
-  them fell further behind its timing than the slack, when it fell behind its own timing by
-  more than the slack (so that what it publishes stays true; only with neighbours in range), and when a plan that reached
-  past the window has used half of it. At most once per :data:`MIN_REPLAN_TICKS`.
+* With nobody above, there is no search: the brain drives the static smoothed path, timed
+  at v_max by :meth:`SpaceTimeFollower.pace`. A found plan is straightened between its waits
+  where that stays clear of the reservations (:meth:`SpaceTimeFollower.straighten`).
+* It replans when the set of higher-ranked robots changed, when one of their paths changed
+  or one of them fell further behind its timing than the slack (unless its plan has no wait
+  and is still clear of them, and the rule does not refuse it), when it fell behind its own
+  timing by more than the slack (so that what it publishes stays true; only with neighbours
+  in range, and not on a path timed at v_max), and when a plan that reached past the window
+  has used half of it. At most once per :data:`MIN_REPLAN_TICKS`, and
+  :data:`FAILED_REPLAN_TICKS` after a failed plan.
 """
 
 from __future__ import annotations

@@ -35,7 +35,7 @@ sys.path.insert(0, str(ROOT))
 import numpy as np  # noqa: E402
 
 from benchmarks.traffic_reference import (  # noqa: E402
-    cbs, inflated_vertices, long_corridor, lower_bounds_s, warehouse)
+    cbs, inflated_vertices, long_corridor, lower_bounds_s, prioritized, small_warehouse, warehouse)
 from fleet.config import load_config  # noqa: E402
 from fleet.mapio import read_ros_map  # noqa: E402
 from fleet.scenario import Scenario, load_scenario  # noqa: E402
@@ -94,6 +94,33 @@ def _run(sc: Scenario, planner: str, limit_s: float, seed: int) -> dict:
     }
 
 
+def small(seeds: list[int], sizes: list[int], nodes: int, seconds: float) -> None:
+    """Plans only, on warehouses small enough for CBS (cells one robot wide, separation 1.5
+    cells): the product's prioritized planning in the rule's order beside the CBS optimum."""
+    params = SpaceTimeParams(2, 3)
+    print("\n# small warehouses, plans only (robot_agent.spacetime in id order beside makespan-optimal CBS)")
+    head = "| robots | seed | CBS makespan (ticks) | CBS nodes | prioritized makespan (ticks) | x CBS |"
+    print(head)
+    print("|" + "|".join("---" for _ in range(head.count("|") - 1)) + "|")
+    ratios = []
+    gave_up = 0
+    for n in sizes:
+        for seed in seeds:
+            v, starts, goals = small_warehouse(n, seed)
+            res = cbs(v, starts, goals, params, 1.5, max_nodes=nodes, max_seconds=seconds)
+            pr = prioritized(v, starts, goals, params, 1.5)
+            ratio = pr / res.makespan_ticks if res.ok and pr is not None else None
+            if ratio is not None:
+                ratios.append(ratio)
+            gave_up += not res.ok
+            print(f"| {n} | {seed} | {res.makespan_ticks if res.ok else '- (' + res.reason + ')'} | {res.nodes} | "
+                  f"{pr if pr is not None else 'no plan'} | {f'{ratio:.2f}' if ratio is not None else '-'} |", flush=True)
+    if ratios:
+        print(f"# CBS optimum found on {len(ratios)} instances (gave up on {gave_up}); prioritized / optimum: "
+              f"max {max(ratios):.2f}, mean {sum(ratios) / len(ratios):.3f}, "
+              f"{sum(r > 1.25 for r in ratios)} above 1.25")
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", default="0")
@@ -105,8 +132,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--cbs-nodes", type=int, default=3000)
     ap.add_argument("--cbs-seconds", type=float, default=30.0)
     ap.add_argument("--cbs-max-robots", type=int, default=4)
+    ap.add_argument("--small-seeds", default="",
+                    help="seeds of the small plan-only warehouses beside CBS (e.g. 0-9 as 0,1,...); none: skipped")
+    ap.add_argument("--small-sizes", default="2,3,4")
     args = ap.parse_args(argv)
     seeds = [int(s) for s in args.seeds.split(",") if s]
+    if args.small_seeds:
+        small([int(s) for s in args.small_seeds.split(",")], [int(s) for s in args.small_sizes.split(",")],
+              args.cbs_nodes, args.cbs_seconds)
+        if not args.scenarios and not args.sizes:
+            return 0
     cfg = load_config(None)
     d = design_controller(cfg)
     sep = 2 * (d.safety.tube_m + d.b + cfg.robot.footprint_radius_m) + 2 * cfg.grid.resolution_m

@@ -37,9 +37,11 @@ from fleet.scenario import RobotSpec, Scenario, TaskList
 from robot_agent.spacetime import (
     SpaceTimeParams,
     TableReservations,
+    TimedPath,
     conflicts,
     distance_map,
     plan_spacetime,
+    reservations_from_paths,
 )
 
 RES = 0.05
@@ -258,3 +260,47 @@ def cbs(v: np.ndarray, starts: list[tuple[int, int]], goals: list[tuple[int, int
             counter += 1
             heapq.heappush(heap, (cost(new_ps), counter, new_cons, new_ps))
     return CBSResult(False, nodes=nodes, reason="no solution")
+
+
+# ----------------------------------------------------------------------------- small instances
+def small_warehouse(n_robots: int, seed: int, aisles: int = 4, aisle_len: int = 5) -> tuple[
+        np.ndarray, list[tuple[int, int]], list[tuple[int, int]]]:
+    """A warehouse small enough for CBS, in cells one robot wide: ``aisles`` one-cell aisles
+    ``aisle_len`` long between two three-cell cross-aisles (two robots pass there at a
+    separation of 1.5 cells); robots start at random cells of one cross-aisle's outer row (each
+    at random in either; every other cell, so starts are apart) and go to random cells of the
+    opposite one's (seeded). Returns
+    (vertices, starts, goals), cells (row, col)."""
+    rng = np.random.default_rng(seed)
+    cols = 3 * aisles + 1
+    rows = aisle_len + 6
+    v = np.zeros((rows, cols), dtype=bool)
+    v[0:3, :] = True
+    v[rows - 3:rows, :] = True
+    for k in range(aisles):
+        v[3:rows - 3, 3 * k + 1] = True
+    # Every other cell of a row, so that no two starts (or goals) are within the separation.
+    top = [(0, c) for c in range(0, cols, 2)]
+    bottom = [(rows - 1, c) for c in range(0, cols, 2)]
+    down = rng.random(n_robots) < 0.5
+    s_top, s_bot, g_top, g_bot = (rng.choice(len(top), n_robots, replace=False) for _ in range(4))
+    starts = [top[s_top[i]] if down[i] else bottom[s_bot[i]] for i in range(n_robots)]
+    goals = [bottom[g_bot[i]] if down[i] else top[g_top[i]] for i in range(n_robots)]
+    return v, starts, goals
+
+
+def prioritized(v: np.ndarray, starts: list[tuple[int, int]], goals: list[tuple[int, int]],
+                params: SpaceTimeParams, separation_cells: float) -> int | None:
+    """The makespan (ticks) of the product's prioritized planning: robot i plans with
+    :func:`robot_agent.spacetime.plan_spacetime` against the timed paths of robots 0..i-1 (the
+    rule's order among moving robots: smaller id first); None when a robot finds no plan."""
+    plans = []
+    for s, g in zip(starts, goals):
+        res = reservations_from_paths([TimedPath(p.cells[:, ::-1].astype(float), p.ticks) for p in plans], [],
+                                      origin_xy_m=(-0.5, -0.5), resolution_m=1.0, separation_m=separation_cells,
+                                      now=0, slack_ticks=0, window_ticks=10**6)
+        got = plan_spacetime(v, s, g, 0, res, replace(params, window_ticks=10**6, max_expansions=10**6))
+        if not got.ok:
+            return None
+        plans.append(got)
+    return max(int(p.ticks[-1]) for p in plans)

@@ -194,8 +194,10 @@ class SpaceTimeFollower:
                     dur = np.where(diag, self.params.diagonal_ticks, self.params.cardinal_ticks)
                     self._waits = bool(np.any(np.diff(got.ticks) > dur))
                     break
-            if out is not None or not got.reason.startswith("goal") or not boxed:
-                break  # found, out of budget, blocked by reservations, or the box was the whole graph
+            if out is not None or "expansions" in got.reason or not boxed:
+                # Found, out of budget, or the box was the whole graph already. A box blocked by
+                # reservations is not the end: the way round (a ring road) may lie outside it.
+                break
         self.plans += 1
         if out is None:
             # A failed search is the costly one (it runs to its budget or exhausts what the

@@ -32,12 +32,14 @@ from typing import Any
 from collections.abc import Mapping
 
 import msgpack
+import numba
 import numpy as np
 from scipy import ndimage
 
 from fleet.errors import MapError
 from fleet.mapio import FREE, OCCUPIED, UNKNOWN, OccupancyMap, grid_units_to_world, world_to_grid_units
 from fleet.traversal import Workspace, traverse_marked_cells_grid_units
+from fleet.traversal import warm_up as warm_up_traversal
 
 #: Bits of the per-cell values in :meth:`GridGraph.delta`.
 BIT_OCC: int = 1
@@ -98,6 +100,138 @@ def count_near(evidence: np.ndarray, dr: np.ndarray, dc: np.ndarray) -> np.ndarr
         else:
             near[-r:] += hs[: rows + r]
     return near.astype(np.int16)
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")  # IEEE division: no zero-divisor checks
+def _set_state_kernel(cells: np.ndarray, new_occ: np.ndarray, new_known: np.ndarray, occ: np.ndarray,
+                      known: np.ndarray, clearable: np.ndarray, near: np.ndarray, vert: np.ndarray,
+                      inside: np.ndarray, cols: int, dr: np.ndarray, dc: np.ndarray, unknown_is_obstacle: bool,
+                      old_ev: np.ndarray, cand: np.ndarray) -> int:  # pragma: no cover - compiled
+    """:meth:`GridGraph._set_state` on the flat state arrays, in place.
+
+    Returns ``k``: the cells whose vertex status changed are ``cand[:k]`` (distinct,
+    unsorted). Scratch from the caller: ``old_ev`` (bool, >= ``cells.size``) and ``cand``
+    (int64, >= ``cells.size * (1 + dr.size)``). The numpy version's steps in its order (every
+    read of the old state before any write, all counts before any vertex), so that the
+    result is the same even for repeated cells; ``tests/fleet/grid_reference.py`` keeps that
+    version as the oracle. Unlike it, only the cells whose count reaches or leaves 0 and
+    those whose known bit changes are candidates (the vertices are derived, so no other
+    cell's status can change).
+    """
+    n = cells.size
+    rows = occ.size // cols
+    m = 0
+    for i in range(n):  # the old evidence, and the cells whose known bit changes
+        c = cells[i]
+        old_ev[i] = occ[c] or (unknown_is_obstacle and not known[c])
+        if known[c] != new_known[i]:
+            cand[m] = c
+            m += 1
+    for i in range(n):
+        c = cells[i]
+        occ[c] = new_occ[i]
+        known[c] = new_known[i]
+        clearable[c] = new_occ[i] or not new_known[i]
+    for i in range(n):  # inflation: every cell within R_F of an evidence flip, counted up or down
+        new_ev = new_occ[i] or (unknown_is_obstacle and not new_known[i])
+        if new_ev == old_ev[i]:
+            continue
+        sign = 1 if new_ev else -1
+        c = cells[i]
+        r = c // cols
+        cc = c - r * cols
+        for k in range(dr.size):
+            tr = r + dr[k]
+            tc = cc + dc[k]
+            if 0 <= tr < rows and 0 <= tc < cols:
+                t = tr * cols + tc
+                before = near[t]
+                near[t] = before + sign
+                # Only a count that reaches or leaves 0 can change a vertex (a cell whose count
+                # ends at 0 from elsewhere, or leaves it, passes through such a step).
+                if before == 0 or before + sign == 0:
+                    cand[m] = t
+                    m += 1
+    n_changed = 0
+    for i in range(m):  # new vertex = near == 0 & known & inside; changed ones packed in front
+        t = cand[i]
+        new_v = near[t] == 0 and known[t] and inside[t]
+        if vert[t] != new_v:
+            vert[t] = new_v
+            cand[n_changed] = t
+            n_changed += 1
+    return n_changed
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")  # IEEE division: no zero-divisor checks
+def _free_and_hits_kernel(free: np.ndarray, ends: np.ndarray, hit: np.ndarray, rows: int, cols: int,
+                          occ: np.ndarray, known: np.ndarray, protect: np.ndarray, mark: np.ndarray,
+                          out_free: np.ndarray, out_hit: np.ndarray) -> tuple[int, int]:  # pragma: no cover
+    """The state changes of a merge, from its free cells and its returns (grid units, (x, y)).
+
+    Writes the distinct ``free`` cells that are neither a hit cell of the batch
+    (:func:`hit_cells_grid_units` of the ends with ``hit``) nor in ``protect`` to
+    ``out_free`` (room for ``free.size``), and the distinct hit cells not yet known occupied
+    to ``out_hit`` (room for 4 per ray); returns how many of each, unsorted. ``mark``
+    (uint8, one per cell) is all 0 on entry and on return.
+    """
+    n_all = 0  # every distinct hit cell, first
+    for i in range(ends.shape[0]):
+        if not hit[i]:
+            continue
+        x = ends[i, 0]
+        y = ends[i, 1]
+        col_hi = np.floor(x)
+        row_hi = np.floor(y)
+        # On a line (the point is a whole number) the cell below or to the left too.
+        col_lo = col_hi - 1.0 if col_hi == x else col_hi
+        row_lo = row_hi - 1.0 if row_hi == y else row_hi
+        for c in (col_lo, col_hi):
+            for r in (row_lo, row_hi):
+                if c >= 0 and c < cols and r >= 0 and r < rows:
+                    cell = int(r) * cols + int(c)
+                    if mark[cell] == 0:
+                        mark[cell] = 1
+                        out_hit[n_all] = cell
+                        n_all += 1
+    for i in range(protect.size):
+        mark[protect[i]] |= 2
+    n_free = 0
+    for i in range(free.size):
+        cell = free[i]
+        if mark[cell] == 0:
+            mark[cell] = 4
+            out_free[n_free] = cell
+            n_free += 1
+    # Back to all 0: every marked cell is a hit, protected or free one.
+    for i in range(n_free):
+        mark[out_free[i]] = 0
+    for i in range(protect.size):
+        mark[protect[i]] = 0
+    n_hit = 0
+    for i in range(n_all):  # and of the hit cells, those not yet known occupied
+        cell = out_hit[i]
+        mark[cell] = 0
+        if not occ[cell] or not known[cell]:
+            out_hit[n_hit] = cell
+            n_hit += 1
+    return n_free, n_hit
+
+
+def warm_up() -> None:
+    """Compile the merge's kernels (this module's and :mod:`fleet.traversal`'s), or load them
+    from numba's on-disk cache (``fleet/__pycache__``).
+
+    Called once by the fork server before it forks the fleet's processes, so that no child
+    compiles; the argument types are exactly those of :meth:`GridGraph._set_state`.
+    """
+    warm_up_traversal()
+    one = np.zeros(1, dtype=np.int64)
+    flag = np.zeros(1, dtype=np.bool_)
+    _set_state_kernel(one, flag, flag, flag.copy(), flag.copy(), flag.copy(), np.zeros(1, dtype=np.int16),
+                      flag.copy(), flag.copy(), 1, one, one, True, flag.copy(), np.zeros(2, dtype=np.int64))
+    _free_and_hits_kernel(np.zeros(0, dtype=np.int64), np.zeros((1, 2)), flag, 1, 1, flag, flag,
+                          np.zeros(0, dtype=np.int64), np.zeros(1, dtype=np.uint8), one.copy(), np.zeros(4, np.int64))
 
 
 def hit_cells_grid_units(ends: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
@@ -191,16 +325,15 @@ class GridGraph:
         self._dr, self._dc = disk_offsets(self.inflation_radius_m, self.resolution_m)
         rows, cols = self.shape
         kr = int(np.abs(self._dr).max(initial=0))
-        self._kr = kr
-        self._disk_flat = self._dr * cols + self._dc  # the disk as flat-index offsets
         self.inside = np.zeros(self.shape, dtype=bool)
         self.inside[kr: rows - kr, kr: cols - kr] = True
+        self._inside_flat = self.inside.reshape(-1)  # a view, as the kernels take it
         self.near = count_near(self._evidence_of(self.occ, self.known), self._dr, self._dc)
         self.vertices = (self.near == 0) & self.known & self.inside
         # Cells a free pass would change (derived: occ | ~known).
         self._clearable = self.occ | ~self.known
-        self._scratch = np.zeros(self.n_cells, dtype=bool)
-        self._work = Workspace()  # the traversal's scratch arrays, reused merge after merge
+        self._marks = np.zeros(self.n_cells, dtype=np.uint8)  # all 0 between merges (_free_and_hits_kernel)
+        self._work = Workspace()  # the traversal's and the inflation's buffers, reused merge after merge
         self._near_stale = False
         # Cells whose (occ, known) changed since the last delta(): what replicas need.
         self._pending: list[np.ndarray] = []
@@ -275,54 +408,20 @@ class GridGraph:
             self._near_stale = False
 
     def _set_state(self, cells: np.ndarray, new_occ: np.ndarray, new_known: np.ndarray) -> np.ndarray:
-        """Set (occ, known) of distinct ``cells``; update near/vertices; return changed vertices."""
+        """Set (occ, known) of distinct flat ``cells`` (int64); update near/vertices; return the
+        changed vertices (flat int64, sorted, distinct). Compiled (:func:`_set_state_kernel`)."""
         self._ensure_near()
-        occ = self.occ.reshape(-1)
-        known = self.known.reshape(-1)
-        near = self.near.reshape(-1)
-        vert = self.vertices.reshape(-1)
-        cells = np.asarray(cells, dtype=np.int64)
+        cells = np.ascontiguousarray(cells, dtype=np.int64).reshape(-1)
         if cells.size == 0:
             return np.zeros(0, dtype=np.int64)
-        old_ev = occ[cells] | (self.unknown_is_obstacle & ~known[cells])
-        known_changed = cells[known[cells] != new_known]
-        occ[cells] = new_occ
-        known[cells] = new_known
-        self._clearable.reshape(-1)[cells] = new_occ | ~new_known
-        new_ev = new_occ | (self.unknown_is_obstacle & ~new_known)
-        flip = old_ev != new_ev
-        cand = [known_changed]
-        if flip.any():
-            fc = cells[flip]
-            sign = np.where(new_ev[flip], 1, -1).astype(np.int16)
-            rows, cols = self.shape
-            kr = self._kr
-            r = fc // cols
-            c = fc - r * cols
-            if r.min() >= kr and r.max() < rows - kr and c.min() >= kr and c.max() < cols - kr:
-                # Every disk lies wholly in the grid (the usual case): flat offsets, no clipping.
-                targets = (fc[:, None] + self._disk_flat[None, :]).reshape(-1)
-                np.add.at(near, targets, np.repeat(sign, self._disk_flat.size))
-            else:
-                tr = r[:, None] + self._dr[None, :]
-                tc = c[:, None] + self._dc[None, :]
-                ok = (tr >= 0) & (tr < rows) & (tc >= 0) & (tc < cols)
-                targets = (tr * cols + tc)[ok]
-                np.add.at(near, targets, np.broadcast_to(sign[:, None], ok.shape)[ok])
-            cand.append(targets)
-        cand_all = np.concatenate(cand)
-        if cand_all.size == 0:
-            return np.zeros(0, dtype=np.int64)
-        # new vertex = near == 0 & known & inside; most candidates are near evidence, so
-        # look up known and inside only where near == 0.
-        new_v = near[cand_all] == 0
-        zero = np.flatnonzero(new_v)
-        zc = cand_all[zero]
-        new_v[zero] = known[zc] & self.inside.reshape(-1)[zc]
-        diff = np.flatnonzero(vert[cand_all] != new_v)
-        changed = cand_all[diff]
-        vert[changed] = new_v[diff]
-        return unique_cells(changed)
+        old_ev = self._work.buffer("old_ev", cells.size, np.bool_)
+        cand = self._work.buffer("cand", cells.size * (1 + self._dr.size), np.int64)
+        k = _set_state_kernel(
+            cells, np.ascontiguousarray(new_occ, dtype=np.bool_).reshape(-1),
+            np.ascontiguousarray(new_known, dtype=np.bool_).reshape(-1), self.occ.reshape(-1),
+            self.known.reshape(-1), self._clearable.reshape(-1), self.near.reshape(-1), self.vertices.reshape(-1),
+            self._inside_flat, self.shape[1], self._dr, self._dc, self.unknown_is_obstacle, old_ev, cand)
+        return np.sort(cand[:k])  # a copy: the buffer is reused
 
     def update_state(self, origins: np.ndarray, ends: np.ndarray, hit: np.ndarray,
                      free_margin_m: float = 0.0, protect: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -361,24 +460,17 @@ class GridGraph:
         # the simulated caster reports no hit there). docs/grid.md, "Update rules".
         free = traverse_marked_cells_grid_units(u0, u1_free, self.shape, clearable, self._work,
                                                 inset=FREE_INSET_CELLS)
-        hit_cells = hit_cells_grid_units(u1[hit], self.shape)
-
         # Free = Gamma minus every hit cell of the batch: that removes each ray's own hit
         # cell and makes a hit win over a free pass in the same merge, whichever robot saw it.
-        if hit_cells.size and free.size:
-            mark = self._scratch
-            mark[hit_cells] = True
-            free = free[~mark[free]]
-            mark[hit_cells] = False  # the scratch buffer is all-False between calls
-        if protect is not None and protect.size and free.size:
-            mark = self._scratch
-            mark[protect] = True
-            free = free[~mark[free]]
-            mark[protect] = False
-        free_ch = unique_cells(free)
-        occ = self.occ.reshape(-1)
-        known = self.known.reshape(-1)
-        hit_ch = unique_cells(hit_cells[~occ[hit_cells] | ~known[hit_cells]])
+        # Hit cells are those of hit_cells_grid_units; the ones already known occupied are no change.
+        u1 = np.ascontiguousarray(u1)
+        out_free = self._work.buffer("free", free.size, np.int64)
+        out_hit = self._work.buffer("hit", 4 * u1.shape[0], np.int64)
+        keep = np.zeros(0, dtype=np.int64) if protect is None else np.ascontiguousarray(protect, dtype=np.int64)
+        n_free, n_hit = _free_and_hits_kernel(free, u1, np.ascontiguousarray(hit), self.shape[0], self.shape[1], self.occ.reshape(-1),
+                                              self.known.reshape(-1), keep, self._marks, out_free, out_hit)
+        free_ch = np.sort(out_free[:n_free])  # copies: the buffers are reused
+        hit_ch = np.sort(out_hit[:n_hit])
         cells = np.concatenate([free_ch, hit_ch])
         if cells.size == 0:
             return np.zeros(0, dtype=np.int64), cells

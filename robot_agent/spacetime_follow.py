@@ -4,16 +4,23 @@
 (:meth:`SpaceTimeFollower.observe`, :meth:`SpaceTimeFollower.must_replan`) and when it plans
 (:meth:`SpaceTimeFollower.plan`). The plan itself is :func:`robot_agent.spacetime.plan_spacetime`.
 
-* The robots a robot plans against are its neighbours that rank **above** it in the traffic
-  rule's total order (``priority_key``), with the path each published (``robot/N/path``) and
-  that path's ticks. An untimed path (a reactive robot) is taken as driven on from its hold
-  at v_max; a neighbour without a known path holds its way-point through the window.
+* The robots a robot plans against are those within ``traffic.spacetime_radius_m`` (not
+  only R_C) that rank **above** it in the traffic rule's total order (``priority_key``),
+  with the path each published (``robot/N/path``) and that path's ticks. An untimed path (a
+  reactive robot) is taken as driven on from its hold at v_max; a neighbour without a known
+  path holds its way-point through the window.
 * Parked neighbours (lower in the order, not going anywhere) are held forever: the plan goes
   round them where it can, and through them (the deadlock rule makes them move) where not.
-* It replans when the set of higher-ranked robots or one of their paths changed, when one of
-  them fell further behind its timing than the slack, when it fell behind its own timing by
-  more than the slack (so that what it publishes stays true; only with neighbours in range), and when a plan that reached
-  past the window has used half of it. At most once per :data:`MIN_REPLAN_TICKS`.
+* With nobody above, there is no search: the brain drives the static smoothed path, timed
+  at v_max by :meth:`SpaceTimeFollower.pace`. A found plan is straightened between its waits
+  where that stays clear of the reservations (:meth:`SpaceTimeFollower.straighten`).
+* It replans when the set of higher-ranked robots changed, when one of their paths changed
+  or one of them fell further behind its timing than the slack (unless its plan has no wait
+  and is still clear of them, and the rule does not refuse it), when it fell behind its own
+  timing by more than the slack (so that what it publishes stays true; only with neighbours
+  in range, and not on a path timed at v_max), and when a plan that reached past the window
+  has used half of it. At most once per :data:`MIN_REPLAN_TICKS`, and
+  :data:`FAILED_REPLAN_TICKS` after a failed plan.
 """
 
 from __future__ import annotations
@@ -41,6 +48,9 @@ from robot_agent.traffic import Neighbour, priority_key
 
 #: Space-time replans of one robot are at least this many ticks apart (bounds the work per tick).
 MIN_REPLAN_TICKS = 10
+#: After a plan that found nothing (the robot drives its plan alone meanwhile), the next try
+#: is at least this many ticks later.
+FAILED_REPLAN_TICKS = 30
 
 
 @dataclass
@@ -75,8 +85,9 @@ class SpaceTimeFollower:
     def __post_init__(self) -> None:
         dt = self.cfg.controller.sample_time_s
         card, diag = step_ticks(self.cfg.grid.resolution_m, self.cfg.robot.v_max_mps, dt)
-        self.params = SpaceTimeParams(card, diag, window_ticks=max(1, round(self.cfg.traffic.spacetime_window_s / dt)))
         self.slack = round(self.cfg.traffic.spacetime_slack_s / dt)
+        self.params = SpaceTimeParams(card, diag, window_ticks=max(1, round(self.cfg.traffic.spacetime_window_s / dt)),
+                                      start_grace_ticks=self.slack)
         self.tick_m = self.cfg.robot.v_max_mps * dt
 
     # ------------------------------------------------------------------ every tick
@@ -111,21 +122,26 @@ class SpaceTimeFollower:
         self.higher = higher
 
     def must_replan(self, tick: int, planned_tick: int, route_points: np.ndarray, route_ticks: np.ndarray | None,
-                    index: int, paced: bool = False) -> bool:
+                    index: int, paced: bool = False, refused: bool = False) -> bool:
         """Whether this robot should plan again now (see the module docstring).
 
         ``route_points`` (n, 2) (m) and ``route_ticks`` (n,) the path it follows (ticks None:
         untimed), ``index`` the way-point it holds, ``paced``: the ticks are the path driven at
-        v_max with nobody above (being late on them is no reason to replan)."""
+        v_max with nobody above (being late on them is no reason to replan), ``refused``: the
+        rule refuses it its next way-point now (a plan it cannot follow is replanned on any
+        change above)."""
         if tick - self._last_plan < MIN_REPLAN_TICKS:
             return False
-        changed = set(self.higher) != set(self._used) or any(
-            h.source is not self._used[rid][0] or h.lag > self._used[rid][1] + self.slack
-            for rid, h in self.higher.items())
+        if set(self.higher) != set(self._used):
+            return True  # another robot above: plan against it
+        changed = any(h.source is not self._used[rid][0] or h.lag > self._used[rid][1] + self.slack
+                      for rid, h in self.higher.items())
         if changed:
-            # A plan without waits that is still clear of what the robots above publish now
-            # cannot get much better; keeping it spares the robots below a cascade of replans.
-            if route_ticks is None or self._waits or not self._still_clear(tick, route_points, route_ticks, index):
+            # The same robots above with new paths or timing: a plan without waits that is
+            # still clear of what they publish now cannot get much better; keeping it spares
+            # the robots below a cascade of replans.
+            if (route_ticks is None or self._waits or refused
+                    or not self._still_clear(tick, route_points, route_ticks, index)):
                 return True
             self._used = {rid: (h.source, h.lag) for rid, h in self.higher.items()}
         if route_ticks is None or paced or not self.heard:
@@ -179,9 +195,14 @@ class SpaceTimeFollower:
                     self._waits = bool(np.any(np.diff(got.ticks) > dur))
                     break
             if out is not None or "expansions" in got.reason or not boxed:
-                break  # found, out of budget, or the box was the whole graph already
+                # Found, out of budget, or the box was the whole graph already. A box blocked by
+                # reservations is not the end: the way round (a ring road) may lie outside it.
+                break
         self.plans += 1
         if out is None:
+            # A failed search is the costly one (it runs to its budget or exhausts what the
+            # reservations leave): the next try waits longer than a replan.
+            self._last_plan = tick + FAILED_REPLAN_TICKS - MIN_REPLAN_TICKS
             self.failures += 1
             self._truncated = False
             return None

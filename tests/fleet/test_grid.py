@@ -7,10 +7,14 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from fleet import grid as grid_module
+from fleet import traversal
 from fleet.errors import MapError
 from fleet.grid import BIT_VERTEX, FREE_INSET_CELLS, GridGraph, unique_cells
+from fleet.launch.up import PRELOAD
 from fleet.mapio import FREE, OCCUPIED, UNKNOWN, OccupancyMap
 from fleet.traversal import traverse
+from tests.fleet.grid_reference import set_state_numpy, update_state_numpy
 
 RES = 0.25
 ORIGIN = (-1.0, -2.0)
@@ -383,3 +387,84 @@ def test_hit_on_a_face_marks_the_wall_from_either_side_and_grazing_rays_keep_it(
              np.zeros(3, bool))
     assert g.occ[20, 10:30].all()
     assert g.known[19, 4:36].all() and not g.occ[19].any()  # the cells beside the rays are seen
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), r_f=st.sampled_from([0.0, 0.1, 0.25, 0.4]), uio=st.booleans(),
+       rows=st.integers(1, 20), cols=st.integers(1, 20), repeat=st.booleans())
+def test_compiled_state_update_matches_the_numpy_oracle(seed, r_f, uio, rows, cols, repeat) -> None:
+    """The compiled evidence and inflation update (_set_state) against the numpy one it
+    replaced: the same vertex changes and the same occ, known, near, vertices and clearable
+    cells, on random maps and changes (disks in the grid and clipped at its edge; cells
+    repeated in one call too, where the numpy semantics are last write wins)."""
+    rng = np.random.default_rng(seed)
+    m = random_map(rng, rows, cols, 0.1, 0.3)
+    g = GridGraph.from_occupancy(m, r_f, unknown_is_obstacle=uio)
+    ref = GridGraph.from_occupancy(m, r_f, unknown_is_obstacle=uio)
+    for _ in range(4):
+        n = int(rng.integers(0, rows * cols + 1))
+        cells = rng.choice(rows * cols, size=n, replace=repeat).astype(np.int64)
+        if repeat:  # last write wins for a repeated cell: give its copies the same new state
+            cells = np.sort(cells)
+        new_occ = rng.random(n) < 0.3
+        new_known = rng.random(n) < 0.8
+        if repeat:
+            first = np.searchsorted(cells, cells)
+            new_occ, new_known = new_occ[first], new_known[first]
+        got = g._set_state(cells, new_occ, new_known)
+        want = set_state_numpy(ref, cells, new_occ, new_known)
+        assert got.dtype == np.int64
+        np.testing.assert_array_equal(got, want)
+        for name in ("occ", "known", "near", "vertices", "_clearable"):
+            np.testing.assert_array_equal(getattr(g, name), getattr(ref, name), err_msg=name)
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), r_f=st.sampled_from([0.1, 0.25, 0.4]), uio=st.booleans(),
+       margin=st.sampled_from([0.0, 0.03]), protected=st.booleans(), lattice=st.booleans())
+def test_compiled_merge_matches_the_numpy_merge(seed, r_f, uio, margin, protected, lattice) -> None:
+    """update_state (compiled traversal, hit cells and state update) against the numpy merge it
+    replaced, batch after batch: the same changes and the same state. ``lattice``: ends on
+    cell edges and corners (a hit there marks two or four cells)."""
+    rng = np.random.default_rng(seed)
+    m = random_map(rng, 18, 22, 0.1, 0.3)
+    g = GridGraph.from_occupancy(m, r_f, unknown_is_obstacle=uio)
+    ref = GridGraph.from_occupancy(m, r_f, unknown_is_obstacle=uio)
+    for _ in range(3):
+        n = int(rng.integers(1, 40))
+        origins, ends, hit = random_rays(rng, g, n)
+        if lattice:
+            origins = np.array(ORIGIN) + RES * rng.integers(-2, 24, (n, 2)) / 2.0
+            ends = np.array(ORIGIN) + RES * rng.integers(-2, 24, (n, 2)) / 2.0
+        keep = rng.choice(g.n_cells, size=10, replace=False).astype(np.int64) if protected else None
+        got = g.update_state(origins, ends, hit, margin, protect=keep)
+        want = update_state_numpy(ref, origins, ends, hit, margin, protect=keep)
+        for a, b in zip(got, want):
+            assert a.dtype == b.dtype
+            np.testing.assert_array_equal(a, b)
+        for name in ("occ", "known", "near", "vertices", "_clearable"):
+            np.testing.assert_array_equal(getattr(g, name), getattr(ref, name), err_msg=name)
+        assert not g._marks.any()
+    np.testing.assert_array_equal(g.delta()[0], ref.delta()[0])
+
+
+def test_warm_up_compiles_the_types_a_merge_uses() -> None:
+    """After fleet.grid.warm_up (what the fork server calls), merges, deltas and both covers of
+    the traversal add no specialisation: no forked process compiles (fleet/launch/up.py)."""
+    assert "fleet.grid:warm_up" in PRELOAD
+    grid_module.warm_up()
+    kernels = (traversal._marked_cover_kernel, grid_module._set_state_kernel, grid_module._free_and_hits_kernel)
+    before = [len(k.signatures) for k in kernels]
+    assert before == [1, 1, 1]
+    rng = np.random.default_rng(3)
+    m = random_map(rng, 20, 24, 0.1, 0.3)
+    g = GridGraph.from_occupancy(m, 0.5)
+    replica = GridGraph.from_occupancy(m, 0.5)
+    origins, ends, hit = random_rays(rng, g, 30)
+    g.update_state(origins, ends, hit, 0.03, protect=np.array([5, 7], dtype=np.int64))
+    g.update(origins.astype(np.float32), ends.astype(np.float32), hit.astype(np.uint8))
+    replica.apply_delta(*g.delta())
+    replica.apply_delta(*g.delta(g.update(origins, ends, ~hit)), trust_vertex_bits=True)
+    replica.update(origins, ends, hit)  # rebuilds the counts, then merges
+    traversal.traverse_marked_cells_grid_units(origins, ends, g.shape, g._clearable)
+    assert [len(k.signatures) for k in kernels] == before

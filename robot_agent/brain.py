@@ -680,39 +680,45 @@ class RobotBrain:
             return None
         if self.phase == "blocked":
             self.phase = "moving"
+        # Once the deadlock rule has fired on this trip (this robot blocked, or making way), the
+        # reactive plan (with the blocker as a cost) is the fallback until the trip ends.
+        spacetime = self.spacetime if self.spacetime is not None and not self.avoid and self.yielding_to < 0 else None
         timed = None
         paced = False
-        if self.spacetime is not None and not self.avoid and self.yielding_to < 0:
-            # Once the deadlock rule has fired on this trip (this robot blocked, or making
-            # way), the reactive plan (with the blocker as a cost) is the fallback until the
-            # trip ends.
-            if self.spacetime.higher:
-                timed = self.spacetime.plan(tick, self.priority, result, neighbours)
-            else:
-                # Nobody above in range: nothing to wait for, so the smoothed static plan,
-                # timed at v_max (a timed grid path is a staircase paced to whole ticks).
-                self.spacetime.plan_alone(tick)
-                paced = True
+        if spacetime is not None and spacetime.higher:
+            timed = spacetime.plan(tick, self.priority, result, neighbours)
         # The path starts exactly at the way-point held now, not at its cell's centre: on a
         # smoothed, densified path that point is up to sqrt(2)/2 R off the centre, and a jump
         # of w_curr there would add that to ||z - w_curr|| beyond the tube (the start term
         # b + sqrt(2)/2 R holds only for a robot anywhere in its own cell; docs/controller.md,
         # "Replans"). The first shortcut is taken from that point by the same rule.
-        if timed is not None and self.spacetime is not None:
-            # Every way-point of a timed path has its tick; its wait-free runs are straight
-            # where that stays clear of the reservations.
-            way, way_ticks = self.spacetime.straighten(timed)
-        else:
+        way = np.zeros((0, 2))
+        if timed is None:
             here_gu = world_to_grid_units(np.asarray(here, dtype=float), self.grid.origin_xy_m,
                                           self.grid.resolution_m, self.grid.yaw_rad)
             way = path_to_world(self.grid, smooth_path_from(self.grid.vertices, result.cells, here_gu))
+            if spacetime is not None and not spacetime.higher:
+                # Nobody above in range: nothing to wait for, so the smoothed static plan, timed
+                # at v_max (a timed grid path is a staircase paced to whole ticks), unless it
+                # passes a parked robot closer than the separation: a parked robot is only a
+                # cost to the static planner (and none to its line-of-sight shortcuts), a
+                # wall to the space-time one.
+                if spacetime.parked_on(np.concatenate([np.asarray(here, dtype=float).reshape(1, 2), way])):
+                    timed = spacetime.plan(tick, self.priority, result, neighbours)
+                if timed is None:
+                    spacetime.plan_alone(tick)
+                    paced = True
+        if timed is not None and spacetime is not None:
+            # Every way-point of a timed path has its tick; its wait-free runs are straight
+            # where that stays clear of the reservations.
+            way, way_ticks = spacetime.straighten(timed)
         points = np.concatenate([np.asarray(here, dtype=float).reshape(1, 2), way])
         planner = LocalPlanner(points, self.design, self.cfg.grid.resolution_m, grid_yaw_rad=self.grid.yaw_rad)
         ticks = None
         if timed is not None:
             ticks = retime(points, np.concatenate([[tick], way_ticks]), planner.path)
-        elif paced and self.spacetime is not None:
-            ticks = self.spacetime.pace(planner.path, tick)
+        elif paced and spacetime is not None:
+            ticks = spacetime.pace(planner.path, tick)
         # The cells the densified path runs through: a map change there triggers a replan.
         rc = self.grid.world_to_cell(planner.path)
         seg = np.hypot(*np.diff(planner.path, axis=0).T)

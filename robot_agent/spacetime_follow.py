@@ -159,6 +159,22 @@ class SpaceTimeFollower:
         self._waits = False
         self.alone_plans += 1
 
+    def parked_on(self, path_xy: np.ndarray) -> bool:
+        """Whether a parked neighbour holds a point closer than the separation to the polyline
+        ``path_xy`` (n, 2) (m): then the plan must go round it, which only the space-time
+        search does."""
+        if not self.static or len(path_xy) == 0:
+            return False
+        pts = np.asarray(path_xy, dtype=float).reshape(-1, 2)
+        a, b = (pts[:-1], pts[1:]) if len(pts) > 1 else (pts, pts)
+        ab = b - a
+        holds = np.asarray(self.static, dtype=float).reshape(-1, 2)
+        ap = holds[None, :, :] - a[:, None, :]  # (segments, holds, 2)
+        den = np.maximum((ab ** 2).sum(axis=1), 1e-18)[:, None]
+        u = np.clip((ap * ab[:, None, :]).sum(axis=2) / den, 0.0, 1.0)
+        d2 = ((ap - u[:, :, None] * ab[:, None, :]) ** 2).sum(axis=2)
+        return bool((d2 < self.separation_m ** 2).any())
+
     def pace(self, path: np.ndarray, tick: int) -> np.ndarray:
         """The ticks (n,) of a path (n, 2) (m) driven from ``tick`` at v_max: the earliest the
         robot can be at each point, so it is never early, and its lateness shows to the robots

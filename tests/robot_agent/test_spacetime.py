@@ -471,3 +471,14 @@ def test_a_robot_does_not_plan_to_sit_out_a_higher_robots_pass_through_its_start
                                        slack_ticks=0, window_ticks=1000)
     got = plan_spacetime(v, (2, 10), (2, 15), 0, res_away, SpaceTimeParams(2, 3, start_grace_ticks=grace))
     assert got.ok and got.ticks[-1] == 5 * 2
+
+
+def test_a_parked_robot_between_two_way_points_is_on_the_path() -> None:
+    """The smoothed static path's shortcut passes a parked robot between its way-points:
+    that is a path the rule would stop, so the space-time search must go round it."""
+    f, _, _ = _follower()
+    f.static = [(2.0, 1.0)]
+    assert f.parked_on(np.array([[1.0, 1.2], [3.0, 1.2]]))  # 0.2 m from the segment, no way-point near
+    assert not f.parked_on(np.array([[1.0, 2.0], [3.0, 2.0]]))  # 1 m off: clear of the separation
+    f.static = []
+    assert not f.parked_on(np.array([[1.0, 1.2], [3.0, 1.2]]))

@@ -191,16 +191,11 @@ class SpaceTimeFollower:
             return None
         start = (int(result.start_rc[0]), int(result.start_rc[1]))
         goal = (int(result.goal_rc[0]), int(result.goal_rc[1]))
-        higher = list(self.higher.values())
         out = None
         for whole in (False, True):
             dist, boxed = self._distance(start, goal, whole)
             for static in ([self.static, []] if self.static else [[]]):
-                res = reservations_from_paths([h.path for h in higher], static, origin_xy_m=self.grid.origin_xy_m,
-                                              resolution_m=self.grid.resolution_m, separation_m=self.separation_m,
-                                              now=tick, slack_ticks=self.slack, window_ticks=self.params.window_ticks,
-                                              lags=[h.lag for h in higher],
-                                              yaw_rad=getattr(self.grid, "yaw_rad", 0.0))
+                res = self._reservations(tick, static)
                 got = plan_spacetime(self.grid.vertices, start, goal, tick, res, self.params, dist)
                 self.expansions += got.expansions
                 if got.ok:
@@ -228,11 +223,7 @@ class SpaceTimeFollower:
     def _still_clear(self, tick: int, points: np.ndarray, ticks: np.ndarray, index: int) -> bool:
         """Whether the rest of the route, from the way-point held now, keeps clear of the
         reservations of the robots above as they publish them now (the hold model)."""
-        higher = list(self.higher.values())
-        res = reservations_from_paths([h.path for h in higher], self.static, origin_xy_m=self.grid.origin_xy_m,
-                                      resolution_m=self.grid.resolution_m, separation_m=self.separation_m,
-                                      now=tick, slack_ticks=self.slack, window_ticks=self.params.window_ticks,
-                                      lags=[h.lag for h in higher], yaw_rad=getattr(self.grid, "yaw_rad", 0.0))
+        res = self._reservations(tick, self.static)
         rc = self.grid.world_to_cell(np.asarray(points, dtype=float)[index + 1:])
         t = np.maximum(np.asarray(ticks, dtype=np.int64)[index + 1:], tick)
         if len(t) == 0:
@@ -243,6 +234,14 @@ class SpaceTimeFollower:
                 if a <= max(hi, lo) and b >= lo:
                     return False
         return True
+
+    def _reservations(self, tick: int, static: list[tuple[float, float]]) -> DiskReservations:
+        """The reservations of the robots above as they publish them now, and of ``static`` points."""
+        higher = list(self.higher.values())
+        return reservations_from_paths([h.path for h in higher], static, origin_xy_m=self.grid.origin_xy_m,
+                                       resolution_m=self.grid.resolution_m, separation_m=self.separation_m,
+                                       now=tick, slack_ticks=self.slack, window_ticks=self.params.window_ticks,
+                                       lags=[h.lag for h in higher], yaw_rad=getattr(self.grid, "yaw_rad", 0.0))
 
     def straighten(self, timed: SpaceTimeResult) -> tuple[np.ndarray, np.ndarray]:
         """The last plan's way-points after its start (m, 2) (x, y, m) and their ticks (m,):

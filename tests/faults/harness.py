@@ -165,6 +165,7 @@ class FleetRig:
         self._alive_events: list[tuple[float, str, bool]] = []
         self._alive_lock = threading.Lock()
         self._closed = False
+        self._hung: list[str] = []  # processes stop() had to SIGKILL
         self._timer = threading.Timer(max_wall_s, self._hard_timeout)
         self._timer.daemon = True
         self._timer.start()
@@ -289,7 +290,10 @@ class FleetRig:
         return t
 
     def stop(self, names: Sequence[str], timeout_s: float = 15.0) -> dict[str, int | None]:
-        """SIGINT (the clean path) and wait; SIGKILL what does not stop. Returns exit codes."""
+        """SIGINT (the clean path) and wait; SIGKILL what does not stop. Returns exit codes.
+
+        A process that does not stop in time is first asked for its threads' stacks (SIGUSR1,
+        :mod:`fleet.runtime.signals`), which land in its log; :meth:`hung` reports them."""
         chosen = [self.proc(n) for n in names if self.proc(n).alive()]
         for p in chosen:
             os.kill(p.pid, signal.SIGINT)
@@ -298,9 +302,17 @@ class FleetRig:
             try:
                 p.popen.wait(max(0.1, deadline - time.monotonic()))
             except subprocess.TimeoutExpired:
+                os.kill(p.pid, signal.SIGUSR1)
+                time.sleep(1.0)
                 os.killpg(p.pid, signal.SIGKILL)
                 p.popen.wait(5)
+                self._hung.append(p.name)
         return {n: self.proc(n).popen.returncode for n in names}
+
+    def hung(self, lines: int = 80) -> str:
+        """The log tails (with the stacks) of the processes :meth:`stop` had to kill."""
+        return "\n".join(f"--- {n} did not stop on SIGINT; its log ends:\n{self.proc(n).tail(lines)}"
+                         for n in self._hung)
 
     def check_running(self, names: Sequence[str]) -> None:
         for n in names:

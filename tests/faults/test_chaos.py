@@ -140,7 +140,7 @@ def run_chaos(make_rig, chaos_s: float) -> None:  # type: ignore[no-untyped-def]
     codes.update(rig.stop([*(f"robot{r}" for r in ids), "scheduler", "map_server"]))
     time.sleep(0.5)
     codes.update(rig.stop(["recorder"], timeout_s=30))
-    assert all(c == 0 for c in codes.values()), codes
+    assert all(c == 0 for c in codes.values()), f"{codes}\n{rig.hung()}"
     assert "fleet" in read_metadata(str(mcap))
     kinds = {(e.what, "robot" if e.target.startswith("robot") else e.target) for e in events}
     measured = invariants(str(mcap), rig.cfg)

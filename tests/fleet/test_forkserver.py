@@ -86,3 +86,25 @@ def test_a_stop_signal_at_any_moment_of_a_forked_childs_life_is_a_clean_exit(tmp
         assert all(code == 0 for _, code in codes), codes
     finally:
         server.close()
+
+
+def test_sigusr1_prints_every_threads_stack_to_the_log_and_changes_nothing(tmp_path: Path) -> None:
+    # What a test that gives up on a process (tests/faults/harness.py, FleetRig.stop) and an
+    # operator with a stuck process ask for before SIGKILL.
+    server = ForkServer(_env(), tmp_path / "server.log", CLI_ENTRY, PRELOAD)
+    try:
+        log = tmp_path / "router.log"
+        router = server.spawn(["router", "--listen", router_endpoint()], log, _env(), "router")
+        def text() -> str:
+            return log.read_text(errors="replace") if log.exists() else ""
+
+        assert wait_until(lambda: "routing on" in text(), timeout_s=15.0), text()
+        router.send_signal(signal.SIGUSR1)
+        assert wait_until(lambda: "most recent call first" in text(), timeout_s=5.0), text()
+        assert "Current thread" in text() and "run_router" in text(), text()[-2000:]
+        with pytest.raises(subprocess.TimeoutExpired):
+            router.wait(0.5)  # still running
+        router.send_signal(signal.SIGINT)
+        assert router.wait(20) == 0
+    finally:
+        server.close()

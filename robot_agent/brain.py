@@ -227,7 +227,11 @@ class RobotBrain:
             ahead = [self._neighbour(s) for s in statuses if s.robot_id != self.robot_id
                      and in_range(x, y, s.x, s.y, cfg.traffic.spacetime_radius_m)]
             self.spacetime.observe(tick, self.priority, ahead, paths, path_ticks or {})
-            if self.route is not None and not self.avoid and self.spacetime.must_replan(
+            # Only a route that _plan made in space-time is checked: a robot making way (or past
+            # a deadlock on this trip) plans statically, the follower's record of what it
+            # planned against stays as it was, and every tick would look like a change above
+            # (a yielding robot then replanned every tick and never left its way-point).
+            if self.route is not None and not self.avoid and self.yielding_to < 0 and self.spacetime.must_replan(
                     tick, self.route.planned_tick, self.route.planner.path, self.route.ticks, self.route.planner.index,
                     self.route.paced, refused=self.stuck_since is not None):
                 self.need_plan = True

@@ -482,3 +482,51 @@ def test_a_parked_robot_between_two_way_points_is_on_the_path() -> None:
     assert not f.parked_on(np.array([[1.0, 2.0], [3.0, 2.0]]))  # 1 m off: clear of the separation
     f.static = []
     assert not f.parked_on(np.array([[1.0, 1.2], [3.0, 1.2]]))
+
+
+def test_a_robot_making_way_under_space_time_drives_to_its_pocket_without_replanning_each_tick() -> None:
+    """Issue 15, warehouse_8 seed 7: robot 2 planned in space-time against robot 1, then made
+    way for it (the deadlock rule). Its route to the pocket is a static plan, and the
+    space-time follower still held the robots it had planned against: every tick looked like
+    a change above, the route was made anew every tick, and the robot never left its way-point
+    (three robots stood for the rest of the run)."""
+    from fleet.config import load_config
+    from fleet.grid import GridGraph
+    from fleet.mapio import OCCUPIED, OccupancyMap
+    from fleet.messages import RobotState, RobotStatus, Task
+    from robot_agent.brain import RobotBrain
+    from robot_agent.design import design_controller
+
+    from .inprocess import _CACHE
+
+    data = np.zeros((120, 280), dtype=np.int8)
+    data[0, :] = data[-1, :] = data[:, 0] = data[:, -1] = OCCUPIED
+    occ = OccupancyMap(data, 0.05, (0.0, 0.0))
+    cfg = load_config('[traffic]\nplanner = "spacetime"\n')
+    grid = GridGraph.from_occupancy(occ, cfg.grid.inflation_radius_m, cfg.grid.unknown_is_obstacle)
+    b = RobotBrain(2, cfg, design_controller(cfg, _CACHE), grid)
+    b.set_task(Task(stamp=0.0, seq=1, robot_id=2, task_id=1, tick=0, zone="E", goal=np.array([12.0, 3.0])))
+
+    def robot1(tick: int, blocked_by: int) -> RobotStatus:
+        return RobotStatus(stamp=0.0, seq=tick + 1, robot_id=1, tick=tick, x=7.0, y=3.0, theta=math.pi, v=0.0,
+                           w=0.0, phase="moving", task_id=7, goal=np.array([1.0, 3.0]), waypoint=np.array([7.0, 3.0]),
+                           set_index=0, map_version=0, holds=np.array([[7.0, 3.0]]), priority=1, rejected=0,
+                           blocked_by=blocked_by)
+
+    path = {1: np.column_stack([np.linspace(7.0, 1.0, 121), np.full(121, 3.0)])}  # one point a cell, as published
+    x, y, th = 6.0, 3.0, 0.0
+    state = RobotState(stamp=0.0, seq=1, robot_id=2, tick=0, x=x, y=y, theta=th, v=0.0, w=0.0, scan=False,
+                       collisions=0)
+    b.step(0, state, None, [robot1(0, -1)], path, path_ticks={1: np.arange(0, 1210, 10)})
+    assert b.spacetime.plans == 1 and set(b.spacetime.higher) == {1}
+    plans_before = b.plans
+    dt = cfg.controller.sample_time_s
+    for k in range(1, 40):
+        state = RobotState(stamp=k * dt, seq=k + 1, robot_id=2, tick=k, x=x, y=y, theta=th, v=0.0, w=0.0,
+                           scan=False, collisions=0)
+        d = b.step(k, state, None, [robot1(k, 2)], path, path_ticks={1: np.arange(k, k + 1210, 10)})
+        # The unicycle, integrated here: the robot drives what it commands.
+        x, y, th = x + d.v * math.cos(th) * dt, y + d.v * math.sin(th) * dt, th + d.w * dt
+    assert b.yielding_to == 1
+    assert b.plans - plans_before <= 3, f"{b.plans - plans_before} plans in 39 ticks of making way"
+    assert math.hypot(x - 6.0, y - 3.0) > 0.2, f"the robot making way stayed at ({x:.2f}, {y:.2f})"

@@ -136,7 +136,10 @@ def run_chaos(make_rig, chaos_s: float) -> None:  # type: ignore[no-untyped-def]
     time.sleep(SETTLE_S)
     rig.check_running(["world", "map_server", "scheduler", *(f"robot{r}" for r in ids)])
     assert all(rig.alive(t) for t in tokens)
-    codes = rig.stop(["world"])
+    # 30 s, not the harness's 15: the one failure seen (world not stopped within 15 s, in a
+    # full suite run at load 13 or more, not reproduced in 7 runs alone) may have been a
+    # slow stop; a hang still fails, and rig.hung() then shows where it was.
+    codes = rig.stop(["world"], timeout_s=30)
     codes.update(rig.stop([*(f"robot{r}" for r in ids), "scheduler", "map_server"]))
     time.sleep(0.5)
     codes.update(rig.stop(["recorder"], timeout_s=30))

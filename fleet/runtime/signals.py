@@ -36,10 +36,12 @@ def exit_on_stop_signals() -> None:
     """Until :func:`install_stop_signals` runs, SIGINT and SIGTERM end the process with code 0."""
     for sig in STOP_SIGNALS:
         signal.signal(sig, _exit_cleanly)
-    if sys.stderr is not None:
+    try:
         # faulthandler writes from C, so it prints even while the main thread is stuck in a call
         # into Zenoh that holds no GIL, and a print of the stacks cannot itself hang on a lock.
         faulthandler.register(STACKS_SIGNAL, file=sys.stderr, all_threads=True, chain=False)
+    except (AttributeError, ValueError, OSError, RuntimeError):
+        pass  # stderr without a file descriptor (None, or captured in memory): no stacks to print
 
 
 def install_stop_signals(stop_event: threading.Event) -> None:

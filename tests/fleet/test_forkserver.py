@@ -108,3 +108,22 @@ def test_sigusr1_prints_every_threads_stack_to_the_log_and_changes_nothing(tmp_p
         assert router.wait(20) == 0
     finally:
         server.close()
+
+
+@pytest.mark.parametrize("stderr", [None, "memory"])
+def test_a_process_whose_stderr_has_no_file_descriptor_still_starts(stderr: str | None,
+                                                                   monkeypatch: pytest.MonkeyPatch) -> None:
+    """``fleet``'s main registers the stacks signal first; a stderr that is None (pythonw,
+    a closed stream) or in memory (an embedding, a test's capture) must not stop it."""
+    import io
+    import sys
+
+    from fleet.runtime.signals import STOP_SIGNALS, exit_on_stop_signals
+
+    saved = [signal.getsignal(s) for s in STOP_SIGNALS]
+    monkeypatch.setattr(sys, "stderr", None if stderr is None else io.StringIO())
+    try:
+        exit_on_stop_signals()
+    finally:
+        for s, h in zip(STOP_SIGNALS, saved):
+            signal.signal(s, h)

@@ -227,11 +227,9 @@ class RobotBrain:
             ahead = [self._neighbour(s) for s in statuses if s.robot_id != self.robot_id
                      and in_range(x, y, s.x, s.y, cfg.traffic.spacetime_radius_m)]
             self.spacetime.observe(tick, self.priority, ahead, paths, path_ticks or {})
-            # Only a route that _plan made in space-time is checked: a robot making way (or past
-            # a deadlock on this trip) plans statically, the follower's record of what it
-            # planned against stays as it was, and every tick would look like a change above
-            # (a yielding robot then replanned every tick and never left its way-point).
-            if self.route is not None and not self.avoid and self.yielding_to < 0 and self.spacetime.must_replan(
+            # Only a trip planned in space-time is checked (a yielding robot once was: every
+            # tick looked like a change above, and it replanned every tick and never moved).
+            if self.route is not None and self._spacetime_trip() is not None and self.spacetime.must_replan(
                     tick, self.route.planned_tick, self.route.planner.path, self.route.ticks, self.route.planner.index,
                     self.route.paced, refused=self.stuck_since is not None):
                 self.need_plan = True
@@ -684,9 +682,7 @@ class RobotBrain:
             return None
         if self.phase == "blocked":
             self.phase = "moving"
-        # Once the deadlock rule has fired on this trip (this robot blocked, or making way), the
-        # reactive plan (with the blocker as a cost) is the fallback until the trip ends.
-        spacetime = self.spacetime if self.spacetime is not None and not self.avoid and self.yielding_to < 0 else None
+        spacetime = self._spacetime_trip()
         timed = None
         paced = False
         if spacetime is not None and spacetime.higher:
@@ -735,6 +731,15 @@ class RobotBrain:
                                           and tuple(result.goal_rc) == (int(goal_rc[0]), int(goal_rc[1]))),
                             ticks=ticks, paced=paced, cut_off=cut_off)
         return planner.path
+
+    def _spacetime_trip(self) -> SpaceTimeFollower | None:
+        """The space-time follower if this trip is planned in space-time, else None.
+
+        Once the deadlock rule has fired on a trip (this robot blocked, or making way), the
+        reactive plan (with the blocker as a cost) is the fallback until the trip ends: then
+        neither :meth:`_plan` plans in space-time nor :meth:`step` checks for its replans.
+        """
+        return self.spacetime if not self.avoid and self.yielding_to < 0 else None
 
     def _nearest_reachable(self, start_rc: tuple[int, int], goal_rc: tuple[int, int]) -> tuple[int, int] | None:
         """The vertex of ``start_rc``'s component nearest ``goal_rc`` (cells, Euclidean), when

@@ -408,13 +408,12 @@ def test_a_change_above_that_leaves_the_plan_clear_does_not_replan_but_one_that_
     assert f.must_replan(t + 2, 0, route, route_ticks, 0)
 
 
-def test_space_time_plans_against_robots_beyond_r_c_within_its_own_radius() -> None:
-    """A robot 10 m away (beyond R_C = 6 m, within traffic.spacetime_radius_m = 20 m) and
-    ranked above is planned against; the rule's neighbours are still those within R_C."""
+def _open_room_brain(cfg_text: str, goal: tuple[float, float]):  # type: ignore[no-untyped-def]
+    """Robot 2's brain in a walled 14 x 6 m room (5 cm cells), with a task to ``goal`` (m)."""
     from fleet.config import load_config
     from fleet.grid import GridGraph
     from fleet.mapio import OCCUPIED, OccupancyMap
-    from fleet.messages import RobotState, RobotStatus, Task
+    from fleet.messages import Task
     from robot_agent.brain import RobotBrain
     from robot_agent.design import design_controller
 
@@ -423,14 +422,20 @@ def test_space_time_plans_against_robots_beyond_r_c_within_its_own_radius() -> N
     data = np.zeros((120, 280), dtype=np.int8)
     data[0, :] = data[-1, :] = data[:, 0] = data[:, -1] = OCCUPIED
     occ = OccupancyMap(data, 0.05, (0.0, 0.0))
-    design = design_controller(load_config(None), _CACHE)  # the radius does not change it
+    cfg = load_config(cfg_text)
+    grid = GridGraph.from_occupancy(occ, cfg.grid.inflation_radius_m, cfg.grid.unknown_is_obstacle)
+    b = RobotBrain(2, cfg, design_controller(cfg, _CACHE), grid)
+    b.set_task(Task(stamp=0.0, seq=1, robot_id=2, task_id=1, tick=0, zone="E", goal=np.array(goal)))
+    return b
 
-    def brain_with(radius_m: float) -> RobotBrain:
-        cfg = load_config(f'[traffic]\nplanner = "spacetime"\nspacetime_radius_m = {radius_m}\n')
-        grid = GridGraph.from_occupancy(occ, cfg.grid.inflation_radius_m, cfg.grid.unknown_is_obstacle)
-        b = RobotBrain(2, cfg, design, grid)
-        b.set_task(Task(stamp=0.0, seq=1, robot_id=2, task_id=1, tick=0, zone="E", goal=np.array([12.0, 3.0])))
-        return b
+
+def test_space_time_plans_against_robots_beyond_r_c_within_its_own_radius() -> None:
+    """A robot 10 m away (beyond R_C = 6 m, within traffic.spacetime_radius_m = 20 m) and
+    ranked above is planned against; the rule's neighbours are still those within R_C."""
+    from fleet.messages import RobotState, RobotStatus
+
+    def brain_with(radius_m: float):  # type: ignore[no-untyped-def]
+        return _open_room_brain(f'[traffic]\nplanner = "spacetime"\nspacetime_radius_m = {radius_m}\n', (12.0, 3.0))
 
     far = RobotStatus(stamp=0.0, seq=1, robot_id=1, tick=0, x=12.0, y=3.0, theta=math.pi, v=0.0, w=0.0,
                       phase="moving", task_id=7, goal=np.array([1.0, 3.0]), waypoint=np.array([12.0, 3.0]),
@@ -490,22 +495,10 @@ def test_a_robot_making_way_under_space_time_drives_to_its_pocket_without_replan
     space-time follower still held the robots it had planned against: every tick looked like
     a change above, the route was made anew every tick, and the robot never left its way-point
     (three robots stood for the rest of the run)."""
-    from fleet.config import load_config
-    from fleet.grid import GridGraph
-    from fleet.mapio import OCCUPIED, OccupancyMap
-    from fleet.messages import RobotState, RobotStatus, Task
-    from robot_agent.brain import RobotBrain
-    from robot_agent.design import design_controller
+    from fleet.messages import RobotState, RobotStatus
 
-    from .inprocess import _CACHE
-
-    data = np.zeros((120, 280), dtype=np.int8)
-    data[0, :] = data[-1, :] = data[:, 0] = data[:, -1] = OCCUPIED
-    occ = OccupancyMap(data, 0.05, (0.0, 0.0))
-    cfg = load_config('[traffic]\nplanner = "spacetime"\n')
-    grid = GridGraph.from_occupancy(occ, cfg.grid.inflation_radius_m, cfg.grid.unknown_is_obstacle)
-    b = RobotBrain(2, cfg, design_controller(cfg, _CACHE), grid)
-    b.set_task(Task(stamp=0.0, seq=1, robot_id=2, task_id=1, tick=0, zone="E", goal=np.array([12.0, 3.0])))
+    b = _open_room_brain('[traffic]\nplanner = "spacetime"\n', (12.0, 3.0))
+    cfg = b.cfg
 
     def robot1(tick: int, blocked_by: int) -> RobotStatus:
         return RobotStatus(stamp=0.0, seq=tick + 1, robot_id=1, tick=tick, x=7.0, y=3.0, theta=math.pi, v=0.0,

@@ -1,7 +1,7 @@
 """Traffic benchmark: today's reactive rule beside space-time planning, against a lower bound and CBS.
 
 Run: ``PYTHONPATH=$PWD /work/venv/bin/python benchmarks/bench_traffic.py [--seeds 0] [--sizes 4,8,12]
-[--scenarios traffic_corridor,...] [--cbs-nodes 3000] [--cbs-seconds 30]``
+[--scenarios traffic_corridor,...] [--cbs-nodes 3000] [--cbs-seconds 30] [--set KEY=VALUE ...]``
 
 Inputs: the traffic scenarios (``fleet/data/scenarios/traffic_*.toml``, among them issue
 15's four-way crossing of single lanes with a ring road, ``traffic_single_lane``), issue 15's
@@ -72,8 +72,8 @@ def _cbs(sc: Scenario, occ, cfg, sep_m: float, nodes: int, seconds: float):
                sep_m / occ.resolution_m, max_nodes=nodes, max_seconds=seconds)
 
 
-def _run(sc: Scenario, planner: str, limit_s: float, seed: int) -> dict:
-    cfg = load_config(f'[traffic]\nplanner = "{planner}"\n')
+def _run(sc: Scenario, planner: str, limit_s: float, seed: int, sets: tuple[str, ...] = ()) -> dict:
+    cfg = load_config(f'[traffic]\nplanner = "{planner}"\n', overrides=sets)
     t0 = time.monotonic()
     tr = run(sc, limit_s, cfg=cfg, seed=seed)
     dt = cfg.controller.sample_time_s
@@ -135,6 +135,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--small-seeds", default="",
                     help="seeds of the small plan-only warehouses beside CBS (e.g. 0-9 as 0,1,...); none: skipped")
     ap.add_argument("--small-sizes", default="2,3,4")
+    ap.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
+                    help="a configuration value for every run, as fleet's --set (e.g. grid.inflation_radius_m=0.40)")
     args = ap.parse_args(argv)
     seeds = [int(s) for s in args.seeds.split(",") if s]
     if args.small_seeds:
@@ -142,7 +144,7 @@ def main(argv: list[str] | None = None) -> int:
               args.cbs_nodes, args.cbs_seconds)
         if not args.scenarios and not args.sizes:
             return 0
-    cfg = load_config(None)
+    cfg = load_config(None, overrides=args.sets)
     d = design_controller(cfg)
     sep = 2 * (d.safety.tube_m + d.b + cfg.robot.footprint_radius_m) + 2 * cfg.grid.resolution_m
     tmp = Path(tempfile.mkdtemp(prefix="bench_traffic_"))
@@ -176,7 +178,7 @@ def main(argv: list[str] | None = None) -> int:
                 cbs_txt = f"- ({res.reason})"
         limit = 4 * mk_b + 30.0
         for planner in planners:
-            r = _run(sc, planner, limit, seed)
+            r = _run(sc, planner, limit, seed, tuple(args.sets))
             mk = r["makespan"]
             print(f"| {name} | {seed} | {len(sc.robots)} | {mk_b:.1f} / {sum_b:.1f} | {cbs_txt} | {planner} | "
                   f"{mk:.1f} | {mk / mk_b:.2f} | {f'{mk / cbs_mk:.2f}' if cbs_mk else '-'} | {r['sum']:.1f} | "

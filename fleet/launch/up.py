@@ -168,7 +168,8 @@ class Fleet:
                 raise FleetError(f"{child.name} exited with code {code}: " + " | ".join(tail), file=str(child.log_path))
 
     def stop(self, names: list[str], timeout_s: float = 10.0) -> None:
-        """SIGINT the named children and wait; SIGKILL what does not stop in time."""
+        """SIGINT the named children and wait; SIGKILL what does not stop in time, after asking
+        it for its threads' stacks (SIGUSR1, :mod:`fleet.runtime.signals`), which land in its log."""
         chosen = [child for child in self.children if child.name in names and child.proc.poll() is None]
         for child in chosen:
             child.proc.send_signal(signal.SIGINT)
@@ -177,8 +178,12 @@ class Fleet:
             try:
                 child.proc.wait(max(0.1, deadline - time.monotonic()))
             except subprocess.TimeoutExpired:
-                child.proc.kill()
-                child.proc.wait()
+                child.proc.send_signal(signal.SIGUSR1)
+                try:
+                    child.proc.wait(1.0)
+                except subprocess.TimeoutExpired:
+                    child.proc.kill()
+                    child.proc.wait()
 
     def kill_all(self) -> None:
         for child in self.children:

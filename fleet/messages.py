@@ -587,10 +587,14 @@ class Report(RobotStatus):
     or its arrival changes, and at least every second (so a lost task is sent again and an
     idle robot is seen). The scheduler needs nothing in between, and reading every status
     of every robot was most of its work. ``lockstep``: the robot runs on a lockstep clock
-    (the scheduler then decides the tick when the world's :class:`Reports` says so)."""
+    (the scheduler then decides the tick when the world's :class:`Reports` says so).
+    ``latest_task_id``: the highest task id the robot has received, in effect or not (a
+    lockstep task waits for the clock that names it): a restarted scheduler never issues it
+    again, even when the scheduler that issued it died before any clock named it."""
 
     KEY: ClassVar[str] = "robot/{id}/report"
     lockstep: bool = True
+    latest_task_id: int = _num(-1, 2**62, default=-1)
 
 
 @dataclass(frozen=True, kw_only=True)

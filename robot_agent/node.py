@@ -513,7 +513,8 @@ class RobotProcess:
             self.last_report = (k, seen)
             # Before the command, which tells the world (and so the scheduler) it exists.
             node.put(key_of(Report, id=robot_id), Report(**{**_fields(status), "seq": self.next_seq()},
-                                                        lockstep=self.clock is None or self.clock.lockstep),
+                                                        lockstep=self.clock is None or self.clock.lockstep,
+                                                        latest_task_id=max(self.latest_task, status.task_id)),
                      drop=False)
         self.move_tiles(k, state)
         node.put(key_of(Command, id=robot_id), Command(stamp=stamp, seq=self.next_seq(), robot_id=robot_id, tick=k,

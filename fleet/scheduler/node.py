@@ -196,10 +196,12 @@ class SchedulerNode:
         self.reported.add(report.robot_id)
         if self.hold_until is None:
             self.hold_until = self.wall_clock() + HOLD_S
-        self.restarted = self.restarted or report.task_id >= 0
-        if report.task_id >= self.rule.next_task_id:
-            # An id an earlier instance issued: never hand it out again, whenever the report is applied.
-            self.rule.continue_after(report.task_id)
+        issued = max(report.task_id, report.latest_task_id)
+        self.restarted = self.restarted or issued >= 0
+        if issued >= self.rule.next_task_id:
+            # An id an earlier instance issued (in effect at the robot or still waiting for the
+            # clock that names it): never hand it out again, whenever the report is applied.
+            self.rule.continue_after(issued)
         if report.phase == "unreachable" and report.task_id >= 0:
             self.log.warning("robot %d: task %d unreachable, %.2f m short of its zone", report.robot_id, report.task_id,
                              report.arrival_distance_m)

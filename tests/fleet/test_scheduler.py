@@ -393,9 +393,9 @@ def scheduler_process(robot_ids: tuple[int, ...] = (1, 2)):
 
 
 def report(rid: int, tick: int, xy: tuple[float, float], phase: str = "idle", task_id: int = -1,
-           lockstep: bool = True) -> Report:
+           lockstep: bool = True, latest_task_id: int = -1) -> Report:
     return Report(**{f.name: getattr(status(rid, tick, xy, phase, task_id), f.name)
-                     for f in dataclasses.fields(RobotStatus)}, lockstep=lockstep)
+                     for f in dataclasses.fields(RobotStatus)}, lockstep=lockstep, latest_task_id=latest_task_id)
 
 
 def call(tick: int, robots: tuple[int, ...]) -> Reports:
@@ -464,3 +464,17 @@ def test_scheduler_node_realtime_reacts_to_each_report() -> None:
         h.put("robot/1/report", report(1, 20, (0.0, 0.0), lockstep=False))
         items = h.take(1)
         assert [k for k, _ in items] == ["scheduler/task/1"] and Task.decode(items[0][1]).task_id == task.task_id
+
+
+def test_a_new_scheduler_skips_an_id_a_robot_holds_but_no_clock_named() -> None:
+    # The first scheduler issued task 4 to robot 1 and died before its tick: the lockstep
+    # robot keeps it waiting for a clock that never comes and reports task 3 (arrived). The
+    # new scheduler must not hand id 4 out again (CI saw (1, B) and (2, D) both as task 4).
+    with scheduler_process() as h:
+        h.put("robot/1/report", report(1, 50, ZONES["A"], "arrived", 3, latest_task_id=4))
+        h.put("robot/2/report", report(2, 50, ZONES["B"], "arrived", 2))
+        h.put("world/reports", call(50, (1, 2)))
+        items = h.take(3)
+        tasks = [Task.decode(p) for k, p in items if k.startswith("scheduler/task/")]
+        assert len(tasks) == 2, items
+        assert min(t.task_id for t in tasks) == 5, [(t.robot_id, t.task_id) for t in tasks]

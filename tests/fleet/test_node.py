@@ -56,8 +56,12 @@ def test_the_inbox_keeps_the_order_samples_were_sent_in_across_keys() -> None:
     stop = threading.Event()
     log = logging.getLogger("test.node")
     keys = ["world/clock", "robot/1/rays", "robot/2/rays", "world/robot/1/state"]
-    with loopback_router() as (_router, endpoint), loopback_session(endpoint) as sender, \
-            loopback_session(endpoint) as receiver:
+    # Zenoh's default lease, not the tests' 1 s one: the 4000 puts take tens of ms, and a
+    # stall of the loaded machine that outlived a 1 s lease dropped a link and every sample
+    # in that window once (CI: "0 of 4000 arrived"). This test is about order, not liveness.
+    lease_ms = 10_000
+    with loopback_router(lease_ms) as (_router, endpoint), loopback_session(endpoint, lease_ms=lease_ms) as sender, \
+            loopback_session(endpoint, lease_ms=lease_ms) as receiver:
         node = Node(receiver, ns, "receiver", log, stop)
         try:
             for key in keys:

@@ -177,6 +177,7 @@ class RunTimes:
     scans: dict[tuple[int, int], int] = field(default_factory=dict)  # (robot, tick) -> t
     rays: dict[int, list[tuple[int, int, int]]] = field(default_factory=dict)  # tick -> [(t, robot, n rays)]
     deltas: dict[int, list[tuple[int, int]]] = field(default_factory=dict)  # tick -> [(t, n rays)]
+    merged: dict[tuple[int, int], int] = field(default_factory=dict)  # (robot, tick) -> t of the delta naming it
     states: dict[int, int] = field(default_factory=dict)  # tick -> t of the first state
     first_scan: dict[int, int] = field(default_factory=dict)  # tick -> t of the first scan
     sched: dict[int, int] = field(default_factory=dict)  # tick -> t of scheduler/tick
@@ -207,6 +208,8 @@ def read_times(path: Path) -> RunTimes:
             elif m.key.endswith("/map/delta"):
                 d = MapDelta.decode(m.payload)
                 rt.deltas.setdefault(d.tick, []).append((t, d.rays))
+                for rid, k in d.batches.tolist():
+                    rt.merged.setdefault((int(rid), int(k)), t)
             elif m.key.endswith("/state"):
                 rt.states.setdefault(RobotState.decode(m.payload).tick, t)
             elif m.key.endswith("/scheduler/tick"):
@@ -270,9 +273,10 @@ class Latency:
 
 
 def scan_to_delta(rt: RunTimes, realtime: bool) -> Latency:
-    """Latencies from each robot's scan of tick k to the delta that merged its rays (realtime:
-    the i-th batch of tick k received goes with the i-th delta of tick k, checked by ray
-    count; when the check fails, the last delta of the tick is used, an upper bound)."""
+    """Latencies from each robot's scan of tick k to the delta that merged its rays: the delta
+    whose ``batches`` names (robot, k). For revisions without that field, realtime: the i-th
+    batch of tick k received goes with the i-th delta of tick k, checked by ray count; when the
+    check fails, the last delta of the tick is used, an upper bound."""
     out = Latency()
     for (rid, k), t_scan in rt.scans.items():
         deltas = sorted(rt.deltas.get(k, []))
@@ -282,7 +286,10 @@ def scan_to_delta(rt: RunTimes, realtime: bool) -> Latency:
         t_delta = deltas[-1][0]
         batches = sorted(rt.rays.get(k, []))
         mine = [b[0] for b in batches if b[1] == rid]
-        if realtime:
+        if (rid, k) in rt.merged:
+            t_delta = rt.merged[(rid, k)]  # the delta says which batches it merged
+        elif realtime:
+            # A revision whose deltas do not name their batches (the baseline's main).
             if len(batches) == len(deltas) and all(b[2] == d[1] for b, d in zip(batches, deltas)):
                 t_delta = next((d[0] for b, d in zip(batches, deltas) if b[1] == rid), t_delta)
             else:

@@ -626,7 +626,9 @@ class MapDelta(Message):
     ``cells`` are flat indices into the (rows, cols) grid; ``values`` the new state byte of
     each (see ``fleet.grid``); ``version`` grows by one per merge; ``hash`` is the content
     hash after the merge on every tenth version (empty in between: a full hash is a pass over
-    the whole grid), which replicas check their own against.
+    the whole grid), which replicas check their own against. ``batches``: the (robot id, tick)
+    of every ray batch the merge took, in merge order (lockstep: the batches of ``tick``;
+    realtime: every batch that came since the last merge, ``tick`` the newest of them).
     """
 
     KEY: ClassVar[str] = "map/delta"
@@ -636,6 +638,7 @@ class MapDelta(Message):
     values: np.ndarray = _arr("|u1", (-1,), max_len=10_000_000, default=lambda: np.zeros(0, np.uint8))
     hash: str = _str(128)
     rays: int = _num(0, 2**62)  # rays merged
+    batches: np.ndarray = _arr("<i8", (-1, 2), max_len=100_000, default=lambda: np.zeros((0, 2), np.int64))
 
     def __post_init__(self) -> None:
         if len(self.cells) != len(self.values):

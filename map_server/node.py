@@ -13,7 +13,7 @@ import logging
 import threading
 import time
 from pathlib import Path
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 import numpy as np
 import zenoh
@@ -33,6 +33,8 @@ ASK_VERSION_EVERY_S = 0.5
 POSE_HISTORY = 16
 #: A delta carries the content hash when its version is a multiple of this.
 HASH_EVERY = 10
+#: Inbox items handled per pass of the loop before the merges run (a flood cannot starve them).
+DRAIN_MAX = 256
 
 
 def fetch_map_version(session: zenoh.Session, namespace: str, timeout_s: float) -> MapVersion | None:
@@ -70,6 +72,7 @@ class MapServerProcess:
         self.poses: dict[int, dict[int, tuple[float, float]]] = {}
         self.state_seen: set[int] = set()  # robots whose RobotState (ground truth) has come
         self.realtime_tick: dict[int, int] = {}  # realtime: the tick of each robot's last batch taken
+        self.realtime_batches: list[RayBatch] = []  # realtime: taken, merged at the end of the loop's pass
         self.seq = 0
         self.last_stamp_s = 0.0  # the newest clock's stamp (simulated s)
         self.lock = threading.Lock()  # the queryable runs on a Zenoh thread and reads the grid
@@ -154,9 +157,21 @@ class MapServerProcess:
             return
         if len(batch.hit) == 0:
             return  # realtime: nothing to merge, so no delta and no version
+        # Merged with the others that came with it (merge_realtime): one delta per pass of
+        # the loop, not one per batch, which at 20 robots was 200 deltas a second, each to
+        # every robot, and the server fell seconds behind.
+        self.realtime_batches.append(batch)
+
+    def merge_realtime(self) -> None:
+        """Realtime: merge every batch taken since the last merge as one update, one delta."""
+        batches, self.realtime_batches = self.realtime_batches, []
+        if not batches:
+            return
         with self.lock:
-            cells, values, rays = self.merger.merge([batch])
-        self.publish(cells, values, rays, batch.tick, batch.stamp)
+            cells, values, rays = self.merger.merge(batches)
+        newest = max(batches, key=lambda b: (b.tick, b.stamp))
+        self.publish(cells, values, rays, newest.tick, max(b.stamp for b in batches),
+                     batches=[(b.robot_id, b.tick) for b in batches])
 
     def take_realtime(self, key: str, batch: RayBatch) -> bool:
         """Realtime merges each batch as it comes, so the budgets that lockstep keeps through
@@ -175,14 +190,15 @@ class MapServerProcess:
 
     # ------------------------------------------------------------------ the rest
     def publish(self, cells: np.ndarray, values: np.ndarray, rays: int, tick: int, stamp: float,
-                full_hash: bool = False) -> None:
+                full_hash: bool = False, batches: Sequence[tuple[int, int]] = ()) -> None:
         self.seq += 1
         grid = self.grid
         # The content hash costs a pass over the whole grid: send it every HASH_EVERY versions
         # (replicas check their own against it then), and an empty string in between.
         digest = grid.content_hash() if full_hash or grid.version % HASH_EVERY == 0 else ""
         delta = MapDelta(stamp=stamp, seq=self.seq, version=grid.version, tick=tick, cells=cells.astype(np.int32),
-                         values=values.astype(np.uint8), hash=digest, rays=rays)
+                         values=values.astype(np.uint8), hash=digest, rays=rays,
+                         batches=np.array(batches, np.int64).reshape(-1, 2))
         # A replica cannot do without a delta: block rather than drop.
         self.node.put(key_of(MapDelta), delta, drop=False)
 
@@ -236,10 +252,11 @@ class MapServerProcess:
             if late:
                 self.log.warning("tick %d: merging without %s (late)", tick,
                                  sorted(robots - set(self.merger.pending.get(tick, {}))))
+            taken = [(r, tick) for r in sorted(self.merger.pending.get(tick, {}))]
             with self.lock:
                 cells, values, rays = self.merger.merge_tick(tick)
             del self.expect[tick]
-            self.publish(cells, values, rays, tick, self.last_stamp_s)
+            self.publish(cells, values, rays, tick, self.last_stamp_s, batches=taken)
 
     def run(self) -> GridGraph:
         """Serve until ``stop`` is set; returns the final grid."""
@@ -268,9 +285,15 @@ class MapServerProcess:
                 if now - last_stats >= 5.0:
                     self.node.publish_stats(self.last_stamp_s)
                     last_stats = now
-                if item is not None:
+                # Everything queued, then the merges: realtime batches that came together make
+                # one delta. Bounded, so that a flood cannot keep the merges from running.
+                handled = 0
+                while item is not None:
                     self.routes.dispatch(*item)
+                    handled += 1
+                    item = self.node.get(0.0) if handled < DRAIN_MAX else None
                 self.merge_ready_ticks()
+                self.merge_realtime()
             self.persist()
             self.node.publish_stats(self.last_stamp_s, final=True)
             self.log.info("stopped at version %d, hash %s", self.grid.version, self.grid.content_hash()[:12])

@@ -15,7 +15,7 @@ from fleet.config import load_config
 from fleet.grid import GridGraph
 from fleet.mapio import FREE, OCCUPIED, OccupancyMap
 from fleet.merge import MapMerger, RayLimits
-from fleet.messages import Clock, RayBatch, RobotState
+from fleet.messages import Clock, MapDelta, RayBatch, RobotState
 from fleet.runtime.loopback import loopback_router, loopback_session, unique_namespace
 from fleet.runtime.node import Node
 from map_server.node import MapServerProcess
@@ -133,7 +133,8 @@ def _realtime_server(grid: GridGraph) -> tuple[MapServerProcess, list[int]]:
     server = MapServerProcess(None, "rt", CFG, grid, None, threading.Event(),  # type: ignore[arg-type]
                               logging.getLogger("test.rt"))
     published: list[int] = []
-    server.publish = lambda cells, values, rays, tick, stamp, full_hash=False: published.append(tick)  # type: ignore[method-assign]
+    server.publish = lambda cells, values, rays, tick, stamp, full_hash=False, batches=(): \
+        published.append(tick)  # type: ignore[method-assign]
     server.on_clock("world/clock", Clock(stamp=10.0, seq=1, tick=100, dt_s=0.1, lockstep=False, map_version=0,
                                          robots=(1,)))
     server.on_state("world/robot/1/state", RobotState(stamp=10.0, seq=1, robot_id=1, tick=100, x=1.0, y=1.0,
@@ -154,6 +155,8 @@ def test_realtime_takes_one_batch_per_tick_and_robot_and_no_empty_delta() -> Non
     ray = _rays(1, 101, (1.0, 1.0), [(1.5, 1.0)], True)
     server.on_rays(key, ray)
     server.on_rays(key, ray)  # the same tick again
+    server.merge_realtime()
+    server.merge_realtime()  # nothing new: no second delta
     assert published == [101] and server.node.rejections.counts[key] == 500
 
 
@@ -166,7 +169,39 @@ def test_realtime_refuses_ticks_far_from_the_clock() -> None:
     assert LIMITS.check(far, (100, 1.0, 1.0)) is None  # what the origin check alone lets through
     server.on_rays("robot/1/rays", far)
     server.on_rays("robot/1/rays", _rays(1, 0, (2.0, 2.5), [(2.0, 2.8)], True))
+    server.merge_realtime()
     assert published == [] and server.node.rejections.counts["robot/1/rays"] == 2
     window = server.merger.window_ticks or 0
     server.on_rays("robot/1/rays", _rays(1, 100 + window, (1.0, 1.0), [(1.5, 1.0)], True))
+    server.merge_realtime()
     assert published == [100 + window]
+
+
+def test_realtime_batches_that_come_together_are_one_merge_and_one_delta() -> None:
+    """Issue 17 item 2: a realtime server merged and published each batch on its own, one
+    delta (to every robot) per batch. Batches taken in one pass of the loop are one merge now,
+    with the grid a merge of the same batches in one update gives, and the delta names them."""
+    grid, reference = _grid(), _grid()
+    server = MapServerProcess(None, "rt", CFG, grid, None, threading.Event(),  # type: ignore[arg-type]
+                              logging.getLogger("test.rt"))
+    deltas: list[MapDelta] = []
+    server.node.put = lambda key, msg, drop=True: deltas.append(msg)  # type: ignore[method-assign]
+    server.on_clock("world/clock", Clock(stamp=10.0, seq=1, tick=100, dt_s=0.1, lockstep=False, map_version=0,
+                                         robots=(1, 2, 3)))
+    batches = []
+    for rid, (x, y) in zip((1, 2, 3), ((1.0, 1.0), (3.0, 1.0), (1.0, 3.0))):
+        server.on_state(f"world/robot/{rid}/state", RobotState(stamp=10.0, seq=1, robot_id=rid, tick=100, x=x, y=y,
+                                                                theta=0.0, v=0.0, w=0.0, collisions=0))
+        batches.append(_rays(rid, 100 + rid % 2, (x, y), [(x + 0.6, y), (x, y + 0.6)], True))
+    for b in batches:
+        server.on_rays(f"robot/{b.robot_id}/rays", b)
+    assert deltas == [], "a batch was published before the pass ended"
+    server.merge_realtime()
+    assert len(deltas) == 1
+    delta = deltas[0]
+    assert delta.batches.tolist() == [[1, 101], [2, 100], [3, 101]] and delta.tick == 101
+    assert delta.rays == 6 and delta.version == grid.version
+    MapMerger(reference, CFG.grid.free_margin_m,
+              witness_ticks=round(CFG.map_server.witness_window_s / CFG.controller.sample_time_s)).merge(batches)
+    assert grid.content_hash() == reference.content_hash()
+    assert len(delta.cells) > 0

@@ -17,9 +17,10 @@ Each figure is printed beside a baseline measured in the same run:
   ``clock(k+1)``, or never). Passes with fewer than 1 % late ticks. Also shown: the world's
   pace (recorded clock span / simulated span; 1.00 = it kept up).
 * **scan -> map delta latency**: the recorder's receipt time of ``world/robot/N/scan``
-  of tick k to that of the ``map/delta`` that merged robot N's rays of tick k (in realtime
-  every batch is merged on arrival, one delta each, matched to the batches of tick k in
-  receipt order and checked by ray count; in lockstep one delta per LiDAR tick). These are
+  of tick k to that of the ``map/delta`` that merged robot N's rays of tick k: the first
+  delta whose ``batches`` names (N, k) (a revision without that field: in realtime the i-th
+  batch of tick k goes with the i-th delta of tick k, checked by ray count; in lockstep one
+  delta per LiDAR tick). These are
   the recorder's receipt times, not the robots': they include the recorder's own delay
   for both ends, which mostly cancels.
 

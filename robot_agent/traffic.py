@@ -46,29 +46,48 @@ def priority_key(priority: int, robot_id: int) -> tuple[int, int]:
     return (priority, -robot_id)
 
 
+#: A point (m): a 2-element array or a pair of floats.
+XY = np.ndarray | tuple[float, float]
+
+
 def segment_point_distance(a: np.ndarray, b: np.ndarray, p: np.ndarray) -> float:
     """Distance (m) from point ``p`` to the segment ``a``-``b``."""
-    ab = b - a
-    denom = float(ab @ ab)
-    t = 0.0 if denom == 0.0 else min(1.0, max(0.0, float((p - a) @ ab) / denom))
-    return float(np.linalg.norm(a + t * ab - p))
+    return _seg_point(float(a[0]), float(a[1]), float(b[0]), float(b[1]), float(p[0]), float(p[1]))
 
 
 def segment_segment_distance(a: np.ndarray, b: np.ndarray, c: np.ndarray, d: np.ndarray) -> float:
     """Distance (m) between segments a-b and c-d (exact for non-crossing segments, 0 if they cross)."""
-    if _segments_cross(a, b, c, d):
-        return 0.0
-    return min(segment_point_distance(a, b, c), segment_point_distance(a, b, d),
-               segment_point_distance(c, d, a), segment_point_distance(c, d, b))
+    return _seg_seg(float(a[0]), float(a[1]), float(b[0]), float(b[1]),
+                    float(c[0]), float(c[1]), float(d[0]), float(d[1]))
 
 
-def _segments_cross(a: np.ndarray, b: np.ndarray, c: np.ndarray, d: np.ndarray) -> bool:
-    def orient(p: np.ndarray, q: np.ndarray, r: np.ndarray) -> float:
-        return float((q[0] - p[0]) * (r[1] - p[1]) - (q[1] - p[1]) * (r[0] - p[0]))
+# The rule runs for every neighbour on every tick: on Python floats these cost a tenth of the
+# same arithmetic on 2-element numpy arrays, which was a fifth of a robot's CPU in realtime.
+def _seg_point(ax: float, ay: float, bx: float, by: float, px: float, py: float) -> float:
+    abx, aby = bx - ax, by - ay
+    denom = abx * abx + aby * aby
+    t = 0.0 if denom == 0.0 else min(1.0, max(0.0, ((px - ax) * abx + (py - ay) * aby) / denom))
+    dx, dy = ax + t * abx - px, ay + t * aby - py
+    return math.sqrt(dx * dx + dy * dy)
 
-    d1, d2 = orient(c, d, a), orient(c, d, b)
-    d3, d4 = orient(a, b, c), orient(a, b, d)
-    return (d1 * d2 < 0) and (d3 * d4 < 0)
+
+def _seg_seg(ax: float, ay: float, bx: float, by: float, cx: float, cy: float, dx: float, dy: float) -> float:
+    d1 = (dx - cx) * (ay - cy) - (dy - cy) * (ax - cx)
+    d2 = (dx - cx) * (by - cy) - (dy - cy) * (bx - cx)
+    d3 = (bx - ax) * (cy - ay) - (by - ay) * (cx - ax)
+    d4 = (bx - ax) * (dy - ay) - (by - ay) * (dx - ax)
+    if d1 * d2 < 0 and d3 * d4 < 0:
+        return 0.0  # they cross
+    return min(_seg_point(ax, ay, bx, by, cx, cy), _seg_point(ax, ay, bx, by, dx, dy),
+               _seg_point(cx, cy, dx, dy, ax, ay), _seg_point(cx, cy, dx, dy, bx, by))
+
+
+def _boxes_apart(ax: float, ay: float, bx: float, by: float, cx: float, cy: float, dx: float, dy: float,
+                 gap: float) -> bool:
+    """Whether the bounding boxes of a-b and c-d are at least ``gap`` apart along an axis (then
+    so are the segments: a cheap exit for the far neighbours, which are most of them)."""
+    return (min(ax, bx) - max(cx, dx) >= gap or min(cx, dx) - max(ax, bx) >= gap
+            or min(ay, by) - max(cy, dy) >= gap or min(cy, dy) - max(ay, by) >= gap)
 
 
 @dataclass(frozen=True)
@@ -82,23 +101,27 @@ class TrafficRule:
         rho = tube_m + b_m + footprint_m
         return TrafficRule(separation_m=2.0 * rho + margin_m)
 
-    def _too_close(self, hold: np.ndarray, claim: np.ndarray, nh: np.ndarray, nc: np.ndarray) -> bool:
+    def _too_close(self, hold: XY, claim: XY, nh: XY, nc: XY) -> bool:
         """Whether moving hold -> claim comes closer than the separation to the segment nh-nc.
 
         A move that starts too close (after a fault, a late message, a neighbour that stopped
         honouring the rule) is still allowed if it never gets closer than where it starts:
         backing away must always be possible.
         """
-        d = segment_segment_distance(hold, claim, nh, nc)
+        ax, ay, bx, by = float(hold[0]), float(hold[1]), float(claim[0]), float(claim[1])
+        cx, cy, dx, dy = float(nh[0]), float(nh[1]), float(nc[0]), float(nc[1])
+        if _boxes_apart(ax, ay, bx, by, cx, cy, dx, dy, self.separation_m):
+            return False
+        d = _seg_seg(ax, ay, bx, by, cx, cy, dx, dy)
         if d >= self.separation_m:
             return False
-        return d < segment_point_distance(nh, nc, hold) - 1e-9
+        return d < _seg_point(cx, cy, dx, dy, ax, ay) - 1e-9
 
     def claim_blocker(self, hold: np.ndarray, claim: np.ndarray, neighbours: list[Neighbour]) -> int | None:
         """The first neighbour whose hold or claim the segment hold -> claim comes too close to (None: free)."""
         for n in neighbours:
-            nh = np.asarray(n.hold, dtype=float)
-            nc = np.asarray(n.claim, dtype=float) if n.claim is not None else nh
+            nh = n.hold
+            nc = n.claim if n.claim is not None else nh
             if self._too_close(hold, claim, nh, nc):
                 return n.robot_id
         return None
@@ -111,12 +134,12 @@ class TrafficRule:
                         neighbours: list[Neighbour]) -> int | None:
         """The neighbour that forbids moving the way-point from ``hold`` to ``claim`` (claimed last tick), or None."""
         for n in neighbours:
-            nh = np.asarray(n.hold, dtype=float)
+            nh = n.hold
             if self._too_close(hold, claim, nh, nh):
                 return n.robot_id
             if n.claim is None:
                 continue
-            nc = np.asarray(n.claim, dtype=float)
+            nc = n.claim
             if self._too_close(hold, claim, nh, nc) and \
                     priority_key(n.priority, n.robot_id) > priority_key(my_priority, my_id):
                 return n.robot_id

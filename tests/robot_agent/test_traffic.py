@@ -7,6 +7,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from robot_agent.traffic import Neighbour, TrafficRule, priority_key, segment_point_distance, segment_segment_distance
+from tests.robot_agent.traffic_reference import numpy_point_distance, numpy_too_close
 
 SEP = 0.8
 
@@ -26,24 +27,6 @@ def test_segment_distance_matches_dense_sampling(v: list[float]) -> None:
     assert segment_point_distance(a, b, c) <= np.linalg.norm(a - c) + 1e-12
 
 
-def _numpy_point(a, b, p) -> float:
-    """The rule's distances as they were on 2-element numpy arrays: the oracle of the float code."""
-    ab = b - a
-    denom = float(ab @ ab)
-    t = 0.0 if denom == 0.0 else min(1.0, max(0.0, float((p - a) @ ab) / denom))
-    return float(np.linalg.norm(a + t * ab - p))
-
-
-def _numpy_too_close(sep: float, hold, claim, nh, nc) -> bool:
-    def orient(p, q, r) -> float:
-        return float((q[0] - p[0]) * (r[1] - p[1]) - (q[1] - p[1]) * (r[0] - p[0]))
-
-    crosses = orient(nh, nc, hold) * orient(nh, nc, claim) < 0 and orient(hold, claim, nh) * orient(hold, claim, nc) < 0
-    d = 0.0 if crosses else min(_numpy_point(hold, claim, nh), _numpy_point(hold, claim, nc),
-                                _numpy_point(nh, nc, hold), _numpy_point(nh, nc, claim))
-    return d < sep and d < _numpy_point(nh, nc, hold) - 1e-9
-
-
 @settings(max_examples=2000, deadline=None)
 @given(st.lists(st.floats(-4, 4), min_size=8, max_size=8), st.booleans(), st.booleans())
 def test_the_rule_on_floats_decides_as_it_did_on_numpy_arrays(v: list[float], point: bool, degenerate: bool) -> None:
@@ -54,9 +37,9 @@ def test_the_rule_on_floats_decides_as_it_did_on_numpy_arrays(v: list[float], po
         claim = hold
     rule = TrafficRule(separation_m=SEP)
     n = _neighbour(7, nh, None if point else nc)
-    want = _numpy_too_close(SEP, hold, claim, nh, nc)
+    want = numpy_too_close(SEP, hold, claim, nh, nc)
     assert (rule.claim_blocker(hold, claim, [n]) == 7) == want
-    assert abs(segment_point_distance(hold, claim, nh) - _numpy_point(hold, claim, nh)) < 1e-12
+    assert abs(segment_point_distance(hold, claim, nh) - numpy_point_distance(hold, claim, nh)) < 1e-12
 
 
 def _neighbour(rid: int, hold: np.ndarray, claim: np.ndarray | None, priority: int = 1) -> Neighbour:

@@ -348,24 +348,35 @@ def test_view_serves_a_replay_over_websocket(run) -> None:
             async with connect(f"ws://127.0.0.1:{port_box[0]}", subprotocols=["foxglove.sdk.v1",
                                                                                  "foxglove.websocket.v1"],
                                max_size=None) as ws:
-                subscribed = False
+                # A subscription sent right after the advertise was once refused as "unknown
+                # channel" (the server's log in CI) and no data came: a client subscribes again,
+                # under a new id, while none has come for 2 s. Data under any of its ids counts.
+                sub_ids: list[int] = []
                 deadline = asyncio.get_running_loop().time() + 20
                 while asyncio.get_running_loop().time() < deadline and len(data) < 20:
-                    msg = await asyncio.wait_for(ws.recv(), timeout=10)
+                    try:
+                        msg = await asyncio.wait_for(ws.recv(), timeout=2)
+                    except TimeoutError:
+                        msg = None
                     if isinstance(msg, str):
                         op = json.loads(msg)
                         if op.get("op") == "advertise":
                             for ch in op["channels"]:
                                 advertised[ch["id"]] = ch
-                        tf = [c for c in advertised.values() if c["topic"] == "/tf"]
-                        if tf and not subscribed:
-                            await ws.send(json.dumps({"op": "subscribe", "subscriptions": [
-                                {"id": 7, "channelId": tf[0]["id"]}]}))
-                            subscribed = True
-                    elif msg[0] == 1:  # MessageData: opcode, subscription id, log time, payload
+                        elif op.get("op") == "unadvertise":
+                            for cid in op.get("channelIds", []):
+                                advertised.pop(cid, None)
+                    elif msg is not None and msg[0] == 1:  # MessageData: opcode, subscription id, log time, payload
                         sub_id, t_ns = struct.unpack_from("<IQ", msg, 1)
-                        assert sub_id == 7
+                        assert sub_id in sub_ids
                         data.append((t_ns, bytes(msg[13:])))
+                    tf = [c for c in advertised.values() if c["topic"] == "/tf"]
+                    if tf and (not sub_ids or (msg is None and not data)):
+                        if sub_ids:  # one subscription at a time: no message is counted twice
+                            await ws.send(json.dumps({"op": "unsubscribe", "subscriptionIds": [sub_ids[-1]]}))
+                        sub_ids.append(7 + len(sub_ids))
+                        await ws.send(json.dumps({"op": "subscribe", "subscriptions": [
+                            {"id": sub_ids[-1], "channelId": tf[0]["id"]}]}))
             return list(advertised.values()), data
 
         try:

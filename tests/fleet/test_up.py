@@ -18,7 +18,7 @@ import pytest
 import zenoh
 
 from fleet.logs.reader import iter_messages
-from fleet.messages import RobotState
+from fleet.messages import Report, RobotState, Task
 from fleet.runtime.loopback import session_config
 from fleet.runtime.transport import open_session
 
@@ -67,6 +67,20 @@ def test_three_robots_sixty_seconds_lockstep(tmp_path: Path) -> None:
     assert s["min_obstacle_clearance_m"] > 0.0
     for r in s["per_robot"].values():
         assert r["distance_m"] > 5.0  # each robot drove
+    # Each report names the highest task id its robot received, at least its current one and
+    # at most the highest the scheduler issued it (a restarted scheduler moves past it).
+    issued: dict[int, int] = {}
+    reports: list[Report] = []
+    for m in iter_messages(str(tmp_path / "run" / "run.mcap")):
+        if "/scheduler/task/" in m.key:
+            t = Task.decode(m.payload)
+            issued[t.robot_id] = max(issued.get(t.robot_id, -1), t.task_id)
+        elif m.key.endswith("/report"):
+            reports.append(Report.decode(m.payload))
+    assert reports and issued
+    for rep in reports:
+        assert rep.task_id <= rep.latest_task_id <= issued.get(rep.robot_id, -1), rep
+    assert {rep.robot_id for rep in reports if rep.latest_task_id >= 0} == set(issued)
 
 
 def test_same_seed_same_run_bit_for_bit(tmp_path: Path) -> None:

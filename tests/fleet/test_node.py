@@ -56,12 +56,8 @@ def test_the_inbox_keeps_the_order_samples_were_sent_in_across_keys() -> None:
     stop = threading.Event()
     log = logging.getLogger("test.node")
     keys = ["world/clock", "robot/1/rays", "robot/2/rays", "world/robot/1/state"]
-    # Zenoh's default lease, not the tests' 1 s one: the 4000 puts take tens of ms, and a
-    # stall of the loaded machine that outlived a 1 s lease dropped a link and every sample
-    # in that window once (CI: "0 of 4000 arrived"). This test is about order, not liveness.
-    lease_ms = 10_000
-    with loopback_router(lease_ms) as (_router, endpoint), loopback_session(endpoint, lease_ms=lease_ms) as sender, \
-            loopback_session(endpoint, lease_ms=lease_ms) as receiver:
+    with loopback_router() as (_router, endpoint), loopback_session(endpoint) as sender, \
+            loopback_session(endpoint) as receiver:
         node = Node(receiver, ns, "receiver", log, stop)
         try:
             for key in keys:
@@ -73,14 +69,23 @@ def test_the_inbox_keeps_the_order_samples_were_sent_in_across_keys() -> None:
             while node.get(0.2) is not None:
                 pass
             sent = [(keys[i % len(keys)], str(i).encode()) for i in range(4000)]
-            for key, payload in sent:
-                pubs[key].put(payload)
             got: list[tuple[str, bytes]] = []
-            while len(got) < len(sent):
-                item = node.get(5.0)
-                assert item is not None, f"{len(got)} of {len(sent)} arrived"
-                if item[1] != b"probe":
-                    got.append(item)
+            # In bursts of 200, each received before the next is sent. In one burst of 4000,
+            # when an earlier test of this pytest process had fixed Zenoh's pools to the fleet's
+            # 2 threads (fleet.runtime.transport.ZENOH_RUNTIME), this test's in-process router,
+            # its blocking sender and the receiver's callbacks (which wait for the GIL) all ran
+            # on those 2 threads: the router's link to the receiver stalled until Zenoh closed
+            # it, and the burst was lost (CI twice: "0 of 4000 arrived"; reproduced by opening a
+            # fleet session before this test). A fleet process has one session and the router
+            # its own process and pools.
+            for start in range(0, len(sent), 200):
+                for key, payload in sent[start:start + 200]:
+                    pubs[key].put(payload)
+                while len(got) < min(start + 200, len(sent)):
+                    item = node.get(5.0)
+                    assert item is not None, f"{len(got)} of {len(sent)} arrived"
+                    if item[1] != b"probe":
+                        got.append(item)
             assert got == sent
         finally:
             node.close()

@@ -147,6 +147,8 @@ class MapMerger:
         self.window_ticks = window_ticks
         #: Sightings of occupied cells (None: every free ray clears, the paper's rule).
         self.witness_ticks = witness_ticks
+        #: The (robot id, tick) of the batches of the last merge, in merge order (what its delta names).
+        self.last_batches: list[tuple[int, int]] = []
         self.witnesses: Witnesses | None = None  # made at the first merge
 
     def add(self, batch: RayBatch) -> bool:
@@ -161,6 +163,7 @@ class MapMerger:
 
     def merge(self, batches: Sequence[RayBatch]) -> tuple[np.ndarray, np.ndarray, int]:
         """Merge ``batches`` (in the order given) as one update; returns (cells, values, rays)."""
+        self.last_batches = [(b.robot_id, b.tick) for b in batches]
         if self.witnesses is None and self.witness_ticks > 0:
             self.witnesses = Witnesses(self.grid.n_cells, self.witness_ticks)
         witnesses = self.witnesses

@@ -158,7 +158,7 @@ class MapServerProcess:
         if len(batch.hit) == 0:
             return  # realtime: nothing to merge, so no delta and no version
         # Merged with the others that came with it (merge_realtime): one delta per pass of
-        # the loop, not one per batch, which at 20 robots was 200 deltas a second, each to
+        # the loop, not one per batch, which at 20 robots was 100 deltas a second, each to
         # every robot, and the server fell seconds behind.
         self.realtime_batches.append(batch)
 
@@ -169,9 +169,8 @@ class MapServerProcess:
             return
         with self.lock:
             cells, values, rays = self.merger.merge(batches)
-        newest = max(batches, key=lambda b: (b.tick, b.stamp))
-        self.publish(cells, values, rays, newest.tick, max(b.stamp for b in batches),
-                     batches=[(b.robot_id, b.tick) for b in batches])
+        self.publish(cells, values, rays, max(b.tick for b in batches), max(b.stamp for b in batches),
+                     batches=self.merger.last_batches)
 
     def take_realtime(self, key: str, batch: RayBatch) -> bool:
         """Realtime merges each batch as it comes, so the budgets that lockstep keeps through
@@ -252,11 +251,10 @@ class MapServerProcess:
             if late:
                 self.log.warning("tick %d: merging without %s (late)", tick,
                                  sorted(robots - set(self.merger.pending.get(tick, {}))))
-            taken = [(r, tick) for r in sorted(self.merger.pending.get(tick, {}))]
             with self.lock:
                 cells, values, rays = self.merger.merge_tick(tick)
             del self.expect[tick]
-            self.publish(cells, values, rays, tick, self.last_stamp_s, batches=taken)
+            self.publish(cells, values, rays, tick, self.last_stamp_s, batches=self.merger.last_batches)
 
     def run(self) -> GridGraph:
         """Serve until ``stop`` is set; returns the final grid."""

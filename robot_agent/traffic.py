@@ -90,6 +90,11 @@ def _boxes_apart(ax: float, ay: float, bx: float, by: float, cx: float, cy: floa
             or min(ay, by) - max(cy, dy) >= gap or min(cy, dy) - max(ay, by) >= gap)
 
 
+def _move(hold: XY, claim: XY) -> tuple[float, float, float, float]:
+    """hold -> claim as four floats, once per check rather than once per neighbour."""
+    return float(hold[0]), float(hold[1]), float(claim[0]), float(claim[1])
+
+
 @dataclass(frozen=True)
 class TrafficRule:
     """The rule's one parameter: the separation (m) two robots' way-points must keep."""
@@ -101,14 +106,15 @@ class TrafficRule:
         rho = tube_m + b_m + footprint_m
         return TrafficRule(separation_m=2.0 * rho + margin_m)
 
-    def _too_close(self, hold: XY, claim: XY, nh: XY, nc: XY) -> bool:
-        """Whether moving hold -> claim comes closer than the separation to the segment nh-nc.
+    def _too_close(self, move: tuple[float, float, float, float], nh: XY, nc: XY) -> bool:
+        """Whether ``move`` (hold x, y -> claim x, y) comes closer than the separation to the
+        segment nh-nc.
 
         A move that starts too close (after a fault, a late message, a neighbour that stopped
         honouring the rule) is still allowed if it never gets closer than where it starts:
         backing away must always be possible.
         """
-        ax, ay, bx, by = float(hold[0]), float(hold[1]), float(claim[0]), float(claim[1])
+        ax, ay, bx, by = move
         cx, cy, dx, dy = float(nh[0]), float(nh[1]), float(nc[0]), float(nc[1])
         if _boxes_apart(ax, ay, bx, by, cx, cy, dx, dy, self.separation_m):
             return False
@@ -119,10 +125,11 @@ class TrafficRule:
 
     def claim_blocker(self, hold: np.ndarray, claim: np.ndarray, neighbours: list[Neighbour]) -> int | None:
         """The first neighbour whose hold or claim the segment hold -> claim comes too close to (None: free)."""
+        move = _move(hold, claim)
         for n in neighbours:
             nh = n.hold
             nc = n.claim if n.claim is not None else nh
-            if self._too_close(hold, claim, nh, nc):
+            if self._too_close(move, nh, nc):
                 return n.robot_id
         return None
 
@@ -133,14 +140,15 @@ class TrafficRule:
     def advance_blocker(self, my_id: int, my_priority: int, hold: np.ndarray, claim: np.ndarray,
                         neighbours: list[Neighbour]) -> int | None:
         """The neighbour that forbids moving the way-point from ``hold`` to ``claim`` (claimed last tick), or None."""
+        move = _move(hold, claim)
         for n in neighbours:
             nh = n.hold
-            if self._too_close(hold, claim, nh, nh):
+            if self._too_close(move, nh, nh):
                 return n.robot_id
             if n.claim is None:
                 continue
             nc = n.claim
-            if self._too_close(hold, claim, nh, nc) and \
+            if self._too_close(move, nh, nc) and \
                     priority_key(n.priority, n.robot_id) > priority_key(my_priority, my_id):
                 return n.robot_id
         return None

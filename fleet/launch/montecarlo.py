@@ -216,6 +216,8 @@ def trial_row(seed: int, *, summary: Mapping[str, Any] | None, exit_code: int | 
     row["task_arrival_distance_p95_m"] = _num(arrival.get("p95"))
     row["tasks_per_hour"] = completed / sim * 3600.0 if completed is not None and sim else None
     row["cmd_bound_violations"] = _num(s.get("cmd_bound_violations"))
+    late = s.get("late_commands") if isinstance(s.get("late_commands"), Mapping) else {}
+    row["late_commands"] = _num(late.get("late"))
     row["max_final_goal_distance_m"] = max(goals.final.values()) if goals is not None and goals.final else None
     row["max_arrival_goal_distance_m"] = max(goals.arrival.values()) if goals is not None and goals.arrival else None
     if goals is not None and goals.error:
@@ -271,6 +273,7 @@ def totals(rows: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     out["tasks_per_hour"] = {"mean": sum(tph) / len(tph) if tph else None, "min": min(tph) if tph else None,
                              "max": max(tph) if tph else None}
     out["cmd_bound_violations"] = total("cmd_bound_violations")
+    out["late_commands"] = total("late_commands")
     for key in ("max_final_goal_distance_m", "max_arrival_goal_distance_m"):
         vals = _values(rows, key)
         out[key] = max(vals) if vals else None

@@ -42,6 +42,9 @@ from robot_agent.design import DirectoryDesignCache
 #: What each forked child runs: the command line's entry point, named as data (this package
 #: does not import the CLI; the CLI imports it).
 CLI_ENTRY = "fleet.cli:main"
+#: Above this fraction of late robot-ticks a realtime run is said not to have kept real time
+#: (the benchmark's "holds real time" is below 1 %).
+LATE_WARNING_FRACTION = 0.01
 #: What every fleet process imports; loaded once in the fork server. ``MODULE:FUNCTION`` is
 #: also called there once: the numba kernels of the world's ray cast and of the map merge,
 #: loaded from their on-disk cache (or compiled, on a machine's first run), so that no child compiles.
@@ -308,9 +311,26 @@ def run_up(opts: UpOptions, err: IO[str] | None = None) -> dict[str, Any]:
     if incomplete is not None:
         summary["incomplete"] = incomplete
     summary_file.write(summary)
+    warning = late_warning(summary)
+    if warning is not None:
+        print(f"fleet up: warning: {warning}", file=err, flush=True)
     if incomplete is not None:
         raise FleetError(f"{incomplete}; the summary of what the log holds is in {summary_file.path}")
     return summary
+
+
+def late_warning(summary: dict[str, Any]) -> str | None:
+    """What to tell the user of a realtime run whose robots' commands were often late, or None."""
+    late = summary.get("late_commands") or {}
+    fraction = late.get("fraction")
+    if summary.get("mode") != "realtime" or fraction is None or fraction <= LATE_WARNING_FRACTION:
+        return None
+    worst = max(((int(rid), r.get("late_commands", 0)) for rid, r in summary.get("per_robot", {}).items()),
+                key=lambda item: item[1], default=(None, 0))
+    return (f"the world stepped {late['late']} of {late['of']} robot-ticks ({100 * fraction:.1f} %) without the "
+            f"robot's command of that tick (robot {worst[0]}: {worst[1]}): this machine did not keep "
+            f"{summary.get('robots')} robots in real time, so the run is not what a real-time fleet does; "
+            "run --lockstep, or fewer robots (summary.json: late_commands)")
 
 
 class SummaryFile:

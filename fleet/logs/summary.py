@@ -25,7 +25,13 @@ Conventions (also in ``docs/scheduler.md``, "The run summary"):
   ``tasks.arrival_tolerance_m`` of the zone's position; ``missed`` when it reported arrived but
   was farther; ``unreachable`` when it reported so; ``abandoned`` when it got a later task
   first; else ``in_progress``. failed = missed + unreachable. Reports of tasks the scheduler
-  did not issue to that robot count for nothing (``tasks.unissued_reports``).
+  did not issue to that robot count for nothing (``tasks.unissued_reports``);
+* ``late_commands``: a robot's tick k is late when the world stepped k without the robot's
+  command of tick k (the clock of k + 1 does not name it in ``robots``: in realtime its
+  command came after the tick's wall-clock end, and the world held the last one; in
+  lockstep the world gave up waiting for it). Counted over the ticks k with the robot's
+  state and the clock of k + 1, per robot in ``per_robot.late_commands``. A realtime run
+  with more than a few percent late was not a real-time fleet: the machine did not keep up.
 """
 
 from __future__ import annotations
@@ -72,7 +78,7 @@ _NEEDED: tuple[type[Message], ...] = (Clock, RobotState, Collision, Obstacles, T
 _STATE_FIELDS = ("tick", "robot_id", "x", "y")
 _COMMAND_FIELDS = ("v", "w")
 _STATUS_FIELDS = ("phase", "task_id", "robot_id", "tick", "arrival_distance_m")
-_CLOCK_FIELDS = ("tick", "dt_s", "lockstep")
+_CLOCK_FIELDS = ("tick", "dt_s", "lockstep", "robots")
 _COLLISION_FIELDS = ("kind", "robot_id")
 _TASK_FIELDS = ("task_id", "robot_id", "tick", "zone", "goal")
 #: The phases of a status that end a task.
@@ -93,6 +99,7 @@ SOURCES: dict[str, list[str]] = {
     "scheduler": ["tasks.assigned", "tasks.in_progress", "tasks.abandoned", "task_log.assigned_s"],
     "process_stats": ["messages_published", "published_by_process"],
     "recorder": ["messages_logged", "wall_time_s"],
+    "world": ["late_commands (the clock's robots: whose command of the last tick the world stepped with)"],
 }
 
 
@@ -119,6 +126,7 @@ def summarize(messages: Iterable[LogMessageLike], meta: Mapping[str, Any], occup
     t_min: int | None = None
     t_max: int | None = None
     last_clock: tuple[int, float, bool] | None = None  # tick, dt_s, lockstep
+    stepped_with: dict[int, tuple[int, ...]] = {}  # tick k + 1 -> the robots whose command of k the world used
     collisions: dict[str, int] = {k: 0 for k in COLLISION_KINDS}
     robot_collisions: dict[int, int] = {}
     states: dict[int, dict[int, tuple[float, float]]] = {}  # tick -> robot -> (x, y)
@@ -161,9 +169,10 @@ def summarize(messages: Iterable[LogMessageLike], meta: Mapping[str, Any], occup
                 if phase in _DONE_PHASES and task_id >= 0:
                     ledger.report(key_id, rid, task_id, phase, tick, reported)
             elif cls is Clock:
-                clock = Clock.decode_fields(m.payload, _CLOCK_FIELDS)
-                if last_clock is None or clock[0] >= last_clock[0]:
-                    last_clock = clock
+                tick, dt_s, lockstep, clock_robots = Clock.decode_fields(m.payload, _CLOCK_FIELDS)
+                stepped_with[tick] = clock_robots
+                if last_clock is None or tick >= last_clock[0]:
+                    last_clock = (tick, dt_s, lockstep)
             elif cls is Collision:
                 kind_name, rid = Collision.decode_fields(m.payload, _COLLISION_FIELDS)
                 collisions[kind_name] = collisions.get(kind_name, 0) + 1
@@ -218,6 +227,7 @@ def summarize(messages: Iterable[LogMessageLike], meta: Mapping[str, Any], occup
                 c = dist - footprint
                 min_clear = c if min_clear is None else min(min_clear, c)
 
+    late, robot_ticks = _late_commands(states, stepped_with)
     dt = last_clock[1] if last_clock is not None else cfg.controller.sample_time_s
     task_log = ledger.log(states, info["zones"], cfg.tasks.arrival_tolerance_m, dt)
     per_robot = {
@@ -227,6 +237,7 @@ def summarize(messages: Iterable[LogMessageLike], meta: Mapping[str, Any], occup
             "tasks_completed": sum(1 for t in task_log if t["robot"] == rid and t["outcome"] == "completed"),
             "tasks_failed": sum(1 for t in task_log if t["robot"] == rid and t["outcome"] in FAILED_OUTCOMES),
             "collisions": robot_collisions.get(rid, 0),
+            "late_commands": late.get(rid, 0),
         }
         for rid in sorted(set(robot_ids) | {t["robot"] for t in task_log})
     }
@@ -244,6 +255,8 @@ def summarize(messages: Iterable[LogMessageLike], meta: Mapping[str, Any], occup
         "min_obstacle_clearance_m": min_clear,
         "tasks": _task_totals(task_log, cfg.tasks.arrival_tolerance_m, ledger),
         "cmd_bound_violations": violations,
+        "late_commands": {"late": sum(late.values()), "of": robot_ticks,
+                          "fraction": sum(late.values()) / robot_ticks if robot_ticks else None},
         "messages_logged": logged,
         "messages_published": published,
         "published_by_process": by_process,
@@ -376,6 +389,25 @@ def _state_near(states: Mapping[int, Mapping[int, tuple[float, float]]], rid: in
         if per is not None and rid in per:
             return per[rid]
     return None
+
+
+def _late_commands(states: Mapping[int, Mapping[int, tuple[float, float]]],
+                   stepped_with: Mapping[int, tuple[int, ...]]) -> tuple[dict[int, int], int]:
+    """Per robot, the ticks the world stepped without its command of that tick, and the
+    robot-ticks counted (those with the robot's state and the next tick's clock)."""
+    late: dict[int, int] = {}
+    counted = 0
+    for tick, per in states.items():
+        used = stepped_with.get(tick + 1)
+        if used is None:
+            continue
+        counted += len(per)
+        if len(used) == len(per) and set(used) == per.keys():
+            continue
+        for rid in per:
+            if rid not in used:
+                late[rid] = late.get(rid, 0) + 1
+    return late, counted
 
 
 def _percentile(values: list[float], q: float) -> float | None:

@@ -182,14 +182,16 @@ def _summary(rng: np.random.Generator) -> dict[str, Any]:
             "min_inter_robot_distance_m": float(rng.uniform(0.3, 2.0)) if rng.random() > 0.1 else None,
             "min_obstacle_clearance_m": float(rng.uniform(0.05, 1.0)),
             "tasks": {"assigned": int(rng.integers(0, 30)), "completed": int(rng.integers(0, 20))},
-            "cmd_bound_violations": int(rng.integers(0, 2)), "lost_processes": ["robot2"] if rng.random() < 0.2 else []}
+            "cmd_bound_violations": int(rng.integers(0, 2)), "lost_processes": ["robot2"] if rng.random() < 0.2 else [],
+            "late_commands": {"late": int(rng.integers(0, 50)), "of": 9000, "fraction": None}}
 
 
 def test_trial_row_flattens_and_names_failures() -> None:
     s = {"sim_time_s": 300.0, "collisions": {"robot_robot": 1, "robot_obstacle": 2, "walker_into_stopped_robot": 4},
          "tasks": {"assigned": 12, "completed": 10, "failed": 1, "in_progress": 1,
                    "arrival_distance_m": {"max": 0.09, "p95": 0.08}},
-         "min_inter_robot_distance_m": 0.6, "cmd_bound_violations": 0, "lost_processes": []}
+         "min_inter_robot_distance_m": 0.6, "cmd_bound_violations": 0, "lost_processes": [],
+         "late_commands": {"late": 4, "of": 9000, "fraction": 4 / 9000}}
     row = trial_row(7, summary=s, exit_code=0, wall_time_s=61.23456,
                     goals=GoalDistances(final={1: 0.2, 2: 3.5}, arrival={1: 0.04}))
     assert row["seed"] == 7 and row["dir"] == "trial_7" and row["error"] is None
@@ -198,7 +200,7 @@ def test_trial_row_flattens_and_names_failures() -> None:
     assert (row["tasks_failed"], row["tasks_in_progress"]) == (1, 1)
     assert (row["task_arrival_distance_max_m"], row["task_arrival_distance_p95_m"]) == (0.09, 0.08)
     assert row["max_final_goal_distance_m"] == 3.5 and row["max_arrival_goal_distance_m"] == 0.04
-    assert row["wall_time_s"] == pytest.approx(61.235)
+    assert row["wall_time_s"] == pytest.approx(61.235) and row["late_commands"] == 4
     assert all(not isinstance(v, dict) for v in row.values())  # flat
     assert "code 3" in trial_row(1, summary=None, exit_code=3, wall_time_s=1.0)["error"]
     assert trial_row(1, summary={**s, "failed": "the world exited with code 1"}, exit_code=1,
@@ -238,6 +240,7 @@ def test_totals_match_a_recount_of_the_rows(seed: int, n: int) -> None:
     for key in ("min_inter_robot_distance_m", "min_obstacle_clearance_m"):
         vals = [r[key] for r in rows if r[key] is not None]
         assert t[key] == (min(vals) if vals else None)
+    assert t["late_commands"] == sum(r["late_commands"] for r in with_data)
     finals = [r["max_final_goal_distance_m"] for r in rows if r["max_final_goal_distance_m"] is not None]
     assert t["max_final_goal_distance_m"] == (max(finals) if finals else None)
     tph = [r["tasks_completed"] / r["sim_time_s"] * 3600 for r in ok]

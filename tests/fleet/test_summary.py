@@ -443,3 +443,44 @@ def test_process_counts_are_taken_by_key_and_restarts_add() -> None:
     assert got["published_by_process"]["robot1"] == 500
     assert got["published_by_process"]["scheduler"] == 30 + 9
     assert got["messages_published"] == 1 + 500 + 39
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 10_000))
+def test_late_commands_are_the_ticks_the_world_stepped_without_the_robots_command(seed: int) -> None:
+    """Clock k + 1 names the robots whose command of k the world stepped with; every other
+    robot with a state at k was late at k. The last tick has no next clock: not counted."""
+    rng = np.random.default_rng(seed)
+    s = Stream()
+    n_ticks, robots = int(rng.integers(1, 30)), (1, 2, 3)
+    present = {k: [r for r in robots if rng.random() < 0.9] for k in range(n_ticks)}  # a state may be lost
+    used = {k: tuple(r for r in robots if rng.random() < 0.8) for k in range(n_ticks)}
+    for k in range(n_ticks):
+        for rid in present[k]:
+            s.put(f"world/robot/{rid}/state", RobotState(stamp=k * 0.1, seq=k, robot_id=rid, tick=k, x=float(rid),
+                                                         y=0.0, theta=0.0, v=0.0, w=0.0, collisions=0))
+        s.put("world/clock", Clock(stamp=k * 0.1, seq=k, tick=k, dt_s=0.1, lockstep=False, map_version=0,
+                                   robots=used[k - 1] if k > 0 else robots))
+    want = {r: sum(1 for k in range(n_ticks - 1) if r in present[k] and r not in used[k]) for r in robots}
+    counted = sum(len(present[k]) for k in range(n_ticks - 1))
+    got = summarize(s.out, {})
+    assert got["late_commands"]["late"] == sum(want.values())
+    assert got["late_commands"]["of"] == counted
+    assert got["late_commands"]["fraction"] == (sum(want.values()) / counted if counted else None)
+    for rid in {r for k in present for r in present[k]}:
+        assert got["per_robot"][str(rid)]["late_commands"] == want[rid]
+
+
+def test_the_late_warning_is_for_realtime_runs_above_one_percent() -> None:
+    from fleet.launch.up import late_warning
+
+    def summary(mode: str, late: int, of: int) -> dict:
+        return {"mode": mode, "robots": 2, "late_commands": {"late": late, "of": of, "fraction": late / of if of else None},
+                "per_robot": {"1": {"late_commands": 0}, "2": {"late_commands": late}}}
+
+    assert late_warning(summary("realtime", 1, 100)) is None  # 1 %: holds real time
+    text = late_warning(summary("realtime", 2, 100))
+    assert text is not None and "2 of 100 robot-ticks (2.0 %)" in text and "(robot 2: 2)" in text
+    assert late_warning(summary("lockstep", 50, 100)) is None
+    assert late_warning(summary("realtime", 0, 0)) is None
+    assert late_warning({}) is None

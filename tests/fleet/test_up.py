@@ -18,7 +18,7 @@ import pytest
 import zenoh
 
 from fleet.logs.reader import iter_messages
-from fleet.messages import Report, RobotState, Task
+from fleet.messages import Command, Report, RobotState, Task
 from fleet.runtime.loopback import session_config
 from fleet.runtime.transport import open_session
 
@@ -172,8 +172,46 @@ def test_killed_robot_is_seen_gone_and_the_fleet_goes_on(tmp_path: Path) -> None
     assert s["collisions"]["robot_robot"] == 0
     sched = (out / "logs" / "scheduler.log").read_text()
     assert "robot 2 went away" in sched
-    for rid in ("1", "3"):  # the others kept driving
+    for rid in ("1", "3"):  # the others kept driving, and the world waited for their every command
         assert s["per_robot"][rid]["distance_m"] > 3.0
+        assert s["per_robot"][rid]["late_commands"] == 0
+    # The world stepped on without robot 2 from its last command to the end (ticks 0..599; the
+    # last tick has no next clock to say what it stepped with).
+    last_cmd = max(Command.decode(m.payload).tick for m in iter_messages(str(out / "run.mcap"), topics=["*/robot/2/cmd"]))
+    assert last_cmd < 590 and s["per_robot"]["2"]["late_commands"] == 598 - last_cmd
+    assert s["late_commands"]["late"] == s["per_robot"]["2"]["late_commands"]
+    assert "warning" not in stderr.decode(errors="replace")  # lockstep: the world's log says it, tick by tick
+
+
+def test_a_realtime_robot_that_falls_behind_is_counted_and_named(tmp_path: Path) -> None:
+    """A robot frozen for 3 s of a 12 s realtime run: the summary counts its late ticks (the
+    world stepped without its command), and ``fleet up`` warns that real time was not kept."""
+    out = tmp_path / "run"
+    proc = subprocess.Popen([sys.executable, "-m", "fleet.cli", "up", "--out", str(out), "--no-progress",
+                             "--realtime", "--duration", "12"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            start_new_session=True)
+    try:
+        pid = _wait_pid(out, "robot3")
+        deadline = time.monotonic() + START_TIMEOUT_S
+        world_log = out / "logs" / "world.log"
+        while time.monotonic() < deadline and not (world_log.exists() and "real time from" in world_log.read_text()):
+            time.sleep(0.05)
+        time.sleep(2.0)
+        os.kill(pid, signal.SIGSTOP)
+        time.sleep(3.0)
+        os.kill(pid, signal.SIGCONT)
+        stdout, stderr = proc.communicate(timeout=200)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    assert proc.returncode == 0, stderr.decode(errors="replace")[-3000:]
+    s = json.loads(stdout)
+    late = s["per_robot"]["3"]["late_commands"]
+    assert 25 <= late <= 60, s["per_robot"]  # 30 ticks frozen, and the catch-up after
+    assert s["late_commands"]["late"] >= late and s["late_commands"]["of"] > 3 * 100
+    text = stderr.decode(errors="replace")
+    assert "fleet up: warning: the world stepped" in text and "(robot 3:" in text, text[-2000:]
 
 
 def _wait_router_endpoint(out: Path, timeout_s: float = START_TIMEOUT_S) -> str:

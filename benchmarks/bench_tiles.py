@@ -4,7 +4,7 @@ round them beside the same tree hearing every robot (``traffic.hear_every_robot 
 which is main's behaviour: every robot subscribed to ``robot/*/status``), in the same run.
 
 Run: ``/work/venv/bin/python benchmarks/bench_tiles.py [--robots 3,10,20,30] [--duration 20]
-[--json out.json]``
+[--realtime] [--seed 0] [--rest 0] [--json out.json]``
 
 The floor (written to a temporary folder, not committed): 64 x 64 m at 5 cm (1280 x 1280
 cells), outer walls, four rows of racks 1 m deep across the floor with a 2 m gap every
@@ -12,7 +12,7 @@ cells), outer walls, four rows of racks 1 m deep across the floor with a 2 m gap
 shuttles between two zones 3 m either side of its start, so the fleet stays spread over
 the floor as it grows (the robots of one row meet their neighbours at the zones).
 
-Each run is ``fleet up`` (lockstep, seed 0) of this tree. While it runs, the CPU (user +
+Each run is ``fleet up`` (lockstep unless ``--realtime``; ``--seed``, 0 by default) of this tree. While it runs, the CPU (user +
 system) of each descendant process is read from ``/proc`` every 0.2 s; a robot's figure is
 its CPU from the tick the world starts (its ``starting:`` log line) to the end, so start-up
 (design, map snapshot) is left out. Printed per fleet size and mode: the robots' mean CPU
@@ -20,6 +20,12 @@ in ms per simulated second (and min / max), the statuses delivered to a robot pe
 (each robot's own count, logged at its end: samples its subscriptions delivered, before
 decoding), the path messages a robot receives per tick (paths stay one key per robot:
 docs/traffic.md), wall time and the load average before the run.
+
+``--realtime`` runs ``fleet up --realtime`` instead (the same floor, robots and pairs of
+runs) and adds the late ticks: the summary's ``late_commands`` (robot-ticks the world
+stepped without the robot's command of that tick), the figure that says whether the fleet
+held real time (below 1 %), and the CPU of the map server, world, router and recorder. In
+realtime a simulated second is a wall second, so the CPU figures are per wall second too.
 """
 
 from __future__ import annotations
@@ -33,6 +39,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -115,13 +122,14 @@ def watch(proc: subprocess.Popen[bytes], out: Path) -> dict[str, float]:
     return {name: cpu - start.get(name, 0.0) for name, cpu in last.items()}
 
 
-def run(tree: Path, scen: Path, out: Path, duration_s: float, hear_all: bool) -> dict[str, object]:
+def run(tree: Path, scen: Path, out: Path, duration_s: float, hear_all: bool,
+        realtime: bool = False, seed: int = 0) -> dict[str, Any]:
     load = os.getloadavg()[0]
     env = dict(os.environ, PYTHONPATH=str(tree))
     t0 = time.monotonic()
     proc = subprocess.Popen([sys.executable, "-m", "fleet.cli", "up", "--scenario", str(scen), "--duration",
-                             str(duration_s), "--seed", "0", "--out", str(out), "--no-progress", "--set",
-                             f"traffic.hear_every_robot={str(hear_all).lower()}"],
+                             str(duration_s), "--seed", str(seed), "--out", str(out), "--no-progress", "--set",
+                             f"traffic.hear_every_robot={str(hear_all).lower()}", *(["--realtime"] if realtime else [])],
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env, cwd=tempfile.gettempdir())
     cpu = watch(proc, out)
     wall = time.monotonic() - t0
@@ -137,13 +145,17 @@ def run(tree: Path, scen: Path, out: Path, duration_s: float, hear_all: bool) ->
                                capture_output=True, text=True, check=True, env=env).stdout)
     robots = {k: v for k, v in cpu.items() if re.fullmatch(r"robot\d+", k)}
     return {"load": load, "wall_s": wall, "robot_cpu_s": robots, "cpu_s": cpu, "heard": heard, "ticks": ticks,
-            "paths": paths, "collisions": summary.get("collisions"), "sim_s": summary.get("sim_time_s", duration_s)}
+            "paths": paths, "collisions": summary.get("collisions"), "sim_s": summary.get("sim_time_s", duration_s),
+            "late": summary.get("late_commands") or {}}
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--robots", default="3,10,20,30")
     ap.add_argument("--duration", type=float, default=20.0, help="simulated s per run")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--rest", type=float, default=0.0, help="wall s to wait before each run (the load settles)")
+    ap.add_argument("--realtime", action="store_true", help="run the fleets in real time and count late ticks")
     ap.add_argument("--json", type=Path)
     args = ap.parse_args()
     sizes = [int(s) for s in args.robots.split(",")]
@@ -153,25 +165,34 @@ def main() -> None:
         for n in sizes:
             scen = scenario(tmp, n)
             for hear_all in (True, False):
+                time.sleep(args.rest)
                 label = "every robot" if hear_all else "tiles"
-                r = run(REPO, scen, tmp / f"n{n}_{'all' if hear_all else 'tiles'}", args.duration, hear_all)
+                r = run(REPO, scen, tmp / f"n{n}_{'all' if hear_all else 'tiles'}", args.duration, hear_all,
+                        args.realtime, args.seed)
                 sim = float(r["sim_s"] or args.duration)
-                per = [1000.0 * c / sim for c in r["robot_cpu_s"].values()]  # type: ignore[union-attr]
-                heard = [h / max(1, r["ticks"][k]) for k, h in r["heard"].items()]  # type: ignore[index,union-attr]
-                ticks = max(r["ticks"].values(), default=1)  # type: ignore[union-attr]
+                per = [1000.0 * c / sim for c in r["robot_cpu_s"].values()]
+                heard = [h / max(1, r["ticks"][k]) for k, h in r["heard"].items()]
+                ticks = max(r["ticks"].values(), default=1)
                 row = {"robots": n, "mode": label, "load": r["load"], "wall_s": r["wall_s"],
                        "robot_cpu_ms_per_s": float(np.mean(per)) if per else float("nan"),
                        "robot_cpu_min": min(per, default=float("nan")), "robot_cpu_max": max(per, default=float("nan")),
                        "statuses_per_robot_tick": float(np.mean(heard)) if heard else float("nan"),
-                       "paths_per_robot_tick": r["paths"] * (n - 1) / n / ticks,  # type: ignore[operator]
-                       "collisions": r["collisions"], "robots_reporting": len(heard)}
+                       "paths_per_robot_tick": r["paths"] * (n - 1) / n / ticks,
+                       "collisions": r["collisions"], "robots_reporting": len(heard),
+                       "late_fraction": r["late"].get("fraction"),
+                       "other_cpu_ms_per_s": {k: round(1000.0 * v / sim, 1) for k, v in r["cpu_s"].items()
+                                              if k in ("map_server", "world", "router", "recorder")}}
                 rows.append(row)
+                late = row["late_fraction"]
+                extra = (f", late {100 * late:.2f} % of robot-ticks, others {row['other_cpu_ms_per_s']} ms/s"
+                         if args.realtime and late is not None else "")
                 print(f"{n:3d} robots, {label:11s}: robot CPU {row['robot_cpu_ms_per_s']:6.1f} ms/s "
                       f"(min {row['robot_cpu_min']:.1f}, max {row['robot_cpu_max']:.1f}), statuses delivered "
                       f"{row['statuses_per_robot_tick']:5.2f} per robot and tick, paths "
                       f"{row['paths_per_robot_tick']:.3f}, wall {r['wall_s']:.0f} s, load before {r['load']:.1f}, "
-                      f"{row['robots_reporting']} robots reported, collisions {r['collisions']}", flush=True)
-    print(f"bench_tiles: {args.duration:.0f} s lockstep per run, {os.cpu_count()} cores, load now "
+                      f"{row['robots_reporting']} robots reported, collisions {r['collisions']}{extra}", flush=True)
+    print(f"bench_tiles: {args.duration:.0f} s {'realtime' if args.realtime else 'lockstep'} per run, seed "
+          f"{args.seed}, {os.cpu_count()} cores, load now "
           f"{os.getloadavg()[0]:.1f}")
     if args.json:
         args.json.write_text(json.dumps(rows, indent=1))

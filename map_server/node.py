@@ -285,20 +285,30 @@ class MapServerProcess:
                     last_stats = now
                 # Everything queued, then the merges: realtime batches that came together make
                 # one delta. Bounded, so that a flood cannot keep the merges from running.
-                handled = 0
-                while item is not None:
-                    self.routes.dispatch(*item)
-                    handled += 1
-                    item = self.node.get(0.0) if handled < DRAIN_MAX else None
-                self.merge_ready_ticks()
-                self.merge_realtime()
-            self.persist()
-            self.node.publish_stats(self.last_stamp_s, final=True)
-            self.log.info("stopped at version %d, hash %s", self.grid.version, self.grid.content_hash()[:12])
-            return self.grid
+                self.handle_queued(item)
+            return self.finish()
         finally:
             queryable.undeclare()
             self.node.close()
+
+    def handle_queued(self, item: tuple[str, bytes] | None) -> None:
+        """Dispatch ``item`` and what is queued behind it (at most DRAIN_MAX), then merge."""
+        handled = 0
+        while item is not None:
+            self.routes.dispatch(*item)
+            handled += 1
+            item = self.node.get(0.0) if handled < DRAIN_MAX else None
+        self.merge_ready_ticks()
+        self.merge_realtime()
+
+    def finish(self) -> GridGraph:
+        """After the stop: merge the realtime batches that came before it (they are the last
+        rays of the run, and belong in the last snapshot), persist, and say so."""
+        self.handle_queued(self.node.get(0.0))
+        self.persist()
+        self.node.publish_stats(self.last_stamp_s, final=True)
+        self.log.info("stopped at version %d, hash %s", self.grid.version, self.grid.content_hash()[:12])
+        return self.grid
 
 
 def run_map_server(session: zenoh.Session, namespace: str, cfg: FleetConfig, grid: GridGraph,

@@ -205,3 +205,16 @@ def test_realtime_batches_that_come_together_are_one_merge_and_one_delta() -> No
               witness_ticks=round(CFG.map_server.witness_window_s / CFG.controller.sample_time_s)).merge(batches)
     assert grid.content_hash() == reference.content_hash()
     assert len(delta.cells) > 0
+
+
+def test_realtime_rays_queued_at_the_stop_are_merged_before_the_last_snapshot() -> None:
+    """A realtime server that was stopped dropped what was still in its inbox: the last rays
+    of the run were never merged, nor in the snapshot it persists on the way out."""
+    grid = _grid()
+    server, published = _realtime_server(grid)
+    server.node.publish_stats = lambda *args, **kwargs: None  # type: ignore[method-assign]
+    before = grid.version
+    server.node.inbox.put(("robot/1/rays", _rays(1, 101, (1.0, 1.0), [(1.5, 1.0)], True).encode()))
+    server.stop.set()
+    assert server.finish() is grid
+    assert published == [101] and grid.version == before + 1

@@ -1,7 +1,8 @@
 """One fleet split across Zenoh routers in network namespaces, beside the same fleet on one router.
 
 Run (root, ``ip netns``): ``/work/venv/bin/python benchmarks/bench_mesh.py [--robots 3,10,20]
-[--duration 20] [--routers 2]``
+[--duration 20] [--routers 2] [--scenario default|warehouse] [--placement round-robin|bands]
+[--hearing tiles|every|both]``
 
 A star of ``--routers`` namespaces is made (:mod:`fleet.launch.netns`): namespace 0 holds
 router A, the world, the map server, the scheduler and the recorder; each other namespace
@@ -21,6 +22,15 @@ tables (admin space: which router has subscribers for which key expression; Zeno
 forwards a publication over a link once if anything behind it subscribes), beside the
 link's own byte and packet counters (payload plus Zenoh, TCP and IP framing, liveliness,
 queries and keep-alives). Nothing here is a timed test.
+
+``--scenario warehouse`` runs ``bench_tiles.py``'s 64 x 64 m floor with N robots spread on
+its lattice instead of the factory floor; ``--placement bands`` puts the robots behind the
+routers by where they start (west to east) rather than round robin; ``--hearing both`` runs
+each mesh twice, hearing every robot (``traffic.hear_every_robot = true``) and on tiles,
+to show what the tiled statuses keep behind their own router. A robot subscribes to every
+tile until its second tick, so the subscription tables read before the world starts show
+every tile: the per-key crossings of a tiled run are an upper bound, and the link's own
+counters are the figure to compare.
 """
 
 from __future__ import annotations
@@ -79,21 +89,36 @@ def subscriber_routers(result: dict[str, Any]) -> list[tuple[int, list[str]]]:
             for zid, t in result["routing"].items() if zid in index and zenoh is not None]
 
 
-def crossings(result: dict[str, Any], mcap: Path) -> dict[str, dict[str, list[float]]]:
-    """Per link (router i > 0) and key class: [messages up, bytes up, messages down, bytes down]."""
+def crossings(result: dict[str, Any], mcap: Path, tiled_reach: int | None = None) -> dict[str, dict[str, list[float]]]:
+    """Per link (router i > 0) and key class: [messages up, bytes up, messages down, bytes down].
+
+    ``tiled_reach``: the run's robots heard statuses on tiles (that many each way of their
+    own). Their subscriptions move with them, so the tables read at the start (every tile,
+    until a robot's second tick) do not say where a status goes: a status on tile T goes to
+    router 0 (the recorder and the map server hear every tile) and to the router of every
+    other robot whose latest status was within ``tiled_reach`` tiles of T (its block, but
+    for the hysteresis: an estimate)."""
     import zenoh
 
     from fleet.logs.reader import iter_messages
+    from fleet.messages import status_key_parts
 
     subs = [(i, [zenoh.KeyExpr(ke) for ke in kes]) for i, kes in subscriber_routers(result)]
     placement = result["placement"]
     cache: dict[str, tuple[int, set[int]]] = {}
+    tile_now: dict[int, tuple[int, int]] = {}
     out: dict[str, dict[str, list[float]]] = collections.defaultdict(lambda: collections.defaultdict(lambda: [0.0] * 4))
     for m in iter_messages(str(mcap)):
         if m.key not in cache:
             k = zenoh.KeyExpr(m.key)
             cache[m.key] = (publisher_router(m.key, placement), {i for i, kes in subs if any(k.intersects(e) for e in kes)})
         src, dst = cache[m.key]
+        parts = status_key_parts(m.key.split("/", 1)[1]) if tiled_reach is not None else None
+        if parts is not None:
+            rid, (tx, ty) = parts
+            tile_now[rid] = (tx, ty)
+            dst = {0} | {placement[str(q)] for q, (qx, qy) in tile_now.items()
+                         if q != rid and max(abs(qx - tx), abs(qy - ty)) <= tiled_reach}
         cls, size = key_class(m.key), len(m.payload)
         for i in range(1, result["routers"]):
             row = out[f"router{i}"][cls]
@@ -175,9 +200,11 @@ def merge_replay(mcap: Path) -> dict[str, float]:
             "ray_copies_per_ray": copies / max(rays, 1)}
 
 
-def run_one(routers: list[RouterSpec], n: int, duration_s: float, out: Path, cache: Path) -> dict[str, Any]:
-    cmd = mesh_command(routers, ["--scenario", "default", "--robots", str(n), "--duration", str(duration_s),
-                                 "--out", str(out), "--design-cache", str(cache)])
+def run_one(routers: list[RouterSpec], n: int, duration_s: float, out: Path, cache: Path,
+            scenario: list[str] | None = None, extra: list[str] | None = None) -> dict[str, Any]:
+    scen = scenario if scenario is not None else ["--scenario", "default", "--robots", str(n)]
+    cmd = mesh_command(routers, [*scen, "--duration", str(duration_s), "--out", str(out), "--design-cache", str(cache),
+                                 *(extra or [])])
     load = os.getloadavg()[0]
     t0 = time.monotonic()
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=900, env=dict(os.environ, PYTHONPATH=str(REPO)),
@@ -195,7 +222,7 @@ def _fmt_rate(x: float) -> str:
     return f"{x / 1e3:.1f} k" if x >= 1e3 else f"{x:.0f}"
 
 
-def report(label: str, result: dict[str, Any], mcap: Path) -> dict[str, Any]:
+def report(label: str, result: dict[str, Any], mcap: Path, tiled_reach: int | None = None) -> dict[str, Any]:
     s = result["summary"]
     ms = map_server_load(result, mcap)
     wall = result["world_wall_s"]
@@ -218,12 +245,13 @@ def report(label: str, result: dict[str, Any], mcap: Path) -> dict[str, Any]:
           + f", robots {sum(robots):.2f} ({sum(robots) / max(len(robots), 1):.2f} each)")
     out: dict[str, Any] = {"map_server": ms, "merge_replay": mr}
     if result["routers"] > 1:
-        cross = crossings(result, mcap)
+        cross = crossings(result, mcap, tiled_reach)
         for link, rows in sorted(cross.items()):
             c = result["links"][link]
             print(f"{link} <-> router0 link counters: up (to A) {_fmt_rate(c['rx_bytes'] / wall)}B/s "
                   f"{c['rx_packets'] / wall:.0f} pkt/s, down {_fmt_rate(c['tx_bytes'] / wall)}B/s "
-                  f"{c['tx_packets'] / wall:.0f} pkt/s")
+                  f"{c['tx_packets'] / wall:.0f} pkt/s; per simulated s: up {_fmt_rate(c['rx_bytes'] / s['sim_time_s'])}B, "
+                  f"down {_fmt_rate(c['tx_bytes'] / s['sim_time_s'])}B")
             print("| key class | up msg/s | up B/s | down msg/s | down B/s |")
             print("|---|---:|---:|---:|---:|")
             tot = [0.0] * 4
@@ -247,30 +275,47 @@ def main() -> None:
     ap.add_argument("--duration", type=float, default=20.0, help="simulated s per run")
     ap.add_argument("--routers", type=int, default=2, help="routers of the mesh (2 or 3)")
     ap.add_argument("--no-baseline", action="store_true", help="only the mesh runs")
+    ap.add_argument("--scenario", default="default", choices=("default", "warehouse"))
+    ap.add_argument("--placement", default="round-robin", choices=("round-robin", "bands"))
+    ap.add_argument("--hearing", default="tiles", choices=("tiles", "every", "both"),
+                    help="the mesh runs on tiled statuses, hearing every robot, or both")
     ap.add_argument("--json", type=Path, help="also write every figure here")
     args = ap.parse_args()
     reason = skip_reason()
     if reason:
         raise SystemExit(f"bench_mesh: {reason}")
     print(f"# bench_mesh: {os.cpu_count()} cores, load {' '.join(f'{x:.1f}' for x in os.getloadavg())}, "
-          f"{args.duration:.0f} s simulated per run, lockstep, default scenario grown to N robots")
+          f"{args.duration:.0f} s simulated per run, lockstep, {args.scenario} scenario with N robots, "
+          f"placement {args.placement}, hearing {args.hearing}")
     figures: dict[str, Any] = {}
     with tempfile.TemporaryDirectory() as tmp_s, star(args.routers) as net:
         tmp = Path(tmp_s)
         cache = tmp / "design_cache"
         mesh = [RouterSpec(net.names[0], net.addrs[0])] + [RouterSpec(net.names[i], net.addrs[i], net.links[i])
                                                            for i in range(1, args.routers)]
+        hearings = {"tiles": [False], "every": [True], "both": [True, False]}[args.hearing]
+        from fleet.config import load_config
+
+        reach = load_config(None).hearing_reach
         for n in (int(x) for x in args.robots.split(",")):
-            runs = ([] if args.no_baseline else [("one router", mesh[:1])]) + [(f"mesh of {args.routers}", mesh)]
-            for label, routers in runs:
-                out = tmp / f"{n}_{len(routers)}"
-                result = run_one(routers, n, args.duration, out, cache)
+            scen = None
+            if args.scenario == "warehouse":
+                from bench_tiles import scenario as warehouse_scenario
+
+                scen = ["--scenario", str(warehouse_scenario(tmp, n))]
+            runs = ([] if args.no_baseline else [("one router", mesh[:1], False)])
+            runs += [(f"mesh of {args.routers}" + (", every robot" if hear else ", tiles" if len(hearings) > 1 else ""),
+                      mesh, hear) for hear in hearings]
+            for i, (label, routers, hear) in enumerate(runs):
+                out = tmp / f"{n}_{len(routers)}_{i}"
+                extra = ["--placement", args.placement] + (["--set", "traffic.hear_every_robot=true"] if hear else [])
+                result = run_one(routers, n, args.duration, out, cache, scen, extra)
                 figures[f"{n}/{label}"] = {"load_before": result["load_before"], "world_wall_s": result["world_wall_s"],
                                            "summary": {k: result["summary"][k] for k in
                                                        ("sim_time_s", "collisions", "messages_published",
                                                         "messages_logged")},
                                            "cpu_s": result["cpu_s"], "links": result["links"],
-                                           **report(label, result, out / "run.mcap")}
+                                           **report(label, result, out / "run.mcap", None if hear else reach)}
     print(f"\n# done, load {' '.join(f'{x:.1f}' for x in os.getloadavg())}")
     if args.json:
         args.json.write_text(json.dumps(figures, indent=1) + "\n")

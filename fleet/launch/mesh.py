@@ -10,7 +10,9 @@ the number of subscribers behind it. Nothing else is needed (no ``peers_failover
 which is about peers, no gossip, no multicast scouting).
 
 The world, map server, scheduler and recorder run behind router 0; the robots go round
-robin over the routers (robot with index j behind router ``j % K``), each process forked
+robin over the routers (robot with index j behind router ``j % K``), or with ``--placement
+bands`` by where they start (the K bands of the floor from west to east, equal in robots:
+the layout of a floor whose areas each have their own router), each process forked
 from a fork server started in its router's namespace (``ip netns exec NS``) and connected to
 its own router only. The lockstep run is then stopped in ``fleet up``'s order.
 
@@ -104,6 +106,22 @@ class MeshOptions:
     sets: tuple[str, ...] = ()
     #: Zenoh's shared memory between processes on one machine (see :data:`SHM_OFF`).
     shm: bool = False
+    #: "round-robin" (robot j behind router j % K) or "bands" (:func:`placement_of`).
+    placement: str = "round-robin"
+
+
+PLACEMENTS = ("round-robin", "bands")
+
+
+def placement_of(poses: dict[int, tuple[float, float, float]], k: int, how: str) -> dict[int, int]:
+    """Which router (0..k-1) each robot id goes behind. ``bands``: robots sorted by start x
+    (then y, then id), cut into k runs of equal size, west to east."""
+    if how == "round-robin":
+        return {rid: j % k for j, rid in enumerate(poses)}
+    if how == "bands":
+        order = sorted(poses, key=lambda rid: (poses[rid][0], poses[rid][1], rid))
+        return {rid: j * k // len(order) for j, rid in enumerate(order)}
+    raise FleetError(f"must be one of {', '.join(PLACEMENTS)}, got {how!r}", field="--placement")
 
 
 class MeshFleet(Fleet):
@@ -204,7 +222,7 @@ def run_mesh(opts: MeshOptions) -> dict[str, Any]:
                 "--zenoh-config", str(client_path)]
 
     scen = ["--scenario", opts.scenario] + (["--robots", str(opts.robots)] if opts.robots else [])
-    placement = {r.id: j % k for j, r in enumerate(scenario.robots)}
+    placement = placement_of({r.id: r.pose for r in scenario.robots}, k, opts.placement)
     fleet = MeshFleet(out, opts.log_level, {"namespace": namespace, "routers": [r.endpoint for r in opts.routers],
                                             "placement": placement})
     result: dict[str, Any] = {"robots": len(scenario.robots), "routers": k, "duration_s": opts.duration_s,
@@ -290,10 +308,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--design-cache", type=Path)
     ap.add_argument("--set", action="append", default=[])
     ap.add_argument("--shm", action="store_true", help="keep Zenoh's shared memory (off: stands in for machines apart)")
+    ap.add_argument("--placement", default="round-robin", choices=PLACEMENTS, help="robots over the routers")
     a = ap.parse_args(argv)
     try:
         run_mesh(MeshOptions(a.scenario, a.robots, a.duration, a.out, tuple(RouterSpec.parse(r) for r in a.router),
-                             seed=a.seed, design_cache=a.design_cache, sets=tuple(a.set), shm=a.shm))
+                             seed=a.seed, design_cache=a.design_cache, sets=tuple(a.set), shm=a.shm,
+                             placement=a.placement))
     except FleetError as exc:
         print(f"fleet mesh: {exc.one_line()}", file=sys.stderr)
         return 2

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 
+import pytest
 import zenoh
 
 from fleet.launch.mesh import RouterSpec, client_json5, mesh_command, router_json5
@@ -44,3 +45,17 @@ def test_router_spec_and_command_line() -> None:
     assert [RouterSpec.parse(a.split("=", 1)[1]) for a in cmd if a.startswith("--router=")] == \
         [RouterSpec("ns0", "10.1.2.1"), spec]
     assert mesh_command([local], [])[1:3] == ["-m", "fleet.launch.mesh"]
+
+
+def test_robots_go_round_robin_or_in_bands_west_to_east() -> None:
+    from fleet.errors import FleetError
+    from fleet.launch.mesh import placement_of
+
+    poses = {7: (5.0, 0.0, 0.0), 1: (-25.0, 3.0, 0.0), 3: (25.0, 0.0, 0.0), 2: (-25.0, -3.0, 0.0), 9: (-5.0, 0.0, 0.0),
+             4: (15.0, 1.0, 0.0)}
+    assert placement_of(poses, 2, "round-robin") == {7: 0, 1: 1, 3: 0, 2: 1, 9: 0, 4: 1}
+    # west half (x -25, -25, -5) behind router 0, east half behind router 1
+    assert placement_of(poses, 2, "bands") == {2: 0, 1: 0, 9: 0, 7: 1, 4: 1, 3: 1}
+    assert placement_of(poses, 3, "bands") == {2: 0, 1: 0, 9: 1, 7: 1, 4: 2, 3: 2}
+    with pytest.raises(FleetError, match="--placement"):
+        placement_of(poses, 2, "by-colour")

@@ -31,7 +31,7 @@ Conventions (also in ``docs/scheduler.md``, "The run summary"):
   command came after the tick's wall-clock end, and the world held the last one; in
   lockstep the world gave up waiting for it). Counted over the ticks k with the robot's
   state and the clock of k + 1, per robot in ``per_robot.late_commands``. A realtime run
-  with more than a few percent late was not a real-time fleet: the machine did not keep up.
+  with more than 1 % late was not a real-time fleet: the machine did not keep up.
 """
 
 from __future__ import annotations
@@ -398,15 +398,13 @@ def _late_commands(states: Mapping[int, Mapping[int, tuple[float, float]]],
     late: dict[int, int] = {}
     counted = 0
     for tick, per in states.items():
-        used = stepped_with.get(tick + 1)
-        if used is None:
+        named = stepped_with.get(tick + 1)
+        if named is None:
             continue
         counted += len(per)
-        if len(used) == len(per) and set(used) == per.keys():
-            continue
-        for rid in per:
-            if rid not in used:
-                late[rid] = late.get(rid, 0) + 1
+        used = set(named)
+        for rid in per.keys() - used:
+            late[rid] = late.get(rid, 0) + 1
     return late, counted
 
 

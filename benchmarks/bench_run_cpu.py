@@ -49,12 +49,14 @@ def _procs() -> dict[int, tuple[int, float, str]]:
             continue
         if not words[0]:
             name = ""  # exiting: its name was taken while it ran
+        elif "fleet.launch.forkserver" in words:
+            # Before "fleet.cli": the fork server's command line lists the modules it preloads,
+            # fleet.cli among them; its children keep that command line and have their role as comm.
+            name = "forkserver" if comm.startswith("python") else comm
         elif "fleet.cli" in words:
             name = ROLE_NAMES.get(words[words.index("fleet.cli") + 1], words[words.index("fleet.cli") + 1])
             if name == "robot" and "--id" in words:
                 name += words[words.index("--id") + 1]
-        elif "fleet.launch.forkserver" in words:
-            name = "forkserver" if comm.startswith("python") else comm
         else:
             name = comm
         out[int(d)] = (int(stat[1]), (int(stat[11]) + int(stat[12])) / TICK, name)
@@ -94,7 +96,9 @@ def _up(tree: Path, out: Path, scenario: str, duration_s: float, seed: int) -> s
 
 def _key_counts(tree: Path, mcap: Path) -> dict[str, int]:
     """Messages per key pattern (robot ids as N) in the run's log, read with that tree's code."""
-    code = ("import collections, json, sys\nfrom fleet.logs.reader import iter_messages\nc = collections.Counter()\n"
+    # Revisions before the layout move (fleet/logs/ a package) had the reader in fleet/logs.py.
+    code = ("import collections, json, sys\ntry:\n    from fleet.logs.reader import iter_messages\n"
+            "except ImportError:\n    from fleet.logs import iter_messages\nc = collections.Counter()\n"
             "for m in iter_messages(sys.argv[1]):\n    p = m.key.split('/')[1:]\n"
             "    c['/'.join('N' if s.lstrip('-').isdigit() else s for s in p)] += 1\nprint(json.dumps(c))\n")
     res = subprocess.run([sys.executable, "-c", code, str(mcap)], capture_output=True, text=True, check=True,

@@ -12,8 +12,9 @@ cells), outer walls, four rows of racks 1 m deep across the floor with a 2 m gap
 shuttles between two zones 3 m either side of its start, so the fleet stays spread over
 the floor as it grows (the robots of one row meet their neighbours at the zones).
 
-Each run is ``fleet up`` (lockstep unless ``--realtime``; ``--seed``, 0 by default) of this tree. While it runs, the CPU (user +
-system) of each descendant process is read from ``/proc`` every 0.2 s; a robot's figure is
+Each run is ``fleet up`` (lockstep unless ``--realtime``; ``--seed``, 0 by default) of this
+tree. While it runs, the CPU (user + system) of each descendant process is read from
+``/proc`` every 0.2 s; a robot's figure is
 its CPU from the tick the world starts (its ``starting:`` log line) to the end, so start-up
 (design, map snapshot) is left out. Printed per fleet size and mode: the robots' mean CPU
 in ms per simulated second (and min / max), the statuses delivered to a robot per tick

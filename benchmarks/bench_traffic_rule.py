@@ -2,7 +2,7 @@
 
 Run: ``/work/venv/bin/python benchmarks/bench_traffic_rule.py [--neighbours 10] [--seed 0]``
 
-``TrafficRule.claim_blocker`` and ``advance_blocker`` over N neighbours, beside the same checks
+``TrafficRule.claim_blocker`` over N neighbours, beside the same check
 on 2-element numpy arrays (``tests/robot_agent/traffic_reference.py``, the code before
 4b4bbaf), for neighbours spread over a 20 m floor (most far: the bounding-box exit) and
 within 1 m (every pair computed in full). The decisions of both are compared first.
@@ -19,9 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
-from robot_agent.traffic import Neighbour, TrafficRule
-
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from robot_agent.traffic import Neighbour, TrafficRule  # noqa: E402
 from tests.robot_agent.traffic_reference import numpy_claim_blocker  # noqa: E402
 
 SEPARATION_M = 0.8

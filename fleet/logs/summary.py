@@ -24,8 +24,9 @@ Conventions (also in ``docs/scheduler.md``, "The run summary"):
   key and the world's RobotState of that tick puts the robot's centre within
   ``tasks.arrival_tolerance_m`` of the zone's position; ``missed`` when it reported arrived but
   was farther; ``unreachable`` when it reported so; ``abandoned`` when it got a later task
-  first; else ``in_progress``. failed = missed + unreachable. Reports of tasks the scheduler
-  did not issue to that robot count for nothing (``tasks.unissued_reports``);
+  first; else ``in_progress``. failed = missed + unreachable. A report is a status or a
+  Report (``robot/N/report``, the scheduler's copy). Reports of tasks the scheduler did not
+  issue to that robot count for nothing (``tasks.unissued_reports``);
 * ``late_commands``: a robot's tick k is late when the world stepped k without the robot's
   command of tick k (the clock of k + 1 does not name it in ``robots``: in realtime its
   command came after the tick's wall-clock end, and the world held the last one; in
@@ -50,8 +51,8 @@ from scipy import ndimage
 from fleet.config import FleetConfig, from_dict, load_config
 from fleet.errors import ConfigError, DecodeError, LogError
 from fleet.logs.reader import until_damage
-from fleet.messages import (is_stats_key, Clock, Collision, Command, Message, Obstacles, ProcessStats, RobotState, RobotStatus, Task,
-                            key_suffix, message_type_for_key)
+from fleet.messages import (is_stats_key, Clock, Collision, Command, Message, Obstacles, ProcessStats, Report, RobotState,
+                            RobotStatus, Task, key_suffix, message_type_for_key)
 
 COLLISION_KINDS = ("robot_robot", "robot_obstacle", "walker_into_stopped_robot")
 #: Input bounds are checked with this slack (floating-point noise of the controller).
@@ -73,7 +74,8 @@ class OccupancyLike(Protocol):
 
 
 #: The message types the summary decodes; everything else is only counted.
-_NEEDED: tuple[type[Message], ...] = (Clock, RobotState, Collision, Obstacles, Task, RobotStatus, Command, ProcessStats)
+_NEEDED: tuple[type[Message], ...] = (Clock, RobotState, Collision, Obstacles, Task, RobotStatus, Report, Command,
+                                      ProcessStats)
 #: The fields the summary reads of each type it decodes with ``decode_fields``.
 _STATE_FIELDS = ("tick", "robot_id", "x", "y")
 _COMMAND_FIELDS = ("v", "w")
@@ -164,8 +166,10 @@ def summarize(messages: Iterable[LogMessageLike], meta: Mapping[str, Any], occup
                 v, w = Command.decode_fields(m.payload, _COMMAND_FIELDS)
                 if abs(v) > v_max + BOUND_TOL or abs(w) > w_max + BOUND_TOL:
                     violations += 1
-            elif cls is RobotStatus:
-                phase, task_id, rid, tick, reported = RobotStatus.decode_fields(m.payload, _STATUS_FIELDS)
+            elif cls is RobotStatus or cls is Report:
+                # A Report is the status the scheduler acts on: a claim made only there (its
+                # status lost, or never sent by a forger) is still a claim.
+                phase, task_id, rid, tick, reported = cls.decode_fields(m.payload, _STATUS_FIELDS)
                 if phase in _DONE_PHASES and task_id >= 0:
                     ledger.report(key_id, rid, task_id, phase, tick, reported)
             elif cls is Clock:

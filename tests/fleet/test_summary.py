@@ -13,7 +13,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from fleet.messages import (Clock, Collision, Command, Obstacles, ProcessStats, RayBatch, RobotState, RobotStatus,
+from fleet.messages import (Clock, Collision, Command, Obstacles, ProcessStats, RayBatch, Report, RobotState, RobotStatus,
                             Scan, Task, status_key)
 from fleet.logs.summary import _Clearance, summarize
 
@@ -415,6 +415,23 @@ def test_a_hundred_forged_arrivals_count_no_extra_completion() -> None:
     assert got["tasks"]["completed"] == base["tasks"]["completed"] and got["tasks"]["assigned"] == 2
     assert got["tasks"]["unissued_reports"] == 99  # task 1 is robot 1's own: already counted once
     assert got["per_robot"]["1"]["tasks_completed"] == 1
+
+
+def test_arrivals_claimed_only_on_the_scheduler_report_key_count_as_unissued() -> None:
+    # A forger's "arrived" on robot/1/report (the key the scheduler reads) with no status
+    # beside it: each is an unissued report, none a completion.
+    def forge(s: Stream, k: int) -> None:
+        if k == 11:
+            for tid in range(1, 101):
+                st = status(1, k, 1.0, 0.0, "arrived", tid)
+                s.put("robot/1/report", Report(**{f.name: getattr(st, f.name) for f in dataclasses.fields(st)},
+                                               lockstep=False, latest_task_id=tid))
+
+    base = summarize(_trip_stream({1: (1.0, 0.0), 2: (3.0, 0.0)}).out, _ZONES_META)
+    got = summarize(_trip_stream({1: (1.0, 0.0), 2: (3.0, 0.0)}, forge).out, _ZONES_META)
+    assert base["tasks"]["unissued_reports"] == 0
+    assert got["tasks"]["unissued_reports"] == 99  # task 1 is robot 1's own
+    assert got["tasks"]["completed"] == base["tasks"]["completed"] == 2
 
 
 def test_a_robots_own_report_without_the_task_counts_nothing() -> None:

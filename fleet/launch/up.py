@@ -123,6 +123,7 @@ class Fleet:
         self.log_level = log_level
         self.children: list[Child] = []
         self.lost: list[str] = []
+        self.killed: list[str] = []  # children that did not stop when asked, killed (in that order)
         # OUT/fleet.json: where to attach a viewer, a replay or a test to the running fleet,
         # and which pid is which process (forked children all show the server's command line).
         self.info: dict[str, Any] = {**(info or {}), "processes": {}}
@@ -187,6 +188,7 @@ class Fleet:
                 except subprocess.TimeoutExpired:
                     child.proc.kill()
                     child.proc.wait()
+                    self.killed.append(child.name)
 
     def kill_all(self) -> None:
         for child in self.children:
@@ -304,6 +306,7 @@ def run_up(opts: UpOptions, err: IO[str] | None = None) -> dict[str, Any]:
     summary.update({"scenario": scenario.name, "seed": opts.seed, "robots": len(scenario.robots),
                     "mode": "realtime" if opts.realtime else "lockstep", "total_wall_time_s": round(wall, 3)})
     summary["lost_processes"] = sorted(fleet.lost)
+    summary["killed_at_stop"] = list(fleet.killed)
     if interrupted:
         summary["interrupted"] = True
     if failed and incomplete is None:
@@ -311,12 +314,24 @@ def run_up(opts: UpOptions, err: IO[str] | None = None) -> dict[str, Any]:
     if incomplete is not None:
         summary["incomplete"] = incomplete
     summary_file.write(summary)
-    warning = late_warning(summary)
-    if warning is not None:
-        print(f"fleet up: warning: {warning}", file=err, flush=True)
+    for warning in (late_warning(summary), killed_warning(summary, out / "logs")):
+        if warning is not None:
+            print(f"fleet up: warning: {warning}", file=err, flush=True)
     if incomplete is not None:
         raise FleetError(f"{incomplete}; the summary of what the log holds is in {summary_file.path}")
     return summary
+
+
+def killed_warning(summary: dict[str, Any], logs: Path) -> str | None:
+    """What to tell the user when processes had to be killed at the end, or None."""
+    killed = summary.get("killed_at_stop") or []
+    if not killed:
+        return None
+    where = ", ".join(str(logs / f"{name}.log") for name in killed)
+    return (f"{', '.join(killed)} did not stop within its time after SIGINT and was killed; its threads' stacks "
+            f"are at the end of {where}. Its last counts may be missing, so messages_published "
+            f"({summary.get('messages_published')}) may fall short of messages_logged "
+            f"({summary.get('messages_logged')}).")
 
 
 def late_warning(summary: dict[str, Any]) -> str | None:

@@ -266,3 +266,33 @@ def _running(pid: int) -> bool:
         return "zombie" not in Path(f"/proc/{pid}/status").read_text()
     except FileNotFoundError:
         return False
+
+
+def test_a_child_that_ignores_sigint_is_killed_counted_and_warned_of(tmp_path: Path) -> None:
+    from fleet.launch.up import Child, Fleet, killed_warning
+
+    fleet = Fleet(tmp_path, "info", preload=False)
+    try:
+        log = tmp_path / "logs" / "stubborn.log"
+        # Ignores SIGINT and the stacks signal: only SIGKILL ends it.
+        code = "import signal, time; signal.signal(signal.SIGINT, signal.SIG_IGN); " \
+               "signal.signal(signal.SIGUSR1, signal.SIG_IGN); print('up', flush=True); time.sleep(60)"
+        with open(log, "wb") as fh:
+            proc = subprocess.Popen([sys.executable, "-c", code], stdout=fh, stderr=subprocess.STDOUT,
+                                    process_group=0)
+        polite = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"], process_group=0)
+        fleet.children += [Child("stubborn", proc, log), Child("polite", polite, tmp_path / "logs" / "polite.log")]
+        deadline = time.monotonic() + 10
+        while b"up" not in log.read_bytes() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        t0 = time.monotonic()
+        fleet.stop(["stubborn", "polite"], timeout_s=1.0)
+        assert proc.returncode == -signal.SIGKILL and polite.returncode == -signal.SIGINT
+        assert time.monotonic() - t0 < 5.0
+        assert fleet.killed == ["stubborn"]
+    finally:
+        fleet.kill_all()
+    text = killed_warning({"killed_at_stop": fleet.killed, "messages_published": 10, "messages_logged": 12},
+                          tmp_path / "logs")
+    assert text is not None and "stubborn" in text and "stubborn.log" in text and "(10)" in text
+    assert killed_warning({"killed_at_stop": []}, tmp_path) is None

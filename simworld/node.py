@@ -68,6 +68,11 @@ class LockstepGate:
         return ", ".join(parts)
 
 
+#: In realtime, the least part of a period the robots get to answer a tick, from the moment the
+#: world published it, when the world itself fell behind (``WorldProcess.wait_realtime``).
+MIN_ANSWER_FRACTION = 0.5
+
+
 class WorldProcess:
     """The world as a process: one ``on_<message>`` method per message it takes, the wiring to
     keys in :meth:`routes`, and the tick loop in :meth:`run` (publish, wait, step)."""
@@ -96,6 +101,9 @@ class WorldProcess:
         self.dropped: set[int] = set()
         self.started = False  # tick 0 has begun
         self.started_wall = 0.0  # wall time of tick 0
+        self.slipped_ticks = 0  # realtime ticks whose schedule moved because the world itself was late
+        self.slipped_s = 0.0  # wall seconds the schedule moved by, in all
+        self._last_slip_log = -1e9
         self.map_version = 0  # the highest map version any delta carried
         self.tasks_seen: np.ndarray = np.zeros((0, 2), np.int64)  # the scheduler's latest (robot, task id) pairs
         self.obstacles_sent: tuple[bool, ...] | None = None  # presence last published
@@ -226,16 +234,20 @@ class WorldProcess:
                                   "from tick %d", k + 1, self.wall_clock() - self.started_wall, (k + 1) * self.dt_s,
                                   k + 1)
             else:
-                self.wait_realtime(k, t0)
+                t0 = self.wait_realtime(k, t0)
             self.step(k)
             if self.progress is not None:
                 self.progress(world.t_s)
             if self.wall_clock() - last_stats >= 5.0:
                 self.node.publish_stats(world.t_s)
                 last_stats = self.wall_clock()
-        wall = self.wall_clock() - t0
+        wall = self.wall_clock() - self.started_wall
         self.log.info("done: %d ticks, %.1f s simulated in %.1f s wall (x%.1f)", world.tick, world.t_s, wall,
                       world.t_s / wall if wall > 0 else float("inf"))
+        if self.slipped_ticks:
+            self.log.warning("the world fell behind real time at %d ticks, by %.2f s in all: simulated time ran "
+                             "that much behind the wall clock (this machine is too small for the fleet)",
+                             self.slipped_ticks, self.slipped_s)
         self.node.publish_stats(world.t_s, final=True)
         return world.tick
 
@@ -358,15 +370,35 @@ class WorldProcess:
         self.prev_robots = tuple(sorted(r for r in self.slots if self.slots[r].tick == k))
         return self.wall_clock(), complete
 
-    def wait_realtime(self, k: int, t0: float) -> None:
-        """Use what has arrived until tick ``k``'s wall-clock end."""
+    def wait_realtime(self, k: int, t0: float) -> float:
+        """Use what has arrived until tick ``k``'s wall-clock end; returns the wall time of
+        tick 0 the schedule now runs from (``t0`` unless it moved).
+
+        Called right after tick ``k`` is published. A world whose own step and casts ran past
+        the tick's end would give the robots no time at all, and catching up would step them
+        blind for several ticks: instead the robots always get :data:`MIN_ANSWER_FRACTION` of
+        a period, and the schedule moves by what that costs (simulated time then runs behind
+        the wall clock, as a simulator's real-time factor drops below 1). Counted in
+        ``slipped_ticks`` and ``slipped_s``, and logged."""
         target = t0 + (k + 1) * self.dt_s
+        floor = self.wall_clock() + MIN_ANSWER_FRACTION * self.dt_s
+        if target < floor:
+            self.slipped_ticks += 1
+            self.slipped_s += floor - target
+            t0 += floor - target
+            target = floor
+            if floor - self._last_slip_log >= 5.0:
+                self._last_slip_log = floor
+                self.log.warning("tick %d: the world is behind real time (%d ticks so far, %.2f s in all); the "
+                                 "robots still get %.0f ms to answer", k, self.slipped_ticks, self.slipped_s,
+                                 1000 * MIN_ANSWER_FRACTION * self.dt_s)
         while not self.stop.is_set():
             remaining = target - self.wall_clock()
             if remaining <= 0:
                 break
             self.routes.drain(min(remaining, 0.01))
         self.prev_robots = tuple(sorted(r for r in self.slots if self.slots[r].tick == k))
+        return t0
 
     def step(self, k: int) -> None:
         """Apply the commands behind the onboard watchdog, step the physics, report contacts."""

@@ -45,6 +45,9 @@ CLI_ENTRY = "fleet.cli:main"
 #: Above this fraction of late robot-ticks a realtime run is said not to have kept real time
 #: (the benchmark's "holds real time" is below 1 %).
 LATE_WARNING_FRACTION = 0.01
+#: A realtime run whose world took more than this many wall seconds per simulated second
+#: (``clock_pace``) fell behind real time: ``fleet up`` warns.
+PACE_WARNING = 1.02
 #: What every fleet process imports; loaded once in the fork server. ``MODULE:FUNCTION`` is
 #: also called there once: the numba kernels of the world's ray cast and of the map merge,
 #: loaded from their on-disk cache (or compiled, on a machine's first run), so that no child compiles.
@@ -314,7 +317,7 @@ def run_up(opts: UpOptions, err: IO[str] | None = None) -> dict[str, Any]:
     if incomplete is not None:
         summary["incomplete"] = incomplete
     summary_file.write(summary)
-    for warning in (late_warning(summary), killed_warning(summary, out / "logs")):
+    for warning in (late_warning(summary), pace_warning(summary), killed_warning(summary, out / "logs")):
         if warning is not None:
             print(f"fleet up: warning: {warning}", file=err, flush=True)
     if incomplete is not None:
@@ -332,6 +335,16 @@ def killed_warning(summary: dict[str, Any], logs: Path) -> str | None:
             f"are at the end of {where}. Its last counts may be missing, so messages_published "
             f"({summary.get('messages_published')}) may fall short of messages_logged "
             f"({summary.get('messages_logged')}).")
+
+
+def pace_warning(summary: dict[str, Any]) -> str | None:
+    """What to tell the user of a realtime run whose world fell behind the wall clock, or None."""
+    pace = summary.get("clock_pace")
+    if summary.get("mode") != "realtime" or pace is None or pace <= PACE_WARNING:
+        return None
+    return (f"the world took {pace:.3f} s of wall time per simulated second: it fell behind real time (its log "
+            "says at which ticks), so the fleet ran slower than a real floor; run --lockstep, or fewer robots "
+            "(summary.json: clock_pace)")
 
 
 def late_warning(summary: dict[str, Any]) -> str | None:

@@ -501,3 +501,23 @@ def test_the_late_warning_is_for_realtime_runs_above_one_percent() -> None:
     assert late_warning(summary("lockstep", 50, 100)) is None
     assert late_warning(summary("realtime", 0, 0)) is None
     assert late_warning({}) is None
+
+
+def test_clock_pace_is_wall_seconds_per_simulated_second_between_the_first_and_last_clock() -> None:
+    def run(gaps_ns: list[int]) -> dict:
+        s = Stream()
+        for k, gap in enumerate(gaps_ns):
+            s.put("world/clock", Clock(stamp=k * 0.1, seq=k, tick=k, dt_s=0.1, lockstep=False, map_version=0,
+                                       robots=()), dt_ns=gap)
+        return summarize(s.out, {**_ZONES_META, "mode": "realtime"})
+
+    assert run([100_000_000] * 11)["clock_pace"] == pytest.approx(1.0)
+    # Ten ticks in 1.5 s of wall time: the world fell behind by half a second.
+    behind = run([100_000_000] * 5 + [600_000_000] + [100_000_000] * 5)
+    assert behind["clock_pace"] == pytest.approx(1.5)
+    assert run([100_000_000])["clock_pace"] is None
+    from fleet.launch.up import pace_warning
+
+    assert pace_warning(behind) is not None and "1.500 s of wall time" in pace_warning(behind)
+    assert pace_warning(run([100_000_000] * 11)) is None
+    assert pace_warning({**behind, "mode": "lockstep"}) is None

@@ -25,7 +25,10 @@ docs/traffic.md), wall time and the load average before the run.
 ``--realtime`` runs ``fleet up --realtime`` instead (the same floor, robots and pairs of
 runs) and adds the late ticks: the summary's ``late_commands`` (robot-ticks the world
 stepped without the robot's command of that tick), the figure that says whether the fleet
-held real time (below 1 %), and the CPU of the map server, world, router and recorder. In
+held real time (below 1 %), the clock pace (the recorder's wall s per simulated s from the
+first clock to the last, as ``summary.json``'s ``clock_pace``: above 1 the world itself
+fell behind), and the CPU of the map server,
+world, router and recorder. In
 realtime a simulated second is a wall second, so the CPU figures are per wall second too.
 """
 
@@ -140,14 +143,25 @@ def run(tree: Path, scen: Path, out: Path, duration_s: float, hear_all: bool,
         if m:
             heard[log.stem], ticks[log.stem] = int(m.group(1)), int(m.group(2))
     summary = json.loads((out / "summary.json").read_text()) if (out / "summary.json").is_file() else {}
-    code = ("import json, sys\nfrom fleet.logs.reader import iter_messages\n"
-            "print(sum(1 for m in iter_messages(sys.argv[1], topics=[sys.argv[2]])))\n")
-    paths = int(subprocess.run([sys.executable, "-c", code, str(out / "run.mcap"), f"*/{key_of(PathMsg, id=ANY)}"],
-                               capture_output=True, text=True, check=True, env=env).stdout)
+    # With the revision's own reader: the path messages, and the clock pace from the first and
+    # last clock (also for revisions whose summary has no clock_pace).
+    code = ("import json, sys\nfrom fleet.logs.reader import iter_messages\nfrom fleet.messages import Clock\n"
+            "paths = sum(1 for m in iter_messages(sys.argv[1], topics=[sys.argv[2]]))\n"
+            "ends = []\n"
+            "for m in iter_messages(sys.argv[1], topics=[sys.argv[3]]):\n"
+            "    c = Clock.decode(m.payload)\n"
+            "    ends[len(ends) > 0:] = [(m.log_time_ns, c.tick, c.dt_s)]\n"
+            "pace = None\n"
+            "if len(ends) == 2 and ends[1][1] > ends[0][1]:\n"
+            "    pace = (ends[1][0] - ends[0][0]) * 1e-9 / ((ends[1][1] - ends[0][1]) * ends[1][2])\n"
+            "print(json.dumps([paths, pace]))\n")
+    paths, pace = json.loads(subprocess.run(
+        [sys.executable, "-c", code, str(out / "run.mcap"), f"*/{key_of(PathMsg, id=ANY)}", "*/world/clock"],
+        capture_output=True, text=True, check=True, env=env).stdout)
     robots = {k: v for k, v in cpu.items() if re.fullmatch(r"robot\d+", k)}
     return {"load": load, "wall_s": wall, "robot_cpu_s": robots, "cpu_s": cpu, "heard": heard, "ticks": ticks,
             "paths": paths, "collisions": summary.get("collisions"), "sim_s": summary.get("sim_time_s", duration_s),
-            "late": summary.get("late_commands") or {}}
+            "late": summary.get("late_commands") or {}, "clock_pace": pace}
 
 
 def main() -> None:
@@ -180,13 +194,14 @@ def main() -> None:
                        "statuses_per_robot_tick": float(np.mean(heard)) if heard else float("nan"),
                        "paths_per_robot_tick": r["paths"] * (n - 1) / n / ticks,
                        "collisions": r["collisions"], "robots_reporting": len(heard),
-                       "late_fraction": r["late"].get("fraction"),
+                       "late_fraction": r["late"].get("fraction"), "clock_pace": r["clock_pace"],
                        "other_cpu_ms_per_s": {k: round(1000.0 * v / sim, 1) for k, v in r["cpu_s"].items()
                                               if k in ("map_server", "world", "router", "recorder")}}
                 rows.append(row)
                 late = row["late_fraction"]
-                extra = (f", late {100 * late:.2f} % of robot-ticks, others {row['other_cpu_ms_per_s']} ms/s"
-                         if args.realtime and late is not None else "")
+                pace = "-" if r["clock_pace"] is None else f"{r['clock_pace']:.3f}"
+                extra = (f", late {100 * late:.2f} % of robot-ticks, clock pace {pace}, others "
+                         f"{row['other_cpu_ms_per_s']} ms/s" if args.realtime and late is not None else "")
                 print(f"{n:3d} robots, {label:11s}: robot CPU {row['robot_cpu_ms_per_s']:6.1f} ms/s "
                       f"(min {row['robot_cpu_min']:.1f}, max {row['robot_cpu_max']:.1f}), statuses delivered "
                       f"{row['statuses_per_robot_tick']:5.2f} per robot and tick, paths "

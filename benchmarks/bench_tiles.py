@@ -26,8 +26,8 @@ docs/traffic.md), wall time and the load average before the run.
 runs) and adds the late ticks: the summary's ``late_commands`` (robot-ticks the world
 stepped without the robot's command of that tick), the figure that says whether the fleet
 held real time (below 1 %), the clock pace (the recorder's wall s per simulated s from the
-first clock to the last, as ``summary.json``'s ``clock_pace``: above 1 the world itself
-fell behind), and the CPU of the map server,
+first clock after the start barrier to the last, as ``summary.json``'s ``clock_pace``:
+above 1 the world itself fell behind), and the CPU of the map server,
 world, router and recorder. In
 realtime a simulated second is a wall second, so the CPU figures are per wall second too.
 """
@@ -143,14 +143,15 @@ def run(tree: Path, scen: Path, out: Path, duration_s: float, hear_all: bool,
         if m:
             heard[log.stem], ticks[log.stem] = int(m.group(1)), int(m.group(2))
     summary = json.loads((out / "summary.json").read_text()) if (out / "summary.json").is_file() else {}
-    # With the revision's own reader: the path messages, and the clock pace from the first and
-    # last clock (also for revisions whose summary has no clock_pace).
+    # With the revision's own reader: the path messages, and the clock pace from the first clock
+    # after the start barrier to the last (also for revisions whose summary has no clock_pace).
     code = ("import json, sys\nfrom fleet.logs.reader import iter_messages\nfrom fleet.messages import Clock\n"
             "paths = sum(1 for m in iter_messages(sys.argv[1], topics=[sys.argv[2]]))\n"
             "ends = []\n"
             "for m in iter_messages(sys.argv[1], topics=[sys.argv[3]]):\n"
             "    c = Clock.decode(m.payload)\n"
-            "    ends[len(ends) > 0:] = [(m.log_time_ns, c.tick, c.dt_s)]\n"
+            "    if ends or c.tick >= 10:  # after the start barrier's 10 ticks, as summary.json's clock_pace\n"
+            "        ends[len(ends) > 0:] = [(m.log_time_ns, c.tick, c.dt_s)]\n"
             "pace = None\n"
             "if len(ends) == 2 and ends[1][1] > ends[0][1]:\n"
             "    pace = (ends[1][0] - ends[0][0]) * 1e-9 / ((ends[1][1] - ends[0][1]) * ends[1][2])\n"

@@ -128,7 +128,10 @@ def summarize(messages: Iterable[LogMessageLike], meta: Mapping[str, Any], occup
     t_min: int | None = None
     t_max: int | None = None
     last_clock: tuple[int, float, bool] | None = None  # tick, dt_s, lockstep
-    clock_span: list[tuple[int, int]] = []  # (tick, receipt ns) of the first and the latest clock
+    # (tick, receipt ns) of the first clock after the start barrier and of the latest: in
+    # realtime the barrier's ticks wait for every robot, so they are not real time.
+    clock_span: list[tuple[int, int]] = []
+    pace_from = cfg.world.start_barrier_ticks
     stepped_with: dict[int, tuple[int, ...]] = {}  # tick k + 1 -> the robots whose command of k the world used
     collisions: dict[str, int] = {k: 0 for k in COLLISION_KINDS}
     robot_collisions: dict[int, int] = {}
@@ -180,7 +183,7 @@ def summarize(messages: Iterable[LogMessageLike], meta: Mapping[str, Any], occup
                     last_clock = (tick, dt_s, lockstep)
                     if clock_span:
                         clock_span[1:] = [(tick, m.log_time_ns)]
-                    else:
+                    elif tick >= pace_from:
                         clock_span.append((tick, m.log_time_ns))
             elif cls is Collision:
                 kind_name, rid = Collision.decode_fields(m.payload, _COLLISION_FIELDS)
@@ -286,8 +289,9 @@ def _is_stats(suffix: str) -> bool:
 
 
 def _clock_pace(span: list[tuple[int, int]], dt_s: float) -> float | None:
-    """Recorded wall seconds per simulated second from the first clock to the latest: 1.0 is
-    real time, above it the world ran behind the wall clock (None: fewer than two ticks)."""
+    """Recorded wall seconds per simulated second from the first clock after the start barrier
+    to the latest: 1.0 is real time, above it the world ran behind the wall clock (None:
+    fewer than two such ticks)."""
     if len(span) < 2 or dt_s <= 0 or span[1][0] <= span[0][0]:
         return None
     return (span[1][1] - span[0][1]) * 1e-9 / ((span[1][0] - span[0][0]) * dt_s)

@@ -503,7 +503,7 @@ def test_the_late_warning_is_for_realtime_runs_above_one_percent() -> None:
     assert late_warning({}) is None
 
 
-def test_clock_pace_is_wall_seconds_per_simulated_second_between_the_first_and_last_clock() -> None:
+def test_clock_pace_is_wall_seconds_per_simulated_second_after_the_start_barrier() -> None:
     def run(gaps_ns: list[int]) -> dict:
         s = Stream()
         for k, gap in enumerate(gaps_ns):
@@ -511,13 +511,16 @@ def test_clock_pace_is_wall_seconds_per_simulated_second_between_the_first_and_l
                                        robots=()), dt_ns=gap)
         return summarize(s.out, {**_ZONES_META, "mode": "realtime"})
 
-    assert run([100_000_000] * 11)["clock_pace"] == pytest.approx(1.0)
-    # Ten ticks in 1.5 s of wall time: the world fell behind by half a second.
-    behind = run([100_000_000] * 5 + [600_000_000] + [100_000_000] * 5)
-    assert behind["clock_pace"] == pytest.approx(1.5)
-    assert run([100_000_000])["clock_pace"] is None
+    barrier = [300_000_000] * 11  # ticks 0 to 10 (the default barrier of 10 ticks, and the first tick after it)
+    on_time = run(barrier + [100_000_000] * 20)
+    assert on_time["clock_pace"] == pytest.approx(1.0)  # the slow barrier does not count
+    # Twenty ticks after the barrier in 2.5 s of wall time: the world fell behind by half a second.
+    behind = run(barrier + [100_000_000] * 5 + [600_000_000] + [100_000_000] * 14)
+    assert behind["clock_pace"] == pytest.approx(1.25)
+    assert run(barrier)["clock_pace"] is None
     from fleet.launch.up import pace_warning
 
-    assert pace_warning(behind) is not None and "1.500 s of wall time" in pace_warning(behind)
-    assert pace_warning(run([100_000_000] * 11)) is None
+    text = pace_warning(behind)
+    assert text is not None and "1.250 s of wall time" in text
+    assert pace_warning(on_time) is None
     assert pace_warning({**behind, "mode": "lockstep"}) is None

@@ -20,7 +20,7 @@ SchedulerTick.
 Restarts (docs/reliability.md): task ids continue. The next id is persisted in
 ``STATE_DIR/scheduler_state.json`` (``--state-dir``) before any new task is published, and
 every report's task id moves it on as well; until every live robot has reported (at most
-``HOLD_S`` wall seconds) no new task is issued, so an id an earlier instance handed out is
+``HOLD_S`` simulated seconds) no new task is issued, so an id an earlier instance handed out is
 seen before it could be handed out again. A robot still on an earlier instance's task keeps
 it (the rule adopts it).
 
@@ -53,8 +53,10 @@ from fleet.scheduler.rule import Assignment, Scheduler, summarize_records
 STATS_PERIOD_S = 5.0
 #: A robot that still reports another task this long (simulated) after an assignment gets it again.
 RESEND_AFTER_S = 1.0
-#: At the start, new tasks wait at most this long (wall s) for a report of every live robot
-#: (robots report at least once per simulated second).
+#: At the start, new tasks wait at most this long (simulated s, from the first report's tick)
+#: for a report of every live robot (robots report at least once per simulated second). Not
+#: wall time: a lockstep world stands still while this scheduler waits for a lost report, so
+#: no robot could report again within any wall-clock hold.
 HOLD_S = 2.0
 #: The persisted state under ``--state-dir``.
 STATE_FILE = "scheduler_state.json"
@@ -129,9 +131,10 @@ class SchedulerNode:
         self.gone: set[int] = set()
         #: Robots heard from since this instance started (new tasks wait for all live ones).
         self.reported: set[int] = set()
-        #: Counted from the first report: a scheduler started long before its robots does not
-        #: give up on them before they run.
-        self.hold_until: float | None = None
+        #: Counted from the first report's tick: a scheduler started long before its robots
+        #: does not give up on them before they run.
+        self.hold_until_tick: int | None = None
+        self.hold_ticks = max(1, math.ceil(HOLD_S / self.dt))
         self.holding = True
         #: A report named a task: robots were served before this instance (a restart).
         self.restarted = False
@@ -194,8 +197,8 @@ class SchedulerNode:
             self.node.rejections.reject(key, f"report of robot {report.robot_id} on {key}")
             return
         self.reported.add(report.robot_id)
-        if self.hold_until is None:
-            self.hold_until = self.wall_clock() + HOLD_S
+        if self.hold_until_tick is None:
+            self.hold_until_tick = report.tick + self.hold_ticks
         issued = max(report.task_id, report.latest_task_id)
         self.restarted = self.restarted or issued >= 0
         if issued >= self.rule.next_task_id:
@@ -240,18 +243,19 @@ class SchedulerNode:
 
     # ------------------------------------------------------------------ the rule
 
-    def may_issue(self) -> bool:
-        """New tasks wait until every live robot has reported once (or ``HOLD_S`` passed)."""
+    def may_issue(self, tick: int) -> bool:
+        """New tasks (decided at ``tick``) wait until every live robot has reported once, or
+        ``HOLD_S`` simulated seconds passed since the first report."""
         if self.holding:
             waiting = self.alive - self.gone - self.reported
-            if not waiting or (self.hold_until is not None and self.wall_clock() >= self.hold_until):
+            if not waiting or (self.hold_until_tick is not None and tick >= self.hold_until_tick):
                 if waiting and self.restarted:
                     self.log.warning("issuing tasks without a report of robots %s", sorted(waiting))
                 self.holding = False
         return not self.holding
 
     def run_rule(self, tick: int) -> None:
-        if self.may_issue():
+        if self.may_issue(tick):
             self.publish(self.rule.step(tick))
         self.publish(self.rule.unacknowledged(tick, self.resend_ticks))
         self.tick = max(self.tick, tick)

@@ -478,3 +478,25 @@ def test_a_new_scheduler_skips_an_id_a_robot_holds_but_no_clock_named() -> None:
         tasks = [Task.decode(p) for k, p in items if k.startswith("scheduler/task/")]
         assert len(tasks) == 2, items
         assert min(t.task_id for t in tasks) == 5, [(t.robot_id, t.task_id) for t in tasks]
+
+
+def test_a_restarted_scheduler_that_misses_a_report_issues_nothing_until_it_has_heard_every_robot() -> None:
+    # Robot 1's report of tick 50 left before this scheduler's subscription reached it (lost);
+    # robot 2's came. The world's call for 50 names both, so the scheduler waits
+    # world.lockstep_wait_s (3 s here) for robot 1 while the world stands still. It must then
+    # answer without a new task: robot 1 may hold an id this instance has not seen (the suite
+    # once saw task 4 given to robot 1 by the first instance and to robot 2 by the second, after
+    # a hold of 2 s of wall time ran out during such a wait).
+    with scheduler_process() as h:
+        h.put("robot/2/report", report(2, 50, ZONES["B"], "arrived", 2))
+        h.put("world/reports", call(50, (1, 2)))
+        items = h.take(1, timeout_s=8.0)
+        assert [k for k, _ in items] == ["scheduler/tick"], items
+        # A simulated second on, robot 1's heartbeat names the task it holds.
+        h.put("robot/1/report", report(1, 60, ZONES["C"], "moving", 3, latest_task_id=3))
+        h.put("robot/2/report", report(2, 60, ZONES["B"], "arrived", 2))
+        h.put("world/reports", call(60, (1, 2)))
+        items = h.take(3, timeout_s=3.0)
+        tasks = [Task.decode(p) for k, p in items if k.startswith("scheduler/task/")]
+        assert 2 in {t.robot_id for t in tasks}, items  # robot 2 arrived: it gets its next task
+        assert min(t.task_id for t in tasks) == 4, [(t.robot_id, t.task_id) for t in tasks]

@@ -27,9 +27,9 @@ runs) and adds the late ticks: the summary's ``late_commands`` (robot-ticks the 
 stepped without the robot's command of that tick), the figure that says whether the fleet
 held real time (below 1 %), the clock pace (the recorder's wall s per simulated s from the
 first clock after the start barrier to the last, as ``summary.json``'s ``clock_pace``:
-above 1 the world itself fell behind), and the CPU of the map server,
-world, router and recorder. In
-realtime a simulated second is a wall second, so the CPU figures are per wall second too.
+above 1 the world itself fell behind), and the CPU of the map server, world, router and
+recorder. In realtime a simulated second is a wall second, so the CPU figures are per wall
+second too.
 """
 
 from __future__ import annotations
@@ -147,14 +147,15 @@ def run(tree: Path, scen: Path, out: Path, duration_s: float, hear_all: bool,
     # after the start barrier to the last (also for revisions whose summary has no clock_pace).
     code = ("import json, sys\nfrom fleet.logs.reader import iter_messages\nfrom fleet.messages import Clock\n"
             "paths = sum(1 for m in iter_messages(sys.argv[1], topics=[sys.argv[2]]))\n"
-            "ends = []\n"
+            "first = last = None\n"
             "for m in iter_messages(sys.argv[1], topics=[sys.argv[3]]):\n"
             "    c = Clock.decode(m.payload)\n"
-            "    if ends or c.tick >= 10:  # after the start barrier's 10 ticks, as summary.json's clock_pace\n"
-            "        ends[len(ends) > 0:] = [(m.log_time_ns, c.tick, c.dt_s)]\n"
+            "    if c.tick >= 10:  # after the default start barrier's 10 ticks, as summary.json's clock_pace\n"
+            "        last = (m.log_time_ns, c.tick, c.dt_s)\n"
+            "        first = first or last\n"
             "pace = None\n"
-            "if len(ends) == 2 and ends[1][1] > ends[0][1]:\n"
-            "    pace = (ends[1][0] - ends[0][0]) * 1e-9 / ((ends[1][1] - ends[0][1]) * ends[1][2])\n"
+            "if first and last[1] > first[1]:\n"
+            "    pace = (last[0] - first[0]) * 1e-9 / ((last[1] - first[1]) * last[2])\n"
             "print(json.dumps([paths, pace]))\n")
     paths, pace = json.loads(subprocess.run(
         [sys.executable, "-c", code, str(out / "run.mcap"), f"*/{key_of(PathMsg, id=ANY)}", "*/world/clock"],

@@ -130,7 +130,8 @@ def summarize(messages: Iterable[LogMessageLike], meta: Mapping[str, Any], occup
     last_clock: tuple[int, float, bool] | None = None  # tick, dt_s, lockstep
     # (tick, receipt ns) of the first clock after the start barrier and of the latest: in
     # realtime the barrier's ticks wait for every robot, so they are not real time.
-    clock_span: list[tuple[int, int]] = []
+    pace_first: tuple[int, int] | None = None
+    pace_last: tuple[int, int] | None = None
     pace_from = cfg.world.start_barrier_ticks
     stepped_with: dict[int, tuple[int, ...]] = {}  # tick k + 1 -> the robots whose command of k the world used
     collisions: dict[str, int] = {k: 0 for k in COLLISION_KINDS}
@@ -181,10 +182,9 @@ def summarize(messages: Iterable[LogMessageLike], meta: Mapping[str, Any], occup
                 stepped_with[tick] = clock_robots
                 if last_clock is None or tick >= last_clock[0]:
                     last_clock = (tick, dt_s, lockstep)
-                    if clock_span:
-                        clock_span[1:] = [(tick, m.log_time_ns)]
-                    elif tick >= pace_from:
-                        clock_span.append((tick, m.log_time_ns))
+                    if tick >= pace_from:
+                        pace_last = (tick, m.log_time_ns)
+                        pace_first = pace_first or pace_last
             elif cls is Collision:
                 kind_name, rid = Collision.decode_fields(m.payload, _COLLISION_FIELDS)
                 collisions[kind_name] = collisions.get(kind_name, 0) + 1
@@ -262,7 +262,7 @@ def summarize(messages: Iterable[LogMessageLike], meta: Mapping[str, Any], occup
         "sim_time_s": sim_time,
         "wall_time_s": wall_time,
         "rtf": sim_time / wall_time if wall_time > 0 else None,
-        "clock_pace": _clock_pace(clock_span, last_clock[1] if last_clock is not None else 0.0),
+        "clock_pace": _clock_pace(pace_first, pace_last, last_clock[1] if last_clock is not None else 0.0),
         "collisions": collisions,
         "min_inter_robot_distance_m": min_pair,
         "min_obstacle_clearance_m": min_clear,
@@ -288,13 +288,13 @@ def _is_stats(suffix: str) -> bool:
     return is_stats_key(suffix)
 
 
-def _clock_pace(span: list[tuple[int, int]], dt_s: float) -> float | None:
+def _clock_pace(first: tuple[int, int] | None, last: tuple[int, int] | None, dt_s: float) -> float | None:
     """Recorded wall seconds per simulated second from the first clock after the start barrier
     to the latest: 1.0 is real time, above it the world ran behind the wall clock (None:
     fewer than two such ticks)."""
-    if len(span) < 2 or dt_s <= 0 or span[1][0] <= span[0][0]:
+    if first is None or last is None or dt_s <= 0 or last[0] <= first[0]:
         return None
-    return (span[1][1] - span[0][1]) * 1e-9 / ((span[1][0] - span[0][0]) * dt_s)
+    return (last[1] - first[1]) * 1e-9 / ((last[0] - first[0]) * dt_s)
 
 
 def _route(key: str, namespace: str | None) -> tuple[bool, type[Message] | None, int | None]:

@@ -24,8 +24,9 @@ from pathlib import Path
 from typing import Any
 
 REPO = Path(__file__).resolve().parents[1]
-# Statuses under their tiles (robot/N/status/TX/TY), and as a baseline before tiles recorded them.
-GOAL_TOPICS = ["*/world/robot/*/state", "*/robot/*/status", "*/robot/*/status/*/*"]
+# Statuses under their tiles (robot/N/status/TX/TY), and as a baseline before tiles recorded them;
+# the states in the clock, and as messages of their own before they moved there.
+GOAL_TOPICS = ["*/world/clock", "*/world/robot/*/state", "*/robot/*/status", "*/robot/*/status/*/*"]
 
 
 def _child(mcap: str, map_yaml: str) -> None:

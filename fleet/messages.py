@@ -404,8 +404,12 @@ def _check_array(meta: Mapping[str, Any], value: Any, name: str) -> np.ndarray:
 
 @dataclass(frozen=True, kw_only=True)
 class Clock(Message):
-    """The world's tick. Sent after the tick's states and scans.
+    """The world's tick, with every robot's ground-truth state at its start. Sent after the tick's scans.
 
+    ``states`` rows (x, y, theta, v, w) and ``state_info`` rows (robot id, watchdog 0 | 1,
+    collisions so far), one row per robot in the world, in the same order: each robot's
+    :class:`RobotState` of tick k (:meth:`robot_state`; its ``scan`` flag is the clock's).
+    One clock instead of a message per robot per tick (issue 17 item 2).
     ``robots`` are the robots whose tick k-1 the world saw (their statuses of k-1 exist);
     ``tiles`` rows (robot id, tx, ty): the floor tile of each robot's pose of tick k-1, the
     tile its status of k-1 is published under (fleet.tiles; a robot waits only for the
@@ -423,6 +427,46 @@ class Clock(Message):
     robots: tuple[int, ...] = ()
     tasks: np.ndarray = _arr("<i8", (-1, 2), default=lambda: np.zeros((0, 2), np.int64))
     tiles: np.ndarray = _arr("<i8", (-1, 3), default=lambda: np.zeros((0, 3), np.int64))
+    states: np.ndarray = _arr("<f8", (-1, 5), max_len=100_000, default=lambda: np.zeros((0, 5)))
+    state_info: np.ndarray = _arr("<i8", (-1, 3), max_len=100_000, default=lambda: np.zeros((0, 3), np.int64))
+
+    def __post_init__(self) -> None:
+        states, info = self.states, self.state_info
+        if len(states) != len(info):
+            raise DecodeError(f"{len(states)} state rows but {len(info)} state_info rows", field="Clock.state_info")
+        if not len(info):
+            return
+        ids = info[:, 0]
+        if ids.min() < 1 or ids.max() > 2**31 or len(np.unique(ids)) != len(ids):
+            raise DecodeError("robot ids must be unique and in [1, 2^31]", field="Clock.state_info")
+        if info[:, 1].min() < 0 or info[:, 1].max() > 1 or info[:, 2].min() < 0:
+            raise DecodeError("watchdog must be 0 or 1 and collisions >= 0", field="Clock.state_info")
+        # The bounds of RobotState's own fields.
+        if np.abs(states[:, :2]).max() > _BIG or np.abs(states[:, 2]).max() > 1e3 or np.abs(states[:, 3:]).max() > 100.0:
+            raise DecodeError("a state is out of range (|x|, |y| <= 1e9 m, |theta| <= 1e3 rad, |v|, |w| <= 100)",
+                              field="Clock.states")
+
+    def robot_state(self, robot_id: int) -> RobotState | None:
+        """The state of robot ``robot_id`` at the start of this tick, None if the clock has none."""
+        rows = np.flatnonzero(self.state_info[:, 0] == robot_id)
+        return self._state(int(rows[0])) if len(rows) else None
+
+    def robot_states(self) -> list[RobotState]:
+        """Every robot's state at the start of this tick, in the clock's order."""
+        return [self._state(i) for i in range(len(self.state_info))]
+
+    def _state(self, i: int) -> RobotState:
+        x, y, theta, v, w = (float(a) for a in self.states[i])
+        rid, watchdog, collisions = (int(a) for a in self.state_info[i])
+        return RobotState(stamp=self.stamp, seq=self.seq, robot_id=rid, tick=self.tick, x=x, y=y, theta=theta, v=v,
+                          w=w, scan=self.scan, watchdog=bool(watchdog), collisions=collisions)
+
+
+def state_rows(states: Sequence[RobotState]) -> tuple[np.ndarray, np.ndarray]:
+    """The (states, state_info) arrays of :class:`Clock` that carry ``states``."""
+    rows = np.array([(s.x, s.y, s.theta, s.v, s.w) for s in states], np.float64).reshape(-1, 5)
+    info = np.array([(s.robot_id, int(s.watchdog), s.collisions) for s in states], np.int64).reshape(-1, 3)
+    return rows, info
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -449,7 +493,10 @@ class MapVersion(Message):
 
 @dataclass(frozen=True, kw_only=True)
 class RobotState(Message):
-    """Ground-truth state of one robot at the start of tick ``tick`` (the paper assumes it known)."""
+    """Ground-truth state of one robot at the start of tick ``tick`` (the paper assumes it known).
+
+    On the wire it is a row of the tick's :class:`Clock`; logs recorded before that carry it
+    as a message of its own on ``world/robot/N/state`` (read through :data:`LEGACY_KEYS`)."""
 
     KEY: ClassVar[str] = "world/robot/{id}/state"
     robot_id: int = _num(1, 2**31)
@@ -459,7 +506,7 @@ class RobotState(Message):
     theta: float = _num(-1e3, 1e3)
     v: float = _num(-100.0, 100.0)  # actual linear velocity, m/s
     w: float = _num(-100.0, 100.0)  # actual angular velocity, rad/s
-    scan: bool = False  # a Scan of this tick precedes this message
+    scan: bool = False  # a Scan of this tick precedes the clock
     watchdog: bool = False  # the onboard watchdog holds the robot stopped
     collisions: int = _num(0, 2**62)  # contacts so far
 
@@ -705,15 +752,16 @@ class ProcessStats(Message):
 
 
 ALL_MESSAGES: tuple[type[Message], ...] = (
-    Clock, Reports, MapVersion, RobotState, Scan, Collision, Obstacles, Command, RayBatch, RobotStatus, Report, Path, MapDelta,
+    Clock, Reports, MapVersion, Scan, Collision, Obstacles, Command, RayBatch, RobotStatus, Report, Path, MapDelta,
     MapSnapshot,
     Task, SchedulerTick, ReplayClock, ProcessStats,
 )
 
 
 #: Keys logs recorded before a message moved to its present key: read as that message
-#: (a status was ``robot/N/status`` before it carried its floor tile), never published.
-LEGACY_KEYS: dict[str, type[Message]] = {"robot/{id}/status": RobotStatus}
+#: (a status was ``robot/N/status`` before it carried its floor tile; a robot's state was a
+#: message of its own before it became a row of the clock), never published.
+LEGACY_KEYS: dict[str, type[Message]] = {"robot/{id}/status": RobotStatus, RobotState.KEY: RobotState}
 
 
 def message_type_for_key(suffix: str) -> type[Message] | None:
@@ -850,9 +898,9 @@ OWNS: dict[str, str] = {
 #: Per role, the keys its process subscribes to.
 SUBSCRIBES: dict[str, tuple[str, ...]] = {
     WORLD: (key_of(Command, id=ANY), key_of(MapDelta), key_of(SchedulerTick)),
-    MAP_SERVER: (key_of(RayBatch, id=ANY), key_of(Clock), key_of(RobotState, id=ANY), EVERY_STATUS),
+    MAP_SERVER: (key_of(RayBatch, id=ANY), key_of(Clock), EVERY_STATUS),
     SCHEDULER: (key_of(Report, id=ANY), key_of(Reports)),
-    ROBOT: (key_of(RobotState, id=_OWN), key_of(Scan, id=_OWN), key_of(Clock), key_of(MapDelta),
+    ROBOT: (key_of(Scan, id=_OWN), key_of(Clock), key_of(MapDelta),
             EVERY_STATUS, key_of(Path, id=ANY), key_of(Task, id=_OWN)),
 }
 #: Per role, the keys its process answers queries on (a queryable).

@@ -22,7 +22,7 @@ from fleet.config import FleetConfig
 from fleet.grid import GridGraph, encode_grid
 from fleet.merge import MapMerger, RayLimits
 from fleet.messages import (ANY, EVERY_STATUS, MAP_SERVER, Clock, MapDelta, MapSnapshot, MapVersion, RayBatch,
-                            RobotState, RobotStatus, alive_key, key_of, robot_of_token, robot_token, status_key_parts)
+                            RobotStatus, alive_key, key_of, robot_of_token, robot_token, status_key_parts)
 from fleet.runtime.node import Node
 from fleet.runtime.routes import Routes, on_liveliness, on_message
 
@@ -70,7 +70,7 @@ class MapServerProcess:
         # Each robot's pose of recent ticks: {robot: {tick: (x, y)}}, from the world's states
         # (or, on a floor without a simulated world, from the robot's own statuses).
         self.poses: dict[int, dict[int, tuple[float, float]]] = {}
-        self.state_seen: set[int] = set()  # robots whose RobotState (ground truth) has come
+        self.state_seen: set[int] = set()  # robots whose ground truth (a row of the clock) has come
         self.realtime_tick: dict[int, int] = {}  # realtime: the tick of each robot's last batch taken
         self.realtime_batches: list[RayBatch] = []  # realtime: taken, merged at the end of the loop's pass
         self.seq = 0
@@ -84,7 +84,6 @@ class MapServerProcess:
         self.routes = Routes(self.node, {
             key_of(RayBatch, id=ANY): on_message(RayBatch, self.on_rays),
             key_of(Clock): on_message(Clock, self.on_clock),
-            key_of(RobotState, id=ANY): on_message(RobotState, self.on_state),
             EVERY_STATUS: on_message(RobotStatus, self.on_status),
             alive_key(robot_token(ANY)): on_liveliness(self.on_robot_liveliness),
         })
@@ -103,9 +102,11 @@ class MapServerProcess:
             if not alive:
                 self.log.info("robot %d is gone: its batches are not waited for", rid)
 
-    def on_state(self, key: str, state: RobotState) -> None:
-        self.state_seen.add(state.robot_id)
-        self.note_pose(state.robot_id, state.tick, state.x, state.y)
+    def note_states(self, clock: Clock) -> None:
+        """The world's ground truth (the clock's states): the poses ray origins are checked against."""
+        for (rid, _, _), (x, y, _, _, _) in zip(clock.state_info.tolist(), clock.states.tolist()):
+            self.state_seen.add(rid)
+            self.note_pose(rid, clock.tick, x, y)
 
     def on_status(self, key: str, status: RobotStatus) -> None:
         parts = status_key_parts(key)
@@ -130,6 +131,7 @@ class MapServerProcess:
         return t, x, y
 
     def on_clock(self, key: str, clock: Clock) -> None:
+        self.note_states(clock)
         self.merger.latest = max(self.merger.latest, clock.tick)
         self.lockstep = clock.lockstep
         self.last_stamp_s = max(self.last_stamp_s, clock.stamp)

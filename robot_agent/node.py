@@ -1,12 +1,14 @@
 """The robot process: turns its scans into rays for the map server, keeps a replica of
 M(k), and runs the brain (planner, traffic rule, local planner, controller) once per tick.
 
-Lockstep: tick k is processed when the world's clock k, this robot's state (and scan) of
-k, a replica at the clock's map version, the statuses of tick k-1 of the robots the clock
-lists on the floor tiles this robot hears (``Clock.tiles``, :mod:`fleet.tiles`), the paths
-those statuses name (``path_tick``) and the task the clock says exist have all arrived; then ray batch (on LiDAR ticks), path (after a replan), status, report (when
-due, see :class:`~fleet.messages.Report`) and command of tick k are published, in that
-order. Realtime: each state is processed as it comes, with whatever else has arrived.
+Lockstep: tick k is processed when the world's clock k (which carries this robot's state
+of k), its scan of k, a replica at the clock's map version, the statuses of tick k-1 of the
+robots the clock lists on the floor tiles this robot hears (``Clock.tiles``,
+:mod:`fleet.tiles`), the paths those statuses name (``path_tick``) and the task the clock
+says exist have all arrived; then ray batch (on LiDAR ticks), path (after a replan),
+status, report (when due, see :class:`~fleet.messages.Report`) and command of tick k are
+published, in that order. Realtime: each clock is processed as it comes, with whatever
+else has arrived.
 """
 
 from __future__ import annotations
@@ -162,7 +164,7 @@ class RobotProcess:
         self.node = Node(session, namespace, f"robot{robot_id}", log, stop)
         self.token = robot_token(robot_id)
         self.replica_lock = threading.Lock()  # the replica queryable runs on a Zenoh thread
-        self.states: dict[int, RobotState] = {}  # tick -> this robot's state
+        self.states: dict[int, RobotState] = {}  # tick -> this robot's state (its row of the clock)
         self.scans: dict[int, Scan] = {}  # tick -> this robot's scan
         self.statuses: dict[int, dict[int, RobotStatus]] = {}  # robot -> {tick: status}
         self.paths: dict[int, dict[int, np.ndarray]] = {}  # robot -> {tick planned: way-points}
@@ -190,7 +192,6 @@ class RobotProcess:
         self.every_status_subscriber: object | None = None
         self.statuses_received = 0  # status samples delivered to this robot (benchmarks, tests)
         self.routes = Routes(self.node, {
-            key_of(RobotState, id=robot_id): on_message(RobotState, self.on_state),
             key_of(Scan, id=robot_id): on_message(Scan, self.on_scan),
             key_of(Clock): on_message(Clock, self.on_clock),
             key_of(MapDelta): on_message(MapDelta, self.on_map_delta),
@@ -202,15 +203,18 @@ class RobotProcess:
         })
 
     # ------------------------------------------------------------------ messages and queries
-    def on_state(self, key: str, state: RobotState) -> None:
-        if state.robot_id == self.robot_id and state.tick > self.done_tick:
-            self.states[state.tick] = state
-
     def on_scan(self, key: str, scan: Scan) -> None:
         if scan.robot_id == self.robot_id and scan.tick > self.done_tick:
             self.scans[scan.tick] = scan
 
     def on_clock(self, key: str, clock: Clock) -> None:
+        # This robot's state is its row of the clock. With ROS 2 robots every robot's adapter
+        # sends a clock of its own, naming that robot only, so the state is taken from any
+        # clock that has it, not only from the newest.
+        if clock.tick > self.done_tick:
+            state = clock.robot_state(self.robot_id)
+            if state is not None:
+                self.states[clock.tick] = state
         if self.clock is None or clock.tick > self.clock.tick:
             self.clock, self.clock_since_s = clock, self.now_s
 

@@ -7,9 +7,9 @@ what the simulated world would, into the fleet's namespace:
 
 - per control period, on the first odometry of tick ``k = floor(t / T_s)`` (``t`` the
   odometry stamp less :attr:`Ros2Link.epoch_s`): a :class:`~fleet.messages.Scan` (if a scan
-  came since the last tick), the :class:`~fleet.messages.RobotState` and a realtime
-  :class:`~fleet.messages.Clock` (``lockstep`` false: there is no world process with ROS
-  robots; every adapter's clock says the same tick for the same time);
+  came since the last tick) and a realtime :class:`~fleet.messages.Clock` carrying the
+  robot's state (``lockstep`` false: there is no world process with ROS robots; every
+  adapter's clock says the same tick for the same time and carries its own robot's row);
 - each :class:`~fleet.messages.Command` of this robot goes out at once as
   ``geometry_msgs/Twist`` (or ``TwistStamped``) on the robot's ``cmd_vel``; when the
   commands stop for ``world.cmd_timeout_s`` (the robot process is gone or stuck), and when
@@ -38,7 +38,7 @@ import numpy as np
 
 from fleet.config import FleetConfig
 from fleet.errors import FleetError
-from fleet.messages import Clock, Command, Message, RobotState, Scan, key_of
+from fleet.messages import Clock, Command, Message, Scan, key_of
 from fleet.ros2 import rmw, types as T
 from fleet.ros2.types import time_s, yaw_of
 from fleet.runtime.node import Node
@@ -161,12 +161,10 @@ class Ros2IoCore:
                 range_max=float(scan.range_max),
                 ranges=clean_ranges(scan.ranges, float(scan.range_min), float(scan.range_max)))))
         self.seq += 1
-        out.append((key_of(RobotState, id=rid), RobotState(
-            stamp=t, seq=self.seq, robot_id=rid, tick=k, x=pose[0], y=pose[1], theta=pose[2], v=v, w=w,
-            scan=scan is not None, collisions=0)))
-        self.seq += 1
         out.append((key_of(Clock), Clock(stamp=t, seq=self.seq, tick=k, dt_s=self.dt_s, lockstep=False,
-                                          scan=scan is not None, map_version=0, robots=(rid,))))
+                                          scan=scan is not None, map_version=0, robots=(rid,),
+                                          states=np.array([[pose[0], pose[1], pose[2], v, w]], np.float64),
+                                          state_info=np.array([[rid, 0, 0]], np.int64))))
         return out
 
     def twist(self, v: float, w: float, t_ros_s: float) -> tuple[str, Any]:

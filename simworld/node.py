@@ -21,7 +21,7 @@ import zenoh
 
 from fleet.config import FleetConfig
 from fleet.messages import (ANY, EVERYTHING, MAP_SERVER, SCHEDULER, WORLD, Clock, Collision, Command, MapDelta,
-                            MapVersion, Obstacles, Reports, RobotState, Scan, SchedulerTick, alive_key, key_of, robot_of_token,
+                            MapVersion, Obstacles, Reports, Scan, SchedulerTick, alive_key, key_of, robot_of_token,
                             robot_token)
 from fleet.tiles import Tile, tile_of
 from fleet.runtime.node import Node
@@ -256,14 +256,14 @@ class WorldProcess:
         return self.seq
 
     def publish_tick(self, k: int, scan_tick: bool) -> None:
-        """Scans and states of tick ``k``, the obstacles, last tick's reports, then the clock."""
+        """Scans of tick ``k``, the obstacles, last tick's reports, then the clock with every state."""
         world, cfg, node = self.world, self.cfg, self.node
         stamp = world.t_s
         side = cfg.traffic.tile_side_m
         tiles_now: dict[int, Tile] = {}
+        states, info = [], []
         for rid in world.robot_ids():
             truth = world.truth(rid)
-            slot = self.slots[rid]
             tiles_now[rid] = tile_of(truth.x, truth.y, side)
             if scan_tick:
                 ranges = world.scan(rid)
@@ -271,10 +271,9 @@ class WorldProcess:
                     stamp=stamp, seq=self.next_seq(), robot_id=rid, tick=k, x=truth.x, y=truth.y, theta=truth.theta,
                     angle_min=0.0, angle_increment=2 * math.pi / len(ranges), range_min=cfg.lidar.range_min_m,
                     range_max=cfg.lidar.range_max_m, ranges=ranges.astype(np.float32)))
-            node.put(key_of(RobotState, id=rid), RobotState(
-                stamp=stamp, seq=self.next_seq(), robot_id=rid, tick=k, x=truth.x, y=truth.y, theta=truth.theta,
-                v=truth.v, w=truth.w, scan=scan_tick, watchdog=slot.watchdog,
-                collisions=int(world.robot_collisions(rid)) if hasattr(world, "robot_collisions") else 0))
+            states.append((truth.x, truth.y, truth.theta, truth.v, truth.w))
+            info.append((rid, int(self.slots[rid].watchdog),
+                         int(world.robot_collisions(rid)) if hasattr(world, "robot_collisions") else 0))
         obstacles = world.obstacles()
         present = tuple(o.present for o in obstacles)
         # Ground truth for the log's figures: at the LiDAR rate, and at once when a box
@@ -294,7 +293,9 @@ class WorldProcess:
         node.put(key_of(Clock), Clock(stamp=stamp, seq=self.next_seq(), tick=k, dt_s=self.dt_s,
                                       lockstep=self.lockstep, scan=scan_tick, map_version=self.map_version,
                                       robots=robots_now, tasks=np.asarray(self.tasks_seen, np.int64).reshape(-1, 2),
-                                      tiles=np.asarray(tiles, np.int64).reshape(-1, 3)),
+                                      tiles=np.asarray(tiles, np.int64).reshape(-1, 3),
+                                      states=np.asarray(states, np.float64).reshape(-1, 5),
+                                      state_info=np.asarray(info, np.int64).reshape(-1, 3)),
                  drop=False)
         self.prev_tiles = tiles_now
 

@@ -31,7 +31,7 @@ from typing import IO, Any, Protocol
 
 from fleet.errors import ConfigError, DecodeError, LogError
 from fleet.logs.reader import iter_messages, until_damage
-from fleet.messages import ANY, EVERY_STATUS, RobotState, RobotStatus, key_of, key_suffix, message_type_for_key
+from fleet.messages import ANY, EVERY_STATUS, Clock, RobotState, RobotStatus, key_of, key_suffix, message_type_for_key
 
 #: Collision kinds a robot causes; a walker running into a robot that stands still is not one.
 ROBOT_CAUSED = ("robot_robot", "robot_obstacle")
@@ -92,7 +92,7 @@ class GoalDistances:
 def goal_distances(messages: Iterable[LogMessageLike]) -> GoalDistances:
     """Final and arrival goal distances from a run's messages (any namespace).
 
-    The position is the world's ground truth (``world/robot/N/state``) at the robot's last
+    The position is the world's ground truth (the clock's row of the robot) at its last
     tick; the goal is the one its last ``robot/N/status`` with a task (``task_id >= 0``)
     names. An arrival is a status with ``phase == "arrived"``; its distance uses the state
     of the same tick when recorded, else the status's own position. A log that ends in
@@ -105,7 +105,7 @@ def goal_distances(messages: Iterable[LogMessageLike]) -> GoalDistances:
     arrivals: list[tuple[int, int, float, float, float, float]] = []  # robot, tick, x, y, gx, gy
     out = GoalDistances()
     damage: list[LogError] = []
-    kinds: dict[str, type | None] = {}  # key -> RobotState, RobotStatus or None, worked out once per key
+    kinds: dict[str, type | None] = {}  # key -> Clock, RobotState, RobotStatus or None, worked out once per key
     for m in until_damage(messages, damage):
         cls = kinds.get(m.key, _UNSEEN)
         if cls is _UNSEEN:
@@ -113,14 +113,19 @@ def goal_distances(messages: Iterable[LogMessageLike]) -> GoalDistances:
         if cls is None:
             continue
         # decode_fields: decode's checks, only the fields used (a rejected payload is skipped as before)
-        if cls is RobotState:
+        if cls is Clock or cls is RobotState:
             try:
-                rid, tick, x, y = RobotState.decode_fields(m.payload, ("robot_id", "tick", "x", "y"))
+                if cls is Clock:  # the robots' states are rows of the clock
+                    tick, rows, ids = Clock.decode_fields(m.payload, ("tick", "states", "state_info"))
+                    found = [(ids[3 * i], tick, rows[5 * i], rows[5 * i + 1]) for i in range(len(ids) // 3)]
+                else:  # a log recorded before that
+                    found = [RobotState.decode_fields(m.payload, ("robot_id", "tick", "x", "y"))]
             except DecodeError:
                 continue
-            state_at[(rid, tick)] = (x, y)
-            if rid not in last_state or tick >= last_state[rid][0]:
-                last_state[rid] = (tick, x, y)
+            for rid, tick, x, y in found:
+                state_at[(rid, tick)] = (x, y)
+                if rid not in last_state or tick >= last_state[rid][0]:
+                    last_state[rid] = (tick, x, y)
         else:
             try:
                 rid, tick, task_id, (gx, gy), phase, sx, sy = RobotStatus.decode_fields(
@@ -151,10 +156,11 @@ _UNSEEN = object()
 
 def _goal_kind(key: str) -> type | None:
     """The type :func:`goal_distances` reads a message on ``key`` as: the world's robot states
-    and the robots' statuses, under any namespace; None for every other key."""
+    (the clock, or the states of their own in older logs) and the robots' statuses, under any
+    namespace; None for every other key."""
     suffix = key_suffix(key)
     kind = message_type_for_key(suffix) if suffix is not None else None
-    return kind if kind in (RobotState, RobotStatus) else None
+    return kind if kind in (Clock, RobotState, RobotStatus) else None
 
 
 def _num(value: Any) -> float | int | None:
@@ -496,7 +502,7 @@ def _analyse(r: _Running, exit_code: int | None, wall: float, error: str | None)
     mcap = r.out / "run.mcap"
     if summary is not None and mcap.is_file():
         try:
-            topics = [f"*/{key_of(RobotState, id=ANY)}", f"*/{EVERY_STATUS}"]
+            topics = [f"*/{key_of(Clock)}", f"*/{key_of(RobotState, id=ANY)}", f"*/{EVERY_STATUS}"]
             goals = goal_distances(iter_messages(str(mcap), topics=topics))
         except LogError as exc:  # cannot even open it
             goals = GoalDistances(error=exc.one_line())

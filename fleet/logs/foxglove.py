@@ -13,7 +13,7 @@ entities exist). Topics:
 | topic | schema | from |
 |---|---|---|
 | ``/map`` | ``foxglove.Grid`` (RGBA cells) | prior map's G_0, then ``map/delta`` (at most one grid per ``map_period_s`` of simulated time, and the last) |
-| ``/tf`` | ``foxglove.FrameTransforms`` | ``world/robot/N/state``: ``robot_N/odom`` -> ``robot_N/base_link`` |
+| ``/tf`` | ``foxglove.FrameTransforms`` | ``world/clock`` (its row of robot N): ``robot_N/odom`` -> ``robot_N/base_link`` |
 | ``/tf_static`` | ``foxglove.FrameTransforms`` | once per robot: ``map`` -> ``robot_N/odom`` and ``robot_N/base_link`` -> ``robot_N/base_scan`` (identities) |
 | ``/robot_N/scan`` | ``foxglove.LaserScan`` | ``world/robot/N/scan`` in ``robot_N/base_scan`` |
 | ``/scene/robots`` | ``foxglove.SceneUpdate`` | body (the footprint disk), heading arrow and label per state, in ``robot_N/base_link`` |
@@ -45,7 +45,7 @@ from fleet.errors import DecodeError, FleetError, LogError
 from fleet.extras import require_extra
 from fleet.logs.record import TOPIC_NAMESPACE
 from fleet.messages import (
-    MapDelta, MapSnapshot, Message, Obstacles, RobotState, RobotStatus, Scan, key_of, key_suffix,
+    Clock, MapDelta, MapSnapshot, Message, Obstacles, RobotState, RobotStatus, Scan, key_of, key_suffix,
     message_type_for_key,
 )
 from fleet.messages import Path as PathMsg
@@ -252,18 +252,20 @@ class Converter:
         out: list[tuple[str, Any, int]] = [] if self._started else self.start(t_ns)
         suffix = self.suffix(key)
         cls = message_type_for_key(suffix) if suffix is not None else None
-        if cls not in (RobotState, Scan, PathMsg, RobotStatus, Obstacles, MapDelta):
+        if cls not in (Clock, RobotState, Scan, PathMsg, RobotStatus, Obstacles, MapDelta):
             return out
         try:
             msg: Message = cls.decode(payload)
         except DecodeError:
             self.undecodable += 1
             return out
-        if isinstance(msg, RobotState):
-            if msg.robot_id not in self._static_done:
-                self._static_done.add(msg.robot_id)
-                out.append((TOPIC_TF_STATIC, self._tf_static(msg.robot_id, t_ns), t_ns))
-            out += [(TOPIC_TF, self._tf(msg, t_ns), t_ns), (TOPIC_ROBOTS, self._robot(msg, t_ns), t_ns)]
+        if isinstance(msg, (Clock, RobotState)):
+            # The robots' states are rows of the clock (messages of their own in older logs).
+            for st in msg.robot_states() if isinstance(msg, Clock) else [msg]:
+                if st.robot_id not in self._static_done:
+                    self._static_done.add(st.robot_id)
+                    out.append((TOPIC_TF_STATIC, self._tf_static(st.robot_id, t_ns), t_ns))
+                out += [(TOPIC_TF, self._tf(st, t_ns), t_ns), (TOPIC_ROBOTS, self._robot(st, t_ns), t_ns)]
         elif isinstance(msg, Scan):
             out.append((f"/robot_{msg.robot_id}/scan", self._scan(msg, t_ns), t_ns))
         elif isinstance(msg, PathMsg):

@@ -41,6 +41,7 @@ from fleet.logs.run_info import (
     scenario_info,
 )
 from fleet.messages import (
+    Clock,
     Collision,
     Command,
     MapDelta,
@@ -105,7 +106,8 @@ class RunData:
         return max(ends, default=0.0)
 
 
-_WANTED: tuple[type[Message], ...] = (RobotState, Command, RobotStatus, PathMsg, Obstacles, MapDelta, Collision)
+#: The robots' states come as rows of the clock (and as messages of their own in older logs).
+_WANTED: tuple[type[Message], ...] = (Clock, RobotState, Command, RobotStatus, PathMsg, Obstacles, MapDelta, Collision)
 
 
 class Collector:
@@ -143,7 +145,10 @@ class Collector:
         except DecodeError:
             self.run.undecodable += 1
             return
-        if isinstance(msg, RobotState):
+        if isinstance(msg, Clock):
+            for st in msg.robot_states():
+                self._states.setdefault(st.robot_id, []).append((st.stamp, st.tick, st.x, st.y, st.theta, st.v, st.w))
+        elif isinstance(msg, RobotState):
             self._states.setdefault(msg.robot_id, []).append((msg.stamp, msg.tick, msg.x, msg.y, msg.theta, msg.v, msg.w))
         elif isinstance(msg, Command):
             self._cmds.setdefault(msg.robot_id, []).append((msg.stamp, msg.tick, msg.v, msg.w))

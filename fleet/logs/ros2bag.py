@@ -15,8 +15,8 @@ robot's centre); both go once per robot on ``/tf_static``. Topics:
 |---|---|---|
 | ``/clock`` | rosgraph_msgs/Clock | ``world/clock`` (play with ``--clock`` or use these, ``use_sim_time``) |
 | ``/map`` | nav_msgs/OccupancyGrid, transient local | G_0 from the prior map, then ``map/delta`` (at most one per ``map_period_s``, and the last) |
-| ``/tf``, ``/tf_static`` | tf2_msgs/TFMessage | ``world/robot/N/state``: ``robot_N/odom -> robot_N/base_link`` |
-| ``/robot_N/odom`` | nav_msgs/Odometry | ``world/robot/N/state`` (pose, v, w) |
+| ``/tf``, ``/tf_static`` | tf2_msgs/TFMessage | ``world/clock`` (its row of robot N): ``robot_N/odom -> robot_N/base_link`` |
+| ``/robot_N/odom`` | nav_msgs/Odometry | ``world/clock`` (the pose, v and w of its row of robot N) |
 | ``/robot_N/scan`` | sensor_msgs/LaserScan in ``robot_N/base_scan`` | ``world/robot/N/scan`` |
 | ``/robot_N/plan`` | nav_msgs/Path in ``map`` | ``robot/N/path`` |
 | ``/fleet/zones`` | visualization_msgs/MarkerArray | the scenario's zones (once, at the start) |
@@ -153,17 +153,8 @@ class BagConverter:
             self.undecodable += 1
             return out
         t = t_ns * 1e-9
-        if isinstance(msg, RobotState):
-            odom, base, laser = robot_frames(msg.robot_id)
-            if msg.robot_id not in self._static_done:
-                self._static_done.add(msg.robot_id)
-                out.append((TOPIC_TF_STATIC, T.TF_MESSAGE, T.tf_message([
-                    T.transform(t, MAP_FRAME, odom, 0.0, 0.0, 0.0), T.transform(t, base, laser, 0.0, 0.0, 0.0)]),
-                    t_ns))
-            out.append((TOPIC_TF, T.TF_MESSAGE, T.tf_message([T.transform(t, odom, base, msg.x, msg.y, msg.theta)]),
-                        t_ns))
-            out.append((f"/robot_{msg.robot_id}/odom", T.ODOMETRY,
-                        T.odometry(t, odom, base, msg.x, msg.y, msg.theta, msg.v, msg.w), t_ns))
+        if isinstance(msg, RobotState):  # a log recorded before the states moved into the clock
+            out += self._state(msg, t, t_ns)
         elif isinstance(msg, Scan):
             _, _, laser = robot_frames(msg.robot_id)
             out.append((f"/robot_{msg.robot_id}/scan", T.LASER_SCAN,
@@ -177,6 +168,8 @@ class BagConverter:
                 self._holds[msg.robot_id] = holds
                 out.append((TOPIC_HOLDS, T.MARKER_ARRAY, self._hold_markers(msg.robot_id, holds, t), t_ns))
         elif isinstance(msg, Clock):
+            for st in msg.robot_states():
+                out += self._state(st, t, t_ns)
             if msg.tick > self._last_clock_tick:
                 self._last_clock_tick = msg.tick
                 out.append((TOPIC_CLOCK, T.CLOCK, T.clock_msg(t), t_ns))
@@ -188,6 +181,19 @@ class BagConverter:
             if self._grid_dirty and msg.stamp - self._last_grid_stamp >= self.map_period_s - 1e-9:
                 self._last_grid_stamp = msg.stamp
                 out.append(self._map(t_ns))
+        return out
+
+    def _state(self, st: RobotState, t: float, t_ns: int) -> list[tuple[str, str, Any, int]]:
+        """``/tf`` and ``/robot_N/odom`` of one robot state (and ``/tf_static`` the first time)."""
+        odom, base, laser = robot_frames(st.robot_id)
+        out = []
+        if st.robot_id not in self._static_done:
+            self._static_done.add(st.robot_id)
+            out.append((TOPIC_TF_STATIC, T.TF_MESSAGE, T.tf_message([
+                T.transform(t, MAP_FRAME, odom, 0.0, 0.0, 0.0), T.transform(t, base, laser, 0.0, 0.0, 0.0)]), t_ns))
+        out.append((TOPIC_TF, T.TF_MESSAGE, T.tf_message([T.transform(t, odom, base, st.x, st.y, st.theta)]), t_ns))
+        out.append((f"/robot_{st.robot_id}/odom", T.ODOMETRY,
+                    T.odometry(t, odom, base, st.x, st.y, st.theta, st.v, st.w), t_ns))
         return out
 
     def _map(self, t_ns: int) -> tuple[str, str, Any, int]:
@@ -257,7 +263,9 @@ def _robot_ids(meta: Mapping[str, Mapping[str, str]], src: Path) -> list[int]:
             keys = sorted({m.key for m in iter_messages(src)})
         except LogError:
             pass
-    return sorted({int(m.group(1)) for k in keys if (m := re.search(r"(?:^|/)world/robot/(\d+)/state$", k))})
+    # A robot's own keys: its scans and commands (and its states, in logs from before they were rows of the clock).
+    found = (re.search(r"(?:^|/)(?:world/robot/(\d+)/(?:state|scan)|robot/(\d+)/cmd)$", k) for k in keys)
+    return sorted({int(m.group(1) or m.group(2)) for m in found if m})
 
 
 def export_ros2_bag(src: Path, out_dir: Path, map_yaml: Path | None = None,

@@ -80,7 +80,7 @@ _NEEDED: tuple[type[Message], ...] = (Clock, RobotState, Collision, Obstacles, T
 _STATE_FIELDS = ("tick", "robot_id", "x", "y")
 _COMMAND_FIELDS = ("v", "w")
 _STATUS_FIELDS = ("phase", "task_id", "robot_id", "tick", "arrival_distance_m")
-_CLOCK_FIELDS = ("tick", "dt_s", "lockstep", "robots")
+_CLOCK_FIELDS = ("tick", "dt_s", "lockstep", "robots", "states", "state_info")
 _COLLISION_FIELDS = ("kind", "robot_id")
 _TASK_FIELDS = ("task_id", "robot_id", "tick", "zone", "goal")
 #: The phases of a status that end a task.
@@ -178,7 +178,11 @@ def summarize(messages: Iterable[LogMessageLike], meta: Mapping[str, Any], occup
                 if phase in _DONE_PHASES and task_id >= 0:
                     ledger.report(key_id, rid, task_id, phase, tick, reported)
             elif cls is Clock:
-                tick, dt_s, lockstep, clock_robots = Clock.decode_fields(m.payload, _CLOCK_FIELDS)
+                tick, dt_s, lockstep, clock_robots, rows, ids = Clock.decode_fields(m.payload, _CLOCK_FIELDS)
+                if ids:  # the robots' states, flat rows (x, y, theta, v, w) and (id, watchdog, collisions)
+                    per_tick = states.setdefault(tick, {})
+                    for i in range(len(ids) // 3):
+                        per_tick[ids[3 * i]] = (rows[5 * i], rows[5 * i + 1])
                 stepped_with[tick] = clock_robots
                 if last_clock is None or tick >= last_clock[0]:
                     last_clock = (tick, dt_s, lockstep)

@@ -79,17 +79,17 @@ def expected(subject: str, flow: str, message: str, key: str) -> bool:
 
     def robot_reads() -> bool:
         return (k in ("world/clock", "map/delta", f"scheduler/task/{n}")
-                or (parts[:3] == ["world", "robot", str(n)] and len(parts) == 4)
+                or k == f"world/robot/{n}/scan"  # its state is its row of the clock
                 or (parts[0] == "robot" and len(parts) == 3 and parts[2] == "path")
                 or (parts[0] == "robot" and len(parts) == 5 and parts[2] == "status"))
 
     reads = {
         "world": lambda: (parts[0] == "robot" and len(parts) == 3 and parts[2] == "cmd") or k in ("map/delta",
                                                                                                   "scheduler/tick"),
-        # The robots' poses too: a ray batch's origin is checked against them.
+        # The robots' poses too (the clock's states, the statuses): a ray batch's origin is checked against them.
         "map_server": lambda: (parts[0] == "robot" and len(parts) == 3 and parts[2] == "rays")
         or (parts[0] == "robot" and len(parts) == 5 and parts[2] == "status")
-        or k == "world/clock" or (parts[:2] == ["world", "robot"] and len(parts) == 4 and parts[3] == "state"),
+        or k == "world/clock",
         "scheduler": lambda: (parts[0] == "robot" and len(parts) == 3 and parts[2] == "report") or k == "world/reports",
     }
     if (flow, message) == ("ingress", "put"):
@@ -151,7 +151,7 @@ def test_policy_matches_the_table_on_every_protocol_key(identify_by: str) -> Non
 def test_the_subscriptions_processes_really_declare() -> None:
     """The wildcard keys the nodes subscribe to (robot_agent/node.py, ...) pass; broader ones do not."""
     p = acl_policy(NS, (1, 2))
-    ok = {"robot1": ["world/robot/1/state", "world/robot/1/scan", "world/clock", "map/delta", "robot/*/status/*/*",
+    ok = {"robot1": ["world/robot/1/scan", "world/clock", "map/delta", "robot/*/status/*/*",
                      "robot/*/status/-1/2", "robot/*/path", "scheduler/task/1"],
           "world": ["robot/*/cmd", "map/delta", "scheduler/tick"],
           "map_server": ["robot/*/rays", "world/clock", "robot/*/status/*/*"],
@@ -159,7 +159,8 @@ def test_the_subscriptions_processes_really_declare() -> None:
     for who, keys in ok.items():
         for k in keys:
             assert allowed(p, who, "ingress", "declare_subscriber", f"{NS}/{k}"), (who, k)
-    for who, k in [("robot1", "robot/*/cmd"), ("robot1", "world/robot/*/state"), ("robot1", "**"),
+    for who, k in [("robot1", "robot/*/cmd"), ("robot1", "world/robot/*/state"), ("robot1", "world/robot/1/state"),
+                   ("robot1", "**"),
                    ("robot1", "scheduler/task/*"), ("world", "**"), ("map_server", "robot/**")]:
         assert not allowed(p, who, "ingress", "declare_subscriber", f"{NS}/{k}"), (who, k)
     # Liveliness subscriptions of the nodes, and the declarations a publisher must hear of.

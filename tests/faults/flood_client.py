@@ -31,7 +31,7 @@ import numpy as np
 import zenoh
 
 from fleet.config import FleetConfig
-from fleet.messages import ProcessStats, RayBatch, Report, RobotState, RobotStatus, key_of, stats_key, status_key
+from fleet.messages import Clock, ProcessStats, RayBatch, Report, RobotState, RobotStatus, key_of, stats_key, status_key
 from fleet.runtime.transport import ZenohEndpoints, make_zenoh_config, open_session
 from fleet.tiles import tile_of
 
@@ -51,12 +51,14 @@ class Attacker:
         self.pubs = {k: session.declare_publisher(f"{namespace}/{k}", congestion_control=block)
                      for k in (key_of(RayBatch, id=robot_id), key_of(Report, id=robot_id),
                                stats_key(f"robot{robot_id}"))}
-        session.declare_subscriber(f"{namespace}/{key_of(RobotState, id=robot_id)}", self.on_state)
+        session.declare_subscriber(f"{namespace}/{key_of(Clock)}", self.on_clock)
 
-    def on_state(self, sample: zenoh.Sample) -> None:
+    def on_clock(self, sample: zenoh.Sample) -> None:
         try:
-            state = RobotState.decode(sample.payload.to_bytes())
+            state = Clock.decode(sample.payload.to_bytes()).robot_state(self.rid)
         except Exception:
+            return
+        if state is None:
             return
         with self.lock:
             if self.state is None or state.tick > self.state.tick:

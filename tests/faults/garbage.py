@@ -30,7 +30,9 @@ def example(cls: type[m.Message], rng: np.random.Generator | None = None, **over
             kw[f.name] = override[f.name]
             continue
         hint, meta = hints[f.name], f.metadata
-        if hint is np.ndarray:
+        if f.name == "state_info":  # Clock: (robot id, watchdog, collisions), ids unique
+            kw[f.name] = np.c_[np.arange(1, 4), rng.integers(0, 2, size=3), rng.integers(0, 5, size=3)].astype(np.int64)
+        elif hint is np.ndarray:
             shape = tuple(3 if s < 0 else s for s in meta["shape"])
             dt = meta["dtype"]
             kw[f.name] = (rng.integers(0, 3, size=shape) if dt.kind in "iu" else rng.normal(size=shape)).astype(dt)

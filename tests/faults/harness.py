@@ -38,6 +38,7 @@ from typing import Any
 import zenoh
 
 from fleet.config import load_config
+from fleet.messages import Clock, RobotState
 from fleet.runtime.loopback import free_tcp_port
 from fleet.runtime.transport import ZenohEndpoints, make_zenoh_config, open_session
 
@@ -454,6 +455,15 @@ def decode_all(cls: Any, samples: Sequence[Sample]) -> list[tuple[float, Any]]:
             out.append((s.wall, cls.decode(s.payload)))
         except Exception:
             pass
+    return out
+
+
+def robot_states(samples: Sequence[Sample], robot_id: int | None = None) -> list[tuple[float, RobotState]]:
+    """(wall, state) for every robot state in the clocks among ``samples`` (the world sends the
+    states as rows of its clock), of robot ``robot_id`` only when given."""
+    out = []
+    for wall, clock in decode_all(Clock, samples):
+        out += [(wall, st) for st in clock.robot_states() if robot_id is None or st.robot_id == robot_id]
     return out
 
 

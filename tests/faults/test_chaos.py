@@ -27,7 +27,7 @@ import numpy as np
 import pytest
 
 from fleet.logs.reader import iter_messages, read_metadata
-from fleet.messages import Collision, Command, MapDelta, RobotState
+from fleet.messages import Clock, Collision, Command, MapDelta
 from tests.faults.harness import FleetRig
 
 SEED = int(os.environ.get("FLEET_CHAOS_SEED", "1"))
@@ -102,9 +102,9 @@ def invariants(path: str, cfg) -> dict[str, float]:  # type: ignore[no-untyped-d
             c = Command.decode(m.payload)
             n_cmd += 1
             worst_v, worst_w = max(worst_v, abs(c.v)), max(worst_w, abs(c.w))
-        elif key.startswith("world/robot/") and key.endswith("/state"):
-            s = RobotState.decode(m.payload)
-            by_tick.setdefault(s.tick, {})[s.robot_id] = (s.x, s.y)
+        elif key == "world/clock":
+            for s in Clock.decode(m.payload).robot_states():
+                by_tick.setdefault(s.tick, {})[s.robot_id] = (s.x, s.y)
         elif key == "map/delta":
             versions.append(MapDelta.decode(m.payload).version)
         elif key == "world/collision":

@@ -37,7 +37,7 @@ from fleet.launch.up import router_json5_text
 from fleet.logs.reader import iter_messages, read_metadata
 from fleet.logs.summary import summarize
 from fleet.messages import Clock, Command, ProcessStats, Report, RobotState, RobotStatus
-from tests.faults.harness import REPO, FleetRig, Proc, _die_with_parent, decode_all
+from tests.faults.harness import REPO, FleetRig, Proc, _die_with_parent, decode_all, robot_states
 
 pytestmark = [pytest.mark.process, pytest.mark.slow, pytest.mark.timeout(150),
               pytest.mark.skipif(os.environ.get("FLEET_SLOW") != "1", reason="FLEET_SLOW=1 runs the flood battery "
@@ -176,7 +176,7 @@ def test_floods_on_a_robots_own_keys_leave_the_fleet_running(tmp_path: Path, des
                   sets=["robot.model=\"turtlebot3_burger\""]) as rig:
         ids = rig.robot_ids()
         rig.router(zenoh_json5=router_json5_text(ids, rig.namespace))  # as fleet up writes it
-        tap = rig.tap("world/robot/*/state", "world/clock", *(f"robot/{r}/cmd" for r in VICTIMS))
+        tap = rig.tap("world/clock", *(f"robot/{r}/cmd" for r in VICTIMS))
         flood_tap = rig.tap("robot/1/status/*/*", "robot/1/rays")
         mcap = rig.root / "run.mcap"
         rig.fleet(realtime=True, recorder=mcap)
@@ -201,7 +201,7 @@ def test_floods_on_a_robots_own_keys_leave_the_fleet_running(tmp_path: Path, des
         time.sleep(1.5)  # let the last phase's reports reach the scheduler and the log
         stop_fleet(rig, attacker, ids)
 
-        states = decode_all(RobotState, tap.items(lambda k: k.endswith("/state")))
+        states = robot_states(tap.items(lambda k: k == "world/clock"))
         cmds = decode_all(Command, tap.items(lambda k: k.endswith("/cmd")))
         clocks = decode_all(Clock, tap.items(lambda k: k == "world/clock"))
         meta = read_metadata(str(mcap))

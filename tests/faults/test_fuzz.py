@@ -31,7 +31,7 @@ from hypothesis import strategies as st
 from fleet import messages as m
 from fleet.errors import DecodeError
 from tests.faults.garbage import broken_fields, example, garbage_for, oversized, rejected
-from tests.faults.harness import REPO, decode_all, wait_for
+from tests.faults.harness import REPO, decode_all, robot_states, wait_for
 
 # ------------------------------------------------------------------------------ pure decoders
 
@@ -125,7 +125,7 @@ def test_atheris_finds_no_crash(tmp_path: Path) -> None:
 
 #: Key under the namespace -> the message class every subscriber of it decodes.
 ATTACKED = {
-    "world/clock": m.Clock, "world/robot/1/state": m.RobotState, "world/robot/1/scan": m.Scan,
+    "world/clock": m.Clock, "world/robot/1/scan": m.Scan,
     "robot/1/cmd": m.Command, "robot/2/cmd": m.Command, "robot/1/rays": m.RayBatch, "robot/3/rays": m.RayBatch,
     "robot/2/status/0/0": m.RobotStatus, "robot/2/report": m.Report, "map/delta": m.MapDelta,
     "scheduler/task/1": m.Task, "scheduler/tick": m.SchedulerTick, "world/reports": m.Reports,
@@ -137,13 +137,12 @@ def subscribers(key: str, robots: list[int]) -> list[str]:
     out = []
     if key.endswith("/cmd") or key in ("map/delta", "scheduler/tick"):
         out.append("world")
-    if key.endswith("/rays") or "/status/" in key or key == "world/clock" or (key.startswith("world/robot/")
-                                                                      and key.endswith("/state")):
-        out.append("map_server")  # states and statuses: where each robot is, to check its rays' origin
+    if key.endswith("/rays") or "/status/" in key or key == "world/clock":
+        out.append("map_server")  # the clock's states and statuses: where each robot is, to check its rays' origin
     if key.endswith("/report") or key == "world/reports":
         out.append("scheduler")
     for r in robots:
-        if key in (f"world/robot/{r}/state", f"world/robot/{r}/scan", "world/clock", "map/delta",
+        if key in (f"world/robot/{r}/scan", "world/clock", "map/delta",
                    f"scheduler/task/{r}") or "/status/" in key:
             out.append(f"robot{r}")
     return out
@@ -155,7 +154,7 @@ DURATION_S = 40.0
 def run(make_rig, garbage: list[tuple[str, bytes]]):  # type: ignore[no-untyped-def]
     rig = make_rig("fuzz" if garbage else "quiet", max_wall_s=150)
     rig.router()
-    tap = rig.tap("world/robot/*/state", "stats/*", "world/clock")
+    tap = rig.tap("stats/*", "world/clock")
     rig.fleet(duration_s=DURATION_S, seed=3)
     sent: dict[str, int] = {}
     if garbage:
@@ -177,7 +176,7 @@ def run(make_rig, garbage: list[tuple[str, bytes]]):  # type: ignore[no-untyped-
         if s.final:
             finals[s.process] = dict(s.rejected)
     states = sorted((s.robot_id, s.tick, s.x, s.y, s.theta, s.v, s.w, s.watchdog, s.collisions)
-                    for _, s in decode_all(m.RobotState, tap.items(lambda k: k.endswith("/state"))))
+                    for _, s in robot_states(tap.items(lambda k: k == "world/clock")))
     return codes, states, finals, sent, robots
 
 

@@ -25,8 +25,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from fleet.messages import Clock, Command, ProcessStats, RayBatch, RobotState
-from tests.faults.harness import FleetRig, decode_all, wait_for
+from fleet.messages import Clock, Command, ProcessStats, RayBatch
+from tests.faults.harness import FleetRig, decode_all, robot_states, wait_for
 from tests.faults.test_floods import rss_b
 
 pytestmark = [pytest.mark.process, pytest.mark.timeout(120)]
@@ -39,7 +39,7 @@ def test_silent_token_holder_is_dropped_from_lockstep(tmp_path: Path, design_cac
     with FleetRig(tmp_path, cache_dir=design_cache, max_wall_s=110, name="silent",
                   sets=[f"world.lockstep_wait_s={WAIT_S}", f"world.lockstep_drop_s={DROP_S}"]) as rig:
         rig.router()
-        tap = rig.tap("world/clock", "robot/*/cmd", "world/robot/3/state", "stats/map_server")
+        tap = rig.tap("world/clock", "robot/*/cmd", "stats/map_server")
         token = rig.session.liveliness().declare_token(f"{rig.namespace}/alive/robot/3")
         rig.fleet(robots=[1, 2])  # the world's scenario has robot 3 too: its token is held, nobody drives it
         wait_for(lambda: any(c.tick > 0 for _, c in decode_all(Clock, tap.items(lambda k: k == "world/clock"))),
@@ -80,7 +80,7 @@ N_RAYS = 360
 def far_future_batches(rig: FleetRig, tap) -> None:  # type: ignore[no-untyped-def]
     """300 valid-looking batches of robot 3 (360 rays from its true pose) stamped with ticks
     1000 to 300000 past the newest clock: every one refused and counted, none kept."""
-    states = decode_all(RobotState, tap.items(lambda k: k == "world/robot/3/state"))
+    states = robot_states(tap.items(lambda k: k == "world/clock"), 3)
     assert states, "the world publishes robot 3's state"
     state = states[-1][1]
     latest = decode_all(Clock, tap.items(lambda k: k == "world/clock"))[-1][1].tick

@@ -28,10 +28,10 @@ import msgpack
 import numpy as np
 import pytest
 
-from fleet.messages import Clock, Command, MapDelta, RobotState, RobotStatus
+from fleet.messages import Clock, Command, MapDelta, RobotStatus
 from fleet.grid import decode_grid
 from map_server.node import SNAPSHOT_FILE
-from tests.faults.harness import FleetRig, decode_all, wait_for
+from tests.faults.harness import FleetRig, decode_all, robot_states, wait_for
 
 pytestmark = [pytest.mark.process, pytest.mark.timeout(150)]
 
@@ -54,8 +54,7 @@ def fleet(tmp_path_factory: pytest.TempPathFactory, design_cache: Path) -> Itera
                    name="lockstep", sets=["map_server.snapshot_interval_s=1.0"])
     try:
         rig.router()
-        rig.taps = rig.tap("map/delta", "robot/*/status/*/*", "robot/*/cmd", "world/clock",  # type: ignore[attr-defined]
-                           "world/robot/*/state")
+        rig.taps = rig.tap("map/delta", "robot/*/status/*/*", "robot/*/cmd", "world/clock")  # type: ignore[attr-defined]
         rig.fleet(state_dir=rig.root / "map_state")  # lockstep, runs until killed
         yield rig
     finally:
@@ -177,8 +176,8 @@ def test_frozen_robot_in_lockstep(fleet: FleetRig) -> None:
     t_stop = rig.signal("robot3", signal.SIGSTOP)
     time.sleep(3.0)
     t_cont = rig.signal("robot3", signal.SIGCONT)
-    wait_for(lambda: any(not s.watchdog and w > t_cont for w, s in decode_all(
-        RobotState, tap.items(lambda k: k == "world/robot/3/state"))), 15, what="robot 3 driving again")
+    wait_for(lambda: any(not s.watchdog and w > t_cont for w, s in robot_states(
+        tap.items(lambda k: k == "world/clock"), 3)), 15, what="robot 3 driving again")
     time.sleep(2.0)
     walls = clock_walls()
     # While frozen: the world waits for it no longer than its lease, then goes on without it.

@@ -22,8 +22,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from fleet.messages import Collision, Command, MapDelta, RobotState, RobotStatus
-from tests.faults.harness import (decode_all, delay_proxy_stats, lossy_netns, netns_drop_counts, netns_support,
+from fleet.messages import Collision, Command, MapDelta, RobotStatus
+from tests.faults.harness import (decode_all, robot_states, delay_proxy_stats, lossy_netns, netns_drop_counts, netns_support,
                                   start_delay_proxy)
 
 pytestmark = [pytest.mark.process, pytest.mark.timeout(200)]
@@ -77,7 +77,7 @@ def run_fleet(rig, ns: str):  # type: ignore[no-untyped-def]
     sock = str(rig.root / "router.sock")
     rig.router(extra_listen=[f"unixsock-stream/{sock}"])
     proxy, port = start_delay_proxy(rig, ns, sock, DELAY_S)
-    tap = rig.tap("world/robot/*/state", "robot/*/cmd", "robot/*/status/*/*", "map/delta", "world/collision")
+    tap = rig.tap("world/clock", "robot/*/cmd", "robot/*/status/*/*", "map/delta", "world/collision")
     rig.map_server()
     rig.scheduler()
     ids = rig.robot_ids()
@@ -98,7 +98,7 @@ def run_fleet(rig, ns: str):  # type: ignore[no-untyped-def]
 def check(rig, scenario: Path, dropped: int, stats: dict, snap, tap, ids: list[int]) -> None:  # type: ignore[no-untyped-def]
     # The faults were there: packets dropped, every robot link through the proxy, late commands.
     assert dropped > 100 and stats.get("connections", 0) >= len(ids), (dropped, stats)
-    states = decode_all(RobotState, tap.items(lambda k: k.endswith("/state")))
+    states = robot_states(tap.items(lambda k: k == "world/clock"))
     cmds = decode_all(Command, tap.items(lambda k: k.endswith("/cmd")))
     seen = {(s.robot_id, s.tick): w for w, s in states}
     latency = [w - seen[(c.robot_id, c.tick)] for w, c in cmds if (c.robot_id, c.tick) in seen]

@@ -19,7 +19,7 @@ from pathlib import Path
 import pytest
 
 from fleet.messages import Command, ProcessStats, RobotState, RobotStatus, Task
-from tests.faults.harness import FleetRig, decode_all, load_factor, log_times, wait_for
+from tests.faults.harness import FleetRig, decode_all, robot_states, load_factor, log_times, wait_for
 
 pytestmark = [pytest.mark.process, pytest.mark.timeout(120)]
 
@@ -30,7 +30,7 @@ def fleet(tmp_path_factory: pytest.TempPathFactory, design_cache: Path) -> Itera
                    name="robotfaults")
     try:
         rig.router()
-        rig.taps = rig.tap("world/robot/*/state", "robot/*/cmd", "robot/*/status/*/*", "scheduler/task/*",  # type: ignore[attr-defined]
+        rig.taps = rig.tap("world/clock", "robot/*/cmd", "robot/*/status/*/*", "scheduler/task/*",  # type: ignore[attr-defined]
                            "stats/world")
         rig.fleet(realtime=True)
         # Every robot has a task and drives.
@@ -46,7 +46,7 @@ def fleet(tmp_path_factory: pytest.TempPathFactory, design_cache: Path) -> Itera
 
 
 def states(rig: FleetRig, rid: int, since: float = -math.inf) -> list[tuple[float, RobotState]]:
-    return [(w, s) for w, s in decode_all(RobotState, rig.taps.items(lambda k: k == f"world/robot/{rid}/state"))  # type: ignore[attr-defined]
+    return [(w, s) for w, s in robot_states(rig.taps.items(lambda k: k == "world/clock"), rid)  # type: ignore[attr-defined]
             if w >= since]
 
 

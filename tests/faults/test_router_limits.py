@@ -31,7 +31,7 @@ def test_router_caps_size_and_rate_of_a_robots_keys(tmp_path: Path) -> None:
             name = "world" if key[0] == "world" else key[2]  # robot/1/rays, robot/1/status/TX/TY
             got[name].append((time.monotonic(), len(sample.payload.to_bytes())))
 
-        for k in ("robot/1/rays", "robot/1/status/*/*", "world/robot/1/state"):
+        for k in ("robot/1/rays", "robot/1/status/*/*", "world/robot/1/scan"):
             rig.session.declare_subscriber(f"{rig.namespace}/{k}", on_sample)
         conf = make_zenoh_config(ZenohEndpoints(connect=(rig.endpoint,), mode="client"), rig.cfg.zenoh.lease_ms,
                                  rig.cfg.zenoh.keep_alive_per_lease)
@@ -50,9 +50,9 @@ def test_router_caps_size_and_rate_of_a_robots_keys(tmp_path: Path) -> None:
                 pub.put(b"x" * 200)
                 sent += 1
             flood_s = time.monotonic() - t0
-            # A key the downsampling does not cover keeps its full rate (the world's states).
+            # A key the downsampling does not cover keeps its full rate (the world's scans).
             for _ in range(200):
-                attacker.put(f"{rig.namespace}/world/robot/1/state", b"y", congestion_control=block)
+                attacker.put(f"{rig.namespace}/world/robot/1/scan", b"y", congestion_control=block)
             time.sleep(1.5)
         big_through = sum(1 for _, n in got["rays"] if n > MAX_MESSAGE_BYTES)
         small_through = sum(1 for _, n in got["rays"] if n == 1024)

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from fleet.logs.reader import iter_messages
-from fleet.messages import RobotState, RobotStatus, Task
+from fleet.messages import Clock, RobotStatus, Task, key_of
 
 
 def run_fleet(args: list[str], timeout_s: float) -> subprocess.CompletedProcess[bytes]:
@@ -32,7 +32,7 @@ def run_fleet(args: list[str], timeout_s: float) -> subprocess.CompletedProcess[
 @dataclass(frozen=True)
 class Outcome:
     """One issued task's first report by its robot: ``phase`` (arrived | unreachable) and the
-    robot's distance (m) to its zone in the world's RobotState of that tick."""
+    robot's distance (m) to its zone in the world's state of that tick (its row of the clock)."""
 
     task_id: int
     robot_id: int
@@ -51,9 +51,9 @@ def measured_outcomes(mcap: Path, zones: Mapping[str, tuple[float, float]]) -> t
         if key.startswith("scheduler/task/"):
             t = Task.decode(m.payload)
             issued.setdefault(t.task_id, (t.robot_id, t.zone))
-        elif key.startswith("world/robot/") and key.endswith("/state"):
-            st = RobotState.decode(m.payload)
-            states[(st.robot_id, st.tick)] = (st.x, st.y)
+        elif key == key_of(Clock):
+            for row in Clock.decode(m.payload).robot_states():
+                states[(row.robot_id, row.tick)] = (row.x, row.y)
         elif key.startswith("robot/") and "/status/" in key:
             st = RobotStatus.decode(m.payload)
             if st.phase in ("arrived", "unreachable") and st.task_id in issued and issued[st.task_id][0] == st.robot_id:

@@ -2,7 +2,7 @@
 
 Two robots drive straight lines in a 4 m x 4 m walled room for ``ticks`` ticks of 0.1 s;
 a box appears at t = 2 s and vanishes at t = 4 s. Every message is a real fleet message
-encoded by :mod:`fleet.messages` and published in lockstep order (states, scans, clock;
+encoded by :mod:`fleet.messages` and published in lockstep order (scans, states, clock;
 then each robot's status, cmd and rays; then the map delta that merges tick k's rays with
 a real :class:`fleet.grid.GridGraph`; then the scheduler tick). The expected values of the
 figures (trajectories, distances, tracking errors) follow from the closed-form motion, so
@@ -25,7 +25,7 @@ from fleet.config import FleetConfig
 from fleet.grid import GridGraph
 from fleet.mapio import FREE, OCCUPIED, OccupancyMap, write_ros_map
 from fleet.messages import (Clock, Command, MapDelta, Obstacles, Path as PathMsg, ProcessStats, RayBatch, RobotState,
-                            RobotStatus, Scan, SchedulerTick, Task, status_key)
+                            RobotStatus, Scan, SchedulerTick, Task, state_rows, status_key)
 from fleet.logs.record import McapRecorder, fleet_metadata
 from fleet.tiles import tile_of
 
@@ -171,11 +171,13 @@ class SyntheticRun:
 
 
 def build_run(out_dir: Path, ticks: int = 50, namespace: str = "fleet", chunk_size: int = 16 * 1024,
-              finish: bool = True, with_namespace_meta: bool = True) -> SyntheticRun:
+              finish: bool = True, with_namespace_meta: bool = True, states_in_clock: bool = False) -> SyntheticRun:
     """Write map, scenario and ``run.mcap`` of the made-up run into ``out_dir``.
 
     ``with_namespace_meta=False`` writes a log as recorded before the namespace was kept in
-    the metadata: no ``namespace`` and every topic the full key."""
+    the metadata: no ``namespace`` and every topic the full key. ``states_in_clock`` writes
+    the robots' states as today's world does, as rows of each clock; without it each state
+    is a message of its own on ``world/robot/N/state``, as in logs recorded before."""
     from fleet.launch.options import config_toml
 
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -215,20 +217,25 @@ def build_run(out_dir: Path, ticks: int = 50, namespace: str = "fleet", chunk_si
             t = k * DT
             t_ns = T0_NS + 1_000_000 + k * 100_000_000
             scan_tick = k % 2 == 0
+            states: list[RobotState] = []
             for rid in MOTION:
                 x, y, th = pose(rid, t)
                 if scan_tick:
                     put(f"world/robot/{rid}/scan", Scan, stamp=t, robot_id=rid, tick=k, x=x, y=y, theta=th,
                         angle_min=0.0, angle_increment=2 * math.pi / N_RAYS, range_min=0.12, range_max=RANGE_MAX,
                         ranges=scan_ranges(x, y, th, t))
-                put(f"world/robot/{rid}/state", RobotState, stamp=t, robot_id=rid, tick=k, x=x, y=y, theta=th,
-                    v=MOTION[rid][3], w=0.0, scan=scan_tick, collisions=0)
+                state = RobotState(stamp=t, seq=0, robot_id=rid, tick=k, x=x, y=y, theta=th, v=MOTION[rid][3], w=0.0,
+                                   scan=scan_tick, collisions=0)
+                states.append(state)
+                if not states_in_clock:
+                    put(f"world/robot/{rid}/state", RobotState, **{n: v for n, v in vars(state).items() if n != "seq"})
             if k % 10 == 0:
                 present = np.array([_box_present(t)], np.uint8)
                 put("world/obstacles", Obstacles, stamp=t, tick=k, kinds=("box",),
                     xy=np.array([BOX_CENTER], np.float32), size=np.array([BOX_SIZE], np.float32), present=present)
+            rows, info = state_rows(states if states_in_clock else [])
             put("world/clock", Clock, stamp=t, tick=k, dt_s=DT, lockstep=True, scan=scan_tick,
-                map_version=grid.version, robots=tuple(MOTION))
+                map_version=grid.version, robots=tuple(MOTION), states=rows, state_info=info)
             batches = []
             for rid in MOTION:
                 x, y, th = pose(rid, t)

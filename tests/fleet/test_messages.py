@@ -24,7 +24,9 @@ def _example(cls: type[m.Message]) -> m.Message:
         if f.name in kw:
             continue
         hint = hints[f.name]
-        if hint is np.ndarray:
+        if f.name == "state_info":  # Clock: one row (robot id, watchdog, collisions) per robot, ids unique
+            kw[f.name] = np.c_[np.arange(1, n + 1), np.arange(n) % 2, np.arange(n) * 7].astype(np.int64)
+        elif hint is np.ndarray:
             shape = tuple(n if s < 0 else s for s in f.metadata["shape"])
             dt = f.metadata["dtype"]
             kw[f.name] = (rng.integers(0, 3, size=shape) if dt.kind in "iu" else rng.normal(size=shape)).astype(dt)
@@ -49,7 +51,11 @@ def _example(cls: type[m.Message]) -> m.Message:
     return cls(**kw)
 
 
-@pytest.mark.parametrize("cls", m.ALL_MESSAGES, ids=lambda c: c.__name__)
+#: Every message on the wire, and those only older logs carry (read through LEGACY_KEYS).
+EVERY_MESSAGE = (*m.ALL_MESSAGES, *(c for c in m.LEGACY_KEYS.values() if c not in m.ALL_MESSAGES))
+
+
+@pytest.mark.parametrize("cls", EVERY_MESSAGE, ids=lambda c: c.__name__)
 def test_round_trip(cls: type[m.Message]) -> None:
     msg = _example(cls)
     back = cls.decode(msg.encode())
@@ -61,7 +67,7 @@ def test_round_trip(cls: type[m.Message]) -> None:
             assert a == b, f.name
 
 
-@pytest.mark.parametrize("cls", m.ALL_MESSAGES, ids=lambda c: c.__name__)
+@pytest.mark.parametrize("cls", EVERY_MESSAGE, ids=lambda c: c.__name__)
 def test_each_field_is_validated(cls: type[m.Message]) -> None:
     """Replacing any field by a wrong-typed value is rejected, naming that field."""
     raw = msgpack.unpackb(_example(cls).encode(), raw=False, strict_map_key=False)
@@ -73,6 +79,36 @@ def test_each_field_is_validated(cls: type[m.Message]) -> None:
         with pytest.raises(DecodeError) as err:
             cls.decode(msgpack.packb(bad, use_bin_type=True))
         assert key in str(err.value)
+
+
+def test_the_clock_carries_each_robots_state_as_a_row() -> None:
+    states = [m.RobotState(stamp=1.5, seq=9, robot_id=rid, tick=15, x=0.5 * rid, y=-1.0, theta=0.1 * rid, v=0.2,
+                           w=-0.3, scan=True, watchdog=rid == 2, collisions=rid - 1) for rid in (3, 2, 7)]
+    rows, info = m.state_rows(states)
+    clock = m.Clock.decode(m.Clock(stamp=1.5, seq=9, tick=15, dt_s=0.1, scan=True, map_version=0, states=rows,
+                                   state_info=info).encode())
+    assert clock.robot_states() == states  # every field, in the clock's order
+    assert clock.robot_state(2) == states[1] and clock.robot_state(4) is None
+    assert m.Clock(stamp=0.0, seq=0, tick=0, dt_s=0.1, map_version=0).robot_states() == []
+
+
+@pytest.mark.parametrize("rows, info, field", [
+    (np.zeros((2, 5)), np.array([[1, 0, 0]]), "Clock.state_info"),  # a state without its id
+    (np.zeros((2, 5)), np.array([[1, 0, 0], [1, 0, 0]]), "Clock.state_info"),  # one robot twice
+    (np.zeros((1, 5)), np.array([[0, 0, 0]]), "Clock.state_info"),  # no robot 0
+    (np.zeros((1, 5)), np.array([[1, 2, 0]]), "Clock.state_info"),  # watchdog is 0 or 1
+    (np.zeros((1, 5)), np.array([[1, 0, -1]]), "Clock.state_info"),  # collisions >= 0
+    (np.array([[0.0, 0.0, 0.0, 101.0, 0.0]]), np.array([[1, 0, 0]]), "Clock.states"),  # |v| <= 100
+    (np.array([[0.0, 0.0, 2e3, 0.0, 0.0]]), np.array([[1, 0, 0]]), "Clock.states"),  # |theta| <= 1e3
+    (np.array([[np.nan, 0.0, 0.0, 0.0, 0.0]]), np.array([[1, 0, 0]]), "states"),  # finite
+])
+def test_a_clock_with_a_bad_state_row_is_refused(rows: np.ndarray, info: np.ndarray, field: str) -> None:
+    raw = msgpack.unpackb(m.Clock(stamp=0.0, seq=0, tick=0, dt_s=0.1, map_version=0).encode(), raw=False)
+    raw["states"] = {"dt": "<f8", "sh": list(rows.shape), "b": rows.astype("<f8").tobytes()}
+    raw["state_info"] = {"dt": "<i8", "sh": list(info.shape), "b": info.astype("<i8").tobytes()}
+    with pytest.raises(DecodeError) as err:
+        m.Clock.decode(msgpack.packb(raw, use_bin_type=True))
+    assert field in str(err.value)
 
 
 def test_rejects_nan_inf_shape_and_version() -> None:
@@ -229,7 +265,7 @@ def test_the_key_table() -> None:
     assert m.stats_key("robot3") == "stats/robot3" and m.is_stats_key("stats/world")
     assert not m.is_stats_key("world/clock")
     assert m.key_head(m.Command, id=3) == "robot/3" and m.under("world") == "world/**"
-    assert m.role_keys(m.SUBSCRIBES, m.ROBOT, 4)[0] == "world/robot/4/state"
+    assert m.role_keys(m.SUBSCRIBES, m.ROBOT, 4)[0] == "world/robot/4/scan"
     assert m.role_keys(m.OWNS, m.ROBOT, 4) == ("robot/4",)
     # No message's key lies below the keys of two roles (the ACL would let both put it).
     for cls in m.ALL_MESSAGES:

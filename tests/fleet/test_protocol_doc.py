@@ -67,7 +67,7 @@ def test_doc_key_table_matches_the_key_table() -> None:
 @pytest.mark.parametrize("row, wrong", [
     ("| `robot/N/cmd` | Command | robot N | world |", "| `robot/N/cmd` | Command | robot N | robots |"),
     ("| `map/delta` | MapDelta |", "| `map/deltas` | MapDelta |"),
-    ("| `world/clock` | Clock | world |", "| `world/clock` | Clock | robot N |"),
+    ("| `world/clock` | Clock | world,", "| `world/clock` | Clock | robot N,"),
 ])
 def test_doc_key_table_check_can_fail(row: str, wrong: str) -> None:
     text = DOC.read_text()

@@ -18,7 +18,7 @@ import pytest
 import zenoh
 
 from fleet.logs.reader import iter_messages
-from fleet.messages import Command, Report, RobotState, Task
+from fleet.messages import Clock, Command, Report, Task
 from fleet.runtime.loopback import session_config
 from fleet.runtime.transport import open_session
 
@@ -45,11 +45,10 @@ def fleet_up(out: Path, *args: str, timeout_s: float = 200.0) -> dict:
     return summary
 
 
-def states(path: Path) -> list[tuple[str, int, float, float, float]]:
+def states(path: Path) -> list[tuple[int, int, float, float, float]]:
     out = []
-    for m in iter_messages(str(path), topics=["*/world/robot/*/state"]):
-        s = RobotState.decode(m.payload)
-        out.append((m.key.split("/", 1)[1], s.tick, s.x, s.y, s.theta))
+    for m in iter_messages(str(path), topics=["*/world/clock"]):
+        out += [(s.robot_id, s.tick, s.x, s.y, s.theta) for s in Clock.decode(m.payload).robot_states()]
     return sorted(out)
 
 

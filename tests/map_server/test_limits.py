@@ -15,7 +15,7 @@ from fleet.config import load_config
 from fleet.grid import GridGraph
 from fleet.mapio import FREE, OCCUPIED, OccupancyMap
 from fleet.merge import MapMerger, RayLimits
-from fleet.messages import Clock, MapDelta, RayBatch, RobotState
+from fleet.messages import Clock, MapDelta, RayBatch, RobotState, state_rows
 from fleet.runtime.loopback import loopback_router, loopback_session, unique_namespace
 from fleet.runtime.node import Node
 from map_server.node import MapServerProcess
@@ -136,9 +136,8 @@ def _realtime_server(grid: GridGraph) -> tuple[MapServerProcess, list[int]]:
     server.publish = lambda cells, values, rays, tick, stamp, full_hash=False, batches=(): \
         published.append(tick)  # type: ignore[method-assign]
     server.on_clock("world/clock", Clock(stamp=10.0, seq=1, tick=100, dt_s=0.1, lockstep=False, map_version=0,
-                                         robots=(1,)))
-    server.on_state("world/robot/1/state", RobotState(stamp=10.0, seq=1, robot_id=1, tick=100, x=1.0, y=1.0,
-                                                      theta=0.0, v=0.0, w=0.0, collisions=0))
+                                         robots=(1,), states=np.array([[1.0, 1.0, 0.0, 0.0, 0.0]]),
+                                         state_info=np.array([[1, 0, 0]])))
     return server, published
 
 
@@ -186,12 +185,14 @@ def test_realtime_batches_that_come_together_are_one_merge_and_one_delta() -> No
                               logging.getLogger("test.rt"))
     deltas: list[MapDelta] = []
     server.node.put = lambda key, msg, drop=True: deltas.append(msg)  # type: ignore[method-assign]
+    poses = ((1.0, 1.0), (3.0, 1.0), (1.0, 3.0))
+    states = [RobotState(stamp=10.0, seq=1, robot_id=rid, tick=100, x=x, y=y, theta=0.0, v=0.0, w=0.0, collisions=0)
+              for rid, (x, y) in zip((1, 2, 3), poses)]
+    rows, info = state_rows(states)
     server.on_clock("world/clock", Clock(stamp=10.0, seq=1, tick=100, dt_s=0.1, lockstep=False, map_version=0,
-                                         robots=(1, 2, 3)))
+                                         robots=(1, 2, 3), states=rows, state_info=info))
     batches = []
-    for rid, (x, y) in zip((1, 2, 3), ((1.0, 1.0), (3.0, 1.0), (1.0, 3.0))):
-        server.on_state(f"world/robot/{rid}/state", RobotState(stamp=10.0, seq=1, robot_id=rid, tick=100, x=x, y=y,
-                                                                theta=0.0, v=0.0, w=0.0, collisions=0))
+    for rid, (x, y) in zip((1, 2, 3), poses):
         batches.append(_rays(rid, 100 + rid % 2, (x, y), [(x + 0.6, y), (x, y + 0.6)], True))
     for b in batches:
         server.on_rays(f"robot/{b.robot_id}/rays", b)

@@ -21,7 +21,7 @@ pytest.importorskip("xxhash")
 
 from fleet.logs.reader import iter_messages, read_metadata
 from fleet.logs.summary import summarize
-from fleet.messages import RobotState, RobotStatus
+from fleet.messages import Clock, RobotStatus
 from tests.faults.harness import FleetRig, wait_for
 
 REPO = Path(__file__).resolve().parents[2]
@@ -92,9 +92,9 @@ def _run(root: Path, cache: Path, *, ros2: bool) -> dict[str, object]:
         final = {int(r): (p[0], p[1]) for r, p in emu["final"].items()}
     else:
         for m in msgs:
-            if m.key.endswith("/state") and "/world/robot/" in m.key:
-                st = RobotState.decode(m.payload)
-                final[st.robot_id] = (st.x, st.y)
+            if m.key.endswith("/world/clock"):
+                for st in Clock.decode(m.payload).robot_states():
+                    final[st.robot_id] = (st.x, st.y)
     collisions = emu["collisions"] if emu is not None else sum(summary["collisions"].values())  # type: ignore[union-attr]
     return {"arrived": done, "took_s": took, "final": final, "collisions": collisions, "summary": summary,
             "codes": codes}

@@ -36,9 +36,11 @@ def test_one_state_per_control_period_in_the_map_frame() -> None:
     core = Ros2IoCore(link, dt_s=0.1)
     out = core.on_odom(_odom(T0 + 0.01, 1.0, 0.0, 0.0))
     kinds = [type(m) for _, m in out]
-    assert kinds == [RobotState, Clock]
-    (_, st), (_, clk) = out
-    assert isinstance(st, RobotState) and isinstance(clk, Clock)
+    assert kinds == [Clock]
+    (_, clk), = out
+    assert isinstance(clk, Clock) and clk.robots == (1,)
+    st = clk.robot_state(1)  # the robot's state is its row of the clock
+    assert isinstance(st, RobotState) and len(clk.robot_states()) == 1
     # odom (1, 0, 0) in a frame at (2, 1, pi/2) is (2, 2, pi/2) in the map
     assert (st.x, st.y, st.theta) == pytest.approx((2.0, 2.0, math.pi / 2))
     assert (st.v, st.w, st.scan, st.robot_id) == (pytest.approx(0.2), pytest.approx(0.1), False, 1)
@@ -46,7 +48,7 @@ def test_one_state_per_control_period_in_the_map_frame() -> None:
     assert st.tick == math.floor((T0 + 0.01 - WALL_EPOCH_S) / 0.1) and clk.tick == st.tick and not clk.lockstep
     assert core.on_odom(_odom(T0 + 0.05, 1.0, 0.0, 0.0)) == []  # same period
     nxt = core.on_odom(_odom(T0 + 0.12, 1.0, 0.0, 0.0))
-    assert nxt[0][1].tick == st.tick + 1
+    assert nxt[0][1].tick == st.tick + 1  # type: ignore[attr-defined]
 
 
 def test_scan_goes_with_the_next_state_at_the_pose_nearest_its_stamp() -> None:
@@ -58,9 +60,11 @@ def test_scan_goes_with_the_next_state_at_the_pose_nearest_its_stamp() -> None:
     core.on_scan(T.laser_scan(T0 + 0.04, "robot_3/base_scan", 0.0, 0.5, 0.12, 3.5, ranges))
     out = core.on_odom(_odom(T0 + 0.11, 0.9, 0.0, 0.0))
     suffixes = [s for s, _ in out]
-    assert suffixes == ["world/robot/3/scan", "world/robot/3/state", "world/clock"]
-    scan, state = out[0][1], out[1][1]
-    assert isinstance(scan, Scan) and isinstance(state, RobotState)
+    assert suffixes == ["world/robot/3/scan", "world/clock"]
+    scan, clock = out[0][1], out[1][1]
+    assert isinstance(scan, Scan) and isinstance(clock, Clock)
+    state = clock.robot_state(3)
+    assert isinstance(state, RobotState)
     assert scan.tick == state.tick and state.scan
     assert (scan.x, scan.y) == pytest.approx((0.5 - 0.032, 0.0))  # the odom of t + 0.03, laser offset applied
     assert np.array_equal(scan.ranges, np.array([np.inf, 1.0, np.inf, np.inf, np.inf, -np.inf], np.float32))
@@ -68,8 +72,9 @@ def test_scan_goes_with_the_next_state_at_the_pose_nearest_its_stamp() -> None:
 
 def test_simulated_time_uses_no_epoch_and_commands_become_twists() -> None:
     core = Ros2IoCore(Ros2Link(robot_id=2, namespace="/robot_2"), dt_s=0.1)
-    (_, st), _ = core.on_odom(_odom(12.34, 0.0, 0.0, 0.0))
-    assert st.stamp == pytest.approx(12.34) and st.tick == 123
+    ((_, clock),) = core.on_odom(_odom(12.34, 0.0, 0.0, 0.0))
+    st = clock.robot_state(2)  # type: ignore[attr-defined]
+    assert st is not None and st.stamp == pytest.approx(12.34) and st.tick == 123
     ros_type, tw = core.twist(0.15, -0.4, 12.4)
     assert ros_type == T.TWIST and (tw.linear.x, tw.angular.z) == (0.15, -0.4)
     assert core.twist(float("nan"), 1.0, 0.0)[1].angular.z == 0.0

@@ -20,7 +20,7 @@ import pytest
 pytest.importorskip("rosbags")
 
 from fleet.config import FleetConfig
-from fleet.messages import Command, RobotState, Scan
+from fleet.messages import Clock, Command, RobotState, Scan
 from fleet.ros2 import rmw
 from fleet.ros2 import types as T
 from fleet.runtime.loopback import (
@@ -80,8 +80,8 @@ def test_link_drives_the_emulated_robot_over_rmw_zenoh_keys() -> None:
         states: list[RobotState] = []
         scans: list[Scan] = []
         twists: list[tuple[bytes, bytes | None]] = []
-        s_test.declare_subscriber(f"{ns}/world/robot/1/state",
-                                  lambda s: states.append(RobotState.decode(s.payload.to_bytes())))
+        s_test.declare_subscriber(f"{ns}/world/clock",
+                                  lambda s: states.extend(Clock.decode(s.payload.to_bytes()).robot_states()))
         s_test.declare_subscriber(f"{ns}/world/robot/1/scan",
                                   lambda s: scans.append(Scan.decode(s.payload.to_bytes())))
         cmd_key = rmw.topic_keyexpr(domain, "/robot_1/cmd_vel", T.TWIST, T.type_hash(T.TWIST))

@@ -35,6 +35,7 @@ from fleet.logs.reader import iter_messages, read_metadata
 from fleet.logs.summary import summarize
 from fleet.mapio import read_ros_map
 from fleet.runtime.loopback import free_tcp_port
+from fleet.runtime.signals import native_stacks
 from fleet.runtime.transport import ZenohEndpoints, make_zenoh_config, open_session
 from fleet.scenario import load_scenario
 from robot_agent.design import DirectoryDesignCache
@@ -176,7 +177,8 @@ class Fleet:
 
     def stop(self, names: list[str], timeout_s: float = 10.0) -> None:
         """SIGINT the named children and wait; SIGKILL what does not stop in time, after asking
-        it for its threads' stacks (SIGUSR1, :mod:`fleet.runtime.signals`), which land in its log."""
+        it for its threads' stacks (SIGUSR1, :mod:`fleet.runtime.signals`), which land in its log,
+        and, when py-spy is installed, writing their native frames there too."""
         chosen = [child for child in self.children if child.name in names and child.proc.poll() is None]
         for child in chosen:
             child.proc.send_signal(signal.SIGINT)
@@ -189,6 +191,10 @@ class Fleet:
                 try:
                     child.proc.wait(1.0)
                 except subprocess.TimeoutExpired:
+                    stacks = native_stacks(child.proc.pid)
+                    if stacks is not None:
+                        with open(child.log_path, "a", encoding="utf-8") as fh:
+                            fh.write(f"\n--- native stacks (py-spy dump --native), {child.name} did not stop:\n{stacks}")
                     child.proc.kill()
                     child.proc.wait()
                     self.killed.append(child.name)

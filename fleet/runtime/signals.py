@@ -11,15 +11,20 @@ Two stages, because a process has nothing to clean up until it has opened someth
 
 From the first stage on, SIGUSR1 prints every thread's Python stack to stderr (the process's
 log) and the process goes on: what an operator (or a test that gives up waiting) asks of a
-process that does not stop or does not answer.
+process that does not stop or does not answer. :func:`native_stacks` adds the native frames
+(py-spy, when it is installed): a process whose main thread never comes back from a call
+shows only that call in its Python stacks.
 """
 
 from __future__ import annotations
 
 import faulthandler
+import shutil
 import signal
+import subprocess
 import sys
 import threading
+from collections.abc import Callable
 from typing import Any
 
 #: The signals that ask a fleet process to stop.
@@ -52,3 +57,19 @@ def install_stop_signals(stop_event: threading.Event) -> None:
 
     for sig in STOP_SIGNALS:
         signal.signal(sig, handler)
+
+
+def native_stacks(pid: int, timeout_s: float = 10.0,
+                  which: Callable[[str], str | None] = shutil.which) -> str | None:
+    """Every thread's stack of process ``pid`` with its native frames (``py-spy dump --native``),
+    or None when py-spy is not installed or cannot read the process. For a process about to
+    be killed because it did not stop: which native call holds its main thread."""
+    exe = which("py-spy")
+    if exe is None:
+        return None
+    try:
+        done = subprocess.run([exe, "dump", "--native", "--pid", str(pid)], capture_output=True, text=True,
+                              timeout=timeout_s, check=False)
+    except (OSError, subprocess.TimeoutExpired):
+        return None
+    return done.stdout if done.returncode == 0 and done.stdout.strip() else None

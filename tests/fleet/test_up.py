@@ -267,9 +267,32 @@ def _running(pid: int) -> bool:
         return False
 
 
-def test_a_child_that_ignores_sigint_is_killed_counted_and_warned_of(tmp_path: Path) -> None:
+def test_native_stacks_need_py_spy_and_say_nothing_when_it_fails(tmp_path: Path) -> None:
+    from fleet.runtime.signals import native_stacks
+
+    assert native_stacks(os.getpid(), which=lambda name: None) is None  # not installed
+    failing = tmp_path / "py-spy"
+    failing.write_text("#!/bin/sh\necho 'Permission denied' >&2; exit 1\n")
+    failing.chmod(0o755)
+    assert native_stacks(os.getpid(), which=lambda name: str(failing)) is None
+    hanging = tmp_path / "py-spy-hangs"
+    hanging.write_text("#!/bin/sh\nexec sleep 30\n")
+    hanging.chmod(0o755)
+    t0 = time.monotonic()
+    assert native_stacks(os.getpid(), timeout_s=0.5, which=lambda name: str(hanging)) is None
+    assert time.monotonic() - t0 < 5.0
+
+
+def test_a_child_that_ignores_sigint_is_killed_counted_and_warned_of(tmp_path: Path,
+                                                                    monkeypatch: pytest.MonkeyPatch) -> None:
     from fleet.launch.up import Child, Fleet, killed_warning
 
+    # A stand-in py-spy on the PATH: the native stacks of a child about to be killed go to its log.
+    bin_dir = tmp_path / "bin"
+    bin_dir.mkdir()
+    (bin_dir / "py-spy").write_text("#!/bin/sh\necho \"py-spy $*\"; echo '    fake_native_call (libc.so.6)'\n")
+    (bin_dir / "py-spy").chmod(0o755)
+    monkeypatch.setenv("PATH", f"{bin_dir}{os.pathsep}{os.environ['PATH']}")
     fleet = Fleet(tmp_path, "info", preload=False)
     try:
         log = tmp_path / "logs" / "stubborn.log"
@@ -289,6 +312,9 @@ def test_a_child_that_ignores_sigint_is_killed_counted_and_warned_of(tmp_path: P
         assert proc.returncode == -signal.SIGKILL and polite.returncode == -signal.SIGINT
         assert time.monotonic() - t0 < 5.0
         assert fleet.killed == ["stubborn"]
+        stacks = log.read_text()
+        assert f"py-spy dump --native --pid {proc.pid}" in stacks and "fake_native_call" in stacks
+        assert "native stacks" in stacks and "stubborn did not stop" in stacks
     finally:
         fleet.kill_all()
     text = killed_warning({"killed_at_stop": fleet.killed, "messages_published": 10, "messages_logged": 12},

@@ -436,28 +436,32 @@ class Clock(Message):
             raise DecodeError(f"{len(states)} state rows but {len(info)} state_info rows", field="Clock.state_info")
         if not len(info):
             return
-        ids = info[:, 0]
-        if ids.min() < 1 or ids.max() > 2**31 or len(np.unique(ids)) != len(ids):
+        # Every robot's clock decodes these: one reduction per array, the rest on a few Python
+        # numbers (numpy's per-call cost dominates arrays of a few dozen rows).
+        lo_id, lo_watchdog, lo_collisions = info.min(axis=0).tolist()
+        hi_id, hi_watchdog, _ = info.max(axis=0).tolist()
+        if lo_id < 1 or hi_id > 2**31 or len(set(info[:, 0].tolist())) != len(info):
             raise DecodeError("robot ids must be unique and in [1, 2^31]", field="Clock.state_info")
-        if info[:, 1].min() < 0 or info[:, 1].max() > 1 or info[:, 2].min() < 0:
+        if lo_watchdog < 0 or hi_watchdog > 1 or lo_collisions < 0:
             raise DecodeError("watchdog must be 0 or 1 and collisions >= 0", field="Clock.state_info")
         # The bounds of RobotState's own fields.
-        if np.abs(states[:, :2]).max() > _BIG or np.abs(states[:, 2]).max() > 1e3 or np.abs(states[:, 3:]).max() > 100.0:
+        x, y, theta, v, w = np.abs(states).max(axis=0).tolist()
+        if max(x, y) > _BIG or theta > 1e3 or max(v, w) > 100.0:
             raise DecodeError("a state is out of range (|x|, |y| <= 1e9 m, |theta| <= 1e3 rad, |v|, |w| <= 100)",
                               field="Clock.states")
 
     def robot_state(self, robot_id: int) -> RobotState | None:
         """The state of robot ``robot_id`` at the start of this tick, None if the clock has none."""
-        rows = np.flatnonzero(self.state_info[:, 0] == robot_id)
-        return self._state(int(rows[0])) if len(rows) else None
+        ids = self.state_info[:, 0].tolist()
+        return self._state(ids.index(robot_id)) if robot_id in ids else None
 
     def robot_states(self) -> list[RobotState]:
         """Every robot's state at the start of this tick, in the clock's order."""
         return [self._state(i) for i in range(len(self.state_info))]
 
     def _state(self, i: int) -> RobotState:
-        x, y, theta, v, w = (float(a) for a in self.states[i])
-        rid, watchdog, collisions = (int(a) for a in self.state_info[i])
+        x, y, theta, v, w = self.states[i].tolist()
+        rid, watchdog, collisions = self.state_info[i].tolist()
         return RobotState(stamp=self.stamp, seq=self.seq, robot_id=rid, tick=self.tick, x=x, y=y, theta=theta, v=v,
                           w=w, scan=self.scan, watchdog=bool(watchdog), collisions=collisions)
 

@@ -179,7 +179,7 @@ class RunTimes:
     rays: dict[int, list[tuple[int, int, int]]] = field(default_factory=dict)  # tick -> [(t, robot, n rays)]
     deltas: dict[int, list[tuple[int, int]]] = field(default_factory=dict)  # tick -> [(t, n rays)]
     merged: dict[tuple[int, int], int] = field(default_factory=dict)  # (robot, tick) -> t of the delta naming it
-    states: dict[int, int] = field(default_factory=dict)  # tick -> t of the first state
+    states: dict[int, int] = field(default_factory=dict)  # tick -> t of the first state (since they ride in the clock: the first scan, else the clock)
     first_scan: dict[int, int] = field(default_factory=dict)  # tick -> t of the first scan
     sched: dict[int, int] = field(default_factory=dict)  # tick -> t of scheduler/tick
     error: str | None = None
@@ -217,6 +217,10 @@ def read_times(path: Path) -> RunTimes:
                 rt.sched.setdefault(SchedulerTick.decode(m.payload).tick, t)
     except LogError as exc:
         rt.error = exc.one_line()
+    # Since the states ride in the clock there are no state messages: a tick's publication
+    # starts at its first scan (LiDAR ticks), else at its clock. Older logs keep their states.
+    for k, (t, _) in rt.clocks.items():
+        rt.states.setdefault(k, min(rt.first_scan.get(k, t), t))
     return rt
 
 

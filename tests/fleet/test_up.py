@@ -302,10 +302,14 @@ def test_a_child_that_ignores_sigint_is_killed_counted_and_warned_of(tmp_path: P
         with open(log, "wb") as fh:
             proc = subprocess.Popen([sys.executable, "-c", code], stdout=fh, stderr=subprocess.STDOUT,
                                     process_group=0)
-        polite = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"], process_group=0)
-        fleet.children += [Child("stubborn", proc, log), Child("polite", polite, tmp_path / "logs" / "polite.log")]
-        deadline = time.monotonic() + 10
-        while b"up" not in log.read_bytes() and time.monotonic() < deadline:
+        polite_log = tmp_path / "logs" / "polite.log"
+        with open(polite_log, "wb") as fh:
+            polite = subprocess.Popen([sys.executable, "-c", "import time; print('up', flush=True); time.sleep(60)"],
+                                      stdout=fh, stderr=subprocess.STDOUT, process_group=0)
+        fleet.children += [Child("stubborn", proc, log), Child("polite", polite, polite_log)]
+        # Both up before the SIGINT: an interpreter still starting exits 1 on it, not by the signal.
+        deadline = time.monotonic() + 30
+        while not (b"up" in log.read_bytes() and b"up" in polite_log.read_bytes()) and time.monotonic() < deadline:
             time.sleep(0.05)
         t0 = time.monotonic()
         fleet.stop(["stubborn", "polite"], timeout_s=1.0)

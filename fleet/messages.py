@@ -466,6 +466,12 @@ class Clock(Message):
                           w=w, scan=self.scan, watchdog=bool(watchdog), collisions=collisions)
 
 
+def state_positions(states: Sequence[float], state_info: Sequence[int]) -> list[tuple[int, float, float]]:
+    """(robot id, x, y) of each row, from ``Clock.states`` and ``Clock.state_info`` as
+    :meth:`Message.decode_fields` gives them (flat, row-major): for readers of many clocks."""
+    return [(state_info[3 * i], states[5 * i], states[5 * i + 1]) for i in range(len(state_info) // 3)]
+
+
 def state_rows(states: Sequence[RobotState]) -> tuple[np.ndarray, np.ndarray]:
     """The (states, state_info) arrays of :class:`Clock` that carry ``states``."""
     rows = np.array([(s.x, s.y, s.theta, s.v, s.w) for s in states], np.float64).reshape(-1, 5)

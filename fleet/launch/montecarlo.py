@@ -31,7 +31,8 @@ from typing import IO, Any, Protocol
 
 from fleet.errors import ConfigError, DecodeError, LogError
 from fleet.logs.reader import iter_messages, until_damage
-from fleet.messages import ANY, EVERY_STATUS, Clock, RobotState, RobotStatus, key_of, key_suffix, message_type_for_key
+from fleet.messages import (ANY, EVERY_STATUS, Clock, RobotState, RobotStatus, key_of, key_suffix, message_type_for_key,
+                            state_positions)
 
 #: Collision kinds a robot causes; a walker running into a robot that stands still is not one.
 ROBOT_CAUSED = ("robot_robot", "robot_obstacle")
@@ -117,7 +118,7 @@ def goal_distances(messages: Iterable[LogMessageLike]) -> GoalDistances:
             try:
                 if cls is Clock:  # the robots' states are rows of the clock
                     tick, rows, ids = Clock.decode_fields(m.payload, ("tick", "states", "state_info"))
-                    found = [(ids[3 * i], tick, rows[5 * i], rows[5 * i + 1]) for i in range(len(ids) // 3)]
+                    found = [(rid, tick, x, y) for rid, x, y in state_positions(rows, ids)]
                 else:  # a log recorded before that
                     found = [RobotState.decode_fields(m.payload, ("robot_id", "tick", "x", "y"))]
             except DecodeError:

@@ -35,7 +35,7 @@ from fleet.logs.reader import iter_messages, read_metadata
 from fleet.logs.summary import summarize
 from fleet.mapio import read_ros_map
 from fleet.runtime.loopback import free_tcp_port
-from fleet.runtime.signals import native_stacks
+from fleet.runtime.signals import append_native_stacks
 from fleet.runtime.transport import ZenohEndpoints, make_zenoh_config, open_session
 from fleet.scenario import load_scenario
 from robot_agent.design import DirectoryDesignCache
@@ -191,10 +191,7 @@ class Fleet:
                 try:
                     child.proc.wait(1.0)
                 except subprocess.TimeoutExpired:
-                    stacks = native_stacks(child.proc.pid)
-                    if stacks is not None:
-                        with open(child.log_path, "a", encoding="utf-8") as fh:
-                            fh.write(f"\n--- native stacks (py-spy dump --native), {child.name} did not stop:\n{stacks}")
+                    append_native_stacks(child.proc.pid, child.log_path, f"{child.name} did not stop")
                     child.proc.kill()
                     child.proc.wait()
                     self.killed.append(child.name)

@@ -51,7 +51,7 @@ from scipy import ndimage
 from fleet.config import FleetConfig, from_dict, load_config
 from fleet.errors import ConfigError, DecodeError, LogError
 from fleet.logs.reader import until_damage
-from fleet.messages import (is_stats_key, Clock, Collision, Command, Message, Obstacles, ProcessStats, Report, RobotState,
+from fleet.messages import (is_stats_key, state_positions, Clock, Collision, Command, Message, Obstacles, ProcessStats, Report, RobotState,
                             RobotStatus, Task, key_suffix, message_type_for_key)
 
 COLLISION_KINDS = ("robot_robot", "robot_obstacle", "walker_into_stopped_robot")
@@ -179,10 +179,10 @@ def summarize(messages: Iterable[LogMessageLike], meta: Mapping[str, Any], occup
                     ledger.report(key_id, rid, task_id, phase, tick, reported)
             elif cls is Clock:
                 tick, dt_s, lockstep, clock_robots, rows, ids = Clock.decode_fields(m.payload, _CLOCK_FIELDS)
-                if ids:  # the robots' states, flat rows (x, y, theta, v, w) and (id, watchdog, collisions)
+                if ids:  # the robots' states
                     per_tick = states.setdefault(tick, {})
-                    for i in range(len(ids) // 3):
-                        per_tick[ids[3 * i]] = (rows[5 * i], rows[5 * i + 1])
+                    for rid, x, y in state_positions(rows, ids):
+                        per_tick[rid] = (x, y)
                 stepped_with[tick] = clock_robots
                 if last_clock is None or tick >= last_clock[0]:
                     last_clock = (tick, dt_s, lockstep)

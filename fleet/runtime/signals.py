@@ -19,6 +19,7 @@ shows only that call in its Python stacks.
 from __future__ import annotations
 
 import faulthandler
+import os
 import shutil
 import signal
 import subprocess
@@ -73,3 +74,13 @@ def native_stacks(pid: int, timeout_s: float = 10.0,
     except (OSError, subprocess.TimeoutExpired):
         return None
     return done.stdout if done.returncode == 0 and done.stdout.strip() else None
+
+
+def append_native_stacks(pid: int, log_path: str | os.PathLike[str], header: str) -> bool:
+    """Append :func:`native_stacks` of ``pid`` to its log under ``header``; False if there were none."""
+    stacks = native_stacks(pid)
+    if stacks is None:
+        return False
+    with open(log_path, "a", encoding="utf-8") as fh:
+        fh.write(f"\n--- native stacks (py-spy dump --native), {header}:\n{stacks}")
+    return True

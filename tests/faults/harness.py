@@ -40,7 +40,7 @@ import zenoh
 from fleet.config import load_config
 from fleet.messages import Clock, RobotState
 from fleet.runtime.loopback import free_tcp_port
-from fleet.runtime.signals import native_stacks
+from fleet.runtime.signals import append_native_stacks
 from fleet.runtime.transport import ZenohEndpoints, make_zenoh_config, open_session
 
 REPO = Path(__file__).resolve().parents[2]
@@ -306,10 +306,7 @@ class FleetRig:
             except subprocess.TimeoutExpired:
                 os.kill(p.pid, signal.SIGUSR1)
                 time.sleep(1.0)
-                stacks = native_stacks(p.pid)  # the native frames too, when py-spy is installed
-                if stacks is not None:
-                    with open(p.log, "a", encoding="utf-8") as fh:
-                        fh.write(f"\n--- native stacks (py-spy dump --native):\n{stacks}")
+                append_native_stacks(p.pid, p.log, f"{p.name} did not stop")  # when py-spy is installed
                 os.killpg(p.pid, signal.SIGKILL)
                 p.popen.wait(5)
                 self._hung.append(p.name)

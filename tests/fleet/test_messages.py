@@ -89,6 +89,8 @@ def test_the_clock_carries_each_robots_state_as_a_row() -> None:
                                    state_info=info).encode())
     assert clock.robot_states() == states  # every field, in the clock's order
     assert clock.robot_state(2) == states[1] and clock.robot_state(4) is None
+    flat = m.Clock.decode_fields(clock.encode(), ["states", "state_info"])  # what readers of many clocks use
+    assert m.state_positions(*flat) == [(s.robot_id, s.x, s.y) for s in states]
     assert m.Clock(stamp=0.0, seq=0, tick=0, dt_s=0.1, map_version=0).robot_states() == []
 
 

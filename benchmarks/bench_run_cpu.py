@@ -1,7 +1,7 @@
 """CPU of every process of one whole ``fleet up`` run: this tree beside a baseline revision.
 
 Run: ``/work/venv/bin/python benchmarks/bench_run_cpu.py [--baseline REV] [--scenario paper]
-[--duration 300] [--pairs]``
+[--duration 300] [--robots N] [--pairs] [--abba N]``
 
 Each tree runs ``python -m fleet.cli up --scenario S --duration D`` (lockstep) with
 ``PYTHONPATH`` at that tree (the baseline's packages extracted with ``git archive`` into a
@@ -14,6 +14,12 @@ scheduler's ticks, the reports). ``--pairs`` also times two runs side by side (s
 
 The last samples of a process are taken just before it exits, so each figure is a few
 tens of ms short; both trees are measured the same way.
+
+The first run of each tree pays its compile (the baseline's cache is new) and always runs
+the baseline first, while this machine's speed drifts by more than small changes. ``--abba N``
+therefore adds N pairs in alternating order (baseline, tree; tree, baseline; ...) after a
+discarded warm-up run of each tree, and prints per pair the whole run's CPU and the
+summary's real-time factor, the ratios tree / baseline and their geometric means.
 """
 
 from __future__ import annotations
@@ -21,6 +27,7 @@ from __future__ import annotations
 import argparse
 import collections
 import json
+import math
 import os
 import subprocess
 import sys
@@ -87,10 +94,12 @@ def _watch(procs: list[subprocess.Popen[bytes]]) -> dict[str, float]:
     return dict(per)
 
 
-def _up(tree: Path, out: Path, scenario: str, duration_s: float, seed: int) -> subprocess.Popen[bytes]:
+def _up(tree: Path, out: Path, scenario: str, duration_s: float, seed: int,
+        robots: int | None = None) -> subprocess.Popen[bytes]:
     env = dict(os.environ, PYTHONPATH=str(tree))
+    more = ["--robots", str(robots)] if robots else []
     return subprocess.Popen([sys.executable, "-m", "fleet.cli", "up", "--scenario", scenario, "--duration",
-                             str(duration_s), "--seed", str(seed), "--out", str(out), "--no-progress"],
+                             str(duration_s), "--seed", str(seed), "--out", str(out), "--no-progress", *more],
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env, cwd=tempfile.gettempdir())
 
 
@@ -111,7 +120,9 @@ def main() -> None:
     ap.add_argument("--baseline", default="HEAD~1", help="git revision to compare with (default HEAD~1)")
     ap.add_argument("--scenario", default="paper")
     ap.add_argument("--duration", type=float, default=300.0, help="simulated s per run")
+    ap.add_argument("--robots", type=int, default=None, help="fleet up --robots N")
     ap.add_argument("--pairs", action="store_true", help="also two runs side by side per tree")
+    ap.add_argument("--abba", type=int, default=0, metavar="N", help="also N pairs in alternating order")
     args = ap.parse_args()
     # The baseline tree goes beside the repository: scenarios find ../shared (the paper's
     # map) relative to the tree.
@@ -126,7 +137,7 @@ def main() -> None:
         for label, tree in trees.items():
             out = tmp / label.replace(" ", "_")
             t0 = time.monotonic()
-            cpu = _watch([_up(tree, out, args.scenario, args.duration, 0)])
+            cpu = _watch([_up(tree, out, args.scenario, args.duration, 0, args.robots)])
             wall = time.monotonic() - t0
             results[label] = (cpu, wall, _key_counts(tree, out / "run.mcap"))
         print(f"bench_run_cpu: {args.scenario}, {args.duration:.0f} s lockstep, {os.cpu_count()} cores, "
@@ -142,6 +153,8 @@ def main() -> None:
         print("  messages per key in the log:")
         for k in keys:
             print(f"    {k:22s}" + "".join(f" {results[lab][2].get(k, 0):20d}" for lab in labels))
+        if args.abba:
+            _abba(trees, tmp, args)
         if args.pairs:
             for label, tree in trees.items():
                 out = tmp / (label.replace(" ", "_") + "_pair")
@@ -149,6 +162,29 @@ def main() -> None:
                 cpu = _watch([_up(tree, out / f"s{s}", args.scenario, args.duration, s) for s in (0, 1)])
                 print(f"  two runs side by side, {label}: wall {time.monotonic() - t0:.1f} s, "
                       f"CPU {sum(cpu.values()):.1f} s")
+
+
+def _abba(trees: dict[str, Path], tmp: Path, args: argparse.Namespace) -> None:
+    """``args.abba`` pairs of runs in alternating order: CPU, real-time factor, ratios."""
+    (base_label, base), (_, tree) = trees.items()
+
+    def one(which: Path, out: Path) -> tuple[float, float]:
+        cpu = sum(_watch([_up(which, out, args.scenario, args.duration, 0, args.robots)]).values())
+        return cpu, float(json.loads((out / "summary.json").read_text())["rtf"])
+
+    for which in (base, tree):  # warm-up: the compile caches, discarded
+        one(which, tmp / f"warm_{which.name}")
+    print(f"  ABBA pairs ({base_label} = b, this tree = t; CPU of the whole run, summary rtf):")
+    ratios: list[tuple[float, float]] = []
+    for i in range(args.abba):
+        order = ("b", "t") if i % 2 == 0 else ("t", "b")
+        got = {w: (os.getloadavg()[0], one(base if w == "b" else tree, tmp / f"abba{i}_{w}")) for w in order}
+        (lb, (cb, rb)), (lt, (ct, rt)) = got["b"], got["t"]
+        ratios.append((ct / cb, rt / rb))
+        print(f"    pair {i + 1} ({'-'.join(order)}): b {cb:6.1f} s x{rb:5.2f} (load {lb:.1f}) | "
+              f"t {ct:6.1f} s x{rt:5.2f} (load {lt:.1f}) | CPU t/b {ct / cb:.3f}, rtf t/b {rt / rb:.3f}")
+    geo = [math.exp(sum(math.log(r[k]) for r in ratios) / len(ratios)) for k in (0, 1)]
+    print(f"    geometric mean over {len(ratios)} pairs: CPU t/b {geo[0]:.3f}, rtf t/b {geo[1]:.3f}")
 
 
 if __name__ == "__main__":

@@ -34,7 +34,16 @@ STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 STACKS_SIGNAL = signal.SIGUSR1
 
 
+#: Whether a stop signal came before :func:`install_stop_signals`. Signal dispositions belong
+#: to the process, so this record does too. It is needed because the SystemExit the first
+#: stage raises is lost when the handler happens to run inside a weakref callback or a
+#: finaliser ("Exception ignored in ..."; seen in importlib's module-lock callback): the
+#: process then went on, and nothing would have stopped it.
+_EARLY_STOP = threading.Event()
+
+
 def _exit_cleanly(_signum: int, _frame: Any) -> None:
+    _EARLY_STOP.set()
     raise SystemExit(0)
 
 
@@ -51,13 +60,16 @@ def exit_on_stop_signals() -> None:
 
 
 def install_stop_signals(stop_event: threading.Event) -> None:
-    """SIGINT and SIGTERM set ``stop_event``; the main loop then finishes cleanly."""
+    """SIGINT and SIGTERM set ``stop_event``; the main loop then finishes cleanly. A stop
+    signal that came earlier and did not end the process sets it at once."""
 
     def handler(_signum: int, _frame: Any) -> None:
         stop_event.set()
 
     for sig in STOP_SIGNALS:
         signal.signal(sig, handler)
+    if _EARLY_STOP.is_set():
+        stop_event.set()
 
 
 def native_stacks(pid: int, timeout_s: float = 10.0,

@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import signal
 import subprocess
+import threading
 import time
 from pathlib import Path
 
@@ -127,3 +128,36 @@ def test_a_process_whose_stderr_has_no_file_descriptor_still_starts(stderr: str 
     finally:
         for s, h in zip(STOP_SIGNALS, saved):
             signal.signal(s, h)
+
+
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")  # the swallowed SystemExit, on purpose
+def test_a_stop_signal_whose_exit_is_swallowed_still_stops_the_process() -> None:
+    # The CI run of this stop: a SIGTERM landed while importlib ran a weakref callback, where
+    # Python prints and drops the first stage's SystemExit; the router then ran until killed.
+    import weakref
+
+    from fleet.runtime import signals as sigs
+
+    old = {s: signal.getsignal(s) for s in sigs.STOP_SIGNALS}
+    try:
+        sigs.exit_on_stop_signals()
+
+        class Thing:
+            pass
+
+        def on_gone(_ref: object) -> None:
+            os.kill(os.getpid(), signal.SIGTERM)
+            for _ in range(10_000):  # the handler runs here, inside the callback
+                pass
+
+        thing = Thing()
+        ref = weakref.ref(thing, on_gone)
+        del thing  # the callback runs; its SystemExit is "ignored", the test goes on
+        assert ref() is None
+        stop = threading.Event()
+        sigs.install_stop_signals(stop)
+        assert stop.is_set(), "the stop signal that came first was lost"
+    finally:
+        sigs._EARLY_STOP.clear()
+        for s, handler in old.items():
+            signal.signal(s, handler)

@@ -129,8 +129,12 @@ def test_a_world_that_falls_behind_moves_its_schedule_instead_of_stepping_the_ro
     assert [c.tick for c in clocks] == list(range(TICKS))
     stepped_without = [c.tick - 1 for c in clocks[1:] if 1 not in c.robots]
     assert stepped_without == [], stepped_without
+    # Every tick after it still gave the robot time to answer: the world publishes them at least
+    # half a period (50 ms) apart, where catching up would publish ticks 6 to 8 within a few ms.
+    # These are receipt times, so one late delivery can shorten a gap by a loaded host's jitter
+    # (a fresh clone's suite saw 36 ms): 20 ms still tells the two apart.
     gaps = np.diff(walls)
-    assert (gaps[6:] >= 0.04).all(), gaps  # every tick after it still gave the robot time to answer
+    assert (gaps[6:] >= 0.02).all(), gaps
     assert process.slipped_ticks >= 1 and process.slipped_s == pytest.approx(0.3, abs=0.1), process.slipped_s
     assert "the world is behind real time" in log and "fell behind real time at" in log, log
 

@@ -14,7 +14,7 @@ Run: ``/work/venv/bin/python benchmarks/bench_grid_planner.py [--repeats N]``.
     paper scenario's starts and zones, points along the way, random vertex pairs), each
     stage beside the same stage of a baseline revision's ``planner.py`` and
     ``local_planner.py`` (``--baseline REV``, loaded with ``git show``) timed in the same
-    run, interleaved query by query; the outputs are checked to be identical. The map is
+    run, interleaved query by query; the answers are checked to have the same outcome and cost (the path may be another of equal cost). The map is
     the paper's (or the default one), or a fleet map snapshot (``--snapshot PATH``, e.g.
     ``<run>/map_state/map_snapshot.msgpack``).
 
@@ -211,7 +211,7 @@ def bench_plan(name: str, m: OccupancyMap, a: tuple[float, float], b: tuple[floa
     fast = median_ms(lambda: plan(g.vertices, s, t, resolution_m=g.resolution_m), repeats)
     slow = median_ms(lambda: astar_python(g.vertices, s, t), max(3, repeats // 10))
     ref = astar_python(g.vertices, s, t) * g.resolution_m
-    print(f"(b) {name}: plan {a} -> {b}: tcod {fast:.2f} ms (median of {repeats}), "
+    print(f"(b) {name}: plan {a} -> {b}: plan {fast:.2f} ms (median of {repeats}), "
           f"Python heapq A* {slow:.1f} ms, ratio {slow / fast:.0f}x "
           f"[ok={res.ok}, {len(res.cells)} cells, {res.length_m:.3f} m; heapq A* {ref:.3f} m]")
 
@@ -285,7 +285,7 @@ def bench_replan(name: str, g: GridGraph, rev: str, n_random: int, rounds: int) 
     impls = {"baseline": (old_planner, old_local), "current": (planner, local_planner)}
     times: dict[str, dict[str, list[float]]] = {k: {"plan": [], "smooth": [], "local": []} for k in impls}
     queries = replan_queries(g, n_random, radius)
-    mismatches = 0
+    mismatches = other_paths = 0
     for _ in range(rounds):
         for s, t, extra in queries:
             outs = []
@@ -303,15 +303,21 @@ def bench_replan(name: str, g: GridGraph, rev: str, n_random: int, rounds: int) 
                     times[key]["local"].append(t3 - t2)
                 outs.append((res, kept, lp))
             (ra, ka, la), (rb, kb, lb) = outs
-            same = (ra.ok == rb.ok and np.array_equal(ra.cells, rb.cells) and ra.reason == rb.reason
-                    and (ra.length_m, ra.cost_m, ra.start_rc, ra.goal_rc, ra.precision)
-                    == (rb.length_m, rb.cost_m, rb.start_rc, rb.goal_rc, rb.precision)
-                    and np.array_equal(ka, kb)
+            # The same answer: ok, reason, ends, precision and cost. Since the compiled A*
+            # (robot_agent.astar) the path may be another one of the same cost, and so may
+            # its smoothing and local plan: those are counted apart.
+            equal_cost = (ra.ok == rb.ok and ra.reason == rb.reason
+                          and (ra.start_rc, ra.goal_rc, ra.precision) == (rb.start_rc, rb.goal_rc, rb.precision)
+                          and math.isclose(ra.length_m, rb.length_m, rel_tol=1e-9, abs_tol=1e-12)
+                          and math.isclose(ra.cost_m, rb.cost_m, rel_tol=1e-9, abs_tol=1e-12))
+            same = (equal_cost and np.array_equal(ra.cells, rb.cells) and np.array_equal(ka, kb)
                     and (la is None) == (lb is None)
                     and (la is None or (np.array_equal(la.path, lb.path) and np.array_equal(la._top, lb._top))))
-            mismatches += not same
+            mismatches += not equal_cost
+            other_paths += equal_cost and not same
     print(f"(c) {name}: replan, {len(queries)} queries x {rounds}, baseline {rev} vs current "
-          f"(mean / median ms; {mismatches} outputs differ):")
+          f"(mean / median ms; {mismatches} answers differ in cost or outcome, {other_paths} are other "
+          "paths of the same cost):")
     for stage in ("plan", "smooth", "local"):
         b, c = times["baseline"][stage], times["current"][stage]
         print(f"    {stage:7s} baseline {statistics.fmean(b) * 1e3:6.2f} / {statistics.median(b) * 1e3:6.2f}   "

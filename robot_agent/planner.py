@@ -1,23 +1,23 @@
-"""Global planning on M(k): shortest 8-connected paths with tcod's A*.
+"""Global planning on M(k): shortest 8-connected paths with a compiled A* (:mod:`robot_agent.astar`).
 
 Adjacency: two vertices are neighbours when their Chebyshev distance is 1 (the paper's
 8-connectivity), except that a **diagonal step needs both orthogonal neighbours to be
-vertices** too, so a path never cuts the corner between two non-vertex cells. (tcod's own
-diagonal moves do not check this; each diagonal edge is given a per-cell ``condition``.)
-Under this rule diagonal edges never join two 4-connected components, so reachability
-is 4-connectivity (:func:`fleet.grid.label_components`).
+vertices** too, so a path never cuts the corner between two non-vertex cells. Under this
+rule diagonal edges never join two 4-connected components, so reachability is
+4-connectivity (:func:`fleet.grid.label_components`).
 
 Costs: a step of length ``l`` (``R`` or ``sqrt(2) R``) into cell ``d`` costs
 ``l * (1 + extra_cost[d] / R)`` metres, so a cardinal step into ``d`` adds exactly
 ``extra_cost[d]`` (a cost, not a wall: a path through a parked robot's cells still
-exists). tcod works in integers: the cardinal/diagonal weights are a convergent p/q of
+exists). The search works in integers: the cardinal/diagonal weights are a convergent p/q of
 sqrt(2) (default 3363/2378, relative error 4.4e-8) and the cost array is
-``round(S * (1 + extra / R))`` with S = 16 (extra costs quantised to R/16). tcod adds
-distances in C ``int``; overflow is detected (a negative distance, or one past 2^30) and
-the search is rerun with weights small enough for the worst case, so the answer is never
-silently wrong, only less precise (reported in ``PlanResult.precision``).
+``round(S * (1 + extra / R))`` with S = 16 (extra costs quantised to R/16). Distances past
+2^30 count as an overflow (the limit of tcod's C ``int``, whose A* this replaced and which
+the tests keep as the oracle, :func:`_search_tcod`): the search is then rerun with weights
+small enough for the worst case, so the answer is never silently wrong, only less precise
+(reported in ``PlanResult.precision``).
 
-Speed: setting up tcod's Pathfinder costs O(cells) (about 3 ms on 650 x 650), so A* runs
+Speed: a search allocates O(cells) of its grid (distances, tree, closed set), so A* runs
 first in a window around start and goal; the window's answer is accepted only when it is
 provably the global optimum (its cost is at most an octile lower bound on every path that
 leaves the window), otherwise the window grows, up to the whole grid.
@@ -34,6 +34,7 @@ from numpy.typing import ArrayLike
 
 from fleet.grid import GridGraph, label_components, nearest_true
 from fleet.traversal import traverse_grid_units
+from robot_agent.astar import astar
 
 # Convergents p/q of sqrt(2), ascending precision: (cardinal q, diagonal p).
 _SQRT2_CONVERGENTS: tuple[tuple[int, int], ...] = (
@@ -104,7 +105,21 @@ def _cost_units(v: np.ndarray, extra: np.ndarray | None, scale: int, resolution_
 
 def _search(vertices: np.ndarray, cost: np.ndarray, start: tuple[int, int], goal: tuple[int, int],
             weights: tuple[int, int], min_cost: int) -> tuple[np.ndarray | None, bool, int]:
-    """A* with tcod. Returns (path or None if unreachable, overflowed, integer distance)."""
+    """A* (compiled, :mod:`robot_agent.astar`). Returns (path or None if unreachable,
+    overflowed, integer distance). Its distances are int64; a distance past 2^30 still counts
+    as an overflow, so that the answers are those of :func:`_search_tcod` (the tests' oracle)."""
+    path, d_goal = astar(vertices, cost, start, goal, weights, min_cost)
+    if path is None:
+        return None, False, d_goal
+    if d_goal >= _LIMIT:
+        return None, True, d_goal
+    return path, False, d_goal
+
+
+def _search_tcod(vertices: np.ndarray, cost: np.ndarray, start: tuple[int, int], goal: tuple[int, int],
+                 weights: tuple[int, int], min_cost: int) -> tuple[np.ndarray | None, bool, int]:
+    """A* with tcod (the planner's search before :mod:`robot_agent.astar`, kept as the tests'
+    oracle): the same answer as :func:`_search`, up to which of several equal-cost paths."""
     c_w, d_w = weights
     graph = tcod.path.CustomGraph(vertices.shape)
     for d in _CARDINAL:

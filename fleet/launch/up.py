@@ -54,7 +54,7 @@ PACE_WARNING = 1.02
 #: loaded from their on-disk cache (or compiled, on a machine's first run), so that no child compiles.
 PRELOAD = ("fleet.cli", "fleet.cli.deploy", "fleet.logs.record", "fleet.scheduler.node", "fleet.runtime.transport",
            "map_server.node", "robot_agent.node", "robot_agent.design", "simworld.node", "simworld.raycast:warm_up",
-           "fleet.grid:warm_up")
+           "fleet.grid:warm_up", "robot_agent.astar:warm_up")
 
 
 #: Zenoh settings of the hub router. ``wait_before_close`` (µs, 0.1 s): a link the router cannot

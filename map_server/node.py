@@ -12,6 +12,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from typing import Any
 from pathlib import Path
 from collections.abc import Callable, Sequence
 
@@ -71,6 +72,8 @@ class MapServerProcess:
         # (or, on a floor without a simulated world, from the robot's own statuses).
         self.poses: dict[int, dict[int, tuple[float, float]]] = {}
         self.state_seen: set[int] = set()  # robots whose ground truth (a row of the clock) has come
+        self.status_subscriber: Any = None  # every tile's statuses, while they are the only poses
+        self.statuses_heard = 0
         self.realtime_tick: dict[int, int] = {}  # realtime: the tick of each robot's last batch taken
         self.realtime_batches: list[RayBatch] = []  # realtime: taken, merged at the end of the loop's pass
         self.seq = 0
@@ -84,7 +87,8 @@ class MapServerProcess:
         self.routes = Routes(self.node, {
             key_of(RayBatch, id=ANY): on_message(RayBatch, self.on_rays),
             key_of(Clock): on_message(Clock, self.on_clock),
-            EVERY_STATUS: on_message(RobotStatus, self.on_status),
+            # Declared by hear_statuses, only while no clock names the robots' poses.
+            EVERY_STATUS: on_message(RobotStatus, self.on_status, declare=False),
             alive_key(robot_token(ANY)): on_liveliness(self.on_robot_liveliness),
         })
 
@@ -108,7 +112,24 @@ class MapServerProcess:
             self.state_seen.add(rid)
             self.note_pose(rid, clock.tick, x, y)
 
+    def hear_statuses(self, on: bool) -> None:
+        """Subscribe to every robot's status (``on``), or undeclare that subscription.
+
+        Statuses give the ray origins' poses only where no clock has the robots' rows (a world
+        from before the states rode in the clock). Once a clock has them, hearing every status
+        only costs: one delivery per robot and tick, 300 a second with 30 robots, here and in
+        the router (and across the mesh, from every router to this server's)."""
+        if on and self.status_subscriber is None and self.session is not None:
+            self.status_subscriber = self.node.subscribe(EVERY_STATUS)
+            if self.state_seen:
+                self.log.info("hearing the robots' statuses again: a clock came without the robots' poses")
+        elif not on and self.status_subscriber is not None:
+            self.node.undeclare(self.status_subscriber)
+            self.status_subscriber = None
+            self.log.info("the clock carries the robots' poses: no longer hearing their statuses")
+
     def on_status(self, key: str, status: RobotStatus) -> None:
+        self.statuses_heard += 1
         parts = status_key_parts(key)
         if parts is not None and parts[0] == status.robot_id and status.robot_id not in self.state_seen:
             self.note_pose(status.robot_id, status.tick, status.x, status.y)
@@ -132,6 +153,8 @@ class MapServerProcess:
 
     def on_clock(self, key: str, clock: Clock) -> None:
         self.note_states(clock)
+        if clock.robots:
+            self.hear_statuses(len(clock.state_info) == 0)
         self.merger.latest = max(self.merger.latest, clock.tick)
         self.lockstep = clock.lockstep
         self.last_stamp_s = max(self.last_stamp_s, clock.stamp)
@@ -263,6 +286,7 @@ class MapServerProcess:
         queryable = self.session.declare_queryable(f"{self.namespace}/{key_of(MapSnapshot)}", self.on_snapshot_query)
         try:
             self.routes.subscribe()
+            self.hear_statuses(True)  # until a clock says where the robots are
             # Before the token: a world that runs already says which version the fleet is at,
             # and robots that see the token come back reload a snapshot past it. (Waiting for
             # the next clock instead could wait for ever: a lockstep world whose clock came

@@ -101,3 +101,56 @@ def test_a_restarted_map_server_asks_the_world_for_the_fleets_version() -> None:
         finally:
             server.node.close()
             world_process.node.close()
+
+
+@pytest.mark.process
+@pytest.mark.timeout(60)
+def test_statuses_are_heard_only_while_no_clock_names_the_robots_poses() -> None:
+    """The ray origins' poses come from the clock's rows; statuses are heard only until a
+    clock has them (and again for a clock without them: a world from before the rows)."""
+    from fleet.messages import Clock, RobotStatus, status_key
+    from fleet.runtime.node import Node
+    from fleet.tiles import tile_of
+
+    cfg = load_config(None)
+    ns, stop, log = unique_namespace("mapstatus"), threading.Event(), logging.getLogger("test.mapstatus")
+    with loopback_router() as (_router, endpoint), loopback_session(endpoint) as s_map, \
+            loopback_session(endpoint) as s_robot:
+        server = MapServerProcess(s_map, ns, cfg, _grid(), None, stop, log)
+        robot = Node(s_robot, ns, "robot1", log, threading.Event())
+        try:
+            server.routes.subscribe()
+            server.hear_statuses(True)
+            tick = [0]
+
+            def status() -> None:
+                tick[0] += 1
+                robot.put(status_key(1, tile_of(1.0, 1.0, cfg.traffic.tile_side_m)), RobotStatus(
+                    stamp=0.1 * tick[0], seq=tick[0], robot_id=1, tick=tick[0], x=1.0, y=1.0, theta=0.0, v=0.0,
+                    w=0.0, phase="idle", task_id=-1, set_index=-1, map_version=0, priority=0, rejected=0))
+
+            def clock(rows: bool) -> None:
+                states = np.array([[1.0, 1.0, 0.0, 0.0, 0.0]]) if rows else np.zeros((0, 5))
+                info = np.array([[1, 0, 0]]) if rows else np.zeros((0, 3), np.int64)
+                robot.put("world/clock", Clock(stamp=0.1 * tick[0], seq=tick[0], tick=tick[0], dt_s=0.1, lockstep=False,
+                                               map_version=0, robots=(1,), states=states, state_info=info))
+
+            def drain_until(cond) -> bool:  # type: ignore[no-untyped-def]
+                return wait_until(lambda: server.handle_queued(server.node.get(0.02)) or cond(), 10.0)
+
+            status()
+            assert drain_until(lambda: server.statuses_heard == 1), "no status heard before any clock"
+            clock(rows=True)
+            assert drain_until(lambda: server.status_subscriber is None)
+            for _ in range(5):
+                status()
+            clock(rows=True)
+            assert drain_until(lambda: 1 in server.poses and len(server.poses[1]) >= 2)
+            assert server.statuses_heard == 1  # none since the clock had the rows
+            clock(rows=False)  # a world from before the rows: statuses are the poses again
+            assert drain_until(lambda: server.status_subscriber is not None)
+            status()
+            assert drain_until(lambda: server.statuses_heard == 2)
+        finally:
+            robot.close()
+            server.node.close()

@@ -107,7 +107,7 @@ def _astar_kernel(v: np.ndarray, cost: np.ndarray, uniform: bool, start: int, go
                 lo, hi = min(a, b), max(a, b)
                 f = ng + lo * h_d + (hi - lo) * h_c
                 if size == cap:
-                    return -1
+                    return HEAP_FULL
                 # Sift up by (f ascending, g descending).
                 i = size
                 size += 1

@@ -73,6 +73,9 @@ class MapServerProcess:
         self.poses: dict[int, dict[int, tuple[float, float]]] = {}
         self.state_seen: set[int] = set()  # robots whose ground truth (a row of the clock) has come
         self.status_subscriber: Any = None  # every tile's statuses, while they are the only poses
+        self.newest_clock = -1  # the tick of the newest clock come
+        # Lockstep: batches that came before the clock of their tick, {(robot, tick): (key, batch)}.
+        self.early: dict[tuple[int, int], tuple[str, RayBatch]] = {}
         self.statuses_heard = 0
         self.realtime_tick: dict[int, int] = {}  # realtime: the tick of each robot's last batch taken
         self.realtime_batches: list[RayBatch] = []  # realtime: taken, merged at the end of the loop's pass
@@ -153,6 +156,7 @@ class MapServerProcess:
 
     def on_clock(self, key: str, clock: Clock) -> None:
         self.note_states(clock)
+        self.newest_clock = max(self.newest_clock, clock.tick)
         if clock.robots:
             self.hear_statuses(len(clock.state_info) == 0)
         self.merger.latest = max(self.merger.latest, clock.tick)
@@ -162,12 +166,20 @@ class MapServerProcess:
             self.continue_versions(clock.map_version, clock.tick, clock.stamp)
         if self.lockstep and clock.scan and clock.tick >= self.merger.tick:
             self.expect[clock.tick] = (set(clock.robots), self.now_s)
+        for robot_tick in sorted(t for t in self.early if t[1] <= self.newest_clock):
+            self.on_rays(*self.early.pop(robot_tick))
 
     def on_rays(self, key: str, batch: RayBatch) -> None:
         if key != key_of(RayBatch, id=batch.robot_id):
             self.node.rejections.reject(key, f"robot {batch.robot_id} published under another robot's key")
             return
         if not self.lockstep and not self.take_realtime(key, batch):
+            return
+        if self.lockstep and self.newest_clock < batch.tick <= self.newest_clock + (self.merger.window_ticks or 0):
+            # The clock of its tick, with the robot's pose, has not come yet: the batch overtook
+            # it on the way (two senders, one router: seen on a loaded machine). Checked against
+            # an older pose it was refused, and the run was not the same seed's run any more.
+            self.early[(batch.robot_id, batch.tick)] = (key, batch)
             return
         why = self.limits.check(batch, self.pose_for(batch.robot_id, batch.tick))
         if why is not None:

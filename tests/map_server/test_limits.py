@@ -219,3 +219,39 @@ def test_realtime_rays_queued_at_the_stop_are_merged_before_the_last_snapshot() 
     server.stop.set()
     assert server.finish() is grid
     assert published == [101] and grid.version == before + 1
+
+
+def test_a_lockstep_batch_that_overtakes_its_clock_waits_for_it() -> None:
+    """A robot's rays of tick k reached the map server before the world's clock k (two
+    senders through one router, on a loaded machine): checked against no pose, the batch was
+    refused ("no pose known"), and a same-seed run was no longer bit for bit the same. It now
+    waits for its clock and is merged as if it had come after it."""
+
+    def server_and_deltas() -> tuple[MapServerProcess, list[MapDelta]]:
+        server = MapServerProcess(None, "ls", CFG, _grid(), None, threading.Event(),  # type: ignore[arg-type]
+                                  logging.getLogger("test.ls"))
+        deltas: list[MapDelta] = []
+        server.node.put = lambda key, msg, drop=True: deltas.append(msg)  # type: ignore[method-assign]
+        return server, deltas
+
+    rows, info = state_rows([RobotState(stamp=0.0, seq=1, robot_id=1, tick=0, x=1.0, y=1.0, theta=0.0, v=0.0, w=0.0,
+                                        collisions=0)])
+    clock = Clock(stamp=0.0, seq=1, tick=0, dt_s=0.1, lockstep=True, scan=True, map_version=0, robots=(1,),
+                  states=rows, state_info=info)
+    batch = _rays(1, 0, (1.0, 1.0), [(1.6, 1.0), (1.0, 1.6)], True)
+    in_order, ordered = server_and_deltas()
+    in_order.on_clock("world/clock", clock)
+    in_order.on_rays("robot/1/rays", batch)
+    in_order.merge_ready_ticks()
+    overtaken, reordered = server_and_deltas()
+    overtaken.on_rays("robot/1/rays", batch)
+    overtaken.merge_ready_ticks()
+    assert reordered == [] and overtaken.node.rejections.total == 0
+    overtaken.on_clock("world/clock", clock)
+    overtaken.merge_ready_ticks()
+    assert overtaken.node.rejections.total == 0 and overtaken.early == {}
+    assert len(ordered) == len(reordered) == 1 and reordered[0].rays == ordered[0].rays == 2
+    assert overtaken.grid.content_hash() == in_order.grid.content_hash()
+    # Far ahead of every clock is refused as before, not kept.
+    overtaken.on_rays("robot/1/rays", _rays(1, 10**6, (1.0, 1.0), [(1.5, 1.0)], True))
+    assert overtaken.early == {} and overtaken.node.rejections.total == 1

@@ -138,19 +138,19 @@ def test_statuses_are_heard_only_while_no_clock_names_the_robots_poses() -> None
             def drain_until(cond) -> bool:  # type: ignore[no-untyped-def]
                 return wait_until(lambda: server.handle_queued(server.node.get(0.02)) or cond(), 10.0)
 
-            status()
-            assert drain_until(lambda: server.statuses_heard == 1), "no status heard before any clock"
+            # Again until one is heard: the first may come before the subscription reached the router.
+            assert drain_until(lambda: status() or server.statuses_heard >= 1), "no status heard before any clock"
             clock(rows=True)
             assert drain_until(lambda: server.status_subscriber is None)
+            heard = server.statuses_heard
             for _ in range(5):
                 status()
             clock(rows=True)
             assert drain_until(lambda: 1 in server.poses and len(server.poses[1]) >= 2)
-            assert server.statuses_heard == 1  # none since the clock had the rows
+            assert server.statuses_heard == heard  # none since the clock had the rows
             clock(rows=False)  # a world from before the rows: statuses are the poses again
             assert drain_until(lambda: server.status_subscriber is not None)
-            status()
-            assert drain_until(lambda: server.statuses_heard == 2)
+            assert drain_until(lambda: status() or server.statuses_heard > heard)
         finally:
             robot.close()
             server.node.close()

@@ -137,8 +137,10 @@ def subscribers(key: str, robots: list[int]) -> list[str]:
     out = []
     if key.endswith("/cmd") or key in ("map/delta", "scheduler/tick"):
         out.append("world")
-    if key.endswith("/rays") or "/status/" in key or key == "world/clock":
-        out.append("map_server")  # the clock's states and statuses: where each robot is, to check its rays' origin
+    if key.endswith("/rays") or key == "world/clock":
+        # The clock's states: where each robot is, to check its rays' origin. (Statuses it
+        # hears only until a clock has the robots' rows: this garbage comes after tick 20.)
+        out.append("map_server")
     if key.endswith("/report") or key == "world/reports":
         out.append("scheduler")
     for r in robots:

@@ -194,7 +194,10 @@ def test_adversary_names_match_the_disturbance_box(cfg, design) -> None:
 def test_the_tube_holds_through_replans(cfg, design, schedule, adversary) -> None:
     adv = _adversaries(cfg, design)[adversary]
     out = _drive(cfg, design, adv, SCHEDULES[schedule], seed=zlib.crc32(f"{schedule}/{adversary}".encode()), ticks=600)
-    # The loop did what it is for: it moved and replanned many times.
-    assert out["plans"] >= 40 and out["moving"] >= 300, out
+    # The loop did what it is for: it moved and replanned many times. (The least of the 21
+    # cases: 72 plans and 391 ticks moving with tcod's search, 53 and 262 with the compiled
+    # one, whose equal-cost paths differ; both in on_map_changes / alternating++/--, where the
+    # evidence dropped on the path ahead blocks the robot for stretches.)
+    assert out["plans"] >= 40 and out["moving"] >= 200, out
     assert out["excess_z_m"] <= 1e-12, f"||z - w_curr|| left the tube by {out['excess_z_m'] * 1e3:.2f} mm: {out}"
     assert out["excess_p_m"] <= 1e-12, f"||p - w_curr|| exceeded tube + b by {out['excess_p_m'] * 1e3:.2f} mm: {out}"

@@ -312,9 +312,12 @@ def test_a_child_that_ignores_sigint_is_killed_counted_and_warned_of(tmp_path: P
         while not (b"up" in log.read_bytes() and b"up" in polite_log.read_bytes()) and time.monotonic() < deadline:
             time.sleep(0.05)
         t0 = time.monotonic()
-        fleet.stop(["stubborn", "polite"], timeout_s=1.0)
-        assert proc.returncode == -signal.SIGKILL and polite.returncode == -signal.SIGINT
-        assert time.monotonic() - t0 < 5.0
+        # Two seconds for both (a loaded suite's worker once took more than one to end the
+        # polite child, which then had the stacks signal and died of it).
+        fleet.stop(["polite", "stubborn"], timeout_s=2.0)
+        assert proc.returncode == -signal.SIGKILL and polite.returncode == -signal.SIGINT, \
+            (proc.returncode, polite.returncode)
+        assert time.monotonic() - t0 < 6.0  # the wait, a second for the stacks, the kill
         assert fleet.killed == ["stubborn"]
         stacks = log.read_text()
         assert f"py-spy dump --native --pid {proc.pid}" in stacks and "fake_native_call" in stacks

@@ -11,7 +11,7 @@ heuristic is exact, so every cell of the parallelogram between start and goal ha
 ``f``: on an open 200 x 120 block, corner to corner, tcod reaches 7,251 cells for a path of
 200. Here ties go to the larger ``g`` (the cell nearer the goal), so the search runs along the
 path. Where the way goes round walls the heuristic is far below the distance and both flood
-alike (44,500 and 43,800 cells reached from zone A to zone C of the paper's floor); there
+alike (44,517 and 43,808 cells reached from zone A to zone C of the paper's floor); there
 the gain is only the cheaper step. It returns a shortest path of the same integer cost as
 tcod's (the path itself may be another of equal cost). Figures: docs/benchmarks.md.
 """

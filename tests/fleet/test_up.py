@@ -304,7 +304,10 @@ def test_a_child_that_ignores_sigint_is_killed_counted_and_warned_of(tmp_path: P
                                     process_group=0)
         polite_log = tmp_path / "logs" / "polite.log"
         with open(polite_log, "wb") as fh:
-            polite = subprocess.Popen([sys.executable, "-c", "import time; print('up', flush=True); time.sleep(60)"],
+            # Its own SIGINT handler: a child inherits an ignored SIGINT (a suite run as a
+            # background job of a script), and Python then installs none.
+            polite = subprocess.Popen([sys.executable, "-c", "import signal, time; signal.signal(signal.SIGINT, "
+                                       "signal.default_int_handler); print('up', flush=True); time.sleep(60)"],
                                       stdout=fh, stderr=subprocess.STDOUT, process_group=0)
         fleet.children += [Child("stubborn", proc, log), Child("polite", polite, polite_log)]
         # Both up before the SIGINT: an interpreter still starting exits 1 on it, not by the signal.
@@ -312,9 +315,7 @@ def test_a_child_that_ignores_sigint_is_killed_counted_and_warned_of(tmp_path: P
         while not (b"up" in log.read_bytes() and b"up" in polite_log.read_bytes()) and time.monotonic() < deadline:
             time.sleep(0.05)
         t0 = time.monotonic()
-        # Two seconds for both (a loaded suite's worker once took more than one to end the
-        # polite child, which then had the stacks signal and died of it).
-        fleet.stop(["polite", "stubborn"], timeout_s=2.0)
+        fleet.stop(["stubborn", "polite"], timeout_s=2.0)
         assert proc.returncode == -signal.SIGKILL and polite.returncode == -signal.SIGINT, \
             (proc.returncode, polite.returncode)
         assert time.monotonic() - t0 < 6.0  # the wait, a second for the stacks, the kill

@@ -25,6 +25,7 @@ from fleet.runtime.signals import exit_on_stop_signals
 if TYPE_CHECKING:
     from fleet.launch.options import Common
 from fleet.config import DEFAULT_ENDPOINT
+from fleet.launch.kernels import warm_up
 
 app = typer.Typer(add_completion=True, no_args_is_help=True, pretty_exceptions_enable=False,
                   help="A fleet of unicycle robots on one LiDAR-updated grid graph (RGB-RHC).")
@@ -127,7 +128,7 @@ def world(scenario: str = ScenarioOpt, robots: Optional[int] = RobotsOpt, map: O
     log, stop, zconf = _session_and_stop(shared, "world")
     w = World(sc, occ, shared.cfg, np.random.default_rng(seed))
     waits = tuple(wait_for) or (MAP_SERVER, SCHEDULER, *(robot_token(r) for r in sc.robot_ids()))
-    _warm_up("simworld.raycast")
+    warm_up("world")
     with open_session(zconf) as session:
         run_world(session, shared.namespace, shared.cfg, w, duration, not realtime, stop, log, wait_for=waits)
 
@@ -158,7 +159,7 @@ def tb3_emulator(scenario: str = ScenarioOpt, robots: Optional[int] = RobotsOpt,
     sc, occ, _ = load_scenario_checked(scenario, robots, map, shared.cfg)
     log, stop, zconf = _session_and_stop(shared, "tb3_emulator")
     w = World(sc, occ, shared.cfg, np.random.default_rng(seed))
-    _warm_up("simworld.raycast")
+    warm_up("tb3-emulator")
     with open_session(zconf) as session:
         result = run_tb3_emulator(session, w, shared.cfg, stop, log, domain_id=ros2_domain,
                                   cmd_stamped=ros2_cmd == "twist-stamped", duration_s=duration)
@@ -191,7 +192,7 @@ def map_server(scenario: str = ScenarioOpt, map: Optional[Path] = MapOpt,
             log.warning("cannot resume from %s (%s); starting from the prior map", state_dir / SNAPSHOT_FILE, exc)
     if grid is None:
         _, _, grid = load_scenario_checked(scenario, None, map, shared.cfg)
-    _warm_up("fleet.grid")
+    warm_up("map-server")
     with open_session(zconf) as session:
         run_map_server(session, shared.namespace, shared.cfg, grid, state_dir, stop, log)
 
@@ -243,24 +244,12 @@ def robot(id: int = typer.Option(..., "--id", help="This robot's id (a positive 
 
         shared = dataclasses.replace(shared, cfg=cfg)
     log, stop, zconf = _session_and_stop(shared, f"robot{id}")
-    _warm_up("fleet.grid", "robot_agent.astar")
+    warm_up("robot")
     with open_session(zconf) as session:
         if link is None:
             run_robot(session, shared.namespace, shared.cfg, id, design, stop, log)
             return
         _run_robot_ros2(session, shared, id, design, stop, log, link, ros2_connect)
-
-
-def _warm_up(*modules: str) -> None:
-    """Compile the compiled kernels of ``modules`` (or load them from numba's on-disk cache)
-    before the process opens its session: a robot started on its own (one per machine, or by
-    the test harness) would otherwise compile its planner's A* at its first plan, seconds
-    that a lockstep world waits out and a realtime robot drives blind through. Forked from
-    ``fleet up``'s fork server, which warmed them up, this costs microseconds."""
-    import importlib
-
-    for name in modules:
-        importlib.import_module(name).warm_up()
 
 
 def _env_domain(env: Any) -> int:

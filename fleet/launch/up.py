@@ -34,6 +34,7 @@ from fleet.limits import check_grid_limits
 from fleet.logs.reader import iter_messages, read_metadata
 from fleet.logs.summary import summarize
 from fleet.mapio import read_ros_map
+from fleet.launch.kernels import kernel_modules
 from fleet.runtime.loopback import free_tcp_port
 from fleet.runtime.signals import append_native_stacks
 from fleet.runtime.transport import ZenohEndpoints, make_zenoh_config, open_session
@@ -50,11 +51,11 @@ LATE_WARNING_FRACTION = 0.01
 #: (``clock_pace``) fell behind real time: ``fleet up`` warns.
 PACE_WARNING = 1.02
 #: What every fleet process imports; loaded once in the fork server. ``MODULE:FUNCTION`` is
-#: also called there once: the numba kernels of the world's ray cast and of the map merge,
+#: also called there once: every process's numba kernels (:data:`fleet.launch.kernels.KERNELS`),
 #: loaded from their on-disk cache (or compiled, on a machine's first run), so that no child compiles.
 PRELOAD = ("fleet.cli", "fleet.cli.deploy", "fleet.logs.record", "fleet.scheduler.node", "fleet.runtime.transport",
-           "map_server.node", "robot_agent.node", "robot_agent.design", "simworld.node", "simworld.raycast:warm_up",
-           "fleet.grid:warm_up", "robot_agent.astar:warm_up")
+           "map_server.node", "robot_agent.node", "robot_agent.design", "simworld.node",
+           *(f"{module}:warm_up" for module in kernel_modules()))
 
 
 #: Zenoh settings of the hub router. ``wait_before_close`` (µs, 0.1 s): a link the router cannot

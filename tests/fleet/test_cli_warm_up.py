@@ -16,6 +16,8 @@ import fleet.runtime.transport
 import robot_agent.astar
 import simworld.raycast
 from fleet.cli import app
+from fleet.launch.kernels import kernel_modules
+from fleet.launch.up import PRELOAD
 
 app_mod = importlib.import_module("fleet.cli.app")  # fleet.cli's `app` is the Typer app
 
@@ -48,3 +50,10 @@ def test_kernels_are_warmed_up_before_the_session_opens(monkeypatch: pytest.Monk
     result = CliRunner().invoke(app, [*args, "--set", "grid.resolution_m=0.05"], catch_exceptions=True)
     assert isinstance(result.exception, _NoSession), result.output
     assert events == [*kernels, "session"], events
+
+
+def test_the_fork_server_warms_up_every_kernel_of_the_table() -> None:
+    """Each kernel module once, in the table's order: every module with a warm_up that any
+    process runs (a new kernel module goes into fleet.launch.kernels.KERNELS)."""
+    assert [p for p in PRELOAD if p.endswith(":warm_up")] == [f"{m}:warm_up" for m in kernel_modules()]
+    assert set(kernel_modules()) == {"fleet.grid", "robot_agent.astar", "simworld.raycast"}

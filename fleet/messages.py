@@ -752,13 +752,18 @@ class ReplayClock(Message):
 
 @dataclass(frozen=True, kw_only=True)
 class ProcessStats(Message):
-    """What a process has published and rejected, per key suffix, so far."""
+    """What a process has published and rejected, per key suffix, so far; a robot adds its map lags since its last stats."""
 
     KEY: ClassVar[str] = "stats/{process}"
     process: str = _str(64)
     published: dict[str, int] = field(default_factory=dict)
     rejected: dict[str, int] = field(default_factory=dict)
     final: bool = False
+    #: A robot's map lag since its last stats: for each scan whose rays a map delta merged,
+    #: the wall seconds from the scan reaching the robot to that delta reaching it (s).
+    map_lag_s: np.ndarray = _arr("<f8", (-1,), max_len=100_000, default=lambda: np.zeros(0, np.float64))
+    #: Scans since its last stats whose rays no delta named in time (robot_agent.node.MapLag).
+    map_lag_missed: int = _num(0, 2**62, default=0)
 
 
 ALL_MESSAGES: tuple[type[Message], ...] = (

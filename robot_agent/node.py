@@ -46,6 +46,8 @@ PATH_HISTORY = 4
 REPORT_PERIOD_S = 1.0
 #: Wall seconds between two snapshot reloads while the replica stays behind the clock's version.
 RESYNC_RETRY_S = 0.5
+#: Simulated seconds after which a scan whose rays no map delta named counts as missed (MapLag).
+MAP_LAG_GIVE_UP_S = 5.0
 
 
 def neighbour_paths(statuses: list[RobotStatus], paths: dict[int, dict[int, np.ndarray]], *,
@@ -137,6 +139,55 @@ class Replica:
         return np.asarray(changed if changed is not None else delta.cells, dtype=np.int64)
 
 
+class MapLag:
+    """How soon this robot's rays come back merged: for each scan it sent rays of, the wall
+    seconds from the scan reaching this robot to the first map delta that names the batch
+    (``MapDelta.batches``) reaching it. The samples wait here until the next stats take them.
+
+    A scan no delta names within ``give_up_ticks`` ticks (a lost batch or delta, a snapshot
+    reload, the map server away) is counted as missed instead."""
+
+    def __init__(self, robot_id: int, give_up_ticks: int) -> None:
+        self.robot_id, self.give_up_ticks = robot_id, give_up_ticks
+        self.came_s: dict[int, float] = {}  # tick -> wall s its scan reached this robot
+        self.sent_s: dict[int, float] = {}  # tick -> the same, once its rays went out
+        self.lags_s: list[float] = []
+        self.missed = 0
+
+    def scan_came(self, tick: int, t_s: float) -> None:
+        self.came_s[tick] = t_s
+
+    def rays_sent(self, tick: int) -> None:
+        """The rays of ``tick``'s scan went to the map server: wait for the delta naming them."""
+        t_s = self.came_s.pop(tick, None)
+        if t_s is not None:
+            self.sent_s[tick] = t_s
+
+    def done(self, tick: int) -> None:
+        """Tick ``tick`` is processed: forget the scans up to it that sent no rays, and give up
+        on those sent more than ``give_up_ticks`` ago."""
+        for k in [k for k in self.came_s if k <= tick]:
+            del self.came_s[k]
+        for k in [k for k in self.sent_s if k < tick - self.give_up_ticks]:
+            del self.sent_s[k]
+            self.missed += 1
+
+    def merged(self, batches: np.ndarray, t_s: float) -> None:
+        """A delta that merged ``batches`` ((robot id, tick) rows) reached this robot at ``t_s``."""
+        if not self.sent_s or not len(batches):
+            return
+        for k in batches[batches[:, 0] == self.robot_id, 1].tolist():
+            sent = self.sent_s.pop(int(k), None)
+            if sent is not None:
+                self.lags_s.append(t_s - sent)
+
+    def take(self) -> tuple[np.ndarray, int]:
+        """The lags (s) and the missed count since the last take, and start over."""
+        out = np.asarray(self.lags_s, np.float64), self.missed
+        self.lags_s, self.missed = [], 0
+        return out
+
+
 def fetch_snapshot(session: zenoh.Session, namespace: str, timeout_s: float) -> MapSnapshot | None:
     """Ask the map server for its full state; None if nobody answers in time."""
     for reply in session.get(f"{namespace}/{key_of(MapSnapshot)}", timeout=timeout_s):
@@ -191,6 +242,7 @@ class RobotProcess:
         self.tile_subscribers: dict[Tile, object] = {}
         self.every_status_subscriber: object | None = None
         self.statuses_received = 0  # status samples delivered to this robot (benchmarks, tests)
+        self.map_lag = MapLag(robot_id, math.ceil(MAP_LAG_GIVE_UP_S / cfg.controller.sample_time_s))
         self.routes = Routes(self.node, {
             key_of(Scan, id=robot_id): on_message(Scan, self.on_scan),
             key_of(Clock): on_message(Clock, self.on_clock),
@@ -206,6 +258,7 @@ class RobotProcess:
     def on_scan(self, key: str, scan: Scan) -> None:
         if scan.robot_id == self.robot_id and scan.tick > self.done_tick:
             self.scans[scan.tick] = scan
+            self.map_lag.scan_came(scan.tick, self.wall_clock())
 
     def on_clock(self, key: str, clock: Clock) -> None:
         # This robot's state is its row of the clock. With ROS 2 robots every robot's adapter
@@ -227,6 +280,7 @@ class RobotProcess:
         else:
             if changed is not None:
                 self.brain.on_map_change(changed)
+                self.map_lag.merged(delta.batches, self.wall_clock())
 
     def on_status(self, key: str, status: RobotStatus) -> None:
         self.statuses_received += 1
@@ -353,7 +407,7 @@ class RobotProcess:
                 item = node.get(0.02)
                 self.now_s = now = self.wall_clock()
                 if now - last_stats >= 5.0:
-                    node.publish_stats(self.newest_stamp_s())
+                    self.publish_stats()
                     last_stats = now
                 while item is not None:
                     self.routes.dispatch(*item)
@@ -366,11 +420,15 @@ class RobotProcess:
                     k = max(self.states)
                     if k > self.done_tick:
                         self.process(k, self.states[k])
-            node.publish_stats(self.newest_stamp_s(), final=True)
+            self.publish_stats(final=True)
             self.log.info("heard %d statuses of other robots in %d ticks (%s)", self.statuses_received,
                           self.done_tick + 1, "every tile" if self.hear_all else "the tiles round this robot")
         finally:
             node.close()
+
+    def publish_stats(self, final: bool = False) -> None:
+        lags_s, missed = self.map_lag.take()
+        self.node.publish_stats(self.newest_stamp_s(), final, map_lag_s=lags_s, map_lag_missed=missed)
 
     def newest_stamp_s(self) -> float:
         return max([s.stamp for s in self.states.values()], default=0.0)
@@ -485,6 +543,8 @@ class RobotProcess:
             else:
                 batch = RayBatch(stamp=stamp, seq=seq, robot_id=robot_id, tick=k)
             node.put(key_of(RayBatch, id=robot_id), batch, drop=False)
+            if scan is not None and self.server_alive:
+                self.map_lag.rays_sent(k)
         used = neighbour_paths(others, self.paths, lockstep=lockstep)
         used_ticks = neighbour_path_ticks(others, self.paths, self.path_ticks, lockstep=lockstep)
         decision = brain.step(k, state, scan, others, used, speed_factor=speed, path_ticks=used_ticks)
@@ -525,6 +585,7 @@ class RobotProcess:
                                                   v=decision.v, w=decision.w, reason=decision.reason[:128],
                                                   report=report))
         self.done_tick = k
+        self.map_lag.done(k)
         for table in (self.states, self.scans):
             for t in [t for t in table if t <= k]:
                 del table[t]

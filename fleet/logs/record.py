@@ -4,7 +4,9 @@ Two layers:
 
 * :class:`McapRecorder` is the core. It writes to a binary stream it is given and knows
   nothing about Zenoh: one channel per key (created on the key's first message, no schema,
-  message encoding ``msgpack``), ``log_time`` = when the recorder received the message,
+  message encoding ``msgpack``), ``log_time`` = when the recorder took the message from its
+  queue to write it (within about ``batch_s`` plus the write of a batch of its receipt:
+  too coarse for millisecond latencies, which the processes measure themselves),
   ``publish_time`` = the envelope's ``stamp`` (simulated seconds) in nanoseconds.
   Given the run's namespace, a channel's topic is the key *under* it (``world/robot/1/scan``,
   the same in every run) and the ``fleet`` record says so in ``topic_namespace``; the reader

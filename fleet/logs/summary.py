@@ -33,6 +33,13 @@ Conventions (also in ``docs/scheduler.md``, "The run summary"):
   lockstep the world gave up waiting for it). Counted over the ticks k with the robot's
   state and the clock of k + 1, per robot in ``per_robot.late_commands``. A realtime run
   with more than 1 % late was not a real-time fleet: the machine did not keep up.
+* ``map_lag``: how soon a robot's replica holds the merge of its own rays, from the robots'
+  stats (``ProcessStats.map_lag_s``): per scan, the wall time from the scan reaching the
+  robot to the first ``map/delta`` naming its batch reaching it, each on the robot's own
+  clock; ``scans`` counted, ``p50_ms``, ``p99_ms``, ``max_ms``, and ``missed``, the scans
+  whose rays no delta named within ``robot_agent.node.MAP_LAG_GIVE_UP_S``. The recorder's
+  receipt times are no measure of this: it stamps a message when it writes it, up to its
+  batch time later.
 """
 
 from __future__ import annotations
@@ -99,7 +106,8 @@ SOURCES: dict[str, list[str]] = {
         "task_log.arrived_s (the tick of the robot's report)", "cmd_bound_violations (the robots' commands)",
     ],
     "scheduler": ["tasks.assigned", "tasks.in_progress", "tasks.abandoned", "task_log.assigned_s"],
-    "process_stats": ["messages_published", "published_by_process"],
+    "process_stats": ["messages_published", "published_by_process",
+                      "map_lag (each robot's own wall clock: its scan's receipt to the merged delta's)"],
     "recorder": ["messages_logged", "wall_time_s"],
     "world": ["late_commands (the clock's robots: whose command of the last tick the world stepped with)"],
 }
@@ -277,6 +285,7 @@ def summarize(messages: Iterable[LogMessageLike], meta: Mapping[str, Any], occup
         "messages_logged": logged,
         "messages_published": published,
         "published_by_process": by_process,
+        "map_lag": stats.map_lag(),
         "per_robot": per_robot,
         "undecodable": undecodable,
         "task_log": task_log,
@@ -469,8 +478,12 @@ class _StatsByKey:
     def __init__(self) -> None:
         self.done: dict[str, dict[str, int]] = {}  # process -> counts of its ended instances
         self.current: dict[str, ProcessStats] = {}
+        self.map_lags_s: list[np.ndarray] = []  # every stats' own samples: none is in two stats
+        self.map_lag_missed = 0
 
     def add(self, name: str, stats: ProcessStats) -> None:
+        self.map_lags_s.append(stats.map_lag_s)
+        self.map_lag_missed += stats.map_lag_missed
         prev = self.current.get(name)
         if prev is not None and (prev.final or stats.seq < prev.seq
                                  or any(stats.published.get(k, 0) < v for k, v in prev.published.items())):
@@ -479,6 +492,15 @@ class _StatsByKey:
             for k, v in prev.published.items():
                 acc[k] = acc.get(k, 0) + v
         self.current[name] = stats
+
+    def map_lag(self) -> dict[str, Any]:
+        """The robots' map lags (ms): scans counted, p50, p99, max, and the scans missed."""
+        lags_ms = np.concatenate([np.zeros(0), *self.map_lags_s]) * 1e3
+        if not len(lags_ms):
+            return {"scans": 0, "p50_ms": None, "p99_ms": None, "max_ms": None, "missed": self.map_lag_missed}
+        p50, p99 = np.percentile(lags_ms, [50, 99])
+        return {"scans": int(len(lags_ms)), "p50_ms": float(p50), "p99_ms": float(p99),
+                "max_ms": float(lags_ms.max()), "missed": self.map_lag_missed}
 
     def published(self) -> dict[str, int]:
         """Process -> messages published, ``stats/*`` keys excepted, over every instance."""

@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 from typing import Any, TypeVar
 from collections.abc import Callable
 
+import numpy as np
 import zenoh
 
 from fleet.errors import DecodeError
@@ -160,13 +161,17 @@ class Node:
         """Publish ``msg`` (counted). State and control use drop; what a receiver cannot do without blocks."""
         self.outbox.put(suffix, msg.encode(), drop=drop)
 
-    def publish_stats(self, stamp_s: float, final: bool = False) -> None:
-        """Tell the recorder what this process has published and rejected so far."""
+    def publish_stats(self, stamp_s: float, final: bool = False, *, map_lag_s: np.ndarray | None = None,
+                      map_lag_missed: int = 0) -> None:
+        """Tell the recorder what this process has published and rejected so far (and, for a
+        robot, its map lags since its last stats: ``map_lag_s`` in s, ``map_lag_missed``)."""
         self._stats_seq += 1
         prefix_len = len(self._prefix)
         published = {k[prefix_len:]: v for k, v in self.published.items() if not is_stats_key(k[prefix_len:])}
         msg = ProcessStats(stamp=max(0.0, stamp_s), seq=self._stats_seq, process=self.name, published=published,
-                           rejected=dict(self.rejections.counts), final=final)
+                           rejected=dict(self.rejections.counts), final=final,
+                           map_lag_s=np.zeros(0) if map_lag_s is None else np.asarray(map_lag_s, np.float64),
+                           map_lag_missed=map_lag_missed)
         # Blocking: the count of what was published must not itself be lost.
         self.outbox.put(stats_key(self.name), msg.encode(), drop=False)
 

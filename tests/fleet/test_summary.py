@@ -462,6 +462,22 @@ def test_process_counts_are_taken_by_key_and_restarts_add() -> None:
     assert got["messages_published"] == 1 + 500 + 39
 
 
+def test_map_lag_gathers_every_robots_samples_across_its_stats() -> None:
+    s = Stream()
+    s.put("world/clock", Clock(stamp=0.0, seq=0, tick=0, dt_s=0.1, lockstep=True, map_version=0, robots=(1, 2)))
+    assert summarize(s.out, {})["map_lag"] == {"scans": 0, "p50_ms": None, "p99_ms": None, "max_ms": None,
+                                               "missed": 0}
+    lags = {("robot1", 1): [0.001, 0.004], ("robot1", 2): [0.002], ("robot2", 1): [0.003, 0.100]}
+    for (name, seq), values in lags.items():
+        s.put(f"stats/{name}", ProcessStats(stamp=1.0, seq=seq, process=name, map_lag_s=np.array(values),
+                                            map_lag_missed=seq - 1))
+    got = summarize(s.out, {})["map_lag"]
+    every_ms = np.array([v for vs in lags.values() for v in vs]) * 1e3
+    assert got["scans"] == 5 and got["missed"] == 1
+    assert got["p50_ms"] == pytest.approx(3.0) and got["max_ms"] == pytest.approx(100.0)
+    assert got["p99_ms"] == pytest.approx(np.percentile(every_ms, 99))
+
+
 @settings(max_examples=40, deadline=None)
 @given(seed=st.integers(0, 10_000))
 def test_late_commands_are_the_ticks_the_world_stepped_without_the_robots_command(seed: int) -> None:

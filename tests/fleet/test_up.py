@@ -66,6 +66,11 @@ def test_three_robots_sixty_seconds_lockstep(tmp_path: Path) -> None:
     assert s["min_obstacle_clearance_m"] > 0.0
     for r in s["per_robot"].values():
         assert r["distance_m"] > 5.0  # each robot drove
+    # Every scan's rays came back merged to their robot (300 LiDAR ticks of 3 robots), and
+    # lockstep waits for them within the tick.
+    lag = s["map_lag"]
+    assert lag["scans"] == 3 * 300 and lag["missed"] == 0, lag
+    assert 0.0 < lag["p50_ms"] <= lag["p99_ms"] <= lag["max_ms"] < 60_000.0, lag
     # Each report names the highest task id its robot received, at least its current one and
     # at most the highest the scheduler issued it (a restarted scheduler moves past it).
     issued: dict[int, int] = {}

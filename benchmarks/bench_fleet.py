@@ -20,9 +20,13 @@ Each figure is printed beside a baseline measured in the same run:
   of tick k to that of the ``map/delta`` that merged robot N's rays of tick k: the first
   delta whose ``batches`` names (N, k) (a revision without that field: in realtime the i-th
   batch of tick k goes with the i-th delta of tick k, checked by ray count; in lockstep one
-  delta per LiDAR tick). These are
-  the recorder's receipt times, not the robots': they include the recorder's own delay
-  for both ends, which mostly cancels.
+  delta per LiDAR tick). These are the recorder's log times, not the robots': its writer
+  stamps a message when it takes it to write, up to its 10 ms batch after its arrival, so
+  they are coarse at the millisecond (both ends of a pair often share one batch: the p50
+  comes out near 0).
+* **map lag at the robots** (the goal's figure): the summary's ``map_lag``, which each
+  robot measures on its own clock, from its scan's receipt to the receipt of the delta that
+  merged its rays (``robot_agent.node.MapLag``), over every scan of the run.
 
 With each run the script also reads, from ``/proc``, the CPU seconds every process of the
 fleet used over a few seconds mid-run: per simulated second in lockstep (which bounds the
@@ -357,6 +361,15 @@ def pct(values: list[float], q: float) -> float:
     return float(np.percentile(np.asarray(values), q)) if values else math.nan
 
 
+def _map_lag(summary: dict[str, Any], short: bool = False) -> str:
+    """The summary's ``map_lag`` (the robots' own measure) as text."""
+    lag = summary.get("map_lag") or {}
+    if not lag.get("scans"):
+        return "not in this summary"
+    text = f"{lag['p50_ms']:.1f} / {lag['p99_ms']:.1f} / {lag['max_ms']:.1f}"
+    return text if short else f"p50 / p99 / max {text} ms over {lag['scans']} scans, {lag['missed']} missed"
+
+
 # ----------------------------------------------------------------------------- main
 
 
@@ -401,12 +414,13 @@ def main(argv: list[str] | None = None) -> int:
             print("  one lockstep tick (recorder receipt times), median / p90 ms: " + ", ".join(
                 f"{k} {pct(v, 50):.1f} / {pct(v, 90):.1f}" for k, v in parts.items()))
             print(f"  scan -> delta (lockstep): {_lat(lat)}")
+            print(f"  map lag at the robots (lockstep): {_map_lag(summary)}")
         if not args.skip_sweep:
             sizes = [int(s) for s in args.sizes.split(",") if s.strip()]
             print(f"\nrealtime sweep, {args.realtime_duration:.0f} s each; passes with late ticks < "
                   f"{args.late_limit:.0%}")
-            print("  robots | late (world) | late (recorder) | world pace | scan->delta p50 / p99 / max (ms) | "
-                  "collisions (robot-caused + walker into a standing robot) | fleet up wall | load before")
+            print("  robots | late (world) | late (recorder) | world pace | scan->delta p50 / p99 / max (ms, recorder) | "
+                  "map lag at the robots p50 / p99 / max (ms) | collisions (robot-caused + walker into a standing robot) | fleet up wall | load before")
             largest = None
             details: list[str] = []
             for n in sizes:
@@ -427,7 +441,7 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"  {n:6d} | {frac_w:7.2%} ({late.late_world}/{late.ticks}, {late.first_s_late} in 1st s) | "
                       f"{frac_r:7.2%} | {1 / rtf if rtf else math.nan:.3f} | "
                       f"{pct(lat.total, 50):.1f} / {pct(lat.total, 99):.1f} / {max(lat.total, default=math.nan):.1f} "
-                      f"| {col} | {wall:.0f} s | {load:.1f}"
+                      f"| {_map_lag(summary, short=True)} | {col} | {wall:.0f} s | {load:.1f}"
                       + ("" if ok else "  <- fails") + (f" lost {summary['lost_processes']}"
                                                         if summary.get("lost_processes") else ""))
                 details.append(f"  {n:3d} robots: scan -> delta {_lat(lat)}")

@@ -315,6 +315,10 @@ class WorldProcess:
         waited_from = self.wall_clock()
         try:
             while not self.stop.is_set():
+                # What is queued first, every tick: a gate with nobody to wait for (every
+                # token gone with this world's own link) is done at once, and the tokens
+                # that come back with the link would otherwise never be read.
+                self.routes.drain(0.0)
                 gone = {r for r in self.slots if robot_token(r) not in alive}
                 gate.need_map = gate.need_map and MAP_SERVER in alive
                 gate.need_scheduler = gate.need_scheduler and SCHEDULER in alive

@@ -193,3 +193,28 @@ def test_frozen_robot_in_lockstep(fleet: FleetRig) -> None:
     assert events[0][1] is False and any(a for w, a in events if w > t_cont), events
     print(f"measured: lockstep waited {gaps.max():.2f} s for the frozen robot (lease {lease_s:.1f} s); "
           f"longest gap after it was thawed {np.diff(after).max():.2f} s")
+
+
+def test_frozen_world_in_lockstep_waits_for_the_robots_again(fleet: FleetRig) -> None:
+    """The world SIGSTOPped for 3 s, longer than its lease: its link goes, and every token
+    with it, as it sees them (its own too). Once thawed it reconnects, the tokens come back,
+    and it must wait for every robot again. Before the fix its lockstep wait, having nobody
+    left to wait for, no longer read its inbox: the returning tokens were never seen, the
+    world stepped without any robot to the end of the run and its watchdog stopped them all
+    (the same happened to a 60-robot fleet on this 2-core machine, unprovoked)."""
+    rig, tap = fleet, fleet.taps  # type: ignore[attr-defined]
+    ids = set(rig.robot_ids())
+
+    def clocks() -> list[tuple[float, Clock]]:
+        return decode_all(Clock, tap.items(lambda k: k == "world/clock"))
+
+    wait_for(lambda: len(clocks()) > 50, 30, what="the world ticking")
+    rig.signal("world", signal.SIGSTOP)
+    time.sleep(3.0)
+    t_cont = rig.signal("world", signal.SIGCONT)
+    wait_for(lambda: sum(1 for w, _ in clocks() if w > t_cont + 2.0) > 20, 30, what="20 ticks after the thaw")
+    after = [c for w, c in clocks() if w > t_cont + 2.0]
+    # Every clock names the robots whose command of the tick before the world stepped with:
+    # all of them again, and every robot drives (its watchdog released).
+    assert all(set(c.robots) == ids for c in after), [(c.tick, c.robots) for c in after if set(c.robots) != ids][:5]
+    assert all(not s.watchdog for c in after[-5:] for s in c.robot_states()), after[-1].robot_states()

@@ -321,7 +321,8 @@ def run_up(opts: UpOptions, err: IO[str] | None = None) -> dict[str, Any]:
     if incomplete is not None:
         summary["incomplete"] = incomplete
     summary_file.write(summary)
-    for warning in (late_warning(summary), pace_warning(summary), killed_warning(summary, out / "logs")):
+    for warning in (late_warning(summary), pace_warning(summary), lost_warning(summary),
+                    killed_warning(summary, out / "logs")):
         if warning is not None:
             print(f"fleet up: warning: {warning}", file=err, flush=True)
     if incomplete is not None:
@@ -341,6 +342,18 @@ def killed_warning(summary: dict[str, Any], logs: Path) -> str | None:
             f"({summary.get('messages_logged')}).")
 
 
+def lost_warning(summary: dict[str, Any]) -> str | None:
+    """What to tell the user when the log holds fewer messages than the processes published, or None."""
+    published, logged = summary.get("messages_published"), summary.get("messages_logged")
+    if not isinstance(published, int) or not isinstance(logged, int) or published <= logged:
+        return None
+    return (f"{published - logged} of the {published} messages the processes published are not in the log "
+            f"({logged} logged): Zenoh dropped them on the way (state and control messages are dropped rather "
+            "than queued when a link is congested or lost) or the recorder could not keep up, so the log and its "
+            "figures miss them: a process or a link stalled, or this machine was too loaded for this fleet "
+            "(summary.json: messages_published)")
+
+
 def pace_warning(summary: dict[str, Any]) -> str | None:
     """What to tell the user of a realtime run whose world fell behind the wall clock, or None."""
     pace = summary.get("clock_pace")
@@ -352,12 +365,29 @@ def pace_warning(summary: dict[str, Any]) -> str | None:
 
 
 def late_warning(summary: dict[str, Any]) -> str | None:
-    """What to tell the user of a realtime run whose robots' commands were often late, or None."""
+    """What to tell the user of a realtime run whose robots' commands were often late, or of
+    a lockstep run whose world stepped without some robot's command at all; else None."""
     late = summary.get("late_commands") or {}
     fraction = late.get("fraction")
-    if summary.get("mode") != "realtime" or fraction is None or fraction <= LATE_WARNING_FRACTION:
+    per_robot = summary.get("per_robot", {})
+    if summary.get("mode") == "lockstep":
+        # Lockstep waits for every robot: a tick without one is a robot whose process was
+        # lost (fleet up says so already), or one that was later than world.lockstep_wait_s
+        # or seen gone while it ran (its link or its process stalled).
+        lost = set(summary.get("lost_processes") or ())
+        stalled = {int(rid): r.get("late_commands", 0) for rid, r in per_robot.items()
+                   if f"robot{rid}" not in lost and r.get("late_commands", 0)}
+        if not stalled:
+            return None
+        worst_id = max(stalled, key=lambda rid: stalled[rid])
+        return (f"the world stepped {sum(stalled.values())} of {late.get('of')} robot-ticks without the command of "
+                f"a robot that was still running ({len(stalled)} robots; robot {worst_id}: {stalled[worst_id]}): it "
+                "stopped waiting for robots later than world.lockstep_wait_s or seen gone for a while, so those "
+                "ticks are not the lockstep run; the world's and the robots' logs say which and when (summary.json: "
+                "late_commands)")
+    if fraction is None or fraction <= LATE_WARNING_FRACTION:
         return None
-    worst = max(((int(rid), r.get("late_commands", 0)) for rid, r in summary.get("per_robot", {}).items()),
+    worst = max(((int(rid), r.get("late_commands", 0)) for rid, r in per_robot.items()),
                 key=lambda item: item[1], default=(None, 0))
     return (f"the world stepped {late['late']} of {late['of']} robot-ticks ({100 * fraction:.1f} %) without the "
             f"robot's command of that tick (robot {worst[0]}: {worst[1]}): this machine did not keep "

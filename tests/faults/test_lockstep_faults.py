@@ -218,3 +218,6 @@ def test_frozen_world_in_lockstep_waits_for_the_robots_again(fleet: FleetRig) ->
     # all of them again, and every robot drives (its watchdog released).
     assert all(set(c.robots) == ids for c in after), [(c.tick, c.robots) for c in after if set(c.robots) != ids][:5]
     assert all(not s.watchdog for c in after[-5:] for s in c.robot_states()), after[-1].robot_states()
+    thawed = [c for w, c in clocks() if w > t_cont]
+    back = next(i for i, c in enumerate(thawed) if set(c.robots) == ids)
+    print(f"measured: after the thaw the world stepped {back} ticks before every robot was back in its lockstep set")

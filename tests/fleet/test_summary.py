@@ -504,7 +504,7 @@ def test_late_commands_are_the_ticks_the_world_stepped_without_the_robots_comman
         assert got["per_robot"][str(rid)]["late_commands"] == want[rid]
 
 
-def test_the_late_warning_is_for_realtime_runs_above_one_percent() -> None:
+def test_the_late_warning_is_for_realtime_runs_above_one_percent_and_any_late_lockstep_tick() -> None:
     from fleet.launch.up import late_warning
 
     def summary(mode: str, late: int, of: int) -> dict:
@@ -514,9 +514,26 @@ def test_the_late_warning_is_for_realtime_runs_above_one_percent() -> None:
     assert late_warning(summary("realtime", 1, 100)) is None  # 1 %: holds real time
     text = late_warning(summary("realtime", 2, 100))
     assert text is not None and "2 of 100 robot-ticks (2.0 %)" in text and "(robot 2: 2)" in text
-    assert late_warning(summary("lockstep", 50, 100)) is None
+    # Lockstep waits for every robot: one tick stepped without a running robot's command is
+    # news; a lost robot's ticks are not (fleet up names the lost process already).
+    assert late_warning(summary("lockstep", 0, 100)) is None
+    text = late_warning(summary("lockstep", 1, 100))
+    assert text is not None and "1 of 100 robot-ticks" in text and "(1 robots; robot 2: 1)" in text
+    assert "world.lockstep_wait_s" in text
+    assert late_warning({**summary("lockstep", 40, 100), "lost_processes": ["robot2"]}) is None
     assert late_warning(summary("realtime", 0, 0)) is None
     assert late_warning({}) is None
+
+
+def test_the_lost_warning_counts_what_was_published_but_not_logged() -> None:
+    from fleet.launch.up import lost_warning
+
+    assert lost_warning({"messages_published": 100, "messages_logged": 100}) is None
+    # More logged than counted: a process killed before its last stats, which killed_warning says.
+    assert lost_warning({"messages_published": 90, "messages_logged": 100}) is None
+    assert lost_warning({}) is None
+    text = lost_warning({"messages_published": 18585, "messages_logged": 18534})
+    assert text is not None and text.startswith("51 of the 18585 messages") and "(18534 logged)" in text
 
 
 def test_clock_pace_is_wall_seconds_per_simulated_second_after_the_start_barrier() -> None:

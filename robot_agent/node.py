@@ -221,6 +221,7 @@ class RobotProcess:
         self.paths: dict[int, dict[int, np.ndarray]] = {}  # robot -> {tick planned: way-points}
         self.path_ticks: dict[int, dict[int, np.ndarray]] = {}  # robot -> {tick planned: timing}, timed paths only
         self.my_path_tick = -1
+        self.paths_given_up: set[tuple[int, int]] = set()  # (robot, path tick) waited for once in vain
         self.latest_task = -1  # the highest task id received
         self.pending_tasks: list[Task] = []  # lockstep: received, not yet named by a clock
         self.resynced_at_s = -math.inf  # wall time a missing map version last forced a snapshot
@@ -328,11 +329,12 @@ class RobotProcess:
     def on_robot_liveliness(self, token: str, alive: bool) -> None:
         if not alive:
             # A robot that is gone is no neighbour: its body is an obstacle to the LiDAR now.
+            # Its paths stay (the brain reads only those of robots with a status): a token
+            # that went with a link and came back names the same path, which is not sent
+            # again until its next replan, and lockstep would wait for it.
             gone_id = robot_of_token(token)
             if gone_id is not None:
                 self.statuses.pop(gone_id, None)
-                self.paths.pop(gone_id, None)
-                self.path_ticks.pop(gone_id, None)
 
     def on_map_server_liveliness(self, token: str, alive: bool) -> None:
         if alive and not self.server_alive:
@@ -441,6 +443,7 @@ class RobotProcess:
         state = self.states[k]
         statuses, replica = self.statuses, self.replica
         waiting = []
+        lost_paths: list[tuple[int, int]] = []
         if state.scan and k not in self.scans:
             waiting.append("scan")
         if self.server_alive and replica.version < clock.map_version:
@@ -449,7 +452,8 @@ class RobotProcess:
             expected = expected_neighbours(clock, robot_id, self.heard_on(k - 1))
             waiting += [f"status of robot {r}" for r in expected if k - 1 not in statuses.get(r, {})]
             named = [statuses[r][k - 1] for r in expected if k - 1 in statuses.get(r, {})]
-            waiting += [f"path {t} of robot {r}" for r, t in missing_paths(named, self.paths)]
+            lost_paths = [rt for rt in missing_paths(named, self.paths) if rt not in self.paths_given_up]
+            waiting += [f"path {t} of robot {r}" for r, t in lost_paths]
         want_task = next((int(t) for r, t in clock.tasks if int(r) == robot_id), -1)
         if want_task > self.latest_task:
             waiting.append(f"task {want_task}")
@@ -468,6 +472,11 @@ class RobotProcess:
             return
         if waiting:
             self.log.warning("tick %d: going on without %s", k, ", ".join(waiting))
+            if lost_paths:
+                # A path is sent once, at its replan, and every status names it until the
+                # next: one lost (a link down while it went) would cost the wait at every
+                # tick until then. Waited for once; the neighbour is then taken without its path.
+                self.paths_given_up.update(lost_paths)
         for task in sorted((t for t in self.pending_tasks if t.task_id <= want_task), key=lambda t: t.task_id):
             self.brain.set_task(task)
         self.pending_tasks[:] = [t for t in self.pending_tasks if t.task_id > want_task]

@@ -90,6 +90,9 @@ class WorldProcess:
         self.slots = {rid: CommandSlot() for rid in world.robot_ids()}
         self.seq = 0
         self.alive: set[str] = set()  # liveliness tokens held now
+        # Whether this world has seen its own token: once it has, its going means this world's
+        # own link is down (a lockstep tick is then held, wait_lockstep).
+        self.saw_own_token = False
         # Robots whose token came (back) after tick 0: lockstep waits for them only once a
         # command of theirs arrives. A session that reconnects (a frozen robot thawed) holds
         # its token again before its subscriptions reach the router, so it misses the tick
@@ -123,6 +126,7 @@ class WorldProcess:
     # ------------------------------------------------------------------ messages
     def on_liveliness(self, token: str, alive: bool) -> None:
         (self.alive.add if alive else self.alive.discard)(token)
+        self.saw_own_token = self.saw_own_token or (alive and token == WORLD)
         rid = robot_of_token(token)
         if rid is not None and alive and self.started:
             self.rejoining.add(rid)
@@ -304,7 +308,9 @@ class WorldProcess:
 
         A map server or scheduler that is gone (its token deleted) is not waited for: the
         robots run degraded without the map server, and waiting lockstep_wait_s per tick
-        for a process that is not there would all but stop the world.
+        for a process that is not there would all but stop the world. While this world's
+        own token is gone (its own link is down, and every token went with it), the tick is
+        held until the link is back.
         """
         alive = self.alive
         gate = LockstepGate(tick=k, robots={r for r in self.live_robots() if r not in self.rejoining},
@@ -313,12 +319,33 @@ class WorldProcess:
                             and SCHEDULER in alive)
         self.gate = gate
         waited_from = self.wall_clock()
+        held = False  # holding the tick while this world's own link is down
         try:
             while not self.stop.is_set():
                 # What is queued first, every tick: a gate with nobody to wait for (every
                 # token gone with this world's own link) is done at once, and the tokens
                 # that come back with the link would otherwise never be read.
                 self.routes.drain(0.0)
+                if self.saw_own_token and WORLD not in alive:
+                    # This world's own token is gone: its link to the fleet is, and every
+                    # other token went with it. Stepping on would run the floor without the
+                    # robots (each tick at once, nobody to wait for) until the link is back.
+                    if not held:
+                        held = True
+                        self.log.warning("tick %d: this world's link to the router is down (its own token is "
+                                         "gone): holding the tick until it is back", k)
+                    self.routes.drain(0.02)
+                    waited_from = self.wall_clock()
+                    continue
+                if held:
+                    # What the robots, the map server and the scheduler sent this world for
+                    # this tick while the link was down is lost: step it without them (the
+                    # robots, whose tokens came back, rejoin from their next command).
+                    held = False
+                    gate.robots.clear()
+                    gate.need_map = gate.need_scheduler = False
+                    self.log.warning("tick %d: the link is back; stepping this tick without what was lost, then "
+                                     "waiting for the robots again", k)
                 gone = {r for r in self.slots if robot_token(r) not in alive}
                 gate.need_map = gate.need_map and MAP_SERVER in alive
                 gate.need_scheduler = gate.need_scheduler and SCHEDULER in alive

@@ -221,3 +221,28 @@ def test_frozen_world_in_lockstep_waits_for_the_robots_again(fleet: FleetRig) ->
     thawed = [c for w, c in clocks() if w > t_cont]
     back = next(i for i, c in enumerate(thawed) if set(c.robots) == ids)
     print(f"measured: after the thaw the world stepped {back} ticks before every robot was back in its lockstep set")
+
+
+def test_frozen_router_in_lockstep_the_world_holds_its_tick(fleet: FleetRig) -> None:
+    """The router SIGSTOPped for 3 s: every link goes, the world's own with them. The world
+    holds its tick while its own token is gone instead of stepping on with nobody to wait
+    for: before, it stepped through 128 ticks in 0.2 s as the links came back, every robot's
+    watchdog stopped it, and the robots rejoined a floor that had run on without them."""
+    rig, tap = fleet, fleet.taps  # type: ignore[attr-defined]
+    ids = set(rig.robot_ids())
+
+    def clocks() -> list[tuple[float, Clock]]:
+        return decode_all(Clock, tap.items(lambda k: k == "world/clock"))
+
+    wait_for(lambda: len(clocks()) > 50, 30, what="the world ticking")
+    rig.signal("router", signal.SIGSTOP)
+    time.sleep(3.0)
+    t_cont = rig.signal("router", signal.SIGCONT)
+    wait_for(lambda: sum(1 for w, c in clocks() if w > t_cont + 2.0) > 20, 30, what="20 ticks after the thaw")
+    thawed = [c for w, c in clocks() if w > t_cont]
+    without = [c.tick for c in thawed if set(c.robots) != ids]
+    assert len(without) <= 10, (len(without), without[:20])
+    assert all(set(c.robots) == ids for w, c in clocks() if w > t_cont + 2.0)
+    held = "holding the tick" in (rig.root / "logs" / "world.log").read_text(errors="replace")
+    print(f"measured: after the router's thaw the world stepped {len(without)} ticks without every robot's command; "
+          f"it said it held its tick: {held}")

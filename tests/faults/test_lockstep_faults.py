@@ -195,6 +195,22 @@ def test_frozen_robot_in_lockstep(fleet: FleetRig) -> None:
           f"longest gap after it was thawed {np.diff(after).max():.2f} s")
 
 
+def freeze(rig: FleetRig, name: str, seconds: float = 3.0) -> tuple[float, list[tuple[float, Clock]]]:
+    """SIGSTOP ``name`` for ``seconds`` once the world ticks, then wait for 20 ticks that came
+    2 s after the SIGCONT. Returns the SIGCONT's wall time and every clock tapped so far."""
+    tap = rig.taps  # type: ignore[attr-defined]
+
+    def clocks() -> list[tuple[float, Clock]]:
+        return decode_all(Clock, tap.items(lambda k: k == "world/clock"))
+
+    wait_for(lambda: len(clocks()) > 50, 30, what="the world ticking")
+    rig.signal(name, signal.SIGSTOP)
+    time.sleep(seconds)
+    t_cont = rig.signal(name, signal.SIGCONT)
+    wait_for(lambda: sum(1 for w, _ in clocks() if w > t_cont + 2.0) > 20, 30, what="20 ticks after the thaw")
+    return t_cont, clocks()
+
+
 def test_frozen_world_in_lockstep_waits_for_the_robots_again(fleet: FleetRig) -> None:
     """The world SIGSTOPped for 3 s, longer than its lease: its link goes, and every token
     with it, as it sees them (its own too). Once thawed it reconnects, the tokens come back,
@@ -202,23 +218,14 @@ def test_frozen_world_in_lockstep_waits_for_the_robots_again(fleet: FleetRig) ->
     left to wait for, no longer read its inbox: the returning tokens were never seen, the
     world stepped without any robot to the end of the run and its watchdog stopped them all
     (the same happened to a 60-robot fleet on this 2-core machine, unprovoked)."""
-    rig, tap = fleet, fleet.taps  # type: ignore[attr-defined]
-    ids = set(rig.robot_ids())
-
-    def clocks() -> list[tuple[float, Clock]]:
-        return decode_all(Clock, tap.items(lambda k: k == "world/clock"))
-
-    wait_for(lambda: len(clocks()) > 50, 30, what="the world ticking")
-    rig.signal("world", signal.SIGSTOP)
-    time.sleep(3.0)
-    t_cont = rig.signal("world", signal.SIGCONT)
-    wait_for(lambda: sum(1 for w, _ in clocks() if w > t_cont + 2.0) > 20, 30, what="20 ticks after the thaw")
-    after = [c for w, c in clocks() if w > t_cont + 2.0]
+    ids = set(fleet.robot_ids())
+    t_cont, clocks = freeze(fleet, "world")
+    after = [c for w, c in clocks if w > t_cont + 2.0]
     # Every clock names the robots whose command of the tick before the world stepped with:
     # all of them again, and every robot drives (its watchdog released).
     assert all(set(c.robots) == ids for c in after), [(c.tick, c.robots) for c in after if set(c.robots) != ids][:5]
     assert all(not s.watchdog for c in after[-5:] for s in c.robot_states()), after[-1].robot_states()
-    thawed = [c for w, c in clocks() if w > t_cont]
+    thawed = [c for w, c in clocks if w > t_cont]
     back = next(i for i, c in enumerate(thawed) if set(c.robots) == ids)
     print(f"measured: after the thaw the world stepped {back} ticks before every robot was back in its lockstep set")
 
@@ -228,21 +235,12 @@ def test_frozen_router_in_lockstep_the_world_holds_its_tick(fleet: FleetRig) -> 
     holds its tick while its own token is gone instead of stepping on with nobody to wait
     for: before, it stepped through 128 ticks in 0.2 s as the links came back, every robot's
     watchdog stopped it, and the robots rejoined a floor that had run on without them."""
-    rig, tap = fleet, fleet.taps  # type: ignore[attr-defined]
-    ids = set(rig.robot_ids())
-
-    def clocks() -> list[tuple[float, Clock]]:
-        return decode_all(Clock, tap.items(lambda k: k == "world/clock"))
-
-    wait_for(lambda: len(clocks()) > 50, 30, what="the world ticking")
-    rig.signal("router", signal.SIGSTOP)
-    time.sleep(3.0)
-    t_cont = rig.signal("router", signal.SIGCONT)
-    wait_for(lambda: sum(1 for w, c in clocks() if w > t_cont + 2.0) > 20, 30, what="20 ticks after the thaw")
-    thawed = [c for w, c in clocks() if w > t_cont]
+    ids = set(fleet.robot_ids())
+    t_cont, clocks = freeze(fleet, "router")
+    thawed = [c for w, c in clocks if w > t_cont]
     without = [c.tick for c in thawed if set(c.robots) != ids]
     assert len(without) <= 10, (len(without), without[:20])
-    assert all(set(c.robots) == ids for w, c in clocks() if w > t_cont + 2.0)
-    held = "holding the tick" in (rig.root / "logs" / "world.log").read_text(errors="replace")
+    assert all(set(c.robots) == ids for w, c in clocks if w > t_cont + 2.0)
+    held = "holding the tick" in (fleet.root / "logs" / "world.log").read_text(errors="replace")
     print(f"measured: after the router's thaw the world stepped {len(without)} ticks without every robot's command; "
           f"it said it held its tick: {held}")

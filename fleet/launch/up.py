@@ -12,6 +12,7 @@ it has every process's final count) and writes ``OUT/summary.json`` from the MCA
 from __future__ import annotations
 
 import json
+import math
 import os
 import shutil
 import signal
@@ -322,6 +323,8 @@ def run_up(opts: UpOptions, err: IO[str] | None = None) -> dict[str, Any]:
         summary["incomplete"] = incomplete
     summary_file.write(summary)
     for warning in (late_warning(summary), pace_warning(summary), lost_warning(summary),
+                    short_log_warning(summary, opts.duration_s, shared.cfg.controller.sample_time_s),
+                    uncounted_warning(summary, [c.name for c in fleet.children]),
                     killed_warning(summary, out / "logs")):
         if warning is not None:
             print(f"fleet up: warning: {warning}", file=err, flush=True)
@@ -352,6 +355,42 @@ def lost_warning(summary: dict[str, Any]) -> str | None:
             "than queued when a link is congested or lost) or the recorder could not keep up, so the log and its "
             "figures miss them: a process or a link stalled, or this machine was too loaded for this fleet "
             "(summary.json: messages_published)")
+
+
+#: fleet up's children that send no ProcessStats.
+_UNCOUNTED = ("router", "recorder")
+
+
+def uncounted_warning(summary: dict[str, Any], children: list[str]) -> str | None:
+    """What to tell the user when processes that ran have no counts in the log (their stats
+    never reached the recorder, so ``messages_published`` leaves them out), or None. A lost
+    or killed process is told of already."""
+    counted = summary.get("published_by_process")
+    if not isinstance(counted, dict) or not summary.get("messages_logged"):
+        return None
+    told = set(summary.get("lost_processes") or ()) | set(summary.get("killed_at_stop") or ())
+    missing = [n for n in children if n not in _UNCOUNTED and n not in counted and n not in told]
+    if not missing:
+        return None
+    return (f"the log has no counts from {', '.join(missing)}: their stats never reached the recorder (it stalled, "
+            "or its link did, while they stopped), so messages_published leaves them out and cannot be compared "
+            "with messages_logged (summary.json: published_by_process)")
+
+
+def short_log_warning(summary: dict[str, Any], duration_s: float, dt_s: float) -> str | None:
+    """What to tell the user when the log ends before the run did (the recorder stalled and
+    missed its end, and with it every process's last counts), or None. The world runs
+    ``round(duration_s / dt_s)`` ticks of ``dt_s``."""
+    sim_s = summary.get("sim_time_s")
+    if summary.get("interrupted") or summary.get("failed") or summary.get("incomplete") \
+            or not math.isfinite(duration_s) or not isinstance(sim_s, (int, float)):
+        return None
+    ran_s = round(duration_s / dt_s) * dt_s
+    if sim_s >= ran_s - dt_s / 2:
+        return None
+    return (f"the log holds {sim_s:.1f} of the {ran_s:.1f} simulated seconds the world ran: the recorder missed "
+            "the end of the run (it stalled, or its link did), so the summary's figures and counts stop there "
+            "(summary.json: sim_time_s)")
 
 
 def pace_warning(summary: dict[str, Any]) -> str | None:

@@ -525,6 +525,31 @@ def test_the_late_warning_is_for_realtime_runs_above_one_percent_and_any_late_lo
     assert late_warning({}) is None
 
 
+def test_the_short_log_warning_is_for_a_log_that_ends_before_the_run() -> None:
+    from fleet.launch.up import short_log_warning
+
+    assert short_log_warning({"sim_time_s": 60.0}, 60.0, 0.1) is None
+    assert short_log_warning({"sim_time_s": 0.30000000000000004}, 0.25, 0.1) is None  # round(2.5) ticks: 2 or 3
+    assert short_log_warning({"sim_time_s": 10.0}, float("inf"), 0.1) is None  # until stopped
+    assert short_log_warning({"sim_time_s": 12.0, "interrupted": True}, 60.0, 0.1) is None  # Ctrl-C says so
+    text = short_log_warning({"sim_time_s": 29.7}, 40.0, 0.1)
+    assert text is not None and text.startswith("the log holds 29.7 of the 40.0 simulated seconds")
+
+
+def test_the_uncounted_warning_names_processes_whose_stats_are_not_in_the_log() -> None:
+    from fleet.launch.up import uncounted_warning
+
+    children = ["router", "recorder", "map_server", "world", "robot1", "robot2"]
+    every = {"messages_logged": 10, "published_by_process": {"map_server": 1, "world": 5, "robot1": 2, "robot2": 2}}
+    assert uncounted_warning(every, children) is None
+    some = {"messages_logged": 10, "published_by_process": {"world": 5}}
+    text = uncounted_warning(some, children)
+    assert text is not None and text.startswith("the log has no counts from map_server, robot1, robot2:")
+    # A lost robot is told of already.
+    assert "robot2" not in (uncounted_warning({**some, "lost_processes": ["robot2"]}, children) or "")
+    assert uncounted_warning({"messages_logged": 0, "published_by_process": {}}, children) is None
+
+
 def test_the_lost_warning_counts_what_was_published_but_not_logged() -> None:
     from fleet.launch.up import lost_warning
 

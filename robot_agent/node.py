@@ -227,6 +227,9 @@ class RobotProcess:
         self.resynced_at_s = -math.inf  # wall time a missing map version last forced a snapshot
         self.clock: Clock | None = None
         self.clock_since_s = 0.0  # wall time the newest clock came
+        self.waiting_since_s: float | None = None  # lockstep: wall time this robot began to wait, if it waits
+        self.own_link_lost = False  # this robot's own token is gone (its link is down)
+        self.lost_inputs_through = -1  # the last tick whose neighbours' inputs a lost link may have taken
         self.done_tick = -1
         self.seq = 0
         self.report_every = max(1, math.ceil(REPORT_PERIOD_S / cfg.controller.sample_time_s - 1e-9))
@@ -327,6 +330,16 @@ class RobotProcess:
             self.pending_tasks.append(task)
 
     def on_robot_liveliness(self, token: str, alive: bool) -> None:
+        if token == self.token:
+            # This robot's own token goes only with its own link, and every other token with
+            # it. What the neighbours sent meanwhile is lost: their statuses and paths of the
+            # ticks up to the first clock after the return are not waited for.
+            if not alive:
+                self.own_link_lost = True
+            elif self.own_link_lost:
+                self.own_link_lost = False
+                self.lost_inputs_through = (self.clock.tick if self.clock is not None else 0) + 1
+            return
         if not alive:
             # A robot that is gone is no neighbour: its body is an obstacle to the LiDAR now.
             # Its paths stay (the brain reads only those of robots with a status): a token
@@ -448,7 +461,7 @@ class RobotProcess:
             waiting.append("scan")
         if self.server_alive and replica.version < clock.map_version:
             waiting.append(f"map version {clock.map_version}")
-        if k > 0:
+        if k > 0 and k > self.lost_inputs_through:
             expected = expected_neighbours(clock, robot_id, self.heard_on(k - 1))
             waiting += [f"status of robot {r}" for r in expected if k - 1 not in statuses.get(r, {})]
             named = [statuses[r][k - 1] for r in expected if k - 1 in statuses.get(r, {})]
@@ -457,7 +470,14 @@ class RobotProcess:
         want_task = next((int(t) for r, t in clock.tasks if int(r) == robot_id), -1)
         if want_task > self.latest_task:
             waiting.append(f"task {want_task}")
-        if self.server_alive and replica.version < clock.map_version and now - self.clock_since_s > 0.5 and \
+        # Waits run from the first tick waited on, not from the newest clock: a world that goes
+        # on without this robot sends a clock every few tenths of a second, and a wait that
+        # began again with each one never ran out (a path lost in a reconnection held a
+        # thawed robot for 28 s).
+        if waiting and self.waiting_since_s is None:
+            self.waiting_since_s = self.clock_since_s
+        since = self.waiting_since_s if waiting and self.waiting_since_s is not None else self.clock_since_s
+        if self.server_alive and replica.version < clock.map_version and now - since > 0.5 and \
                 now - self.resynced_at_s >= RESYNC_RETRY_S:
             # The deltas that would bring the replica there are not coming (a missed
             # resync after the server came back): no merge can happen until this robot
@@ -468,8 +488,9 @@ class RobotProcess:
             self.resynced_at_s = now
             self.resync(f"replica at version {replica.version}, the clock says {clock.map_version}")
             return
-        if waiting and now - self.clock_since_s < self.cfg.world.lockstep_wait_s:
+        if waiting and now - since < self.cfg.world.lockstep_wait_s:
             return
+        self.waiting_since_s = None
         if waiting:
             self.log.warning("tick %d: going on without %s", k, ", ".join(waiting))
             if lost_paths:

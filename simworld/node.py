@@ -68,6 +68,10 @@ class LockstepGate:
         return ", ".join(parts)
 
 
+#: Wall seconds a lockstep tick waits for a robot whose token came back (``rejoining``): enough
+#: for one that heard the tick to answer (a tick of a healthy fleet takes about 10 ms), little
+#: for one that missed it, which rejoins at a later tick.
+REJOIN_WAIT_S = 0.2
 #: In realtime, the least part of a period the robots get to answer a tick, from the moment the
 #: world published it, when the world itself fell behind (``WorldProcess.wait_realtime``).
 MIN_ANSWER_FRACTION = 0.5
@@ -350,7 +354,14 @@ class WorldProcess:
                 gate.need_map = gate.need_map and MAP_SERVER in alive
                 gate.need_scheduler = gate.need_scheduler and SCHEDULER in alive
                 if gate.done(gone):
-                    break
+                    # A robot whose token came back is not in the gate (it may have missed
+                    # this tick's clock), but it gets REJOIN_WAIT_S to answer (one dropped
+                    # for its silence does not: it would slow every tick): with every
+                    # robot rejoining after a lost link the world stepped on alone, 146
+                    # ticks in the second one robot took to reload its replica.
+                    rejoining = {r for r in self.rejoining if robot_token(r) in alive} - gate.cmds - self.dropped
+                    if not rejoining or self.wall_clock() - waited_from >= REJOIN_WAIT_S:
+                        break
                 if self.wall_clock() - waited_from > self.cfg.world.lockstep_wait_s:
                     self.log.warning("tick %d: stepping without %s (late)", k, gate.missing(gone))
                     self.drop_silent(gate.robots - gone - gate.cmds, waited_from)

@@ -251,7 +251,9 @@ def run_up(opts: UpOptions, err: IO[str] | None = None) -> dict[str, Any]:
         router_json5.write_text(router_json5_text(tuple(r.id for r in scenario.robots), namespace) + "\n")
         fleet.start("router", ["router", "--listen", endpoint, "--config", str(config_path),
                                "--zenoh-config", str(router_json5)])
-        _wait_port(endpoint, fleet)
+        # As long as any other process gets to start: a fresh interpreter (--no-preload) on a
+        # loaded machine once took more than 20 s to listen.
+        _wait_port(endpoint, fleet, opts.start_timeout_s)
         zconf = make_zenoh_config(ZenohEndpoints(connect=(endpoint,), mode="client"), shared.cfg.zenoh.lease_ms,
                                   shared.cfg.zenoh.keep_alive_per_lease)
         with open_session(zconf) as session:

@@ -476,7 +476,7 @@ class RobotProcess:
         # thawed robot for 28 s).
         if waiting and self.waiting_since_s is None:
             self.waiting_since_s = self.clock_since_s
-        since = self.waiting_since_s if waiting and self.waiting_since_s is not None else self.clock_since_s
+        since = self.clock_since_s if self.waiting_since_s is None else self.waiting_since_s
         if self.server_alive and replica.version < clock.map_version and now - since > 0.5 and \
                 now - self.resynced_at_s >= RESYNC_RETRY_S:
             # The deltas that would bring the replica there are not coming (a missed

@@ -325,11 +325,11 @@ class WorldProcess:
         waited_from = self.wall_clock()
         held = False  # holding the tick while this world's own link is down
         try:
+            # What is queued first, once a tick (each pass below ends with a drain): a gate with
+            # nobody to wait for (every token gone with this world's own link) is done at
+            # once, and the tokens that come back with the link would otherwise never be read.
+            self.routes.drain(0.0)
             while not self.stop.is_set():
-                # What is queued first, every tick: a gate with nobody to wait for (every
-                # token gone with this world's own link) is done at once, and the tokens
-                # that come back with the link would otherwise never be read.
-                self.routes.drain(0.0)
                 if self.saw_own_token and WORLD not in alive:
                     # This world's own token is gone: its link to the fleet is, and every
                     # other token went with it. Stepping on would run the floor without the
@@ -344,7 +344,7 @@ class WorldProcess:
                 if held:
                     # What the robots, the map server and the scheduler sent this world for
                     # this tick while the link was down is lost: step it without them (the
-                    # robots, whose tokens came back, rejoin from their next command).
+                    # robots, whose tokens came back, rejoin as below, REJOIN_WAIT_S).
                     held = False
                     gate.robots.clear()
                     gate.need_map = gate.need_scheduler = False
